@@ -83,6 +83,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-cache", action="store_true")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--json", help="write all numbers here")
+    ap.add_argument("--max-squeeze", type=float, default=30.0,
+                    help="squeeze limit (mm, total) of the force search; beyond it the depth is extrapolated "
+                         "along the secant and marked * (default 30: 15 mm per jaw)")
     args = ap.parse_args(argv)
     settings = MeshSettings() if args.mesh_scale == 1 else MeshSettings().scaled(args.mesh_scale)
     cache = GraspCache(enabled=not args.no_cache)
@@ -108,13 +111,14 @@ def main(argv=None) -> int:
         for k, (cav, g) in enumerate(plan.solves):
             index[(name, k)] = len(tasks)
             tasks.append(GraspTask(cav, "G20", g.name, (("force", F_MAX),), settings, mat,
-                                   label=f"{name} {cav} {g.name}"))
+                                   label=f"{name} {cav} {g.name}", max_squeeze_mm=args.max_squeeze))
     print(f"{len(tasks)} force-controlled grasps ({plan.n_unique} per variant after symmetry)", flush=True)
     res = run_batch(tasks, cache=cache, workers=args.workers, progress=True, description="sim-to-real")
     print(f"solved {res.solved_tasks}, from cache {res.cached_tasks}, {res.seconds:.1f} s [{res.backend}]")
 
     # expand to (cube, axis) -> (d−, d+), mapping through the symmetry plan
     fem: dict = {}
+    extrapolated = set()
     failures = {}
     for name in variants:
         for e in plan.entries:
@@ -125,6 +129,8 @@ def main(argv=None) -> int:
                 failures[(name, e.hypothesis, axis)] = o.error
                 continue
             r = o.records[0]
+            if r.extrapolated:
+                extrapolated.add((name, e.hypothesis, axis))
             dp, dm = (r.depth_minus_mm, r.depth_plus_mm) if e.swapped else (r.depth_plus_mm, r.depth_minus_mm)
             fem[(name, e.hypothesis, axis)] = (dm, dp)
 
@@ -132,6 +138,7 @@ def main(argv=None) -> int:
     print()
     head = f"{'cube':10} {'axis':4} {'measured −/+':>13} " + " ".join(f"{n:>21}" for n in names)
     print("FEM depth per jaw at 7.5 N (mm), − jaw / + jaw; relative error vs measured in brackets")
+    print(f"(* = 7.5 N not reached within the {args.max_squeeze:g} mm squeeze limit: extrapolated along the secant)")
     print(head)
     print("-" * len(head))
     rel = {n: [] for n in names}
@@ -145,7 +152,8 @@ def main(argv=None) -> int:
                 em, ep = (dm - mm) / mm, (dp - mp) / mp
                 rel[n] += [em, ep]
                 rel_cube[(n, c)] += [em, ep]
-                cells.append(f"{dm:5.2f}/{dp:5.2f} ({100 * (em + ep) / 2:+5.0f}%)")
+                star = "*" if (n, c, a) in extrapolated else " "
+                cells.append(f"{dm:5.2f}/{dp:5.2f}{star}({100 * (em + ep) / 2:+5.0f}%)")
             print(f"{c:10} {a:4} {mm:6.2f}/{mp:5.2f}  " + " ".join(f"{x:>21}" for x in cells))
     print()
 
@@ -184,7 +192,8 @@ def main(argv=None) -> int:
                "measured": {f"{c}/{a}": v for (c, a), v in meas.items()},
                "fem": {f"{n}/{c}/{a}": v for (n, c, a), v in fem.items()},
                "rms_rel_error": {n: rms(rel[n]) for n in names}, "gap_closed": summary,
-               "failures": {"/".join(k): v for k, v in failures.items()}}
+               "failures": {"/".join(k): v for k, v in failures.items()},
+               "extrapolated": ["/".join(k) for k in sorted(extrapolated)]}
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1, allow_nan=True)
     return 0

@@ -13,12 +13,24 @@ in the cavity; ``--E`` sets Young's modulus (MPa).
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import math
 import sys
 import time
 
 import numpy as np
+
+# Import the FEM engine here, so that labcore.cli can fall back to a clear "unavailable"
+# message when it is missing (gmsh and felupe are imported lazily by sim itself).
+from sim.baseline import MAX_SQUEEZE_MM
+from sim.cache import GraspCache
+from sim.fem import ConvergenceError, Material
+from sim.mesh import MeshSettings
+
+for _mod in ("gmsh", "felupe"):
+    if importlib.util.find_spec(_mod) is None:
+        raise ImportError(f"the FEM engine needs {_mod!r}, which is not installed")
 
 from .cli import (EXIT_FAILURE, EXIT_OK, InputError, add_estimation_arguments, err_console, estimate_all,
                   load_inputs, print_results, result_record, settings_from_args, write_json)
@@ -44,10 +56,6 @@ def _add_fem_arguments(p: argparse.ArgumentParser, parallel: bool = False) -> No
 
 def _fem_config(args):
     """(MeshSettings, Material, GraspCache) from the shared options; InputError on bad values."""
-    from sim.cache import GraspCache
-    from sim.fem import Material
-    from sim.mesh import MeshSettings
-
     scale = args.mesh_scale
     if not (math.isfinite(scale) and 0.25 <= scale <= 8):
         raise InputError(f"--mesh-scale must be between 0.25 and 8, got {scale}")
@@ -84,7 +92,6 @@ def _group(name: str):
 
 # -- squeeze ----------------------------------------------------------------------------------
 def cmd_squeeze(args) -> int:
-    from sim.fem import ConvergenceError
     from sim.simulator import FemSimulator
 
     try:
@@ -245,12 +252,15 @@ def cmd_select(args) -> int:
     from sim.baseline import build_baseline_table
 
     gripper = _gripper(args.gripper)
+    if not (math.isfinite(args.max_squeeze) and args.max_squeeze >= 0):
+        raise InputError(f"--max-squeeze must be ≥ 0 mm (0: no limit), got {args.max_squeeze}")
     settings, material, cache = _fem_config(args)
     if args.top < 1:
         raise InputError(f"--top must be ≥ 1, got {args.top}")
     try:
         base = build_baseline_table(gripper, settings, material, cache=cache, scheduler=args.scheduler,
-                                    workers=args.workers, progress=True)
+                                    workers=args.workers, progress=True,
+                                    max_squeeze_mm=args.max_squeeze or None)
     except RuntimeError as exc:
         err_console.print(f"error: {exc}", markup=False, highlight=False)
         return EXIT_FAILURE
@@ -282,6 +292,10 @@ def _print_selection(sel, base) -> None:
               f"({len(base.table['hypothesis'].unique())} hypotheses × {len(base.table['location'].unique())} locations) "
               f"from {s['unique_solves']} unique grasps ({s['solved_now']} solved now, {s['from_cache']} from the cache) "
               f"in {s['seconds']:.1f} s [{s['backend']}]; h_flat = {s['h_flat_mm']:.3f} mm, F_MAX = {s['f_max_n']} N")
+    if s["extrapolated_solves"]:
+        ex = [f"{d['cavity']} {d['group']}" for d in base.solves if d.get("h_B_extrapolated")]
+        con.print(f"note: h_B extrapolated beyond the {s['max_squeeze_mm']:g} mm squeeze limit for "
+                  f"{len(ex)} grasp(s): {'; '.join(ex)}", markup=False, highlight=False)
     prim = sel.primary
     rule = "with" if sel.identifiability else "without"
     mark = "" if prim.reached_threshold else f"  ({prim.note})"
@@ -339,7 +353,6 @@ def _step_record(step) -> dict:
 
 
 def cmd_correct(args) -> int:
-    from sim.fem import ConvergenceError
     from sim.simulator import FemSimulator
 
     from .correction import correct
@@ -473,6 +486,9 @@ def register(sub) -> None:
     p.add_argument("--top", type=int, default=10, help="how many ranked sets to keep per size")
     p.add_argument("--out", help="write the selection JSON here")
     p.add_argument("--table", help="write the baseline table (CSV) here")
+    p.add_argument("--max-squeeze", type=float, default=MAX_SQUEEZE_MM,
+                   help="force-controlled h_B: squeeze limit in mm (total), beyond it h_B is extrapolated "
+                        f"along the secant and flagged (default {MAX_SQUEEZE_MM:g}; 0: no limit)")
     _add_fem_arguments(p, parallel=True)
     p.set_defaults(func=cmd_select)
 

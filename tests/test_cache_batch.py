@@ -293,3 +293,23 @@ def test_task_canonicalises_and_lists_jobs():
     assert t.group == "X:center" and t.gripper == "G20"
     assert [j.kind for j in t.jobs()] == ["squeeze", "force"]
     assert t.jobs()[0].key() != t.jobs()[1].key()
+
+
+def test_force_secant_stops_at_the_squeeze_limit():
+    from sim.batch import ForceNotReached
+
+    m = _FakeModel(lambda s: 0.3 * s)
+    with pytest.raises(ForceNotReached) as e:
+        solve_to_force(m, 7.5, max_squeeze_mm=10.0)
+    assert m.problem.squeeze == pytest.approx(10.0)  # left at the limit, never beyond
+    assert e.value.extrapolated_squeeze() == pytest.approx(25.0)
+    # within the limit the limit changes nothing
+    m = _FakeModel(lambda s: 4.9 * s)
+    assert solve_to_force(m, 7.5, max_squeeze_mm=10.0) == pytest.approx(7.5 / 4.9, rel=1e-3)
+
+
+def test_squeeze_limit_is_part_of_the_key():
+    a = GraspTask(NoCavity(), "G20", "X:center", (("squeeze", 2.6), ("force", 7.5)))
+    b = GraspTask(NoCavity(), "G20", "X:center", (("squeeze", 2.6), ("force", 7.5)), max_squeeze_mm=25.0)
+    assert a.jobs()[0].key() == b.jobs()[0].key()  # the squeeze load does not depend on it
+    assert a.jobs()[1].key() != b.jobs()[1].key()
