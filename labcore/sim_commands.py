@@ -293,9 +293,12 @@ def _print_selection(sel, base) -> None:
               f"from {s['unique_solves']} unique grasps ({s['solved_now']} solved now, {s['from_cache']} from the cache) "
               f"in {s['seconds']:.1f} s [{s['backend']}]; h_flat = {s['h_flat_mm']:.3f} mm, F_MAX = {s['f_max_n']} N")
     if s["extrapolated_solves"]:
-        ex = [f"{d['cavity']} {d['group']}" for d in base.solves if d.get("h_B_extrapolated")]
-        con.print(f"note: h_B extrapolated beyond the {s['max_squeeze_mm']:g} mm squeeze limit for "
-                  f"{len(ex)} grasp(s): {'; '.join(ex)}", markup=False, highlight=False)
+        ex = [d for d in base.solves if d.get("h_B_extrapolated")]
+        limit = "" if s["max_squeeze_mm"] is None else f" or the {s['max_squeeze_mm']:g} mm squeeze limit"
+        con.print(f"note: F_MAX lies beyond the stable range{limit} for {len(ex)} grasp(s); "
+                  "their h_B is extrapolated along the secant:", markup=False, highlight=False)
+        for d in ex:
+            con.print(f"  {d['cavity']} {d['group']}: {d.get('h_B_note', '')}", markup=False, highlight=False)
     prim = sel.primary
     rule = "with" if sel.identifiability else "without"
     mark = "" if prim.reached_threshold else f"  ({prim.note})"

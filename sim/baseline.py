@@ -291,6 +291,7 @@ def build_baseline_table(gripper="G20", settings=None, material=None, solver=Non
                        "h_B_plus_mm": rh.depth_plus_mm, "h_B_minus_mm": rh.depth_minus_mm,
                        "model": rf.model, "elements": rf.elements,
                        "h_B_extrapolated": bool(getattr(rh, "extrapolated", False)),
+                       "h_B_note": getattr(rh, "note", ""),
                        "newton_iterations": rh.newton_iterations,  # cumulative over both loads
                        "cached": o.cached, "seconds": o.seconds})
     return BaselineResult(table, plan, h_flat, g.f_max_n, time.perf_counter() - t0, res.solved_tasks,

@@ -32,10 +32,10 @@ from dataclasses import dataclass, field, replace
 
 from .cache import GraspCache, GraspJob, GraspRecord, as_cache
 from .fem import ConvergenceError
+from .grasp import FORCE_RTOL, ForceNotReached, solve_to_force  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
-FORCE_RTOL = 1e-3  # relative tolerance on the jaw force of a force-controlled load
 _BLAS_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -111,90 +111,6 @@ class BatchResult:
 
 
 # -- one task, in whatever process runs it ----------------------------------------------------
-class ForceNotReached(ConvergenceError):
-    """The target force lies beyond the squeeze limit; ``points`` are the solved (s, F)."""
-
-    def __init__(self, force_n: float, limit_mm: float, points):
-        self.force_n, self.limit_mm = force_n, limit_mm
-        self.points = sorted(points)
-        super().__init__(f"{force_n:g} N not reached within the {limit_mm:g} mm squeeze limit "
-                         f"({self.points[-1][1]:.4g} N at {self.points[-1][0]:.4g} mm)")
-
-    def extrapolated_squeeze(self) -> float:
-        """Secant through the two deepest solved states, continued to the target force."""
-        (s0, f0), (s1, f1) = self.points[-2:]
-        if not f1 > f0:
-            return math.inf
-        return s1 + (self.force_n - f1) * (s1 - s0) / (f1 - f0)
-
-
-def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: int = 20,
-                   max_squeeze_mm: float | None = None):
-    """Drive ``model`` (a ``sim.grasp.GraspModel``) to the squeeze where the jaw force is
-    ``force_n``; returns its ``GraspResult``.
-
-    Safeguarded secant on F(s) (nearly linear and increasing): it starts from the model's
-    current state (or a small probe at rest), keeps the bracket [s_lo, s_hi] around the
-    target, and falls back to regula falsi whenever the secant leaves the bracket. Unlike
-    a plain secant it also works when the current state is *above* the target force, and
-    it does not give up on a non-monotonic step while a bracket exists. Intermediate solves
-    go through ``model.problem.solve``; only the final state becomes a ``GraspResult``
-    (with the engine's checks, e.g. the self-contact guard).
-
-    ``max_squeeze_mm``: the search never goes beyond this squeeze; if the force is still
-    below the target there, ``ForceNotReached`` is raised (the model is left at the limit).
-    """
-    cap = min(max_squeeze_mm, 49.0) if max_squeeze_mm is not None else 49.0
-    if not (force_n > 0 and math.isfinite(force_n)):
-        raise ValueError(f"target force must be positive, got {force_n!r}")
-    p = model.problem
-    pts = [(0.0, 0.0)]
-    if p.squeeze > 0:
-        pts.append((float(p.squeeze), float(p.jaw_force())))
-    else:
-        probe = 0.2  # mm: linear range, 1–2 Newton iterations
-        p.solve(probe)
-        pts.append((probe, float(p.jaw_force())))
-    t0 = time.perf_counter()
-    for _ in range(max_steps):
-        s1, f1 = pts[-1]
-        if abs(f1 - force_n) <= rtol * force_n:
-            return model.result()
-        below = [q for q in pts if q[1] < force_n]
-        above = [q for q in pts if q[1] >= force_n]
-        lo = max(below, key=lambda q: q[0])
-        hi = min(above, key=lambda q: q[0]) if above else None
-        # secant through the two points nearest the target force
-        a, b = sorted(pts, key=lambda q: abs(q[1] - force_n))[:2]
-        s_new = math.nan
-        if b[1] != a[1]:
-            s_new = a[0] + (force_n - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
-        if hi is not None:
-            inside = lo[0] < s_new < hi[0]
-            if not inside:  # regula falsi on the bracket
-                s_new = lo[0] + (force_n - lo[1]) * (hi[0] - lo[0]) / (hi[1] - lo[1])
-        else:
-            top = max(q[0] for q in pts)
-            if not (s_new > top):
-                s_new = 2.0 * top
-            s_new = min(s_new, 2.0 * top + 2.0)  # do not leap far beyond what was solved
-            if s_new > cap:
-                if top >= cap - 1e-9 or max_squeeze_mm is None:
-                    if max_squeeze_mm is None:
-                        raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
-                    raise ForceNotReached(force_n, cap, pts)
-                s_new = cap
-        if not (0 < s_new < 49.0):
-            raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
-        t1 = time.perf_counter()
-        p.solve(s_new)  # intermediate states: no result() (mirroring, self-contact check)
-        pts.append((s_new, float(p.jaw_force())))
-        log.debug("force secant: %.4g mm -> %.4g N (target %.4g N, %.1f s)", s_new, pts[-1][1], force_n,
-                  time.perf_counter() - t1)
-    raise ConvergenceError(f"force {force_n} N not matched within {rtol:.0e} in {max_steps} steps "
-                           f"(last {pts[-1][1]:.4g} N at {pts[-1][0]:.4g} mm, {time.perf_counter() - t0:.0f} s)")
-
-
 def run_task(task: GraspTask, rtol: float = FORCE_RTOL) -> TaskOutcome:
     """Mesh once and apply the loads in order (a fresh mesh after a failed load).
     Picklable: this is what worker processes and Dask workers run."""
@@ -211,7 +127,7 @@ def run_task(task: GraspTask, rtol: float = FORCE_RTOL) -> TaskOutcome:
                                               with_fields=task.with_fields)
             else:
                 try:
-                    res = solve_to_force(model, value, rtol, max_squeeze_mm=task.max_squeeze_mm)
+                    res = model.squeeze_to_force(value, rtol, max_squeeze_mm=task.max_squeeze_mm)
                     rec = GraspRecord.from_result(res, time.perf_counter() - t0, with_fields=task.with_fields)
                 except ForceNotReached as far:
                     rec = _extrapolated(model, far, time.perf_counter() - t0, task.with_fields)
@@ -238,8 +154,10 @@ def _extrapolated(model, far: ForceNotReached, seconds: float, with_fields: bool
     rec.squeeze_mm = s_ext
     rec.force_n = far.force_n
     rec.extrapolated = True
-    rec.note = (f"{far.force_n:g} N lies beyond the {far.limit_mm:g} mm squeeze limit ({f_cap:.4g} N there): "
-                f"depths extrapolated along the secant to {s_ext:.4g} mm; fields are those at the limit")
+    where = (f"the {far.limit_mm:g} mm squeeze limit" if far.unstable_mm is None else
+             f"the stable range ({far.limit_mm:.4g} mm; unstable at {far.unstable_mm:.4g} mm)")
+    rec.note = (f"{far.force_n:g} N lies beyond {where} ({f_cap:.4g} N there): depths extrapolated along "
+                f"the secant to {s_ext:.4g} mm, a lower bound if the wall softens; fields are those at the limit")
     return rec
 
 
@@ -264,25 +182,45 @@ def _blas_threads(n: int | None):
 
 
 class _Progress:
-    """Adapter: nothing, a rich bar (``True``) or a user callable(done, total, label)."""
+    """Adapter: nothing, a rich bar (``True``) or a user callable(done, total, label).
+
+    ``True`` with stderr not a terminal (a headless study, a log file): one plain line per
+    finished grasp instead, since rich draws nothing there."""
 
     def __init__(self, progress, total: int, description: str):
         self.total, self.done = total, 0
         self.callback = progress if callable(progress) else None
         self.bar = None
+        self.lines = None
+        self.t0 = time.perf_counter()
         if progress is True:
-            from labcore.cli import progress_bar
+            from labcore.cli import err_console, progress_bar
 
-            self.bar = progress_bar(total, description)
-            self.bar.start()
-            self.task = self.bar.add_task(description, total=total, item="")
+            if err_console.is_terminal:
+                self.bar = progress_bar(total, description)
+                self.bar.start()
+                self.task = self.bar.add_task(description, total=total, item="")
+            else:
+                self.lines, self.description = err_console, description
 
     def advance(self, label: str) -> None:
         self.done += 1
         if self.bar is not None:
             self.bar.update(self.task, advance=1, item=label)
+        if self.lines is not None:
+            self.lines.print(f"{self.description} [{self.done}/{self.total}] {label} "
+                             f"({time.perf_counter() - self.t0:.0f} s)", markup=False, highlight=False)
         if self.callback is not None:
             self.callback(self.done, self.total, label)
+
+    def cached(self, n: int) -> None:
+        self.done = n
+        if self.bar is not None:
+            self.bar.update(self.task, completed=n, item=f"{n} cached")
+        if self.lines is not None:
+            self.lines.print(f"{self.description}: {n} of {self.total} from the cache", markup=False, highlight=False)
+        if self.callback is not None:
+            self.callback(n, self.total, f"{n} cached")
 
     def close(self) -> None:
         if self.bar is not None:
@@ -325,11 +263,7 @@ def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, pro
     n_cached = len(tasks) - len(pending)
     bar = _Progress(progress, len(tasks), description)
     if n_cached:
-        bar.done = n_cached
-        if bar.bar is not None:
-            bar.bar.update(bar.task, completed=n_cached, item=f"{n_cached} cached")
-        if bar.callback is not None:
-            bar.callback(n_cached, len(tasks), f"{n_cached} cached")
+        bar.cached(n_cached)
 
     def finish(i: int, sub: GraspTask, known: list, out: TaskOutcome) -> None:
         it = iter(zip(sub.jobs(), out.records))

@@ -32,6 +32,11 @@ class ConvergenceError(RuntimeError):
     """The nonlinear solve did not converge; no result is returned for that load."""
 
 
+class Unstable(ConvergenceError):
+    """Newton failed where the tangent was indefinite: the load passes an instability
+    (a thin wall buckling) that the solver could not get past."""
+
+
 @dataclass(frozen=True)
 class Material:
     """Compressible Neo-Hookean silicone; optional ideal gas sealed in the cavity."""
@@ -77,6 +82,8 @@ class SolverSettings:
     anderson: int = 5
     initial_increments: int = 1  # quadratic P2/P0/P0 converges in one step (fem.md)
     max_cuts: int = 8  # bisections of an increment before giving up
+    shift: float = 1e-4  # first diagonal shift (relative) tried for an indefinite tangent
+    max_shifted: int = 2  # shifted factorisations per Newton solve before it is called Unstable
     linear_solver: str = "auto"  # 'auto' | 'cvxopt' | 'cholespy' | 'scipy'
     ordering: str = "metis"  # 'metis' (pymetis, for cvxopt's CHOLMOD) | 'amd' (CHOLMOD's own)
 
@@ -194,7 +201,8 @@ class _Factor:
         try:
             cvxopt.cholmod.numeric(M, F)
         except ArithmeticError as e:
-            cache.clear()  # a failed numeric factor cannot be reused
+            # the symbolic analysis stays valid: the next numeric() on it (e.g. of the shifted
+            # matrix) succeeds (tested: residual 5e-12 after a failed attempt)
             raise NotPositiveDefinite("CHOLMOD: matrix not positive definite") from e
         self._f = F
 
@@ -245,25 +253,26 @@ class LowerCSC(sp.csc_matrix):
         return (L + sp.triu(L.T, k=1)).tocsr()
 
 
-def factorize(A: sp.csr_matrix, kind: str = "auto", cache: dict | None = None, perm=None) -> _Factor:
-    """Sparse Cholesky when A is positive definite, else SciPy's SuperLU.
+def factorize(A: sp.csr_matrix, kind: str = "auto", cache: dict | None = None, perm=None,
+              indefinite: str = "lu") -> _Factor:
+    """Sparse Cholesky of a symmetric positive definite ``A``.
 
-    ``A`` may be a :class:`LowerCSC` (only the lower triangle, CHOLMOD's input)."""
+    ``A`` may be a :class:`LowerCSC` (only the lower triangle, CHOLMOD's input). When ``A``
+    is not positive definite: ``indefinite='lu'`` factors it with SciPy's SuperLU (correct
+    but slow on 3-D meshes: minutes and ~5 GB at 40 k unknowns), ``'raise'`` raises
+    :class:`NotPositiveDefinite` so that the caller can shift it (``Problem``)."""
+    if indefinite not in ("lu", "raise"):
+        raise ValueError(f"indefinite must be 'lu' or 'raise', got {indefinite!r}")
     kind = choose_linear_solver(kind)
     lower = getattr(A, "is_lower_csc", False)
-    if kind == "cvxopt" or (kind != "scipy" and not lower):
+    if kind != "scipy":
         try:
-            return _Factor(A, kind, cache, perm)
+            return _Factor(A if kind == "cvxopt" or not lower else A.full(), kind, cache, perm)
         except NotPositiveDefinite:
-            # an indefinite tangent (e.g. a thin wall near buckling): LU still solves it
-            log.info("tangent not positive definite: SuperLU for this iteration")
-    full = A.full() if lower else A
-    if kind == "cholespy":
-        try:
-            return _Factor(full, kind, cache, perm)
-        except NotPositiveDefinite:
-            log.info("tangent not positive definite: SuperLU for this iteration")
-    return _Factor(full, "scipy")
+            if indefinite == "raise":
+                raise
+            log.info("matrix not positive definite: SuperLU")
+    return _Factor(A.full() if lower else A, "scipy")
 
 
 # --------------------------------------------------------------------------------------
@@ -393,6 +402,8 @@ class SolveStats:
     newton_iterations: int = 0
     increments: int = 0
     factorizations: int = 0
+    shifted_factorizations: int = 0  # indefinite tangents (buckling) factored with a shift
+    max_shift: float = 0.0
     cuts: int = 0
     assembly_s: float = 0.0
     linear_s: float = 0.0
@@ -435,6 +446,7 @@ class Problem:
         self._perm = None  # fill-reducing ordering of the free dofs (False: none)
         self._factor = None  # (factor of K11, K10, rank-one gas term) of the last tangent
         self._split = None  # gather maps of the tangent's free blocks (see _split_maps)
+        self._shifts_this_solve = 0  # indefinite tangents in the current Newton solve
 
     # -- boundary conditions ------------------------------------------------------
     def _setup_dofs(self):
@@ -531,8 +543,9 @@ class Problem:
         K10 = sp.csr_matrix((K.data[m["K10_src"]], m["K10_indices"], m["K10_indptr"]), shape=m["K10_shape"])
         return L, K10
 
-    def _refactor(self):
-        """Assemble the tangent at the current state and factorise its free block."""
+    def _refactor(self) -> bool:
+        """Assemble the tangent at the current state and factorise its free block.
+        Returns whether the tangent was indefinite (factored with a shift)."""
         K, rank1 = self._tangent()
         t = time.perf_counter()
         if rank1 is None and self.air is None and isinstance(K, sp.csr_matrix) and K.has_canonical_format:
@@ -544,12 +557,59 @@ class Problem:
             if self._perm is None:
                 self._perm = False
                 _warn_once("pymetis not installed: CHOLMOD's AMD ordering (≈30 % slower)")
-        f = factorize(K11, self.solver.linear_solver, self._chol_cache,
-                      self._perm if self._perm is not False else None)
+        perm = self._perm if self._perm is not False else None
+        shifted = self._shifts_this_solve > 0  # indefinite before in this solve: skip the failing try
+        if not shifted:
+            try:
+                f = factorize(K11, self.solver.linear_solver, self._chol_cache, perm, indefinite="raise")
+            except NotPositiveDefinite:
+                shifted = True
+        if shifted:
+            f = self._factor_shifted(K11, perm)
         self.stats.linear_solver = f.kind
         self.stats.factorizations += 1
         self._factor = (f, K10, rank1)
         self.stats.linear_s += time.perf_counter() - t
+        return shifted
+
+    def _factor_shifted(self, K11, perm):
+        """Cholesky of K11 + σ·|diag(K11)| for an indefinite tangent, σ grown tenfold from
+        ``SolverSettings.shift`` until it is positive definite.
+
+        An indefinite tangent means the iterate is past a thin wall's buckling point or near
+        a saddle of the energy. The shifted matrix is the Hessian of a convex local model
+        (Levenberg–Marquardt on the energy): its step goes downhill, so Newton heads for a
+        stable equilibrium rather than a saddle, and it keeps the fast supernodal Cholesky
+        (measured on the 21 585-element quarter model of the 40 mm cube cavity: CHOLMOD's
+        simplicial LDLᵀ took ~100 s per factor, SuperLU minutes and ~5 GB). Within one
+        Newton solve, once a tangent was indefinite the later ones are shifted at once (the
+        failing Cholesky costs as much as a factor); the next load step tries the plain one
+        again. σ changes the path of the iterates, not the equilibrium they converge to."""
+        d = np.abs(K11.diagonal())  # |·|: a negative pivot must not be pushed further down
+        d = np.maximum(d, 1e-12 * d.max())
+        if getattr(K11, "is_lower_csc", False):
+            L = K11
+            dpos = L.indptr[:-1]
+            if not np.array_equal(L.indices[dpos], np.arange(L.shape[0])):
+                raise ConvergenceError("tangent has a structurally zero diagonal entry")
+        sigma = self.solver.shift
+        while sigma <= 1.0:
+            if getattr(K11, "is_lower_csc", False):
+                data = L.data.copy()
+                data[dpos] += sigma * d
+                A = LowerCSC((data, L.indices, L.indptr), shape=L.shape)
+            else:
+                A = K11 + sp.diags(sigma * d)
+            try:
+                f = factorize(A, self.solver.linear_solver, self._chol_cache, perm, indefinite="raise")
+            except NotPositiveDefinite:
+                sigma *= 10
+                continue
+            log.info("indefinite tangent at squeeze %.4g mm: shifted by %.0e·diag", self.squeeze, sigma)
+            self.stats.shifted_factorizations += 1
+            self.stats.max_shift = max(self.stats.max_shift, sigma)
+            return f
+        raise ConvergenceError("tangent not positive definite even shifted by 1·diag(K)")
 
     def _linear_step(self, r, du0):
         """Solve (K11 + c g1 g1ᵀ) du1 = −r1 − K10 du0 − c g1 (g0·du0) with the stored factor
@@ -577,7 +637,9 @@ class Problem:
 
     def _newton(self, squeeze_target):
         """Newton from the current state to the prescribed squeeze. Returns iterations;
-        raises ConvergenceError (state then undefined: the caller restores).
+        raises ConvergenceError (state then undefined: the caller restores), ``Unstable``
+        when it fails after an indefinite tangent or needs more than
+        ``SolverSettings.max_shifted`` shifted factorisations.
 
         Factorising dominates the cost, so in Newton's quadratic range (residual below
         ``chord_below``) the last factor is kept (chord iterations) for as long as each
@@ -589,12 +651,32 @@ class Problem:
         1e-2 and forced a third factorisation on most reference cubes; with the
         acceleration each 1.3 mm grasp needs two (rest state and after the predictor).
         """
+        self._shifts_this_solve = 0
+        try:
+            return self._newton_iterations(squeeze_target)
+        except Unstable:
+            raise
+        except ConvergenceError as e:
+            if self._shifts_this_solve:
+                raise Unstable(f"{e} after {self._shifts_this_solve} indefinite tangent(s)") from e
+            raise
+
+    def _refactor_counted(self):
+        """Refactor, counting the indefinite tangents of this Newton solve."""
+        if self._refactor():
+            self._shifts_this_solve += 1
+            if self._shifts_this_solve > self.solver.max_shifted:
+                raise Unstable(f"tangent indefinite in {self._shifts_this_solve} factorisations on the way "
+                               f"from {self.squeeze:.4g} mm (a buckling wall?)")
+
+    def _newton_iterations(self, squeeze_target):
         s = self.solver
+        refactor = self._refactor_counted
         u = self.u.ravel().copy()
         du0 = squeeze_target * self.pattern - u[self.dof0]
         r = self._r if self._r is not None else self._residual()
         if self._factor is None:
-            self._refactor()
+            refactor()
         fn_prev = math.inf
         hist = []  # Anderson history: (free dofs, chord step) since the last factorisation
         for it in range(1, s.max_iter + 1):
@@ -627,15 +709,19 @@ class Problem:
                 raise ConvergenceError(f"Newton diverging (relative residual {fn:.2e})")
             keep = fn < s.chord_below and fn < s.chord_rate * fn_prev
             if not keep:
-                self._refactor()
+                refactor()
                 hist = []
             fn_prev = fn
         raise ConvergenceError(f"no convergence in {s.max_iter} iterations (relative residual {fn:.2e})")
 
-    def solve(self, squeeze_target: float) -> int:
+    def solve(self, squeeze_target: float, bisect_unstable: bool = True) -> int:
         """Move the jaws from the current state to ``squeeze_target`` (mm, total), with
         automatic load stepping: an increment that fails is bisected, a success lets the
-        next increment grow again. Returns the Newton iterations spent."""
+        next increment grow again. Returns the Newton iterations spent.
+
+        ``bisect_unstable=False``: an increment that fails as ``Unstable`` is not bisected;
+        ``Unstable`` is raised at once, the state left at the last converged squeeze (a
+        force-controlled search then knows the stable range ends there)."""
         s = self.solver
         start = self.squeeze
         total = squeeze_target - start
@@ -653,8 +739,12 @@ class Problem:
                 self.restore(cp)
                 cuts += 1
                 self.stats.cuts += 1
+                if isinstance(e, Unstable) and not bisect_unstable:
+                    self.stats.newton_iterations += iters
+                    raise Unstable(f"squeeze {target:.4g} mm: {e}; stable up to {self.squeeze:.4g} mm") from e
                 if cuts > s.max_cuts:
-                    raise ConvergenceError(
+                    err = Unstable if isinstance(e, Unstable) else ConvergenceError
+                    raise err(
                         f"squeeze {squeeze_target:.4g} mm did not converge: stuck at "
                         f"{self.squeeze:.4g} mm after {cuts - 1} bisections (last: {e})"
                     ) from e

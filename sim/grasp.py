@@ -14,13 +14,18 @@ depth₊ = s/2 + t and depth₋ = s/2 − t.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .fem import ConvergenceError, Material, Problem, SolverSettings
+from .fem import ConvergenceError, Material, Problem, SolverSettings, Unstable
+
+log = logging.getLogger(__name__)
+
+FORCE_RTOL = 1e-3  # relative tolerance on the jaw force of a force-controlled load
 from .mesh import (JawLayout, MeshSettings, TetMesh, boundary_faces, build_mesh, classify_faces,
                    mirror_full)
 
@@ -128,46 +133,14 @@ class GraspModel:
         self.solve_s += time.perf_counter() - t0
         return self.result()
 
-    def squeeze_to_force(self, force_n: float, rtol: float = 1e-3, max_steps: int = 12) -> GraspResult:
-        """Find the squeeze where the jaw force equals ``force_n`` (N).
-
-        F(s) is nearly linear and monotonic, so a secant through the origin and then
-        through the last two solves converges in 2–3 solves; each solve restarts from the
-        previous solution. The first guess comes from the current state's secant
-        stiffness or, at rest, from one small probing solve.
-        """
-        if not (force_n > 0 and math.isfinite(force_n)):
-            raise ValueError(f"target force must be positive, got {force_n!r}")
+    def squeeze_to_force(self, force_n: float, rtol: float = FORCE_RTOL, max_steps: int = 20,
+                         max_squeeze_mm: float | None = None) -> GraspResult:
+        """Find the squeeze where the jaw force equals ``force_n`` (N): ``solve_to_force``."""
         t0 = time.perf_counter()
-        p = self.problem
-        pts = [(0.0, 0.0)]
-        if p.squeeze > 0:
-            pts.append((p.squeeze, p.jaw_force()))
-        else:
-            probe = 0.1  # mm: in the linear range, cheap (1-2 Newton iterations)
-            p.solve(probe)
-            pts.append((probe, p.jaw_force()))
-        for _ in range(max_steps):
-            (s0, f0), (s1, f1) = pts[-2], pts[-1]
-            if abs(f1 - force_n) <= rtol * force_n:
-                break
-            if (f1 - f0) * (s1 - s0) <= 0:
-                raise ConvergenceError(
-                    f"force did not increase with squeeze ({f0:.4g} N at {s0:.4g} mm, "
-                    f"{f1:.4g} N at {s1:.4g} mm): cannot reach {force_n} N"
-                )
-            s_new = s1 + (force_n - f1) * (s1 - s0) / (f1 - f0)
-            # guard the secant against wild extrapolation (the probe is tiny: allow big steps;
-            # the solver substeps on its own if a step is too large)
-            s_new = min(max(s_new, 0.25 * s1), 20.0 * s1 + 2.0)
-            if s_new >= 49.0:
-                raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
-            p.solve(s_new)
-            pts.append((s_new, p.jaw_force()))
-        else:
-            raise ConvergenceError(f"force {force_n} N not matched in {max_steps} secant steps")
-        self.solve_s += time.perf_counter() - t0
-        return self.result()
+        try:
+            return solve_to_force(self, force_n, rtol, max_steps, max_squeeze_mm)
+        finally:
+            self.solve_s += time.perf_counter() - t0
 
     # -- output -------------------------------------------------------------------
     def result(self) -> GraspResult:
@@ -252,6 +225,118 @@ def check_no_interpenetration(res: "GraspResult", cavity_faces: np.ndarray, prob
         )
 
 
+class ForceNotReached(ConvergenceError):
+    """The target force lies beyond the squeeze the search may reach: the squeeze limit
+    ``limit_mm`` or, with ``unstable_mm``, the end of the stable range (the last converged
+    squeeze is ``limit_mm``, the solve failed on an indefinite tangent at ``unstable_mm``:
+    a wall buckles). ``points`` are the solved (squeeze, force)."""
+
+    def __init__(self, force_n: float, limit_mm: float, points, unstable_mm: float | None = None):
+        self.force_n, self.limit_mm, self.unstable_mm = force_n, limit_mm, unstable_mm
+        self.points = sorted(points)
+        where = (f"the {limit_mm:g} mm squeeze limit" if unstable_mm is None else
+                 f"the stable range (converged to {limit_mm:.4g} mm, unstable at {unstable_mm:.4g} mm: "
+                 "a buckling wall?)")
+        super().__init__(f"{force_n:g} N not reached within {where} "
+                         f"({self.points[-1][1]:.4g} N at {self.points[-1][0]:.4g} mm)")
+
+    def extrapolated_squeeze(self) -> float:
+        """Secant through the two deepest solved states, continued to the target force."""
+        (s0, f0), (s1, f1) = self.points[-2:]
+        if not f1 > f0:
+            return math.inf
+        return s1 + (self.force_n - f1) * (s1 - s0) / (f1 - f0)
+
+
+def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: int = 20,
+                   max_squeeze_mm: float | None = None):
+    """Drive ``model`` (a ``sim.grasp.GraspModel``) to the squeeze where the jaw force is
+    ``force_n``; returns its ``GraspResult``.
+
+    Safeguarded secant on F(s) (nearly linear and increasing): it starts from the model's
+    current state (or a small probe at rest), keeps the bracket [s_lo, s_hi] around the
+    target, and falls back to regula falsi whenever the secant leaves the bracket. Unlike
+    a plain secant it also works when the current state is *above* the target force, and
+    it does not give up on a non-monotonic step while a bracket exists. Intermediate solves
+    go through ``model.problem.solve``; only the final state becomes a ``GraspResult``
+    (with the engine's checks, e.g. the self-contact guard).
+
+    ``max_squeeze_mm``: the search never goes beyond this squeeze; if the force is still
+    below the target there, ``ForceNotReached`` is raised (the model is left at the limit).
+
+    Instability: a trial squeeze that fails as ``Unstable`` (Newton on indefinite tangents,
+    a thin wall buckling) is not bisected by the solver; the search bisects between the
+    deepest converged squeeze and the failed one instead, and once that gap is below
+    ``max(0.25 mm, 10 %)`` raises ``ForceNotReached`` with ``unstable_mm`` set. Following a
+    buckled wall through its collapse costs minutes per grasp (measured: 15 min for the
+    40 mm cube cavity at X:edge:+Y, still short of the force at 14 mm) and the model has no
+    self-contact to end the collapse; callers that can use a bound extrapolate instead.
+    """
+    cap = min(max_squeeze_mm, 49.0) if max_squeeze_mm is not None else 49.0
+    if not (force_n > 0 and math.isfinite(force_n)):
+        raise ValueError(f"target force must be positive, got {force_n!r}")
+    p = model.problem
+    pts = [(0.0, 0.0)]
+    if p.squeeze > 0:
+        pts.append((float(p.squeeze), float(p.jaw_force())))
+    else:
+        probe = 0.2  # mm: linear range, 1–2 Newton iterations
+        p.solve(probe)
+        pts.append((probe, float(p.jaw_force())))
+    t0 = time.perf_counter()
+    unstable = None  # the smallest squeeze whose solve failed as Unstable
+    for _ in range(max_steps):
+        s1, f1 = pts[-1]
+        if abs(f1 - force_n) <= rtol * force_n:
+            return model.result()
+        below = [q for q in pts if q[1] < force_n]
+        above = [q for q in pts if q[1] >= force_n]
+        lo = max(below, key=lambda q: q[0])
+        hi = min(above, key=lambda q: q[0]) if above else None
+        # secant through the two points nearest the target force
+        a, b = sorted(pts, key=lambda q: abs(q[1] - force_n))[:2]
+        s_new = math.nan
+        if b[1] != a[1]:
+            s_new = a[0] + (force_n - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
+        if hi is not None:
+            inside = lo[0] < s_new < hi[0]
+            if not inside:  # regula falsi on the bracket
+                s_new = lo[0] + (force_n - lo[1]) * (hi[0] - lo[0]) / (hi[1] - lo[1])
+        else:
+            top = max(q[0] for q in pts)
+            if not (s_new > top):
+                s_new = 2.0 * top
+            s_new = min(s_new, 2.0 * top + 2.0)  # do not leap far beyond what was solved
+            if unstable is not None and s_new >= unstable:
+                if unstable - top <= max(0.25, 0.1 * top):
+                    raise ForceNotReached(force_n, top, pts, unstable_mm=unstable)
+                s_new = 0.5 * (top + unstable)
+            if s_new > cap:
+                if top >= cap - 1e-9 or max_squeeze_mm is None:
+                    if max_squeeze_mm is None:
+                        raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
+                    raise ForceNotReached(force_n, cap, pts)
+                s_new = cap
+        if not (0 < s_new < 49.0):
+            raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
+        t1 = time.perf_counter()
+        try:
+            p.solve(s_new, bisect_unstable=False)  # intermediate: no result() (mirroring, checks)
+        except Unstable as e:
+            if hi is not None:
+                raise  # inside a bracket: no way around it
+            log.info("force search: %s", e)
+            unstable = s_new
+            if p.squeeze > max(q[0] for q in pts) + 1e-9:  # increments that did converge
+                pts.append((float(p.squeeze), float(p.jaw_force())))
+            continue
+        pts.append((s_new, float(p.jaw_force())))
+        log.debug("force secant: %.4g mm -> %.4g N (target %.4g N, %.1f s)", s_new, pts[-1][1], force_n,
+                  time.perf_counter() - t1)
+    raise ConvergenceError(f"force {force_n} N not matched within {rtol:.0e} in {max_steps} steps "
+                           f"(last {pts[-1][1]:.4g} N at {pts[-1][0]:.4g} mm, {time.perf_counter() - t0:.0f} s)")
+
+
 def squeeze(cavity, gripper, group, squeeze_mm: float, settings: MeshSettings | None = None,
             material: Material | None = None, solver: SolverSettings | None = None) -> GraspResult:
     """Depth-controlled grasp: impose ``squeeze_mm`` (both jaws together), return the force."""
@@ -260,6 +345,6 @@ def squeeze(cavity, gripper, group, squeeze_mm: float, settings: MeshSettings | 
 
 def squeeze_to_force(cavity, gripper, group, force_n: float, settings: MeshSettings | None = None,
                      material: Material | None = None, solver: SolverSettings | None = None,
-                     rtol: float = 1e-3) -> GraspResult:
+                     rtol: float = FORCE_RTOL) -> GraspResult:
     """Force-controlled grasp: the squeeze at which the jaw force equals ``force_n``."""
     return GraspModel(cavity, gripper, group, settings, material, solver).squeeze_to_force(force_n, rtol)

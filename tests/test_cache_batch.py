@@ -15,7 +15,8 @@ from labcore.locations import GRIPPERS, GROUPS, parse_group
 from labcore.selection import select_minimal_set
 from sim.baseline import (Transform, baseline_hypotheses, build_baseline_table, cube_symmetries, geometry_key,
                           plan_baseline)
-from sim.batch import BatchResult, GraspTask, TaskOutcome, solve_to_force
+from sim.batch import BatchResult, GraspTask, TaskOutcome
+from sim.grasp import solve_to_force
 from sim.cache import GraspCache, GraspJob, GraspRecord
 from sim.fem import ConvergenceError, Material, SolverSettings
 from sim.mesh import MeshSettings
@@ -254,7 +255,7 @@ class _FakeProblem:
     def jaw_force(self):
         return self.f(self.squeeze)
 
-    def solve(self, s):
+    def solve(self, s, bisect_unstable=True):
         self.squeeze = s
         self.calls += 1
 
@@ -296,7 +297,7 @@ def test_task_canonicalises_and_lists_jobs():
 
 
 def test_force_secant_stops_at_the_squeeze_limit():
-    from sim.batch import ForceNotReached
+    from sim.grasp import ForceNotReached
 
     m = _FakeModel(lambda s: 0.3 * s)
     with pytest.raises(ForceNotReached) as e:
@@ -313,3 +314,31 @@ def test_squeeze_limit_is_part_of_the_key():
     b = GraspTask(NoCavity(), "G20", "X:center", (("squeeze", 2.6), ("force", 7.5)), max_squeeze_mm=25.0)
     assert a.jobs()[0].key() == b.jobs()[0].key()  # the squeeze load does not depend on it
     assert a.jobs()[1].key() != b.jobs()[1].key()
+
+
+class _BucklingProblem(_FakeProblem):
+    """F = 0.5 s, but no converged state beyond s = 5 mm (the solve fails as Unstable)."""
+
+    def solve(self, s, bisect_unstable=True):
+        from sim.fem import Unstable
+
+        self.calls += 1
+        if s > 5.0:
+            raise Unstable(f"indefinite tangent at {s} mm")
+        self.squeeze = s
+
+
+def test_force_search_stops_at_an_instability_and_extrapolates():
+    from sim.grasp import ForceNotReached
+
+    m = _FakeModel(lambda s: 0.5 * s)
+    m.problem = _BucklingProblem(lambda s: 0.5 * s)
+    with pytest.raises(ForceNotReached) as e:
+        solve_to_force(m, 7.5, max_squeeze_mm=25.0)
+    far = e.value
+    assert far.unstable_mm is not None and 5.0 < far.unstable_mm <= 5.0 + max(0.25, 0.1 * far.limit_mm)
+    assert 4.5 <= far.limit_mm <= 5.0
+    assert m.problem.squeeze == far.limit_mm  # left at the deepest stable state
+    assert far.extrapolated_squeeze() == pytest.approx(15.0)  # 7.5 N on the (linear) secant
+    assert "stable range" in str(far)
+    assert m.problem.calls < 20

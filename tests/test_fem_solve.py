@@ -144,3 +144,34 @@ def test_material_and_solver_settings_roundtrip():
     assert SolverSettings.from_dict(SolverSettings().to_dict()) == SolverSettings()
     with pytest.raises(ValueError):
         Material(nu=0.5)
+
+
+def test_indefinite_tangent_is_shifted_not_lu_factored():
+    """A tangent with a negative pivot: the Cholesky refuses it, the Problem factors
+    K + σ|diag K| with the smallest σ (×10 steps) that makes it definite."""
+    import scipy.sparse as sp
+
+    from sim.fem import LowerCSC, NotPositiveDefinite, factorize
+
+    gm = GraspModel(NoCavity(), "G20", "X:center", MeshSettings().scaled(3.0))
+    p = gm.problem
+    p._residual()
+    K, _ = p._tangent()
+    L, _ = p._split_fast(K)
+    lam = np.linalg.eigvalsh(L.full().toarray())[0]
+    data = L.data.copy()
+    data[L.indptr[:-1]] -= 1.5 * lam  # K − 1.5 λ_min I: one negative eigenvalue, as past a buckle
+    A = LowerCSC((data, L.indices, L.indptr), shape=L.shape)
+    with pytest.raises(NotPositiveDefinite):
+        factorize(A, "cvxopt", {}, indefinite="raise")
+    f = p._factor_shifted(A, None)
+    assert p.stats.shifted_factorizations == 1
+    sigma = p.stats.max_shift
+    assert 0 < sigma <= 1.0
+    full = A.full()
+    shifted = full + sp.diags(sigma * np.abs(full.diagonal()))
+    b = np.linspace(-1.0, 1.0, A.shape[0])
+    x = f.solve(b)
+    assert np.linalg.norm(shifted @ x - b) <= 1e-8 * np.linalg.norm(b)
+    x_lu = factorize(A, "cvxopt", {}).solve(b)  # the default: SuperLU solves A itself
+    assert np.linalg.norm(full @ x_lu - b) <= 1e-8 * np.linalg.norm(b)

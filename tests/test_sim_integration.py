@@ -94,6 +94,14 @@ def test_batch_over_dask_equals_local_processes(cache):
     assert _numbers(warm) == _numbers(local)
 
 
+def test_progress_is_plain_lines_when_stderr_is_not_a_terminal(cache, capsys):
+    run_batch(TASKS[:1], cache=cache, workers=1, progress=True, description="demo")
+    run_batch(TASKS[:1], cache=cache, workers=1, progress=True, description="again")
+    err = capsys.readouterr().err
+    assert "demo [1/1] " in err  # a line per finished grasp, for logs of headless runs
+    assert "again: 1 of 1 from the cache" in err
+
+
 def test_fem_simulator_runs_one_correction_step(cache):
     """FemSimulator satisfies labcore's Simulator protocol: one stage-3 step on a coarse mesh."""
     depths = {LOCATIONS_BY_NAME[f"{s}{a}:center"]: 2.0 for a in "XYZ" for s in "+-"}
