@@ -1,7 +1,13 @@
-"""Wall time of one grasp (meshing + solve) per reference cube, and linear-solver comparison.
+"""Wall time of one grasp (meshing + solve) per reference cube, of the stage-1 table cold and
+from the cache, and a linear-solver comparison.
 
-    python bench/fem_speed.py           # grasps with the default mesh
-    python bench/fem_speed.py --solvers # also time cvxopt / cholespy / SciPy on one tangent
+    python bench/fem_speed.py            # grasps, then the G20 stage-1 table (~5 min cold)
+    python bench/fem_speed.py --no-table # grasps only
+    python bench/fem_speed.py --solvers  # also time cvxopt / cholespy / SciPy on one tangent
+
+Targets (issue 3): a grasp of any reference cube ≤ 5 s including meshing; the stage-1 table
+of one gripper ≤ 10 min cold and ≤ 5 s from the cache. The table is built in a fresh
+temporary cache, with the worker processes `select` uses.
 
 Timings are noisy when other jobs share the 2 cores: run it on a quiet machine.
 """
@@ -46,6 +52,29 @@ def force_control_times(settings: MeshSettings):
               f" {time.perf_counter() - t:.2f} s")
 
 
+def table_times(gripper: str = "G20"):
+    import tempfile
+
+    from sim.baseline import build_baseline_table
+    from sim.cache import GraspCache
+
+    print(f"\nstage-1 baseline table, {gripper}, default mesh, fresh cache, {os.cpu_count()} worker processes")
+    with tempfile.TemporaryDirectory() as d:
+        cache = GraspCache(d)
+        t = time.perf_counter()
+        cold = build_baseline_table(gripper, cache=cache, progress=True)
+        t_cold = time.perf_counter() - t
+        t = time.perf_counter()
+        warm = build_baseline_table(gripper, cache=cache)
+        t_warm = time.perf_counter() - t
+    s = cold.summary()
+    slow = sorted(cold.solves, key=lambda x: -x["seconds"])[:3]
+    print(f"  cold: {t_cold:.1f} s for {s['unique_solves']} unique grasps ({len(cold.table)} rows), "
+          f"{s['extrapolated_solves']} with h_B extrapolated")
+    print("  slowest: " + "; ".join(f"{x['cavity']} {x['group']} {x['seconds']:.0f} s" for x in slow))
+    print(f"  from the cache: {t_warm:.2f} s ({warm.summary()['from_cache']} cached)")
+
+
 def solver_times():
     print("\none tangent factorisation + solve (M_sphere, default mesh, octant)")
     gm = GraspModel(REFERENCE_CUBES["M_sphere"].cavity, "G20", "X:center")
@@ -77,5 +106,7 @@ if __name__ == "__main__":
     s = MeshSettings()
     grasp_times(s)
     force_control_times(s)
+    if "--no-table" not in sys.argv:
+        table_times("G20")
     if "--solvers" in sys.argv:
         solver_times()

@@ -29,7 +29,7 @@ import numpy as np
 
 from labcore.data import load_measurements, median_depths
 from labcore.geometry import REFERENCE_CUBES
-from labcore.locations import GRIPPERS, parse_group
+from labcore.locations import parse_group
 from sim.baseline import Hypothesis, plan_baseline
 from sim.batch import GraspTask, run_batch
 from sim.cache import GraspCache

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from rich.table import Table
 from .data import DataError, depths_by_location, load_measurements, load_samples, median_depths
 from .estimation import EstimationResult, EstimationSettings, analytic_baseline, estimate, make_observations
 from .geometry import Cavity
-from .locations import GRIPPERS, LOCATIONS_BY_NAME
+from .locations import GRIPPERS
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 err_console = Console(stderr=True)

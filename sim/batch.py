@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 
 from .cache import GraspCache, GraspJob, GraspRecord, as_cache
 from .fem import ConvergenceError
-from .grasp import FORCE_RTOL, ForceNotReached, solve_to_force  # noqa: F401 (re-exported)
+from .grasp import FORCE_RTOL, ForceNotReached
 
 log = logging.getLogger(__name__)
 
@@ -239,14 +239,12 @@ def _cost(task: GraspTask) -> float:
 
 
 def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, progress=None,
-              description: str = "grasps", rtol: float = FORCE_RTOL, initializer=None) -> BatchResult:
+              description: str = "grasps", rtol: float = FORCE_RTOL) -> BatchResult:
     """Run ``tasks`` (GraspTask), cached; outcomes in the order of ``tasks``.
 
     ``cache``: a ``GraspCache``, True (default folder), False (no cache) or a folder.
     ``scheduler``: None (local processes), a Dask scheduler address, or a ``distributed.Client``.
     ``workers``: local processes (default ``os.cpu_count()``; 1 runs in this process).
-    ``initializer``: a picklable callable run once in each local worker process (e.g. to set
-    up logging); not used for Dask or in-process runs.
     """
     t0 = time.perf_counter()
     tasks = list(tasks)
@@ -292,21 +290,21 @@ def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, pro
                     finish(i, sub, known, run_task(sub, rtol))
             else:
                 backend = f"processes({n})"
-                _run_local(order, n, finish, rtol, initializer)
+                _run_local(order, n, finish, rtol)
     finally:
         bar.close()
     return BatchResult(outcomes, time.perf_counter() - t0, len(pending), n_cached,
                        backend if pending else "cache", cache.stats())
 
 
-def _run_local(order, n: int, finish, rtol, initializer=None) -> None:
+def _run_local(order, n: int, finish, rtol) -> None:
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     threads = max(1, (os.cpu_count() or 1) // n)
     ctx = mp.get_context("spawn")  # gmsh keeps global state: no fork of a process that used it
     with _blas_threads(threads):
-        ex = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=initializer)
+        ex = ProcessPoolExecutor(max_workers=n, mp_context=ctx)
         try:
             futures = {ex.submit(run_task, sub, rtol): (i, sub, known) for i, sub, known in order}
             remaining = set(futures)

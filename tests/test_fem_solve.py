@@ -7,7 +7,7 @@ from labcore.geometry import REFERENCE_CUBES, CubeCavity, NoCavity, Sphere
 from labcore.locations import Gripper
 from sim.analytic import uniaxial_force_linear, uniaxial_force_neo_hooke
 from sim.fem import ConvergenceError, Material, SolverSettings, enclosed_volume
-from sim.grasp import GraspModel, squeeze, squeeze_to_force
+from sim.grasp import GraspModel, squeeze
 from sim.mesh import MeshSettings, unfold
 
 COARSE = MeshSettings().scaled(2.0)
