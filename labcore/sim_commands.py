@@ -131,7 +131,11 @@ def cmd_squeeze(args) -> int:
         "cached": rec.cached, "cavity_volume_mm3": rec.cavity_volume_mm3,
         "gauge_pressure_mpa": rec.gauge_pressure_mpa, "linear_solver": rec.linear_solver,
         "material": material.to_dict(), "mesh_settings": settings.to_dict(), "cache_key": rec.key,
+        # force loads past the stable range: depths extrapolated along the secant (a bound)
+        "extrapolated": bool(rec.extrapolated), "note": rec.note,
     }
+    if rec.extrapolated:
+        err_console.print(f"warning: {rec.note}", markup=False, highlight=False)
     if args.record:
         record_grasp(args.record, rec, cavity, gripper, group)
         out["record"] = args.record

@@ -155,6 +155,23 @@ def test_cli_squeeze_json(tmp_path):
         assert k in out
     assert out["squeeze_mm"] == pytest.approx(2.6) and 11.5 < out["force_n"] < 14.5 and not out["cached"]
     assert out["depth_plus_mm"] == pytest.approx(1.3, abs=1e-6)  # the homogeneous cube does not translate
+    assert out["extrapolated"] is False and out["note"] == ""
+
+
+def test_cli_squeeze_warns_when_the_depth_is_extrapolated(tmp_path, capsys, monkeypatch):
+    """A force beyond the stable range comes back extrapolated: said on stderr and in the JSON."""
+    import sim.simulator
+    from sim.cache import GraspRecord
+
+    note = "7.5 N lies beyond the stable range (6.5 mm; unstable at 7.1 mm): depths extrapolated"
+    rec = GraspRecord(7.5, 5.06, 5.06, 10.12, 0, "G20", "X:edge:+Y", "cube:a=40", "quarter", 10, 20, 26,
+                      extrapolated=True, note=note)
+    monkeypatch.setattr(sim.simulator.FemSimulator, "grasp", lambda self, *a, **k: rec)
+    monkeypatch.setenv("CAVITYLAB_CACHE", str(tmp_path))
+    code, out, err = _main(["squeeze", "M_cube", "--location", "X:edge:+Y", "--force", "7.5", "--json"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["extrapolated"] is True and json.loads(out)["note"] == note
+    assert "warning:" in err and "stable range" in err
 
 
 def _main(argv, capsys):
