@@ -138,7 +138,8 @@ def main(argv=None) -> int:
     print()
     head = f"{'cube':10} {'axis':4} {'measured −/+':>13} " + " ".join(f"{n:>21}" for n in names)
     print("FEM depth per jaw at 7.5 N (mm), − jaw / + jaw; relative error vs measured in brackets")
-    print(f"(* = 7.5 N not reached within the {args.max_squeeze:g} mm squeeze limit: extrapolated along the secant)")
+    print(f"(* = 7.5 N lies beyond the stable range or the {args.max_squeeze:g} mm squeeze limit: "
+          "depth extrapolated along the secant)")
     print(head)
     print("-" * len(head))
     rel = {n: [] for n in names}

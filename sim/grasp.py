@@ -22,12 +22,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .fem import ConvergenceError, Material, Problem, SolverSettings, Unstable
+from .mesh import (JawLayout, MeshSettings, TetMesh, boundary_faces, build_mesh, classify_faces,
+                   mirror_full)
 
 log = logging.getLogger(__name__)
 
 FORCE_RTOL = 1e-3  # relative tolerance on the jaw force of a force-controlled load
-from .mesh import (JawLayout, MeshSettings, TetMesh, boundary_faces, build_mesh, classify_faces,
-                   mirror_full)
 
 
 def _cells_near(cells, faces, max_cells=600):
@@ -266,8 +266,9 @@ def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: i
 
     Instability: a trial squeeze that fails as ``Unstable`` (Newton on indefinite tangents,
     a thin wall buckling) is not bisected by the solver; the search bisects between the
-    deepest converged squeeze and the failed one instead, and once that gap is below
-    ``max(0.25 mm, 10 %)`` raises ``ForceNotReached`` with ``unstable_mm`` set. Following a
+    deepest converged squeeze and the failed one instead. A failure on a step shorter than
+    ``max(0.25 mm, 10 %)`` of the squeeze ends the search: ``ForceNotReached`` with
+    ``unstable_mm`` set. Following a
     buckled wall through its collapse costs minutes per grasp (measured: 15 min for the
     40 mm cube cavity at X:edge:+Y, still short of the force at 14 mm) and the model has no
     self-contact to end the collapse; callers that can use a bound extrapolate instead.
@@ -284,7 +285,11 @@ def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: i
         p.solve(probe)
         pts.append((probe, float(p.jaw_force())))
     t0 = time.perf_counter()
-    unstable = None  # the smallest squeeze whose solve failed as Unstable
+    unstable = None  # the smallest squeeze whose solve failed as Unstable (from afar)
+
+    def near(s):  # resolution of the end of the stable range
+        return max(0.25, 0.1 * s)
+
     for _ in range(max_steps):
         s1, f1 = pts[-1]
         if abs(f1 - force_n) <= rtol * force_n:
@@ -308,9 +313,9 @@ def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: i
                 s_new = 2.0 * top
             s_new = min(s_new, 2.0 * top + 2.0)  # do not leap far beyond what was solved
             if unstable is not None and s_new >= unstable:
-                if unstable - top <= max(0.25, 0.1 * top):
-                    raise ForceNotReached(force_n, top, pts, unstable_mm=unstable)
-                s_new = 0.5 * (top + unstable)
+                # approach the failed squeeze from close by: a long step can fail where a
+                # short one converges, so only a failure from nearby ends the search
+                s_new = unstable if unstable - top <= near(top) else 0.5 * (top + unstable)
             if s_new > cap:
                 if top >= cap - 1e-9 or max_squeeze_mm is None:
                     if max_squeeze_mm is None:
@@ -320,17 +325,22 @@ def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: i
         if not (0 < s_new < 49.0):
             raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
         t1 = time.perf_counter()
+        top = max(q[0] for q in pts)
         try:
             p.solve(s_new, bisect_unstable=False)  # intermediate: no result() (mirroring, checks)
         except Unstable as e:
             if hi is not None:
                 raise  # inside a bracket: no way around it
             log.info("force search: %s", e)
-            unstable = s_new
-            if p.squeeze > max(q[0] for q in pts) + 1e-9:  # increments that did converge
+            if p.squeeze > top + 1e-9:  # increments that did converge
                 pts.append((float(p.squeeze), float(p.jaw_force())))
+            if s_new - top <= near(top):
+                raise ForceNotReached(force_n, float(p.squeeze), pts, unstable_mm=s_new) from e
+            unstable = s_new
             continue
         pts.append((s_new, float(p.jaw_force())))
+        if unstable is not None and s_new >= unstable:
+            unstable = None  # reached after all: it was the step, not the structure
         log.debug("force secant: %.4g mm -> %.4g N (target %.4g N, %.1f s)", s_new, pts[-1][1], force_n,
                   time.perf_counter() - t1)
     raise ConvergenceError(f"force {force_n} N not matched within {rtol:.0e} in {max_steps} steps "

@@ -342,3 +342,24 @@ def test_force_search_stops_at_an_instability_and_extrapolates():
     assert far.extrapolated_squeeze() == pytest.approx(15.0)  # 7.5 N on the (linear) secant
     assert "stable range" in str(far)
     assert m.problem.calls < 20
+
+
+class _LongStepsFailProblem(_FakeProblem):
+    """Stable everywhere, but a solve more than 3 mm from the current state fails as Unstable
+    (as Newton can on a long step past a wall's softening)."""
+
+    def solve(self, s, bisect_unstable=True):
+        from sim.fem import Unstable
+
+        self.calls += 1
+        if s - self.squeeze > 3.0:
+            raise Unstable(f"step {self.squeeze} -> {s} mm")
+        self.squeeze = s
+
+
+def test_a_failed_long_step_does_not_end_the_force_search():
+    m = _FakeModel(lambda s: 0.5 * s)
+    m.problem = _LongStepsFailProblem(lambda s: 0.5 * s)
+    s = solve_to_force(m, 7.5, max_squeeze_mm=25.0)
+    assert s == pytest.approx(15.0, rel=1e-3)
+    assert m.problem.calls < 20
