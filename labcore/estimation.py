@@ -493,6 +493,8 @@ class _Problem:
         out._bc_A = np.stack([p.bc_A for p in problems])
         out._bc_b = np.stack([p.bc_b for p in problems])
         out._cache = None
+        # no single template or constraint set: use problems[k] for those (fails loudly)
+        out.template = out.bc_A = out.bc_b = None
         return out
 
     def cavity(self, x) -> Cavity:
@@ -658,7 +660,7 @@ def _solve_huber_batch(evaluate, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         a = np.flatnonzero(running)
         xa, ra, Ja, la, ha = x[a], r[a], J[a], lo[a], hi[a]
         inlier = np.abs(ra) <= delta
-        phi = np.where(inlier, 1.0, delta / np.maximum(np.abs(ra), 1e-300))  # Huber weights
+        phi = _huber_weights(ra, delta)
         Jt = Ja.transpose(0, 2, 1)
         g = (Jt @ (phi * ra)[..., None])[..., 0]  # the exact gradient of the Huber cost
         # the curvature with scipy's exact robust scaling: ρ'' cancels ρ' on Huber's linear arms
@@ -740,10 +742,10 @@ def _fit_result(problem: _Problem, x: np.ndarray, history: list[float], obs, res
     )
 
 
-def _initial_points(problem: _Problem, variant: int = 0) -> np.ndarray:
-    """The starts of one variant as rows [θ₀, ψ₀]; ψ₀ matches the largest ratio excess with
-    the starting geometry."""
-    theta0 = np.array(_starts(problem.template))
+def _initial_points(problem: _Problem, template: Cavity, variant: int = 0) -> np.ndarray:
+    """The starts of ``template`` (variant ``variant`` of ``problem``, which may be stacked)
+    as rows [θ₀, ψ₀]; ψ₀ matches the largest ratio excess with the starting geometry."""
+    theta0 = np.array(_starts(template))
     X = np.column_stack([theta0, np.ones(len(theta0))])
     excess = problem.predict_batch(X, np.full(len(X), variant))[0] - 1.0
     X[:, -1] = np.maximum(0.0, float(np.max(problem.rho - 1.0)) / np.maximum(excess.max(axis=1), 1e-6))
@@ -765,7 +767,7 @@ def _fit_batched(families: list[list[_Problem]], obs, settings) -> list[list[Fam
     starts, variant, lo_rows, hi_rows = [], [], [], []
     for problems in families:
         stacked = _Problem.stack(problems) if len(problems) > 1 else problems[0]
-        X = [_initial_points(stacked, k) for k in range(len(problems))]
+        X = [_initial_points(stacked, p.template, k) for k, p in enumerate(problems)]
         lo, hi = _bounds(problems[0].template)
         n_rows = sum(len(x) for x in X)
         n_res = stacked.evaluate_batch(X[0][:1])[0].shape[1]
@@ -815,11 +817,7 @@ def _fit_scipy(problem: _Problem, obs, settings) -> FamilyFit:
     template = problem.template
     lo, hi = _bounds(template)
     best = None
-    for theta0 in _starts(template):
-        x0 = np.r_[theta0, 0.0]
-        pred0 = influence(template.with_params(theta0), 1.0, problem.points, settings.lambda_b) - 1.0
-        # ψ₀: match the largest ratio excess with the starting geometry
-        x0[-1] = max(0.0, float(np.max(problem.rho - 1.0)) / max(float(pred0.max()), 1e-6))
+    for x0 in _initial_points(problem, template):
         history: list[float] = [problem.energy(x0)]
         res = least_squares(
             problem.residuals, np.clip(x0, lo, hi), jac=problem.jacobian, bounds=(lo, hi), loss="huber",

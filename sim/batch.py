@@ -14,8 +14,9 @@ restarting from the last. Every load is one cache entry (``sim.cache.GraspJob``)
   ``distributed.Client``), over a Dask distributed cluster;
 - stores each result in the cache **in this process** as soon as its task completes, so an
   interrupted batch resumes where it stopped (only finished tasks are kept);
-- reports progress through ``progress``: ``True`` for a rich progress bar on stderr, or a
-  callable ``progress(done, total, label)``.
+- reports progress through ``progress``: ``True`` for a rich progress bar on stderr (one
+  plain line per finished grasp when stderr is not a terminal), or a callable
+  ``progress(done, total, label)``.
 
 A task that fails (``ConvergenceError``, meshing error) does not stop the batch: its
 outcome carries the error message and nothing is cached for the failed load.
@@ -275,7 +276,7 @@ def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, pro
                 cache.put(job, rec)
             merged.append(rec)
         outcomes[i] = TaskOutcome(tasks[i], merged, out.error, cached=False, seconds=out.seconds)
-        bar.advance(tasks[i].describe())
+        bar.advance(tasks[i].describe() + (" — FAILED" if out.error else ""))
 
     order = sorted(pending, key=lambda p: -_cost(p[1]))
     try:

@@ -543,9 +543,10 @@ class Problem:
         K10 = sp.csr_matrix((K.data[m["K10_src"]], m["K10_indices"], m["K10_indptr"]), shape=m["K10_shape"])
         return L, K10
 
-    def _refactor(self) -> bool:
-        """Assemble the tangent at the current state and factorise its free block.
-        Returns whether the tangent was indefinite (factored with a shift)."""
+    def _refactor(self) -> None:
+        """Assemble the tangent at the current state and factorise its free block. An
+        indefinite tangent is factored shifted and counted; past ``max_shifted`` of them in
+        one Newton solve, ``Unstable`` is raised."""
         K, rank1 = self._tangent()
         t = time.perf_counter()
         if rank1 is None and self.air is None and isinstance(K, sp.csr_matrix) and K.has_canonical_format:
@@ -570,7 +571,11 @@ class Problem:
         self.stats.factorizations += 1
         self._factor = (f, K10, rank1)
         self.stats.linear_s += time.perf_counter() - t
-        return shifted
+        if shifted:
+            self._shifts_this_solve += 1
+            if self._shifts_this_solve > self.solver.max_shifted:
+                raise Unstable(f"tangent indefinite in {self._shifts_this_solve} factorisations on the way "
+                               f"from {self.squeeze:.4g} mm (a buckling wall?)")
 
     def _factor_shifted(self, K11, perm):
         """Cholesky of K11 + σ·|diag(K11)| for an indefinite tangent, σ grown tenfold from
@@ -587,17 +592,17 @@ class Problem:
         again. σ changes the path of the iterates, not the equilibrium they converge to."""
         d = np.abs(K11.diagonal())  # |·|: a negative pivot must not be pushed further down
         d = np.maximum(d, 1e-12 * d.max())
-        if getattr(K11, "is_lower_csc", False):
-            L = K11
-            dpos = L.indptr[:-1]
-            if not np.array_equal(L.indices[dpos], np.arange(L.shape[0])):
+        lower = getattr(K11, "is_lower_csc", False)
+        if lower:  # sorted lower CSC: each column starts at its diagonal entry
+            dpos = K11.indptr[:-1]
+            if not np.array_equal(K11.indices[dpos], np.arange(K11.shape[0])):
                 raise ConvergenceError("tangent has a structurally zero diagonal entry")
         sigma = self.solver.shift
         while sigma <= 1.0:
-            if getattr(K11, "is_lower_csc", False):
-                data = L.data.copy()
+            if lower:
+                data = K11.data.copy()
                 data[dpos] += sigma * d
-                A = LowerCSC((data, L.indices, L.indptr), shape=L.shape)
+                A = LowerCSC((data, K11.indices, K11.indptr), shape=K11.shape)
             else:
                 A = K11 + sp.diags(sigma * d)
             try:
@@ -661,22 +666,13 @@ class Problem:
                 raise Unstable(f"{e} after {self._shifts_this_solve} indefinite tangent(s)") from e
             raise
 
-    def _refactor_counted(self):
-        """Refactor, counting the indefinite tangents of this Newton solve."""
-        if self._refactor():
-            self._shifts_this_solve += 1
-            if self._shifts_this_solve > self.solver.max_shifted:
-                raise Unstable(f"tangent indefinite in {self._shifts_this_solve} factorisations on the way "
-                               f"from {self.squeeze:.4g} mm (a buckling wall?)")
-
     def _newton_iterations(self, squeeze_target):
         s = self.solver
-        refactor = self._refactor_counted
         u = self.u.ravel().copy()
         du0 = squeeze_target * self.pattern - u[self.dof0]
         r = self._r if self._r is not None else self._residual()
         if self._factor is None:
-            refactor()
+            self._refactor()
         fn_prev = math.inf
         hist = []  # Anderson history: (free dofs, chord step) since the last factorisation
         for it in range(1, s.max_iter + 1):
@@ -709,7 +705,7 @@ class Problem:
                 raise ConvergenceError(f"Newton diverging (relative residual {fn:.2e})")
             keep = fn < s.chord_below and fn < s.chord_rate * fn_prev
             if not keep:
-                refactor()
+                self._refactor()
                 hist = []
             fn_prev = fn
         raise ConvergenceError(f"no convergence in {s.max_iter} iterations (relative residual {fn:.2e})")
