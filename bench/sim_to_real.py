@@ -50,7 +50,7 @@ def measured() -> dict:
     return {(c, a): (d[(c, f"-{a}:center")], d[(c, f"+{a}:center")]) for c in CUBES for a in AXES}
 
 
-def calibrate_e(settings, cache, workers, target_depth: float, log) -> tuple[float, list]:
+def calibrate_e(settings, cache, target_depth: float, log) -> tuple[float, list]:
     """Secant on E: the homogeneous depth per jaw at F_MAX equals ``target_depth``.
 
     F is imposed through the squeeze: at the target squeeze 2·target_depth, find E with
@@ -85,16 +85,16 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write all numbers here")
     ap.add_argument("--max-squeeze", type=float, default=30.0,
                     help="squeeze limit (mm, total) of the force search; beyond it the depth is extrapolated "
-                         "along the secant and marked * (default 30: 15 mm per jaw)")
+                         "along the secant and marked * (default 30: 15 mm per jaw; 0: no limit)")
     args = ap.parse_args(argv)
-    settings = MeshSettings() if args.mesh_scale == 1 else MeshSettings().scaled(args.mesh_scale)
+    settings = MeshSettings().scaled(args.mesh_scale)
     cache = GraspCache(enabled=not args.no_cache)
     meas = measured()
     t_start = time.perf_counter()
     print(f"mesh scale {args.mesh_scale}, cache {cache.root if cache.enabled else 'off'}", flush=True)
 
     print("(b) calibrating E on M_full (measured 1.30 mm per jaw at 7.5 N):", flush=True)
-    e_cal, hist = calibrate_e(settings, cache, args.workers, meas[("M_full", "X")][1], print)
+    e_cal, hist = calibrate_e(settings, cache, meas[("M_full", "X")][1], print)
     print(f"  → E = {e_cal:.4f} MPa ({e_cal / E0:.3f} × the nominal {E0})", flush=True)
 
     variants = {
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
         for k, (cav, g) in enumerate(plan.solves):
             index[(name, k)] = len(tasks)
             tasks.append(GraspTask(cav, "G20", g.name, (("force", F_MAX),), settings, mat,
-                                   label=f"{name} {cav} {g.name}", max_squeeze_mm=args.max_squeeze))
+                                   label=f"{name} {cav} {g.name}", max_squeeze_mm=args.max_squeeze or None))
     print(f"{len(tasks)} force-controlled grasps ({plan.n_unique} per variant after symmetry)", flush=True)
     res = run_batch(tasks, cache=cache, workers=args.workers, progress=True, description="sim-to-real")
     print(f"solved {res.solved_tasks}, from cache {res.cached_tasks}, {res.seconds:.1f} s [{res.backend}]")
@@ -138,8 +138,8 @@ def main(argv=None) -> int:
     print()
     head = f"{'cube':10} {'axis':4} {'measured −/+':>13} " + " ".join(f"{n:>21}" for n in names)
     print("FEM depth per jaw at 7.5 N (mm), − jaw / + jaw; relative error vs measured in brackets")
-    print(f"(* = 7.5 N lies beyond the stable range or the {args.max_squeeze:g} mm squeeze limit: "
-          "depth extrapolated along the secant)")
+    limit = f" or the {args.max_squeeze:g} mm squeeze limit" if args.max_squeeze else ""
+    print(f"(* = 7.5 N lies beyond the stable range{limit}: depth extrapolated along the secant)")
     print(head)
     print("-" * len(head))
     rel = {n: [] for n in names}
@@ -168,14 +168,19 @@ def main(argv=None) -> int:
     for c in CUBES:
         print(f"{c:10} " + " ".join(f"{100 * rms(rel_cube[(n, c)]):15.1f}%" for n in names))
     print(f"{'all':10} " + " ".join(f"{100 * rms(rel[n]):15.1f}%" for n in names))
+    n_ext = {n: 2 * sum(1 for k in extrapolated if k[0] == n) for n in names}
+    print(f"{'(extrap.)':10} " + " ".join(f"{n_ext[n]:>10d} jaws" for n in names)
+          + "   <- jaws with extrapolated depths (*), included above")
     print()
     base = rms(rel[names[0]])
     print("How much of the (a) gap each variant closes (1 − RMS/RMS_a, all jaws; per cube in brackets):")
     summary = {}
     for n in names[1:]:
         closed = 1 - rms(rel[n]) / base
-        per = {c: 1 - rms(rel_cube[(n, c)]) / rms(rel_cube[(names[0], c)]) if rms(rel_cube[(names[0], c)]) else 0.0
-               for c in CUBES}
+        per = {}
+        for c in CUBES:
+            ref = rms(rel_cube[(names[0], c)])
+            per[c] = 1 - rms(rel_cube[(n, c)]) / ref if ref else 0.0
         summary[n] = {"closed": closed, "per_cube": per}
         print(f"  {n:16} {100 * closed:+6.1f}%   (" + ", ".join(f"{c} {100 * v:+.0f}%" for c, v in per.items()) + ")")
     print()
@@ -197,7 +202,7 @@ def main(argv=None) -> int:
                "extrapolated": ["/".join(k) for k in sorted(extrapolated)]}
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1, allow_nan=True)
-    return 0
+    return 1 if failures else 0
 
 
 if __name__ == "__main__":

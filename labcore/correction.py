@@ -220,16 +220,21 @@ def correct(cavity: Cavity, obs: list[Observation], gripper: Gripper, simulator:
             settings: CorrectionSettings | None = None, iterations: int = 1, tol: float = 0.01,
             progress=None) -> CorrectionResult:
     """Stage 3. ``iterations=1`` is the paper's single pass; more iterate FEM-in-the-loop
-    (method.md §7) until every |log ratio| is below ``tol``."""
+    (method.md §7) until every |log ratio| is below ``tol``.
+
+    ``progress(step, more)`` is called after each step; ``more`` says whether another step
+    follows (a caller may then start that step's grasps early)."""
     if isinstance(cavity, NoCavity):
         return CorrectionResult(cavity)  # nothing to scale: the family never changes here
     result = CorrectionResult(cavity)
-    for _ in range(max(1, iterations)):
+    n = max(1, iterations)
+    for i in range(n):
         step = correction_step(result.cavity, obs, gripper, simulator, settings)
         result.steps.append(step)
         result.cavity = step.cavity_after
+        converged = all(abs(math.log(r.ratio)) < tol for r in step.replays)
         if progress is not None:
-            progress(step)
-        if all(abs(math.log(r.ratio)) < tol for r in step.replays):
+            progress(step, not converged and i + 1 < n)
+        if converged:
             break
     return result

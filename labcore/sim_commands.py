@@ -34,10 +34,9 @@ for _mod in ("gmsh", "felupe"):
 
 from .cli import (EXIT_FAILURE, EXIT_OK, InputError, add_estimation_arguments, err_console, estimate_all,
                   load_inputs, print_results, result_record, settings_from_args, write_json)
-from .geometry import NoCavity, parse_cavity
+from .geometry import HALF_SIDE, NoCavity, parse_cavity
 from .locations import GRIPPERS, LocationError, parse_gripper, parse_group, parse_location
 
-HALF = 25.0
 
 
 # -- shared options -------------------------------------------------------------------------
@@ -59,7 +58,7 @@ def _fem_config(args):
     scale = args.mesh_scale
     if not (math.isfinite(scale) and 0.25 <= scale <= 8):
         raise InputError(f"--mesh-scale must be between 0.25 and 8, got {scale}")
-    settings = MeshSettings() if scale == 1.0 else MeshSettings().scaled(scale)
+    settings = MeshSettings().scaled(scale)
     kw = {}
     if args.young is not None:
         if not (math.isfinite(args.young) and args.young > 0):
@@ -105,8 +104,8 @@ def cmd_squeeze(args) -> int:
         raise InputError("give exactly one of --depth MM (per jaw) or --force N"
                          + (" (not both)" if args.depth is not None else ""))
     if args.depth is not None:
-        if not (math.isfinite(args.depth) and 0 < args.depth < HALF):
-            raise InputError(f"--depth is the depth per jaw in mm and must be in (0, 25), got {args.depth}")
+        if not (math.isfinite(args.depth) and 0 < args.depth < HALF_SIDE):
+            raise InputError(f"--depth is the depth per jaw in mm and must be in (0, {HALF_SIDE:g}), got {args.depth}")
         kind, value = "squeeze", 2.0 * args.depth
     else:
         if not (math.isfinite(args.force) and args.force > 0):
@@ -208,7 +207,7 @@ def record_grasp(path: str, rec, cavity, gripper, group) -> None:
     rr_rec = recording.open_recording(path)
     try:
         root = "world/grasp"
-        rr_rec.log("world/cube/outline", rr.Boxes3D(half_sizes=[[HALF] * 3], colors=[[150, 150, 150]]), static=True)
+        rr_rec.log("world/cube/outline", rr.Boxes3D(half_sizes=[[HALF_SIDE] * 3], colors=[[150, 150, 150]]), static=True)
         mesh = rr.Mesh3D(vertex_positions=pts[used].astype(np.float32), triangle_indices=tri.astype(np.uint32),
                          vertex_colors=colormap(vm_nodes, 0.0, vmax))
         rr_rec.log(f"{root}/deformed", mesh)
@@ -222,7 +221,7 @@ def record_grasp(path: str, rec, cavity, gripper, group) -> None:
         for sign, depth in ((1, rec.depth_plus_mm), (-1, rec.depth_minus_mm)):
             c = np.asarray(group.jaw_center(gripper, sign), float)
             face = c.copy()
-            face[a] = sign * (HALF - rec.squeeze_mm / 2)  # FEM frame: each jaw moved by s/2
+            face[a] = sign * (HALF_SIDE - rec.squeeze_mm / 2)  # FEM frame: each jaw moved by s/2
             box = face.copy()
             box[a] += sign * 2.5  # 5 mm thick jaw, outside the face
             hs = np.full(3, gripper.jaw_mm / 2)
@@ -384,11 +383,12 @@ def cmd_correct(args) -> int:
         best = e.result.best
         t0 = time.perf_counter()
 
-        def prefetch_next(step, gripper=gripper, e=e):
+        def prefetch_next(step, more, gripper=gripper, e=e):
             err_console.print(f"  {e.sample}/{e.gripper} step: scales "
                               + ", ".join(f"{k}={v:.3f}" for k, v in step.scales.items())
                               + f" → {step.cavity_after}", markup=False, highlight=False)
-            sim.prefetch(_replay_requests(step.cavity_after, e.result.observations, gripper))
+            if more:  # the next step's replays, in parallel
+                sim.prefetch(_replay_requests(step.cavity_after, e.result.observations, gripper))
 
         err_console.print(f"correcting {e.sample}/{e.gripper}: {best.cavity}", markup=False, highlight=False)
         try:
@@ -428,7 +428,8 @@ def cmd_correct(args) -> int:
     if args.record:
         _record_corrections(args.record, estimates, corrections)
     if failed:
-        err_console.print(f"error: the correction failed for {', '.join(failed)} (see above)")
+        err_console.print(f"error: the correction failed for {', '.join(failed)} (see above)",
+                          markup=False, highlight=False)
         return EXIT_FAILURE
     return EXIT_OK
 

@@ -259,10 +259,7 @@ class GraspCache:
         jpath, npath = self.paths(key)
         try:
             raw = jpath.read_text()
-        except (FileNotFoundError, NotADirectoryError):
-            self.misses += 1
-            return None
-        except OSError:
+        except OSError:  # absent (the usual miss) or unreadable
             self.misses += 1
             return None
         try:

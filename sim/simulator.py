@@ -18,10 +18,6 @@ from .batch import FORCE_RTOL, GraspTask, run_batch, run_task
 from .cache import GraspRecord, as_cache
 
 
-def _name(x) -> str:
-    return x if isinstance(x, str) else x.name
-
-
 class FemSimulator:
     """Implements ``labcore.correction.Simulator`` with the FEM engine.
 
@@ -48,13 +44,15 @@ class FemSimulator:
         self.solve_seconds = 0.0
         self.log: list[dict] = []  # one entry per call: what, value, result, cached, seconds
         self._memo: dict[str, GraspRecord] = {}  # this run's results (also without a disk cache)
+        self._failed: dict[str, str] = {}  # this run's failed solves: key -> error (not re-run)
 
     def __repr__(self) -> str:
         return f"FemSimulator(E={self.material.E}, sealed_air={self.material.sealed_air}, cache={self.cache!r})"
 
     # -- tasks ------------------------------------------------------------------------------
     def task(self, cavity, gripper, group, kind: str, value: float, with_fields: bool = False) -> GraspTask:
-        return GraspTask(cavity, _name(gripper), _name(group), ((kind, value),), self.settings, self.material,
+        # GraspTask takes names or Gripper/LocationGroup objects and canonicalises them
+        return GraspTask(cavity, gripper, group, ((kind, value),), self.settings, self.material,
                          self.solver, with_fields=with_fields)
 
     def grasp(self, cavity, gripper, group, kind: str, value: float, with_fields: bool = False) -> GraspRecord:
@@ -64,6 +62,10 @@ class FemSimulator:
         job = task.jobs()[0]
         t0 = time.perf_counter()
         key = job.key()
+        if key in self._failed:  # the prefetch already failed on it: the solve is deterministic
+            from .fem import ConvergenceError
+
+            raise ConvergenceError(f"{job.describe()}: {self._failed[key]}")
         rec = self._memo.get(key)
         if rec is not None and with_fields and rec.fields is None:
             rec = None
@@ -103,20 +105,22 @@ class FemSimulator:
     # -- batching ---------------------------------------------------------------------------
     def prefetch(self, requests, progress=None, description: str = "FEM grasps"):
         """Solve ``requests`` = [(cavity, gripper, group, kind, value), ...] in parallel and cache
-        them, so that later calls are cache hits. Returns the ``BatchResult``; failures are
-        left for the later (sequential) call to raise."""
-        tasks, seen = [], set()
+        them, so that later calls are cache hits. Returns the ``BatchResult``; a failure is
+        remembered and raised by the later (sequential) call, without solving it again."""
+        tasks, keys = [], []
         for cavity, gripper, group, kind, value in requests:
             t = self.task(cavity, gripper, group, kind, value)
             k = t.jobs()[0].key()
-            if k not in seen and k not in self._memo:
-                seen.add(k)
+            if k not in keys and k not in self._memo and k not in self._failed:
+                keys.append(k)
                 tasks.append(t)
         res = run_batch(tasks, cache=self.cache, scheduler=self.scheduler, workers=self.workers,
                         progress=progress, description=description, rtol=self.rtol)
-        for t, o in zip(tasks, res.outcomes):
+        for k, o in zip(keys, res.outcomes):
             if o.ok:
-                self._memo.setdefault(t.jobs()[0].key(), o.records[0])
+                self._memo.setdefault(k, o.records[0])
+            else:
+                self._failed[k] = o.error
         self.solves += res.solved_tasks
         self.solve_seconds += sum(o.seconds for o in res.outcomes)
         return res

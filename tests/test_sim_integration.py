@@ -255,3 +255,23 @@ def test_cli_correct_one_sample(tmp_path, capsys, monkeypatch):
     assert c["iterations"] == 1 and set(c["scales"]) == {"X", "Y", "Z"} and len(c["force_ratios"]) == 3
     assert "pinned_axes" in c and r["cavity"] == c["steps"][0]["cavity_after"]
     assert d["fem"]["solves"] == 6
+
+
+def test_a_grasp_that_failed_in_the_prefetch_is_not_solved_again(tmp_path, monkeypatch):
+    import sim.simulator
+    from sim.batch import BatchResult, TaskOutcome
+    from sim.fem import ConvergenceError
+
+    def failing_batch(tasks, **kw):
+        return BatchResult([TaskOutcome(t, [None], "ConvergenceError: walls collapse") for t in tasks],
+                           0.0, len(tasks), 0, "fake")
+
+    def no_solve(*a, **k):
+        raise AssertionError("solved again")
+
+    monkeypatch.setattr(sim.simulator, "run_batch", failing_batch)
+    monkeypatch.setattr(sim.simulator, "run_task", no_solve)
+    fs = FemSimulator(cache=GraspCache(tmp_path))
+    fs.prefetch([(Sphere(20.0), "G20", "X:center", "squeeze", 2.6)])
+    with pytest.raises(ConvergenceError, match="walls collapse"):
+        fs.force_at_squeeze(Sphere(20.0), "G20", "X:center", 2.6)
