@@ -107,17 +107,24 @@ class CorrectionResult:
 
 
 # -- one correction step ------------------------------------------------------------------
-def replay(cavity: Cavity, obs: list[Observation], gripper: Gripper, simulator: Simulator) -> dict[LocationGroup, GraspReplay]:
-    """Replay every measured grasp with ``cavity`` and with the homogeneous cube at baseline."""
+def replay_loads(obs: list[Observation]) -> list[tuple[LocationGroup, float, float]]:
+    """(group, measured squeeze, baseline squeeze) of every measured grasp, in mm (both jaws).
+    ValueError when a grasp lacks one of its jaws."""
     by_group: dict[LocationGroup, dict[int, Observation]] = {}
     for o in obs:
         by_group.setdefault(o.location.group, {})[o.location.sign] = o
-    out = {}
+    out = []
     for group, jaws in by_group.items():
         if set(jaws) != {1, -1}:
             raise ValueError(f"grasp {group.name} needs both jaws measured to be replayed")
-        squeeze = jaws[1].depth_mm + jaws[-1].depth_mm
-        base = jaws[1].baseline_mm + jaws[-1].baseline_mm
+        out.append((group, jaws[1].depth_mm + jaws[-1].depth_mm, jaws[1].baseline_mm + jaws[-1].baseline_mm))
+    return out
+
+
+def replay(cavity: Cavity, obs: list[Observation], gripper: Gripper, simulator: Simulator) -> dict[LocationGroup, GraspReplay]:
+    """Replay every measured grasp with ``cavity`` and with the homogeneous cube at baseline."""
+    out = {}
+    for group, squeeze, base in replay_loads(obs):
         f = simulator.force_at_squeeze(cavity, gripper, group, squeeze)
         f_ref = simulator.force_at_squeeze(NoCavity(), gripper, group, base)
         if not (f_ref > 0 and math.isfinite(f)):

@@ -332,17 +332,16 @@ def _print_selection(sel, base) -> None:
 
 # -- correct --------------------------------------------------------------------------------------
 def _replay_requests(cavity, obs, gripper):
-    """The grasps ``labcore.correction.replay`` will ask for (to solve them in parallel first)."""
-    by_group: dict = {}
-    for o in obs:
-        by_group.setdefault(o.location.group, {})[o.location.sign] = o
-    out = []
-    for group, jaws in by_group.items():
-        if set(jaws) != {1, -1}:
-            continue
-        out.append((cavity, gripper, group, "squeeze", jaws[1].depth_mm + jaws[-1].depth_mm))
-        out.append((NoCavity(), gripper, group, "squeeze", jaws[1].baseline_mm + jaws[-1].baseline_mm))
-    return out
+    """The grasps ``labcore.correction.replay`` will ask for (to solve them in parallel first);
+    none when a grasp lacks a jaw (``replay`` then says so)."""
+    from .correction import replay_loads
+
+    try:
+        loads = replay_loads(obs)
+    except ValueError:
+        return []
+    return [req for group, squeeze, base in loads
+            for req in ((cavity, gripper, group, "squeeze", squeeze), (NoCavity(), gripper, group, "squeeze", base))]
 
 
 def _step_record(step) -> dict:
