@@ -1,0 +1,158 @@
+"""The small interfaces the bench is built from: an arm, a gripper, a camera, and the bench that
+composes them. Each has a real implementation (pymycobot, pyrealsense2) and a simulated twin;
+the probe routine, the calibrations and the apps depend on these interfaces only.
+
+Units are in the names: metres and radians for the robot and the camera (as URDF, SAPIEN and
+the RealSense SDK use them), millimetres and newtons for the jaws and the cube (as labcore
+does). A pose is a 4 × 4 homogeneous matrix ``T_a_b`` that maps points from frame b to frame a.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+# -- errors -------------------------------------------------------------------------------
+class HardwareError(RuntimeError):
+    """A fault on the bench. Whoever raises it has already stopped the arm."""
+
+
+class LimitError(HardwareError):
+    """A command outside the joint limits, the workspace box or the speed cap. Raised before
+    anything reaches the wire."""
+
+
+class MoveTimeout(HardwareError):
+    """A move did not finish within its timeout; the arm was stopped."""
+
+
+class DeviceMissing(HardwareError):
+    """A device (arm, camera) or a driver package is not there; the message says what is needed."""
+
+
+class CalibrationError(HardwareError):
+    """A calibration is missing, too old, or does not fit the bench it is used on."""
+
+
+# -- the arm ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ArmLimits:
+    """What the arm may be asked to do. Checked before any command is sent."""
+
+    joint_min_rad: np.ndarray  # (6,)
+    joint_max_rad: np.ndarray  # (6,)
+    workspace_min_m: np.ndarray  # (3,) tool-centre box in the base frame
+    workspace_max_m: np.ndarray  # (3,)
+    max_speed_fraction: float = 0.5  # of the arm's top speed
+
+
+@runtime_checkable
+class Arm(Protocol):
+    limits: ArmLimits
+
+    def joint_positions_rad(self) -> np.ndarray:
+        """The six arm joints as read back from the servos."""
+
+    def move_joints(self, q_rad: np.ndarray, *, speed_fraction: float, timeout_s: float) -> None:
+        """Move to a joint target and wait until it is reached; LimitError before sending,
+        MoveTimeout (arm stopped) when it is not reached in time."""
+
+    def move_tool(self, T_base_tool: np.ndarray, *, speed_fraction: float, timeout_s: float) -> None:
+        """Move the tool centre (between the jaw faces) to a Cartesian target."""
+
+    def tool_pose(self) -> np.ndarray:
+        """T_base_tool from the joints read back (forward kinematics)."""
+
+    def stop(self) -> None:
+        """Stop at once. Safe to call at any time, also after a fault."""
+
+
+# -- the gripper --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StopCondition:
+    """When closing stops: the first of a servo current threshold (from the force calibration,
+    for F_MAX) or a minimum jaw gap (never squeeze through the cube)."""
+
+    current_ma: float
+    min_gap_mm: float
+
+
+@dataclass(frozen=True)
+class GripperReading:
+    """One read-back of the gripper: the raw joint reading and current, and the jaw gap from the
+    gap calibration."""
+
+    joint_reading: float  # the servo's own unit (degrees or 0..100)
+    current_ma: float
+    gap_mm: float
+    timestamp_s: float
+
+
+@runtime_checkable
+class Gripper(Protocol):
+    jaw_side_mm: float  # 20 (G20) or 25 (G25)
+
+    def open(self, *, timeout_s: float) -> GripperReading:
+        ...
+
+    def close_until(self, stop: StopCondition, *, speed_fraction: float, timeout_s: float) -> GripperReading:
+        """Close until the stop condition holds, then hold; returns the settled read-back."""
+
+    def read(self) -> GripperReading:
+        ...
+
+
+# -- the camera ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Intrinsics:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    ppx: float
+    ppy: float
+    coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.ppx], [0.0, self.fy, self.ppy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class RGBDFrame:
+    """Depth aligned to colour: ``depth_m[v, u]`` is the depth of colour pixel (u, v), 0 where
+    there is none."""
+
+    color_bgr: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32
+    intrinsics: Intrinsics
+    timestamp_s: float
+
+
+@runtime_checkable
+class Camera(Protocol):
+    def frame(self, *, timeout_s: float = 2.0) -> RGBDFrame:
+        ...
+
+    def close(self) -> None:
+        ...
+
+
+# -- the bench ----------------------------------------------------------------------------
+@dataclass
+class Bench:
+    """What the probe routine and the calibrations work on. ``T_base_cam`` is the hand-eye
+    result (None until calibrated)."""
+
+    arm: Arm
+    gripper: Gripper
+    camera: Camera
+    gripper_name: str  # "G20" or "G25"
+    T_base_cam: np.ndarray | None = None
+    calibrations: dict = field(default_factory=dict)  # kind -> loaded calibration
+
+    def stop(self) -> None:
+        """Stop everything that moves."""
+        self.arm.stop()
