@@ -1,0 +1,371 @@
+"""Markerless pose of the silicone cube from an aligned RGB-D frame.
+
+The paper tracked the cube with ViSP, which is not on PyPI. This does what ViSP's depth tracker
+does for a box, with numpy, OpenCV and scipy: deproject the depth, find the table plane by
+RANSAC, keep the points above it, initialise from their centroid and ``cv2.minAreaRect``, and
+refine with ``scipy.optimize.least_squares`` on the box's signed distance with a robust loss.
+While the cube is squeezed, the jaws (their boxes in the camera frame, from the arm's forward
+kinematics and the hand-eye result) are masked out and only the faces they do not touch are
+fitted: the touched faces are indented and would pull the fit.
+
+The vectorised RANSAC and the box signed distance with its Jacobian are written here because
+no installed library offers them for a few thousand points at camera rate (Open3D's plane
+segmentation would add a 300 MB dependency for ten lines).
+
+All poses are in the camera frame, metres: ``T_cam_cube`` maps cube-frame points (origin at
+the cube's centre, axes along its edges) to the camera frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from itertools import product
+from typing import Sequence
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from hardware.interfaces import HardwareError, Intrinsics, RGBDFrame
+
+CUBE_SIDE_M = 0.050
+EDGE_BAND_M = 0.003
+
+
+class TrackingLost(HardwareError):
+    """The cube could not be found (no table plane, no points above it, or a fit that does not
+    explain the points)."""
+
+
+@dataclass(frozen=True)
+class JawBox:
+    """A jaw as a box in the camera frame (centre and axes of ``T_cam_jaw``)."""
+
+    T_cam_jaw: np.ndarray
+    half_extents_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Plane:
+    """n · p + d = 0 in the camera frame, n pointing to the camera's side (up from the table)."""
+
+    normal: np.ndarray
+    d: float
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        return points @ self.normal + self.d
+
+
+@dataclass(frozen=True)
+class CubePose:
+    T_cam_cube: np.ndarray
+    residual_rms_m: float  # of the points within 3 f_scale of the fitted surface
+    inlier_fraction: float
+    n_points: int
+    plane: Plane
+    masked_faces: tuple[str, ...]  # faces left out because a jaw touches them, e.g. ("+x", "-x")
+
+
+# -- geometry helpers ----------------------------------------------------------------------
+@lru_cache(maxsize=8)
+def _normalised_rays(intrinsics: Intrinsics, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """x/z and y/z of the subsampled pixels (undistorted when the intrinsics have coefficients)."""
+    v, u = np.mgrid[0:intrinsics.height:stride, 0:intrinsics.width:stride]
+    if any(intrinsics.coeffs):
+        pix = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)[:, None, :]
+        xy = cv2.undistortPoints(pix, intrinsics.matrix(), np.asarray(intrinsics.coeffs))[:, 0, :]
+        return xy[:, 0].reshape(u.shape), xy[:, 1].reshape(u.shape)
+    return (u - intrinsics.ppx) / intrinsics.fx, (v - intrinsics.ppy) / intrinsics.fy
+
+
+def deproject(frame: RGBDFrame, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points of the valid depth pixels on a stride grid, and their flat indices
+    in that grid (for image-space operations)."""
+    x, y = _normalised_rays(frame.intrinsics, stride)
+    z = frame.depth_m[::stride, ::stride]
+    valid = np.flatnonzero(z.ravel() > 0)
+    zf = z.ravel()[valid].astype(np.float64)
+    return np.stack([x.ravel()[valid] * zf, y.ravel()[valid] * zf, zf], axis=1), valid
+
+
+def box_sdf(points_box: np.ndarray, half_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance of box-frame points to a cube of half side ``half_m`` and its gradient."""
+    q = np.abs(points_box) - half_m
+    outside = np.maximum(q, 0.0)
+    out_norm = np.linalg.norm(outside, axis=1)
+    qmax = q.max(axis=1)
+    sdf = out_norm + np.minimum(qmax, 0.0)
+    sign = np.sign(points_box)
+    grad = np.where(out_norm[:, None] > 0, outside / np.maximum(out_norm, 1e-12)[:, None], 0.0)
+    inside = out_norm == 0
+    if inside.any():
+        axis = q[inside].argmax(axis=1)
+        g = np.zeros((inside.sum(), 3))
+        g[np.arange(len(axis)), axis] = 1.0
+        grad[inside] = g
+    return sdf, grad * sign
+
+
+@lru_cache(maxsize=1)
+def _cube_symmetries() -> np.ndarray:
+    """The 24 rotations that map a cube onto itself."""
+    mats = []
+    for perm in ([0, 1, 2], [1, 2, 0], [2, 0, 1], [0, 2, 1], [2, 1, 0], [1, 0, 2]):
+        for signs in product((1, -1), repeat=3):
+            M = np.zeros((3, 3))
+            M[[0, 1, 2], perm] = signs
+            if np.linalg.det(M) > 0:
+                mats.append(M)
+    return np.array(mats)
+
+
+def closest_symmetric(R: np.ndarray, R_reference: np.ndarray) -> np.ndarray:
+    """Of the 24 equivalent orientations of a cube, the one closest to ``R_reference``."""
+    candidates = R @ _cube_symmetries()
+    traces = np.einsum("kij,ij->k", candidates, R_reference)
+    return candidates[int(np.argmax(traces))]
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    c = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+# -- the table plane ----------------------------------------------------------------------
+def fit_plane_ransac(points: np.ndarray, rng: np.random.Generator, *, threshold_m: float = 0.003,
+                     iterations: int = 200, sample_size: int = 3000) -> tuple[Plane, np.ndarray]:
+    """The dominant plane (the table) by RANSAC on a subsample, refined by least squares on its
+    inliers among all points. Returns the plane and the inlier mask over ``points``."""
+    if len(points) < 50:
+        raise TrackingLost(f"only {len(points)} depth points: nothing to find a table in")
+    sub = points[rng.choice(len(points), min(sample_size, len(points)), replace=False)]
+    tri = sub[rng.integers(0, len(sub), (iterations, 3))]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norms = np.linalg.norm(normals, axis=1)
+    ok = norms > 1e-9
+    normals, tri = normals[ok] / norms[ok, None], tri[ok]
+    d = -np.einsum("ij,ij->i", normals, tri[:, 0])
+    counts = (np.abs(sub @ normals.T + d) < threshold_m).sum(axis=0)
+    best = int(np.argmax(counts))
+    plane = Plane(normals[best], float(d[best]))
+    for _ in range(2):  # least-squares refinement on the inliers
+        plane, inliers = _refit_plane(points, plane, threshold_m)
+    return plane, inliers
+
+
+def _refit_plane(points: np.ndarray, plane: Plane, threshold_m: float) -> tuple[Plane, np.ndarray]:
+    inliers = np.abs(plane.height(points)) < threshold_m
+    if inliers.sum() < 3:
+        raise TrackingLost("the table plane has no inliers")
+    P = points[inliers]
+    centre = P.mean(axis=0)
+    normal = np.linalg.svd(P - centre, full_matrices=False)[2][2]
+    if normal @ centre > 0:  # point the normal to the camera (at the origin)
+        normal = -normal
+    return Plane(normal, float(-normal @ centre)), inliers
+
+
+# -- the tracker --------------------------------------------------------------------------
+class CubeTracker:
+    """Tracks the cube frame to frame. The first frame (or after ``reset``) initialises from
+    the points above the table; later frames start from the previous pose and only look near it.
+
+    ``reference_R_cam_cube`` resolves the cube's 24-fold symmetry on initialisation (the face
+    labels +x, -x, … must stay on the same physical faces); by default the cube's z is the
+    table normal and x is the image's x projected onto the table.
+    """
+
+    def __init__(self, side_m: float = CUBE_SIDE_M, *, stride: int = 2, max_points: int = 3000,
+                 min_height_m: float = 0.004, f_scale_m: float = 0.0015, jaw_margin_m: float = 0.004,
+                 reference_R_cam_cube: np.ndarray | None = None, seed: int = 0):
+        if side_m <= 0 or stride < 1 or max_points < 50:
+            raise ValueError(f"bad tracker settings: side {side_m} m, stride {stride}, max_points {max_points}")
+        self.half_m = side_m / 2
+        self.stride, self.max_points = stride, max_points
+        self.min_height_m, self.f_scale_m, self.jaw_margin_m = min_height_m, f_scale_m, jaw_margin_m
+        self.reference_R = reference_R_cam_cube
+        self.rng = np.random.default_rng(seed)
+        self.previous: CubePose | None = None
+
+    def reset(self) -> None:
+        self.previous = None
+
+    def track(self, frame: RGBDFrame, jaws: Sequence[JawBox] = ()) -> CubePose:
+        if self.previous is None:
+            plane, cube_pts, T0 = self._initialise(frame)
+        else:
+            plane, cube_pts, T0 = self._follow(frame)
+        cube_pts = _outside_jaws(cube_pts, jaws, self.jaw_margin_m)
+        cube_pts, masked = self._drop_touched_faces(cube_pts, T0, jaws)
+        if len(cube_pts) < 30:
+            raise TrackingLost(f"only {len(cube_pts)} cube points above the table")
+        if len(cube_pts) > self.max_points:
+            cube_pts = cube_pts[self.rng.choice(len(cube_pts), self.max_points, replace=False)]
+        pose = self._refine(cube_pts, T0, plane, masked)
+        self.previous = pose
+        return pose
+
+    def _above(self, points: np.ndarray, plane: Plane) -> np.ndarray:
+        height = plane.height(points)
+        return (height > self.min_height_m) & (height < 4 * self.half_m)
+
+    def _initialise(self, frame: RGBDFrame):
+        """Whole image on the stride grid: RANSAC table, largest blob above it, minAreaRect."""
+        points, grid_index = deproject(frame, self.stride)
+        plane = fit_plane_ransac(points, self.rng)[0]
+        above = self._above(points, plane)
+        cube_pts = points[self._largest_blob(frame, grid_index, above)]
+        return plane, cube_pts, self._initial_pose(cube_pts, plane)
+
+    def _follow(self, frame: RGBDFrame):
+        """From the previous pose: the table refitted on a random pixel sample (it is static),
+        the cube's points at full resolution in the image box around its previous pose."""
+        T0 = self.previous.T_cam_cube
+        x, y = _normalised_rays(frame.intrinsics, 1)
+        flat = self.rng.integers(0, x.size, 6000)
+        sample = _points(frame.depth_m.ravel()[flat], x.ravel()[flat], y.ravel()[flat])
+        plane, inliers = _refit_plane(sample, self.previous.plane, 0.004)
+        if inliers.mean() < 0.3:  # the camera or the table moved: start again
+            plane = fit_plane_ransac(deproject(frame, self.stride)[0], self.rng)[0]
+        rows, cols = _image_box(T0, self.half_m + 0.01, frame.intrinsics)
+        pts = _points(frame.depth_m[rows, cols].ravel(), x[rows, cols].ravel(), y[rows, cols].ravel())
+        pts = pts[self._above(pts, plane)]
+        near = box_sdf(_box_frame(pts, T0), self.half_m)[0] < 0.012
+        return plane, pts[near], T0
+
+    def _largest_blob(self, frame: RGBDFrame, grid_index: np.ndarray, above: np.ndarray) -> np.ndarray:
+        """Indices (into the points) of the largest image-connected region above the table."""
+        shape = frame.depth_m[::self.stride, ::self.stride].shape
+        mask = np.zeros(shape[0] * shape[1], np.uint8)
+        mask[grid_index[above]] = 1
+        mask = cv2.morphologyEx(mask.reshape(shape), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        if n < 2:
+            raise TrackingLost("nothing stands on the table (no point above it)")
+        biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        if stats[biggest, cv2.CC_STAT_AREA] < 30:
+            raise TrackingLost("nothing stands on the table (no region of 30 points above it)")
+        return np.flatnonzero(above & (labels.ravel()[grid_index] == biggest))
+
+    def _initial_pose(self, pts: np.ndarray, plane: Plane) -> np.ndarray:
+        """Cube standing on the table: z = table normal, yaw and centre from the minimum-area
+        rectangle of the points projected onto the table."""
+        if len(pts) < 30:
+            raise TrackingLost(f"only {len(pts)} points above the table")
+        n = plane.normal
+        e1 = np.cross(n, [0.0, 1.0, 0.0]) if abs(n[1]) < 0.9 else np.cross(n, [1.0, 0.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        flat = np.stack([pts @ e1, pts @ e2], axis=1)
+        (cx, cy), _, angle = cv2.minAreaRect(flat.astype(np.float32))
+        a = np.radians(angle)
+        x = np.cos(a) * e1 + np.sin(a) * e2
+        R = np.stack([x, np.cross(n, x), n], axis=1)
+        foot = cx * e1 + cy * e2 - plane.d * n  # on the plane
+        T = np.eye(4)
+        T[:3, :3] = closest_symmetric(R, self._reference(plane))
+        # minAreaRect of the visible faces is biased toward the camera; the fit removes it.
+        T[:3, 3] = foot + self.half_m * n
+        return T
+
+    def _reference(self, plane: Plane) -> np.ndarray:
+        if self.reference_R is not None:
+            return self.reference_R
+        n = plane.normal
+        x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+        x /= np.linalg.norm(x)
+        return np.stack([x, np.cross(n, x), n], axis=1)
+
+    def _drop_touched_faces(self, pts: np.ndarray, T0: np.ndarray, jaws: Sequence[JawBox]):
+        """Leave out the points of the faces a jaw presses on (nearest face, at the pose T0).
+        Points within ``EDGE_BAND_M`` of a face's edge stay: they belong to the free faces as
+        much as to the touched one, and along the squeeze only those edges locate the cube."""
+        if not jaws:
+            return pts, ()
+        local = _box_frame(pts, T0)
+        q = np.sort(np.abs(local) - self.half_m, axis=1)
+        interior = q[:, 1] < -EDGE_BAND_M  # the second-nearest face is not within the band
+        face_axis = np.argmax(np.abs(local), axis=1)
+        face_sign = np.where(interior, np.sign(local[np.arange(len(local)), face_axis]), 0.0)
+        keep = np.ones(len(pts), bool)
+        masked = []
+        for jaw in jaws:
+            c = _box_frame(jaw.T_cam_jaw[None, :3, 3], T0)
+            if box_sdf(c, self.half_m)[0][0] > min(jaw.half_extents_m) + self.jaw_margin_m:
+                continue  # a finger or a jaw clear of the cube: masked above, touches no face
+            c = c[0]
+            axis = int(np.argmax(np.abs(c)))
+            sign = float(np.sign(c[axis]))
+            keep &= ~((face_axis == axis) & (face_sign == sign))
+            masked.append(("+" if sign > 0 else "-") + "xyz"[axis])
+        return pts[keep], tuple(masked)
+
+    def _refine(self, pts: np.ndarray, T0: np.ndarray, plane: Plane, masked) -> CubePose:
+        """Robust least squares over a pose increment (rotation vector, translation) applied in
+        the cube frame: T = T0 · exp(δ)."""
+        local0 = _box_frame(pts, T0)
+
+        def transform(x):
+            R = Rotation.from_rotvec(x[:3]).as_matrix()
+            return (local0 - x[3:]) @ R  # R^T (p - t) for row vectors
+
+        def residuals(x):
+            return box_sdf(transform(x), self.half_m)[0]
+
+        def jacobian(x):
+            p = transform(x)
+            _, g = box_sdf(p, self.half_m)
+            # d p / d ω ≈ [p]_x, d p / d τ ≈ -R^T (first order in the increment)
+            R = Rotation.from_rotvec(x[:3]).as_matrix()
+            return np.hstack([np.cross(g, p), -g @ R.T])
+
+        sol = least_squares(residuals, np.zeros(6), jac=jacobian, loss="soft_l1",
+                            f_scale=self.f_scale_m, x_scale=np.array([0.05, 0.05, 0.05, 0.003, 0.003, 0.003]),
+                            xtol=1e-10, ftol=1e-10, max_nfev=50, tr_solver="lsmr")
+        if not sol.success and sol.status <= 0:
+            raise TrackingLost(f"the cube fit did not converge: {sol.message}")
+        dT = np.eye(4)
+        dT[:3, :3] = Rotation.from_rotvec(sol.x[:3]).as_matrix()
+        dT[:3, 3] = sol.x[3:]
+        T = T0 @ dT
+        T[:3, :3] = closest_symmetric(T[:3, :3], T0[:3, :3])
+        r = np.abs(sol.fun)
+        inliers = r < 3 * self.f_scale_m
+        if inliers.mean() < 0.5:
+            raise TrackingLost(f"the box explains only {inliers.mean():.0%} of the points above the table")
+        rms = float(np.sqrt(np.mean(r[inliers] ** 2)))
+        return CubePose(T, rms, float(inliers.mean()), len(pts), plane, tuple(masked))
+
+
+def _points(z: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    ok = z > 0
+    z = z[ok].astype(np.float64)
+    return np.stack([x[ok] * z, y[ok] * z, z], axis=1)
+
+
+def _image_box(T_cam_box: np.ndarray, half_m: float, k: Intrinsics) -> tuple[slice, slice]:
+    """Row and column slices of the image box around a cube (inflated to ``half_m``)."""
+    corners = np.array(list(product((-half_m, half_m), repeat=3))) @ T_cam_box[:3, :3].T + T_cam_box[:3, 3]
+    if np.any(corners[:, 2] <= 0):
+        raise TrackingLost("the cube's previous pose is behind the camera")
+    u = k.fx * corners[:, 0] / corners[:, 2] + k.ppx
+    v = k.fy * corners[:, 1] / corners[:, 2] + k.ppy
+    c0, c1 = int(np.clip(np.floor(u.min()), 0, k.width)), int(np.clip(np.ceil(u.max()) + 1, 0, k.width))
+    r0, r1 = int(np.clip(np.floor(v.min()), 0, k.height)), int(np.clip(np.ceil(v.max()) + 1, 0, k.height))
+    if c1 <= c0 or r1 <= r0:
+        raise TrackingLost("the cube's previous pose is out of the image")
+    return slice(r0, r1), slice(c0, c1)
+
+
+def _box_frame(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return (points - T[:3, 3]) @ T[:3, :3]
+
+
+def _outside_jaws(points: np.ndarray, jaws: Sequence[JawBox], margin_m: float) -> np.ndarray:
+    keep = np.ones(len(points), bool)
+    for jaw in jaws:
+        local = np.abs(_box_frame(points, jaw.T_cam_jaw))
+        keep &= ~np.all(local < np.asarray(jaw.half_extents_m) + margin_m, axis=1)
+    return points[keep]
