@@ -156,14 +156,21 @@ class Renderer:
         self._intersector = _Intersector(self._world)
 
     def cast(self, T_world_cam: np.ndarray, rays_cam: np.ndarray):
-        """First hits of camera-frame rays: (ray index, face index, hit point in the world)."""
+        """First hits of camera-frame rays: (ray index, face index, hit point in the world,
+        all unit ray directions in the world)."""
         R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
-        directions = rays_cam @ R.T
+        directions = np.einsum("ij,kj->ik", rays_cam, R)
         directions /= np.linalg.norm(directions, axis=1, keepdims=True)
         origins = np.ascontiguousarray(np.broadcast_to(t, directions.shape))  # embree is slow on stride-0 views
-        faces, rays, points = self._intersector.intersects_id(
-            origins, directions, multiple_hits=False, return_locations=True)
-        return rays, faces, points, directions
+        first = self._intersector.intersects_first(origins, directions)
+        rays = np.flatnonzero(first >= 0)
+        faces = first[rays]
+        # Hit points in double precision on the hit triangle's plane (embree works in float32).
+        normals = self._world.face_normals[faces]
+        v0 = self._world.triangles[faces, 0]
+        d = directions[rays]
+        dist = np.einsum("ij,ij->i", v0 - t, normals) / np.einsum("ij,ij->i", d, normals)
+        return rays, faces, t + d * dist[:, None], directions
 
     def _albedo(self, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Per-hit BGR colour: the object's colour or its texture at the hit's uv."""
