@@ -34,6 +34,7 @@ from hardware.render import SceneObject, textured_plane
 CALIBRATION_VERSION = 1
 MIN_POSES = 10
 MIN_CORNERS = 8  # per view, for a PnP pose worth using
+SUBPIX_HALF_WINDOW = 5
 
 
 # -- the board ----------------------------------------------------------------------------
@@ -111,6 +112,10 @@ def detect_board(image_bgr: np.ndarray, intrinsics: Intrinsics, spec: BoardSpec 
     corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(gray)
     if ids is None or len(ids) < MIN_CORNERS:
         return None
+    # A wider sub-pixel window than the detector's own: the saddle points of 20-px squares
+    # are located better from 11 x 11 pixels than from 7 x 7.
+    corners = cv2.cornerSubPix(gray, corners.astype(np.float32).reshape(-1, 1, 2), (SUBPIX_HALF_WINDOW,) * 2, (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-3))
     obj, img = board.matchImagePoints(corners, ids)
     K, dist = _camera(intrinsics)
     ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
@@ -200,7 +205,7 @@ def _candidate_board_poses(rng, count, intrinsics, spec, distance_m, tilt_deg, r
 
 
 def choose_poses(T_base_cam: np.ndarray, T_tool_board: np.ndarray, intrinsics: Intrinsics,
-                 reachable: Callable[[np.ndarray], bool], *, spec: BoardSpec = BoardSpec(), n: int = 12,
+                 reachable: Callable[[np.ndarray], bool], *, spec: BoardSpec = BoardSpec(), n: int = 15,
                  distance_m: tuple[float, float] = (0.40, 0.60), tilt_deg: tuple[float, float] = (15.0, 35.0),
                  roll_deg: float = 40.0, candidates: int = 600, seed: int = 0) -> list[np.ndarray]:
     """``n`` tool poses (T_base_tool) for the calibration, well conditioned: each next pose is
@@ -488,7 +493,7 @@ def load_calibration(path: str | Path, *, max_age_days: float | None = None,
 
 def run_calibration(arm: Arm, camera: Camera, intrinsics: Intrinsics, T_base_cam_guess: np.ndarray,
                     T_tool_board_nominal: np.ndarray, reachable: Callable[[np.ndarray], bool],
-                    out_path: str | Path, *, spec: BoardSpec = BoardSpec(), n: int = 12,
+                    out_path: str | Path, *, spec: BoardSpec = BoardSpec(), n: int = 15,
                     on_view: Callable | None = None, **collect_options) -> HandEyeResult:
     """The whole procedure: choose the poses, visit them, solve, write the file."""
     poses = choose_poses(T_base_cam_guess, T_tool_board_nominal, intrinsics, reachable, spec=spec, n=n)

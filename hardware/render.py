@@ -123,16 +123,18 @@ class Rendering:
     object_index: np.ndarray
 
 
-def pixel_rays(intrinsics: Intrinsics, scale: int = 1) -> np.ndarray:
-    """Unnormalised ray directions (x, y, 1) in the camera frame, row-major over the pixels;
-    pixel centres at integer coordinates (RealSense and OpenCV). With ``scale`` > 1, a
-    scale × scale grid of sub-pixel rays per pixel, grouped per pixel."""
+def pixel_rays(intrinsics: Intrinsics, scale: int = 1, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """Unnormalised ray directions (x, y, 1) in the camera frame, row-major over the pixels of
+    ``window`` (rows r0:r1, columns c0:c1; default the whole image); pixel centres at integer
+    coordinates (RealSense and OpenCV). With ``scale`` > 1, a scale × scale grid of sub-pixel
+    rays per pixel, grouped per pixel."""
     k = intrinsics
+    r0, r1, c0, c1 = window or (0, k.height, 0, k.width)
     offsets = (np.arange(scale) + 0.5) / scale - 0.5
-    u = np.arange(k.width)[:, None] + offsets[None, :]  # (W, s)
-    v = np.arange(k.height)[:, None] + offsets[None, :]  # (H, s)
-    uu = np.broadcast_to(u[None, None, :, :], (k.height, scale, k.width, scale))
-    vv = np.broadcast_to(v[:, :, None, None], (k.height, scale, k.width, scale))
+    u = np.arange(c0, c1)[:, None] + offsets[None, :]  # (W, s)
+    v = np.arange(r0, r1)[:, None] + offsets[None, :]  # (H, s)
+    uu = np.broadcast_to(u[None, None, :, :], (r1 - r0, scale, c1 - c0, scale))
+    vv = np.broadcast_to(v[:, :, None, None], (r1 - r0, scale, c1 - c0, scale))
     # Group the sub-pixel rays per pixel: (H, W, s, s).
     uu, vv = uu.transpose(0, 2, 1, 3), vv.transpose(0, 2, 1, 3)
     x = ((uu - k.ppx) / k.fx).ravel()
@@ -197,36 +199,54 @@ class Renderer:
         T_world_cam = np.asarray(T_world_cam, dtype=float)
         rng = np.random.default_rng() if rng is None else rng
         H, W = intrinsics.height, intrinsics.width
-        rays, faces, points, directions = self.cast(T_world_cam, pixel_rays(intrinsics))
-        depth = np.zeros(H * W)
+        window = self._window(intrinsics, T_world_cam)
+        r0, r1, c0, c1 = window
+        h, w = r1 - r0, c1 - c0
+        rays, faces, points, directions = self.cast(T_world_cam, pixel_rays(intrinsics, 1, window))
+        depth, cos_inc, index = np.zeros(h * w), np.zeros(h * w), np.full(h * w, -1)
         depth[rays] = (points - T_world_cam[:3, 3]) @ T_world_cam[:3, 2]
-        normals = self._world.face_normals[faces]
-        cos_inc = np.zeros(H * W)
-        cos_inc[rays] = np.abs(np.einsum("ij,ij->i", normals, directions[rays]))
-        index = np.full(H * W, -1)
+        cos_inc[rays] = np.abs(np.einsum("ij,ij->i", self._world.face_normals[faces], directions[rays]))
         index[rays] = self._face_object[faces]
         hits = (rays, faces, points, directions) if supersample == 1 else None
-        color = self._shade(intrinsics, T_world_cam, supersample, ambient, hits)
+        color_w = self._shade(intrinsics, T_world_cam, supersample, ambient, window, hits)
+        color = np.zeros((H, W, 3))
+        depth_true, cos_full, index_full = np.zeros((H, W), np.float32), np.zeros((H, W)), np.full((H, W), -1)
+        color[r0:r1, c0:c1] = color_w
+        depth_true[r0:r1, c0:c1] = depth.reshape(h, w)
+        cos_full[r0:r1, c0:c1] = cos_inc.reshape(h, w)
+        index_full[r0:r1, c0:c1] = index.reshape(h, w)
         color = np.clip(color + rng.normal(0.0, color_noise, color.shape), 0, 255).astype(np.uint8)
-        depth_true = depth.reshape(H, W).astype(np.float32)
-        cos_inc = cos_inc.reshape(H, W)
-        depth_out = depth_true if noise is None else noise.apply(depth_true, cos_inc, rng)
-        frame = RGBDFrame(color, depth_out, intrinsics, timestamp_s)
-        return Rendering(frame, depth_true, index.reshape(H, W))
+        depth_out = depth_true if noise is None else noise.apply(depth_true, cos_full, rng)
+        return Rendering(RGBDFrame(color, depth_out, intrinsics, timestamp_s), depth_true, index_full)
+
+    def _window(self, intrinsics: Intrinsics, T_world_cam: np.ndarray) -> tuple[int, int, int, int]:
+        """The image rectangle the scene can cover (all of it when a vertex is behind the
+        camera): rays outside it would miss, so they are not cast."""
+        local = (self._world.vertices - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+        if np.any(local[:, 2] <= 1e-6):
+            return 0, intrinsics.height, 0, intrinsics.width
+        u = intrinsics.fx * local[:, 0] / local[:, 2] + intrinsics.ppx
+        v = intrinsics.fy * local[:, 1] / local[:, 2] + intrinsics.ppy
+        c0, c1 = (int(np.clip(x, 0, intrinsics.width)) for x in (np.floor(u.min()), np.ceil(u.max()) + 1))
+        r0, r1 = (int(np.clip(x, 0, intrinsics.height)) for x in (np.floor(v.min()), np.ceil(v.max()) + 1))
+        if r1 <= r0 or c1 <= c0:
+            return 0, 1, 0, 1  # nothing in view: cast one ray
+        return r0, r1, c0, c1
 
     def _shade(self, intrinsics: Intrinsics, T_world_cam: np.ndarray, supersample: int,
-               ambient: float, hits=None) -> np.ndarray:
-        """Headlight Lambertian shading, averaged over the sub-pixel rays (``hits``: the
-        pixel-centre cast, reused when there is no supersampling)."""
-        H, W, s2 = intrinsics.height, intrinsics.width, supersample ** 2
+               ambient: float, window, hits=None) -> np.ndarray:
+        """Headlight Lambertian shading of the window, averaged over the sub-pixel rays
+        (``hits``: the pixel-centre cast, reused when there is no supersampling)."""
+        r0, r1, c0, c1 = window
+        h, w, s2 = r1 - r0, c1 - c0, supersample ** 2
         if hits is None:
-            hits = self.cast(T_world_cam, pixel_rays(intrinsics, supersample))
+            hits = self.cast(T_world_cam, pixel_rays(intrinsics, supersample, window))
         rays, faces, points, directions = hits
         cos_inc = np.abs(np.einsum("ij,ij->i", self._world.face_normals[faces], directions[rays]))
         shade = ambient + (1.0 - ambient) * cos_inc
-        color = np.zeros((H * W * s2, 3))
+        color = np.zeros((h * w * s2, 3))
         color[rays] = self._albedo(faces, points) * shade[:, None]
-        return color.reshape(H, W, s2, 3).mean(axis=2)
+        return color.reshape(h, w, s2, 3).mean(axis=2)
 
 
 def _sample(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -68,7 +68,7 @@ class BoardCamera:
     intrinsics: Intrinsics
     carried: callable  # T_base_tool -> list[SceneObject]
     noise: DepthNoise | None = None
-    supersample: int = 1
+    supersample: int = 2
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(1))
     static: list[SceneObject] = field(default_factory=lambda: [table()])
     clock_s: float = 0.0
