@@ -87,8 +87,19 @@ class GripperReading:
 
     joint_reading: float  # the servo's own unit (degrees or 0..100)
     current_ma: float
-    gap_mm: float
+    gap_mm: float  # NaN when the reading is outside the gap calibration's range
     timestamp_s: float
+    stopped_by: str = ""  # close_until: "current" or "min_gap"; "" otherwise
+
+
+@runtime_checkable
+class GapCalibration(Protocol):
+    """What a gripper needs of its gap calibration (``hardware.gripper_calibration`` provides
+    it): the jaw gap for a joint reading read back, NaN outside the calibrated range. Monotone
+    in the reading."""
+
+    def gap_mm(self, joint_reading: float) -> float:
+        ...
 
 
 @runtime_checkable
