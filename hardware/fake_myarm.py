@@ -245,9 +245,9 @@ class FakeMyArm:
         if genre in (GET_JOINT_MIN_ANGLE, GET_JOINT_MAX_ANGLE) and stock:
             limits = STOCK_MIN_DEG if genre == GET_JOINT_MIN_ANGLE else STOCK_MAX_DEG
             return frame(genre, int16s(v * 100 for v in limits))
-        if genre == GET_ENCODERS:
-            return frame(genre, int16s(2048 + a * 4096 / 360 for a in self.angles[:1] + self.angles[1:2]
-                                       + [-self.angles[1]] + self.angles[2:] + [self.gripper]))
+        if genre == GET_ENCODERS:  # 2048 at zero, 4096 counts a turn; servo 3 mirrors servo 2
+            per_servo = [self.angles[0], self.angles[1], -self.angles[1], *self.angles[2:], self.gripper]
+            return frame(genre, int16s(2048 + a * 4096 / 360 for a in per_servo))
         if genre not in _COORDINATE_ACKED:
             self.unknown.append(bytes([genre]) + data)
         return None

@@ -60,6 +60,17 @@ def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
 
 
+_EYE4 = np.eye(4)
+
+
+def _cross4(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The axis' cross-product matrix K and K² embedded in 4 × 4 (rotation part only)."""
+    K = np.zeros((4, 4))
+    x, y, z = axis
+    K[:3, :3] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
+    return K, K @ K
+
+
 def _floats(text: str | None, n: int, default: float = 0.0) -> np.ndarray:
     if text is None:
         return np.full(n, default)
@@ -125,6 +136,7 @@ class Kinematics:
         self.joint_names = tuple(j.name for j in self.arm_joints)
         self.lower_rad = np.array([j.lower for j in self.arm_joints])
         self.upper_rad = np.array([j.upper for j in self.arm_joints])
+        self._rodrigues = [_cross4(j.axis) for j in self.chain]
 
     @property
     def dof(self) -> int:
@@ -146,12 +158,14 @@ class Kinematics:
         T = np.eye(4)
         frames = []
         i = 0
-        for j in self.chain:
+        for j, (K, K2) in zip(self.chain, self._rodrigues):
             T = T @ j.T_parent_joint
-            if j.kind != "fixed":
+            if j.kind == "prismatic":
                 T = T @ joint_motion(j, q[i])
-                i += 1
-            frames.append(T.copy())
+            elif j.kind != "fixed":  # Rodrigues with the joint's precomputed cross-product matrix
+                T = T @ (_EYE4 + math.sin(q[i]) * K + (1.0 - math.cos(q[i])) * K2)
+            i += j.kind != "fixed"
+            frames.append(T)
         return frames
 
     def link_poses(self, q_rad, extra: dict[str, float] | None = None) -> dict[str, np.ndarray]:

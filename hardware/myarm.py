@@ -94,7 +94,8 @@ class MyArmConfig:
     workspace_min_m: tuple[float, float, float] = safety.DEFAULT_WORKSPACE_MIN_M
     workspace_max_m: tuple[float, float, float] = safety.DEFAULT_WORKSPACE_MAX_M
     max_speed_fraction: float = safety.DEFAULT_MAX_SPEED_FRACTION
-    tolerance_deg: float = 1.0  # a move is done when every joint is this close
+    tolerance_deg: float = 0.5  # a move is done when every joint is this close to its target
+    settle_deg: float = 0.2  # ... and moved less than this since the last poll (encoder: 0.088°)
     gripper_tolerance: float = 1.0  # gripper units (degrees or 0..100)
     poll_s: float = 0.02
     max_current_ma: float | None = None  # over-current trip per servo; default: its protect current
@@ -108,7 +109,7 @@ class MyArmConfig:
             raise ValueError(f"firmware must be one of {sorted(FIRMWARES)}, got {self.firmware!r}")
         if self.gripper not in GRIPPERS_MM:
             raise ValueError(f"gripper must be one of {sorted(GRIPPERS_MM)}, got {self.gripper!r}")
-        for name in ("tolerance_deg", "gripper_tolerance", "poll_s", "gripper_ramp_per_s"):
+        for name in ("tolerance_deg", "settle_deg", "gripper_tolerance", "poll_s", "gripper_ramp_per_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
@@ -304,14 +305,18 @@ class MyArm:
             raise HardwareError(f"{exc}; {self._stop_note()}") from exc
 
     def _wait(self, target_deg: np.ndarray, timeout_s: float) -> None:
-        """Poll until every joint is within tolerance; faults and the timeout stop the arm."""
+        """Poll until every joint is within tolerance and settled; faults and the timeout stop
+        the arm."""
         t0 = time.monotonic()
+        previous = None
         while True:
             self.watchdog.check(self._stop_note)
             deg = self.config.joint_map.to_deg(self.joint_positions_rad())
             err = deg - target_deg
-            if np.all(np.abs(err) <= self.config.tolerance_deg):
+            settled = previous is not None and np.all(np.abs(deg - previous) <= self.config.settle_deg)
+            if settled and np.all(np.abs(err) <= self.config.tolerance_deg):
                 return
+            previous = deg
             if time.monotonic() - t0 > timeout_s:
                 i = int(np.argmax(np.abs(err)))
                 raise MoveTimeout(f"{safety.joint_label(i)} did not reach {target_deg[i]:.2f}° within "

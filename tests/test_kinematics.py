@@ -77,10 +77,10 @@ def test_tool_centre_sits_between_the_jaw_faces(loaded):
 
 
 def test_ik_round_trips_and_agrees_with_pinocchio_fk(loaded):
-    gripper, _, pinocchio = loaded
+    gripper, robot, pinocchio = loaded
     k = m750(gripper)
     rng = np.random.default_rng(3)
-    tcp_index = 9
+    tcp_index = [l.name for l in robot.get_links()].index("tcp")
     for _ in range(15):
         q_true = rng.uniform(k.lower_rad + 0.05, k.upper_rad - 0.05)
         T = k.fk(q_true)
