@@ -9,7 +9,8 @@ import pytest
 
 from hardware import fake_myarm, safety
 from hardware.fake_myarm import FakeMyArm, GripObject
-from hardware.interfaces import DeviceMissing, HardwareError, LimitError, MoveTimeout, StopCondition
+from hardware.interfaces import (Arm, DeviceMissing, GapCalibration, Gripper, HardwareError, LimitError,
+                                 MoveTimeout, StopCondition)
 from hardware.myarm import MyArmConfig, connect, dry_run_config
 
 pymycobot = pytest.importorskip("pymycobot")
@@ -185,3 +186,10 @@ def test_config_from_dict_rejects_unknown_keys():
         MyArmConfig.from_dict({"port": "x", "speed": 3})
     with pytest.raises(ValueError, match="firmware"):
         MyArmConfig(port="x", firmware="ros")
+
+
+def test_the_driver_implements_the_interfaces():
+    _, arm, gripper = _bench()
+    assert isinstance(arm, Arm) and isinstance(gripper, Gripper)
+    assert isinstance(gripper.gap, GapCalibration)
+    assert gripper.jaw_side_mm == 20.0
