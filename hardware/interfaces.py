@@ -47,6 +47,7 @@ class ArmLimits:
     workspace_min_m: np.ndarray  # (3,) tool-centre box in the base frame
     workspace_max_m: np.ndarray  # (3,)
     max_speed_fraction: float = 0.5  # of the arm's top speed
+    link_min_z_m: float = 0.01  # every joint origin past the shoulder stays this far above z = 0
 
 
 @runtime_checkable

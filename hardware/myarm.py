@@ -94,6 +94,7 @@ class MyArmConfig:
     workspace_min_m: tuple[float, float, float] = safety.DEFAULT_WORKSPACE_MIN_M
     workspace_max_m: tuple[float, float, float] = safety.DEFAULT_WORKSPACE_MAX_M
     max_speed_fraction: float = safety.DEFAULT_MAX_SPEED_FRACTION
+    link_min_z_m: float = 0.01  # elbow, wrist and gripper origins above the table
     tolerance_deg: float = 0.5  # a move is done when every joint is this close to its target
     settle_deg: float = 0.2  # ... and moved less than this since the last poll (encoder: 0.088°)
     gripper_tolerance: float = 1.0  # gripper units (degrees or 0..100)
@@ -250,7 +251,8 @@ class MyArm:
         fw_lo, fw_hi = config.joint_map.limits_rad(*safety.FIRMWARE_LIMITS_DEG[config.firmware])
         self.limits: ArmLimits = safety.make_limits(
             kinematics, fw_lo, fw_hi, workspace_min_m=config.workspace_min_m,
-            workspace_max_m=config.workspace_max_m, max_speed_fraction=config.max_speed_fraction)
+            workspace_max_m=config.workspace_max_m, max_speed_fraction=config.max_speed_fraction,
+            link_min_z_m=config.link_min_z_m)
 
     def joint_positions_rad(self) -> np.ndarray:
         deg = self._guarded(self.link.joints_deg)
@@ -268,6 +270,7 @@ class MyArm:
         timeout_s = safety.check_timeout(timeout_s)
         q = safety.check_joints(self.limits, q_rad)  # before any byte goes out
         safety.check_tool_position(self.limits, self.kinematics.fk(q)[:3, 3], "tool centre at the target")
+        safety.check_clearance(self.limits, self.kinematics, q)
         safety.check_path(self.limits, self.kinematics, self.joint_positions_rad(), q)
         target_deg = self.config.joint_map.to_deg(q)
         self._guarded(self.link.send_joints, target_deg, _speed_percent(speed))

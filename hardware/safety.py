@@ -3,9 +3,10 @@
 Rules (README, "The arm"):
 - joint targets inside the tighter of the URDF's limits, the firmware's limits and the bench
   configuration's, less a small margin;
-- the tool centre (between the jaw faces) inside a workspace box in the base frame, at the
-  target and along the joint-space path to it (sampled: the servos move all joints together,
-  so the straight joint-space line is the nominal path);
+- the tool centre (between the jaw faces) inside a workspace box in the base frame, and the
+  joint origins past the shoulder above the table, at the target and along the joint-space
+  path to it (sampled: the servos move all joints together, so the straight joint-space line
+  is the nominal path);
 - speeds above zero and at most the configured cap (a fraction of the arm's top speed);
 - every move has a timeout (``hardware.myarm``): the joints are polled until they are within
   tolerance; on a timeout or a fault the arm is stopped and the error names the joint.
@@ -42,7 +43,7 @@ def joint_label(i: int) -> str:
 def make_limits(kin: Kinematics, firmware_min_rad=None, firmware_max_rad=None, *,
                 workspace_min_m=DEFAULT_WORKSPACE_MIN_M, workspace_max_m=DEFAULT_WORKSPACE_MAX_M,
                 max_speed_fraction: float = DEFAULT_MAX_SPEED_FRACTION,
-                margin_rad: float = JOINT_MARGIN_RAD) -> ArmLimits:
+                link_min_z_m: float = 0.01, margin_rad: float = JOINT_MARGIN_RAD) -> ArmLimits:
     """ArmLimits from the URDF's joint limits, narrowed by the firmware's (already mapped to
     URDF radians) and a margin; refuses an empty range or box with a clear error."""
     lo = kin.lower_rad.copy()
@@ -60,7 +61,7 @@ def make_limits(kin: Kinematics, firmware_min_rad=None, firmware_max_rad=None, *
         raise ValueError(f"workspace box must be 3 min < 3 max values, got {wmin} … {wmax}")
     if not 0.0 < max_speed_fraction <= 1.0:
         raise ValueError(f"max_speed_fraction must be in (0, 1], got {max_speed_fraction}")
-    return ArmLimits(lo, hi, wmin, wmax, float(max_speed_fraction))
+    return ArmLimits(lo, hi, wmin, wmax, float(max_speed_fraction), float(link_min_z_m))
 
 
 def check_joints(limits: ArmLimits, q_rad) -> np.ndarray:
@@ -88,14 +89,26 @@ def check_tool_position(limits: ArmLimits, p_m, what: str = "tool centre") -> No
                              f"{lo * 1000:.1f} … {hi * 1000:.1f} mm (base frame)")
 
 
+def check_clearance(limits: ArmLimits, kin: Kinematics, q_rad, where: str = "at the target") -> None:
+    """The elbow, wrist and gripper (joint origins after joint 2) above the table plane: the
+    tool box alone would let the elbow swing through the table."""
+    frames = kin.chain_frames(q_rad)
+    for joint, T in zip(kin.chain[2:], frames[2:]):
+        if T[2, 3] < limits.link_min_z_m:
+            raise LimitError(f"{joint.child} {where} would be at z = {T[2, 3] * 1000:.1f} mm, below the "
+                             f"{limits.link_min_z_m * 1000:.1f} mm clearance above the table")
+
+
 def check_path(limits: ArmLimits, kin: Kinematics, q_from_rad, q_to_rad, samples: int = 16) -> None:
-    """Target joints within limits and the tool centre inside the box along the joint line."""
+    """Target joints within limits, the tool centre inside the box and the links above the
+    table, at the target and along the joint line to it."""
     q_to = check_joints(limits, q_to_rad)
     q_from = np.asarray(q_from_rad, dtype=float)
     for s in np.linspace(0.0, 1.0, samples + 1)[1:]:
         q = q_from + s * (q_to - q_from)
-        where = "tool centre at the target" if s == 1.0 else f"tool centre {s:.0%} along the path"
-        check_tool_position(limits, kin.fk(q)[:3, 3], where)
+        where = "at the target" if s == 1.0 else f"{s:.0%} along the path"
+        check_tool_position(limits, kin.fk(q)[:3, 3], f"tool centre {where}")
+        check_clearance(limits, kin, q, where)
 
 
 def check_speed(limits: ArmLimits, speed_fraction: float) -> float:

@@ -193,3 +193,12 @@ def test_the_driver_implements_the_interfaces():
     assert isinstance(arm, Arm) and isinstance(gripper, Gripper)
     assert isinstance(gripper.gap, GapCalibration)
     assert gripper.jaw_side_mm == 20.0
+
+
+def test_a_target_with_the_tool_in_the_box_but_the_wrist_in_the_table_is_refused():
+    fake, arm, _ = _bench()
+    q = np.radians([14.0, 59.0, 0.0, -33.0, -85.0, -49.0])  # tool centre inside the box
+    safety.check_tool_position(arm.limits, arm.kinematics.fk(q)[:3, 3])
+    with pytest.raises(LimitError, match=r"link5 .* below the 10.0 mm clearance above the table"):
+        arm.move_joints(q, speed_fraction=0.3, timeout_s=2.0)
+    assert fake.received == []
