@@ -172,16 +172,16 @@ class _Link:
         return float(self._reply("get_gripper_value"))
 
     def send_joints(self, deg, speed: int) -> None:
-        deg = [round(float(v), 2) for v in deg]
+        deg = [_wire_deg(v) for v in deg]
         if self.firmware == "stock":
             hold = self.gripper_hold if self.gripper_hold is not None else self.gripper_reading()
-            self._call("set_joints_angle", deg + [round(hold, 2)], speed)
+            self._call("set_joints_angle", deg + [_wire_deg(hold)], speed)
         else:
             self._call("write_angles", deg, speed)
 
     def send_gripper(self, reading: float, speed: int) -> None:
         if self.firmware == "stock":
-            self._call("set_joint_angle", 7, round(float(reading), 2), speed)
+            self._call("set_joint_angle", 7, _wire_deg(reading), speed)
         else:
             self._call("set_gripper_value", int(round(reading)), speed)
         self.gripper_hold = float(reading)
@@ -204,6 +204,18 @@ class _Link:
     def powered(self) -> bool:
         what = "get_robot_power_status" if self.firmware == "stock" else "is_powered_on"
         return self._reply(what) == 1
+
+
+def _wire_deg(deg: float) -> float:
+    """pymycobot encodes int(angle * 100), truncating towards zero (so 65.99 can go out as
+    65.98); the float nearest the 0.01° count, nudged by an ulp or two away from zero where
+    needed, makes the truncation land on that count (and never past a firmware limit)."""
+    counts = round(float(deg) * 100)
+    value = counts / 100
+    away = math.copysign(math.inf, counts)
+    while int(value * 100) != counts:  # one or two ulps away from zero; exact values stay exact
+        value = math.nextafter(value, away)
+    return value
 
 
 def _status_bits(value) -> list[int]:

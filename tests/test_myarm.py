@@ -6,12 +6,14 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hardware import fake_myarm, safety
 from hardware.fake_myarm import FakeMyArm, GripObject
 from hardware.interfaces import (Arm, DeviceMissing, GapCalibration, Gripper, HardwareError, LimitError,
                                  MoveTimeout, StopCondition)
-from hardware.myarm import MyArmConfig, connect, dry_run_config
+from hardware.myarm import MyArmConfig, _Link, connect, dry_run_config
 
 pymycobot = pytest.importorskip("pymycobot")
 # pymycobot decodes every servo-status reply through locale.getdefaultlocale (deprecated)
@@ -202,3 +204,21 @@ def test_a_target_with_the_tool_in_the_box_but_the_wrist_in_the_table_is_refused
     with pytest.raises(LimitError, match=r"link5 .* below the 10.0 mm clearance above the table"):
         arm.move_joints(q, speed_fraction=0.3, timeout_s=2.0)
     assert fake.received == []
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6), st.integers(1, 100))
+def test_joint_targets_survive_the_wire_encoding(fractions, speed):
+    """Any target inside the stock firmware's range reaches the fake as int16 × 100, to the
+    nearest 0.01° (pymycobot alone truncates), with its speed."""
+    lo, hi = (np.array(v, float) for v in safety.FIRMWARE_LIMITS_DEG["stock"])
+    deg = lo + (np.array(fractions) + 1.0) / 2.0 * (hi - lo)
+    fake = FakeMyArm()
+    with fake_myarm.install(fake):
+        robot = pymycobot.MyArmM("/dev/ttyACM0")
+    link = _Link(robot, "stock")
+    link.gripper_hold = -50.0
+    link.send_joints(deg, speed)
+    np.testing.assert_allclose(fake.targets, deg, atol=0.005 + 1e-9)  # the nearest 0.01°
+    assert fake.gripper_target == pytest.approx(-50.0)
+    assert fake.received[-1][-2] == speed and fake.received[-1][2] == 17
