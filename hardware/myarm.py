@@ -18,6 +18,7 @@ code against the byte-level fake (``hardware.fake_myarm``) for tests and dry run
 
 from __future__ import annotations
 
+import functools
 import importlib
 import math
 import os
@@ -206,6 +207,24 @@ class _Link:
         return self._reply(what) == 1
 
 
+def _stops_on_escape(method):
+    """Anything but our own errors (whose raiser stopped the arm, or sent nothing) escaping a
+    move, a Ctrl-C during its wait above all, stops the arm before it propagates: the servos
+    would otherwise carry on to the target."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except HardwareError:
+            raise
+        except BaseException:
+            self._stop_note()
+            raise
+
+    return wrapper
+
+
 def _wire_deg(deg: float) -> float:
     """pymycobot encodes int(angle * 100), truncating towards zero (so 65.99 can go out as
     65.98); the float nearest the 0.01° count, nudged by an ulp or two away from zero where
@@ -277,6 +296,7 @@ class MyArm:
     def tool_pose(self) -> np.ndarray:
         return self.kinematics.fk(self.joint_positions_rad())
 
+    @_stops_on_escape
     def move_joints(self, q_rad, *, speed_fraction: float, timeout_s: float) -> None:
         speed = safety.check_speed(self.limits, speed_fraction)
         timeout_s = safety.check_timeout(timeout_s)
@@ -288,6 +308,7 @@ class MyArm:
         self._guarded(self.link.send_joints, target_deg, _speed_percent(speed))
         self._wait(target_deg, timeout_s)
 
+    @_stops_on_escape
     def move_tool(self, T_base_tool, *, speed_fraction: float, timeout_s: float) -> None:
         T = np.asarray(T_base_tool, float)
         if T.shape != (4, 4):
@@ -368,6 +389,7 @@ class MyGripper:
         return self.move_to_reading(self.open_reading, speed_fraction=self.config.max_speed_fraction,
                                     timeout_s=timeout_s)
 
+    @_stops_on_escape
     def move_to_reading(self, reading: float, *, speed_fraction: float, timeout_s: float) -> GripperReading:
         lo, hi = sorted((self.open_reading, self.closed_reading))
         if not (math.isfinite(reading) and lo <= reading <= hi):
@@ -386,6 +408,7 @@ class MyGripper:
                                   f"{r.joint_reading:.2f} (current {r.current_ma:.0f} mA); {self._stop_note()}")
             time.sleep(self.config.poll_s)
 
+    @_stops_on_escape
     def close_until(self, stop: StopCondition, *, speed_fraction: float, timeout_s: float) -> GripperReading:
         """Ramp the commanded reading towards the minimum gap at the speed; at the first poll
         where the current reaches the threshold (or the gap the minimum) stop ramping, so the

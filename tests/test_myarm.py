@@ -222,3 +222,20 @@ def test_joint_targets_survive_the_wire_encoding(fractions, speed):
     np.testing.assert_allclose(fake.targets, deg, atol=0.005 + 1e-9)  # the nearest 0.01°
     assert fake.gripper_target == pytest.approx(-50.0)
     assert fake.received[-1][-2] == speed and fake.received[-1][2] == 17
+
+
+def test_ctrl_c_during_a_move_stops_the_arm(monkeypatch):
+    fake, arm, gripper = _bench()
+    fake.top_speed_deg_s = 10.0  # still on its way at the first poll
+
+    def interrupt(_s):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("hardware.myarm.time.sleep", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        arm.move_joints(np.radians(TARGET_DEG), speed_fraction=0.5, timeout_s=2.0)
+    assert fake.frames_of(fake_myarm.STOP)
+    fake.clear()
+    with pytest.raises(KeyboardInterrupt):
+        gripper.close_until(StopCondition(current_ma=5000.0, min_gap_mm=30.0), speed_fraction=0.3, timeout_s=2.0)
+    assert fake.frames_of(fake_myarm.STOP)
