@@ -22,12 +22,13 @@ import numpy as np
 
 from hardware.interfaces import ArmLimits, LimitError
 from hardware.kinematics import Kinematics
+from sim import m750
 from sim.m750 import ARM_JOINTS
 
 # Stock firmware (MyArmM) and coordinate firmware (MyArmMControl) joint limits, degrees,
 # joints 1..6 as pymycobot 4.0.7 checks them (pymycobot.robot_info.RobotLimit; a test compares).
 FIRMWARE_LIMITS_DEG = {
-    "stock": ((-165, -60, -90, -150, -91, -150), (165, 95, 75, 150, 88, 150)),
+    "stock": tuple(zip(*m750.FIRMWARE_LIMITS_DEG)),  # the URDF's limits are built from these
     "coordinate": ((-165, -80, -100, -160, -90, -180), (165, 100, 80, 160, 120, 180)),
 }
 JOINT_MARGIN_RAD = math.radians(1.0)  # keep off the hard stops
