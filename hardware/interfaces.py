@@ -47,6 +47,7 @@ class ArmLimits:
     workspace_min_m: np.ndarray  # (3,) tool-centre box in the base frame
     workspace_max_m: np.ndarray  # (3,)
     max_speed_fraction: float = 0.5  # of the arm's top speed
+    link_min_z_m: float = 0.01  # every joint origin past the shoulder stays this far above z = 0
 
 
 @runtime_checkable
@@ -87,8 +88,19 @@ class GripperReading:
 
     joint_reading: float  # the servo's own unit (degrees or 0..100)
     current_ma: float
-    gap_mm: float
+    gap_mm: float  # NaN when the reading is outside the gap calibration's range
     timestamp_s: float
+    stopped_by: str = ""  # close_until: "current" or "min_gap"; "" otherwise
+
+
+@runtime_checkable
+class GapCalibration(Protocol):
+    """What a gripper needs of its gap calibration (``hardware.gripper_calibration`` provides
+    it): the jaw gap for a joint reading read back, NaN outside the calibrated range. Monotone
+    in the reading."""
+
+    def gap_mm(self, joint_reading: float) -> float:
+        ...
 
 
 @runtime_checkable
