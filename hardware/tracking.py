@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 from hardware.interfaces import HardwareError, Intrinsics, RGBDFrame
 
 CUBE_SIDE_M = 0.050
-EDGE_BAND_M = 0.003
+EDGE_BAND_M = 0.005
 
 
 class TrackingLost(HardwareError):
@@ -88,6 +88,12 @@ def deproject(frame: RGBDFrame, stride: int = 1) -> tuple[np.ndarray, np.ndarray
     valid = np.flatnonzero(z.ravel() > 0)
     zf = z.ravel()[valid].astype(np.float64)
     return np.stack([x.ravel()[valid] * zf, y.ravel()[valid] * zf, zf], axis=1), valid
+
+
+def box_distance(points_box: np.ndarray, half_m: float) -> np.ndarray:
+    """Signed distance of box-frame points to a cube of half side ``half_m`` (no gradient)."""
+    q = np.abs(points_box) - half_m
+    return np.sqrt(np.einsum("ij,ij->i", *(np.maximum(q, 0.0),) * 2)) + np.minimum(q.max(axis=1), 0.0)
 
 
 def box_sdf(points_box: np.ndarray, half_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -312,7 +318,7 @@ class CubeTracker:
             return (local0 - x[3:]) @ R  # R^T (p - t) for row vectors
 
         def residuals(x):
-            return box_sdf(transform(x), self.half_m)[0]
+            return box_distance(transform(x), self.half_m)
 
         def jacobian(x):
             p = transform(x)
@@ -323,7 +329,7 @@ class CubeTracker:
 
         sol = least_squares(residuals, np.zeros(6), jac=jacobian, loss="soft_l1",
                             f_scale=self.f_scale_m, x_scale=np.array([0.05, 0.05, 0.05, 0.003, 0.003, 0.003]),
-                            xtol=1e-10, ftol=1e-10, max_nfev=50, tr_solver="lsmr")
+                            xtol=1e-8, ftol=1e-8, max_nfev=40, tr_solver="lsmr")
         if not sol.success and sol.status <= 0:
             raise TrackingLost(f"the cube fit did not converge: {sol.message}")
         dT = np.eye(4)
