@@ -90,7 +90,8 @@ class BoardSpec:
 @dataclass(frozen=True)
 class BoardView:
     """One detection: the ChArUco corners found (pixels, their ids, their board-frame points)
-    and the board pose by PnP with its reprojection RMS."""
+    and the board pose by PnP with its reprojection RMS. For a RealSense colour stream with
+    inverse Brown-Conrady distortion the pixels are the undistorted (ideal pinhole) ones."""
 
     corners_px: np.ndarray  # (n, 2)
     ids: np.ndarray  # (n,)
@@ -100,7 +101,19 @@ class BoardView:
 
 
 def _camera(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's camera matrix and distortion. RealSense's inverse Brown-Conrady model is not
+    OpenCV's: for it the corners are undistorted first (``_ideal_pixels``) and OpenCV sees an
+    ideal pinhole."""
+    if intrinsics.model == "inverse_brown_conrady":
+        return intrinsics.matrix(), np.zeros(5)
     return intrinsics.matrix(), np.asarray(intrinsics.coeffs, dtype=float)
+
+
+def _ideal_pixels(pixels: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    if intrinsics.model != "inverse_brown_conrady" or not any(intrinsics.coeffs):
+        return pixels
+    xy = intrinsics.normalised(pixels.reshape(-1, 2))
+    return (xy * [intrinsics.fx, intrinsics.fy] + [intrinsics.ppx, intrinsics.ppy]).reshape(pixels.shape).astype(pixels.dtype)
 
 
 def detect_board(image_bgr: np.ndarray, intrinsics: Intrinsics, spec: BoardSpec = BoardSpec()) -> BoardView | None:
@@ -116,7 +129,7 @@ def detect_board(image_bgr: np.ndarray, intrinsics: Intrinsics, spec: BoardSpec 
     # are located better from 11 x 11 pixels than from 7 x 7.
     corners = cv2.cornerSubPix(gray, corners.astype(np.float32).reshape(-1, 1, 2), (SUBPIX_HALF_WINDOW,) * 2, (-1, -1),
                                (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-3))
-    obj, img = board.matchImagePoints(corners, ids)
+    obj, img = board.matchImagePoints(_ideal_pixels(corners, intrinsics), ids)
     K, dist = _camera(intrinsics)
     ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
     if not ok:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+import cv2
 import numpy as np
 
 
@@ -126,10 +127,37 @@ class Intrinsics:
     fy: float
     ppx: float
     ppy: float
-    coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1 k2 p1 p2 k3
+    # "brown_conrady": OpenCV's model; RealSense colour streams report "inverse_brown_conrady",
+    # which OpenCV does not have (``normalised`` follows the SDK for both).
+    model: str = "brown_conrady"
 
     def matrix(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.ppx], [0.0, self.fy, self.ppy], [0.0, 0.0, 1.0]])
+
+    def normalised(self, pixels_uv: np.ndarray) -> np.ndarray:
+        """Ideal (undistorted) normalised coordinates x/z, y/z of pixels (n, 2), as
+        ``rs2_deproject_pixel_to_point`` computes them for either model."""
+        uv = np.asarray(pixels_uv, dtype=np.float64).reshape(-1, 2)
+        xy = (uv - [self.ppx, self.ppy]) / [self.fx, self.fy]
+        if not any(self.coeffs):
+            return xy
+        k1, k2, p1, p2, k3 = self.coeffs
+        if self.model == "inverse_brown_conrady":
+            # librealsense's own fixed-point iteration (rsutil.h), so that deprojection here
+            # agrees with rs2_deproject_pixel_to_point; OpenCV has no such model.
+            x0, y0 = xy[:, 0], xy[:, 1]
+            x, y = x0.copy(), y0.copy()
+            for _ in range(10):
+                r2 = x * x + y * y
+                icdist = 1.0 / (1 + ((k3 * r2 + k2) * r2 + k1) * r2)
+                xq, yq = x / icdist, y / icdist
+                x = (x0 - (2 * p1 * xq * yq + p2 * (r2 + 2 * xq * xq))) * icdist
+                y = (y0 - (2 * p2 * xq * yq + p1 * (r2 + 2 * yq * yq))) * icdist
+            return np.stack([x, y], axis=1)
+        if self.model != "brown_conrady":
+            raise ValueError(f"unsupported distortion model {self.model!r}")
+        return cv2.undistortPoints(uv[:, None, :], self.matrix(), np.asarray(self.coeffs))[:, 0, :]
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,10 @@ def _rs():
 
 
 def intrinsics_from_rs(intr) -> Intrinsics:
+    model = str(intr.model).rsplit(".", 1)[-1]  # "distortion.inverse_brown_conrady" -> the name
     return Intrinsics(int(intr.width), int(intr.height), float(intr.fx), float(intr.fy),
-                      float(intr.ppx), float(intr.ppy), tuple(float(c) for c in intr.coeffs))
+                      float(intr.ppx), float(intr.ppy), tuple(float(c) for c in intr.coeffs),
+                      "brown_conrady" if model == "none" else model)
 
 
 class _AlignedCamera:
@@ -161,7 +163,7 @@ def _video_stream(rs, kind, fmt, bpp: int, intrinsics: Intrinsics, fps: int, uid
     intr = rs.intrinsics()
     intr.width, intr.height = intrinsics.width, intrinsics.height
     intr.fx, intr.fy, intr.ppx, intr.ppy = intrinsics.fx, intrinsics.fy, intrinsics.ppx, intrinsics.ppy
-    intr.model = rs.distortion.brown_conrady if any(intrinsics.coeffs) else rs.distortion.none
+    intr.model = getattr(rs.distortion, intrinsics.model) if any(intrinsics.coeffs) else rs.distortion.none
     intr.coeffs = list(intrinsics.coeffs)
     stream = rs.video_stream()
     stream.type, stream.index, stream.uid = kind, 0, uid

@@ -73,11 +73,8 @@ class CubePose:
 def _normalised_rays(intrinsics: Intrinsics, stride: int) -> tuple[np.ndarray, np.ndarray]:
     """x/z and y/z of the subsampled pixels (undistorted when the intrinsics have coefficients)."""
     v, u = np.mgrid[0:intrinsics.height:stride, 0:intrinsics.width:stride]
-    if any(intrinsics.coeffs):
-        pix = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)[:, None, :]
-        xy = cv2.undistortPoints(pix, intrinsics.matrix(), np.asarray(intrinsics.coeffs))[:, 0, :]
-        return xy[:, 0].reshape(u.shape), xy[:, 1].reshape(u.shape)
-    return (u - intrinsics.ppx) / intrinsics.fx, (v - intrinsics.ppy) / intrinsics.fy
+    xy = intrinsics.normalised(np.stack([u.ravel(), v.ravel()], axis=1))
+    return xy[:, 0].reshape(u.shape), xy[:, 1].reshape(u.shape)
 
 
 def deproject(frame: RGBDFrame, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:

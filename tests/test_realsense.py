@@ -104,3 +104,15 @@ def test_no_sdk_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import now raises ImportError
     with pytest.raises(DeviceMissing, match="pip install pyrealsense2"):
         RealSenseCamera()
+
+
+@pytest.mark.parametrize("model", ["inverse_brown_conrady", "brown_conrady"])
+def test_deprojection_follows_the_sdk_for_both_distortion_models(model):
+    k = Intrinsics(W, H, 612.0, 611.0, 428.0, 245.0, (0.12, -0.25, 0.001, -0.0015, 0.1), model)
+    intr = rs.intrinsics()
+    intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = W, H, k.fx, k.fy, k.ppx, k.ppy
+    intr.model, intr.coeffs = getattr(rs.distortion, model), list(k.coeffs)
+    pixels = np.array([[0.0, 0.0], [847.0, 479.0], [100.5, 400.25], [428.0, 245.0], [700.0, 30.0]])
+    ours = k.normalised(pixels)
+    sdk = np.array([rs.rs2_deproject_pixel_to_point(intr, [float(u), float(v)], 1.0)[:2] for u, v in pixels])
+    assert np.allclose(ours, sdk, atol=2e-5)
