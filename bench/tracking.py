@@ -76,7 +76,7 @@ def main() -> None:
     tracker = CubeTracker()
     tracker.track(frames[0][0])  # initialisation (RANSAC, blob, minAreaRect) is not timed
     rows = []
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     for frame, boxes, T in frames:
         t = time.perf_counter()
         pose = tracker.track(frame, jaws=boxes)
@@ -85,7 +85,7 @@ def main() -> None:
         R_true = closest_symmetric(truth[:3, :3], pose.T_cam_cube[:3, :3])
         rows.append((np.linalg.norm(pose.T_cam_cube[:3, 3] - truth[:3, 3]) * 1e3,
                      rotation_angle_deg(R_true, pose.T_cam_cube[:3, :3]), dt, bool(boxes)))
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     err = np.array([r[:3] for r in rows])
     sq = np.array([r[3] for r in rows])
     print(f"tracking at {intrinsics.width}x{intrinsics.height}, D435-like noise, cube 0.54 m away")
@@ -95,7 +95,8 @@ def main() -> None:
             print(f"  {name:9s} {sel.sum():3d} frames: position error mean {e[:, 0].mean():.2f} max {e[:, 0].max():.2f} mm, "
                   f"rotation error mean {e[:, 1].mean():.2f} max {e[:, 1].max():.2f} deg")
     print(f"  speed: {len(rows) / wall:.1f} frames/s (median {np.median(err[:, 2]) * 1e3:.1f} ms per frame, "
-          f"max {err[:, 2].max() * 1e3:.1f} ms)")
+          f"max {err[:, 2].max() * 1e3:.1f} ms); CPU time {cpu / len(rows) * 1e3:.1f} ms per frame "
+          f"(wall-clock figures drop when other jobs share the cores)")
 
 
 if __name__ == "__main__":
