@@ -87,3 +87,19 @@ def test_squeezed_cube_fits_the_faces_the_jaws_leave_free():
 def test_an_empty_table_is_reported():
     with pytest.raises(TrackingLost, match="nothing stands on the table"):
         CubeTracker().track(rendered([render.table()], 3))
+
+
+def test_face_labels_stay_on_their_faces_as_the_cube_turns():
+    """The cube's 24 symmetric poses are resolved towards the previous one: turning 36° in
+    steps of 12° keeps the symmetry found at initialisation (a jump to the nearest equivalent
+    would change it past 45°)."""
+    tracker = CubeTracker()
+    symmetry = None
+    for step, yaw in enumerate([10.0, 22.0, 34.0, 46.0, 58.0]):
+        T = cube_pose(0.02, 0.01, yaw)
+        pose = tracker.track(rendered([render.table(), render.cube(T)], 20 + step))
+        S = (T_CAM_WORLD @ T)[:3, :3].T @ pose.T_cam_cube[:3, :3]
+        S_rounded = np.round(S)
+        assert np.allclose(S, S_rounded, atol=0.03)  # a symmetry of the cube, up to the fit error
+        symmetry = S_rounded if symmetry is None else symmetry
+        assert np.array_equal(S_rounded, symmetry), step
