@@ -258,7 +258,7 @@ def calibrate_gap(gripper: CalibratableGripper, readings, measure_gap_mm: Callab
 
 def calibrate_force(gripper: CalibratableGripper, currents_ma, measure_force_n: Callable[[GripperReading], float], *,
                     gripper_name: str, source: str, f_max_n: float, min_gap_mm: float = 0.0,
-                    speed_fraction: float = 0.2, timeout_s: float = 10.0,
+                    speed_fraction: float = 0.3, timeout_s: float = 30.0,
                     progress: Progress | None = None) -> Calibration:
     """Force calibration with a load cell between the jaws: for each current threshold, close
     until it, hold, read the current back and the load cell (``measure_force_n``), open. The

@@ -1,0 +1,520 @@
+"""The simulated twin of the bench: ``SimArm``, ``SimGripper``, ``SimCamera`` and a cube tracker,
+sharing one ``SimWorld`` (the SAPIEN scene of ``sim.scene`` and the cube's hidden cavity).
+
+What the twin hides, and the calibrations must recover, is in ``GripperTruth`` (drawn from a
+seed, so no procedure can be tuned to constants):
+
+- the gripper joint reading against the jaw gap: a linkage-like monotone curve (sine blended
+  with a line), read back through an encoder of 4096 counts per turn;
+- the servo current against the jaw force: idle current plus a convex monotone term, with
+  per-sample noise; the gripper stops on a 3-sample mean of the current (as the real driver);
+- the servo's yield under load: position control of finite stiffness, so the jaw stops short
+  of the command and only the read-back tells where it is.
+
+The cube's answer to a squeeze comes from the FEM engine (``sim.simulator.FemSimulator``: the
+force-controlled grasp at F_MAX for the hidden cavity, cached, so repetitions cost nothing).
+Between contact and F_MAX the cube's force is taken linear in the squeeze through that point
+(the FEM's F(s) is nearly linear, ``sim.grasp.solve_to_force``); a stop a little above or
+below F_MAX thus moves both depths in proportion, as a real cube would. Per-reading noise, like
+the paper's repetitions (std 0.02-0.3 mm, method.md §9), comes from its physical sources: the
+current noise (the stop force jitters, so compliant cubes scatter more), the jaws' seating on
+the silicone, the encoder's counts, the joint read-back and the tracker's noise; an optional
+tracker bias is the cube pose error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from labcore.geometry import HALF_SIDE, Cavity
+from labcore.locations import F_MAX, GROUPS, GRIPPERS, LocationGroup
+
+from .interfaces import (ArmLimits, Bench, DeviceMissing, GripperReading, HardwareError, LimitError, MoveTimeout,
+                         RGBDFrame, StopCondition)
+
+CUBE_SIDE_MM = 2 * HALF_SIDE
+ENCODER_STEP_DEG = 360.0 / 4096
+SNAP_MM = 2.0  # jaw centre within this of a location group: the FEM grasp of that group
+
+
+# -- the hidden truth ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class GripperTruth:
+    """The twin gripper's real relations (hidden from the software: only the calibrations
+    know them, approximately)."""
+
+    gap_open_mm: float = 85.0  # jaw gap at the open end of the travel
+    gap_closed_mm: float = 16.0  # jaw faces at the finger joints' zero (sim.m750)
+    reading_closed: float = 2.0  # servo degrees at the closed end (firmware J7 limit)
+    reading_open: float = -118.0
+    sine_share: float = 0.7  # linkage curvature: 0 = linear, 1 = pure sine
+    idle_current_ma: float = 55.0
+    current_per_n: float = 38.0  # mA/N
+    current_per_n2: float = 1.2  # mA/N²: the servo's losses grow with load
+    current_noise_ma: float = 6.0  # per sample
+    servo_stiffness_n_per_mm: float = 4.0  # position loop under load (the servo yields)
+    top_speed_mm_s: float = 25.0  # jaw closing speed at speed_fraction 1
+    control_period_s: float = 0.02
+
+    @classmethod
+    def drawn(cls, seed: int = 0) -> "GripperTruth":
+        """A plausible gripper, different for each seed (±5-15 % on every relation)."""
+        r = np.random.default_rng(seed)
+        b = cls()
+        return replace(b, gap_open_mm=b.gap_open_mm * r.uniform(0.97, 1.0), sine_share=r.uniform(0.5, 0.85),
+                       idle_current_ma=b.idle_current_ma * r.uniform(0.85, 1.15),
+                       current_per_n=b.current_per_n * r.uniform(0.88, 1.12),
+                       current_per_n2=b.current_per_n2 * r.uniform(0.8, 1.2),
+                       servo_stiffness_n_per_mm=b.servo_stiffness_n_per_mm * r.uniform(0.85, 1.15))
+
+    def gap_mm(self, reading) -> np.ndarray:
+        u = np.clip((self.reading_closed - np.asarray(reading, float)) / (self.reading_closed - self.reading_open), 0, 1)
+        shape = self.sine_share * np.sin(0.5 * np.pi * u) + (1 - self.sine_share) * u
+        return self.gap_closed_mm + (self.gap_open_mm - self.gap_closed_mm) * shape
+
+    def reading(self, gap_mm: float) -> float:
+        """The encoder's reading at a jaw gap (quantised to its counts)."""
+        lo, hi = self.gap_closed_mm, self.gap_open_mm
+        g = min(max(gap_mm, lo), hi)
+        a, b = self.reading_open, self.reading_closed  # gap falls from a to b
+        for _ in range(60):  # bisection: the curve is monotone
+            m = 0.5 * (a + b)
+            a, b = (m, b) if self.gap_mm(m) > g else (a, m)
+        return round(0.5 * (a + b) / ENCODER_STEP_DEG) * ENCODER_STEP_DEG
+
+    def current_ma(self, force_n: float) -> float:
+        f = max(force_n, 0.0)
+        return self.idle_current_ma + self.current_per_n * f + self.current_per_n2 * f * f
+
+
+@dataclass(frozen=True)
+class TwinNoise:
+    """Per-reading noise sources and the optional pose error (all off: ``TwinNoise.off()``)."""
+
+    seat_mm: float = 0.04  # each jaw's seating on the silicone
+    tracking_mm: float = 0.03  # tracker noise per axis (after averaging a few frames)
+    tracking_deg: float = 0.05
+    joint_readback_deg: float = 0.005
+    current: bool = True  # the servo current's per-sample noise (GripperTruth.current_noise_ma)
+    pose_error_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # tracker bias, cube frame
+    pose_error_deg: float = 0.0  # tracker bias about the vertical
+
+    @classmethod
+    def off(cls) -> "TwinNoise":
+        return cls(0.0, 0.0, 0.0, 0.0, False)
+
+
+# -- the cube's answer ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class CubeAnswer:
+    """The cube's force-controlled answer to one grasp at F_MAX: depths in the cube's frame
+    (+A and −A jaw), and the FEM fields when asked for (deformed points, surface, stress)."""
+
+    depth_plus_mm: float
+    depth_minus_mm: float
+    fields: dict | None = None
+    extrapolated: bool = False
+
+    @property
+    def squeeze_mm(self) -> float:
+        return self.depth_plus_mm + self.depth_minus_mm
+
+
+class FemCube:
+    """The hidden cavity's answer from the FEM engine (cached on disk and in memory)."""
+
+    def __init__(self, cavity: Cavity, gripper: str, simulator=None, with_fields: bool = False):
+        from sim.simulator import FemSimulator
+
+        self.cavity, self.gripper = cavity, gripper
+        self.simulator = simulator or FemSimulator()
+        self.with_fields = with_fields
+        self._memo: dict[str, CubeAnswer] = {}
+        self.solves = 0
+
+    def answer(self, group: LocationGroup) -> CubeAnswer:
+        if group.name not in self._memo:
+            rec = self.simulator.grasp(self.cavity, self.gripper, group.name, "force", GRIPPERS[self.gripper].f_max_n,
+                                       with_fields=self.with_fields)
+            self.solves += 0 if rec.cached else 1
+            self._memo[group.name] = CubeAnswer(rec.depth_plus_mm, rec.depth_minus_mm, rec.fields, rec.extrapolated)
+        return self._memo[group.name]
+
+
+class TableCube:
+    """A cube whose answers are given (depth₊, depth₋ per group name): for tests of what is
+    not the FEM."""
+
+    def __init__(self, depths: dict[str, tuple[float, float]]):
+        self.depths = dict(depths)
+
+    def answer(self, group: LocationGroup) -> CubeAnswer:
+        try:
+            return CubeAnswer(*self.depths[group.name])
+        except KeyError:
+            raise HardwareError(f"twin: no answer for grasp {group.name}") from None
+
+
+@dataclass(frozen=True)
+class LoadCell:
+    """The force calibration's load cell between the jaws: a stiff block."""
+
+    width_mm: float = 30.0
+    stiffness_n_per_mm: float = 60.0
+    noise_n: float = 0.02
+
+
+# -- the world --------------------------------------------------------------------------------
+@dataclass
+class _Hold:
+    """What the jaws hold after a close: the force, and (on the cube) the grasp."""
+
+    force_n: float
+    group: LocationGroup | None = None
+    answer: CubeAnswer | None = None
+
+
+class SimWorld:
+    """The twin's physical state: arm joints, jaw gap, cube pose, the clock; and the SAPIEN
+    scene that gives kinematics and collisions."""
+
+    def __init__(self, scene, cube, gripper_name: str = "G20", *, truth: GripperTruth | None = None,
+                 noise: TwinNoise | None = None, seed: int = 0):
+        self.scene = scene
+        self.cube = cube
+        self.gripper_name = gripper_name
+        self.jaw_mm = GRIPPERS[gripper_name].jaw_mm
+        self.truth = truth or GripperTruth.drawn(0)
+        self.noise = noise or TwinNoise()
+        self.rng = np.random.default_rng(seed)
+        self.clock_s = 0.0
+        self.q = np.array([0.0, 0.3, -0.6, 0.0, 0.3, 0.0])  # a rest pose clear of the table
+        self.gap_mm = self.truth.gap_open_mm
+        self.T_base_cube = scene.cube_pose()
+        self.fixture: LoadCell | None = None  # a load cell between the jaws instead of the cube
+        self.hold: _Hold | None = None
+        self.listeners: list = []  # callables(world) after every motion sample (recording)
+        self.faults: dict[str, int] = {}  # test hook: {"move": n} fails the n-th next move
+        scene.set_state(self.q, self.gap_mm / 1000)
+
+    # -- helpers ----------------------------------------------------------------------------
+    def tool_pose(self) -> np.ndarray:
+        return self.scene.tool_pose(self.q)
+
+    def emit(self) -> None:
+        for f in self.listeners:
+            f(self)
+
+    def place_cube(self, T_base_cube: np.ndarray) -> None:
+        """The operator puts the cube somewhere (e.g. another face up)."""
+        self.T_base_cube = np.asarray(T_base_cube, float)
+        self.scene.set_cube_pose(self.T_base_cube)
+
+    def jaw_target(self):
+        """What lies between the jaws: (contact gap mm, stiffness or None, group, sign of the
+        tool's closing axis along the cube's A), or None when nothing does."""
+        if self.fixture is not None:
+            return self.fixture.width_mm, self.fixture.stiffness_n_per_mm, None, 1
+        T_cube_tool = np.linalg.inv(self.T_base_cube) @ self.tool_pose()
+        x_c = T_cube_tool[:3, 0]  # the closing axis in the cube frame
+        p = T_cube_tool[:3, 3] * 1000.0
+        axis = int(np.argmax(np.abs(x_c)))
+        others = [a for a in range(3) if a != axis]
+        half_jaw = self.jaw_mm / 2
+        if any(abs(p[a]) >= HALF_SIDE + half_jaw for a in others) or abs(p[axis]) > self.gap_mm / 2:
+            return None  # the jaws do not straddle the cube
+        if abs(x_c[axis]) < math.cos(math.radians(5)):
+            raise HardwareError(f"twin: the jaws close {math.degrees(math.acos(abs(x_c[axis]))):.1f}° off the "
+                                "cube's axis; the FEM cube only answers square grasps")
+        offset = p.copy()
+        offset[axis] = 0.0
+        gripper = GRIPPERS[self.gripper_name]
+        best = min((g for g in GROUPS if g.axis == axis), key=lambda g: np.linalg.norm(g.offset(gripper) - offset))
+        miss = float(np.linalg.norm(best.offset(gripper) - offset))
+        if miss > SNAP_MM:
+            raise HardwareError(f"twin: the jaws sit {miss:.1f} mm from the nearest location ({best.name}); the "
+                                f"FEM cube answers only the 54 locations (within {SNAP_MM:g} mm)")
+        return CUBE_SIDE_MM, None, best, int(np.sign(x_c[axis]))
+
+    def finish_squeeze(self, group: LocationGroup, sign: int, answer: CubeAnswer, force_n: float) -> float:
+        """The cube after a squeeze at ``force_n``: depths scaled from F_MAX (linear F(s)),
+        each jaw's seating noise, and the cube shifted along A to where the jaws centre it.
+        Returns the jaw gap (mm)."""
+        k = force_n / GRIPPERS[self.gripper_name].f_max_n
+        d_plus = k * answer.depth_plus_mm + self.rng.normal(0, self.noise.seat_mm)
+        d_minus = k * answer.depth_minus_mm + self.rng.normal(0, self.noise.seat_mm)
+        d_plus, d_minus = max(d_plus, 0.0), max(d_minus, 0.0)
+        T_cube_tool = np.linalg.inv(self.T_base_cube) @ self.tool_pose()
+        x_tool = T_cube_tool[group.axis, 3] * 1000.0
+        # the tool centre sits at −(d₊ − d₋)/2 along A in the squeezed cube's frame
+        shift_mm = x_tool + 0.5 * (d_plus - d_minus)
+        T = self.T_base_cube.copy()
+        T[:3, 3] += T[:3, group.axis] * shift_mm / 1000.0
+        self.place_cube(T)
+        self.hold = _Hold(force_n, group, CubeAnswer(d_plus, d_minus, answer.fields, answer.extrapolated))
+        return CUBE_SIDE_MM - d_plus - d_minus
+
+
+# -- the arm ----------------------------------------------------------------------------------
+class SimArm:
+    """The m750 in the twin: moves are joint-space interpolations at a capped speed, checked
+    against the limits, the workspace box and SAPIEN's collisions before they start."""
+
+    TOP_SPEED_RAD_S = 1.5
+
+    def __init__(self, world: SimWorld, limits: ArmLimits | None = None, sample_s: float = 0.1):
+        self.world = world
+        sc = world.scene
+        self.limits = limits or ArmLimits(sc.q_min, sc.q_max, np.array([0.05, -0.35, sc.layout.table_z_m + 0.005]),
+                                          np.array([0.55, 0.35, 0.45]))
+        self.sample_s = sample_s
+        self.stopped = False
+
+    def joint_positions_rad(self) -> np.ndarray:
+        sd = math.radians(self.world.noise.joint_readback_deg)
+        return self.world.q + (self.world.rng.normal(0, sd, 6) if sd > 0 else 0.0)
+
+    def tool_pose(self) -> np.ndarray:
+        return self.world.scene.tool_pose(self.joint_positions_rad())
+
+    def stop(self) -> None:
+        self.stopped = True
+
+    def _check(self, q, speed_fraction: float) -> None:
+        lim = self.limits
+        if not (0 < speed_fraction <= lim.max_speed_fraction):
+            raise LimitError(f"speed fraction {speed_fraction} outside (0, {lim.max_speed_fraction}]")
+        bad = [i for i in range(6) if not (lim.joint_min_rad[i] <= q[i] <= lim.joint_max_rad[i])]
+        if bad:
+            i = bad[0]
+            raise LimitError(f"joint{i + 1} target {math.degrees(q[i]):.1f}° outside "
+                             f"[{math.degrees(lim.joint_min_rad[i]):.1f}, {math.degrees(lim.joint_max_rad[i]):.1f}]°")
+        p = self.world.scene.tool_pose(q)[:3, 3]
+        if np.any(p < lim.workspace_min_m) or np.any(p > lim.workspace_max_m):
+            raise LimitError(f"tool target {np.round(p, 3).tolist()} m outside the workspace box")
+
+    def move_joints(self, q_rad, *, speed_fraction: float, timeout_s: float) -> None:
+        q_rad = np.asarray(q_rad, float)
+        self._check(q_rad, speed_fraction)
+        w = self.world
+        if w.faults.get("move", 0) > 0:
+            w.faults["move"] -= 1
+            if w.faults["move"] == 0:
+                self.stop()
+                raise HardwareError("joint3: servo reported an over-current fault (twin fault injection); arm stopped")
+        self.stopped = False
+        q0 = w.q.copy()
+        duration = float(np.max(np.abs(q_rad - q0))) / (speed_fraction * self.TOP_SPEED_RAD_S)
+        if duration > timeout_s:
+            self.stop()
+            raise MoveTimeout(f"move needs {duration:.1f} s, timeout {timeout_s:.1f} s; arm stopped at the start")
+        n = max(1, int(math.ceil(duration / self.sample_s)))
+        for i in range(1, n + 1):
+            q = q0 + (q_rad - q0) * (i / n)
+            hits = w.scene.collisions(q, w.gap_mm / 1000.0, ignore_cube=w.hold is not None)
+            if hits:
+                self.stop()
+                a, b, sep = hits[0]
+                raise HardwareError(f"collision of {a} with {b} ({-sep * 1000:.1f} mm deep) on the way; arm stopped "
+                                    f"at {np.degrees(w.q).round(1).tolist()}°")
+            w.q = q
+            w.clock_s += duration / n
+            w.emit()
+
+    def move_tool(self, T_base_tool, *, speed_fraction: float, timeout_s: float) -> None:
+        q = self.world.scene.inverse_kinematics(np.asarray(T_base_tool, float), self.world.q)
+        if q is None:
+            raise LimitError(f"no joint vector within the limits reaches the tool pose at "
+                             f"{np.round(np.asarray(T_base_tool)[:3, 3], 3).tolist()} m")
+        self.move_joints(q, speed_fraction=speed_fraction, timeout_s=timeout_s)
+
+
+# -- the gripper ------------------------------------------------------------------------------
+class SimGripper:
+    """The m750's gripper in the twin. ``gap_mm`` of a reading comes through the gap
+    calibration (NaN without one), exactly as on the real gripper."""
+
+    def __init__(self, world: SimWorld, gap_calibration=None):
+        self.world = world
+        self.jaw_side_mm = world.jaw_mm
+        self.gap_calibration = gap_calibration
+        self._last_current = world.truth.idle_current_ma
+
+    def _current(self, force_n: float) -> float:
+        t = self.world.truth
+        noise = self.world.rng.normal(0, t.current_noise_ma) if self.world.noise.current else 0.0
+        return t.current_ma(force_n) + noise
+
+    def read(self) -> GripperReading:
+        w = self.world
+        reading = w.truth.reading(w.gap_mm)
+        gap = self.gap_calibration.gap_mm(reading) if self.gap_calibration is not None else math.nan
+        force = w.hold.force_n if w.hold is not None else 0.0
+        return GripperReading(float(reading), float(self._current(force)), float(gap), w.clock_s)
+
+    def _travel(self, target_gap_mm: float, speed_fraction: float, timeout_s: float) -> None:
+        w = self.world
+        if not (0 < speed_fraction <= 1):
+            raise LimitError(f"gripper speed fraction {speed_fraction} outside (0, 1]")
+        duration = abs(target_gap_mm - w.gap_mm) / (speed_fraction * w.truth.top_speed_mm_s)
+        if duration > timeout_s:
+            raise MoveTimeout(f"gripper move needs {duration:.1f} s, timeout {timeout_s:.1f} s")
+        w.clock_s += duration
+        w.gap_mm = target_gap_mm
+        w.scene.set_state(w.q, w.gap_mm / 1000)
+        w.emit()
+
+    def open(self, *, timeout_s: float) -> GripperReading:
+        self.world.hold = None
+        self._travel(self.world.truth.gap_open_mm, 1.0, timeout_s)
+        return self.read()
+
+    def move_to_reading(self, reading: float, *, speed_fraction: float, timeout_s: float) -> GripperReading:
+        """Raw position command (servo degrees), free jaws: the calibration's path."""
+        t = self.world.truth
+        if not (min(t.reading_open, t.reading_closed) <= reading <= max(t.reading_open, t.reading_closed)):
+            raise LimitError(f"gripper reading {reading} outside [{t.reading_open}, {t.reading_closed}]")
+        self.world.hold = None
+        self._travel(float(t.gap_mm(reading)), speed_fraction, timeout_s)
+        return self.read()
+
+    def close_until(self, stop: StopCondition, *, speed_fraction: float, timeout_s: float) -> GripperReading:
+        """Close at ``speed_fraction`` until the 3-sample mean of the current reaches
+        ``stop.current_ma`` or the gap (from the calibration) reaches ``stop.min_gap_mm``."""
+        w, t = self.world, self.world.truth
+        if not (0 < speed_fraction <= 1):
+            raise LimitError(f"gripper speed fraction {speed_fraction} outside (0, 1]")
+        target = w.jaw_target()
+        contact_mm, k_fix, group, sign = target if target is not None else (0.0, None, None, 1)
+        if group is not None:
+            answer = w.cube.answer(group)
+            k_obj = GRIPPERS[w.gripper_name].f_max_n / max(answer.squeeze_mm, 1e-6)
+        else:
+            answer, k_obj = None, k_fix
+        k_s = t.servo_stiffness_n_per_mm
+        step = speed_fraction * t.top_speed_mm_s * t.control_period_s
+        cmd, gap, force, window, t_s = w.gap_mm, w.gap_mm, 0.0, [], 0.0
+        while True:
+            cmd -= step
+            t_s += t.control_period_s
+            if target is None or cmd >= contact_mm:
+                gap, force = max(cmd, t.gap_closed_mm), 0.0
+            else:  # servo spring against the object's: the jaw yields short of the command
+                s = k_s * (contact_mm - cmd) / (k_s + k_obj)
+                gap, force = contact_mm - s, k_obj * s
+            window = (window + [self._current(force)])[-3:]
+            gap_read = (self.gap_calibration.gap_mm(t.reading(gap)) if self.gap_calibration is not None else gap)
+            if len(window) == 3 and np.mean(window) >= stop.current_ma:
+                break
+            if gap_read <= stop.min_gap_mm or gap <= t.gap_closed_mm:
+                break
+            if t_s > timeout_s:
+                w.gap_mm = gap
+                raise MoveTimeout(f"gripper: stop condition ({stop.current_ma:.0f} mA) not reached in {timeout_s:.1f} s "
+                                  f"(gap {gap:.1f} mm, {np.mean(window):.0f} mA)")
+        w.clock_s += t_s
+        self._last_current = float(np.mean(window))
+        if group is not None:
+            gap = w.finish_squeeze(group, sign, answer, force)
+        else:
+            w.hold = _Hold(force) if force > 0 else None
+        w.gap_mm = gap
+        w.scene.set_state(w.q, w.gap_mm / 1000)
+        w.emit()
+        return self.read()
+
+
+# -- tracking, instruments --------------------------------------------------------------------
+class SimTracker:
+    """The cube's tracked pose in the twin: the true pose with the tracker's noise and the
+    optional bias (the pose error). It stands for the image-based tracker (``hardware.tracking``)
+    whose own accuracy is tested on rendered frames."""
+
+    def __init__(self, world: SimWorld):
+        self.world = world
+
+    def cube_pose(self) -> np.ndarray:
+        w, n = self.world, self.world.noise
+        T = w.T_base_cube.copy()
+        bias = np.asarray(n.pose_error_mm, float) / 1000.0
+        jitter = w.rng.normal(0, n.tracking_mm / 1000.0, 3) if n.tracking_mm > 0 else np.zeros(3)
+        T[:3, 3] += T[:3, :3] @ bias + jitter
+        ang = math.radians(n.pose_error_deg) + (w.rng.normal(0, math.radians(n.tracking_deg)) if n.tracking_deg else 0)
+        c, s = math.cos(ang), math.sin(ang)
+        T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ T[:3, :3]
+        return T
+
+
+def sim_caliper(world: SimWorld, noise_mm: float = 0.02):
+    """The simulated caliper: the true jaw gap, read to ±``noise_mm``."""
+    return lambda reading: float(world.gap_mm + world.rng.normal(0, noise_mm))
+
+
+def sim_load_cell(world: SimWorld):
+    """The simulated load cell: the force the jaws hold on it."""
+    def measure(reading) -> float:
+        f = world.hold.force_n if world.hold is not None else 0.0
+        noise = world.fixture.noise_n if world.fixture is not None else 0.0
+        return float(max(f + world.rng.normal(0, noise), 0.0))
+    return measure
+
+
+class SimCamera:
+    """The twin's RGB-D camera. Rendering needs the ``vision`` renderer (``hardware.render``)
+    or a SAPIEN render device; until either exists here it says so."""
+
+    def __init__(self, world: SimWorld):
+        self.world = world
+
+    def frame(self, *, timeout_s: float = 2.0) -> RGBDFrame:
+        raise DeviceMissing("the twin's camera needs hardware.render (ray-caster) or a Vulkan device "
+                            "(Mesa ≥ 25 lavapipe); the probe uses the twin's tracker meanwhile")
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class SimBench(Bench):
+    """The twin bench: a ``Bench`` plus the twin's world, tracker and operator."""
+
+    world: SimWorld | None = None
+    tracker: SimTracker | None = None
+    extras: dict = field(default_factory=dict)
+
+    def reorient_cube(self, axis: int) -> None:
+        """The operator's move: put the cube so that ``axis`` is horizontal (turn it 90°
+        about a horizontal cube axis), on the same spot of the table."""
+        w = self.world
+        R = w.T_base_cube[:3, :3]
+        if abs(R[2, axis]) < 0.5:
+            return
+        turn_about = next(a for a in range(3) if a != axis and abs(R[2, a]) < 0.5)
+        c = np.zeros(3)
+        c[turn_about] = 1.0
+        Rt = _axis_angle(R @ c, math.pi / 2) @ R
+        T = w.scene.layout.cube_pose()
+        T[:3, :3] = Rt
+        w.place_cube(T)
+
+
+def _axis_angle(axis, angle) -> np.ndarray:
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def build_sim_bench(cube, gripper: str = "G20", *, truth: GripperTruth | None = None, noise: TwinNoise | None = None,
+                    seed: int = 0, gap_calibration=None, scene=None) -> SimBench:
+    """The twin bench around a cube answer (``FemCube``, ``TableCube``) or None (no cube, for
+    the calibrations)."""
+    from sim.scene import BenchScene
+
+    scene = scene or BenchScene(gripper)
+    world = SimWorld(scene, cube, gripper, truth=truth, noise=noise, seed=seed)
+    bench = SimBench(arm=SimArm(world), gripper=SimGripper(world, gap_calibration), camera=SimCamera(world),
+                     gripper_name=gripper, T_base_cam=scene.T_base_cam, world=world, tracker=SimTracker(world))
+    return bench
