@@ -34,6 +34,7 @@ import json
 import math
 import os
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
@@ -79,6 +80,7 @@ class MonotoneFit:
     def domain(self) -> tuple[float, float]:
         return self.knots[self.degree], self.knots[-self.degree - 1]
 
+    @cached_property
     def _spline(self) -> BSpline:
         return BSpline(np.asarray(self.knots), np.asarray(self.coefficients), self.degree, extrapolate=False)
 
@@ -87,7 +89,7 @@ class MonotoneFit:
         x = np.asarray(x, dtype=float)
         lo, hi = self.domain
         tol = 1e-9 * max(1.0, abs(hi - lo))
-        y = self._spline()(np.clip(x, lo, hi))
+        y = self._spline(np.clip(x, lo, hi))
         return np.where((x < lo - tol) | (x > hi + tol), np.nan, y)
 
     def inverse(self, y: float) -> float:

@@ -210,7 +210,9 @@ class ProbeRun:
                   "repetition": repetition, "time_s": held.timestamp_s, "wall_time": time.time(),
                   "joint_rad": list(map(float, q)), "T_base_tool": T_tool.tolist(), "T_base_cube": T_cube.tolist(),
                   "joint_reading": held.joint_reading, "current_ma": held.current_ma, "gap_mm": held.gap_mm,
-                  "stop_current_ma": self._stop_condition().current_ma, "depth_plus_mm": d_plus,
+                  "stop_current_ma": self._stop_condition().current_ma,
+                  "force_n_est": float(self.bench.calibrations["gripper_force"].fit(held.current_ma)),
+                  "depth_plus_mm": d_plus,
                   "depth_minus_mm": d_minus}
         if self.recorder is not None:
             self.recorder.grasp(record, self.bench)

@@ -30,7 +30,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from labcore.geometry import HALF_SIDE, Cavity
-from labcore.locations import F_MAX, GROUPS, GRIPPERS, LocationGroup
+from labcore.locations import GROUPS, GRIPPERS, LocationGroup
+from sim.scene import BenchScene
+from sim.simulator import FemSimulator
 
 from .interfaces import (ArmLimits, Bench, DeviceMissing, GripperReading, HardwareError, LimitError, MoveTimeout,
                          RGBDFrame, StopCondition)
@@ -77,13 +79,17 @@ class GripperTruth:
 
     def reading(self, gap_mm: float) -> float:
         """The encoder's reading at a jaw gap (quantised to its counts)."""
-        lo, hi = self.gap_closed_mm, self.gap_open_mm
-        g = min(max(gap_mm, lo), hi)
-        a, b = self.reading_open, self.reading_closed  # gap falls from a to b
-        for _ in range(60):  # bisection: the curve is monotone
-            m = 0.5 * (a + b)
-            a, b = (m, b) if self.gap_mm(m) > g else (a, m)
-        return round(0.5 * (a + b) / ENCODER_STEP_DEG) * ENCODER_STEP_DEG
+        gaps, readings = self._table()
+        r = float(np.interp(gap_mm, gaps, readings))
+        return round(r / ENCODER_STEP_DEG) * ENCODER_STEP_DEG
+
+    def _table(self):
+        """gap → reading on a dense grid (exact to far below one encoder count)."""
+        key = "_gap_table"
+        if key not in self.__dict__:
+            r = np.linspace(self.reading_closed, self.reading_open, 20001)
+            object.__setattr__(self, key, (self.gap_mm(r), r))  # gap increases along r's order
+        return self.__dict__[key]
 
     def current_ma(self, force_n: float) -> float:
         f = max(force_n, 0.0)
@@ -127,8 +133,6 @@ class FemCube:
     """The hidden cavity's answer from the FEM engine (cached on disk and in memory)."""
 
     def __init__(self, cavity: Cavity, gripper: str, simulator=None, with_fields: bool = False):
-        from sim.simulator import FemSimulator
-
         self.cavity, self.gripper = cavity, gripper
         self.simulator = simulator or FemSimulator()
         self.with_fields = with_fields
@@ -511,8 +515,6 @@ def build_sim_bench(cube, gripper: str = "G20", *, truth: GripperTruth | None = 
                     seed: int = 0, gap_calibration=None, scene=None) -> SimBench:
     """The twin bench around a cube answer (``FemCube``, ``TableCube``) or None (no cube, for
     the calibrations)."""
-    from sim.scene import BenchScene
-
     scene = scene or BenchScene(gripper)
     world = SimWorld(scene, cube, gripper, truth=truth, noise=noise, seed=seed)
     bench = SimBench(arm=SimArm(world), gripper=SimGripper(world, gap_calibration), camera=SimCamera(world),

@@ -229,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
         for name in ("squeeze", "select", "correct"):
             q = sub.add_parser(name, help=f"(unavailable: {_missing})")
             q.set_defaults(func=lambda a, m=_missing: _unavailable(m))
+    from hardware import commands as hardware_commands  # the CLI is a front end: it may use the bench
+
+    hardware_commands.add_parser(sub)
     return parser
 
 
