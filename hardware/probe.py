@@ -31,7 +31,7 @@ from labcore.geometry import HALF_SIDE
 from labcore.locations import GRIPPERS, LocationGroup, parse_group
 
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, load_calibration
-from .interfaces import Bench, CalibrationError, HardwareError, StopCondition
+from .interfaces import Bench, CalibrationError, HardwareError, LimitError, StopCondition
 
 AXES = "XYZ"
 
@@ -63,6 +63,11 @@ class GraspPlan:
     group: LocationGroup
     T_base_grasp: np.ndarray  # tool at the grasp (metres)
     T_base_above: np.ndarray  # tool above it (the approach and the retreat)
+
+    def flipped(self) -> "GraspPlan":
+        """The same grasp turned 180° about the approach axis (the jaws swap faces)."""
+        turn = np.diag([-1.0, -1.0, 1.0, 1.0])
+        return GraspPlan(self.group, self.T_base_grasp @ turn, self.T_base_above @ turn)
 
 
 def _top_down(x_axis: np.ndarray, origin_m: np.ndarray) -> np.ndarray:
@@ -194,7 +199,11 @@ class ProbeRun:
         grip.open(timeout_s=s.close_timeout_s)
         plan, _ = self._plan(group)
         self._note("approach", group, repetition)
-        arm.move_tool(plan.T_base_above, speed_fraction=s.arm_speed, timeout_s=s.move_timeout_s)
+        try:
+            arm.move_tool(plan.T_base_above, speed_fraction=s.arm_speed, timeout_s=s.move_timeout_s)
+        except LimitError:  # the wrist cannot turn that way: the same grasp with the jaws swapped
+            plan = plan.flipped()
+            arm.move_tool(plan.T_base_above, speed_fraction=s.arm_speed, timeout_s=s.move_timeout_s)
         arm.move_tool(plan.T_base_grasp, speed_fraction=s.arm_speed * 0.5, timeout_s=s.move_timeout_s)
         held = grip.close_until(self._stop_condition(), speed_fraction=s.close_speed, timeout_s=s.close_timeout_s)
         q = arm.joint_positions_rad()

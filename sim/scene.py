@@ -187,11 +187,10 @@ class BenchScene:
         SAPIEN's CLIK from the seed; the result is checked by forward kinematics."""
         mask = np.zeros(len(self.joint_names), dtype=int)
         mask[self._arm_idx] = 1
-        seed = self.full_qpos(q_seed_rad, jaw_gap_m(0.0))
-        for start in (seed, self.full_qpos(np.clip(q_seed_rad, self.q_min, self.q_max) * 0.5, jaw_gap_m(0.0))):
+        for start in self._seeds(np.asarray(q_seed_rad, float)):
             q, _ok, _err = self.pinocchio.compute_inverse_kinematics(
-                self._tool_index, sapien_pose(T_base_tool), initial_qpos=start, active_qmask=mask,
-                max_iterations=400)
+                self._tool_index, sapien_pose(T_base_tool), initial_qpos=self.full_qpos(start, jaw_gap_m(0.0)),
+                active_qmask=mask, max_iterations=300)
             q_arm = np.asarray(q)[self._arm_idx]
             if np.any(q_arm < self.q_min - 1e-9) or np.any(q_arm > self.q_max + 1e-9):
                 continue
@@ -201,6 +200,17 @@ class BenchScene:
             if dp <= tol_m and dr <= tol_rad:
                 return q_arm
         return None
+
+    def _seeds(self, q_seed: np.ndarray):
+        """CLIK is local: start from the seed, then the seed with the wrist turned ±90°/180°,
+        then the middle of the joint ranges."""
+        yield q_seed
+        for turn in (math.pi / 2, -math.pi / 2, math.pi, -math.pi):
+            q = q_seed.copy()
+            q[5] = q[5] + turn
+            if self.q_min[5] <= q[5] <= self.q_max[5]:
+                yield q
+        yield 0.5 * (self.q_min + self.q_max)
 
     # -- collisions (PhysX) ------------------------------------------------------------
     def collisions(self, q_arm_rad, gap_m: float, *, ignore_cube: bool = False,
