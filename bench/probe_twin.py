@@ -54,6 +54,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repetitions", type=int, default=10)
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--twin-seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=10, help="noise seed of the first cube (the others follow)")
     args = ap.parse_args(argv)
     work = Path(args.workdir or tempfile.mkdtemp(prefix="probe_twin_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
         for g in GROUPS:
             cube.answer(parse_group(g))
         fem_s += time.perf_counter() - t0
-        bench = build_sim_bench(cube, "G20", truth=GripperTruth.drawn(args.twin_seed), noise=TwinNoise(), seed=10 + i,
+        bench = build_sim_bench(cube, "G20", truth=GripperTruth.drawn(args.twin_seed), noise=TwinNoise(), seed=args.seed + i,
                                 gap_calibration=cals["gripper_gap"], scene=scene)
         bench.calibrations = cals
         run = ProbeRun(bench, bench.tracker.cube_pose, bench.reorient_cube, name, out,

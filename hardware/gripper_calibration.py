@@ -5,9 +5,15 @@ trusts a command (hardware.md):
 
 - **gap**: the jaw gap (mm, measured with calipers) against the gripper joint reading read back
   from the servo, at a series of positions. Fitted with a *monotone* regression spline.
-- **force**: the jaw force (N, from a load cell between the jaws) against the servo current
-  read back while the gripper holds closed on it, for a series of current thresholds. The fit
-  inverted at F_MAX gives the stop condition of every grasp (``StopCondition.current_ma``).
+- **force**: the jaw force (N, from a load cell between the jaws) against the current
+  threshold the gripper closed until, for a series of thresholds. The fit inverted at F_MAX
+  gives the stop condition of every grasp (``StopCondition.current_ma``). The fit is against
+  the *threshold*, not the current read back afterwards: the stop fires on the first noisy
+  sample above the threshold and the jaw overshoots by a control period, and both biases are
+  part of what the stop condition does, so the calibration must include them. Both biases
+  depend on how fast the force ramps, so calibrate at the probe's closing speed on a load cell
+  padded to a cube-like stiffness (a silicone block on the cell). The read-back current is kept
+  in the points (and its fit reported) for diagnosis.
 
 Why a monotone regression spline (cubic B-spline, coefficients constrained non-decreasing by
 ``scipy.optimize.lsq_linear``) and not isotonic regression or an interpolating PCHIP: the
@@ -260,7 +266,7 @@ def calibrate_gap(gripper: CalibratableGripper, readings, measure_gap_mm: Callab
 
 def calibrate_force(gripper: CalibratableGripper, currents_ma, measure_force_n: Callable[[GripperReading], float], *,
                     gripper_name: str, source: str, f_max_n: float, min_gap_mm: float = 0.0,
-                    speed_fraction: float = 0.3, timeout_s: float = 30.0,
+                    speed_fraction: float = 0.1, timeout_s: float = 60.0,
                     progress: Progress | None = None) -> Calibration:
     """Force calibration with a load cell between the jaws: for each current threshold, close
     until it, hold, read the current back and the load cell (``measure_force_n``), open. The
@@ -280,9 +286,10 @@ def calibrate_force(gripper: CalibratableGripper, currents_ma, measure_force_n: 
                        "joint_reading": float(held.joint_reading), "force_n": force})
         if progress:
             progress(i + 1, len(currents_ma), f"{held.current_ma:.0f} mA -> {force:.2f} N")
-    x = np.array([p["current_ma"] for p in points])
+    x = np.array([p["threshold_ma"] for p in points])
     y = np.array([p["force_n"] for p in points])
     fit = fit_monotone(x, y)
+    readback = fit_monotone(np.array([p["current_ma"] for p in points]), y)
     if not fit.increasing:
         raise CalibrationError("the load-cell force falls as the current rises: check the load cell's wiring/sign")
     stop = fit.inverse(f_max_n)
@@ -293,7 +300,8 @@ def calibrate_force(gripper: CalibratableGripper, currents_ma, measure_force_n: 
                                "extend the current thresholds")
     res = (y - fit(x)).tolist()
     return Calibration("gripper_force", gripper_name, _now(), source, points, fit, res,
-                       {"f_max_n": float(f_max_n), "stop_current_ma": float(stop)})
+                       {"f_max_n": float(f_max_n), "stop_current_ma": float(stop), "fit_x": "threshold_ma",
+                        "readback_fit": readback.to_dict()})
 
 
 def prompt_number(prompt: Callable[[str], str], question: str, unit: str) -> float:

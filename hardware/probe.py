@@ -30,7 +30,7 @@ from labcore.data import MeasurementLog
 from labcore.geometry import HALF_SIDE
 from labcore.locations import GRIPPERS, LocationGroup, parse_group
 
-from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, load_calibration
+from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, MonotoneFit, load_calibration
 from .interfaces import Bench, CalibrationError, HardwareError, LimitError, StopCondition
 
 AXES = "XYZ"
@@ -54,7 +54,7 @@ class ProbeSettings:
     arm_speed: float = 0.4
     close_speed: float = 0.1
     move_timeout_s: float = 20.0
-    close_timeout_s: float = 30.0
+    close_timeout_s: float = 60.0
     max_calibration_age_days: float = DEFAULT_MAX_AGE_DAYS
 
 
@@ -212,7 +212,7 @@ class ProbeRun:
         if not math.isfinite(held.gap_mm):
             raise CalibrationError("the gripper returned no gap: its gap calibration is not loaded")
         d_plus, d_minus = jaw_depths(held.gap_mm, T_tool, T_cube, group.axis)
-        if held.gap_mm <= self._stop_condition().min_gap_mm + 1e-9:
+        if held.stopped_by == "min_gap" or held.gap_mm <= self._stop_condition().min_gap_mm + 1e-9:
             raise HardwareError(f"{group.name}: the jaws closed to the minimum gap ({held.gap_mm:.1f} mm) without "
                                 f"reaching the stop current: is the cube there?")
         record = {"sample": self.sample, "gripper": self.bench.gripper_name, "group": group.name,
@@ -220,7 +220,8 @@ class ProbeRun:
                   "joint_rad": list(map(float, q)), "T_base_tool": T_tool.tolist(), "T_base_cube": T_cube.tolist(),
                   "joint_reading": held.joint_reading, "current_ma": held.current_ma, "gap_mm": held.gap_mm,
                   "stop_current_ma": self._stop_condition().current_ma,
-                  "force_n_est": float(self.bench.calibrations["gripper_force"].fit(held.current_ma)),
+                  "stopped_by": held.stopped_by,
+                  "force_n_est": self._force_estimate(held.current_ma),
                   "depth_plus_mm": d_plus,
                   "depth_minus_mm": d_minus}
         if self.recorder is not None:
@@ -230,6 +231,12 @@ class ProbeRun:
         arm.move_tool(plan.T_base_above, speed_fraction=s.arm_speed, timeout_s=s.move_timeout_s)
         self.grasp_seconds.append(time.perf_counter() - t0)
         return record
+
+    def _force_estimate(self, current_ma: float) -> float:
+        """The jaw force from the read-back current (the force calibration's diagnostic fit)."""
+        cal = self.bench.calibrations["gripper_force"]
+        fit = cal.extra.get("readback_fit")
+        return float(MonotoneFit.from_dict(fit)(current_ma)) if fit else math.nan
 
     def _note(self, what: str, group: LocationGroup, repetition: int) -> None:
         if self.recorder is not None:

@@ -164,10 +164,11 @@ class TableCube:
 
 @dataclass(frozen=True)
 class LoadCell:
-    """The force calibration's load cell between the jaws: a stiff block."""
+    """The force calibration's load cell between the jaws, padded with a silicone block to a
+    cube-like stiffness (the stop's bias depends on the force ramp: see gripper_calibration)."""
 
-    width_mm: float = 30.0
-    stiffness_n_per_mm: float = 60.0
+    width_mm: float = 40.0
+    stiffness_n_per_mm: float = 5.0
     noise_n: float = 0.02
 
 
@@ -345,19 +346,18 @@ class SimGripper:
         self.world = world
         self.jaw_side_mm = world.jaw_mm
         self.gap_calibration = gap_calibration
-        self._last_current = world.truth.idle_current_ma
 
     def _current(self, force_n: float) -> float:
         t = self.world.truth
         noise = self.world.rng.normal(0, t.current_noise_ma) if self.world.noise.current else 0.0
         return t.current_ma(force_n) + noise
 
-    def read(self) -> GripperReading:
+    def read(self, stopped_by: str = "") -> GripperReading:
         w = self.world
         reading = w.truth.reading(w.gap_mm)
         gap = self.gap_calibration.gap_mm(reading) if self.gap_calibration is not None else math.nan
         force = w.hold.force_n if w.hold is not None else 0.0
-        return GripperReading(float(reading), float(self._current(force)), float(gap), w.clock_s)
+        return GripperReading(float(reading), float(self._current(force)), float(gap), w.clock_s, stopped_by)
 
     def _travel(self, target_gap_mm: float, speed_fraction: float, timeout_s: float) -> None:
         w = self.world
@@ -386,8 +386,9 @@ class SimGripper:
         return self.read()
 
     def close_until(self, stop: StopCondition, *, speed_fraction: float, timeout_s: float) -> GripperReading:
-        """Close at ``speed_fraction`` until the 3-sample mean of the current reaches
-        ``stop.current_ma`` or the gap (from the calibration) reaches ``stop.min_gap_mm``."""
+        """Close at ``speed_fraction`` until a current sample reaches ``stop.current_ma`` or the
+        gap (from the calibration) reaches ``stop.min_gap_mm``, polled every control period as
+        the real driver (``hardware.myarm.MyGripper``) does."""
         w, t = self.world, self.world.truth
         if not (0 < speed_fraction <= 1):
             raise LimitError(f"gripper speed fraction {speed_fraction} outside (0, 1]")
@@ -400,7 +401,7 @@ class SimGripper:
             answer, k_obj = None, k_fix
         k_s = t.servo_stiffness_n_per_mm
         step = speed_fraction * t.top_speed_mm_s * t.control_period_s
-        cmd, gap, force, window, t_s = w.gap_mm, w.gap_mm, 0.0, [], 0.0
+        cmd, gap, force, t_s, reason = w.gap_mm, w.gap_mm, 0.0, 0.0, ""
         while True:
             cmd -= step
             t_s += t.control_period_s
@@ -409,18 +410,19 @@ class SimGripper:
             else:  # servo spring against the object's: the jaw yields short of the command
                 s = k_s * (contact_mm - cmd) / (k_s + k_obj)
                 gap, force = contact_mm - s, k_obj * s
-            window = (window + [self._current(force)])[-3:]
+            current = self._current(force)
             gap_read = (self.gap_calibration.gap_mm(t.reading(gap)) if self.gap_calibration is not None else gap)
-            if len(window) == 3 and np.mean(window) >= stop.current_ma:
-                break
-            if gap_read <= stop.min_gap_mm or gap <= t.gap_closed_mm:
+            if current >= stop.current_ma:
+                reason = "current"
+            elif gap_read <= stop.min_gap_mm or gap <= t.gap_closed_mm:
+                reason = "min_gap"
+            if reason:
                 break
             if t_s > timeout_s:
                 w.gap_mm = gap
                 raise MoveTimeout(f"gripper: stop condition ({stop.current_ma:.0f} mA) not reached in {timeout_s:.1f} s "
-                                  f"(gap {gap:.1f} mm, {np.mean(window):.0f} mA)")
+                                  f"(gap {gap:.1f} mm, {current:.0f} mA)")
         w.clock_s += t_s
-        self._last_current = float(np.mean(window))
         if group is not None:
             gap = w.finish_squeeze(group, sign, answer, force)
         else:
@@ -428,7 +430,7 @@ class SimGripper:
         w.gap_mm = gap
         w.scene.set_state(w.q, w.gap_mm / 1000)
         w.emit()
-        return self.read()
+        return self.read(stopped_by=reason)
 
 
 # -- tracking, instruments --------------------------------------------------------------------
