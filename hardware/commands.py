@@ -30,6 +30,7 @@ from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, calibrate_force, calibrat
 from .interfaces import CalibrationError, DeviceMissing, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings, check_calibrations
 from .probe_record import ProbeRecorder
+from sim.mesh import MeshSettings
 from sim.simulator import FemSimulator
 
 from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
@@ -107,7 +108,10 @@ def _sim_bench_for_probe(args, gripper: str):
         cavity = parse_cavity(args.sim)
     except ValueError as exc:
         raise UsageError(f"--sim: {exc}") from None
-    cube = FemCube(cavity, gripper, FemSimulator(cache=args.cache_dir or True), with_fields=bool(args.record))
+    if not (math.isfinite(args.mesh_scale) and 0.25 <= args.mesh_scale <= 8):
+        raise UsageError(f"--mesh-scale must be between 0.25 and 8, got {args.mesh_scale}")
+    fem = FemSimulator(settings=MeshSettings().scaled(args.mesh_scale), cache=args.cache_dir or True)
+    cube = FemCube(cavity, gripper, fem, with_fields=bool(args.record))
     files = _calibration_files(args.calibrations, gripper)
     cals = {k: load_calibration(p, k, gripper=gripper, max_age_days=args.max_calibration_age) for k, p in files.items()}
     for kind, cal in cals.items():
@@ -274,6 +278,8 @@ def add_parser(sub) -> None:
                    help=f"refuse calibrations older than this many days (default {DEFAULT_MAX_AGE_DAYS:g})")
     p.add_argument("--no-noise", action="store_true", help="twin: no per-reading noise")
     p.add_argument("--pose-error", help="twin: the tracker's bias DX,DY,DZ in mm (cube frame)")
+    p.add_argument("--mesh-scale", type=float, default=1.0,
+                   help="twin: multiply the FEM cube's element sizes (default 1; 2 is coarse and fast, for trials)")
     p.add_argument("--cache-dir", help="FEM grasp cache folder (default $CAVITYLAB_CACHE or ~/.cache/cavitylab/grasps)")
     _add_twin_arguments(p)
     p.set_defaults(func=run)

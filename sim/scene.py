@@ -26,10 +26,19 @@ from .m750 import ARM_JOINTS, FINGER_JOINT, FINGER_MIMIC_JOINT, TOOL_LINK, finge
 CUBE_SIDE_M = 0.050
 
 
+def _sapien():
+    """SAPIEN, imported on first use: the import takes about a second, and the CLI's other
+    commands (which import this module through the bench commands) never need it. Its warning
+    about a missing system libvulkan is expected on a CPU-only machine."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
+        import sapien
+    return sapien
+
+
 def render_device_available() -> bool:
     """True when SAPIEN finds a Vulkan device (GPU, or Mesa ≥ 25 lavapipe on a CPU)."""
-    import sapien
-
+    sapien = _sapien()
     try:
         sapien.render.RenderSystem()
     except RuntimeError:
@@ -43,9 +52,7 @@ def pose_matrix(pose) -> np.ndarray:
 
 
 def sapien_pose(T: np.ndarray):
-    import sapien
-
-    return sapien.Pose(np.asarray(T, dtype=float))
+    return _sapien().Pose(np.asarray(T, dtype=float))
 
 
 @dataclass(frozen=True)
@@ -90,8 +97,7 @@ class BenchScene:
     """The SAPIEN scene of the bench for one gripper (``G20`` or ``G25``)."""
 
     def __init__(self, gripper: str = "G20", layout: Layout | None = None, render: bool | None = None):
-        import sapien
-
+        sapien = _sapien()
         self.gripper = gripper
         self.layout = layout or Layout()
         self.render_ok = render_device_available() if render is None else bool(render)

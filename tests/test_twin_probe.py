@@ -1,0 +1,192 @@
+"""The twin (SAPIEN scene, simulated gripper and cube) and the probe routine on it: depths from
+the read-back gap and the tracked pose, noise, pose error, durability, resume, faults, refusals,
+the FEM path once, and the commands."""
+
+import datetime as dt
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from hardware.gripper_calibration import calibrate_force, calibrate_gap
+from hardware.interfaces import CalibrationError
+from hardware.probe import PlanningError, ProbeAborted, ProbeRun, ProbeSettings, check_calibrations, plan_grasp
+from hardware.twin import (FemCube, GripperTruth, LoadCell, TableCube, TwinNoise, build_sim_bench, sim_caliper,
+                           sim_load_cell)
+from labcore.data import load_measurements
+from labcore.locations import parse_group
+from sim.scene import BenchScene
+
+ANSWERS = {"X:center": (0.8, 0.8), "Y:center": (1.0, 0.6), "Z:center": (2.0, 2.0)}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return BenchScene("G20")
+
+
+@pytest.fixture(scope="module")
+def calibrations(scene):
+    bench = build_sim_bench(None, "G20", truth=GripperTruth.drawn(0), seed=7, scene=scene)
+    w = bench.world
+    gap = calibrate_gap(bench.gripper, np.linspace(-115, 0, 14), sim_caliper(w), gripper_name="G20", source="twin")
+    bench.gripper.gap_calibration = gap
+    w.fixture = LoadCell()
+    force = calibrate_force(bench.gripper, np.linspace(100, 700, 13), sim_load_cell(w), gripper_name="G20",
+                            source="twin", f_max_n=7.5)
+    return {"gripper_gap": gap, "gripper_force": force}
+
+
+def _bench(scene, calibrations, cube=None, noise=None, seed=1):
+    bench = build_sim_bench(cube if cube is not None else TableCube(ANSWERS), "G20", truth=GripperTruth.drawn(0),
+                            noise=noise or TwinNoise.off(), seed=seed, gap_calibration=calibrations["gripper_gap"],
+                            scene=scene)
+    bench.calibrations = calibrations
+    return bench
+
+
+def _run(bench, path, reps=2, **kw):
+    return ProbeRun(bench, bench.tracker.cube_pose, bench.reorient_cube, "S", path, ProbeSettings(repetitions=reps), **kw)
+
+
+# -- the scene -----------------------------------------------------------------------------
+def test_scene_ik_round_trips_and_collisions_see_the_jaws_in_the_cube(scene):
+    T = scene.layout.cube_pose()
+    goal = np.eye(4)
+    goal[:3, :3] = np.column_stack([[0, 1, 0], [1, 0, 0], [0, 0, -1]])  # closing along y, approach down
+    goal[:3, 3] = T[:3, 3]
+    q = scene.inverse_kinematics(goal, np.zeros(6))
+    assert q is not None
+    assert np.allclose(scene.tool_pose(q), goal, atol=2e-4)
+    assert scene.collisions(q, 0.080) == []  # open jaws around the cube
+    hits = scene.collisions(q, 0.030)  # jaws inside the cube
+    assert {"cube"} <= {b for pair in hits for b in pair[:2]}
+    above = goal.copy()
+    above[2, 3] = -0.05  # under the table top
+    assert scene.inverse_kinematics(above, q) is None or scene.collisions(scene.inverse_kinematics(above, q), 0.08)
+
+
+# -- the probe on the twin -----------------------------------------------------------------
+def test_probe_reads_the_cube_depths_from_the_read_back_gap_and_tracked_pose(scene, calibrations, tmp_path):
+    bench = _bench(scene, calibrations)
+    run = _run(bench, tmp_path / "run.csv", reps=2)
+    recs = run.run(["X:center", "Y:center", "Z:center"])
+    assert len(recs) == 6
+    df = load_measurements(tmp_path / "run.csv")
+    med = df.groupby("location")["depth_mm"].median()
+    # noise off: the twin's answers back through gap calibration, encoder counts, FK and tracking;
+    # the stop lands within the calibration's accuracy of F_MAX, which scales the depths
+    for g, (dp, dm) in ANSWERS.items():
+        assert med["+" + g] == pytest.approx(dp, rel=0.04, abs=0.03)
+        assert med["-" + g] == pytest.approx(dm, rel=0.04, abs=0.03)
+    raw = [json.loads(line) for line in (tmp_path / "run.csv.raw.jsonl").read_text().splitlines()]
+    assert len(raw) == 6 and {"joint_rad", "current_ma", "gap_mm", "joint_reading", "T_base_cube"} <= set(raw[0])
+    assert all(r["stopped_by"] == "current" for r in raw)
+    # the Z grasps needed the cube turned (its Z faces were up/down)
+    assert abs(bench.world.T_base_cube[2, 2]) < 0.1
+    assert max(run.grasp_seconds) < 5.0
+
+
+def test_tracker_bias_moves_the_split_not_the_sum(scene, calibrations, tmp_path):
+    bias = 0.3
+    bench = _bench(scene, calibrations, noise=TwinNoise(0, 0, 0, 0, False, pose_error_mm=(bias, 0, 0)))
+    _run(bench, tmp_path / "b.csv", reps=1).run(["X:center"])
+    d = load_measurements(tmp_path / "b.csv").set_index("location")["depth_mm"]
+    assert d["+X:center"] - d["-X:center"] == pytest.approx(2 * bias, abs=0.05)
+    assert d["+X:center"] + d["-X:center"] == pytest.approx(1.6, rel=0.04)
+
+
+def test_repetitions_scatter_like_the_papers(scene, calibrations, tmp_path):
+    bench = _bench(scene, calibrations, noise=TwinNoise(), seed=3)
+    _run(bench, tmp_path / "n.csv", reps=8).run(["Y:center"])
+    std = load_measurements(tmp_path / "n.csv").groupby("location")["depth_mm"].std()
+    assert ((std > 0.02) & (std < 0.3)).all(), std
+
+
+def test_a_fault_stops_the_arm_and_the_run_resumes_where_it_stopped(scene, calibrations, tmp_path):
+    path = tmp_path / "r.csv"
+    bench = _bench(scene, calibrations)
+    bench.world.faults["move"] = 7  # the 7th move: during the third grasp
+    with pytest.raises(ProbeAborted, match=r"X:center repetition 3: fault: joint3.*arm was stopped; 2 of 4.*again"):
+        _run(bench, path, reps=4).run(["X:center"])
+    assert bench.arm.stopped
+    assert len(load_measurements(path)) == 4  # two complete grasps, nothing half-written
+    # the crash of a grasp between its raw line and its second row: the row is rebuilt from the raw line
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-1]) + "\n")
+    progress = []
+    _run(bench, path, reps=4, progress=lambda i, n, s: progress.append((i, n))).run(["X:center"])
+    df = load_measurements(path)
+    assert sorted(df["repetition"].unique()) == [1, 2, 3, 4] and len(df) == 8
+    assert progress[0] == (2, 4) and progress[-1] == (4, 4)
+    raw = [json.loads(x) for x in (tmp_path / "r.csv.raw.jsonl").read_text().splitlines()]
+    rep2 = df[(df["repetition"] == 2) & (df["location"] == "-X:center")]["depth_mm"].item()
+    assert rep2 == pytest.approx(raw[1]["depth_minus_mm"])
+
+
+def test_probing_refuses_missing_or_stale_calibrations(scene, calibrations):
+    bench = _bench(scene, calibrations)
+    bench.calibrations = {"gripper_gap": calibrations["gripper_gap"]}
+    with pytest.raises(CalibrationError, match="no gripper_force calibration"):
+        check_calibrations(bench, ProbeSettings())
+    old = calibrations["gripper_force"]
+    stale = type(old)(**{**old.__dict__, "date": old.date - dt.timedelta(days=40)})
+    bench.calibrations = {**calibrations, "gripper_force": stale}
+    with pytest.raises(CalibrationError, match="40.0 days old"):
+        check_calibrations(bench, ProbeSettings())
+    check_calibrations(bench, ProbeSettings(max_calibration_age_days=60))
+
+
+def test_planning_refuses_unsafe_grasps(scene):
+    T = scene.layout.cube_pose()
+    with pytest.raises(PlanningError, match="not horizontal"):
+        plan_grasp(T, parse_group("Z:center"), "G20", table_z_m=0.0, open_gap_mm=85.0)
+    with pytest.raises(PlanningError, match="above the table"):
+        plan_grasp(T, parse_group("X:edge:-Z"), "G20", table_z_m=0.0, open_gap_mm=85.0)
+    with pytest.raises(PlanningError, match="do not clear"):
+        plan_grasp(T, parse_group("X:center"), "G20", table_z_m=0.0, open_gap_mm=55.0)
+    plan = plan_grasp(T, parse_group("Y:off:+Z"), "G20", table_z_m=0.0, open_gap_mm=85.0)
+    assert plan.T_base_grasp[2, 3] == pytest.approx(0.025 + 0.0075)
+    assert plan.T_base_above[2, 3] > 0.05 + 0.01 + 0.015 - 1e-9  # jaws above the cube top
+
+
+def test_the_fem_cube_answers_through_the_twin(scene, calibrations, tmp_path):
+    from labcore.geometry import parse_cavity
+    from sim.mesh import MeshSettings
+    from sim.simulator import FemSimulator
+
+    fem = FemSimulator(settings=MeshSettings().scaled(2.0), cache=tmp_path / "cache")
+    cube = FemCube(parse_cavity("none"), "G20", fem, with_fields=True)
+    answer = cube.answer(parse_group("X:center"))
+    bench = _bench(scene, calibrations, cube=cube)
+    _run(bench, tmp_path / "f.csv", reps=1).run(["X:center"])
+    d = load_measurements(tmp_path / "f.csv").set_index("location")["depth_mm"]
+    assert d["+X:center"] == pytest.approx(answer.depth_plus_mm, rel=0.04)
+    assert bench.world.hold is None and answer.fields is not None  # opened after the reading
+
+
+# -- the commands ------------------------------------------------------------------------------
+def test_calibrate_then_probe_then_estimate_from_the_command_line(tmp_path, monkeypatch, capsys):
+    from rerun.chunk import RrdReader
+
+    from labcore.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("CAVITYLAB_CACHE", str(tmp_path / "cache"))
+    assert main(["probe", "--sim", "none", "--out", "x.csv", "--repetitions", "1"]) == 1
+    assert "no gripper_gap calibration" in capsys.readouterr().err
+    assert main(["calibrate", "gripper"]) == 0
+    assert (tmp_path / "calibrations" / "gripper_force_G20.json").exists()
+    assert main(["probe", "--sim", "none", "--twin-seed", "3", "--out", "x.csv", "--repetitions", "1"]) == 1
+    assert "not on this twin (seed 3)" in capsys.readouterr().err
+    assert main(["probe", "--sim", "none", "--locations", "X:center,Y:center,Z:center", "--repetitions", "2",
+                 "--out", "run.csv", "--sample", "M_full", "--record", "run.rrd", "--mesh-scale", "2"]) == 0
+    df = pd.read_csv("run.csv")
+    assert len(df) == 12 and set(df["sample"]) == {"M_full"}
+    schema = RrdReader("run.rrd").store().schema()
+    assert {"rerun.archetypes.Mesh3D", "rerun.archetypes.Scalars", "rerun.archetypes.Transform3D",
+            "rerun.archetypes.LineStrips3D"} <= set(schema.archetypes())
+    assert main(["estimate", "run.csv", "--out", "est.json"]) == 0
+    assert json.loads((tmp_path / "est.json").read_text())["results"][0]["family"] == "none"
+    assert main(["probe", "--sim", "none", "--locations", "Q:center", "--out", "run.csv"]) == 2
