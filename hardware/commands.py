@@ -14,6 +14,7 @@ The table ``probe`` writes is read by ``estimate`` and ``correct`` as it is.
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import statistics
 import time
@@ -30,6 +31,7 @@ from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, calibrate_force, calibrat
 from .interfaces import CalibrationError, DeviceMissing, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings, check_calibrations
 from .probe_record import ProbeRecorder
+from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
 from sim.mesh import MeshSettings
 from sim.simulator import FemSimulator
 
@@ -161,7 +163,7 @@ def cmd_probe(args) -> int:
         lay = scene.layout if scene is not None else None
         table = None if lay is None else ([*lay.table_center_xy_m, lay.table_z_m - lay.table_size_m[2] / 2],
                                           [v / 2 for v in lay.table_size_m])
-        link_poses = scene.link_poses if scene is not None else bench.arm.link_poses
+        link_poses = scene.link_poses if scene is not None else _real_link_poses(bench)
         recorder = ProbeRecorder(args.record, link_poses, GRIPPERS[gripper].jaw_mm, table=table, sample=sample)
         if cube is not None:
             bench.world.listeners.append(recorder.world_listener)
@@ -178,6 +180,12 @@ def cmd_probe(args) -> int:
             recorder.close()
     _print_probe_summary(run, groups)
     return EXIT_OK
+
+
+def _real_link_poses(bench):
+    """Link poses of the real arm from its URDF kinematics (hardware.kinematics), fingers at the gap."""
+    kin = bench.arm.kinematics
+    return lambda q, gap_m: kin.link_poses(q, {FINGER_JOINT: finger_q_for_gap_m(gap_m)})
 
 
 def _print_probe_summary(run: ProbeRun, groups) -> None:
@@ -202,11 +210,12 @@ def _twin_for_calibration(args, gripper: str):
 def cmd_calibrate(args) -> int:
     if args.what == "gripper":
         return _calibrate_gripper(args)
-    if args.what == "hand-eye":
-        from . import handeye_command  # the vision helper's calibration
-
-        return handeye_command.run(args)
-    raise DeviceMissing(f"calibrate {args.what}: needs the camera module (hardware.realsense / hardware.render)")
+    try:
+        handeye = importlib.import_module("hardware.handeye")
+    except ImportError as exc:
+        raise DeviceMissing(f"calibrate {args.what} needs hardware.handeye (the camera calibrations), which failed "
+                            f"to import: {exc}") from None
+    return handeye.run_command(args)
 
 
 def _calibrate_gripper(args) -> int:

@@ -26,8 +26,14 @@ def _module(name: str, what: str):
 
 
 def load_calibrations(cfg: BenchConfig) -> dict:
-    return {k: load_calibration(p, k, gripper=cfg.gripper, max_age_days=cfg.max_calibration_age_days)
+    """Both gripper calibrations of the real gripper (a twin's calibration is refused)."""
+    cals = {k: load_calibration(p, k, gripper=cfg.gripper, max_age_days=cfg.max_calibration_age_days)
             for k, p in cfg.calibration_paths().items()}
+    for kind, cal in cals.items():
+        if cal.source != "bench":
+            raise CalibrationError(f"{cfg.calibration_paths()[kind]} was made on the {cal.source}, not on this "
+                                   f"gripper: run `python -m labcore calibrate gripper --bench {cfg.path}`")
+    return cals
 
 
 def _arm_config(cfg: BenchConfig):

@@ -190,3 +190,12 @@ def test_calibrate_then_probe_then_estimate_from_the_command_line(tmp_path, monk
     assert main(["estimate", "run.csv", "--out", "est.json"]) == 0
     assert json.loads((tmp_path / "est.json").read_text())["results"][0]["family"] == "none"
     assert main(["probe", "--sim", "none", "--locations", "Q:center", "--out", "run.csv"]) == 2
+    # the real bench: same calibration files, no arm on the port -> a clear message, exit 1
+    (tmp_path / "bench.toml").write_text('[arm]\nport = "/dev/ttyNO-SUCH-ARM"\n')
+    capsys.readouterr()
+    assert main(["probe", "--bench", "bench.toml", "--out", "real.csv"]) == 1
+    assert "was made on the twin, not on this gripper" in capsys.readouterr().err
+    for f in (tmp_path / "calibrations").glob("*.json"):  # as if calibrated at the bench
+        f.write_text(f.read_text().replace('"source": "twin"', '"source": "bench"'))
+    assert main(["probe", "--bench", "bench.toml", "--out", "real.csv"]) == 1
+    assert "no arm at /dev/ttyNO-SUCH-ARM" in capsys.readouterr().err
