@@ -14,6 +14,8 @@ The table ``probe`` writes is read by ``estimate`` and ``correct`` as it is.
 from __future__ import annotations
 
 import argparse
+import datetime as dt
+import json
 import importlib
 import math
 import statistics
@@ -210,12 +212,48 @@ def _twin_for_calibration(args, gripper: str):
 def cmd_calibrate(args) -> int:
     if args.what == "gripper":
         return _calibrate_gripper(args)
+    if args.what == "camera":
+        return _calibrate_camera(args)
     try:
         handeye = importlib.import_module("hardware.handeye")
     except ImportError as exc:
         raise DeviceMissing(f"calibrate {args.what} needs hardware.handeye (the camera calibrations), which failed "
                             f"to import: {exc}") from None
     return handeye.run_command(args)
+
+
+def _calibrate_camera(args) -> int:
+    """The camera's intrinsics and depth scale, as the device reports them (the D435i is
+    factory-calibrated), written with the date: the twin's camera, or the real one."""
+    if args.bench:
+        cfg = load_bench_config(args.bench)
+        realsense = importlib.import_module("hardware.realsense")
+        cam = realsense.RealSenseCamera(serial=cfg.camera_serial or None)
+        try:
+            frame = cam.frame()
+            depth_scale = float(getattr(cam, "depth_scale_m", math.nan))
+        finally:
+            cam.close()
+        source, T_base_cam = "bench", None
+    else:
+        bench = build_sim_bench(None, _gripper(args.gripper), seed=args.seed)
+        frame, source = bench.camera.frame(), "twin"
+        depth_scale, T_base_cam = 0.001, bench.camera.T_base_cam.tolist()
+    k = frame.intrinsics
+    valid = float((frame.depth_m > 0).mean())
+    out = {"schema": "cavitylab.camera", "version": 1, "kind": "camera", "date": _now_iso(), "source": source,
+           "intrinsics": {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "ppx": k.ppx, "ppy": k.ppy,
+                          "coeffs": list(k.coeffs)},
+           "depth_scale_m": depth_scale, "valid_depth_fraction": valid, "T_base_cam_nominal": T_base_cam}
+    path = Path(args.out_dir) / "camera.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    print(f"camera: {k.width}x{k.height}, fx {k.fx:.1f} px, {100 * valid:.0f} % valid depth -> {path}")
+    return EXIT_OK
+
+
+def _now_iso() -> str:
+    return dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat()
 
 
 def _calibrate_gripper(args) -> int:

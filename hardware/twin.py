@@ -34,8 +34,10 @@ from labcore.locations import GROUPS, GRIPPERS, LocationGroup
 from sim.scene import BenchScene
 from sim.simulator import FemSimulator
 
-from .interfaces import (ArmLimits, Bench, DeviceMissing, GripperReading, HardwareError, LimitError, MoveTimeout,
-                         RGBDFrame, StopCondition)
+from . import render
+from .interfaces import (ArmLimits, Bench, GripperReading, HardwareError, Intrinsics, LimitError, MoveTimeout, RGBDFrame,
+                         StopCondition)
+from .render import DepthNoise, d435_color_intrinsics
 
 CUBE_SIDE_MM = 2 * HALF_SIDE
 ENCODER_STEP_DEG = 360.0 / 4096
@@ -469,15 +471,36 @@ def sim_load_cell(world: SimWorld):
 
 
 class SimCamera:
-    """The twin's RGB-D camera. Rendering needs the ``vision`` renderer (``hardware.render``)
-    or a SAPIEN render device; until either exists here it says so."""
+    """The twin's D435i: aligned RGB-D frames of the table, the cube and the jaws, seen from the
+    scene's camera pose. Rendered by SAPIEN when a Vulkan device exists (``sim.scene``), else
+    ray-cast (``hardware.render``) with the D435's depth noise."""
 
-    def __init__(self, world: SimWorld):
+    def __init__(self, world: SimWorld, intrinsics: Intrinsics | None = None, noise: DepthNoise | None = DepthNoise(),
+                 use_sapien: bool | None = None):
         self.world = world
+        self.intrinsics = intrinsics or d435_color_intrinsics()
+        self.noise = noise
+        self.use_sapien = world.scene.render_ok if use_sapien is None else use_sapien
+        self.T_base_cam = world.scene.T_base_cam
+
+    def objects(self) -> list:
+        w = self.world
+        side = GRIPPERS[w.gripper_name].jaw_mm / 1000.0
+        T_table = np.eye(4)
+        T_table[:2, 3] = w.scene.layout.table_center_xy_m
+        T_table[2, 3] = w.scene.layout.table_z_m
+        tab = render.table()
+        tab.T_world_obj = T_table @ tab.T_world_obj
+        return [tab, render.cube(w.T_base_cube, CUBE_SIDE_MM / 1000.0),
+                *render.jaw_pair(w.tool_pose(), w.gap_mm / 1000.0, face_m=side)]
 
     def frame(self, *, timeout_s: float = 2.0) -> RGBDFrame:
-        raise DeviceMissing("the twin's camera needs hardware.render (ray-caster) or a Vulkan device "
-                            "(Mesa ≥ 25 lavapipe); the probe uses the twin's tracker meanwhile")
+        if self.use_sapien:
+            color, depth = self.world.scene.render_rgbd(self.T_base_cam, self.intrinsics)
+            return RGBDFrame(color, depth, self.intrinsics, self.world.clock_s)
+        out = render.Renderer(self.objects()).render(self.intrinsics, self.T_base_cam, noise=self.noise,
+                                                     rng=self.world.rng, timestamp_s=self.world.clock_s)
+        return out.frame
 
     def close(self) -> None:
         pass

@@ -218,6 +218,31 @@ class BenchScene:
                 yield q
         yield 0.5 * (self.q_min + self.q_max)
 
+    # -- rendering (only with a Vulkan device) -----------------------------------------
+    def render_rgbd(self, T_base_cam: np.ndarray, intrinsics) -> tuple[np.ndarray, np.ndarray]:
+        """(BGR uint8, depth in m) from SAPIEN's rasteriser at an OpenCV camera pose. Needs a
+        render device (``render_ok``); not exercised on machines without one."""
+        if not self.render_ok:
+            raise RuntimeError("SAPIEN rendering needs a Vulkan device (a GPU, or Mesa >= 25 lavapipe on a CPU)")
+        k = intrinsics
+        if getattr(self, "_camera", None) is None:
+            fovy = 2 * math.atan(k.height / (2 * k.fy))
+            self._camera = self.scene.add_camera("d435", k.width, k.height, fovy, 0.1, 5.0)
+            self._camera.set_focal_lengths(k.fx, k.fy)
+            self._camera.set_principal_point(k.ppx, k.ppy)
+            self.scene.add_directional_light([0.3, 0.3, -1.0], [1.0, 1.0, 1.0])
+            self.scene.set_ambient_light([0.35, 0.35, 0.35])
+        # SAPIEN's camera looks along its x with y left and z up; OpenCV's along z, x right, y down
+        cv_from_sapien = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], float)
+        self._camera.entity.set_pose(sapien_pose(T_base_cam @ cv_from_sapien))
+        self.scene.update_render()
+        self._camera.take_picture()
+        rgba = np.asarray(self._camera.get_picture("Color"))
+        pos = np.asarray(self._camera.get_picture("Position"))  # OpenGL camera frame: z backward
+        depth = np.where(pos[..., 3] < 1.0, -pos[..., 2], 0.0).astype(np.float32)
+        bgr = (np.clip(rgba[..., [2, 1, 0]], 0, 1) * 255).astype(np.uint8)
+        return bgr, depth
+
     # -- collisions (PhysX) ------------------------------------------------------------
     def collisions(self, q_arm_rad, gap_m: float, *, ignore_cube: bool = False,
                    margin_m: float = 0.0) -> list[tuple[str, str, float]]:

@@ -166,6 +166,21 @@ def test_the_fem_cube_answers_through_the_twin(scene, calibrations, tmp_path):
     assert bench.world.hold is None and answer.fields is not None  # opened after the reading
 
 
+def test_the_twin_camera_sees_the_cube_where_it_is(scene):
+    from hardware.interfaces import Intrinsics
+    from hardware.twin import SimCamera
+
+    bench = build_sim_bench(None, "G20", scene=scene)
+    k = Intrinsics(212, 120, 106.0, 106.0, 105.5, 59.5)
+    frame = SimCamera(bench.world, k, noise=None).frame()
+    T_cam_cube = np.linalg.inv(bench.camera.T_base_cam) @ bench.world.T_base_cube
+    c = T_cam_cube[:3, 3]
+    u, v = (k.matrix() @ c)[:2] / c[2]
+    d = frame.depth_m[int(round(v)), int(round(u))]
+    assert c[2] - 0.045 < d < c[2]  # a face of the cube, in front of its centre
+    assert frame.depth_m.shape == (120, 212) and frame.color_bgr.dtype == np.uint8
+
+
 # -- the commands ------------------------------------------------------------------------------
 def test_calibrate_then_probe_then_estimate_from_the_command_line(tmp_path, monkeypatch, capsys):
     from rerun.chunk import RrdReader
