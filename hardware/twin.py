@@ -34,7 +34,7 @@ from labcore.locations import GROUPS, GRIPPERS, LocationGroup
 from sim.scene import BenchScene
 from sim.simulator import FemSimulator
 
-from . import render
+from . import render, safety
 from .interfaces import (ArmLimits, Bench, GripperReading, HardwareError, Intrinsics, LimitError, MoveTimeout, RGBDFrame,
                          StopCondition)
 from .render import DepthNoise, d435_color_intrinsics
@@ -275,8 +275,10 @@ class SimArm:
     def __init__(self, world: SimWorld, limits: ArmLimits | None = None, sample_s: float = 0.1):
         self.world = world
         sc = world.scene
-        self.limits = limits or ArmLimits(sc.q_min, sc.q_max, np.array([0.05, -0.35, sc.layout.table_z_m + 0.005]),
-                                          np.array([0.55, 0.35, 0.45]))
+        lift = np.array([0.0, 0.0, sc.layout.table_z_m])  # the real arm's box (hardware.safety), on our table
+        self.limits = limits or ArmLimits(sc.q_min, sc.q_max, np.asarray(safety.DEFAULT_WORKSPACE_MIN_M) + lift,
+                                          np.asarray(safety.DEFAULT_WORKSPACE_MAX_M) + lift,
+                                          safety.DEFAULT_MAX_SPEED_FRACTION)
         self.sample_s = sample_s
         self.stopped = False
 
