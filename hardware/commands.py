@@ -34,7 +34,8 @@ from .interfaces import CalibrationError, DeviceMissing, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings, check_calibrations
 from .probe_record import ProbeRecorder
 from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
-from sim.mesh import MeshSettings
+from sim.fem import ConvergenceError
+from sim.mesh import MeshingError, MeshSettings
 from sim.simulator import FemSimulator
 
 from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
@@ -112,6 +113,8 @@ def _sim_bench_for_probe(args, gripper: str):
         cavity = parse_cavity(args.sim)
     except ValueError as exc:
         raise UsageError(f"--sim: {exc}") from None
+    if not cavity.is_feasible(w_min=0.5):
+        raise UsageError(f"--sim {args.sim}: the cavity does not fit in the 50 mm cube (walls under 0.5 mm)")
     if not (math.isfinite(args.mesh_scale) and 0.25 <= args.mesh_scale <= 8):
         raise UsageError(f"--mesh-scale must be between 0.25 and 8, got {args.mesh_scale}")
     fem = FemSimulator(settings=MeshSettings().scaled(args.mesh_scale), cache=args.cache_dir or True)
@@ -135,9 +138,15 @@ def _prefetch_fem(cube, groups) -> None:
     try:
         for i, g in enumerate(groups):
             t0 = time.perf_counter()
-            a = cube.answer(g)
+            try:
+                a = cube.answer(g)
+            except (ConvergenceError, MeshingError) as exc:
+                raise HardwareError(f"twin: the FEM cube has no answer for {g.name}: {exc}") from exc
             cb(i + 1, len(groups), f"{g.name}: {a.depth_plus_mm:.2f}/{a.depth_minus_mm:.2f} mm "
                                    f"({time.perf_counter() - t0:.1f} s)")
+            if a.extrapolated:
+                err_console.print(f"warning: {g.name}: F_MAX lies beyond the FEM's stable range; the twin's depths "
+                                  "there are extrapolated (sim.grasp)", markup=False, highlight=False)
     finally:
         close()
 

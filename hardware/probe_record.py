@@ -5,8 +5,8 @@ and the depth as time series.
 Entity layout:
     world/table, world/arm/chain, world/arm/{link}   link poses over time ("sim_time"/"time")
     world/arm/gripper_left/pad, …/gripper_right/pad  the jaws
-    world/cube                                        the tracked cube pose (box outline)
-    world/cube/deformed                               the FEM cube of the grasp, vertex colours = von Mises
+    world/cube, world/cube/deformed                   the twin's true cube; the FEM cube of the grasp (von Mises colours)
+    world/tracked_cube                                the tracked cube pose (box outline), per grasp
     plots/{group}/{jaw}/depth_mm, …/force_n           per grasp (timelines "grasp", "repetition")
     log                                               phases of the run
 Positions are in metres (the robot's base frame).
@@ -69,6 +69,8 @@ class ProbeRecorder:
                                                    colors=[[150, 120, 90]]), static=True)
         self.rec.log("world/cube/outline", rr.Boxes3D(half_sizes=[[HALF_SIDE / 1000] * 3], colors=[[200, 200, 230]]),
                      static=True)
+        self.rec.log("world/tracked_cube/outline", rr.Boxes3D(half_sizes=[[HALF_SIDE / 1000] * 3],
+                                                              colors=[[90, 200, 90]]), static=True)
 
     def close(self) -> None:
         close_recording(self.rec)
@@ -102,7 +104,7 @@ class ProbeRecorder:
         self.rec.set_time("grasp", sequence=self.k)
         self.rec.set_time("repetition", sequence=int(record["repetition"]))
         g = record["group"]
-        self.rec.log("world/cube/tracked", _transform(np.asarray(record["T_base_cube"])))
+        self.rec.log("world/tracked_cube", _transform(np.asarray(record["T_base_cube"])))
         force = record.get("force_n_est", math.nan)
         for jaw, key in (("+", "depth_plus_mm"), ("-", "depth_minus_mm")):
             base = f"plots/{g}/{jaw}{g.split(':')[0]}"
@@ -122,6 +124,10 @@ class ProbeRecorder:
         k = hold.force_n / max(world_fmax(world), 1e-9)
         pts0 = np.asarray(f["undeformed_points"])
         pts = pts0 + k * (np.asarray(f["points"]) - pts0)  # the F(s)-linear scaling of the twin
+        # the FEM body translates by t = (d₊ − d₋)/2 along A (sim.grasp); the cube's frame follows it
+        a = hold.group.axis
+        fem = world.cube.answer(hold.group)
+        pts[:, a] -= k * 0.5 * (fem.depth_plus_mm - fem.depth_minus_mm)
         tri = np.asarray(f["surface"])
         used, inverse = np.unique(tri.ravel(), return_inverse=True)
         vm = node_stress(len(pts), f["cells"], np.asarray(f["von_mises"]) * k)[used]
