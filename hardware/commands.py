@@ -40,7 +40,7 @@ from sim.simulator import FemSimulator
 
 from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
 
-GAP_READINGS = np.linspace(-115.0, 0.0, 14)  # servo degrees, open → nearly closed
+GAP_POSITIONS = 14  # caliper points, evenly over the gripper's travel
 FORCE_CURRENTS_MA = np.linspace(100.0, 700.0, 13)
 
 
@@ -282,17 +282,22 @@ def _calibrate_gripper(args) -> int:
         measure_gap, measure_force = sim_caliper(world), sim_load_cell(world)
         source, extra = "twin", {"twin_seed": args.twin_seed}
     if do_gap:
-        cb, close = _bar_progress(len(GAP_READINGS), "gap calibration")
+        readings = np.linspace(grip.open_reading, grip.closed_reading, GAP_POSITIONS)
+        cb, close = _bar_progress(len(readings), "gap calibration")
         try:
-            gap = calibrate_gap(grip, GAP_READINGS, measure_gap, gripper_name=gripper, source=source, progress=cb)
+            gap = calibrate_gap(grip, readings, measure_gap, gripper_name=gripper, source=source, progress=cb)
         finally:
             close()
         gap.extra.update(extra)
         gap.write(files["gripper_gap"])
         print(f"gap calibration: {len(gap.points)} points, rms residual {gap.rms_residual:.3f} mm -> {files['gripper_gap']}")
     if do_force:
-        grip.gap_calibration = load_calibration(files["gripper_gap"], "gripper_gap", gripper=gripper,
-                                                max_age_days=DEFAULT_MAX_AGE_DAYS)
+        gap_cal = load_calibration(files["gripper_gap"], "gripper_gap", gripper=gripper,
+                                   max_age_days=DEFAULT_MAX_AGE_DAYS)
+        if hasattr(grip, "gap"):  # hardware.myarm.MyGripper
+            grip.gap = gap_cal
+        else:
+            grip.gap_calibration = gap_cal
         if world is not None:
             world.fixture = LoadCell()
         else:

@@ -265,7 +265,7 @@ def calibrate_gap(gripper: CalibratableGripper, readings, measure_gap_mm: Callab
 
 
 def calibrate_force(gripper: CalibratableGripper, currents_ma, measure_force_n: Callable[[GripperReading], float], *,
-                    gripper_name: str, source: str, f_max_n: float, min_gap_mm: float = 0.0,
+                    gripper_name: str, source: str, f_max_n: float, min_gap_mm: float = 10.0,
                     speed_fraction: float = 0.1, timeout_s: float = 60.0,
                     progress: Progress | None = None) -> Calibration:
     """Force calibration with a load cell between the jaws: for each current threshold, close

@@ -350,6 +350,7 @@ class SimGripper:
         self.world = world
         self.jaw_side_mm = world.jaw_mm
         self.gap_calibration = gap_calibration
+        self.open_reading, self.closed_reading = -115.0, 0.0  # the stock firmware's ends (hardware.myarm)
 
     def _current(self, force_n: float) -> float:
         t = self.world.truth

@@ -152,3 +152,23 @@ def test_stop_condition_comes_only_from_a_force_calibration(scene):
     with pytest.raises(CalibrationError):
         gap.stop_condition(10.0)
     assert isinstance(force.stop_condition(10.0), StopCondition)
+
+
+@pytest.mark.filterwarnings("ignore:'locale.getdefaultlocale':DeprecationWarning")
+def test_interactive_force_calibration_through_the_real_driver_on_its_fake():
+    """The load-cell values typed in while hardware.myarm.MyGripper holds on the fake's object."""
+    pytest.importorskip("pymycobot")
+    from hardware.fake_myarm import FakeMyArm, GripObject
+    from hardware.myarm import connect, dry_run_config
+
+    fake = FakeMyArm(top_speed_deg_s=1500.0, gripper_top_speed_per_s=1500.0)
+    _, gripper = connect(dry_run_config(poll_s=0.002, gripper_settle_s=0.01, gripper_ramp_per_s=600.0), fake=fake)
+    fake.grip_object = GripObject(contact_reading=-40.0, compliance=0.3, current_ma_per_unit=40.0)
+
+    def load_cell(reading):  # the operator reads the load cell: 1 N per 45 mA above 50 mA
+        return prompt_number(lambda q: f"{max(reading.current_ma - 50.0, 0.0) / 45.0:.2f}", "load cell", "N")
+
+    cal = calibrate_force(gripper, np.linspace(150, 500, 8), load_cell, gripper_name="G20", source="bench",
+                          f_max_n=7.5, speed_fraction=0.3, timeout_s=2.0)
+    assert cal.fit.increasing and len(cal.points) == 8
+    assert 150 < cal.extra["stop_current_ma"] < 500
