@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import json
 import importlib
+import json
 import math
 import statistics
 import time
@@ -27,17 +27,16 @@ import numpy as np
 from labcore.cli import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, err_console, progress_bar
 from labcore.geometry import parse_cavity
 from labcore.locations import GRIPPERS, LocationError, parse_group, parse_location
+from sim.fem import ConvergenceError
+from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
+from sim.mesh import MeshingError, MeshSettings
+from sim.simulator import FemSimulator
 
 from .bench_config import ConfigError, load_bench_config
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, calibrate_force, calibrate_gap, load_calibration, prompt_number
 from .interfaces import CalibrationError, DeviceMissing, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings, check_calibrations
 from .probe_record import ProbeRecorder
-from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
-from sim.fem import ConvergenceError
-from sim.mesh import MeshingError, MeshSettings
-from sim.simulator import FemSimulator
-
 from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
 
 GAP_POSITIONS = 14  # caliper points, evenly over the gripper's travel

@@ -30,7 +30,7 @@ from labcore.data import MeasurementLog
 from labcore.geometry import HALF_SIDE
 from labcore.locations import GRIPPERS, LocationGroup, parse_group
 
-from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, MonotoneFit, load_calibration
+from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, MonotoneFit
 from .interfaces import Bench, CalibrationError, HardwareError, LimitError, StopCondition
 
 AXES = "XYZ"
@@ -147,13 +147,6 @@ class RawLog:
 def raw_path_for(log_path: str | os.PathLike) -> Path:
     p = Path(log_path)
     return p.with_name(p.name + ".raw.jsonl")
-
-
-# -- calibrations -------------------------------------------------------------------------
-def require_calibrations(paths: dict, gripper_name: str, max_age_days: float) -> dict:
-    """Both gripper calibrations, loaded and checked (CalibrationError otherwise)."""
-    return {kind: load_calibration(paths.get(kind), kind, gripper=gripper_name, max_age_days=max_age_days)
-            for kind in ("gripper_gap", "gripper_force")}
 
 
 # -- the run ------------------------------------------------------------------------------
@@ -286,9 +279,10 @@ class ProbeRun:
             try:
                 rec = self.grasp(g, rep)
                 self._write(rec)
-            except Exception as exc:
+            except (Exception, KeyboardInterrupt) as exc:  # Ctrl-C too: the arm must stop
                 self._stop_all()
-                kind = "fault" if isinstance(exc, HardwareError) else f"error ({type(exc).__name__})"
+                kind = ("fault" if isinstance(exc, HardwareError) else "interrupted" if isinstance(exc, KeyboardInterrupt)
+                        else f"error ({type(exc).__name__})")
                 raise ProbeAborted(f"{g.name} repetition {rep}: {kind}: {exc}. The arm was stopped; {n_done} of {total} "
                                    f"grasps are logged in {self.log_path}. Run the same command again to resume."
                                    ) from exc

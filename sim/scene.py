@@ -149,7 +149,9 @@ class BenchScene:
         self._arm_idx = [self.joint_names.index(n) for n in ARM_JOINTS]
         self._finger_idx = [self.joint_names.index(n) for n in (FINGER_JOINT, FINGER_MIMIC_JOINT)
                             if n in self.joint_names]
-        self.pinocchio = robot.create_pinocchio_model()
+        with warnings.catch_warnings():  # pip has no working pinocchio: SAPIEN's built-in one is used
+            warnings.filterwarnings("ignore", message="pinnochio package is broken")
+            self.pinocchio = robot.create_pinocchio_model()
         self._tool_index = self.link_names.index(TOOL_LINK)
         lim = robot.get_qlimits()
         self.q_min = np.array([lim[i][0] for i in self._arm_idx])
