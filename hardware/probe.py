@@ -108,6 +108,15 @@ def plan_grasp(T_base_cube: np.ndarray, group: LocationGroup, gripper_name: str,
     return GraspPlan(group, T_grasp, T_above)
 
 
+def quarter_turn(R_base_cube: np.ndarray, axis: int) -> np.ndarray:
+    """The cube's orientation after a quarter turn about one of its horizontal axes that
+    makes ``axis`` horizontal (+90° about the first such axis): what the operator is asked to do."""
+    about = next(a for a in range(3) if a != axis and abs(R_base_cube[2, a]) < 0.5)
+    k = R_base_cube[:, about] / np.linalg.norm(R_base_cube[:, about])
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return (np.eye(3) + K + K @ K) @ R_base_cube  # Rodrigues at 90°
+
+
 def jaw_depths(gap_mm: float, T_base_tool: np.ndarray, T_base_cube: np.ndarray, axis: int) -> tuple[float, float]:
     """(depth₊, depth₋) in mm in the cube's frame: the jaw faces at ±gap/2 along the tool's
     closing axis (x), expressed along the cube's axis ``axis``."""

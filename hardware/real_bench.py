@@ -12,8 +12,10 @@ import json
 import numpy as np
 
 from .bench_config import BenchConfig
+from .cube_pose import TrackedCube
 from .gripper_calibration import load_calibration
 from .interfaces import Bench, CalibrationError, DeviceMissing
+from .probe import quarter_turn
 
 AXES = "XYZ"
 
@@ -64,20 +66,26 @@ def open_real_bench(cfg: BenchConfig, args):
     myarm, arm_cfg = _arm_config(cfg)
     arm, gripper = myarm.connect(arm_cfg, gap=cals["gripper_gap"])
     realsense = _module("hardware.realsense", "the RealSense camera")
-    tracking = _module("hardware.tracking", "the cube tracker")
     camera = realsense.RealSenseCamera(serial=cfg.camera_serial or None)
     T_base_cam = _hand_eye(cfg)
-    tracker = tracking.CubeTracker()
     bench = Bench(arm=arm, gripper=gripper, camera=camera, gripper_name=cfg.gripper, T_base_cam=T_base_cam,
                   calibrations=cals)
+    tracked = TrackedCube(camera, arm, gripper, T_base_cam, gripper.jaw_side_mm)
+    # the cube starts with its +Z face up and its +X face toward the camera's right (the tracker's
+    # default labelling); after each turn the operator is told which face goes where
+    state = {"R": None}
 
     def track() -> np.ndarray:
-        pose = tracker.track(camera.frame())
-        return T_base_cam @ pose.T_cam_cube
+        T = tracked()
+        state["R"] = T[:3, :3]
+        return T
 
     def reorient(axis: int) -> None:
-        input(f"turn the cube so that its ±{AXES[axis]} faces point sideways (not up/down), keep its labels, "
-              "then press Enter ")
-        tracker.reset()
+        R = quarter_turn(state["R"], axis)
+        up = int(np.argmax(np.abs(R[2])))
+        sign = "+" if R[2, up] > 0 else "-"
+        input(f"turn the cube a quarter turn so that its {sign}{AXES[up]} face is up (its ±{AXES[axis]} faces "
+              "then point sideways), on the same spot; then press Enter ")
+        tracked.expect(R)
 
     return bench, track, reorient, args.sample or "sample"

@@ -35,12 +35,14 @@ from sim.scene import BenchScene
 from sim.simulator import FemSimulator
 
 from . import render, safety
+from .probe import quarter_turn
 from .interfaces import (ArmLimits, Bench, GripperReading, HardwareError, Intrinsics, LimitError, MoveTimeout, RGBDFrame,
                          StopCondition)
 from .render import DepthNoise, d435_color_intrinsics
 
 CUBE_SIDE_MM = 2 * HALF_SIDE
 ENCODER_STEP_DEG = 360.0 / 4096
+COLLISION_TOLERANCE_M = 1e-4  # PhysX reports grazing contacts at ~0 separation: not a collision
 SNAP_MM = 2.0  # jaw centre within this of a location group: the FEM grasp of that group
 
 
@@ -198,9 +200,12 @@ class SimWorld:
         self.noise = noise or TwinNoise()
         self.rng = np.random.default_rng(seed)
         self.clock_s = 0.0
-        self.q = np.array([0.0, 0.3, -0.6, 0.0, 0.3, 0.0])  # a rest pose clear of the table
+        # home: the tool 0.25 m above the table over the cube's spot, pointing down, out of the
+        # camera's view (so the tracker's first frame sees the cube alone)
+        self.q = np.radians([0.0, -22.0, -40.0, 0.0, 73.0, -90.0])
         self.gap_mm = self.truth.gap_open_mm
-        self.T_base_cube = scene.cube_pose()
+        self.T_base_cube = scene.layout.cube_pose()  # a fresh bench: the cube on its spot
+        scene.set_cube_pose(self.T_base_cube)
         self.fixture: LoadCell | None = None  # a load cell between the jaws instead of the cube
         self.hold: _Hold | None = None
         self.listeners: list = []  # callables(world) after every motion sample (recording)
@@ -323,7 +328,8 @@ class SimArm:
         n = max(1, int(math.ceil(duration / self.sample_s)))
         for i in range(1, n + 1):
             q = q0 + (q_rad - q0) * (i / n)
-            hits = w.scene.collisions(q, w.gap_mm / 1000.0, ignore_cube=w.hold is not None)
+            hits = w.scene.collisions(q, w.gap_mm / 1000.0, ignore_cube=w.hold is not None,
+                                      margin_m=COLLISION_TOLERANCE_M)
             if hits:
                 self.stop()
                 a, b, sep = hits[0]
@@ -518,25 +524,14 @@ class SimBench(Bench):
     extras: dict = field(default_factory=dict)
 
     def reorient_cube(self, axis: int) -> None:
-        """The operator's move: put the cube so that ``axis`` is horizontal (turn it 90°
-        about a horizontal cube axis), on the same spot of the table."""
+        """The operator's move: turn the cube a quarter turn so that ``axis`` is horizontal,
+        on the same spot of the table (``hardware.probe.quarter_turn``)."""
         w = self.world
-        R = w.T_base_cube[:3, :3]
-        if abs(R[2, axis]) < 0.5:
+        if abs(w.T_base_cube[2, axis]) < 0.5:
             return
-        turn_about = next(a for a in range(3) if a != axis and abs(R[2, a]) < 0.5)
-        c = np.zeros(3)
-        c[turn_about] = 1.0
-        Rt = _axis_angle(R @ c, math.pi / 2) @ R
         T = w.scene.layout.cube_pose()
-        T[:3, :3] = Rt
+        T[:3, :3] = quarter_turn(w.T_base_cube[:3, :3], axis)
         w.place_cube(T)
-
-
-def _axis_angle(axis, angle) -> np.ndarray:
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
 
 
 def build_sim_bench(cube, gripper: str = "G20", *, truth: GripperTruth | None = None, noise: TwinNoise | None = None,

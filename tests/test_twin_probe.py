@@ -181,6 +181,23 @@ def test_the_twin_camera_sees_the_cube_where_it_is(scene):
     assert frame.depth_m.shape == (120, 212) and frame.color_bgr.dtype == np.uint8
 
 
+def test_probe_with_the_cube_tracked_on_rendered_frames(scene, calibrations, tmp_path):
+    """The bench's tracking path (hardware.cube_pose: tracker on RGB-D, jaws masked by FK) on
+    the twin's rendered frames, at half the D435's resolution to keep the test short."""
+    from hardware.cube_pose import TrackedCube
+    from hardware.render import d435_color_intrinsics
+    from hardware.twin import SimCamera
+
+    bench = _bench(scene, calibrations)
+    camera = SimCamera(bench.world, d435_color_intrinsics(424, 240))
+    tracked = TrackedCube(camera, bench.arm, bench.gripper, bench.T_base_cam, 20.0)
+    tracked.expect(bench.world.T_base_cube[:3, :3])
+    ProbeRun(bench, tracked, bench.reorient_cube, "S", tmp_path / "i.csv", ProbeSettings(repetitions=1)).run(["Y:center"])
+    d = load_measurements(tmp_path / "i.csv").set_index("location")["depth_mm"]
+    assert d["+Y:center"] == pytest.approx(1.0, abs=0.3) and d["-Y:center"] == pytest.approx(0.6, abs=0.3)
+    assert tracked.last.masked_faces  # the jaws' faces were left out of the fit
+
+
 # -- the commands ------------------------------------------------------------------------------
 def test_calibrate_then_probe_then_estimate_from_the_command_line(tmp_path, monkeypatch, capsys):
     from rerun.chunk import RrdReader

@@ -1,0 +1,328 @@
+"""What the bench commands do (``hardware.commands`` registers them with ``labcore.cli``):
+
+    probe (--sim CAVITY | --bench CONFIG) --gripper G20 --locations X:center,Y:center,Z:center
+          --repetitions 10 --out run.csv [--record run.rrd]
+    calibrate gripper [--sim | --bench CONFIG] [--gap | --force] [--out-dir calibrations]
+    calibrate hand-eye | camera …
+
+``--sim`` (the default for ``calibrate``) runs on the simulated twin (``hardware.twin``): the
+twin's gripper is drawn from ``--twin-seed`` (its hidden relations), the calibration file
+remembers the seed, and ``probe --sim`` refuses a calibration made on another twin gripper.
+The table ``probe`` writes is read by ``estimate`` and ``correct`` as it is.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import importlib
+import json
+import math
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from labcore.cli import EXIT_FAILURE, EXIT_OK, err_console, progress_bar
+from labcore.geometry import parse_cavity
+from labcore.locations import GRIPPERS, LocationError, parse_group, parse_location
+from sim.fem import ConvergenceError
+from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
+from sim.mesh import MeshingError, MeshSettings
+from sim.simulator import FemSimulator
+
+from .bench_config import ConfigError, load_bench_config
+from .cube_pose import TrackedCube
+from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, calibrate_force, calibrate_gap, load_calibration, prompt_number
+from .interfaces import CalibrationError, DeviceMissing, HardwareError
+from .probe import ProbeAborted, ProbeRun, ProbeSettings, check_calibrations
+from .probe_record import ProbeRecorder
+from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
+
+GAP_POSITIONS = 14  # caliper points, evenly over the gripper's travel
+FORCE_CURRENTS_MA = np.linspace(100.0, 700.0, 13)
+
+
+class UsageError(ValueError):
+    """Bad command-line input (exit code 2)."""
+
+
+# -- shared -----------------------------------------------------------------------------------
+def _groups(text: str) -> list:
+    out = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        try:
+            g = parse_location(part).group if part[0] in "+-" else parse_group(part)
+        except LocationError as exc:
+            raise UsageError(f"--locations: {exc}") from None
+        if g not in out:
+            out.append(g)
+    if not out:
+        raise UsageError("--locations is empty (e.g. X:center,Y:center,Z:center)")
+    return out
+
+
+def _gripper(name: str) -> str:
+    g = name.strip().upper()
+    if g not in GRIPPERS:
+        raise UsageError(f"--gripper must be one of {', '.join(GRIPPERS)}, got {name!r}")
+    return g
+
+
+def _noise(args) -> TwinNoise:
+    if args.no_noise:
+        noise = TwinNoise.off()
+    else:
+        noise = TwinNoise()
+    if args.pose_error:
+        try:
+            xyz = tuple(float(v) for v in args.pose_error.split(","))
+        except ValueError:
+            xyz = ()
+        if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
+            raise UsageError(f"--pose-error is the tracker's bias 'DX,DY,DZ' in mm (cube frame), got {args.pose_error!r}")
+        noise = TwinNoise(**{**noise.__dict__, "pose_error_mm": xyz})
+    return noise
+
+
+def _calibration_files(out_dir: str, gripper: str) -> dict:
+    d = Path(out_dir)
+    return {"gripper_gap": d / f"gripper_gap_{gripper}.json", "gripper_force": d / f"gripper_force_{gripper}.json"}
+
+
+def _bar_progress(total_hint: int, description: str):
+    """(callback, close): a rich bar (plain lines when stderr is not a terminal)."""
+    if err_console.is_terminal:
+        bar = progress_bar(total_hint, description)
+        bar.start()
+        task = bar.add_task(description, total=total_hint, item="")
+
+        def cb(done, total, label):
+            bar.update(task, completed=done, total=total, item=label)
+        return cb, bar.stop
+
+    def plain(done, total, label):
+        err_console.print(f"{description} [{done}/{total}] {label}", markup=False, highlight=False)
+    return plain, lambda: None
+
+
+# -- probe --------------------------------------------------------------------------------------
+def _sim_bench_for_probe(args, gripper: str):
+    try:
+        cavity = parse_cavity(args.sim)
+    except ValueError as exc:
+        raise UsageError(f"--sim: {exc}") from None
+    if not cavity.is_feasible(w_min=0.5):
+        raise UsageError(f"--sim {args.sim}: the cavity does not fit in the 50 mm cube (walls under 0.5 mm)")
+    if not (math.isfinite(args.mesh_scale) and 0.25 <= args.mesh_scale <= 8):
+        raise UsageError(f"--mesh-scale must be between 0.25 and 8, got {args.mesh_scale}")
+    fem = FemSimulator(settings=MeshSettings().scaled(args.mesh_scale), cache=args.cache_dir or True)
+    cube = FemCube(cavity, gripper, fem, with_fields=bool(args.record))
+    files = _calibration_files(args.calibrations, gripper)
+    cals = {k: load_calibration(p, k, gripper=gripper, max_age_days=args.max_calibration_age) for k, p in files.items()}
+    for kind, cal in cals.items():
+        if cal.source != "twin" or int(cal.extra.get("twin_seed", -1)) != args.twin_seed:
+            raise CalibrationError(f"{files[kind]} was made on {cal.source} gripper (twin seed "
+                                   f"{cal.extra.get('twin_seed')}), not on this twin (seed {args.twin_seed}): "
+                                   f"run `python -m labcore calibrate gripper --twin-seed {args.twin_seed}`")
+    bench = build_sim_bench(cube, gripper, truth=GripperTruth.drawn(args.twin_seed), noise=_noise(args),
+                            seed=args.seed, gap_calibration=cals["gripper_gap"])
+    bench.calibrations = cals
+    return bench, cube, cavity
+
+
+def _sim_tracking(bench, how: str):
+    """(track, reorient) on the twin: the tracker stand-in (true pose + tracker noise), or the
+    real tracking code on rendered frames (``images``: a few seconds per grasp here)."""
+    if how == "twin":
+        return bench.tracker.cube_pose, bench.reorient_cube
+    tracked = TrackedCube(bench.camera, bench.arm, bench.gripper, bench.T_base_cam, bench.gripper.jaw_side_mm)
+    tracked.expect(bench.world.T_base_cube[:3, :3])  # the operator knows how the cube was put down
+
+    def reorient(axis: int) -> None:
+        bench.reorient_cube(axis)
+        tracked.expect(bench.world.T_base_cube[:3, :3])
+    return tracked, reorient
+
+
+def _prefetch_fem(cube, groups) -> None:
+    """Solve (or read from the cache) the hidden cube's FEM grasps before the arm moves."""
+    cb, close = _bar_progress(len(groups), "FEM cube")
+    try:
+        for i, g in enumerate(groups):
+            t0 = time.perf_counter()
+            try:
+                a = cube.answer(g)
+            except (ConvergenceError, MeshingError) as exc:
+                raise HardwareError(f"twin: the FEM cube has no answer for {g.name}: {exc}") from exc
+            cb(i + 1, len(groups), f"{g.name}: {a.depth_plus_mm:.2f}/{a.depth_minus_mm:.2f} mm "
+                                   f"({time.perf_counter() - t0:.1f} s)")
+            if a.extrapolated:
+                err_console.print(f"warning: {g.name}: F_MAX lies beyond the FEM's stable range; the twin's depths "
+                                  "there are extrapolated (sim.grasp)", markup=False, highlight=False)
+    finally:
+        close()
+
+
+def cmd_probe(args) -> int:
+    gripper = _gripper(args.gripper)
+    groups = _groups(args.locations)
+    if args.repetitions < 1:
+        raise UsageError(f"--repetitions must be ≥ 1, got {args.repetitions}")
+    settings = ProbeSettings(repetitions=args.repetitions, max_calibration_age_days=args.max_calibration_age)
+    if args.bench:
+        from .real_bench import open_real_bench  # drivers (pymycobot, pyrealsense2) only here
+
+        bench, track, reorient, sample = open_real_bench(load_bench_config(args.bench), args)
+        cube = None
+    else:
+        bench, cube, cavity = _sim_bench_for_probe(args, gripper)
+        track, reorient = _sim_tracking(bench, args.tracking)
+        sample = args.sample or args.sim
+        _prefetch_fem(cube, groups)
+    check_calibrations(bench, settings)
+    recorder = None
+    if args.record:
+        scene = bench.world.scene if cube is not None else None
+        lay = scene.layout if scene is not None else None
+        table = None if lay is None else ([*lay.table_center_xy_m, lay.table_z_m - lay.table_size_m[2] / 2],
+                                          [v / 2 for v in lay.table_size_m])
+        link_poses = scene.link_poses if scene is not None else _real_link_poses(bench)
+        recorder = ProbeRecorder(args.record, link_poses, GRIPPERS[gripper].jaw_mm, table=table, sample=sample)
+        if cube is not None:
+            bench.world.listeners.append(recorder.world_listener)
+    cb, close = _bar_progress(len(groups) * args.repetitions, "probe")
+    run = ProbeRun(bench, track, reorient, sample, Path(args.out), settings, progress=cb, recorder=recorder)
+    try:
+        run.run(groups)
+    except ProbeAborted as exc:
+        err_console.print(f"error: {exc}", markup=False, highlight=False)
+        return EXIT_FAILURE
+    finally:
+        close()
+        if recorder is not None:
+            recorder.close()
+    _print_probe_summary(run, groups)
+    return EXIT_OK
+
+
+def _real_link_poses(bench):
+    """Link poses of the real arm from its URDF kinematics (hardware.kinematics), fingers at the gap."""
+    kin = bench.arm.kinematics
+    return lambda q, gap_m: kin.link_poses(q, {FINGER_JOINT: finger_q_for_gap_m(gap_m)})
+
+
+def _print_probe_summary(run: ProbeRun, groups) -> None:
+    df = run.log.readings()
+    for g in groups:
+        for sign in "+-":
+            d = df[df["location"] == sign + g.name]["depth_mm"].astype(float)
+            if len(d):
+                err_console.print(f"{sign}{g.name}: median {d.median():.3f} mm, std {d.std(ddof=1) if len(d) > 1 else 0:.3f} "
+                                  f"mm over {len(d)}", markup=False, highlight=False)
+    if run.grasp_seconds:
+        err_console.print(f"{len(run.grasp_seconds)} grasps, {statistics.mean(run.grasp_seconds):.3f} s per grasp "
+                          f"(wall time, FEM cached); table: {run.log_path}", markup=False, highlight=False)
+
+
+# -- calibrate ------------------------------------------------------------------------------
+def _twin_for_calibration(args, gripper: str):
+    bench = build_sim_bench(None, gripper, truth=GripperTruth.drawn(args.twin_seed), noise=TwinNoise(), seed=args.seed)
+    return bench
+
+
+def cmd_calibrate(args) -> int:
+    if args.what == "gripper":
+        return _calibrate_gripper(args)
+    if args.what == "camera":
+        return _calibrate_camera(args)
+    try:
+        handeye = importlib.import_module("hardware.handeye")
+    except ImportError as exc:
+        raise DeviceMissing(f"calibrate {args.what} needs hardware.handeye (the camera calibrations), which failed "
+                            f"to import: {exc}") from None
+    return handeye.run_command(args)
+
+
+def _calibrate_camera(args) -> int:
+    """The camera's intrinsics and depth scale, as the device reports them (the D435i is
+    factory-calibrated), written with the date: the twin's camera, or the real one."""
+    if args.bench:
+        cfg = load_bench_config(args.bench)
+        realsense = importlib.import_module("hardware.realsense")
+        cam = realsense.RealSenseCamera(serial=cfg.camera_serial or None)
+        try:
+            frame = cam.frame()
+            depth_scale = float(getattr(cam, "depth_scale_m", math.nan))
+        finally:
+            cam.close()
+        source, T_base_cam = "bench", None
+    else:
+        bench = build_sim_bench(None, _gripper(args.gripper), seed=args.seed)
+        frame, source = bench.camera.frame(), "twin"
+        depth_scale, T_base_cam = 0.001, bench.camera.T_base_cam.tolist()
+    k = frame.intrinsics
+    valid = float((frame.depth_m > 0).mean())
+    out = {"schema": "cavitylab.camera", "version": 1, "kind": "camera", "date": _now_iso(), "source": source,
+           "intrinsics": {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "ppx": k.ppx, "ppy": k.ppy,
+                          "coeffs": list(k.coeffs)},
+           "depth_scale_m": depth_scale, "valid_depth_fraction": valid, "T_base_cam_nominal": T_base_cam}
+    path = Path(args.out_dir) / "camera.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    print(f"camera: {k.width}x{k.height}, fx {k.fx:.1f} px, {100 * valid:.0f} % valid depth -> {path}")
+    return EXIT_OK
+
+
+def _now_iso() -> str:
+    return dt.datetime.now(dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def _calibrate_gripper(args) -> int:
+    gripper = _gripper(args.gripper)
+    files = _calibration_files(args.out_dir, gripper)
+    do_gap, do_force = (not args.force_only), (not args.gap_only)
+    if args.bench:
+        from .real_bench import open_real_gripper
+
+        grip = open_real_gripper(load_bench_config(args.bench))
+        measure_gap = lambda r: prompt_number(input, f"caliper gap between the jaws at reading {r.joint_reading:.2f}", "mm")  # noqa: E731
+        measure_force = lambda r: prompt_number(input, f"load-cell force at {r.current_ma:.0f} mA", "N")  # noqa: E731
+        source, extra, world = "bench", {}, None
+    else:
+        bench = _twin_for_calibration(args, gripper)
+        world, grip = bench.world, bench.gripper
+        measure_gap, measure_force = sim_caliper(world), sim_load_cell(world)
+        source, extra = "twin", {"twin_seed": args.twin_seed}
+    if do_gap:
+        readings = np.linspace(grip.open_reading, grip.closed_reading, GAP_POSITIONS)
+        cb, close = _bar_progress(len(readings), "gap calibration")
+        try:
+            gap = calibrate_gap(grip, readings, measure_gap, gripper_name=gripper, source=source, progress=cb)
+        finally:
+            close()
+        gap.extra.update(extra)
+        gap.write(files["gripper_gap"])
+        print(f"gap calibration: {len(gap.points)} points, rms residual {gap.rms_residual:.3f} mm -> {files['gripper_gap']}")
+    if do_force:
+        gap_cal = load_calibration(files["gripper_gap"], "gripper_gap", gripper=gripper,
+                                   max_age_days=DEFAULT_MAX_AGE_DAYS)
+        if hasattr(grip, "gap"):  # hardware.myarm.MyGripper
+            grip.gap = gap_cal
+        else:
+            grip.gap_calibration = gap_cal
+        if world is not None:
+            world.fixture = LoadCell()
+        else:
+            input("put the load cell between the jaws, then press Enter ")
+        cb, close = _bar_progress(len(FORCE_CURRENTS_MA), "force calibration")
+        try:
+            force = calibrate_force(grip, FORCE_CURRENTS_MA, measure_force, gripper_name=gripper, source=source,
+                                    f_max_n=GRIPPERS[gripper].f_max_n, progress=cb)
+        finally:
+            close()
+        force.extra.update(extra)
+        force.write(files["gripper_force"])
+        print(f"force calibration: {len(force.points)} points, rms residual {force.rms_residual:.3f} N, stop at "
+              f"{force.extra['stop_current_ma']:.1f} mA for {GRIPPERS[gripper].f_max_n:g} N -> {files['gripper_force']}")
+    return EXIT_OK
