@@ -18,6 +18,7 @@ code against the byte-level fake (``hardware.fake_myarm``) for tests and dry run
 
 from __future__ import annotations
 
+import functools
 import importlib
 import math
 import os
@@ -94,7 +95,9 @@ class MyArmConfig:
     workspace_min_m: tuple[float, float, float] = safety.DEFAULT_WORKSPACE_MIN_M
     workspace_max_m: tuple[float, float, float] = safety.DEFAULT_WORKSPACE_MAX_M
     max_speed_fraction: float = safety.DEFAULT_MAX_SPEED_FRACTION
-    tolerance_deg: float = 1.0  # a move is done when every joint is this close
+    link_min_z_m: float = 0.01  # elbow, wrist and gripper origins above the table
+    tolerance_deg: float = 0.5  # a move is done when every joint is this close to its target
+    settle_deg: float = 0.2  # ... and moved less than this since the last poll (encoder: 0.088°)
     gripper_tolerance: float = 1.0  # gripper units (degrees or 0..100)
     poll_s: float = 0.02
     max_current_ma: float | None = None  # over-current trip per servo; default: its protect current
@@ -108,7 +111,7 @@ class MyArmConfig:
             raise ValueError(f"firmware must be one of {sorted(FIRMWARES)}, got {self.firmware!r}")
         if self.gripper not in GRIPPERS_MM:
             raise ValueError(f"gripper must be one of {sorted(GRIPPERS_MM)}, got {self.gripper!r}")
-        for name in ("tolerance_deg", "gripper_tolerance", "poll_s", "gripper_ramp_per_s"):
+        for name in ("tolerance_deg", "settle_deg", "gripper_tolerance", "poll_s", "gripper_ramp_per_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
@@ -170,16 +173,16 @@ class _Link:
         return float(self._reply("get_gripper_value"))
 
     def send_joints(self, deg, speed: int) -> None:
-        deg = [round(float(v), 2) for v in deg]
+        deg = [_wire_deg(v) for v in deg]
         if self.firmware == "stock":
             hold = self.gripper_hold if self.gripper_hold is not None else self.gripper_reading()
-            self._call("set_joints_angle", deg + [round(hold, 2)], speed)
+            self._call("set_joints_angle", deg + [_wire_deg(hold)], speed)
         else:
             self._call("write_angles", deg, speed)
 
     def send_gripper(self, reading: float, speed: int) -> None:
         if self.firmware == "stock":
-            self._call("set_joint_angle", 7, round(float(reading), 2), speed)
+            self._call("set_joint_angle", 7, _wire_deg(reading), speed)
         else:
             self._call("set_gripper_value", int(round(reading)), speed)
         self.gripper_hold = float(reading)
@@ -202,6 +205,36 @@ class _Link:
     def powered(self) -> bool:
         what = "get_robot_power_status" if self.firmware == "stock" else "is_powered_on"
         return self._reply(what) == 1
+
+
+def _stops_on_escape(method):
+    """Anything but our own errors (whose raiser stopped the arm, or sent nothing) escaping a
+    move, a Ctrl-C during its wait above all, stops the arm before it propagates: the servos
+    would otherwise carry on to the target."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except HardwareError:
+            raise
+        except BaseException:
+            self._stop_note()
+            raise
+
+    return wrapper
+
+
+def _wire_deg(deg: float) -> float:
+    """pymycobot encodes int(angle * 100), truncating towards zero (so 65.99 can go out as
+    65.98); the float nearest the 0.01° count, nudged by an ulp or two away from zero where
+    needed, makes the truncation land on that count (and never past a firmware limit)."""
+    counts = round(float(deg) * 100)
+    value = counts / 100
+    away = math.copysign(math.inf, counts)
+    while int(value * 100) != counts:  # one or two ulps away from zero; exact values stay exact
+        value = math.nextafter(value, away)
+    return value
 
 
 def _status_bits(value) -> list[int]:
@@ -249,7 +282,8 @@ class MyArm:
         fw_lo, fw_hi = config.joint_map.limits_rad(*safety.FIRMWARE_LIMITS_DEG[config.firmware])
         self.limits: ArmLimits = safety.make_limits(
             kinematics, fw_lo, fw_hi, workspace_min_m=config.workspace_min_m,
-            workspace_max_m=config.workspace_max_m, max_speed_fraction=config.max_speed_fraction)
+            workspace_max_m=config.workspace_max_m, max_speed_fraction=config.max_speed_fraction,
+            link_min_z_m=config.link_min_z_m)
 
     def joint_positions_rad(self) -> np.ndarray:
         deg = self._guarded(self.link.joints_deg)
@@ -262,16 +296,19 @@ class MyArm:
     def tool_pose(self) -> np.ndarray:
         return self.kinematics.fk(self.joint_positions_rad())
 
+    @_stops_on_escape
     def move_joints(self, q_rad, *, speed_fraction: float, timeout_s: float) -> None:
         speed = safety.check_speed(self.limits, speed_fraction)
         timeout_s = safety.check_timeout(timeout_s)
         q = safety.check_joints(self.limits, q_rad)  # before any byte goes out
         safety.check_tool_position(self.limits, self.kinematics.fk(q)[:3, 3], "tool centre at the target")
+        safety.check_clearance(self.limits, self.kinematics, q)
         safety.check_path(self.limits, self.kinematics, self.joint_positions_rad(), q)
         target_deg = self.config.joint_map.to_deg(q)
         self._guarded(self.link.send_joints, target_deg, _speed_percent(speed))
         self._wait(target_deg, timeout_s)
 
+    @_stops_on_escape
     def move_tool(self, T_base_tool, *, speed_fraction: float, timeout_s: float) -> None:
         T = np.asarray(T_base_tool, float)
         if T.shape != (4, 4):
@@ -304,14 +341,18 @@ class MyArm:
             raise HardwareError(f"{exc}; {self._stop_note()}") from exc
 
     def _wait(self, target_deg: np.ndarray, timeout_s: float) -> None:
-        """Poll until every joint is within tolerance; faults and the timeout stop the arm."""
+        """Poll until every joint is within tolerance and settled; faults and the timeout stop
+        the arm."""
         t0 = time.monotonic()
+        previous = None
         while True:
             self.watchdog.check(self._stop_note)
             deg = self.config.joint_map.to_deg(self.joint_positions_rad())
             err = deg - target_deg
-            if np.all(np.abs(err) <= self.config.tolerance_deg):
+            settled = previous is not None and np.all(np.abs(deg - previous) <= self.config.settle_deg)
+            if settled and np.all(np.abs(err) <= self.config.tolerance_deg):
                 return
+            previous = deg
             if time.monotonic() - t0 > timeout_s:
                 i = int(np.argmax(np.abs(err)))
                 raise MoveTimeout(f"{safety.joint_label(i)} did not reach {target_deg[i]:.2f}° within "
@@ -348,6 +389,7 @@ class MyGripper:
         return self.move_to_reading(self.open_reading, speed_fraction=self.config.max_speed_fraction,
                                     timeout_s=timeout_s)
 
+    @_stops_on_escape
     def move_to_reading(self, reading: float, *, speed_fraction: float, timeout_s: float) -> GripperReading:
         lo, hi = sorted((self.open_reading, self.closed_reading))
         if not (math.isfinite(reading) and lo <= reading <= hi):
@@ -366,6 +408,7 @@ class MyGripper:
                                   f"{r.joint_reading:.2f} (current {r.current_ma:.0f} mA); {self._stop_note()}")
             time.sleep(self.config.poll_s)
 
+    @_stops_on_escape
     def close_until(self, stop: StopCondition, *, speed_fraction: float, timeout_s: float) -> GripperReading:
         """Ramp the commanded reading towards the minimum gap at the speed; at the first poll
         where the current reaches the threshold (or the gap the minimum) stop ramping, so the
