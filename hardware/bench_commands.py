@@ -31,6 +31,7 @@ from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
 from sim.mesh import MeshingError, MeshSettings
 from sim.simulator import FemSimulator
 
+from . import handeye
 from .bench_config import ConfigError, load_bench_config
 from .cube_pose import TrackedCube
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, calibrate_force, calibrate_gap, load_calibration, prompt_number
@@ -236,12 +237,62 @@ def cmd_calibrate(args) -> int:
         return _calibrate_gripper(args)
     if args.what == "camera":
         return _calibrate_camera(args)
+    return _calibrate_hand_eye(args)
+
+
+def board_mount(spec: handeye.BoardSpec) -> np.ndarray:
+    """T_tool_board: the board held by the jaws, centred 30 mm beyond the tool centre, its
+    printed side facing out along the tool's z (away from the hand)."""
+    T = np.diag([1.0, -1.0, -1.0, 1.0])  # the board's −z (its printed side) along the tool's +z
+    w, h = spec.size_m
+    T[:3, 3] = [-w / 2, h / 2, 0.03]
+    return T
+
+
+def _calibrate_hand_eye(args) -> int:
+    """Eye-to-hand with the ChArUco board in the gripper (``hardware.handeye``): poses chosen
+    for conditioning and reachability, visited, solved, written with residuals."""
+    spec = handeye.BoardSpec()
+    mount = board_mount(spec)
+    out = Path(args.out_dir) / "hand_eye.json"
+    if args.bench:
+        from .real_bench import open_real_arm_and_camera
+
+        arm, camera, reachable = open_real_arm_and_camera(load_bench_config(args.bench))
+        intrinsics = camera.frame().intrinsics
+        view = handeye.detect_board(camera.frame().color_bgr, intrinsics, spec)
+        if view is None:
+            raise CalibrationError("the board is not in view: put the arm where the camera sees the board, then "
+                                   "run again (its first view gives the rough camera pose)")
+        guess, truth = handeye.rough_camera_pose(arm.tool_pose(), view, mount), None
+    else:
+        bench = build_sim_bench(None, _gripper(args.gripper), truth=GripperTruth.drawn(args.twin_seed), seed=args.seed)
+        bench.world.remove_cube()
+        bench.world.gap_mm = 30.0  # the jaws hold the board's edge
+        bench.world.carried.append(lambda T: [spec.scene_object(T @ mount)])
+        arm, camera, reachable = bench.arm, bench.camera, bench.arm.reachable
+        intrinsics, truth = camera.intrinsics, camera.T_base_cam
+        rng = np.random.default_rng(args.seed)
+        guess = truth.copy()  # a rough guess, 2° and 20 mm off (as from one view)
+        guess[:3, 3] += rng.normal(0, 0.02 / np.sqrt(3), 3)
+    n = 15
+    # the board 0.28-0.5 m from the camera: where the m750 can hold it facing a camera that
+    # looks at the cube from 0.5 m (farther poses are mostly out of the arm's reach)
+    poses = handeye.choose_poses(guess, mount, intrinsics, reachable, spec=spec, n=n, distance_m=(0.28, 0.50))
+    cb, close = _bar_progress(n, "hand-eye poses")
     try:
-        handeye = importlib.import_module("hardware.handeye")
-    except ImportError as exc:
-        raise DeviceMissing(f"calibrate {args.what} needs hardware.handeye (the camera calibrations), which failed "
-                            f"to import: {exc}") from None
-    return handeye.run_command(args)
+        samples = handeye.collect_samples(arm, camera, poses, intrinsics, spec, settle_s=0.5 if args.bench else 0.0,
+                                          on_view=lambda k, frame, view: cb(k + 1, n, "board" if view else "no board"))
+    finally:
+        close()
+    result = handeye.calibrate(samples, intrinsics, spec)
+    handeye.write_calibration(out, result, samples, intrinsics, spec)
+    print(f"hand-eye: {result.summary()} -> {out}")
+    if truth is not None:
+        err_deg = handeye.rotation_deg(result.T_base_cam, truth)
+        err_mm = float(np.linalg.norm(result.T_base_cam[:3, 3] - truth[:3, 3]) * 1000)
+        print(f"against the twin's true camera pose: {err_deg:.3f}° and {err_mm:.2f} mm")
+    return EXIT_OK
 
 
 def _calibrate_camera(args) -> int:

@@ -49,15 +49,30 @@ def open_real_gripper(cfg: BenchConfig):
     return myarm.connect(arm_cfg)[1]
 
 
+def open_real_arm_and_camera(cfg: BenchConfig):
+    """(arm, camera, reachable) for the hand-eye calibration: reachable = our IK within the
+    limits (``hardware.kinematics``)."""
+    myarm, arm_cfg = _arm_config(cfg)
+    arm, _ = myarm.connect(arm_cfg)
+    realsense = _module("hardware.realsense", "the RealSense camera")
+    camera = realsense.RealSenseCamera(serial=cfg.camera_serial or None)
+    kinematics = _module("hardware.kinematics", "the arm's kinematics")
+
+    def reachable(T) -> bool:
+        try:
+            arm.kinematics.ik(T, arm.joint_positions_rad())
+        except kinematics.Unreachable:
+            return False
+        return True
+    return arm, camera, reachable
+
+
 def _hand_eye(cfg: BenchConfig) -> np.ndarray:
-    if cfg.hand_eye_calibration is None or not cfg.hand_eye_calibration.exists():
+    if cfg.hand_eye_calibration is None:
         raise CalibrationError(f"{cfg.path}: no hand-eye calibration ([calibration] hand_eye): run "
                                "`python -m labcore calibrate hand-eye --bench CONFIG` first")
-    d = json.loads(cfg.hand_eye_calibration.read_text())
-    try:
-        return np.asarray(d["T_base_cam"], float).reshape(4, 4)
-    except (KeyError, ValueError) as exc:
-        raise CalibrationError(f"{cfg.hand_eye_calibration}: no 4 × 4 T_base_cam in it ({exc})") from None
+    handeye = _module("hardware.handeye", "the hand-eye calibration")
+    return handeye.load_calibration(cfg.hand_eye_calibration, max_age_days=cfg.max_calibration_age_days)[0]
 
 
 def open_real_bench(cfg: BenchConfig, args):

@@ -210,6 +210,8 @@ class SimWorld:
         self.hold: _Hold | None = None
         self.listeners: list = []  # callables(world) after every motion sample (recording)
         self.faults: dict[str, int] = {}  # test hook: {"move": n} fails the n-th next move
+        self.carried: list = []  # callables T_base_tool -> [SceneObject] held by the gripper (a board)
+        self.cube_present = True
         scene.set_state(self.q, self.gap_mm / 1000)
 
     # -- helpers ----------------------------------------------------------------------------
@@ -225,11 +227,20 @@ class SimWorld:
         self.T_base_cube = np.asarray(T_base_cube, float)
         self.scene.set_cube_pose(self.T_base_cube)
 
+    def remove_cube(self) -> None:
+        """The operator clears the table (e.g. for the hand-eye calibration)."""
+        self.cube_present = False
+        far = np.eye(4)
+        far[:3, 3] = (10.0, 10.0, 10.0)
+        self.scene.set_cube_pose(far)
+
     def jaw_target(self):
         """What lies between the jaws: (contact gap mm, stiffness or None, group, sign of the
         tool's closing axis along the cube's A), or None when nothing does."""
         if self.fixture is not None:
             return self.fixture.width_mm, self.fixture.stiffness_n_per_mm, None, 1
+        if not self.cube_present:
+            return None
         T_cube_tool = np.linalg.inv(self.T_base_cube) @ self.tool_pose()
         x_c = T_cube_tool[:3, 0]  # the closing axis in the cube frame
         p = T_cube_tool[:3, 3] * 1000.0
@@ -338,6 +349,18 @@ class SimArm:
             w.q = q
             w.clock_s += duration / n
             w.emit()
+
+    def reachable(self, T_base_tool) -> bool:
+        """An IK solution within the limits and the workspace box, free of collisions."""
+        w = self.world
+        q = w.scene.inverse_kinematics(np.asarray(T_base_tool, float), w.q)
+        if q is None:
+            return False
+        try:
+            self._check(q, self.limits.max_speed_fraction)
+        except LimitError:
+            return False
+        return not w.scene.collisions(q, w.gap_mm / 1000.0, margin_m=COLLISION_TOLERANCE_M)
 
     def move_tool(self, T_base_tool, *, speed_fraction: float, timeout_s: float) -> None:
         q = self.world.scene.inverse_kinematics(np.asarray(T_base_tool, float), self.world.q)
@@ -500,8 +523,13 @@ class SimCamera:
         T_table[2, 3] = w.scene.layout.table_z_m
         tab = render.table()
         tab.T_world_obj = T_table @ tab.T_world_obj
-        return [tab, render.cube(w.T_base_cube, CUBE_SIDE_MM / 1000.0),
-                *render.jaw_pair(w.tool_pose(), w.gap_mm / 1000.0, face_m=side)]
+        T_tool = w.tool_pose()
+        objects = [tab, *render.jaw_pair(T_tool, w.gap_mm / 1000.0, face_m=side)]
+        if w.cube_present:
+            objects.append(render.cube(w.T_base_cube, CUBE_SIDE_MM / 1000.0))
+        for carried in w.carried:
+            objects += list(carried(T_tool))
+        return objects
 
     def frame(self, *, timeout_s: float = 2.0) -> RGBDFrame:
         if self.use_sapien:
