@@ -36,7 +36,7 @@ from .bench_config import ConfigError, load_bench_config
 from .cube_pose import TrackedCube
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, calibrate_force, calibrate_gap, load_calibration, prompt_number
 from .interfaces import CalibrationError, DeviceMissing, HardwareError
-from .probe import ProbeAborted, ProbeRun, ProbeSettings, check_calibrations
+from .probe import ProbeAborted, ProbeRun, ProbeSettings
 from .probe_record import ProbeRecorder
 from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
 
@@ -181,7 +181,6 @@ def cmd_probe(args) -> int:
         track, reorient = _sim_tracking(bench, args.tracking)
         sample = args.sample or args.sim
         _prefetch_fem(cube, groups)
-    check_calibrations(bench, settings)
     recorder = None
     if args.record:
         scene = bench.world.scene if cube is not None else None

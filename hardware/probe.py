@@ -278,6 +278,7 @@ class ProbeRun:
 
     def run(self, groups) -> list[dict]:
         groups = [parse_group(g) if isinstance(g, str) else g for g in groups]
+        check_calibrations(self.bench, self.settings)  # before anything moves
         finished = self._resume(groups)
         todo = [(g, r) for g in groups for r in range(1, self.settings.repetitions + 1) if (g.name, r) not in finished]
         total, n_done = len(groups) * self.settings.repetitions, len(finished)

@@ -125,11 +125,16 @@ def test_a_fault_stops_the_arm_and_the_run_resumes_where_it_stopped(scene, calib
     assert rep2 == pytest.approx(raw[1]["depth_minus_mm"])
 
 
-def test_probing_refuses_missing_or_stale_calibrations(scene, calibrations):
+def test_probing_refuses_missing_or_stale_calibrations(scene, calibrations, tmp_path):
     bench = _bench(scene, calibrations)
     bench.calibrations = {"gripper_gap": calibrations["gripper_gap"]}
     with pytest.raises(CalibrationError, match="no gripper_force calibration"):
         check_calibrations(bench, ProbeSettings())
+    moves = []
+    bench.world.listeners.append(lambda w: moves.append(1))
+    with pytest.raises(CalibrationError, match="no gripper_force calibration"):  # the run refuses too
+        ProbeRun(bench, bench.tracker.cube_pose, bench.reorient_cube, "S", tmp_path / "c.csv").run(["X:center"])
+    assert not moves
     old = calibrations["gripper_force"]
     stale = type(old)(**{**old.__dict__, "date": old.date - dt.timedelta(days=40)})
     bench.calibrations = {**calibrations, "gripper_force": stale}
