@@ -248,11 +248,34 @@ def board_mount(spec: handeye.BoardSpec) -> np.ndarray:
     return T
 
 
-def _calibrate_hand_eye(args) -> int:
-    """Eye-to-hand with the ChArUco board in the gripper (``hardware.handeye``): poses chosen
-    for conditioning and reachability, visited, solved, written with residuals."""
-    spec = handeye.BoardSpec()
+def twin_for_hand_eye(gripper: str, spec: handeye.BoardSpec, *, twin_seed: int = 0, seed: int = 1, scene=None):
+    """The twin ready for the hand-eye calibration: the table cleared, the board in the jaws."""
+    bench = build_sim_bench(None, gripper, truth=GripperTruth.drawn(twin_seed), seed=seed, scene=scene)
+    bench.world.remove_cube()
+    bench.world.gap_mm = 30.0  # the jaws hold the board's edge
     mount = board_mount(spec)
+    bench.world.carried.append(lambda T: [spec.scene_object(T @ mount)])
+    return bench
+
+
+def hand_eye(arm, camera, intrinsics, guess, reachable, out: Path, spec: handeye.BoardSpec, *, n: int = 15,
+             settle_s: float = 0.0, progress=None):
+    """Choose the poses, visit them, solve, write the file (``hardware.handeye``)."""
+    # the board 0.28-0.5 m from the camera: where the m750 can hold it facing a camera that
+    # looks at the cube from 0.5 m (farther poses are mostly out of the arm's reach)
+    poses = handeye.choose_poses(guess, board_mount(spec), intrinsics, reachable, spec=spec, n=n,
+                                 distance_m=(0.28, 0.50))
+    on_view = None if progress is None else (lambda k, frame, view: progress(k + 1, n, "board" if view else "no board"))
+    samples = handeye.collect_samples(arm, camera, poses, intrinsics, spec, settle_s=settle_s, on_view=on_view)
+    result = handeye.calibrate(samples, intrinsics, spec)
+    handeye.write_calibration(out, result, samples, intrinsics, spec)
+    return result
+
+
+def _calibrate_hand_eye(args) -> int:
+    """Eye-to-hand with the ChArUco board in the gripper: poses chosen for conditioning and
+    reachability, visited, solved, written with residuals."""
+    spec = handeye.BoardSpec()
     out = Path(args.out_dir) / "hand_eye.json"
     if args.bench:
         from .real_bench import open_real_arm_and_camera
@@ -263,29 +286,19 @@ def _calibrate_hand_eye(args) -> int:
         if view is None:
             raise CalibrationError("the board is not in view: put the arm where the camera sees the board, then "
                                    "run again (its first view gives the rough camera pose)")
-        guess, truth = handeye.rough_camera_pose(arm.tool_pose(), view, mount), None
+        guess, truth = handeye.rough_camera_pose(arm.tool_pose(), view, board_mount(spec)), None
     else:
-        bench = build_sim_bench(None, _gripper(args.gripper), truth=GripperTruth.drawn(args.twin_seed), seed=args.seed)
-        bench.world.remove_cube()
-        bench.world.gap_mm = 30.0  # the jaws hold the board's edge
-        bench.world.carried.append(lambda T: [spec.scene_object(T @ mount)])
+        bench = twin_for_hand_eye(_gripper(args.gripper), spec, twin_seed=args.twin_seed, seed=args.seed)
         arm, camera, reachable = bench.arm, bench.camera, bench.arm.reachable
         intrinsics, truth = camera.intrinsics, camera.T_base_cam
-        rng = np.random.default_rng(args.seed)
-        guess = truth.copy()  # a rough guess, 2° and 20 mm off (as from one view)
-        guess[:3, 3] += rng.normal(0, 0.02 / np.sqrt(3), 3)
-    n = 15
-    # the board 0.28-0.5 m from the camera: where the m750 can hold it facing a camera that
-    # looks at the cube from 0.5 m (farther poses are mostly out of the arm's reach)
-    poses = handeye.choose_poses(guess, mount, intrinsics, reachable, spec=spec, n=n, distance_m=(0.28, 0.50))
-    cb, close = _bar_progress(n, "hand-eye poses")
+        guess = truth.copy()  # a rough guess, ~20 mm off (as from one view)
+        guess[:3, 3] += np.random.default_rng(args.seed).normal(0, 0.02 / np.sqrt(3), 3)
+    cb, close = _bar_progress(15, "hand-eye poses")
     try:
-        samples = handeye.collect_samples(arm, camera, poses, intrinsics, spec, settle_s=0.5 if args.bench else 0.0,
-                                          on_view=lambda k, frame, view: cb(k + 1, n, "board" if view else "no board"))
+        result = hand_eye(arm, camera, intrinsics, guess, reachable, out, spec, settle_s=0.5 if args.bench else 0.0,
+                          progress=cb)
     finally:
         close()
-    result = handeye.calibrate(samples, intrinsics, spec)
-    handeye.write_calibration(out, result, samples, intrinsics, spec)
     print(f"hand-eye: {result.summary()} -> {out}")
     if truth is not None:
         err_deg = handeye.rotation_deg(result.T_base_cam, truth)

@@ -203,6 +203,26 @@ def test_probe_with_the_cube_tracked_on_rendered_frames(scene, calibrations, tmp
     assert tracked.last.masked_faces  # the jaws' faces were left out of the fit
 
 
+def test_hand_eye_on_the_twin_recovers_the_camera(scene, tmp_path):
+    """hardware.handeye driven through the twin's m750 (SAPIEN IK, collision-checked moves)
+    on rendered frames, at 640 × 360 and the minimum 10 poses to keep it short."""
+    from hardware import handeye
+    from hardware.bench_commands import hand_eye, twin_for_hand_eye
+    from hardware.render import d435_color_intrinsics
+    from hardware.twin import SimCamera
+
+    spec = handeye.BoardSpec()
+    bench = twin_for_hand_eye("G20", spec, scene=scene)
+    camera = SimCamera(bench.world, d435_color_intrinsics(640, 360))
+    truth = camera.T_base_cam
+    guess = truth.copy()
+    guess[:3, 3] += [0.01, -0.01, 0.01]
+    result = hand_eye(bench.arm, camera, camera.intrinsics, guess, bench.arm.reachable, tmp_path / "he.json", spec, n=10)
+    assert handeye.rotation_deg(result.T_base_cam, truth) < 0.2
+    assert np.linalg.norm(result.T_base_cam[:3, 3] - truth[:3, 3]) < 1e-3
+    assert handeye.load_calibration(tmp_path / "he.json")[0].shape == (4, 4)
+
+
 # -- the commands ------------------------------------------------------------------------------
 def test_calibrate_then_probe_then_estimate_from_the_command_line(tmp_path, monkeypatch, capsys):
     from rerun.chunk import RrdReader
