@@ -55,6 +55,7 @@ def force_control_times(settings: MeshSettings):
 def table_times(gripper: str = "G20"):
     import tempfile
 
+    from labcore.commands.console import progress_reporter
     from sim.baseline import build_baseline_table
     from sim.cache import GraspCache
 
@@ -62,7 +63,8 @@ def table_times(gripper: str = "G20"):
     with tempfile.TemporaryDirectory() as d:
         cache = GraspCache(d)
         t = time.perf_counter()
-        cold = build_baseline_table(gripper, cache=cache, progress=True)
+        with progress_reporter(f"stage 1 {gripper}") as progress:
+            cold = build_baseline_table(gripper, cache=cache, progress=progress)
         t_cold = time.perf_counter() - t
         t = time.perf_counter()
         warm = build_baseline_table(gripper, cache=cache)

@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 
+from labcore.commands.console import progress_reporter
 from labcore.data import load_measurements, median_depths
 from labcore.geometry import REFERENCE_CUBES
 from labcore.locations import parse_group
@@ -113,7 +114,8 @@ def main(argv=None) -> int:
             tasks.append(GraspTask(cav, "G20", g.name, (("force", F_MAX),), settings, mat,
                                    label=f"{name} {cav} {g.name}", max_squeeze_mm=args.max_squeeze or None))
     print(f"{len(tasks)} force-controlled grasps ({plan.n_unique} per variant after symmetry)", flush=True)
-    res = run_batch(tasks, cache=cache, workers=args.workers, progress=True, description="sim-to-real")
+    with progress_reporter("sim-to-real") as progress:
+        res = run_batch(tasks, cache=cache, workers=args.workers, progress=progress)
     print(f"solved {res.solved_tasks}, from cache {res.cached_tasks}, {res.seconds:.1f} s [{res.backend}]")
 
     # expand to (cube, axis) -> (d−, d+), mapping through the symmetry plan

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -27,6 +27,15 @@ class Simulator(Protocol):
 
     def force_at_squeeze(self, cavity: Cavity, gripper: Gripper, group: LocationGroup, squeeze_mm: float) -> float:
         """Jaw force (N) when the two jaws of ``group`` close by ``squeeze_mm`` in total."""
+        ...
+
+
+@runtime_checkable
+class BatchSimulator(Simulator, Protocol):
+    """A simulator that can solve many grasps at once ahead of the sequential calls
+    (``sim.FemSimulator``); ``requests`` are (cavity, gripper, group, 'squeeze'|'force', value)."""
+
+    def prefetch(self, requests, progress=None):
         ...
 
 

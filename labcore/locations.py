@@ -195,3 +195,21 @@ def parse_location(name: str) -> Location:
 def region_counts() -> dict[str, int]:
     """N_reg: how many of the 54 candidate locations lie in each region."""
     return {k: sum(1 for loc in LOCATIONS if loc.kind == k) for k in KINDS}
+
+
+def as_gripper(gripper: Gripper | str) -> Gripper:
+    """A ``Gripper`` from itself or its name (LocationError on an unknown name)."""
+    return gripper if isinstance(gripper, Gripper) else parse_gripper(gripper)
+
+
+def as_group(group: LocationGroup | Location | str) -> LocationGroup:
+    """A ``LocationGroup`` from itself, a group name (``X:center``), or one of its locations
+    (``+X:center`` or a ``Location``): the grasp that location belongs to."""
+    if isinstance(group, LocationGroup):
+        return group
+    if isinstance(group, Location):
+        return group.group
+    text = group.strip()
+    if text[:1] in "+-":
+        return parse_location(text).group
+    return parse_group(text)

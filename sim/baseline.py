@@ -32,7 +32,10 @@ import pandas as pd
 
 from labcore.geometry import (REFERENCE_CUBES, Cavity, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere,
                               other_axes)
-from labcore.locations import GROUPS, LocationGroup, parse_gripper
+from labcore.locations import GROUPS, LocationGroup, as_gripper
+
+from .batch import GraspTask, Progress, run_batch
+from .fem import Material
 
 AXES = "XYZ"
 #: [choice] the force-controlled search for h_B stops at this total squeeze (12.5 mm per jaw,
@@ -238,8 +241,6 @@ class BaselineResult:
 
 def baseline_tasks(plan: BaselinePlan, gripper, h_flat_mm: float, f_max_n: float, settings=None, material=None,
                    solver=None, max_squeeze_mm: float | None = MAX_SQUEEZE_MM):
-    from .batch import GraspTask
-
     loads = (("squeeze", 2.0 * h_flat_mm), ("force", f_max_n))
     return [GraspTask(c, gripper.name, g.name, loads, settings, material, solver, label=f"{c} {g.name}",
                       max_squeeze_mm=max_squeeze_mm)
@@ -247,7 +248,7 @@ def baseline_tasks(plan: BaselinePlan, gripper, h_flat_mm: float, f_max_n: float
 
 
 def build_baseline_table(gripper="G20", settings=None, material=None, solver=None, *, cache=True,
-                         scheduler=None, workers: int | None = None, progress=None, use_symmetry: bool = True,
+                         scheduler=None, workers: int | None = None, progress: Progress | None = None, use_symmetry: bool = True,
                          hypotheses=None, groups=None, runner=None,
                          max_squeeze_mm: float | None = MAX_SQUEEZE_MM) -> BaselineResult:
     """Solve the unique grasps (batched, cached) and expand them to the full table.
@@ -255,18 +256,14 @@ def build_baseline_table(gripper="G20", settings=None, material=None, solver=Non
     ``runner(tasks) -> BatchResult`` replaces the batch runner (tests use an analytic fake).
     Raises ``RuntimeError`` listing the grasps that failed (the table must be complete).
     """
-    from .batch import run_batch
-    from .fem import Material
-
-    g = parse_gripper(gripper) if isinstance(gripper, str) else gripper
+    g = as_gripper(gripper)
     material = material or Material()
     h_flat = g.h_flat(material.E, material.nu)
     plan = plan_baseline(hypotheses, groups, use_symmetry)
     tasks = baseline_tasks(plan, g, h_flat, g.f_max_n, settings, material, solver, max_squeeze_mm)
     t0 = time.perf_counter()
     if runner is None:
-        res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress,
-                        description=f"stage 1 {g.name}")
+        res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress)
     else:
         res = runner(tasks)
     res.raise_errors()

@@ -14,9 +14,8 @@ restarting from the last. Every load is one cache entry (``sim.cache.GraspJob``)
   ``distributed.Client``), over a Dask distributed cluster;
 - stores each result in the cache **in this process** as soon as its task completes, so an
   interrupted batch resumes where it stopped (only finished tasks are kept);
-- reports progress through ``progress``: ``True`` for a rich progress bar on stderr (one
-  plain line per finished grasp when stderr is not a terminal), or a callable
-  ``progress(done, total, label)``.
+- reports progress through ``progress(done, total, label)``, a callback (the CLI draws a
+  progress bar with it); the engine itself never prints.
 
 A task that fails (``ConvergenceError``, meshing error) does not stop the batch: its
 outcome carries the error message and nothing is cached for the failed load.
@@ -26,14 +25,17 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing as mp
 import os
 import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 from .cache import GraspCache, GraspJob, GraspRecord, as_cache
 from .fem import ConvergenceError
-from .grasp import FORCE_RTOL, ForceNotReached
+from .grasp import FORCE_RTOL, ForceNotReached, GraspModel
 
 log = logging.getLogger(__name__)
 
@@ -115,8 +117,6 @@ class BatchResult:
 def run_task(task: GraspTask, rtol: float = FORCE_RTOL) -> TaskOutcome:
     """Mesh once and apply the loads in order (a fresh mesh after a failed load).
     Picklable: this is what worker processes and Dask workers run."""
-    from .grasp import GraspModel
-
     t0 = time.perf_counter()
     model, records, error = None, [], None
     for kind, value in task.loads:
@@ -182,50 +182,27 @@ def _blas_threads(n: int | None):
                 os.environ[k] = v
 
 
-class _Progress:
-    """Adapter: nothing, a rich bar (``True``) or a user callable(done, total, label).
+#: Progress callback: ``progress(done, total, label)`` after every finished (or cached) grasp.
+Progress = Callable[[int, int, str], None]
 
-    ``True`` with stderr not a terminal (a headless study, a log file): one plain line per
-    finished grasp instead, since rich draws nothing there."""
 
-    def __init__(self, progress, total: int, description: str):
-        self.total, self.done = total, 0
-        self.callback = progress if callable(progress) else None
-        self.bar = None
-        self.lines = None
-        self.t0 = time.perf_counter()
-        if progress is True:
-            from labcore.cli import err_console, progress_bar
+class _Counter:
+    """Counts finished grasps and passes each to the caller's ``progress`` callback (if any)."""
 
-            if err_console.is_terminal:
-                self.bar = progress_bar(total, description)
-                self.bar.start()
-                self.task = self.bar.add_task(description, total=total, item="")
-            else:
-                self.lines, self.description = err_console, description
+    def __init__(self, progress: Progress | None, total: int):
+        if progress is not None and not callable(progress):
+            raise TypeError(f"progress must be a callable(done, total, label) or None, got {progress!r}")
+        self.total, self.done, self.callback = total, 0, progress
 
     def advance(self, label: str) -> None:
         self.done += 1
-        if self.bar is not None:
-            self.bar.update(self.task, advance=1, item=label)
-        if self.lines is not None:
-            self.lines.print(f"{self.description} [{self.done}/{self.total}] {label} "
-                             f"({time.perf_counter() - self.t0:.0f} s)", markup=False, highlight=False)
         if self.callback is not None:
             self.callback(self.done, self.total, label)
 
     def cached(self, n: int) -> None:
         self.done = n
-        if self.bar is not None:
-            self.bar.update(self.task, completed=n, item=f"{n} cached")
-        if self.lines is not None:
-            self.lines.print(f"{self.description}: {n} of {self.total} from the cache", markup=False, highlight=False)
         if self.callback is not None:
             self.callback(n, self.total, f"{n} cached")
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
 
 
 def _lookup(task: GraspTask, cache: GraspCache) -> list:
@@ -239,32 +216,26 @@ def _cost(task: GraspTask) -> float:
     return base * (1.0 if ":center" in task.group else 2.0) * len(task.loads)
 
 
-def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, progress=None,
-              description: str = "grasps", rtol: float = FORCE_RTOL) -> BatchResult:
+def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, progress: Progress | None = None,
+              rtol: float = FORCE_RTOL) -> BatchResult:
     """Run ``tasks`` (GraspTask), cached; outcomes in the order of ``tasks``.
 
     ``cache``: a ``GraspCache``, True (default folder), False (no cache) or a folder.
     ``scheduler``: None (local processes), a Dask scheduler address, or a ``distributed.Client``.
     ``workers``: local processes (default ``os.cpu_count()``; 1 runs in this process).
+    ``progress(done, total, label)``: called as grasps finish (see ``Progress``).
     """
     t0 = time.perf_counter()
     tasks = list(tasks)
     cache = as_cache(cache)
-    outcomes: list[TaskOutcome | None] = [None] * len(tasks)
-    pending: list[tuple[int, GraspTask, list]] = []
-    for i, t in enumerate(tasks):
-        recs = _lookup(t, cache)
-        if all(r is not None for r in recs):
-            outcomes[i] = TaskOutcome(t, recs, cached=True)
-        else:
-            missing = tuple(load for load, r in zip(t.loads, recs) if r is None)
-            pending.append((i, replace(t, loads=missing), recs))
+    outcomes, pending = _split_cached(tasks, cache)
     n_cached = len(tasks) - len(pending)
-    bar = _Progress(progress, len(tasks), description)
+    counter = _Counter(progress, len(tasks))
     if n_cached:
-        bar.cached(n_cached)
+        counter.cached(n_cached)
 
     def finish(i: int, sub: GraspTask, known: list, out: TaskOutcome) -> None:
+        """Store the new records in the cache (in this process) and merge them with the known ones."""
         it = iter(zip(sub.jobs(), out.records))
         merged = []
         for r in known:
@@ -276,32 +247,42 @@ def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, pro
                 cache.put(job, rec)
             merged.append(rec)
         outcomes[i] = TaskOutcome(tasks[i], merged, out.error, cached=False, seconds=out.seconds)
-        bar.advance(tasks[i].describe() + (" — FAILED" if out.error else ""))
+        counter.advance(tasks[i].describe() + (" — FAILED" if out.error else ""))
 
     order = sorted(pending, key=lambda p: -_cost(p[1]))
-    try:
-        if scheduler is not None:
-            backend = _run_dask(order, scheduler, finish, rtol)
+    backend = _dispatch(order, scheduler, workers, finish, rtol) if pending else "cache"
+    return BatchResult(outcomes, time.perf_counter() - t0, len(pending), n_cached, backend, cache.stats())
+
+
+def _split_cached(tasks: list[GraspTask], cache: GraspCache):
+    """Outcomes of the fully cached tasks (None elsewhere), and the rest as (index, the task
+    with only its missing loads, the records known so far)."""
+    outcomes: list[TaskOutcome | None] = [None] * len(tasks)
+    pending: list[tuple[int, GraspTask, list]] = []
+    for i, t in enumerate(tasks):
+        recs = _lookup(t, cache)
+        if all(r is not None for r in recs):
+            outcomes[i] = TaskOutcome(t, recs, cached=True)
         else:
-            n = workers or os.cpu_count() or 1
-            n = max(1, min(n, len(order))) if order else 1
-            if n == 1:
-                backend = "serial"
-                for i, sub, known in order:
-                    finish(i, sub, known, run_task(sub, rtol))
-            else:
-                backend = f"processes({n})"
-                _run_local(order, n, finish, rtol)
-    finally:
-        bar.close()
-    return BatchResult(outcomes, time.perf_counter() - t0, len(pending), n_cached,
-                       backend if pending else "cache", cache.stats())
+            missing = tuple(load for load, r in zip(t.loads, recs) if r is None)
+            pending.append((i, replace(t, loads=missing), recs))
+    return outcomes, pending
+
+
+def _dispatch(order, scheduler, workers: int | None, finish, rtol: float) -> str:
+    """Run the pending tasks on Dask, in local processes or in this process; the backend's name."""
+    if scheduler is not None:
+        return _run_dask(order, scheduler, finish, rtol)
+    n = max(1, min(workers or os.cpu_count() or 1, len(order)))
+    if n == 1:
+        for i, sub, known in order:
+            finish(i, sub, known, run_task(sub, rtol))
+        return "serial"
+    _run_local(order, n, finish, rtol)
+    return f"processes({n})"
 
 
 def _run_local(order, n: int, finish, rtol) -> None:
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
     threads = max(1, (os.cpu_count() or 1) // n)
     ctx = mp.get_context("spawn")  # gmsh keeps global state: no fork of a process that used it
     with _blas_threads(threads):
@@ -329,6 +310,7 @@ def _run_local(order, n: int, finish, rtol) -> None:
 
 
 def _run_dask(order, scheduler, finish, rtol) -> str:
+    # imported here, not at the top: distributed takes ~1 s to import and only --scheduler needs it
     from distributed import Client, as_completed
 
     own = not isinstance(scheduler, Client)

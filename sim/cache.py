@@ -33,6 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
+from labcore.geometry import cavity_to_dict
+from labcore.locations import as_gripper, as_group
+
+from .fem import Material, SolverSettings
+from .mesh import MeshSettings
+
 #: bump when a change outside the engine sources alters cached numbers (e.g. the load protocol)
 CODE_VERSION = "cavitylab-grasp-1"
 ENGINE_SOURCES = ("mesh.py", "fem.py", "grasp.py")
@@ -88,9 +94,7 @@ def canonical_json(obj) -> str:
 def _names(gripper, group) -> tuple[str, str]:
     g = gripper if isinstance(gripper, str) else gripper.name
     q = group if isinstance(group, str) else group.name
-    from labcore.locations import parse_gripper, parse_group
-
-    return parse_gripper(g).name, parse_group(q).name  # canonical spelling
+    return as_gripper(g).name, as_group(q).name  # canonical spelling
 
 
 @dataclass(frozen=True)
@@ -108,9 +112,6 @@ class GraspJob:
     max_squeeze_mm: float | None = None  # force loads: squeeze limit (extrapolated beyond)
 
     def __post_init__(self):
-        from .fem import Material, SolverSettings
-        from .mesh import MeshSettings
-
         if self.kind not in LOAD_KINDS:
             raise ValueError(f"load kind must be one of {LOAD_KINDS}, got {self.kind!r}")
         if not math.isfinite(float(self.value)):
@@ -127,8 +128,6 @@ class GraspJob:
             object.__setattr__(self, "solver", SolverSettings())
 
     def key_payload(self) -> dict:
-        from labcore.geometry import cavity_to_dict
-
         return {
             "version": CODE_VERSION,
             "engine": engine_digest(),

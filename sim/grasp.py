@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from labcore.locations import as_gripper, as_group
+
 from .fem import ConvergenceError, Material, Problem, SolverSettings, Unstable
 from .mesh import (JawLayout, MeshSettings, TetMesh, boundary_faces, build_mesh, classify_faces,
                    mirror_full)
@@ -37,25 +39,9 @@ def _cells_near(cells, faces, max_cells=600):
     return touch[::step]
 
 
-def _gripper(g):
-    if isinstance(g, str):
-        from labcore.locations import parse_gripper
-
-        return parse_gripper(g)
-    return g
-
-
-def _group(g):
-    if isinstance(g, str):
-        from labcore.locations import parse_group
-
-        return parse_group(g)
-    return g
-
-
 def jaw_layout(gripper, group) -> JawLayout:
     """Jaw geometry of a labcore ``Gripper`` and ``LocationGroup`` (or their names)."""
-    gripper, group = _gripper(gripper), _group(group)
+    gripper, group = as_gripper(gripper), as_group(group)
     centers = tuple(tuple(float(v) for v in group.jaw_center(gripper, s)) for s in (+1, -1))
     return JawLayout(axis=int(group.axis), side=float(gripper.jaw_mm), centers=centers)
 
@@ -112,7 +98,7 @@ class GraspModel:
         """``mesh`` (optional) replaces meshing, e.g. ``sim.mesh.unfold`` of a sub-model;
         ``stick=False`` makes the jaws frictionless (verification only)."""
         self.cavity = cavity
-        self.gripper, self.group = _gripper(gripper), _group(group)
+        self.gripper, self.group = as_gripper(gripper), as_group(group)
         self.settings = settings or MeshSettings()
         self.material = material or Material()
         self.jaws = jaw_layout(self.gripper, self.group)

@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import time
 
-from .batch import FORCE_RTOL, GraspTask, run_batch, run_task
+from .batch import FORCE_RTOL, GraspTask, Progress, run_batch, run_task
 from .cache import GraspRecord, as_cache
+from .fem import ConvergenceError, Material, SolverSettings
+from .mesh import MeshSettings
 
 
 class FemSimulator:
@@ -30,9 +32,6 @@ class FemSimulator:
 
     def __init__(self, settings=None, material=None, solver=None, cache=True, *, workers: int | None = None,
                  scheduler=None, rtol: float = FORCE_RTOL, on_solve=None):
-        from .fem import Material, SolverSettings
-        from .mesh import MeshSettings
-
         self.settings = settings or MeshSettings()
         self.material = material or Material()
         self.solver = solver or SolverSettings()
@@ -63,8 +62,6 @@ class FemSimulator:
         t0 = time.perf_counter()
         key = job.key()
         if key in self._failed:  # the prefetch already failed on it: the solve is deterministic
-            from .fem import ConvergenceError
-
             raise ConvergenceError(f"{job.describe()}: {self._failed[key]}")
         rec = self._memo.get(key)
         if rec is not None and with_fields and rec.fields is None:
@@ -75,8 +72,6 @@ class FemSimulator:
             out = run_task(task, self.rtol)
             rec = out.records[0]
             if rec is None:
-                from .fem import ConvergenceError
-
                 raise ConvergenceError(f"{job.describe()}: {out.error}")
             self.cache.put(job, rec)
             self._memo[key] = rec
@@ -103,7 +98,7 @@ class FemSimulator:
         return rec.depth_plus_mm, rec.depth_minus_mm
 
     # -- batching ---------------------------------------------------------------------------
-    def prefetch(self, requests, progress=None, description: str = "FEM grasps"):
+    def prefetch(self, requests, progress: Progress | None = None):
         """Solve ``requests`` = [(cavity, gripper, group, kind, value), ...] in parallel and cache
         them, so that later calls are cache hits. Returns the ``BatchResult``; a failure is
         remembered and raised by the later (sequential) call, without solving it again."""
@@ -115,7 +110,7 @@ class FemSimulator:
                 keys.append(k)
                 tasks.append(t)
         res = run_batch(tasks, cache=self.cache, scheduler=self.scheduler, workers=self.workers,
-                        progress=progress, description=description, rtol=self.rtol)
+                        progress=progress, rtol=self.rtol)
         for k, o in zip(keys, res.outcomes):
             if o.ok:
                 self._memo.setdefault(k, o.records[0])

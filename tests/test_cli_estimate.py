@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from rerun.chunk import RrdReader
 
 from labcore.cli import main
@@ -36,8 +38,33 @@ def test_bad_input_exits_2_with_the_reason_on_stderr(tmp_path):
     assert "depth -2.0 is negative" in p.stderr and str(bad) in p.stderr
 
 
-def test_edge_locations_without_a_baseline_are_refused(tmp_path):
+def test_edge_locations_without_a_baseline_are_refused(tmp_path, capsys):
     d = tmp_path / "edge.csv"
     d.write_text("sample,gripper,location,repetition,depth_mm,force_n\n"
                  "S,G20,+X:edge:+Y,1,2,\nS,G20,-X:edge:+Y,1,2,\n")
     assert main(["estimate", str(d)]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "error: S/G20:" in err and "X:edge:+Y is not a face centre" in err and "calibration" in err
+
+
+def test_a_failure_while_computing_exits_1_not_2(monkeypatch, capsys):
+    """Only bad input is exit 2; a ValueError from inside a computation is a failure (1)."""
+    import labcore.session
+
+    def broken(*args, **kwargs):
+        raise ValueError("the fit diverged")
+
+    monkeypatch.setattr(labcore.session, "estimate", broken)
+    assert main(["estimate"]) == 1
+    assert "error: ValueError: the fit diverged" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["estimate", "--footprint", "0"], "--footprint must be ≥ 1, got 0"),
+    (["estimate", "--baseline-sample", "M_nothing"], "--baseline-sample 'M_nothing' is not a sample"),
+    (["estimate", "no/such/file.csv"], "no/such/file.csv: no such file"),
+])
+def test_bad_arguments_exit_2_naming_the_argument(argv, message, capsys):
+    assert main(argv) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"error: {message}" in err

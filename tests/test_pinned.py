@@ -12,7 +12,10 @@ from pathlib import Path
 import pytest
 
 from labcore.cli import main
+from labcore.correction import InfluenceSimulator
+from labcore.session import correct_samples, estimate_samples, load_inputs
 
+ROOT = Path(__file__).resolve().parents[1]
 PINNED = Path(__file__).parent / "pinned"
 REL = 1e-6
 
@@ -47,20 +50,16 @@ def test_estimate_on_the_example_is_pinned(tmp_path, variant, flags):
 
 
 def _correct_influence(iterations: int) -> list[dict]:
-    from labcore.cli import estimate_all, load_inputs
-    from labcore.correction import InfluenceSimulator, correct
-    from labcore.estimation import EstimationSettings
-    from labcore.locations import GRIPPERS
-
-    df, samples = load_inputs(None, None)
+    df, samples = load_inputs(None)
     rows = []
-    for e in estimate_all(df, samples, EstimationSettings()):
-        res = correct(e.result.best.cavity, e.result.observations, GRIPPERS[e.gripper], InfluenceSimulator(),
-                      iterations=iterations)
-        rows.append({"sample": e.sample, "family": res.cavity.family,
-                     "params": {n: float(v) for n, v in zip(res.cavity.PARAMS, res.cavity.params())},
+    for c in correct_samples(estimate_samples(df, samples), InfluenceSimulator(), iterations=iterations):
+        assert c.error is None, c.error
+        cav = c.cavity
+        steps = c.result.steps
+        rows.append({"sample": c.estimate.sample, "family": cav.family,
+                     "params": {n: float(v) for n, v in zip(cav.PARAMS, cav.params())},
                      "steps": [{"scales": s.scales, "pinned": s.pinned, "redistributed": s.redistributed,
-                                "force_ratios": {r.group: r.ratio for r in s.replays}} for s in res.steps]})
+                                "force_ratios": {r.group: r.ratio for r in s.replays}} for s in steps]})
     return rows
 
 
@@ -79,3 +78,39 @@ def test_correct_with_the_influence_simulator_is_pinned(iterations):
         for gs, ps in zip(g["steps"], p["steps"]):
             assert gs["pinned"] == ps["pinned"] and gs["redistributed"] == ps["redistributed"], name
             assert _close(gs["scales"], ps["scales"]) and _close(gs["force_ratios"], ps["force_ratios"]), name
+
+
+def _check_fem_pin(results: list[dict], pinned: list[dict], rel: float) -> None:
+    got = {r["sample"]: r for r in results}
+    assert sorted(got) == sorted(p["sample"] for p in pinned)
+    for p in pinned:
+        g, c = got[p["sample"]], got[p["sample"]]["correction"]
+        assert g["family"] == p["family"] and c["error"] is None and c["iterations"] == p["iterations"], p["sample"]
+        assert c.get("pinned_axes", []) == p["pinned_axes"], p["sample"]
+        for key, value in (("params", g["params"]), ("scales", c.get("scales", {})),
+                           ("force_ratios", c.get("force_ratios", {})), ("bic", g["bic"])):
+            assert _close(value, p[key], rel=rel), (p["sample"], key, value, p[key])
+
+
+def test_correct_one_sample_with_fem_is_pinned(tmp_path, monkeypatch):
+    """``correct`` with the FEM engine on the example's M_sphere (coarse mesh: ~15 s cold).
+    FEM solves agree to ~1e-9 between runs; 1e-6 leaves room for BLAS summation order."""
+    monkeypatch.setenv("CAVITYLAB_CACHE", str(tmp_path / "cache"))
+    lines = (ROOT / "labcore/data/g20_centre_medians.csv").read_text().splitlines()
+    data = tmp_path / "sphere.csv"
+    data.write_text("\n".join([lines[0], *[ln for ln in lines if ln.startswith("M_sphere,")]]) + "\n")
+    out = tmp_path / "correct.json"
+    assert main(["correct", str(data), "--samples", str(ROOT / "labcore/data/reference_samples.csv"),
+                 "--mesh-scale", "2", "--workers", "1", "--out", str(out)]) == 0
+    pinned = json.loads((PINNED / "correct_fem_example.json").read_text())["sphere_mesh_scale_2"]
+    _check_fem_pin(json.loads(out.read_text())["results"], pinned, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_correct_on_the_example_with_fem_is_pinned(tmp_path):
+    """``correct`` on the whole example with the default mesh: ~5 min on 2 cores cold, seconds
+    from the grasp cache (the default one, shared). Run with ``pytest --runslow``."""
+    out = tmp_path / "correct.json"
+    assert main(["correct", "--out", str(out)]) == 0
+    pinned = json.loads((PINNED / "correct_fem_example.json").read_text())["default_mesh"]
+    _check_fem_pin(json.loads(out.read_text())["results"], pinned, rel=1e-6)

@@ -95,11 +95,18 @@ def test_batch_over_dask_equals_local_processes(cache):
 
 
 def test_progress_is_plain_lines_when_stderr_is_not_a_terminal(cache, capsys):
-    run_batch(TASKS[:1], cache=cache, workers=1, progress=True, description="demo")
-    run_batch(TASKS[:1], cache=cache, workers=1, progress=True, description="again")
+    """The engine prints nothing; the CLI's reporter turns its callbacks into log lines."""
+    from labcore.commands.console import progress_reporter
+
+    run_batch(TASKS[:1], cache=cache, workers=1)
+    assert capsys.readouterr().err == ""
+    with progress_reporter("demo") as progress:
+        run_batch(TASKS[:1], cache=cache, workers=1, progress=progress)
+    with progress_reporter("again") as progress:
+        run_batch(TASKS[:1], cache=cache, workers=1, progress=progress)
     err = capsys.readouterr().err
     assert "demo [1/1] " in err  # a line per finished grasp, for logs of headless runs
-    assert "again: 1 of 1 from the cache" in err
+    assert "again [1/1] 1 cached" in err
 
 
 def test_fem_simulator_runs_one_correction_step(cache):
@@ -222,11 +229,11 @@ def test_cli_squeeze_record_and_location_alias(tmp_path, capsys, monkeypatch):
 
 def test_cli_select_with_a_fake_solver(tmp_path, capsys, monkeypatch):
     """The select command end to end, with the analytic stand-in for the FEM batch."""
-    import sim.batch
+    import sim.baseline
 
-    from tests.test_cache_batch import fake_runner
+    from test_cache_batch import fake_runner  # tests/ is on sys.path under pytest (rootdir conftest)
 
-    monkeypatch.setattr(sim.batch, "run_batch", lambda tasks, **kw: fake_runner(tasks))
+    monkeypatch.setattr(sim.baseline, "run_batch", lambda tasks, **kw: fake_runner(tasks))
     code, out, err = _main(["select", "--gripper", "G20", "--json"], capsys)
     assert code == 0, err
     d = json.loads(out)

@@ -1,0 +1,80 @@
+"""``correct``: stage 2, then stage 3 with the FEM engine in the loop."""
+
+from __future__ import annotations
+
+import time
+
+from rich.console import Console
+from rich.table import Table
+
+from sim.simulator import FemSimulator
+
+from .. import recording, session
+from ..errors import InputError
+from .console import EXIT_FAILURE, EXIT_OK, print_results, progress_reporter, say
+from .estimate import estimate_from_args
+from .options import add_estimation_arguments, add_fem_arguments, fem_config, missing_fem_modules
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("correct", help="stages 2 + 3: estimate, then correct with FEM in the loop")
+    add_estimation_arguments(p)
+    p.add_argument("--iterations", type=int, default=1, help="correction steps (1 = the paper's single pass)")
+    add_fem_arguments(p, parallel=True)
+    p.set_defaults(func=run)
+
+
+def _reporter(iterations: int):
+    """Per-sample news on stderr; the scales of every step when there is more than one."""
+    def on_step(event: session.CorrectionEvent) -> None:
+        e = event.estimate
+        if event.kind == "start":
+            say(f"correcting {e.sample}/{e.gripper}: {e.result.best.cavity}")
+        elif event.kind == "step" and iterations > 1:
+            say(f"  {e.sample}/{e.gripper} step: scales "
+                + ", ".join(f"{k}={v:.3f}" for k, v in event.step.scales.items()) + f" → {event.step.cavity_after}")
+        elif event.kind == "failed":
+            say(f"  correction failed: {event.error}")
+    return on_step
+
+
+def run(args) -> int:
+    if args.iterations < 1:
+        raise InputError(f"--iterations must be ≥ 1, got {args.iterations}")
+    settings, material, cache = fem_config(args)
+    estimates, est_settings = estimate_from_args(args)
+    if missing := missing_fem_modules():
+        say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
+        return EXIT_FAILURE
+    sim = FemSimulator(settings, material, cache=cache, workers=args.workers, scheduler=args.scheduler)
+    t0 = time.perf_counter()
+    with progress_reporter("stage 3 replays") as progress:
+        corrections = session.correct_samples(estimates, sim, iterations=args.iterations,
+                                              on_step=_reporter(args.iterations), progress=progress)
+    fem = {"mesh_settings": settings.to_dict(), "material": material.to_dict(), **sim.stats()}
+    payload = session.correct_payload(corrections, est_settings, args.iterations, fem, time.perf_counter() - t0)
+    print_results(payload["results"], "Stage 3 — corrected cavities (FEM)")
+    _print_corrections(payload["results"])
+    session.write_json(args.out, payload)
+    if args.record:
+        recording.record_corrections(args.record, corrections)
+    failed = [f"{c.estimate.sample}/{c.estimate.gripper}" for c in corrections if c.error]
+    if failed:
+        say(f"error: the correction failed for {', '.join(failed)} (see above)")
+        return EXIT_FAILURE
+    return EXIT_OK
+
+
+def _print_corrections(records) -> None:
+    t = Table(title="correction details (last step)")
+    for c in ("sample", "steps", "stage 2 estimate", "scales X/Y/Z", "force ratios", "pinned"):
+        t.add_column(c)
+    for r in records:
+        c = r["correction"]
+        sc = c.get("scales", {})
+        ratios = c.get("force_ratios", {})
+        t.add_row(r["sample"], str(c["iterations"]), c["estimate"],
+                  " / ".join(f"{sc[a]:.3f}" if a in sc else "–" for a in "XYZ"),
+                  ", ".join(f"{g}: {v:.3f}" for g, v in ratios.items()) or ("–" if not c["error"] else c["error"][:40]),
+                  ",".join(c.get("pinned_axes", [])) or "–")
+    Console().print(t)

@@ -1,0 +1,40 @@
+"""``estimate``: stage 2 on a measurement table (the built-in example by default)."""
+
+from __future__ import annotations
+
+from .. import recording, session
+from .console import EXIT_OK, print_results, progress_reporter, say
+from .options import add_estimation_arguments, settings_from_args
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("estimate", help="stage 2: cavity family and size from measured depths")
+    add_estimation_arguments(p)
+    p.set_defaults(func=run)
+
+
+def say_orientation_ties(estimates) -> None:
+    for e in estimates:
+        if e.result.orientation_tie and e.result.best.family == "pyramid":
+            say(f"note: {e.sample}/{e.gripper}: pyramid orientations {', '.join(e.result.orientation_tie)} "
+                "fit equally well; the base was put toward the softer jaw (README: stage 2)")
+
+
+def estimate_from_args(args) -> tuple[list[session.SampleEstimate], object]:
+    """Stage 2 as the options of ``add_estimation_arguments`` ask; (estimates, settings)."""
+    settings = settings_from_args(args)
+    df, samples = session.load_inputs(args.data, args.samples)
+    with progress_reporter("estimate") as progress:
+        estimates = session.estimate_samples(df, samples, settings, args.baseline_sample, progress=progress)
+    return estimates, settings
+
+
+def run(args) -> int:
+    estimates, settings = estimate_from_args(args)
+    payload = session.estimate_payload(estimates, settings)
+    print_results(payload["results"], "Stage 2 — estimated cavities")
+    say_orientation_ties(estimates)
+    session.write_json(args.out, payload)
+    if args.record:
+        recording.record_estimates(args.record, estimates)
+    return EXIT_OK

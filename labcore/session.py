@@ -1,0 +1,305 @@
+"""The workflow every front end runs: stage 2 on a measurement table, stage 1's selection,
+stage 2 → 3 with a simulator in the loop, and the result records (one JSON schema, written
+here only). The CLI, the marimo apps and the robot's probe routine all call this module;
+none of it prints. Progress and per-step news go to callbacks.
+
+    from labcore.data import load_measurements, load_samples
+    from labcore.session import estimate_samples, correct_samples
+    estimates = estimate_samples(load_measurements(None), load_samples(None))
+    corrections = correct_samples(estimates, simulator)      # any labcore.correction.Simulator
+
+Errors: ``InputError`` (labcore.errors) for bad input, naming the sample, gripper or
+location; a failed correction of one sample does not stop the others: it is returned with
+its error (``SampleCorrection.error``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from sim.baseline import MAX_SQUEEZE_MM, BaselineResult, build_baseline_table
+from sim.batch import Progress
+
+from .correction import BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct, replay_loads
+from .data import depths_by_location, load_measurements, load_samples, median_depths
+from .errors import InputError
+from .estimation import EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate, make_observations
+from .geometry import Cavity, NoCavity
+from .locations import GRIPPERS, Gripper, Location, as_gripper
+from .metrics import compare
+from .selection import SelectionResult, select_minimal_set
+
+#: A grasp request of ``FemSimulator.prefetch``: (cavity, gripper, group, 'squeeze'|'force', value).
+Request = tuple
+
+
+@dataclass
+class SampleEstimate:
+    """Stage 2 on one (sample, gripper) of a measurement table."""
+
+    sample: str
+    gripper: str
+    result: EstimationResult
+    mass_g: float | None
+    truth: Cavity | None
+
+
+@dataclass
+class SampleCorrection:
+    """Stage 3 on one estimate: the correction, or the error that stopped it."""
+
+    estimate: SampleEstimate
+    result: CorrectionResult | None
+    error: str | None
+    seconds: float
+
+    @property
+    def cavity(self) -> Cavity:
+        """The corrected cavity; the stage-2 estimate when the correction failed."""
+        return self.result.cavity if self.result is not None else self.estimate.result.best.cavity
+
+
+@dataclass(frozen=True)
+class CorrectionEvent:
+    """What ``correct_samples`` reports as it goes: ``kind`` is 'start' (a sample begins),
+    'step' (one correction step done: ``step``) or 'failed' (``error``)."""
+
+    kind: str
+    estimate: SampleEstimate
+    step: CorrectionStep | None = None
+    error: str | None = None
+
+
+# -- inputs ------------------------------------------------------------------------------------
+def load_inputs(data: str | Path | None, samples_path: str | Path | None = None):
+    """Measurements (validated) and sample info; the built-in example when ``data`` is None
+    (its reference samples come with it)."""
+    df = load_measurements(data)
+    samples = load_samples(samples_path) if (samples_path or data is None) else {}
+    return df, samples
+
+
+def baseline_for(medians: pd.DataFrame, sample: str, gripper_name: str, baseline_sample: str | None,
+                 locations: list[Location]) -> dict[Location, float]:
+    """Homogeneous depths per location: a measured calibration sample when given, else h_flat
+    (face centres only)."""
+    gripper = GRIPPERS[gripper_name]
+    if baseline_sample is None:
+        try:
+            return analytic_baseline(locations, gripper)
+        except ValueError as exc:
+            raise InputError(f"{sample}/{gripper_name}: {exc}") from None
+    base = depths_by_location(medians, baseline_sample, gripper_name)
+    if not base:
+        raise InputError(f"baseline sample {baseline_sample!r} has no readings with gripper {gripper_name}")
+    missing = [loc.name for loc in locations if loc not in base]
+    if missing:
+        raise InputError(f"baseline sample {baseline_sample!r} lacks {', '.join(missing)} for {sample}/{gripper_name}")
+    return base
+
+
+# -- stage 2 -----------------------------------------------------------------------------------
+def estimate_samples(measurements: pd.DataFrame, samples: dict | None = None,
+                     settings: EstimationSettings | None = None, baseline_sample: str | None = None,
+                     progress: Progress | None = None) -> list[SampleEstimate]:
+    """Stage 2 for every (sample, gripper) of ``measurements`` (a validated table), in table
+    order. ``samples`` (sample → SampleInfo) adds masses and true cavities; ``baseline_sample``
+    names a measured homogeneous sample to use as the baseline (it is not estimated)."""
+    settings = settings or EstimationSettings()
+    samples = samples or {}
+    if baseline_sample is not None and baseline_sample not in set(measurements["sample"]):
+        raise InputError(f"--baseline-sample {baseline_sample!r} is not a sample of the data")
+    medians = median_depths(measurements)
+    keys = [k for k in dict.fromkeys(zip(medians["sample"], medians["gripper"])) if k[0] != baseline_sample]
+    out = []
+    for done, (sample, gripper_name) in enumerate(keys):
+        depths = depths_by_location(medians, sample, gripper_name)
+        base = baseline_for(medians, sample, gripper_name, baseline_sample, list(depths))
+        obs = make_observations(depths, base)
+        info = samples.get(sample)
+        mass = info.mass_g if info else None
+        res = estimate(obs, GRIPPERS[gripper_name], settings, mass)
+        out.append(SampleEstimate(sample, gripper_name, res, mass, info.cavity if info else None))
+        if progress is not None:
+            progress(done + 1, len(keys), f"{sample}/{gripper_name}")
+    return out
+
+
+# -- stage 1 -----------------------------------------------------------------------------------
+@dataclass
+class SelectionRun:
+    """Stage 1: the FEM baseline table and the selection made from it."""
+
+    selection: SelectionResult
+    baseline: BaselineResult
+
+    def to_dict(self) -> dict:
+        payload = self.selection.to_dict()
+        payload["baseline"] = self.baseline.summary()
+        payload["baseline"]["solves"] = self.baseline.solves
+        return payload
+
+
+def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cache=True, scheduler=None,
+               workers: int | None = None, max_squeeze_mm: float | None = MAX_SQUEEZE_MM,
+               identifiability: bool = True, top: int = 10, progress: Progress | None = None) -> SelectionRun:
+    """Stage 1: build the FEM baseline table (batched, cached) and pick the minimal informative
+    set. Raises ``RuntimeError`` when grasps of the table fail."""
+    g = as_gripper(gripper)
+    base = build_baseline_table(g, mesh_settings, material, cache=cache, scheduler=scheduler, workers=workers,
+                                progress=progress, max_squeeze_mm=max_squeeze_mm)
+    sel = select_minimal_set(base.table, g, identifiability=identifiability, h_flat_mm=base.h_flat_mm, top=top)
+    return SelectionRun(sel, base)
+
+
+# -- stage 3 -----------------------------------------------------------------------------------
+def replay_requests(cavity: Cavity, obs: list[Observation], gripper: Gripper) -> list[Request]:
+    """The grasps ``labcore.correction.replay`` will ask for (to solve them in parallel first);
+    none when a grasp lacks a jaw (``replay`` then says so)."""
+    try:
+        loads = replay_loads(obs)
+    except ValueError:
+        return []
+    return [req for group, squeeze, base in loads
+            for req in ((cavity, gripper, group, "squeeze", squeeze), (NoCavity(), gripper, group, "squeeze", base))]
+
+
+def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, iterations: int = 1,
+                    settings: CorrectionSettings | None = None,
+                    on_step: Callable[[CorrectionEvent], None] | None = None,
+                    progress: Progress | None = None) -> list[SampleCorrection]:
+    """Stage 3 on every estimate (cavity-free ones pass through unchanged).
+
+    A simulator that can batch (``prefetch``, as ``sim.FemSimulator``) gets every sample's
+    first-step grasps at once, then each next step's grasps as soon as the step before is
+    done; ``progress(done, total, label)`` follows the first batch. ``on_step`` receives a
+    ``CorrectionEvent`` per sample start, step and failure."""
+    if iterations < 1:
+        raise InputError(f"--iterations must be ≥ 1, got {iterations}")
+    batching = isinstance(simulator, BatchSimulator)
+    if batching:
+        first = [r for e in estimates if e.result.best.family != "none"
+                 for r in replay_requests(e.result.best.cavity, e.result.observations, GRIPPERS[e.gripper])]
+        simulator.prefetch(first, progress=progress)
+    return [_correct_one(e, simulator, iterations, settings, on_step, batching) for e in estimates]
+
+
+def _correct_one(e: SampleEstimate, simulator: Simulator, iterations: int, settings, on_step,
+                 batching: bool) -> SampleCorrection:
+    gripper = GRIPPERS[e.gripper]
+    notify = on_step or (lambda event: None)
+
+    def after_step(step: CorrectionStep, more: bool) -> None:
+        notify(CorrectionEvent("step", e, step=step))
+        if more and batching:  # the next step's replays, in parallel
+            simulator.prefetch(replay_requests(step.cavity_after, e.result.observations, gripper))
+
+    t0 = time.perf_counter()
+    notify(CorrectionEvent("start", e))
+    try:
+        res = correct(e.result.best.cavity, e.result.observations, gripper, simulator, settings,
+                      iterations=iterations, progress=after_step)
+        error = None
+    except (RuntimeError, ValueError) as exc:  # sim.ConvergenceError is a RuntimeError
+        res, error = None, f"{type(exc).__name__}: {exc}"
+        notify(CorrectionEvent("failed", e, error=error))
+    return SampleCorrection(e, res, error, time.perf_counter() - t0)
+
+
+# -- result records: the one JSON schema ----------------------------------------------------------
+def result_record(sample: str, gripper: str, cavity: Cavity, fit, extra: dict | None = None) -> dict:
+    """One entry of the results JSON (the form shared by ``estimate`` and ``correct``)."""
+    rec = {
+        "sample": sample,
+        "gripper": gripper,
+        "family": cavity.family,
+        "cavity": str(cavity),
+        "params": {n: float(v) for n, v in zip(cavity.PARAMS, cavity.params())},
+        "dimensions_mm": cavity.dimensions_mm(),
+        "bic": fit.bic if fit is not None else None,
+        "huber_weights": fit.huber_weights if fit is not None else {},
+    }
+    if extra:
+        rec.update(extra)
+    return rec
+
+
+def estimate_record(e: SampleEstimate) -> dict:
+    best = e.result.best
+    extra = {
+        "bic_by_family": e.result.bic_by_family(),
+        "fits": {f: fit.summary() for f, fit in e.result.fits.items()},
+        "pyramid_orientations": {k: v.bic for k, v in e.result.pyramid_fits.items()},
+        "orientation_tie": e.result.orientation_tie,
+        "energy_history": best.energy_history,
+        "ratios": {o.location.name: o.ratio for o in e.result.observations},
+        "mass_g": e.mass_g,
+        "mass_volume_mm3": e.result.mass_volume_mm3,
+    }
+    if e.truth is not None:
+        extra["truth"] = str(e.truth)
+        extra["metrics"] = compare(best.cavity, e.truth)
+    return result_record(e.sample, e.gripper, best.cavity, best, extra)
+
+
+def step_record(step: CorrectionStep) -> dict:
+    return {
+        "cavity_before": str(step.cavity_before), "cavity_after": str(step.cavity_after),
+        "dimensions_after_mm": step.cavity_after.dimensions_mm(),
+        "scales": step.scales, "eta": step.eta, "pinned_axes": step.pinned, "redistributed": step.redistributed,
+        "force_ratios": {r.group: r.ratio for r in step.replays},
+        "replays": [{"group": r.group, "squeeze_mm": r.squeeze_mm, "force_n": r.force_n,
+                     "baseline_squeeze_mm": r.baseline_squeeze_mm, "reference_force_n": r.reference_force_n,
+                     "ratio": r.ratio} for r in step.replays],
+        "irls_weights": step.weights,
+    }
+
+
+def correction_record(c: SampleCorrection) -> dict:
+    e, res = c.estimate, c.result
+    best = e.result.best
+    detail = {
+        "estimate": str(best.cavity), "estimate_dimensions_mm": best.cavity.dimensions_mm(),
+        "iterations": len(res.steps) if res else 0,
+        "steps": [step_record(s) for s in res.steps] if res else [],
+        "error": c.error, "seconds": c.seconds,
+    }
+    if res is not None and res.steps:
+        last = res.steps[-1]
+        detail.update(scales=last.scales, force_ratios={r.group: r.ratio for r in last.replays},
+                      pinned_axes=last.pinned)
+    extra = {"stage": 3, "correction": detail, "mass_g": e.mass_g}
+    if e.truth is not None:
+        extra["truth"] = str(e.truth)
+        extra["metrics"] = compare(c.cavity, e.truth)
+        extra["metrics_stage2"] = compare(best.cavity, e.truth)
+    return result_record(e.sample, e.gripper, c.cavity, best, extra)
+
+
+def estimate_payload(estimates: list[SampleEstimate], settings: EstimationSettings) -> dict:
+    """The results file of ``estimate``."""
+    return {"command": "estimate", "settings": settings.to_dict(), "results": [estimate_record(e) for e in estimates]}
+
+
+def correct_payload(corrections: list[SampleCorrection], settings: EstimationSettings, iterations: int,
+                    fem: dict | None, seconds: float) -> dict:
+    """The results file of ``correct``; ``fem``: the simulator's settings and statistics."""
+    return {"command": "correct", "settings": settings.to_dict(), "iterations": iterations, "fem": fem,
+            "seconds": seconds, "results": [correction_record(c) for c in corrections]}
+
+
+def write_json(path: str | Path | None, payload: dict) -> None:
+    """Write ``payload`` atomically: a crash never leaves half a results file."""
+    if path is None:
+        return
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, allow_nan=True))
+    tmp.replace(p)
