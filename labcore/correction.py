@@ -18,7 +18,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from .estimation import Observation, influence
-from .geometry import HALF_SIDE, MIN_HALF, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere, other_axes
+from .cavities import W_MIN, Cavity, NoCavity
 from .locations import Gripper, LocationGroup
 
 
@@ -159,59 +159,12 @@ def _axis_scales(obs, replays, settings) -> tuple[dict[int, float], dict[str, fl
     return eta, weights, pooled
 
 
-def _limit(cavity: Cavity, axis: int, w_min: float) -> float:
-    """Largest half-length the cavity may have along ``axis`` given its centre."""
-    centre = getattr(cavity, "center", (0.0, 0.0, 0.0))
-    return HALF_SIDE - w_min - abs(centre[axis])
-
-
-def _scaled(cavity: Cavity, scale: dict[int, float], w_min: float) -> tuple[Cavity, list[int]]:
-    """Apply per-axis scales within the family (method.md §6.4), projected onto the
-    feasibility range; return the cavity and the axes that were held at a bound."""
-    pinned: list[int] = []
-
-    def clamp(value: float, axis: int, hi: float) -> float:
-        if value >= hi - 1e-9:
-            pinned.append(axis)
-            return hi
-        if value <= MIN_HALF + 1e-9:
-            pinned.append(axis)
-            return MIN_HALF
-        return value
-
-    s = {a: scale.get(a, 1.0) for a in range(3)}
-    if isinstance(cavity, Sphere):
-        mean = float(np.exp(np.mean([math.log(v) for v in s.values()])))
-        hi = min(_limit(cavity, a, w_min) for a in range(3))
-        r = clamp(cavity.r * mean, 0, hi)
-        return replace(cavity, r=r), (list(range(3)) if pinned else [])
-    if isinstance(cavity, CubeCavity):
-        # s_h spans X and Y: its scale is the geometric mean of theirs [choice]
-        sh = clamp(cavity.s * math.sqrt(s[0] * s[1]), 0, min(_limit(cavity, 0, w_min), _limit(cavity, 1, w_min)))
-        if 0 in pinned:
-            pinned.append(1)
-        z = clamp(cavity.z * s[2], 2, _limit(cavity, 2, w_min))
-        return replace(cavity, s=sh, z=z), pinned
-    if isinstance(cavity, Cuboid):
-        vals = [clamp(h * s[a], a, _limit(cavity, a, w_min)) for a, h in enumerate(cavity.half_lengths)]
-        return replace(cavity, ax=vals[0], ay=vals[1], az=vals[2]), pinned
-    if isinstance(cavity, Pyramid):
-        u, v = other_axes(cavity.axis)
-        lim = HALF_SIDE - w_min
-        b1 = clamp(cavity.b1 * s[u], u, lim)
-        b2 = clamp(cavity.b2 * s[v], v, lim)
-        # the apex must stay inside the wall: c + sign·h within ±lim
-        h = clamp(cavity.h * s[cavity.axis], cavity.axis, lim - cavity.sign * cavity.c)
-        return replace(cavity, b1=b1, b2=b2, h=h), pinned
-    return cavity, []
-
-
 def correction_step(cavity: Cavity, obs: list[Observation], gripper: Gripper, simulator: Simulator,
                     settings: CorrectionSettings | None = None) -> CorrectionStep:
     settings = settings or CorrectionSettings()
     replays = replay(cavity, obs, gripper, simulator)
     eta, weights, pooled = _axis_scales(obs, replays, settings)
-    first, pinned = _scaled(cavity, {a: math.exp(e) for a, e in eta.items()}, settings.w_min)
+    first, pinned = cavity.scaled({a: math.exp(e) for a, e in eta.items()}, settings.w_min)
     # An axis pinned at a bound whose own signal collapsed cannot carry the discrepancy that
     # remains in the pooled ratio: hand it to the free axes (method.md §6.4).
     collapsed = [a for a in set(pinned) if abs(eta.get(a, 0.0)) < settings.collapse_eta]
@@ -220,7 +173,7 @@ def correction_step(cavity: Cavity, obs: list[Observation], gripper: Gripper, si
     if collapsed and free and abs(pooled) >= settings.collapse_eta:
         missing = pooled * len(eta) - sum(eta.values())
         eta = {a: (e + missing / len(free) if a in free else e) for a, e in eta.items()}
-        first, pinned = _scaled(cavity, {a: math.exp(e) for a, e in eta.items()}, settings.w_min)
+        first, pinned = cavity.scaled({a: math.exp(e) for a, e in eta.items()}, settings.w_min)
         redistributed = True
     names = "XYZ"
     return CorrectionStep(

@@ -28,21 +28,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.optimize import least_squares
 
-from .geometry import (
-    HALF_SIDE,
-    PYRAMID_ORIENTATIONS,
-    SIDE,
-    W_MIN,
-    Cavity,
-    CubeCavity,
-    Cuboid,
-    NoCavity,
-    Pyramid,
-    Sphere,
-    other_axes,
-)
+from .cavities import FAMILIES, SIDE, W_MIN, BatchedDistance, Cavity, NoCavity
 from .locations import Gripper, Location
 
+#: The families stages 1 and 2 consider by default: the paper's five (others, such as the
+#: ellipsoid, are added with EstimationSettings.families or the CLI's --families).
 FAMILY_ORDER = ("none", "sphere", "cube", "cuboid", "pyramid")
 DENSITY_G_PER_MM3 = 1.05e-3  # Dragon Skin 10, method.md §1
 
@@ -199,228 +189,36 @@ def influence(cavity: Cavity, psi: float, points: np.ndarray, lambda_b: float) -
 
 
 # -- one family ---------------------------------------------------------------------------
+# What a family means to the fit (its variants, starts, bounds and the fast d_out model of
+# the inner loop) is defined on its class in labcore.cavities.
 def _templates(family: str) -> list[Cavity]:
     """A parameterised cavity for each variant of a family (the pyramid: six orientations)."""
-    if family == "sphere":
-        return [Sphere(10.0)]
-    if family == "cube":
-        return [CubeCavity(10.0, 10.0)]
-    if family == "cuboid":
-        return [Cuboid(10.0, 10.0, 10.0)]
-    if family == "pyramid":
-        return [Pyramid(0.0, 10.0, 10.0, 10.0, axis, sign) for axis, sign in PYRAMID_ORIENTATIONS]
-    raise ValueError(f"unknown family {family!r}")
+    cls = FAMILIES.get(family)
+    templates = cls.fit_templates() if cls is not None else []
+    if not templates:
+        raise ValueError(f"unknown family {family!r} (fitted families: "
+                         f"{', '.join(f for f, c in FAMILIES.items() if c.fit_templates())})")
+    return templates
 
 
 def _starts(template: Cavity) -> list[np.ndarray]:
-    """A few feasible initial θ per family: small, medium and large cavities [choice]."""
-    limit = HALF_SIDE - W_MIN
-    out = []
-    fracs = (0.5, 0.8) if isinstance(template, Pyramid) else (0.4, 0.65, 0.85)
-    for frac in fracs:
-        if isinstance(template, Pyramid):
-            h = 2 * limit * frac
-            sign = template.sign
-            out.append(np.array([-sign * h / 2, limit * frac, limit * frac, h]))
-        else:
-            out.append(np.full(len(template.PARAMS), limit * frac))
-    return out
+    return template.fit_starts()
 
 
 def _bounds(template: Cavity) -> tuple[np.ndarray, np.ndarray]:
-    """Loose box bounds; feasibility proper is the penalty bc(θ) of method.md §5."""
-    if isinstance(template, Pyramid):
-        lo = np.array([-HALF_SIDE, 0.1, 0.1, 0.1, 0.0])
-        hi = np.array([HALF_SIDE, HALF_SIDE, HALF_SIDE, SIDE, np.inf])
-    else:
-        n = len(template.PARAMS)
-        lo = np.r_[np.full(n, 0.1), 0.0]
-        hi = np.r_[np.full(n, HALF_SIDE), np.inf]
-    return lo, hi
+    return template.fit_bounds()
 
 
-# -- fast d_out models: the fit's inner loop ------------------------------------------------
-# The solver evaluates the residuals of every start and every variant of a family at once, so
-# each model maps a batch of parameter vectors θ (B, p) to d_out (B, N) at the fixed footprint
-# points and to ∂d_out/∂θ (B, N, p) in closed form. The arithmetic is that of the Cavity
-# classes' sdf (tests/test_estimation_jacobian.py checks that they agree), without building a
-# dataclass per call and without finite differences.
-#
-# ``variant`` (B,) says which variant of the family each row belongs to. Only the pyramid has
-# variants that differ (its orientations: other vertex maps and face windings); the other
-# models ignore it. ``distances(θ)`` and ``volume(θ)`` are the one-θ, one-variant case.
-class _BatchedModel:
-    n_params = 0
-
-    def distances(self, theta):
-        d, dd = self.distances_batch(np.asarray(theta, dtype=float)[None], np.zeros(1, dtype=int))
-        return d[0], dd[0]
-
-    def volume(self, theta):
-        v, dv = self.volume_batch(np.asarray(theta, dtype=float)[None])
-        return float(v[0]), dv[0]
-
-
-class _NoneModel(_BatchedModel):
-    """The homogeneous cube: no boundary, d_out = ∞ (ρ̂ = 1)."""
-
-    n_params = 0
-
-    def __init__(self, points: np.ndarray):
-        self.n = len(points)
-
-    def distances_batch(self, theta, variant):
-        return np.full((len(theta), self.n), np.inf), np.zeros((len(theta), self.n, 0))
-
-    def volume_batch(self, theta):
-        return np.zeros(len(theta)), np.zeros((len(theta), 0))
-
-
-class _SphereModel(_BatchedModel):
-    """Sphere at the origin, θ = (r): d = max(|p| − r, 0), ∂d/∂r = −1 outside."""
-
-    n_params = 1
-
-    def __init__(self, points: np.ndarray):
-        self.norm = np.linalg.norm(points, axis=-1)
-
-    def distances_batch(self, theta, variant):
-        sdf = self.norm[None] - theta[:, :1]
-        return np.maximum(sdf, 0.0), -(sdf > 0)[..., None].astype(float)
-
-    def volume_batch(self, theta):
-        r = theta[:, 0]
-        return 4.0 / 3.0 * math.pi * r**3, (4.0 * math.pi * r**2)[:, None]
-
-
-class _BoxModel(_BatchedModel):
-    """Box at the origin with half-lengths h = H·θ (the cube: (s, s, z); the cuboid: θ).
-
-    Outside, d = |max(|p| − h, 0)| and ∂d/∂h_k = −max(|p_k| − h_k, 0)/d; inside d = 0.
-    """
-
-    def __init__(self, points: np.ndarray, half_length_map: np.ndarray):
-        self.abs_p = np.abs(points)
-        self.H = half_length_map  # (3, n_params) of 0/1, so H·θ is exact
-        self.n_params = half_length_map.shape[1]
-
-    def distances_batch(self, theta, variant):
-        q = self.abs_p[None] - (theta @ self.H.T)[:, None, :]  # (B, N, 3)
-        m = np.maximum(q, 0.0)
-        outside = np.sqrt((m * m).sum(axis=-1))
-        d = np.maximum(outside + np.minimum(q.max(axis=-1), 0.0), 0.0)
-        grad_h = -m / np.where(d > 0, d, np.inf)[..., None]  # 0 where the point is inside
-        return d, grad_h @ self.H
-
-    def volume_batch(self, theta):
-        full = 2.0 * (theta @ self.H.T)
-        v = np.prod(full, axis=-1)
-        # ∂V/∂h_j = 2 · Π_{i≠j} 2h_i  (sizes stay ≥ 0.1 within the bounds, so no 0/0)
-        return v, (2.0 * v[:, None] / full) @ self.H
-
-
-class _PyramidModel(_BatchedModel):
-    """Pyramids of fixed orientations (one per variant), θ = (c, b1, b2, h).
-
-    The fit's hottest loop, so d_out is written in closed form rather than through the six
-    triangles of Pyramid.sdf (tests/test_estimation_jacobian.py checks the two agree). In the
-    pyramid's frame, u = |p_u|, v = |p_v| (the pyramid is symmetric in both, so the nearest
-    point lies in the same quadrant as p) and w = sign·(p_axis − c), the height above the base
-    toward the apex. The quadrant's surface is the base quarter [0, b1] × [0, b2] at w = 0,
-    the halves of the +u and +v side faces, and their shared lateral edge from the corner
-    (b1, b2, 0) to the apex (0, 0, h). Outside the pyramid d_out is the least distance to:
-      - the base rectangle (clamp u, v to it);
-      - the +u face plane u/b1 + w/h = 1, where the foot of the perpendicular lies on the face
-        (the plane's normal has no v component, so the foot keeps v);
-      - the +v face plane, likewise;
-      - the lateral edge (nearest point of the segment).
-    Every candidate is a point of the surface and the nearest one is among them (the base
-    edges belong to the rectangle, the apex to the edge), so the least distance is exact.
-
-    The gradient is the envelope theorem: d = |q − p| with q the nearest point, so holding q's
-    position on its face fixed, ∂d/∂θ = (q − p)/d · (∂q/∂θ − ∂p/∂θ), where ∂p/∂c = −sign·e_w
-    in this frame. For the face planes it is the derivative of the plane distance.
-    """
-
-    n_params = 4
-
-    def __init__(self, points: np.ndarray, templates):
-        templates = [templates] if isinstance(templates, Pyramid) else list(templates)
-        self.sign = np.array([float(t.sign) for t in templates])
-        # (K, 3, N): |p_u|, |p_v| and sign·p_axis per variant
-        self.local = np.stack([
-            np.stack([np.abs(points[:, u]), np.abs(points[:, v]), t.sign * points[:, t.axis]])
-            for t in templates for u, v in [other_axes(t.axis)]
-        ])
-
-    def distances_batch(self, theta, variant):
-        sign = self.sign[variant][:, None]
-        local = self.local[variant]
-        u, v = local[:, 0], local[:, 1]
-        c, b1, b2, h = (theta[:, k, None] for k in range(4))
-        w = local[:, 2] - sign * c  # (B, N)
-        inside = (w >= 0) & (u / b1 + w / h <= 1) & (v / b2 + w / h <= 1)
-        grads = []  # per candidate: distance and ∂/∂(c, b1, b2, h), each (B, N)
-
-        # the base rectangle: q = (clamp(u, 0, b1), clamp(v, 0, b2), 0)
-        du, dv = np.maximum(u - b1, 0.0), np.maximum(v - b2, 0.0)
-        d = np.sqrt(du * du + dv * dv + w * w)
-        inv = 1.0 / np.where(d > 0, d, np.inf)
-        zero = np.zeros_like(d)
-        grads.append((d, -sign * w * inv, -du * inv, -dv * inv, zero))
-
-        # the two side face planes: σ = (s/b + w/h − 1)/n, n = √(b⁻² + h⁻²), s ∈ {u, v}
-        for s, b, other, other_b, this_face in ((u, b1, v, b2, 0), (v, b2, u, b1, 1)):
-            n = np.sqrt(1.0 / (b * b) + 1.0 / (h * h))
-            f = s / b + w / h - 1.0
-            sigma = f / n
-            w_foot = w - sigma / (h * n)  # the foot of the perpendicular: on the face?
-            on_face = (sigma > 0) & (w_foot >= 0) & (w_foot <= h) & (other <= other_b * (1.0 - w_foot / h))
-            n3 = n**3
-            d_b = -s / (b * b * n) + f / (b**3 * n3)  # ∂σ/∂b, with ∂n/∂b = −b⁻³/n
-            d_h = -w / (h * h * n) + f / (h**3 * n3)
-            d_b1, d_b2 = (d_b, zero) if this_face == 0 else (zero, d_b)
-            grads.append((np.where(on_face, sigma, np.inf), zero - sign / (h * n), d_b1, d_b2, d_h))
-
-        # the lateral edge q = ((1 − t)·b1, (1 − t)·b2, t·h), t ∈ [0, 1]
-        eu, ev, ew = -b1, -b2, h
-        t = np.clip(((u - b1) * eu + (v - b2) * ev + w * ew) / (b1 * b1 + b2 * b2 + h * h), 0.0, 1.0)
-        ru, rv, rw = (1 - t) * b1 - u, (1 - t) * b2 - v, t * h - w  # q − p
-        d = np.sqrt(ru * ru + rv * rv + rw * rw)
-        inv = 1.0 / np.where(d > 0, d, np.inf)
-        grads.append((d, sign * rw * inv, (1 - t) * ru * inv, (1 - t) * rv * inv, t * rw * inv))
-
-        cand = np.array(grads)  # (candidates, 5, B, N): distance and gradient of each
-        k = cand[:, 0].argmin(axis=0)
-        best = np.take_along_axis(cand, k[None, None], axis=0)[0]  # (5, B, N)
-        best[:, inside] = 0.0
-        return best[0], np.moveaxis(best[1:], 0, -1)
-
-    def volume_batch(self, theta):
-        _, b1, b2, h = theta.T
-        return 4.0 * b1 * b2 * h / 3.0, 4.0 / 3.0 * np.stack([np.zeros_like(h), b2 * h, b1 * h, b1 * b2], axis=-1)
-
-
-def _distance_model(template, points: np.ndarray):
+def _distance_model(template, points: np.ndarray) -> BatchedDistance:
     """The fast model of a template, or of a list of variants of one family (the pyramid's
-    orientations); spheres and boxes are centred at the origin, as fitted."""
+    orientations); cavities are centred at the origin, as fitted."""
     variants = list(template) if isinstance(template, (list, tuple)) else [template]
-    template = variants[0]
-    if isinstance(template, NoCavity):
-        return _NoneModel(points)
-    if isinstance(template, Pyramid):
-        return _PyramidModel(points, variants)
-    if len(set(variants)) > 1:
-        raise ValueError("only pyramid variants (orientations) have distinct models")
-    if any(getattr(template, "center", (0.0, 0.0, 0.0))):
+    first = variants[0]
+    if len(set(variants)) > 1 and len(type(first).fit_templates()) < 2:
+        raise ValueError("only a family with variants (the pyramid's orientations) has distinct models")
+    if any(getattr(first, "center", (0.0, 0.0, 0.0))):
         raise ValueError("the stage-2 models fit cavities centred at the origin")
-    if isinstance(template, Sphere):
-        return _SphereModel(points)
-    if isinstance(template, CubeCavity):
-        return _BoxModel(points, np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
-    if isinstance(template, Cuboid):
-        return _BoxModel(points, np.eye(3))
-    raise TypeError(f"no stage-2 model for {template!r}")
+    return type(first).distance_model(points, variants)
 
 
 @functools.lru_cache(maxsize=None)

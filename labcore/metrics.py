@@ -6,30 +6,17 @@ import math
 
 import numpy as np
 
-from .geometry import Cavity, NoCavity, Pyramid, iou, surface_distance
+from .geometry import Cavity, iou, surface_distance
 
 
 def dimension_vector(cavity: Cavity) -> np.ndarray:
-    """Full dimensions plus the cavity origin [choice, method.md §8], mm.
-
-    sphere: r, origin; cube: a, z, origin; cuboid: x, y, z, origin; pyramid: both base sides,
-    height, and the base centre (whose coordinate along the pyramid axis is the offset)."""
-    if isinstance(cavity, NoCavity):
-        return np.zeros(0)
-    if isinstance(cavity, Pyramid):
-        base = np.zeros(3)
-        base[cavity.axis] = cavity.c
-        return np.r_[2 * cavity.b1, 2 * cavity.b2, cavity.h, base]
-    dims = [v for k, v in cavity.dimensions_mm().items()]
-    return np.r_[np.asarray(dims, dtype=float), np.asarray(cavity.center, dtype=float)]
+    """Full dimensions plus the cavity origin [choice, method.md §8], mm (per family:
+    ``Cavity.dimension_vector``; the pyramid gives both base sides, height and base centre)."""
+    return cavity.dimension_vector()
 
 
 def dimension_names(cavity: Cavity) -> list[str]:
-    if isinstance(cavity, NoCavity):
-        return []
-    if isinstance(cavity, Pyramid):
-        return ["base1", "base2", "h", "base_cx", "base_cy", "base_cz"]
-    return list(cavity.dimensions_mm()) + ["cx", "cy", "cz"]
+    return cavity.dimension_names()
 
 
 def compare(estimate: Cavity, truth: Cavity) -> dict:
@@ -46,9 +33,7 @@ def compare(estimate: Cavity, truth: Cavity) -> dict:
         "iou": iou(estimate, truth),
         "surface_distance_mm": surface_distance(estimate, truth),
     }
-    same_shape = estimate.family == truth.family and not isinstance(truth, NoCavity) and (
-        not isinstance(truth, Pyramid) or (estimate.axis, estimate.sign) == (truth.axis, truth.sign)
-    )
+    same_shape = truth.same_shape_kind(estimate)
     if same_shape:
         e, t = dimension_vector(estimate), dimension_vector(truth)
         names = dimension_names(truth)

@@ -86,25 +86,7 @@ class Transform:
         return LocationGroup(self.perm[g.axis], g.kind, d), self.signs[g.axis] < 0
 
     def cavity(self, c: Cavity) -> Cavity:
-        if isinstance(c, NoCavity):
-            return c
-        if isinstance(c, Sphere):
-            return Sphere(c.r, self.point(c.center))
-        if isinstance(c, (Cuboid, CubeCavity)):
-            h = self.half_lengths(c.half_lengths)
-            centre = self.point(c.center)
-            if isinstance(c, CubeCavity) and h[0] == h[1]:
-                return CubeCavity(h[0], h[2], centre)
-            return Cuboid(*h, centre)  # a rotated non-cubic "cube" is a general box
-        if isinstance(c, Pyramid):
-            axis = self.perm[c.axis]
-            sign = c.sign * self.signs[c.axis]
-            cc = c.c * self.signs[c.axis] + 0.0
-            u, v = other_axes(c.axis)
-            b_new = {self.perm[u]: c.b1, self.perm[v]: c.b2}
-            u2, v2 = other_axes(axis)
-            return Pyramid(cc, b_new[u2], b_new[v2], c.h, axis, sign)
-        raise TypeError(f"cannot transform {type(c).__name__}")
+        return c.permuted(self.perm, self.signs)
 
     def name(self) -> str:
         return ",".join(f"{'+' if self.signs[i] > 0 else '-'}{AXES[self.perm[i]]}" for i in range(3))
@@ -124,18 +106,7 @@ def cube_symmetries() -> list[Transform]:
 def geometry_key(c: Cavity, digits: int = 9) -> tuple:
     """Hashable description of the cavity *shape* (family-independent: a cube equals the
     cuboid of the same box), rounded so that transformed copies compare equal."""
-    def r(x):
-        return tuple(round(float(v), digits) + 0.0 for v in np.atleast_1d(x))
-
-    if isinstance(c, NoCavity):
-        return ("none",)
-    if isinstance(c, Sphere):
-        return ("sphere", r(c.r), r(c.center))
-    if isinstance(c, (Cuboid, CubeCavity)):
-        return ("box", r(c.half_lengths), r(c.center))
-    if isinstance(c, Pyramid):
-        return ("pyramid", tuple(sorted(r(v) for v in c.vertices())))
-    raise TypeError(f"no geometry key for {type(c).__name__}")
+    return c.shape_key(digits)
 
 
 # -- hypotheses -----------------------------------------------------------------------------------

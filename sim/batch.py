@@ -212,7 +212,7 @@ def _lookup(task: GraspTask, cache: GraspCache) -> list:
 def _cost(task: GraspTask) -> float:
     """Rough relative cost, to start the slow grasps first (better load balance)."""
     fam = getattr(task.cavity, "family", "none")
-    base = {"none": 1.0, "sphere": 1.5, "cube": 4.0, "cuboid": 4.0, "pyramid": 3.0}.get(fam, 2.0)
+    base = {"none": 1.0, "sphere": 1.5, "ellipsoid": 1.5, "cube": 4.0, "cuboid": 4.0, "pyramid": 3.0}.get(fam, 2.0)
     return base * (1.0 if ":center" in task.group else 2.0) * len(task.loads)
 
 

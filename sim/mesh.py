@@ -154,34 +154,15 @@ class TetMesh:
 
 def cavity_bounds(cavity) -> tuple[np.ndarray, np.ndarray] | None:
     """Axis-aligned bounding box (lo, hi) of the cavity, None for no cavity."""
-    fam = cavity.family
-    if fam == "none":
+    if cavity.family == "none":
         return None
-    if fam == "sphere":
-        c = np.asarray(cavity.center, float)
-        return c - cavity.r, c + cavity.r
-    if fam in ("cube", "cuboid"):
-        c, h = np.asarray(cavity.center, float), np.asarray(cavity.half_lengths, float)
-        return c - h, c + h
-    if fam == "pyramid":
-        v = np.asarray(cavity.vertices(), float)
-        return v.min(0), v.max(0)
-    raise ValueError(f"unknown cavity family {fam!r}")
+    lo, hi = np.asarray(cavity.bounds(), float)
+    return lo, hi
 
 
 def cavity_feature_mm(cavity) -> float:
     """Largest element size the cavity's shape allows on its surface (mm)."""
-    fam = cavity.family
-    if fam == "sphere":
-        # straight-sided facets of size h lose a volume fraction ~(h/r)²/4: r/8 keeps the
-        # faceted sphere within ~0.5 % of the true volume
-        return float(cavity.r) / 8
-    if fam in ("cube", "cuboid"):
-        return float(min(cavity.half_lengths))  # two elements across the thinnest side
-    if fam == "pyramid":
-        lo, hi = cavity_bounds(cavity)
-        return float(min(hi - lo)) / 2
-    return math.inf
+    return float(cavity.feature_mm())
 
 
 def wall_thickness(cavity) -> float:
@@ -193,33 +174,54 @@ def wall_thickness(cavity) -> float:
     return float(min((HALF - hi).min(), (lo + HALF).min()))
 
 
+def _occ_sphere(occ, cavity) -> int:
+    return occ.addSphere(*map(float, cavity.center), float(cavity.r))
+
+
+def _occ_box(occ, cavity) -> int:
+    lo, hi = cavity_bounds(cavity)
+    return occ.addBox(*lo, *(hi - lo))
+
+
+def _occ_ellipsoid(occ, cavity) -> int:
+    """A unit sphere at the centre, dilated by the semi-axes."""
+    cx, cy, cz = map(float, cavity.center)
+    tag = occ.addSphere(cx, cy, cz, 1.0)
+    occ.dilate([(3, tag)], cx, cy, cz, *map(float, cavity.half_lengths))
+    return tag
+
+
+def _occ_pyramid(occ, cavity) -> int:
+    v = np.asarray(cavity.vertices(), float)  # 4 base corners (in order) then apex
+    base = v[:4]
+    # order the base corners around their centroid so the base loop is not crossed
+    cen = base.mean(0)
+    ax = int(np.argmin(np.ptp(base, axis=0)))
+    u, w = [i for i in range(3) if i != ax]
+    order = np.argsort(np.arctan2(base[:, w] - cen[w], base[:, u] - cen[u]))
+    pts = [occ.addPoint(*p) for p in base[order]] + [occ.addPoint(*v[4])]
+    b = [occ.addLine(pts[i], pts[(i + 1) % 4]) for i in range(4)]
+    s = [occ.addLine(pts[i], pts[4]) for i in range(4)]
+    faces = [occ.addPlaneSurface([occ.addCurveLoop(b)])]
+    for i in range(4):
+        loop = occ.addCurveLoop([b[i], s[(i + 1) % 4], s[i]])
+        faces.append(occ.addPlaneSurface([loop]))
+    return occ.addVolume([occ.addSurfaceLoop(faces)])
+
+
+#: The OCC solid of each cavity family (the one per-family entry the mesher needs).
+_OCC_SOLIDS = {"sphere": _occ_sphere, "cube": _occ_box, "cuboid": _occ_box, "pyramid": _occ_pyramid,
+               "ellipsoid": _occ_ellipsoid}
+
+
 def _add_cavity(occ, cavity) -> int | None:
     """Add the cavity as an OCC volume; returns its tag (None for no cavity)."""
-    fam = cavity.family
-    if fam == "none":
+    if cavity.family == "none":
         return None
-    if fam == "sphere":
-        return occ.addSphere(*map(float, cavity.center), float(cavity.r))
-    if fam in ("cube", "cuboid"):
-        lo, hi = cavity_bounds(cavity)
-        return occ.addBox(*lo, *(hi - lo))
-    if fam == "pyramid":
-        v = np.asarray(cavity.vertices(), float)  # 4 base corners (in order) then apex
-        base = v[:4]
-        # order the base corners around their centroid so the base loop is not crossed
-        cen = base.mean(0)
-        ax = int(np.argmin(np.ptp(base, axis=0)))
-        u, w = [i for i in range(3) if i != ax]
-        order = np.argsort(np.arctan2(base[:, w] - cen[w], base[:, u] - cen[u]))
-        pts = [occ.addPoint(*p) for p in base[order]] + [occ.addPoint(*v[4])]
-        b = [occ.addLine(pts[i], pts[(i + 1) % 4]) for i in range(4)]
-        s = [occ.addLine(pts[i], pts[4]) for i in range(4)]
-        faces = [occ.addPlaneSurface([occ.addCurveLoop(b)])]
-        for i in range(4):
-            loop = occ.addCurveLoop([b[i], s[(i + 1) % 4], s[i]])
-            faces.append(occ.addPlaneSurface([loop]))
-        return occ.addVolume([occ.addSurfaceLoop(faces)])
-    raise ValueError(f"unknown cavity family {fam!r}")
+    build = _OCC_SOLIDS.get(cavity.family)
+    if build is None:
+        raise ValueError(f"no OCC solid for the cavity family {cavity.family!r}")
+    return build(occ, cavity)
 
 
 # --------------------------------------------------------------------------------------
@@ -442,8 +444,9 @@ def mesh_linear(cavity, jaws: JawLayout, settings: MeshSettings, sym_axes=()):
             raise MeshingError("jaw footprint surfaces not found after fragment")
         cav_tags = [t for t, k in kinds.items() if k == "cavity"]
         foot_curves = _physical_curves(gmsh, foot_tags, sym_axes)
-        # a sphere has no sharp edges (its OCC seam and cut circles are not corners)
-        cav_curves = [] if cavity.family == "sphere" else _physical_curves(gmsh, cav_tags, sym_axes)
+        # a smooth cavity (sphere, ellipsoid) has no sharp edges: its OCC seam and cut
+        # circles are not corners
+        cav_curves = [] if cavity.SMOOTH else _physical_curves(gmsh, cav_tags, sym_axes)
         _size_fields(gmsh, settings, foot_tags, cav_tags, foot_curves, cav_curves,
                      cavity_feature_mm(cavity))
         try:

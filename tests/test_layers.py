@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PROJECT = ("labcore", "sim", "hardware", "apps")
 
 LAYERS: list[tuple[str, list[str]]] = [
-    ("core", ["labcore.geometry", "labcore.cavities", "labcore.cavities.*", "labcore.cavity_syntax",
+    ("core", ["labcore.geometry", "labcore.cavities", "labcore.cavities.*", "labcore.cavity_syntax", "labcore.reference",
               "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors"]),
     ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction"]),
     ("sim", ["sim", "sim.*"]),

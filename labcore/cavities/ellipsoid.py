@@ -1,0 +1,186 @@
+"""The ellipsoid family: an axis-aligned ellipsoid, θ = (a_x, a_y, a_z) semi-axes, written
+``ellipsoid:x=40,y=30,z=36`` (full axes).
+
+The distance to an ellipsoid's surface has no closed form. The nearest surface point of a
+point y (taken in the first octant: the ellipsoid is symmetric in every axis) is
+x_i = a_i² y_i / (t + a_i²), where t is the root of
+
+    F(t) = Σ_i (a_i y_i / (t + a_i²))² − 1,
+
+which is convex and decreasing on t > −min a_i² (Eberly, "Distance from a point to an
+ellipse, an ellipsoid, or a hyperellipsoid", 2013). Outside the ellipsoid the root is t > 0
+and Newton from t = 0 converges to it monotonically from below (F convex decreasing); inside
+it lies in (−min a², 0] and is bracketed for bisection. A point on a principal plane whose
+nearest point leaves that plane (the degenerate case) is nudged off it by 1e-9 of the axis,
+which changes the distance by far less than that.
+
+Gradient of d = |y − x| (stage 2): by the envelope theorem, with the surface point held at
+fixed parameters u (x = a ⊙ u), ∂x/∂a_k = (x_k / a_k) e_k, so ∂d/∂a_k = −(y_k − x_k) x_k / (a_k d).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import ClassVar
+
+import numpy as np
+import trimesh
+
+from .base import (CENTER_KEYS, MIN_HALF, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit,
+                   center_parts, fmt, permute_half_lengths, permute_point, rounded, syntax_center, syntax_positive,
+                   wall_constraints)
+
+_NEWTON_STEPS = 60
+_BISECTION_STEPS = 110  # halves the bracket below float resolution of t
+_DEGENERATE = 1e-9  # relative nudge off a principal plane
+
+
+def _prepare(y: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|y| nudged off the principal planes, and (a_i y_i)²; shapes broadcast to (..., 3)."""
+    y = np.maximum(np.abs(y), _DEGENERATE * a)
+    return y, (a * y) ** 2
+
+
+def _root_outside(ay2: np.ndarray, a2: np.ndarray) -> np.ndarray:
+    """t > 0 with F(t) = 0 for points outside (F(0) > 0): Newton from 0, monotone."""
+    t = np.zeros(ay2.shape[:-1])
+    for _ in range(_NEWTON_STEPS):
+        q = ay2 / (t[..., None] + a2) ** 2
+        f = q.sum(axis=-1) - 1.0
+        df = -2.0 * (q / (t[..., None] + a2)).sum(axis=-1)
+        step = -f / df
+        t = t + step
+        if np.all(np.abs(step) <= 1e-15 * (np.abs(t) + a2.min(axis=-1))):
+            break
+    return t
+
+
+def _root_inside(ay2: np.ndarray, a2: np.ndarray) -> np.ndarray:
+    """t in (−min a², 0] with F(t) = 0 for points inside (F(0) ≤ 0): bisection."""
+    lo = -a2.min(axis=-1) * np.ones(ay2.shape[:-1])
+    hi = np.zeros(ay2.shape[:-1])
+    for _ in range(_BISECTION_STEPS):
+        mid = 0.5 * (lo + hi)
+        f = (ay2 / (mid[..., None] + a2) ** 2).sum(axis=-1) - 1.0
+        lo = np.where(f > 0, mid, lo)
+        hi = np.where(f > 0, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+def nearest_point(y: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest surface point x (first octant, |y| form) and whether y is outside."""
+    y, ay2 = _prepare(y, a)
+    a2 = np.broadcast_to(a * a, y.shape)
+    outside = ((y / a) ** 2).sum(axis=-1) > 1.0
+    # each solver sees stand-ins on the other side's points (y = a outside, y = a/2 inside)
+    t = np.where(outside, _root_outside(np.where(outside[..., None], ay2, a2 * a2), a2),
+                 _root_inside(np.where(outside[..., None], 0.25 * a2 * a2, ay2), a2))
+    return a2 * y / (t[..., None] + a2), outside
+
+
+class EllipsoidModel(BatchedDistance):
+    """Ellipsoid at the origin, θ = (a_x, a_y, a_z); d_out and ∂d_out/∂θ (module docstring)."""
+
+    n_params = 3
+
+    def __init__(self, points: np.ndarray):
+        self.abs_p = np.abs(points)
+
+    def distances_batch(self, theta, variant):
+        a = theta[:, None, :]  # (B, 1, 3)
+        y, _ = _prepare(self.abs_p[None], a)
+        x, outside = nearest_point(y, a)
+        r = y - x
+        d = np.where(outside, np.sqrt((r * r).sum(axis=-1)), 0.0)
+        grad = -(r * x / a) / np.where(d > 0, d, np.inf)[..., None]
+        return d, np.where(outside[..., None], grad, 0.0)
+
+    def volume_batch(self, theta):
+        v = 4.0 / 3.0 * math.pi * np.prod(theta, axis=-1)
+        return v, v[:, None] / theta
+
+
+@dataclass(frozen=True)
+class Ellipsoid(Cavity):
+    """Axis-aligned ellipsoid with semi-axes (ax, ay, az)."""
+
+    ax: float
+    ay: float
+    az: float
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    family: ClassVar[str] = "ellipsoid"
+    PARAMS: ClassVar[tuple[str, ...]] = ("ax", "ay", "az")
+    SYNTAX_KEYS: ClassVar[frozenset[str]] = frozenset({"x", "y", "z"}) | CENTER_KEYS
+    SYNTAX_REQUIRED: ClassVar[frozenset[str]] = frozenset({"x", "y", "z"})
+    SMOOTH: ClassVar[bool] = True
+
+    @property
+    def half_lengths(self) -> np.ndarray:
+        return np.array([self.ax, self.ay, self.az])
+
+    def sdf(self, points) -> np.ndarray:
+        p = as_points(points) - np.asarray(self.center)
+        a = self.half_lengths
+        y, _ = _prepare(p, a)
+        x, outside = nearest_point(y, a)
+        d = np.linalg.norm(y - x, axis=-1)
+        return np.where(outside, d, -d)
+
+    def volume(self) -> float:
+        return 4.0 / 3.0 * math.pi * self.ax * self.ay * self.az
+
+    def surface_mesh(self, subdivisions: int = 4) -> trimesh.Trimesh:
+        m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+        m.apply_scale(self.half_lengths)
+        m.apply_translation(self.center)
+        return m
+
+    def bounds(self) -> np.ndarray:
+        c = np.asarray(self.center, dtype=float)
+        return np.stack([c - self.half_lengths, c + self.half_lengths])
+
+    def constraints(self, w_min: float = W_MIN) -> np.ndarray:
+        lo, hi = self.bounds()
+        return np.concatenate([MIN_HALF - self.params(), wall_constraints(lo, hi, w_min)])
+
+    def is_symmetric(self, axis: int) -> bool:
+        return self.center[axis] == 0.0
+
+    def permuted(self, perm, signs) -> Ellipsoid:
+        return Ellipsoid(*permute_half_lengths(self.half_lengths, perm), permute_point(self.center, perm, signs))
+
+    def shape_key(self, digits: int = 9) -> tuple:
+        return ("ellipsoid", rounded(self.half_lengths, digits), rounded(self.center, digits))
+
+    def feature_mm(self) -> float:
+        # the tightest curvature radius is min(a)²/max(a); r/8 as for the sphere
+        h = self.half_lengths
+        return float(h.min() ** 2 / h.max()) / 8
+
+    @classmethod
+    def fit_templates(cls) -> list[Ellipsoid]:
+        return [cls(10.0, 10.0, 10.0)]
+
+    @classmethod
+    def distance_model(cls, points, variants) -> EllipsoidModel:
+        return EllipsoidModel(points)
+
+    def scaled(self, scale, w_min: float = W_MIN):
+        """Each semi-axis scales with its own axis (as the cuboid's half-lengths)."""
+        clamp = AxisClamp()
+        vals = [clamp(h * scale.get(a, 1.0), a, axis_limit(self.center, a, w_min))
+                for a, h in enumerate(self.half_lengths)]
+        return replace(self, ax=vals[0], ay=vals[1], az=vals[2]), clamp.pinned
+
+    def dimensions_mm(self) -> dict:
+        return {"x": 2 * self.ax, "y": 2 * self.ay, "z": 2 * self.az}
+
+    @classmethod
+    def from_syntax(cls, kv, spec) -> Ellipsoid:
+        x, y, z = (syntax_positive(kv[k], k, spec) for k in ("x", "y", "z"))
+        return cls(x / 2, y / 2, z / 2, syntax_center(kv, spec))
+
+    def syntax_parts(self) -> list[str]:
+        return [f"x={fmt(2 * self.ax)}", f"y={fmt(2 * self.ay)}", f"z={fmt(2 * self.az)}"] + center_parts(self.center)
