@@ -28,12 +28,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.optimize import least_squares
 
-from .cavities import FAMILIES, SIDE, W_MIN, BatchedDistance, Cavity, NoCavity
+from .cavities import FAMILIES, PAPER_FAMILIES, SIDE, W_MIN, BatchedDistance, Cavity, NoCavity
 from .locations import Gripper, Location
 
-#: The families stages 1 and 2 consider by default: the paper's five (others, such as the
-#: ellipsoid, are added with EstimationSettings.families or the CLI's --families).
-FAMILY_ORDER = ("none", "sphere", "cube", "cuboid", "pyramid")
+#: The families stage 2 fits by default: the paper's five (others, such as the ellipsoid,
+#: are added with EstimationSettings.families or the CLI's --families).
+FAMILY_ORDER = PAPER_FAMILIES
 DENSITY_G_PER_MM3 = 1.05e-3  # Dragon Skin 10, method.md §1
 
 
@@ -124,7 +124,8 @@ class EstimationResult:
 
     @property
     def best(self) -> FamilyFit:
-        return min(self.fits.values(), key=lambda f: (f.bic, FAMILY_ORDER.index(f.family)))
+        order = list(FAMILIES)  # ties go to the simpler, earlier family
+        return min(self.fits.values(), key=lambda f: (f.bic, order.index(f.family)))
 
     def bic_by_family(self) -> dict[str, float]:
         return {k: f.bic for k, f in self.fits.items()}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .cavities import Cavity, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from .cavities import Cavity, CubeCavity, Cuboid, Ellipsoid, NoCavity, Pyramid, Sphere
 
 
 @dataclass(frozen=True)
@@ -24,3 +24,7 @@ REFERENCE_CUBES: dict[str, ReferenceCube] = {
         ReferenceCube("M_pyramid", Pyramid(c=-20.0, b1=20.0, b2=20.0, h=40.0, axis=1, sign=1), 111.0),
     )
 }
+
+#: Stage 1's hypothesis for the ellipsoid family, ``ellipsoid:x=40,y=30,z=36`` (no reference
+#: cube holds an ellipsoid; these are the axes of the cuboid's box with a 36 mm height).
+ELLIPSOID_HYPOTHESIS = Ellipsoid(20.0, 15.0, 18.0)

@@ -23,13 +23,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from sim.baseline import MAX_SQUEEZE_MM, BaselineResult, build_baseline_table
+from sim.baseline import MAX_SQUEEZE_MM, BaselineResult, baseline_hypotheses, build_baseline_table
 from sim.batch import Progress
 
 from .correction import BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct, replay_loads
 from .data import depths_by_location, load_measurements, load_samples, median_depths
 from .errors import InputError
 from .estimation import EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate, make_observations
+from .cavities import PAPER_FAMILIES
 from .geometry import Cavity, NoCavity
 from .locations import GRIPPERS, Gripper, Location, as_gripper
 from .metrics import compare
@@ -148,12 +149,14 @@ class SelectionRun:
 
 def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cache=True, scheduler=None,
                workers: int | None = None, max_squeeze_mm: float | None = MAX_SQUEEZE_MM,
-               identifiability: bool = True, top: int = 10, progress: Progress | None = None) -> SelectionRun:
-    """Stage 1: build the FEM baseline table (batched, cached) and pick the minimal informative
-    set. Raises ``RuntimeError`` when grasps of the table fail."""
+               identifiability: bool = True, top: int = 10, families=PAPER_FAMILIES,
+               progress: Progress | None = None) -> SelectionRun:
+    """Stage 1: build the FEM baseline table of ``families`` (batched, cached) and pick the
+    minimal informative set. Raises ``RuntimeError`` when grasps of the table fail."""
     g = as_gripper(gripper)
     base = build_baseline_table(g, mesh_settings, material, cache=cache, scheduler=scheduler, workers=workers,
-                                progress=progress, max_squeeze_mm=max_squeeze_mm)
+                                progress=progress, max_squeeze_mm=max_squeeze_mm,
+                                hypotheses=baseline_hypotheses(families))
     sel = select_minimal_set(base.table, g, identifiability=identifiability, h_flat_mm=base.h_flat_mm, top=top)
     return SelectionRun(sel, base)
 

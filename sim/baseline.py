@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from labcore.geometry import (REFERENCE_CUBES, Cavity, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere,
-                              other_axes)
+from labcore.cavities import PAPER_FAMILIES, Cavity, Cuboid, Ellipsoid, Pyramid
+from labcore.reference import ELLIPSOID_HYPOTHESIS, REFERENCE_CUBES
 from labcore.locations import GROUPS, LocationGroup, as_gripper
 
 from .batch import GraspTask, Progress, run_batch
@@ -117,25 +117,62 @@ class Hypothesis:
     cavity: Cavity
 
 
-def baseline_hypotheses() -> list[Hypothesis]:
-    """The reference cavities with their placement variants (12 hypotheses); the reference
-    placement of each family comes first, so it is the one that gets solved."""
-    ref = {k: v.cavity for k, v in REFERENCE_CUBES.items()}
-    out = [Hypothesis("none", "none", ref["M_full"]), Hypothesis("sphere", "sphere", ref["M_sphere"]),
-           Hypothesis("cube", "cube", ref["M_cube"])]
-    cub: Cuboid = ref["M_cuboid"]  # 40 x 30 x 40: short axis Y
-    long_, short = cub.ax, cub.ay
+def baseline_hypotheses(families=PAPER_FAMILIES) -> list[Hypothesis]:
+    """The reference cavities of ``families`` with their placement variants (12 hypotheses for
+    the paper's five); the reference placement of each family comes first, so it is the one
+    that gets solved."""
+    unknown = sorted(set(families) - set(_HYPOTHESES))
+    if unknown:
+        raise ValueError(f"no stage-1 hypotheses for {', '.join(map(repr, unknown))} "
+                         f"(known: {', '.join(_HYPOTHESES)})")
+    return [h for f in families for h in _HYPOTHESES[f]()]
+
+
+def _none() -> list[Hypothesis]:
+    return [Hypothesis("none", "none", REFERENCE_CUBES["M_full"].cavity)]
+
+
+def _sphere() -> list[Hypothesis]:
+    return [Hypothesis("sphere", "sphere", REFERENCE_CUBES["M_sphere"].cavity)]
+
+
+def _cube() -> list[Hypothesis]:
+    return [Hypothesis("cube", "cube", REFERENCE_CUBES["M_cube"].cavity)]
+
+
+def _cuboid() -> list[Hypothesis]:
+    cub: Cuboid = REFERENCE_CUBES["M_cuboid"].cavity  # 40 x 30 x 40: short axis Y
+    out = []
     for a in (1, 0, 2):
-        h = [long_] * 3
-        h[a] = short
+        h = [cub.ax] * 3
+        h[a] = cub.ay
         out.append(Hypothesis(f"cuboid:short={AXES[a]}", "cuboid", Cuboid(*h)))
-    pyr: Pyramid = ref["M_pyramid"]  # apex +Y, base centre at y = -20
-    dist = abs(pyr.c)
+    return out
+
+
+def _pyramid() -> list[Hypothesis]:
+    pyr: Pyramid = REFERENCE_CUBES["M_pyramid"].cavity  # apex +Y, base centre at y = -20
+    out = []
     for axis, sign in [(1, 1), (1, -1), (0, 1), (0, -1), (2, 1), (2, -1)]:
         o = ("+" if sign > 0 else "-") + AXES[axis]
         out.append(Hypothesis(f"pyramid:apex={o}", "pyramid",
-                              Pyramid(c=-sign * dist, b1=pyr.b1, b2=pyr.b2, h=pyr.h, axis=axis, sign=sign)))
+                              Pyramid(c=-sign * abs(pyr.c), b1=pyr.b1, b2=pyr.b2, h=pyr.h, axis=axis, sign=sign)))
     return out
+
+
+def _ellipsoid() -> list[Hypothesis]:
+    """The six assignments of the three semi-axes to X, Y, Z (the symmetry plan solves the
+    grasps of one and maps the others)."""
+    e = ELLIPSOID_HYPOTHESIS
+    out = []
+    for perm in itertools.permutations(range(3)):
+        c = Ellipsoid(*(e.half_lengths[list(perm)]))
+        out.append(Hypothesis(str(c), "ellipsoid", c))
+    return out
+
+
+_HYPOTHESES = {"none": _none, "sphere": _sphere, "cube": _cube, "cuboid": _cuboid, "pyramid": _pyramid,
+               "ellipsoid": _ellipsoid}
 
 
 # -- planning ---------------------------------------------------------------------------------------

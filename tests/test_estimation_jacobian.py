@@ -26,7 +26,7 @@ def _random_theta(template, rng):
 
 
 def _variants():
-    return [t for fam in ("sphere", "cube", "cuboid", "pyramid") for t in _templates(fam)]
+    return [t for fam in ("sphere", "cube", "cuboid", "pyramid", "ellipsoid") for t in _templates(fam)]
 
 
 @pytest.mark.parametrize("template", _variants(), ids=lambda t: f"{t.family}{getattr(t, 'orientation', '')}")

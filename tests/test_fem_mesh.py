@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.geometry import CubeCavity, Cuboid, Ellipsoid, NoCavity, Pyramid, Sphere
 from labcore.locations import parse_group
 from sim.fem import enclosed_volume
 from sim.grasp import jaw_layout
@@ -27,14 +27,15 @@ PYRAMIDS = [Pyramid(c=-20.0 * s, b1=20.0, b2=20.0, h=40.0, axis=a, sign=s) for a
 @pytest.mark.parametrize(
     "cavity",
     [Sphere(20.0), CubeCavity(20.0, 20.0), Cuboid(20.0, 15.0, 20.0), Cuboid(3.0, 23.5, 3.0),
-     CubeCavity(10.0, 18.0, (2.0, 0.0, 0.0)), Pyramid(5.0, 10.0, 6.0, 15.0, 2, -1)] + PYRAMIDS,
+     CubeCavity(10.0, 18.0, (2.0, 0.0, 0.0)), Pyramid(5.0, 10.0, 6.0, 15.0, 2, -1),
+     Ellipsoid(20.0, 15.0, 18.0), Ellipsoid(8.0, 20.0, 12.0, (0.0, 1.0, -3.0))] + PYRAMIDS,
     ids=str,
 )
 def test_every_family_meshes_with_the_right_cavity(cavity):
     mesh = build_mesh(cavity, jaw_layout("G20", "X:center"), COARSE)
     vol = _cavity_volume(mesh)
-    # planar cavities are exact; the faceted sphere loses < 1 %
-    rel = 1e-6 if cavity.family != "sphere" else 1e-2
+    # planar cavities are exact; the faceted sphere and ellipsoid lose < 1 %
+    rel = 1e-2 if cavity.SMOOTH else 1e-6
     assert vol == pytest.approx(cavity.volume(), rel=rel)
     solid = _mesh_volume(mesh.points, mesh.cells) * 2 ** len(mesh.sym_axes)
     assert solid == pytest.approx(50.0**3 - vol, rel=1e-9)

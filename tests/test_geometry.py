@@ -7,13 +7,14 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from labcore.geometry import (
-    PYRAMID_ORIENTATIONS, REFERENCE_CUBES, SIDE, CavitySyntaxError, CubeCavity, Cuboid, NoCavity,
+    PYRAMID_ORIENTATIONS, REFERENCE_CUBES, SIDE, CavitySyntaxError, CubeCavity, Cuboid, Ellipsoid, NoCavity,
     Pyramid, Sphere, cavity_from_dict, cavity_to_dict, format_cavity, iou, parse_cavity, solid_mesh,
     surface_distance,
 )
 
 ALL_REFERENCE = [r.cavity for r in REFERENCE_CUBES.values()]
-SHAPES = [Sphere(12.0, (3.0, -2.0, 1.0)), CubeCavity(15.0, 9.0), Cuboid(20.0, 15.0, 20.0)] + [
+SHAPES = [Sphere(12.0, (3.0, -2.0, 1.0)), CubeCavity(15.0, 9.0), Cuboid(20.0, 15.0, 20.0),
+          Ellipsoid(20.0, 15.0, 18.0), Ellipsoid(6.0, 22.0, 11.0, (2.0, -1.0, 0.5))] + [
     Pyramid(-5.0 * s, 18.0, 12.0, 30.0, a, s) for a, s in PYRAMID_ORIENTATIONS
 ]
 
@@ -44,7 +45,7 @@ def test_distance_matches_brute_force_on_the_cube_surface(cavity):
 def test_volume_equals_mesh_volume(cavity):
     mesh = cavity.surface_mesh()
     assert mesh.is_watertight
-    if isinstance(cavity, Sphere):
+    if isinstance(cavity, (Sphere, Ellipsoid)):
         # an inscribed icosphere (20·4⁴ facets) holds slightly less than the ball
         assert 0 < 1 - mesh.volume / cavity.volume() < 3e-3
     else:
@@ -105,7 +106,7 @@ def test_surface_distance():
 @pytest.mark.parametrize("text", [
     "none", "sphere:r=20", "cube:a=40", "cube:a=40,z=36", "cuboid:x=40,y=30,z=40",
     "pyramid:base=40,h=40,offset=-20,apex=+Y", "pyramid:base=40x36,h=30,offset=5,apex=-Z",
-    "sphere:r=12.5,cx=3,cz=-1",
+    "sphere:r=12.5,cx=3,cz=-1", "ellipsoid:x=40,y=30,z=36", "ellipsoid:x=10,y=44,z=22,cx=2,cy=-1",
 ])
 def test_syntax_round_trip(text):
     assert format_cavity(parse_cavity(text)) == text
@@ -115,6 +116,7 @@ def test_reference_names_and_half_lengths():
     assert parse_cavity("M_cube") == CubeCavity(20.0, 20.0)
     assert parse_cavity("cube:a=40,z=36") == CubeCavity(20.0, 18.0)
     assert parse_cavity("pyramid:base=40x36,h=40,offset=-20,apex=+Y") == Pyramid(-20, 20, 18, 40, 1, 1)
+    assert parse_cavity("ellipsoid:x=40,y=30,z=36") == Ellipsoid(20.0, 15.0, 18.0)
 
 
 @pytest.mark.parametrize("text, fragment", [
@@ -126,6 +128,9 @@ def test_reference_names_and_half_lengths():
     ("pyramid:base=40,h=40,apex=+W", "apex must be"),
     ("sphere:r=2,r=3", "given twice"),
     ("sphere:r=nan", "not finite"),
+    ("ellipsoid:x=40,y=30", "missing z"),
+    ("ellipsoid:x=40,y=30,z=0", "must be positive"),
+    ("none:r=3", "takes no parameters"),
 ])
 def test_syntax_errors_name_the_problem(text, fragment):
     with pytest.raises(CavitySyntaxError, match=fragment):
@@ -137,13 +142,15 @@ lengths = st.floats(0.5, 40, allow_nan=False).map(lambda v: round(v, 3))
 
 @st.composite
 def cavities(draw):
-    kind = draw(st.sampled_from(["sphere", "cube", "cuboid", "pyramid"]))
+    kind = draw(st.sampled_from(["sphere", "cube", "cuboid", "pyramid", "ellipsoid"]))
     if kind == "sphere":
         return Sphere(draw(lengths) / 2, (draw(st.sampled_from([0.0, 1.5])), 0.0, 0.0))
     if kind == "cube":
         return CubeCavity(draw(lengths) / 2, draw(lengths) / 2)
     if kind == "cuboid":
         return Cuboid(draw(lengths) / 2, draw(lengths) / 2, draw(lengths) / 2)
+    if kind == "ellipsoid":
+        return Ellipsoid(draw(lengths) / 2, draw(lengths) / 2, draw(lengths) / 2, (0.0, draw(st.sampled_from([0.0, -2.5])), 0.0))
     axis, sign = draw(st.sampled_from(PYRAMID_ORIENTATIONS))
     return Pyramid(draw(st.floats(-20, 20).map(lambda v: round(v, 2))), draw(lengths) / 2, draw(lengths) / 2,
                    draw(lengths), axis, sign)

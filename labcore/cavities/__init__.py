@@ -17,9 +17,11 @@ from .sphere import Sphere
 FAMILIES: dict[str, type[Cavity]] = {
     cls.family: cls for cls in (NoCavity, Sphere, CubeCavity, Cuboid, Pyramid, Ellipsoid)
 }
+#: The families of the paper: what stages 1 and 2 consider unless told otherwise.
+PAPER_FAMILIES: tuple[str, ...] = ("none", "sphere", "cube", "cuboid", "pyramid")
 
 __all__ = [
-    "AXES", "FAMILIES", "HALF_SIDE", "MIN_HALF", "PYRAMID_ORIENTATIONS", "SIDE", "W_MIN", "BatchedDistance", "Cavity",
+    "AXES", "FAMILIES", "PAPER_FAMILIES", "HALF_SIDE", "MIN_HALF", "PYRAMID_ORIENTATIONS", "SIDE", "W_MIN", "BatchedDistance", "Cavity",
     "CavitySyntaxError", "CubeCavity", "Cuboid", "Ellipsoid", "NoCavity", "Pyramid", "Sphere", "finite_float",
     "other_axes", "point_triangle_distance",
 ]

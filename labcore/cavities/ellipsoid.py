@@ -42,27 +42,29 @@ def _prepare(y: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return y, (a * y) ** 2
 
 
-def _root_outside(ay2: np.ndarray, a2: np.ndarray) -> np.ndarray:
-    """t > 0 with F(t) = 0 for points outside (F(0) > 0): Newton from 0, monotone."""
-    t = np.zeros(ay2.shape[:-1])
+# The root is sought as s = t + min a² (the smallest denominator), so that near the
+# degenerate case, where s is tiny, it does not cancel against a²: denominators are
+# s + gap_i with gap_i = a_i² − min a² ≥ 0.
+def _root_outside(ay2: np.ndarray, gap: np.ndarray, s0: np.ndarray) -> np.ndarray:
+    """s ≥ s0 (t ≥ 0) with F = 0 for points outside (F(t=0) > 0): Newton, monotone from below."""
+    s = s0.copy()
     for _ in range(_NEWTON_STEPS):
-        q = ay2 / (t[..., None] + a2) ** 2
+        q = ay2 / (s[..., None] + gap) ** 2
         f = q.sum(axis=-1) - 1.0
-        df = -2.0 * (q / (t[..., None] + a2)).sum(axis=-1)
+        df = -2.0 * (q / (s[..., None] + gap)).sum(axis=-1)
         step = -f / df
-        t = t + step
-        if np.all(np.abs(step) <= 1e-15 * (np.abs(t) + a2.min(axis=-1))):
+        s = s + step
+        if np.all(np.abs(step) <= 1e-15 * s):
             break
-    return t
+    return s
 
 
-def _root_inside(ay2: np.ndarray, a2: np.ndarray) -> np.ndarray:
-    """t in (−min a², 0] with F(t) = 0 for points inside (F(0) ≤ 0): bisection."""
-    lo = -a2.min(axis=-1) * np.ones(ay2.shape[:-1])
-    hi = np.zeros(ay2.shape[:-1])
+def _root_inside(ay2: np.ndarray, gap: np.ndarray, s0: np.ndarray) -> np.ndarray:
+    """s in (0, s0] (t ≤ 0) with F = 0 for points inside (F(t=0) ≤ 0): bisection."""
+    lo, hi = np.zeros_like(s0), s0.copy()
     for _ in range(_BISECTION_STEPS):
         mid = 0.5 * (lo + hi)
-        f = (ay2 / (mid[..., None] + a2) ** 2).sum(axis=-1) - 1.0
+        f = (ay2 / (mid[..., None] + gap) ** 2).sum(axis=-1) - 1.0
         lo = np.where(f > 0, mid, lo)
         hi = np.where(f > 0, hi, mid)
     return 0.5 * (lo + hi)
@@ -72,11 +74,13 @@ def nearest_point(y: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     """The nearest surface point x (first octant, |y| form) and whether y is outside."""
     y, ay2 = _prepare(y, a)
     a2 = np.broadcast_to(a * a, y.shape)
+    s0 = a2.min(axis=-1)
+    gap = a2 - s0[..., None]
     outside = ((y / a) ** 2).sum(axis=-1) > 1.0
     # each solver sees stand-ins on the other side's points (y = a outside, y = a/2 inside)
-    t = np.where(outside, _root_outside(np.where(outside[..., None], ay2, a2 * a2), a2),
-                 _root_inside(np.where(outside[..., None], 0.25 * a2 * a2, ay2), a2))
-    return a2 * y / (t[..., None] + a2), outside
+    s = np.where(outside, _root_outside(np.where(outside[..., None], ay2, a2 * a2), gap, s0),
+                 _root_inside(np.where(outside[..., None], 0.25 * a2 * a2, ay2), gap, s0))
+    return a2 * y / (s[..., None] + gap), outside
 
 
 class EllipsoidModel(BatchedDistance):

@@ -10,6 +10,7 @@ from sim.cache import GraspCache
 from sim.fem import Material
 from sim.mesh import MeshSettings
 
+from ..cavities import FAMILIES, PAPER_FAMILIES
 from ..errors import InputError
 from ..estimation import EstimationSettings
 from ..locations import Gripper, LocationError, LocationGroup, as_gripper, as_group
@@ -24,14 +25,30 @@ def add_estimation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-mass", action="store_true", help="ignore sample masses (depth ratios only, as in the paper)")
     p.add_argument("--footprint", type=int, default=EstimationSettings.footprint,
                    help="n×n points per jaw footprint in the influence model (1 = jaw centre only, as in the paper)")
+    add_families_argument(p)
     p.add_argument("--out", help="write results JSON here")
     p.add_argument("--record", help="write a Rerun recording (.rrd) here")
+
+
+def add_families_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--families", default=",".join(PAPER_FAMILIES),
+                   help=f"cavity families to consider, comma-separated (default: the paper's "
+                        f"{','.join(PAPER_FAMILIES)}; known: {','.join(FAMILIES)})")
+
+
+def families_arg(text: str) -> tuple[str, ...]:
+    names = tuple(dict.fromkeys(n.strip().lower() for n in text.split(",") if n.strip()))
+    unknown = [n for n in names if n not in FAMILIES]
+    if unknown or not names:
+        raise InputError(f"--families: unknown family {', '.join(map(repr, unknown)) or '(none given)'} "
+                         f"(known: {', '.join(FAMILIES)})")
+    return names
 
 
 def settings_from_args(args) -> EstimationSettings:
     if args.footprint < 1:
         raise InputError(f"--footprint must be ≥ 1, got {args.footprint}")
-    return EstimationSettings(footprint=args.footprint, use_mass=not args.no_mass)
+    return EstimationSettings(footprint=args.footprint, use_mass=not args.no_mass, families=families_arg(args.families))
 
 
 def add_fem_arguments(p: argparse.ArgumentParser, parallel: bool = False) -> None:

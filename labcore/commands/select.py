@@ -14,7 +14,7 @@ from sim.baseline import MAX_SQUEEZE_MM
 from .. import session
 from ..errors import InputError
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
-from .options import add_fem_arguments, fem_config, gripper_arg, missing_fem_modules
+from .options import add_families_argument, add_fem_arguments, families_arg, fem_config, gripper_arg, missing_fem_modules
 
 
 def add_parser(subparsers) -> None:
@@ -29,12 +29,14 @@ def add_parser(subparsers) -> None:
     p.add_argument("--max-squeeze", type=float, default=MAX_SQUEEZE_MM,
                    help="force-controlled h_B: squeeze limit in mm (total), beyond it h_B is extrapolated "
                         f"along the secant and flagged (default {MAX_SQUEEZE_MM:g}; 0: no limit)")
+    add_families_argument(p)
     add_fem_arguments(p, parallel=True)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     gripper = gripper_arg(args.gripper)
+    families = families_arg(args.families)
     if not (math.isfinite(args.max_squeeze) and args.max_squeeze >= 0):
         raise InputError(f"--max-squeeze must be ≥ 0 mm (0: no limit), got {args.max_squeeze}")
     settings, material, cache = fem_config(args)
@@ -48,7 +50,7 @@ def run(args) -> int:
             run_ = session.select_set(gripper, settings, material, cache=cache, scheduler=args.scheduler,
                                       workers=args.workers, max_squeeze_mm=args.max_squeeze or None,
                                       identifiability=not args.no_identifiability, top=args.top,
-                                      progress=progress)
+                                      families=families, progress=progress)
     except RuntimeError as exc:
         say(f"error: {exc}")
         return EXIT_FAILURE
