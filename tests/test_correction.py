@@ -63,14 +63,50 @@ def test_sphere_uses_the_mean_scale_and_pyramid_keeps_its_offset():
     assert step.cavity_after.c == p.c and step.cavity_after.h <= 40.0
 
 
-def test_projection_pins_at_the_wall_and_redistributes():
+def test_projection_pins_at_the_wall():
     limit = HALF_SIDE - W_MIN
     # start pinned at the wall on Z; the truth is larger than allowed on Z, smaller on X/Y
     start = Cuboid(15.0, 15.0, limit)
     truth = Cuboid(12.0, 12.0, limit)
     step = correction_step(start, measured(truth), G20, SIM, CorrectionSettings())
-    assert step.cavity_after.az == pytest.approx(limit)
+    assert step.cavity_after.az == pytest.approx(limit) and "Z" in step.pinned
     assert step.cavity_after.is_feasible()
+    assert step.cavity_after.ax < start.ax and step.cavity_after.ay < start.ay
+
+
+class RatioSimulator:
+    """A simulator whose force ratio per squeeze axis is set by hand: F = exp(η_axis)·squeeze
+    for the cavity, F = squeeze for the homogeneous cube."""
+
+    def __init__(self, eta_by_axis):
+        self.eta = eta_by_axis
+
+    def force_at_squeeze(self, cavity, gripper, group, squeeze_mm):
+        return squeeze_mm * (1.0 if isinstance(cavity, NoCavity) else math.exp(self.eta[group.axis]))
+
+
+def test_a_pinned_axis_whose_signal_collapsed_hands_the_pooled_discrepancy_to_the_free_axes():
+    """method.md §6.4: Z is at the wall with η_Z = 0, X and Y say −0.5. The robust pooled mean
+    of all six log ratios (IRLS) lies below the mean of the axis means, and the difference,
+    3·η_pooled − Σ η_axis, is shared equally by X and Y; Z keeps its η."""
+    limit = HALF_SIDE - W_MIN
+    start = Cuboid(15.0, 15.0, limit)
+    # depths at the baseline, so that the ratios are exactly the simulator's exp(η)
+    obs = [Observation(loc, G20.h_flat(), G20.h_flat()) for g in CENTER_GROUPS for loc in g.locations()]
+    settings = CorrectionSettings()
+    step = correction_step(start, obs, G20, RatioSimulator({0: -0.5, 1: -0.5, 2: 0.0}), settings)
+    pooled, _, _ = irls_mean(np.array([-0.5, -0.5, -0.5, -0.5, 0.0, 0.0]), settings.delta_c)
+    missing = 3 * pooled - (-0.5 - 0.5 + 0.0)
+    assert missing < -0.05  # a real discrepancy to hand over
+    assert step.redistributed and step.pinned == ["Z"]
+    assert step.eta["Z"] == pytest.approx(0.0, abs=1e-12)
+    for axis, attr in (("X", "ax"), ("Y", "ay")):
+        assert step.eta[axis] == pytest.approx(-0.5 + missing / 2, rel=1e-9)
+        assert getattr(step.cavity_after, attr) == pytest.approx(15.0 * math.exp(-0.5 + missing / 2), rel=1e-9)
+    # without the rule (no axis counts as collapsed) the free axes keep their own η
+    plain = correction_step(start, obs, G20, RatioSimulator({0: -0.5, 1: -0.5, 2: 0.0}),
+                            CorrectionSettings(collapse_eta=0.0))
+    assert not plain.redistributed and plain.eta["X"] == pytest.approx(-0.5, rel=1e-9)
 
 
 def test_cube_family_scales_s_by_x_and_y():

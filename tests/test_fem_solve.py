@@ -150,6 +150,7 @@ def test_indefinite_tangent_is_shifted_not_lu_factored():
     """A tangent with a negative pivot: the Cholesky refuses it, the Problem factors
     K + σ|diag K| with the smallest σ (×10 steps) that makes it definite."""
     import scipy.sparse as sp
+    from scipy.sparse.linalg import eigsh
 
     from sim.fem import LowerCSC, NotPositiveDefinite, factorize
 
@@ -158,7 +159,10 @@ def test_indefinite_tangent_is_shifted_not_lu_factored():
     p._residual()
     K, _ = p._tangent()
     L, _ = p._split_fast(K)
-    lam = np.linalg.eigvalsh(L.full().toarray())[0]
+    # the smallest eigenvalue by shift-invert Lanczos (a dense eigvalsh of this 2751² matrix
+    # took 40 s); the tangent is definite, so the eigenvalue nearest 0 is the smallest
+    lam = float(eigsh(L.full().tocsc(), k=1, sigma=0.0, which="LM", return_eigenvectors=False)[0])
+    assert lam > 0
     data = L.data.copy()
     data[L.indptr[:-1]] -= 1.5 * lam  # K − 1.5 λ_min I: one negative eigenvalue, as past a buckle
     A = LowerCSC((data, L.indices, L.indptr), shape=L.shape)
