@@ -12,7 +12,7 @@ and ``InfluenceSimulator`` below is an analytic stand-in for tests and dry runs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np

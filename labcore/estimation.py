@@ -29,7 +29,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .cavities import FAMILIES, PAPER_FAMILIES, SIDE, W_MIN, BatchedDistance, Cavity, NoCavity
-from .locations import Gripper, Location
+from .locations import E_DEFAULT, NU_DEFAULT, Gripper, Location
 
 #: The families stage 2 fits by default: the paper's five (others, such as the ellipsoid,
 #: are added with EstimationSettings.families or the CLI's --families).
@@ -146,7 +146,7 @@ def make_observations(depths: dict[Location, float], baseline: dict[Location, fl
     return obs
 
 
-def analytic_baseline(locations, gripper: Gripper, e_mpa: float = 0.25, nu: float = 0.49) -> dict[Location, float]:
+def analytic_baseline(locations, gripper: Gripper, e_mpa: float = E_DEFAULT, nu: float = NU_DEFAULT) -> dict[Location, float]:
     """h_flat at the face centres (method.md §5); other locations need an FEM or measured baseline."""
     out = {}
     for loc in locations:

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, replace
 
 from .cache import GraspCache, GraspJob, GraspRecord, as_cache
 from .fem import ConvergenceError
-from .grasp import FORCE_RTOL, ForceNotReached, GraspModel
+from .grasp import FORCE_RTOL, MAX_TOTAL_SQUEEZE_MM, ForceNotReached, GraspModel
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +144,7 @@ def _extrapolated(model, far: ForceNotReached, seconds: float, with_fields: bool
     """A record at the target force from the state at the squeeze limit, depths scaled along
     the secant (the split between the jaws kept); flagged ``extrapolated``."""
     s_ext = far.extrapolated_squeeze()
-    if not (math.isfinite(s_ext) and s_ext < 49.0):
+    if not (math.isfinite(s_ext) and s_ext < MAX_TOTAL_SQUEEZE_MM):
         raise ConvergenceError(f"{far}; the force does not grow toward the target: no extrapolation")
     res = model.result()
     rec = GraspRecord.from_result(res, seconds, with_fields=with_fields)

@@ -41,7 +41,7 @@ from .mesh import MeshSettings
 
 #: bump when a change outside the engine sources alters cached numbers (e.g. the load protocol)
 CODE_VERSION = "cavitylab-grasp-1"
-ENGINE_SOURCES = ("mesh.py", "fem.py", "grasp.py")
+ENGINE_SOURCES = ("mesh.py", "fem.py", "linsolve.py", "sealed_air.py", "grasp.py")
 LOAD_KINDS = ("squeeze", "force")
 FIELD_NAMES = ("points", "undeformed_points", "cells", "surface", "von_mises")
 SUMMARY_KEYS = ("force_n", "depth_plus_mm", "depth_minus_mm", "squeeze_mm", "axis", "gripper", "group",

@@ -5,6 +5,10 @@ three-field (Hu–Washizu, mean-dilatation) form, free of volumetric locking at 
 (within 0.35 % at h = 3 mm in design/fem.md, where plain P2 tets were +4.8 % stiff).
 Energy W = μ/2 (J^-2/3 I1 − 3) + K/2 (J̄ − 1)² with J̄ the cell-wise dilatation.
 
+Modules: ``sim.linsolve`` (the sparse Cholesky backends and the METIS ordering),
+``sim.sealed_air`` (the enclosed volume and the gas term); here the material, the solver
+settings and the Newton loop with load stepping.
+
 The Newton loop is our own (not ``felupe.newtonrhapson``) so that we control the linear
 solver (CHOLMOD from the ``cvxopt`` wheel, else ``cholespy``, else SciPy SuperLU; with a
 METIS ordering from ``pymetis`` when installed), factor reuse near convergence (chord
@@ -22,6 +26,14 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+
+from labcore.locations import E_DEFAULT, NU_DEFAULT
+
+# the linear solvers and the sealed air live in their own modules; their names stay
+# importable from here (bench/, tests and callers of the engine use them as sim.fem.*)
+from .linsolve import (LINEAR_SOLVERS, LowerCSC, NotPositiveDefinite, _available, choose_linear_solver,  # noqa: F401
+                       factorize, nested_dissection)
+from .sealed_air import SealedAir, enclosed_volume  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -41,8 +53,8 @@ class Unstable(ConvergenceError):
 class Material:
     """Compressible Neo-Hookean silicone; optional ideal gas sealed in the cavity."""
 
-    E: float = 0.25  # MPa
-    nu: float = 0.49
+    E: float = E_DEFAULT  # MPa, Dragon Skin 10 (labcore.locations: the one definition)
+    nu: float = NU_DEFAULT
     sealed_air: bool = False  # isothermal ideal gas p·V = p0·V0 in the cavity
     p0: float = P_ATM  # MPa absolute, pressure of the sealed air at rest
 
@@ -93,304 +105,6 @@ class SolverSettings:
     @classmethod
     def from_dict(cls, d: dict) -> "SolverSettings":
         return cls(**d)
-
-
-# --------------------------------------------------------------------------------------
-# linear solvers
-#
-# The tangent of a stable equilibrium is symmetric positive definite, so a sparse
-# Cholesky is the fast path. Measured on this machine (P2 tets, 12 k / 44 k unknowns):
-# CHOLMOD in the cvxopt wheel (supernodal, OpenBLAS) 0.17 s / 1.7 s, CHOLMOD in the
-# cholespy wheel (simplicial) 0.59 s / 7.1 s, SciPy SuperLU 16.7 s / — (bench/fem_speed.py).
-
-LINEAR_SOLVERS = ("cvxopt", "cholespy", "scipy")
-
-
-def _available(kind: str) -> bool:
-    try:
-        if kind == "cvxopt":
-            import cvxopt.cholmod  # noqa: F401
-        elif kind == "cholespy":
-            import cholespy  # noqa: F401
-        return True
-    except ImportError:
-        return False
-
-
-_WARNED = set()
-
-
-def _warn_once(msg):
-    if msg not in _WARNED:
-        _WARNED.add(msg)
-        log.warning(msg)
-
-
-def choose_linear_solver(kind: str = "auto") -> str:
-    """Resolve 'auto' to the fastest installed solver; refuse an unavailable explicit one."""
-    if kind != "auto":
-        if kind not in LINEAR_SOLVERS:
-            raise ValueError(f"linear_solver must be 'auto' or one of {LINEAR_SOLVERS}, got {kind!r}")
-        if not _available(kind):
-            raise ImportError(f"linear_solver={kind!r} is not installed (pip install {kind})")
-        return kind
-    for k in LINEAR_SOLVERS:
-        if _available(k):
-            if k == "scipy":
-                _warn_once("neither cvxopt nor cholespy installed: SciPy SuperLU fallback (~100x slower)")
-            return k
-    return "scipy"
-
-
-class NotPositiveDefinite(ArithmeticError):
-    pass
-
-
-class _Factor:
-    """A factorisation of a sparse symmetric matrix with ``.solve(b)`` (b: (n,) or (n, k)).
-
-    ``cache`` (a dict owned by the caller) keeps CHOLMOD's symbolic analysis (the fill-
-    reducing ordering) between Newton iterations, whose matrices share one pattern.
-    """
-
-    def __init__(self, A: sp.csr_matrix, kind: str, cache: dict | None = None, perm=None):
-        self.n = A.shape[0]
-        self.kind = kind
-        if kind == "cvxopt":
-            self._init_cvxopt(A, cache if cache is not None else {}, perm)
-        elif kind == "cholespy":
-            import cholespy
-
-            coo = A.tocoo()
-            try:
-                self._f = cholespy.CholeskySolverD(
-                    self.n, coo.row.astype(np.int32), coo.col.astype(np.int32),
-                    coo.data.astype(np.float64), cholespy.MatrixType.COO,
-                )
-            except ValueError as e:  # "Matrix is not positive definite!"
-                raise NotPositiveDefinite(str(e)) from e
-        else:
-            from scipy.sparse.linalg import splu
-
-            self._f = splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
-
-    def _init_cvxopt(self, A, cache, perm):
-        import cvxopt
-        import cvxopt.cholmod
-
-        # cvxopt's CHOLMOD reads the lower triangle; A may already be it (csc, sorted)
-        L = A if getattr(A, "is_lower_csc", False) else sp.tril(A, format="csc")
-        if not getattr(A, "is_lower_csc", False):
-            L.sort_indices()
-        key = (self.n, L.nnz)
-        same = cache.get("key") == key and (
-            cache.get("indices") is L.indices or np.array_equal(cache.get("indices"), L.indices))
-        if same:
-            M = cache["M"]
-            M.V = cvxopt.matrix(L.data)  # same pattern: refresh the values in place
-        else:
-            M = cvxopt.spmatrix(
-                cvxopt.matrix(L.data), cvxopt.matrix(L.indices.astype(np.int64)),
-                cvxopt.matrix(np.repeat(np.arange(self.n), np.diff(L.indptr))), (self.n, self.n),
-            )
-            cvxopt.cholmod.options["supernodal"] = 2
-            p = None if perm is None else cvxopt.matrix(perm.astype(np.int64).tolist())
-            sym = cvxopt.cholmod.symbolic(M, p=p) if p is not None else cvxopt.cholmod.symbolic(M)
-            cache.update(key=key, indices=L.indices, symbolic=sym, M=M)
-        F = cache["symbolic"]
-        try:
-            cvxopt.cholmod.numeric(M, F)
-        except ArithmeticError as e:
-            # the symbolic analysis stays valid: the next numeric() on it (e.g. of the shifted
-            # matrix) succeeds (tested: residual 5e-12 after a failed attempt)
-            raise NotPositiveDefinite("CHOLMOD: matrix not positive definite") from e
-        self._f = F
-
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        b = np.ascontiguousarray(b, dtype=np.float64)
-        if self.kind == "cvxopt":
-            import cvxopt
-            import cvxopt.cholmod
-
-            B = cvxopt.matrix(b.reshape(self.n, -1))
-            cvxopt.cholmod.solve(self._f, B)
-            return np.array(B).reshape(b.shape)
-        if self.kind == "cholespy":
-            x = np.zeros_like(b)
-            self._f.solve(b, x)
-            return x
-        return self._f.solve(b)
-
-
-def nested_dissection(cells, n_nodes, free_dofs):
-    """METIS nested-dissection ordering of the free dofs, computed on the (3x smaller)
-    node graph; None without pymetis. It cuts CHOLMOD's factor time by ~30 % against its
-    built-in AMD on these 3-D meshes (measured at 44 k unknowns)."""
-    try:
-        import pymetis
-    except ImportError:
-        return None
-    k = cells.shape[1]
-    rows = np.repeat(cells, k, axis=1).ravel()
-    cols = np.tile(cells, (1, k)).ravel()
-    G = sp.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_nodes, n_nodes))
-    G.setdiag(0)
-    G.eliminate_zeros()
-    order = np.asarray(pymetis.nested_dissection(pymetis.CSRAdjacency(G.indptr, G.indices)))
-    rank = np.empty(n_nodes, np.int64)
-    rank[order] = np.arange(n_nodes)
-    # free dofs sorted by their node's rank, components kept together
-    return np.lexsort((free_dofs % 3, rank[free_dofs // 3]))
-
-
-class LowerCSC(sp.csc_matrix):
-    """The lower triangle (sorted CSC) of a symmetric matrix, passed as is to CHOLMOD."""
-
-    is_lower_csc = True
-
-    def full(self) -> sp.csr_matrix:
-        L = sp.csc_matrix(self)
-        return (L + sp.triu(L.T, k=1)).tocsr()
-
-
-def factorize(A: sp.csr_matrix, kind: str = "auto", cache: dict | None = None, perm=None,
-              indefinite: str = "lu") -> _Factor:
-    """Sparse Cholesky of a symmetric positive definite ``A``.
-
-    ``A`` may be a :class:`LowerCSC` (only the lower triangle, CHOLMOD's input). When ``A``
-    is not positive definite: ``indefinite='lu'`` factors it with SciPy's SuperLU (correct
-    but slow on 3-D meshes: minutes and ~5 GB at 40 k unknowns), ``'raise'`` raises
-    :class:`NotPositiveDefinite` so that the caller can shift it (``Problem``)."""
-    if indefinite not in ("lu", "raise"):
-        raise ValueError(f"indefinite must be 'lu' or 'raise', got {indefinite!r}")
-    kind = choose_linear_solver(kind)
-    lower = getattr(A, "is_lower_csc", False)
-    if kind != "scipy":
-        try:
-            return _Factor(A if kind == "cvxopt" or not lower else A.full(), kind, cache, perm)
-        except NotPositiveDefinite:
-            if indefinite == "raise":
-                raise
-            log.info("matrix not positive definite: SuperLU")
-    return _Factor(A.full() if lower else A, "scipy")
-
-
-# --------------------------------------------------------------------------------------
-# sealed air: enclosed volume of the cavity surface and its derivatives
-
-# 6-point degree-4 Dunavant rule on the reference triangle (weights sum to 1/2): the
-# integrand x·(x_ξ × x_η) of a quadratic triangle is of degree 4, so the volume is exact.
-_A1, _B1, _W1 = 0.445948490915965, 0.108103018168070, 0.223381589678011
-_A2, _B2, _W2 = 0.091576213509771, 0.816847572980459, 0.109951743655322
-_TRI_QP = np.array(
-    [(_A1, _A1), (_B1, _A1), (_A1, _B1), (_A2, _A2), (_B2, _A2), (_A2, _B2)]
-)
-_TRI_QW = 0.5 * np.array([_W1] * 3 + [_W2] * 3)
-
-
-def _tri6_shape(xi, eta):
-    """Shape functions and derivatives of the 6-node triangle [a, b, c, ab, bc, ca]."""
-    l1, l2, l3 = 1 - xi - eta, xi, eta
-    N = np.array([l1 * (2 * l1 - 1), l2 * (2 * l2 - 1), l3 * (2 * l3 - 1), 4 * l1 * l2, 4 * l2 * l3, 4 * l3 * l1])
-    dxi = np.array([-(4 * l1 - 1), 4 * l2 - 1, 0.0, 4 * (l1 - l2), 4 * l3, -4 * l3])
-    deta = np.array([-(4 * l1 - 1), 0.0, 4 * l3 - 1, -4 * l2, 4 * l2, 4 * (l1 - l3)])
-    return N, dxi, deta
-
-
-_TRI_N = np.array([_tri6_shape(*q) for q in _TRI_QP])  # (q, 3 [N, dξ, dη], 6)
-
-
-def _skew(v):
-    """[v]× for v of shape (..., 3) -> (..., 3, 3)."""
-    z = np.zeros_like(v[..., 0])
-    return np.stack(
-        [
-            np.stack([z, -v[..., 2], v[..., 1]], -1),
-            np.stack([v[..., 2], z, -v[..., 0]], -1),
-            np.stack([-v[..., 1], v[..., 0], z], -1),
-        ],
-        -2,
-    )
-
-
-def enclosed_volume(x, faces, hessian=False):
-    """Volume enclosed by quadratic triangles ``faces`` (k, 6) at nodal positions ``x``.
-
-    The faces are oriented with normals pointing out of the solid, i.e. into the cavity,
-    so V = −1/3 ∮ x·n da. Faces lying on mirror planes through the origin are not needed:
-    there x·n = 0. Returns V, dV/dx as (k, 6, 3) per-face blocks, and optionally the
-    exact Hessian as (k, 6, 3, 6, 3) blocks (symmetric: the Hessian of a scalar).
-    """
-    X = x[faces]  # (k, 6, 3)
-    N, Nx, Ne = _TRI_N[:, 0], _TRI_N[:, 1], _TRI_N[:, 2]  # (q, 6)
-    xq = np.einsum("qa,kai->kqi", N, X)
-    xxi = np.einsum("qa,kai->kqi", Nx, X)
-    xeta = np.einsum("qa,kai->kqi", Ne, X)
-    c = np.cross(xxi, xeta)
-    s = -1.0 / 3.0
-    w = _TRI_QW
-    V = s * np.einsum("q,kqi,kqi->", w, xq, c)
-    g = s * (
-        np.einsum("q,qa,kqi->kai", w, N, c)
-        + np.einsum("q,qa,kqi->kai", w, Nx, np.cross(xeta, xq))
-        + np.einsum("q,qa,kqi->kai", w, Ne, np.cross(xq, xxi))
-    )
-    if not hessian:
-        return V, g, None
-    Sx, Sxi, Seta = _skew(xq), _skew(xxi), _skew(xeta)  # (k, q, 3, 3)
-    H = s * (
-        np.einsum("q,qa,qb,kqij->kaibj", w, N, Ne, Sxi)
-        - np.einsum("q,qa,qb,kqij->kaibj", w, N, Nx, Seta)
-        - np.einsum("q,qa,qb,kqij->kaibj", w, Nx, Ne, Sx)
-        + np.einsum("q,qa,qb,kqij->kaibj", w, Nx, N, Seta)
-        - np.einsum("q,qa,qb,kqij->kaibj", w, Ne, N, Sxi)
-        + np.einsum("q,qa,qb,kqij->kaibj", w, Ne, Nx, Sx)
-    )
-    return V, g, H
-
-
-class SealedAir:
-    """Isothermal ideal gas in the cavity: gauge pressure p − p0 = p0 (V0/V − 1).
-
-    It is conservative, with potential Π_gas(V) = p0 V0 ln(V0/V) + p0 (V − V0), so it
-    enters Newton as an exact residual −p_g ∂V/∂x (the follower pressure on the deformed
-    cavity walls) and tangent Π'' ∂V ⊗ ∂V + Π' ∂²V (rank one + follower-load stiffness).
-    In a sub-model with k mirror planes the whole cavity holds m = 2^k times the sub-model's
-    volume, and the sub-model carries 1/m of the gas energy.
-    """
-
-    def __init__(self, points, faces, p0, multiplicity):
-        self.X = points
-        self.faces = faces
-        self.p0 = p0
-        self.m = multiplicity
-        self.V0 = self.m * enclosed_volume(points, faces)[0]
-        if not self.V0 > 0:
-            raise ValueError(f"sealed air: cavity volume {self.V0} ≤ 0 (orientation?)")
-        self.dofs = (3 * faces[:, :, None] + np.arange(3)).reshape(len(faces), -1)  # (k, 18)
-
-    def volume(self, u) -> float:
-        return self.m * enclosed_volume(self.X + u, self.faces)[0]
-
-    def gauge(self, V) -> float:
-        return self.p0 * (self.V0 / V - 1.0)
-
-    def assemble(self, u, ndof, with_tangent=True):
-        """Residual vector, sparse tangent (without the rank-one part) and its rank-one
-        part as (c, g): K_total = K + c g gᵀ."""
-        V_sub, g, H = enclosed_volume(self.X + u.reshape(-1, 3), self.faces, hessian=with_tangent)
-        V = self.m * V_sub
-        dpi = -self.gauge(V)  # Π'(V)
-        gvec = np.bincount(self.dofs.ravel(), g.reshape(-1), minlength=ndof)
-        r = dpi * gvec
-        if not with_tangent:
-            return r, None, None, V
-        k = len(self.faces)
-        rows = np.repeat(self.dofs, 18, axis=1).ravel()
-        cols = np.tile(self.dofs, (1, 18)).ravel()
-        K = sp.csr_matrix((dpi * H.reshape(k, -1).ravel(), (rows, cols)), shape=(ndof, ndof))
-        c = self.m * self.p0 * self.V0 / V**2  # Π''(V) · m (V = m V_sub)
-        return r, K, (c, gvec), V
 
 
 # --------------------------------------------------------------------------------------

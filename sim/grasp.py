@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from labcore.cavities import SIDE
 from labcore.locations import as_gripper, as_group
 
 from .fem import ConvergenceError, Material, Problem, SolverSettings, Unstable
@@ -30,6 +31,8 @@ from .mesh import (JawLayout, MeshSettings, TetMesh, boundary_faces, build_mesh,
 log = logging.getLogger(__name__)
 
 FORCE_RTOL = 1e-3  # relative tolerance on the jaw force of a force-controlled load
+#: The deepest total squeeze a grasp may reach (mm): the jaws stop 1 mm short of meeting.
+MAX_TOTAL_SQUEEZE_MM = SIDE - 1.0
 
 
 def _cells_near(cells, faces, max_cells=600):
@@ -259,7 +262,7 @@ def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: i
     40 mm cube cavity at X:edge:+Y, still short of the force at 14 mm) and the model has no
     self-contact to end the collapse; callers that can use a bound extrapolate instead.
     """
-    cap = min(max_squeeze_mm, 49.0) if max_squeeze_mm is not None else 49.0
+    cap = min(max_squeeze_mm, MAX_TOTAL_SQUEEZE_MM) if max_squeeze_mm is not None else MAX_TOTAL_SQUEEZE_MM
     if not (force_n > 0 and math.isfinite(force_n)):
         raise ValueError(f"target force must be positive, got {force_n!r}")
     p = model.problem
@@ -308,7 +311,7 @@ def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: i
                         raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
                     raise ForceNotReached(force_n, cap, pts)
                 s_new = cap
-        if not (0 < s_new < 49.0):
+        if not (0 < s_new < MAX_TOTAL_SQUEEZE_MM):
             raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
         t1 = time.perf_counter()
         top = max(q[0] for q in pts)

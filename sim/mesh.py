@@ -25,7 +25,9 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-HALF = 25.0  # half of the cube side (mm); the cube is centred at the origin
+from labcore.cavities import HALF_SIDE
+
+HALF = HALF_SIDE  # half of the cube side (mm); the cube is centred at the origin
 _TOL = 1e-6 * HALF
 
 # gmsh keeps global state and is not thread-safe: one model at a time in this process.
