@@ -1,0 +1,202 @@
+"""Fitting the families (batched or scipy), BIC selection and the pyramid's orientation tie."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..cavities import Cavity, NoCavity
+from ..locations import Gripper
+from .problem import _bic, _bounds, _huber_weights, _Problem, _starts, _templates
+from .settings import EstimationResult, EstimationSettings, FamilyFit, Observation, mass_volume
+from .solver import _TIE_RTOL, _solve_huber_batch
+
+
+# -- fitting a family ------------------------------------------------------------------------
+def _fit_result(problem: _Problem, x: np.ndarray, history: list[float], obs, res) -> FamilyFit:
+    s = problem.s
+    cavity = problem.cavity(x)
+    # the fast model (agrees with the Cavity class to 1e-12) instead of Cavity.sdf: cheaper
+    r, _ = problem.evaluate_batch(x[None])
+    pred = problem.predict_batch(x[None])[0][0]
+    r_ratio = problem.rho - pred
+    r_vol = problem.volume_residual(cavity)
+    rss = float(r_ratio @ r_ratio + r_vol @ r_vol)
+    n = len(obs) + len(r_vol)
+    q = len(x)
+    penalty = cavity.penalty(s.beta, s.w_min)
+    phi = _huber_weights(math.sqrt(s.omega_point) * r_ratio, s.delta_e)
+    return FamilyFit(
+        family=cavity.family, cavity=cavity, psi=float(x[-1]), energy=float(r[0] @ r[0]),
+        energy_history=history, rss=rss, bic=_bic(rss, n, q, penalty, s.ratio_noise), n=n, q=q,
+        penalty=penalty,
+        huber_weights={o.location.name: float(w) for o, w in zip(obs, phi)},
+        predicted={o.location.name: float(p) for o, p in zip(obs, pred)},
+        volume_mm3=cavity.volume(), success=bool(res.success), message=str(res.message),
+    )
+
+
+def _initial_points(problem: _Problem, template: Cavity, variant: int = 0) -> np.ndarray:
+    """The starts of ``template`` (variant ``variant`` of ``problem``, which may be stacked)
+    as rows [θ₀, ψ₀]; ψ₀ matches the largest ratio excess with the starting geometry."""
+    theta0 = np.array(_starts(template))
+    X = np.column_stack([theta0, np.ones(len(theta0))])
+    excess = problem.predict_batch(X, np.full(len(X), variant))[0] - 1.0
+    X[:, -1] = np.maximum(0.0, float(np.max(problem.rho - 1.0)) / np.maximum(excess.max(axis=1), 1e-6))
+    return X
+
+
+def _fit_batched(families: list[list[_Problem]], obs, settings) -> list[list[FamilyFit]]:
+    """Fit every variant of every family from all its starts in one batch of the robust solver;
+    keep each variant's start of lowest robust cost. ``families`` holds one list of variant
+    problems per family; the result has the same shape.
+
+    The rows of different families have different parameter counts and residual counts, so
+    each row is padded to the largest: pad parameters are fixed (lo = hi = 0) and pad
+    residuals are 0, which changes neither the cost nor the steps. One loop for all families
+    pays the solver's per-iteration overhead once instead of once per family, which is most
+    of the time at six locations.
+    """
+    blocks = []  # (stacked problem, first row, number of rows, parameter count, residual count)
+    starts, variant, lo_rows, hi_rows = [], [], [], []
+    for problems in families:
+        stacked = _Problem.stack(problems) if len(problems) > 1 else problems[0]
+        X = [_initial_points(stacked, p.template, k) for k, p in enumerate(problems)]
+        lo, hi = _bounds(problems[0].template)
+        n_rows = sum(len(x) for x in X)
+        n_res = stacked.evaluate_batch(X[0][:1])[0].shape[1]
+        blocks.append((stacked, sum(len(x) for x in starts), n_rows, len(lo), n_res))
+        starts += X
+        variant += [np.full(len(x), k) for k, x in enumerate(X)]
+        lo_rows.append(np.tile(lo, (n_rows, 1)))
+        hi_rows.append(np.tile(hi, (n_rows, 1)))
+    P = max(b[3] for b in blocks)
+    M = max(b[4] for b in blocks)
+
+    def pad(arrays):
+        return np.vstack([np.pad(a, ((0, 0), (0, P - a.shape[1]))) for a in arrays])
+
+    x0, lo, hi, variant = pad(starts), pad(lo_rows), pad(hi_rows), np.concatenate(variant)
+    family_of_row = np.concatenate([np.full(b[2], f) for f, b in enumerate(blocks)])
+
+    def evaluate(X, rows):
+        r, J = np.zeros((len(rows), M)), np.zeros((len(rows), M, P))
+        fam = family_of_row[rows]
+        for f, (stacked, _, _, n_params, n_res) in enumerate(blocks):
+            sel = np.flatnonzero(fam == f)
+            if len(sel):
+                r[sel, :n_res], J[sel, :n_res, :n_params] = stacked.evaluate_batch(X[sel, :n_params], variant[rows[sel]])
+        return r, J
+
+    results = _solve_huber_batch(evaluate, x0, lo, hi, settings.delta_e, settings.max_nfev)
+    fits = []
+    for problems, (_, first, n_rows, n_params, _) in zip(families, blocks):
+        fits.append([])
+        for k, problem in enumerate(problems):
+            best = None
+            for row in range(first, first + n_rows):
+                res = results[row]
+                # A later start replaces an earlier one only if it is lower by more than
+                # rounding: where the minimisers form a valley of equal cost (Huber's linear
+                # arms can make one), the first start's stays, as with the scipy path's "<".
+                if variant[row] == k and (best is None or res.cost < best.cost - _TIE_RTOL * abs(best.cost)):
+                    best = res
+            best.x = best.x[:n_params]
+            fits[-1].append(_fit_result(problem, best.x, best.history, obs, best))
+    return fits
+
+
+def _fit_scipy(problem: _Problem, obs, settings) -> FamilyFit:
+    """The reference path: scipy's least_squares (TRF, loss="huber") from each start in turn."""
+    template = problem.template
+    lo, hi = _bounds(template)
+    best = None
+    for x0 in _initial_points(problem, template):
+        history: list[float] = [problem.energy(x0)]
+        res = least_squares(
+            problem.residuals, np.clip(x0, lo, hi), jac=problem.jacobian, bounds=(lo, hi), loss="huber",
+            f_scale=settings.delta_e, max_nfev=settings.max_nfev, x_scale="jac",
+            callback=lambda intermediate_result: history.append(problem.energy(intermediate_result.x)),
+        )
+        if best is None or res.cost < best[0].cost:
+            best = (res, history)
+    res, history = best
+    return _fit_result(problem, res.x, history, obs, res)
+
+
+def _fit_families(templates: list[list[Cavity]], base: _Problem, obs, settings) -> list[list[FamilyFit]]:
+    """One fit per variant of each family (a list of templates per family), with the solver
+    of ``settings.solver``."""
+    problems = [[base.for_template(t) for t in family] for family in templates]
+    if settings.solver == "scipy":
+        return [[_fit_scipy(p, obs, settings) for p in family] for family in problems]
+    if settings.solver == "batched":
+        return _fit_batched(problems, obs, settings)
+    raise ValueError(f"unknown solver {settings.solver!r}: use 'batched' or 'scipy'")
+
+
+def _fit_none(obs, gripper, settings, target_volume, base: _Problem | None = None) -> FamilyFit:
+    """The homogeneous hypothesis has nothing to fit: ρ̂ = 1 (x holds only an unused ψ)."""
+    problem = base if base is not None else _Problem(NoCavity(), obs, gripper, settings, target_volume)
+    fit = _fit_result(problem, np.zeros(1), [], obs, _Converged())
+    fit.q = 0
+    fit.bic = _bic(fit.rss, fit.n, 0, 0.0, settings.ratio_noise)
+    fit.energy_history = [fit.energy]
+    return fit
+
+
+class _Converged:
+    success, message = True, "nothing to fit"
+
+
+def estimate(obs: list[Observation], gripper: Gripper, settings: EstimationSettings | None = None,
+             mass_g: float | None = None) -> EstimationResult:
+    """Fit every family of ``settings.families`` and select by BIC (method.md §5)."""
+    settings = settings or EstimationSettings()
+    target = mass_volume(mass_g, settings.density_g_mm3) if (mass_g is not None and settings.use_mass) else None
+    fits: dict[str, FamilyFit] = {}
+    pyramid_fits: dict[str, FamilyFit] = {}
+    base = _Problem(NoCavity(), obs, gripper, settings, target)  # the observation arrays, once
+    fitted = [f for f in settings.families if f != "none"]
+    all_variants = dict(zip(fitted, _fit_families([_templates(f) for f in fitted], base, obs, settings)))
+    for family in settings.families:
+        if family == "none":
+            fits[family] = _fit_none(obs, gripper, settings, target, base)
+            continue
+        variants = all_variants[family]
+        if family == "pyramid":
+            pyramid_fits = {v.cavity.orientation: v for v in variants}
+            fits[family], tie = _break_orientation_tie(variants, obs, settings.orientation_tie_bic)
+        else:
+            fits[family] = min(variants, key=lambda f: f.bic)
+    return EstimationResult(obs, fits, pyramid_fits, target, orientation_tie=tie if "pyramid" in fits else [])
+
+
+def _break_orientation_tie(variants: list[FamilyFit], obs: list[Observation], margin: float):
+    """Choose among pyramid orientations whose BIC ties within ``margin``.
+
+    With λ_b = 3 mm the influence model sees only the distance to the nearest cavity point,
+    so a flat base and a pointed apex at the same wall thickness predict the same softening,
+    and ±A fits of the same data tie. Physically a flat wall under a jaw yields far more than
+    the tip of a pyramid (the measured M_pyramid: 5 mm over the base gives ratio 1.32, 5 mm
+    over the apex 0.82), so among tied orientations we put the base toward the softer jaw:
+    the apex points to the face with the smaller ratio along the pyramid's axis. Ties that
+    rule cannot settle keep the BIC order. The tie is reported, never hidden.
+    """
+    best = min(variants, key=lambda f: f.bic)
+    tied = [v for v in variants if v.bic - best.bic <= margin]
+    if len(tied) == 1:
+        return best, []
+    rho = {(o.location.axis, o.location.sign): [] for o in obs}
+    for o in obs:
+        rho[(o.location.axis, o.location.sign)].append(o.ratio)
+
+    def apex_side_softness(fit: FamilyFit) -> float:
+        p = fit.cavity
+        apex, base = rho.get((p.axis, p.sign), [np.nan]), rho.get((p.axis, -p.sign), [np.nan])
+        return float(np.mean(apex) - np.mean(base))  # < 0: apex toward the stiffer face
+
+    ranked = sorted(tied, key=lambda f: (np.nan_to_num(apex_side_softness(f), nan=0.0), f.bic))
+    return ranked[0], [v.cavity.orientation for v in tied]
