@@ -261,6 +261,10 @@ def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: i
     buckled wall through its collapse costs minutes per grasp (measured: 15 min for the
     40 mm cube cavity at X:edge:+Y, still short of the force at 14 mm) and the model has no
     self-contact to end the collapse; callers that can use a bound extrapolate instead.
+
+    (Longer than our ~60 lines: the secant search, its bracket and the bisection toward the
+    end of the stable range share the converged points and the bracket; it reads as one
+    search.)
     """
     cap = min(max_squeeze_mm, MAX_TOTAL_SQUEEZE_MM) if max_squeeze_mm is not None else MAX_TOTAL_SQUEEZE_MM
     if not (force_n > 0 and math.isfinite(force_n)):

@@ -61,6 +61,10 @@ def _solve_huber_batch(evaluate, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
 
     All rows share one loop of numpy calls; a row leaves the loop when it has converged, so
     the batch costs about as many iterations as its slowest row.
+
+    (Longer than our ~60 lines: one iteration updates a dozen per-row arrays in place — x, r,
+    J, cost, λ, ν, the scale, the history and the stop flags — and reads as one algorithm;
+    split into helpers it would pass all of them back and forth.)
     """
     B, P = x0.shape
     lo, hi = np.broadcast_to(lo, (B, P)), np.broadcast_to(hi, (B, P))  # per row, or one for all
