@@ -381,7 +381,7 @@ class Problem:
             raise
 
     def _newton_iterations(self, squeeze_target):
-        s = self.solver
+        opts = self.solver
         u = self.u.ravel().copy()
         du0 = squeeze_target * self.pattern - u[self.dof0]
         r = self._r if self._r is not None else self._residual()
@@ -389,12 +389,12 @@ class Problem:
             self._refactor()
         fn_prev = math.inf
         hist = []  # Anderson history: (free dofs, chord step) since the last factorisation
-        for it in range(1, s.max_iter + 1):
+        for it in range(1, opts.max_iter + 1):
             g = self._linear_step(r, du0)
             if not np.all(np.isfinite(g)):
                 raise ConvergenceError("linear solve returned non-finite values")
             du1 = g
-            if s.anderson > 0 and not np.any(du0):
+            if opts.anderson > 0 and not np.any(du0):
                 x = u[self.dof1].copy()
                 if hist:
                     DX = np.column_stack([x - hx for hx, _ in hist])
@@ -402,7 +402,7 @@ class Problem:
                     gamma = np.linalg.lstsq(DG, g, rcond=None)[0]
                     du1 = g - (DX + DG) @ gamma
                 hist.append((x, g))
-                hist = hist[-s.anderson:]
+                hist = hist[-opts.anderson:]
             u[self.dof1] += du1
             u[self.dof0] += du0
             du0 = np.zeros_like(du0)
@@ -411,18 +411,18 @@ class Problem:
             if not np.all(np.isfinite(r)):
                 raise ConvergenceError("non-finite residual (inverted elements?)")
             fn = self._norms(r)
-            if fn < s.rtol:
+            if fn < opts.rtol:
                 self._r = r
                 self.squeeze = squeeze_target
                 return it
             if fn > 1e6:
                 raise ConvergenceError(f"Newton diverging (relative residual {fn:.2e})")
-            keep = fn < s.chord_below and fn < s.chord_rate * fn_prev
+            keep = fn < opts.chord_below and fn < opts.chord_rate * fn_prev
             if not keep:
                 self._refactor()
                 hist = []
             fn_prev = fn
-        raise ConvergenceError(f"no convergence in {s.max_iter} iterations (relative residual {fn:.2e})")
+        raise ConvergenceError(f"no convergence in {opts.max_iter} iterations (relative residual {fn:.2e})")
 
     def solve(self, squeeze_target: float, bisect_unstable: bool = True) -> int:
         """Move the jaws from the current state to ``squeeze_target`` (mm, total), with
@@ -432,12 +432,12 @@ class Problem:
         ``bisect_unstable=False``: an increment that fails as ``Unstable`` is not bisected;
         ``Unstable`` is raised at once, the state left at the last converged squeeze (a
         force-controlled search then knows the stable range ends there)."""
-        s = self.solver
+        opts = self.solver
         start = self.squeeze
         total = squeeze_target - start
         if total == 0:
             return 0
-        dt = 1.0 / max(1, s.initial_increments)
+        dt = 1.0 / max(1, opts.initial_increments)
         t, iters, cuts = 0.0, 0, 0
         while t < 1.0 - 1e-12:
             dt = min(dt, 1.0 - t)
@@ -452,7 +452,7 @@ class Problem:
                 if isinstance(e, Unstable) and not bisect_unstable:
                     self.stats.newton_iterations += iters
                     raise Unstable(f"squeeze {target:.4g} mm: {e}; stable up to {self.squeeze:.4g} mm") from e
-                if cuts > s.max_cuts:
+                if cuts > opts.max_cuts:
                     err = Unstable if isinstance(e, Unstable) else ConvergenceError
                     raise err(
                         f"squeeze {squeeze_target:.4g} mm did not converge: stuck at "

@@ -134,8 +134,8 @@ class GraspModel:
     # -- output -------------------------------------------------------------------
     def result(self) -> GraspResult:
         p, m = self.problem, self.mesh
-        s = p.squeeze
-        t = p.mean_translation()
+        squeeze_mm = p.squeeze
+        shift_mm = p.mean_translation()  # the body's rigid shift along the squeeze axis
         u = p.u.copy()
         vm = p.von_mises()
         pts, cells, uu, vm_full = mirror_full(m.points, m.cells, m.sym_axes, u, cellwise=(vm,))
@@ -144,9 +144,9 @@ class GraspModel:
         V, pg = p.cavity_state()
         res = GraspResult(
             force_n=p.jaw_force(),
-            depth_plus_mm=s / 2 + t,
-            depth_minus_mm=s / 2 - t,
-            squeeze_mm=s,
+            depth_plus_mm=squeeze_mm / 2 + shift_mm,
+            depth_minus_mm=squeeze_mm / 2 - shift_mm,
+            squeeze_mm=squeeze_mm,
             axis=self.jaws.axis,
             gripper=self.gripper.name,
             group=self.group.name,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from labcore.estimation import EstimationSettings, Observation, _Problem, _templates
+from labcore.estimation import EstimationSettings, Observation, _FitProblem, _templates
 from labcore.geometry import point_triangle_distance
 from labcore.locations import GRIPPERS, LOCATIONS
 
@@ -31,7 +31,7 @@ def _variants():
 
 @pytest.mark.parametrize("template", _variants(), ids=lambda t: f"{t.family}{getattr(t, 'orientation', '')}")
 def test_model_distances_and_constraints_match_the_cavity_class(template):
-    problem = _Problem(template, _observations(54), G20, EstimationSettings(), target_volume=60000.0)
+    problem = _FitProblem(template, _observations(54), G20, EstimationSettings(), target_volume=60000.0)
     pts = problem.points.reshape(-1, 3)
     for _ in range(20):
         theta = _random_theta(template, RNG)
@@ -45,7 +45,7 @@ def test_model_distances_and_constraints_match_the_cavity_class(template):
 @pytest.mark.parametrize("n_locations", [6, 54])
 @pytest.mark.parametrize("template", _variants(), ids=lambda t: f"{t.family}{getattr(t, 'orientation', '')}")
 def test_analytic_jacobian_matches_central_differences(template, n_locations):
-    problem = _Problem(template, _observations(n_locations, seed=n_locations), G20, EstimationSettings(),
+    problem = _FitProblem(template, _observations(n_locations, seed=n_locations), G20, EstimationSettings(),
                        target_volume=60000.0)
     checked = 0
     for _ in range(30):
@@ -66,8 +66,8 @@ def test_analytic_jacobian_matches_central_differences(template, n_locations):
 def test_residuals_match_the_definition_via_the_cavity_class():
     """r = [√ω (ρ − ρ̂), √ω_ij ((ρ_i − ρ_j) − (ρ̂_i − ρ̂_j)), √β max(ζ, 0), volume] with ρ̂ from Cavity.sdf."""
     template = _templates("pyramid")[2]
-    problem = _Problem(template, _observations(54), G20, EstimationSettings(), target_volume=60000.0)
-    s = problem.s
+    problem = _FitProblem(template, _observations(54), G20, EstimationSettings(), target_volume=60000.0)
+    s = problem.settings
     x = np.r_[_random_theta(template, RNG), 2.0]
     cavity = problem.cavity(x)
     pred = problem.predict(x)

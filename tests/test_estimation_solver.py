@@ -11,7 +11,7 @@ import pytest
 
 from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
 from labcore.estimation import (
-    EstimationSettings, Observation, _fit_families, _huber_cost, _Problem, _solve_huber_batch, _templates,
+    EstimationSettings, Observation, _fit_families, _huber_cost, _FitProblem, _solve_huber_batch, _templates,
     analytic_baseline, estimate, footprint_points, influence, make_observations, mass_volume,
 )
 from labcore.geometry import REFERENCE_CUBES, NoCavity
@@ -41,7 +41,7 @@ def _synthetic_54(name, settings=EstimationSettings()):
 def _robust_costs(obs, target_volume, solver):
     """{(family, orientation): (robust cost, fit)} with the given solver."""
     settings = EstimationSettings(solver=solver)
-    base = _Problem(NoCavity(), obs, G20, settings, target_volume)
+    base = _FitProblem(NoCavity(), obs, G20, settings, target_volume)
     out = {}
     for family, fits in zip(FAMILIES, _fit_families([_templates(f) for f in FAMILIES], base, obs, settings)):
         for fit in fits:

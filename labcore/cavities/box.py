@@ -116,13 +116,13 @@ class CubeCavity(_Box):
 
     def scaled(self, scale, w_min: float = W_MIN):
         """s_h spans X and Y: its scale is the geometric mean of theirs [choice]."""
-        s = {a: scale.get(a, 1.0) for a in range(3)}
+        k = {a: scale.get(a, 1.0) for a in range(3)}  # the scale per axis
         clamp = AxisClamp()
-        sh = clamp(self.s * math.sqrt(s[0] * s[1]), 0,
+        sh = clamp(self.s * math.sqrt(k[0] * k[1]), 0,
                    min(axis_limit(self.center, 0, w_min), axis_limit(self.center, 1, w_min)))
         if 0 in clamp.pinned:
             clamp.pinned.append(1)
-        z = clamp(self.z * s[2], 2, axis_limit(self.center, 2, w_min))
+        z = clamp(self.z * k[2], 2, axis_limit(self.center, 2, w_min))
         return replace(self, s=sh, z=z), clamp.pinned
 
     def dimensions_mm(self) -> dict:

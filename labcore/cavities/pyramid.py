@@ -204,14 +204,14 @@ class Pyramid(Cavity):
     def scaled(self, scale, w_min: float = W_MIN):
         """Base sides and height scale with their axes; the offset is kept (the paper reports
         34–52 % error there)."""
-        s = {a: scale.get(a, 1.0) for a in range(3)}
+        k = {a: scale.get(a, 1.0) for a in range(3)}  # the scale per axis
         u, v = other_axes(self.axis)
         lim = HALF_SIDE - w_min
         clamp = AxisClamp()
-        b1 = clamp(self.b1 * s[u], u, lim)
-        b2 = clamp(self.b2 * s[v], v, lim)
+        b1 = clamp(self.b1 * k[u], u, lim)
+        b2 = clamp(self.b2 * k[v], v, lim)
         # the apex must stay inside the wall: c + sign·h within ±lim
-        h = clamp(self.h * s[self.axis], self.axis, lim - self.sign * self.c)
+        h = clamp(self.h * k[self.axis], self.axis, lim - self.sign * self.c)
         return replace(self, b1=b1, b2=b2, h=h), clamp.pinned
 
     # -- reporting --------------------------------------------------------------------

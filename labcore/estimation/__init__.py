@@ -24,7 +24,7 @@ What each family means to the fit is defined on its class in ``labcore.cavities`
 """
 
 from .fit import _fit_families, _fit_none, estimate
-from .problem import (_affine_constraints, _bic, _bounds, _distance_model, _huber_cost, _huber_weights, _Problem,
+from .problem import (_affine_constraints, _bic, _bounds, _distance_model, _huber_cost, _huber_weights, _FitProblem,
                       _starts, _templates, footprint_points, influence)
 from .settings import (DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, FamilyFit, Observation,
                        analytic_baseline, make_observations, mass_volume)
@@ -34,6 +34,6 @@ __all__ = [
     "DENSITY_G_PER_MM3", "FAMILY_ORDER", "EstimationResult", "EstimationSettings", "FamilyFit", "Observation",
     "analytic_baseline", "estimate", "footprint_points", "influence", "make_observations", "mass_volume",
     # internals the tests reach (the solver and the fit's problem)
-    "_Problem", "_affine_constraints", "_bic", "_bounds", "_distance_model", "_fit_families", "_fit_none",
+    "_FitProblem", "_affine_constraints", "_bic", "_bounds", "_distance_model", "_fit_families", "_fit_none",
     "_huber_cost", "_huber_weights", "_solve_huber_batch", "_starts", "_templates",
 ]

@@ -9,14 +9,14 @@ from scipy.optimize import least_squares
 
 from ..cavities import Cavity, NoCavity
 from ..locations import Gripper
-from .problem import _bic, _bounds, _huber_weights, _Problem, _starts, _templates
+from .problem import _bic, _bounds, _huber_weights, _FitProblem, _starts, _templates
 from .settings import EstimationResult, EstimationSettings, FamilyFit, Observation, mass_volume
 from .solver import _TIE_RTOL, _solve_huber_batch
 
 
 # -- fitting a family ------------------------------------------------------------------------
-def _fit_result(problem: _Problem, x: np.ndarray, history: list[float], obs, res) -> FamilyFit:
-    s = problem.s
+def _fit_result(problem: _FitProblem, x: np.ndarray, history: list[float], obs, res) -> FamilyFit:
+    settings = problem.settings
     cavity = problem.cavity(x)
     # the fast model (agrees with the Cavity class to 1e-12) instead of Cavity.sdf: cheaper
     r, _ = problem.evaluate_batch(x[None])
@@ -26,11 +26,11 @@ def _fit_result(problem: _Problem, x: np.ndarray, history: list[float], obs, res
     rss = float(r_ratio @ r_ratio + r_vol @ r_vol)
     n = len(obs) + len(r_vol)
     q = len(x)
-    penalty = cavity.penalty(s.beta, s.w_min)
-    phi = _huber_weights(math.sqrt(s.omega_point) * r_ratio, s.delta_e)
+    penalty = cavity.penalty(settings.beta, settings.w_min)
+    phi = _huber_weights(math.sqrt(settings.omega_point) * r_ratio, settings.delta_e)
     return FamilyFit(
         family=cavity.family, cavity=cavity, psi=float(x[-1]), energy=float(r[0] @ r[0]),
-        energy_history=history, rss=rss, bic=_bic(rss, n, q, penalty, s.ratio_noise), n=n, q=q,
+        energy_history=history, rss=rss, bic=_bic(rss, n, q, penalty, settings.ratio_noise), n=n, q=q,
         penalty=penalty,
         huber_weights={o.location.name: float(w) for o, w in zip(obs, phi)},
         predicted={o.location.name: float(p) for o, p in zip(obs, pred)},
@@ -38,7 +38,7 @@ def _fit_result(problem: _Problem, x: np.ndarray, history: list[float], obs, res
     )
 
 
-def _initial_points(problem: _Problem, template: Cavity, variant: int = 0) -> np.ndarray:
+def _initial_points(problem: _FitProblem, template: Cavity, variant: int = 0) -> np.ndarray:
     """The starts of ``template`` (variant ``variant`` of ``problem``, which may be stacked)
     as rows [θ₀, ψ₀]; ψ₀ matches the largest ratio excess with the starting geometry."""
     theta0 = np.array(_starts(template))
@@ -48,7 +48,7 @@ def _initial_points(problem: _Problem, template: Cavity, variant: int = 0) -> np
     return X
 
 
-def _fit_batched(families: list[list[_Problem]], obs, settings) -> list[list[FamilyFit]]:
+def _fit_batched(families: list[list[_FitProblem]], obs, settings) -> list[list[FamilyFit]]:
     """Fit every variant of every family from all its starts in one batch of the robust solver;
     keep each variant's start of lowest robust cost. ``families`` holds one list of variant
     problems per family; the result has the same shape.
@@ -62,7 +62,7 @@ def _fit_batched(families: list[list[_Problem]], obs, settings) -> list[list[Fam
     blocks = []  # (stacked problem, first row, number of rows, parameter count, residual count)
     starts, variant, lo_rows, hi_rows = [], [], [], []
     for problems in families:
-        stacked = _Problem.stack(problems) if len(problems) > 1 else problems[0]
+        stacked = _FitProblem.stack(problems) if len(problems) > 1 else problems[0]
         X = [_initial_points(stacked, p.template, k) for k, p in enumerate(problems)]
         lo, hi = _bounds(problems[0].template)
         n_rows = sum(len(x) for x in X)
@@ -108,7 +108,7 @@ def _fit_batched(families: list[list[_Problem]], obs, settings) -> list[list[Fam
     return fits
 
 
-def _fit_scipy(problem: _Problem, obs, settings) -> FamilyFit:
+def _fit_scipy(problem: _FitProblem, obs, settings) -> FamilyFit:
     """The reference path: scipy's least_squares (TRF, loss="huber") from each start in turn."""
     template = problem.template
     lo, hi = _bounds(template)
@@ -126,7 +126,7 @@ def _fit_scipy(problem: _Problem, obs, settings) -> FamilyFit:
     return _fit_result(problem, res.x, history, obs, res)
 
 
-def _fit_families(templates: list[list[Cavity]], base: _Problem, obs, settings) -> list[list[FamilyFit]]:
+def _fit_families(templates: list[list[Cavity]], base: _FitProblem, obs, settings) -> list[list[FamilyFit]]:
     """One fit per variant of each family (a list of templates per family), with the solver
     of ``settings.solver``."""
     problems = [[base.for_template(t) for t in family] for family in templates]
@@ -137,9 +137,9 @@ def _fit_families(templates: list[list[Cavity]], base: _Problem, obs, settings) 
     raise ValueError(f"unknown solver {settings.solver!r}: use 'batched' or 'scipy'")
 
 
-def _fit_none(obs, gripper, settings, target_volume, base: _Problem | None = None) -> FamilyFit:
+def _fit_none(obs, gripper, settings, target_volume, base: _FitProblem | None = None) -> FamilyFit:
     """The homogeneous hypothesis has nothing to fit: ρ̂ = 1 (x holds only an unused ψ)."""
-    problem = base if base is not None else _Problem(NoCavity(), obs, gripper, settings, target_volume)
+    problem = base if base is not None else _FitProblem(NoCavity(), obs, gripper, settings, target_volume)
     fit = _fit_result(problem, np.zeros(1), [], obs, _Converged())
     fit.q = 0
     fit.bic = _bic(fit.rss, fit.n, 0, 0.0, settings.ratio_noise)
@@ -158,7 +158,7 @@ def estimate(obs: list[Observation], gripper: Gripper, settings: EstimationSetti
     target = mass_volume(mass_g, settings.density_g_mm3) if (mass_g is not None and settings.use_mass) else None
     fits: dict[str, FamilyFit] = {}
     pyramid_fits: dict[str, FamilyFit] = {}
-    base = _Problem(NoCavity(), obs, gripper, settings, target)  # the observation arrays, once
+    base = _FitProblem(NoCavity(), obs, gripper, settings, target)  # the observation arrays, once
     fitted = [f for f in settings.families if f != "none"]
     all_variants = dict(zip(fitted, _fit_families([_templates(f) for f in fitted], base, obs, settings)))
     for family in settings.families:

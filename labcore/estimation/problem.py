@@ -92,7 +92,7 @@ def _affine_constraints(template: Cavity, w_min: float) -> tuple[np.ndarray, np.
     return A, b
 
 
-class _Problem:
+class _FitProblem:
     """Residuals, analytic Jacobian and energy of one family variant on one set of observations.
 
     ``evaluate_batch`` evaluates many parameter vectors at once; with ``stack`` one problem
@@ -101,7 +101,7 @@ class _Problem:
     """
 
     def __init__(self, template, obs, gripper, settings, target_volume):
-        self.template, self.s = template, settings
+        self.template, self.settings = template, settings
         self.rho = np.array([o.ratio for o in obs])
         self.points = footprint_points(obs, gripper, settings.footprint)
         index = {o.location: i for i, o in enumerate(obs)}
@@ -124,18 +124,18 @@ class _Problem:
         """The template-dependent part: the d_out model and the constraints ζ = A·θ + b."""
         self.template = template
         self.model = _distance_model(template, self.points.reshape(-1, 3))
-        self.bc_A, self.bc_b = _affine_constraints(template, self.s.w_min)
+        self.bc_A, self.bc_b = _affine_constraints(template, self.settings.w_min)
         self._bc_A, self._bc_b = self.bc_A[None], self.bc_b[None]  # (K, m, p), (K, m) by variant
         self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
 
-    def for_template(self, template) -> _Problem:
+    def for_template(self, template) -> _FitProblem:
         """The same observations with another template (shares the observation arrays)."""
         other = copy.copy(self)
         other._set_template(template)
         return other
 
     @staticmethod
-    def stack(problems: list[_Problem]) -> _Problem:
+    def stack(problems: list[_FitProblem]) -> _FitProblem:
         """One problem over the variants of ``problems`` (same observations and parameter count):
         row b of ``evaluate_batch(X, variant)`` is evaluated as ``problems[variant[b]]``."""
         out = copy.copy(problems[0])
@@ -151,19 +151,19 @@ class _Problem:
         return self.template.with_params(x[:-1])
 
     def predict(self, x) -> np.ndarray:
-        return influence(self.cavity(x), x[-1], self.points, self.s.lambda_b)
+        return influence(self.cavity(x), x[-1], self.points, self.settings.lambda_b)
 
     def volume_residual(self, cavity) -> np.ndarray:
         if self.target_volume is None:
             return np.zeros(0)
         # in ratio-noise units: one σ of volume weighs as much as one σ of a ratio
-        return np.array([self.s.ratio_noise * (cavity.volume() - self.target_volume) / self.sigma_v])
+        return np.array([self.settings.ratio_noise * (cavity.volume() - self.target_volume) / self.sigma_v])
 
     def predict_batch(self, X, variant=None) -> tuple[np.ndarray, np.ndarray]:
         """ρ̂ (B, n_obs) and ∂ρ̂/∂(θ, ψ) (B, n_obs, p + 1) for the rows of X = [θ, ψ]."""
         variant = np.zeros(len(X), dtype=int) if variant is None else variant
         theta, psi = X[:, :-1], X[:, -1]
-        lam = self.s.lambda_b
+        lam = self.settings.lambda_b
         B, (n_obs, n_fp) = len(X), self.points.shape[:2]
         d, dd = self.model.distances_batch(theta, variant)
         e = np.exp(d * (-1.0 / lam)).reshape(B, n_obs, n_fp)
@@ -193,7 +193,7 @@ class _Problem:
                np.concatenate([bc_jac, np.zeros(bc_jac.shape[:2] + (1,))], axis=-1)]
         if self.target_volume is not None:
             v, dv = self.model.volume_batch(theta)
-            k = self.s.ratio_noise / self.sigma_v
+            k = self.settings.ratio_noise / self.sigma_v
             r.append((k * (v - self.target_volume))[:, None])
             jac.append(np.concatenate([k * dv, np.zeros((len(X), 1))], axis=-1)[:, None, :])
         return np.concatenate(r, axis=1), np.concatenate(jac, axis=1)
