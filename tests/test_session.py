@@ -1,0 +1,137 @@
+"""The session layer (labcore.session, labcore.recording) without the CLI: what the apps and
+the probe routine call."""
+
+import json
+
+import pytest
+from rerun.chunk import RrdReader
+
+from labcore.correction import InfluenceSimulator
+from labcore.errors import InputError
+from labcore.estimation import EstimationSettings
+from labcore.geometry import NoCavity
+from labcore.recording import record_corrections, record_estimates
+from labcore.session import (CorrectionEvent, correct_payload, correct_samples, correction_record, estimate_payload,
+                             estimate_samples, load_inputs, select_set, write_json)
+
+
+@pytest.fixture(scope="module")
+def example():
+    return load_inputs(None)
+
+
+@pytest.fixture(scope="module")
+def estimates(example):
+    return estimate_samples(*example)
+
+
+def test_estimate_samples_reports_progress_and_keeps_table_order(example):
+    seen = []
+    out = estimate_samples(*example, progress=lambda done, total, label: seen.append((done, total, label)))
+    assert [e.sample for e in out] == ["M_full", "M_sphere", "M_cuboid", "M_cube", "M_pyramid"]
+    assert seen == [(k + 1, 5, f"{e.sample}/G20") for k, e in enumerate(out)]
+    assert [e.result.best.family for e in out] == ["none", "sphere", "cuboid", "cube", "pyramid"]
+    assert out[1].mass_g == 100.0 and str(out[1].truth) == "sphere:r=20"
+
+
+def test_a_baseline_sample_is_used_and_not_estimated(example):
+    df, samples = example
+    out = estimate_samples(df, samples, baseline_sample="M_full")
+    assert "M_full" not in [e.sample for e in out]
+    # M_full's depths at the face centres: 1.3 mm everywhere, as h_flat is close to it
+    assert all(o.baseline_mm == pytest.approx(1.3) for o in out[0].result.observations)
+    with pytest.raises(InputError, match="'M_none' is not a sample"):
+        estimate_samples(df, samples, baseline_sample="M_none")
+
+
+class FailingFor(InfluenceSimulator):
+    """The analytic stand-in, failing (as a non-converging FEM solve would) for one cavity family."""
+
+    def __init__(self, family):
+        super().__init__()
+        object.__setattr__(self, "family", family)
+
+    def force_at_squeeze(self, cavity, gripper, group, squeeze_mm):
+        if cavity.family == self.family:
+            raise RuntimeError("Newton did not converge")
+        return super().force_at_squeeze(cavity, gripper, group, squeeze_mm)
+
+
+def test_correct_samples_events_and_a_failure_that_does_not_stop_the_others(estimates):
+    events = []
+    out = correct_samples(estimates, FailingFor("cube"), iterations=2, on_step=events.append)
+    assert [c.estimate.sample for c in out] == [e.sample for e in estimates]
+    cube = next(c for c in out if c.estimate.sample == "M_cube")
+    assert cube.result is None and cube.error == "RuntimeError: Newton did not converge"
+    assert cube.cavity == cube.estimate.result.best.cavity  # the stage-2 estimate stands
+    sphere = next(c for c in out if c.estimate.sample == "M_sphere")
+    assert sphere.error is None and len(sphere.result.steps) == 2
+    kinds = [(ev.kind, ev.estimate.sample) for ev in events]
+    assert kinds.count(("start", "M_cube")) == 1 and ("failed", "M_cube") in kinds
+    assert kinds.count(("step", "M_sphere")) == 2
+    assert all(isinstance(ev, CorrectionEvent) for ev in events)
+    none = next(c for c in out if c.estimate.sample == "M_full")
+    assert none.result.steps == [] and isinstance(none.cavity, NoCavity)
+    with pytest.raises(InputError, match="iterations must be ≥ 1"):
+        correct_samples(estimates, InfluenceSimulator(), iterations=0)
+
+
+class Batching(InfluenceSimulator):
+    """The stand-in with a ``prefetch`` (a BatchSimulator): records what it is asked to solve."""
+
+    def __init__(self):
+        super().__init__()
+        object.__setattr__(self, "batches", [])
+
+    def prefetch(self, requests, progress=None):
+        self.batches.append(list(requests))
+        if progress is not None:
+            progress(len(requests), len(requests), "done")
+
+
+def test_a_batching_simulator_gets_the_first_steps_at_once_then_each_next_step(estimates):
+    sim, seen = Batching(), []
+    correct_samples(estimates, sim, iterations=2, progress=lambda d, n, label: seen.append((d, n)))
+    first = sim.batches[0]
+    # 4 samples with a cavity × 3 grasps × (estimate, homogeneous reference)
+    assert len(first) == 4 * 3 * 2 and seen == [(24, 24)]
+    assert {r[3] for r in first} == {"squeeze"} and any(isinstance(r[0], NoCavity) for r in first)
+    # then one batch per sample for its second step (each after the first step is done)
+    assert len(sim.batches) == 1 + 4 and all(len(b) == 6 for b in sim.batches[1:])
+
+
+def test_the_records_are_the_cli_schema_and_the_recordings_hold_the_run(estimates, tmp_path):
+    corrections = correct_samples(estimates, InfluenceSimulator())
+    payload = correct_payload(corrections, EstimationSettings(), 1, None, 0.0)
+    rec = correction_record(corrections[1])
+    assert rec["cavity"] == str(corrections[1].cavity) and rec["correction"]["iterations"] == 1
+    assert set(rec) >= {"sample", "gripper", "family", "cavity", "params", "dimensions_mm", "bic", "huber_weights",
+                        "stage", "correction", "truth", "metrics", "metrics_stage2"}
+    assert payload["results"][1] == rec
+    est = estimate_payload(estimates, EstimationSettings())
+    assert est["command"] == "estimate" and est["results"][2]["family"] == "cuboid"
+    write_json(tmp_path / "out/run.json", payload)
+    assert json.loads((tmp_path / "out/run.json").read_text())["results"][1]["cavity"] == rec["cavity"]
+    assert not list((tmp_path / "out").glob("*.tmp"))  # written atomically
+
+    record_corrections(tmp_path / "c.rrd", corrections)
+    record_estimates(tmp_path / "e.rrd", estimates)
+    paths = set(RrdReader(str(tmp_path / "c.rrd")).store().schema().entity_paths())
+    assert {"/world/M_sphere/G20/corrected", "/plots/M_sphere/G20/force_ratio/X\\:center",  # rerun escapes the colon
+            "/world/M_sphere/G20/truth", "/world/M_sphere/G20/estimate"} <= paths
+    assert "/world/M_sphere/G20/corrected" not in set(RrdReader(str(tmp_path / "e.rrd")).store().schema().entity_paths())
+
+
+def test_select_set_with_a_fake_batch(monkeypatch):
+    """Stage 1 through the session layer, the FEM batch replaced by the analytic stand-in
+    of tests/test_cache_batch.py; --families reaches the hypotheses."""
+    import sim.baseline
+    from test_cache_batch import fake_runner  # tests/ is on sys.path under pytest
+
+    monkeypatch.setattr(sim.baseline, "run_batch", lambda tasks, **kw: fake_runner(tasks))
+    run = select_set("G20", cache=False)
+    d = run.to_dict()
+    assert d["baseline"]["unique_solves"] == 27 and d["selected"]
+    assert set(run.baseline.table["family"]) == {"none", "sphere", "cube", "cuboid", "pyramid"}
+    wider = select_set("G20", cache=False, families=("none", "sphere", "ellipsoid"))
+    assert set(wider.baseline.table["family"]) == {"none", "sphere", "ellipsoid"}
