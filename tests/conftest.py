@@ -2,8 +2,13 @@ import os
 
 import pytest
 
-# rerun's CLI writes an analytics config under HOME on first use; keep tests hermetic.
+# rerun's CLI writes an analytics config under HOME on first use; keep tests hermetic
+# (set before anything imports rerun).
 os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+from labcore.session import estimate_samples, load_inputs  # noqa: E402
+from sim.cache import GraspCache  # noqa: E402
+from sim.mesh import MeshSettings  # noqa: E402
 
 
 def pytest_addoption(parser):
@@ -21,3 +26,28 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+# -- fixtures shared by the layers' tests ------------------------------------------------------
+@pytest.fixture(scope="session")
+def example_inputs():
+    """The built-in G20 example: (measurements, samples)."""
+    return load_inputs(None)
+
+
+@pytest.fixture(scope="session")
+def example_estimates(example_inputs):
+    """Stage 2 on the built-in example with the default settings."""
+    return estimate_samples(*example_inputs)
+
+
+@pytest.fixture
+def grasp_cache(tmp_path):
+    """An empty grasp cache of this test's own."""
+    return GraspCache(tmp_path / "grasps")
+
+
+@pytest.fixture(scope="session")
+def coarse_mesh():
+    """Element sizes doubled: about a second per grasp."""
+    return MeshSettings().scaled(2.0)

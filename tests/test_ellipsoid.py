@@ -17,6 +17,7 @@ from labcore.estimation import EstimationSettings, Observation, estimate, footpr
 from labcore.geometry import SIDE, Ellipsoid, Sphere, parse_cavity, solid_mesh
 from labcore.locations import CENTER_GROUPS, GRIPPERS, LOCATIONS
 from sim.baseline import baseline_hypotheses, plan_baseline
+from sim.simulator import FemSimulator
 
 G20 = GRIPPERS["G20"]
 E = Ellipsoid(20.0, 15.0, 18.0)  # ellipsoid:x=40,y=30,z=36
@@ -144,14 +145,10 @@ def test_stage1_hypotheses_include_the_six_axis_assignments():
         baseline_hypotheses(("none", "blob"))
 
 
-def test_fem_round_ellipsoid_equals_the_sphere(tmp_path):
+def test_fem_round_ellipsoid_equals_the_sphere(grasp_cache, coarse_mesh):
     """Meshed by another route (a dilated OCC sphere), a round ellipsoid gives the sphere's
-    jaw force within the discretisation error; a flattened one is softer along its short axis."""
-    from sim.cache import GraspCache
-    from sim.mesh import MeshSettings
-    from sim.simulator import FemSimulator
-
-    sim = FemSimulator(MeshSettings().scaled(2.0), cache=GraspCache(tmp_path))
+    jaw force within the discretisation error; a longer one is softer along its long axis."""
+    sim = FemSimulator(coarse_mesh, cache=grasp_cache)
     f_sphere = sim.force_at_squeeze(Sphere(15.0), G20, "X:center", 2.6)
     f_round = sim.force_at_squeeze(Ellipsoid(15.0, 15.0, 15.0), G20, "X:center", 2.6)
     assert f_round == pytest.approx(f_sphere, rel=0.01)

@@ -12,17 +12,17 @@ from labcore.estimation import EstimationSettings
 from labcore.geometry import NoCavity
 from labcore.recording import record_corrections, record_estimates
 from labcore.session import (CorrectionEvent, correct_payload, correct_samples, correction_record, estimate_payload,
-                             estimate_samples, load_inputs, select_set, write_json)
+                             estimate_samples, select_set, write_json)
 
 
-@pytest.fixture(scope="module")
-def example():
-    return load_inputs(None)
+@pytest.fixture
+def example(example_inputs):
+    return example_inputs
 
 
-@pytest.fixture(scope="module")
-def estimates(example):
-    return estimate_samples(*example)
+@pytest.fixture
+def estimates(example_estimates):
+    return example_estimates
 
 
 def test_estimate_samples_reports_progress_and_keeps_table_order(example):

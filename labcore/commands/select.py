@@ -47,22 +47,22 @@ def run(args) -> int:
         return EXIT_FAILURE
     try:
         with progress_reporter(f"stage 1 {gripper.name}") as progress:
-            run_ = session.select_set(gripper, settings, material, cache=cache, scheduler=args.scheduler,
+            stage1 = session.select_set(gripper, settings, material, cache=cache, scheduler=args.scheduler,
                                       workers=args.workers, max_squeeze_mm=args.max_squeeze or None,
                                       identifiability=not args.no_identifiability, top=args.top,
                                       families=families, progress=progress)
     except RuntimeError as exc:
         say(f"error: {exc}")
         return EXIT_FAILURE
-    payload = run_.to_dict()
+    payload = stage1.to_dict()
     if args.table:
         Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-        run_.baseline.table.to_csv(args.table, index=False)
+        stage1.baseline.table.to_csv(args.table, index=False)
     session.write_json(args.out, payload)
     if args.json:
         print(json.dumps(payload, indent=2, allow_nan=True))
     else:
-        _print_selection(run_.selection, run_.baseline)
+        _print_selection(stage1.selection, stage1.baseline)
     return EXIT_OK
 
 
