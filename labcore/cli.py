@@ -14,16 +14,22 @@ from __future__ import annotations
 
 import argparse
 
+from . import session
 from .commands import correct, estimate, select, squeeze
-from .commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, err_console, say
+from .commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, err_console, print_results, say
+from .commands.options import add_estimation_arguments, settings_from_args
 from .data import DataError
 from .errors import InputError
 from .geometry import CavitySyntaxError
 from .locations import LocationError
 from .selection import SelectionError
+# the workflow that lived here before the session layer, still importable from labcore.cli
+# for code written against it; new code: labcore.session
+from .session import SampleEstimate, baseline_for, estimate_record, load_inputs, result_record, write_json
 
 __all__ = ["COMMAND_MODULES", "EXIT_BAD_INPUT", "EXIT_FAILURE", "EXIT_OK", "InputError", "build_parser", "main",
-           "err_console"]
+           "err_console", "SampleEstimate", "add_estimation_arguments", "baseline_for", "estimate_all",
+           "estimate_record", "load_inputs", "print_results", "result_record", "settings_from_args", "write_json"]
 
 COMMAND_MODULES = [estimate, squeeze, select, correct]
 
@@ -50,3 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, RuntimeError, ArithmeticError, OSError) as exc:  # a failure while computing
         say(f"error: {type(exc).__name__}: {exc}")
         return EXIT_FAILURE
+
+
+def estimate_all(df, samples, settings, baseline_sample=None, use_progress: bool = True):
+    """The old name of ``labcore.session.estimate_samples`` (no progress display)."""
+    return session.estimate_samples(df, samples, settings, baseline_sample)

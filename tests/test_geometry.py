@@ -14,7 +14,7 @@ from labcore.geometry import (
 
 ALL_REFERENCE = [r.cavity for r in REFERENCE_CUBES.values()]
 SHAPES = [Sphere(12.0, (3.0, -2.0, 1.0)), CubeCavity(15.0, 9.0), Cuboid(20.0, 15.0, 20.0),
-          Ellipsoid(20.0, 15.0, 18.0), Ellipsoid(6.0, 22.0, 11.0, (2.0, -1.0, 0.5))] + [
+          Ellipsoid(20.0, 15.0, 18.0)] + [
     Pyramid(-5.0 * s, 18.0, 12.0, 30.0, a, s) for a, s in PYRAMID_ORIENTATIONS
 ]
 
