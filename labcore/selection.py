@@ -40,7 +40,7 @@ import numpy as np
 import pandas as pd
 
 from .geometry import FAMILIES
-from .locations import GROUPS, KINDS, LOCATIONS, Gripper, LocationError, parse_gripper, parse_location
+from .locations import GROUPS, KINDS, LOCATIONS, Gripper, LocationError, as_gripper, parse_location
 
 REQUIRED_COLUMNS = ("hypothesis", "family", "location", "force_n", "depth_mm")
 DISTINCT_MODES = ("family", "hypothesis")
@@ -184,10 +184,6 @@ def generalized_error(force_n, depth_mm, f_max_n: float, h_flat_mm: float, lambd
     return ((f_max_n - f) / f_ref) ** 2 + lambda_h**2 * ((h_flat_mm - h) / h_ref) ** 2
 
 
-def _as_gripper(gripper: Gripper | str) -> Gripper:
-    return parse_gripper(gripper) if isinstance(gripper, str) else gripper
-
-
 def compute_error_matrix(
     table: pd.DataFrame, gripper: Gripper | str, lambda_h: float = LAMBDA_H, *, h_flat_mm: float | None = None
 ) -> tuple[np.ndarray, list[str], list[str], list[str]]:
@@ -200,7 +196,7 @@ def compute_error_matrix(
     """
     if not lambda_h >= 0:
         raise SelectionError(f"lambda_h must be ≥ 0, got {lambda_h}")
-    g = _as_gripper(gripper)
+    g = as_gripper(gripper)
     h_flat = g.h_flat() if h_flat_mm is None else float(h_flat_mm)
     df = validate_table(table)
     hypotheses = sorted(pd.unique(df["hypothesis"]))
@@ -603,7 +599,7 @@ def select_minimal_set(
                                 max_exhaustive=int(max_exhaustive), beam_width=int(beam_width), top=int(top),
                                 scored=scored)
         searches[rule] = _summarise(levels, gamma, group_names, bits, D, pairs, hypotheses, rule)
-    g = _as_gripper(gripper)
+    g = as_gripper(gripper)
     params = {
         "gripper": g.name, "f_max_n": g.f_max_n, "h_flat_mm": g.h_flat() if h_flat_mm is None else float(h_flat_mm),
         "lambda_h": lambda_h, "sigma": sigma, "gamma": gamma, "distinct": distinct,

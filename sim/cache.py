@@ -92,9 +92,7 @@ def canonical_json(obj) -> str:
 
 
 def _names(gripper, group) -> tuple[str, str]:
-    g = gripper if isinstance(gripper, str) else gripper.name
-    q = group if isinstance(group, str) else group.name
-    return as_gripper(g).name, as_group(q).name  # canonical spelling
+    return as_gripper(gripper).name, as_group(group).name  # canonical spelling
 
 
 @dataclass(frozen=True)
