@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labcore.cli import EXIT_FAILURE, EXIT_OK, err_console, progress_bar
+from labcore.commands.console import EXIT_FAILURE, EXIT_OK, err_console, progress_reporter
 from labcore.geometry import parse_cavity
 from labcore.locations import GRIPPERS, LocationError, parse_group, parse_location
 from sim.fem import ConvergenceError
@@ -38,6 +38,7 @@ from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, calibrate_force, calibrat
 from .interfaces import CalibrationError, DeviceMissing, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings
 from .probe_record import ProbeRecorder
+from .real_bench import open_real_arm_and_camera, open_real_bench, open_real_gripper
 from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
 
 GAP_POSITIONS = 14  # caliper points, evenly over the gripper's travel
@@ -92,19 +93,10 @@ def _calibration_files(out_dir: str, gripper: str) -> dict:
 
 
 def _bar_progress(total_hint: int, description: str):
-    """(callback, close): a rich bar (plain lines when stderr is not a terminal)."""
-    if err_console.is_terminal:
-        bar = progress_bar(total_hint, description)
-        bar.start()
-        task = bar.add_task(description, total=total_hint, item="")
-
-        def cb(done, total, label):
-            bar.update(task, completed=done, total=total, item=label)
-        return cb, bar.stop
-
-    def plain(done, total, label):
-        err_console.print(f"{description} [{done}/{total}] {label}", markup=False, highlight=False)
-    return plain, lambda: None
+    """(callback, close): the CLI's progress reporter (a rich bar on a terminal, plain lines
+    otherwise), opened here and closed by the caller."""
+    reporter = progress_reporter(description)
+    return reporter.__enter__(), lambda: reporter.__exit__(None, None, None)
 
 
 # -- probe --------------------------------------------------------------------------------------
@@ -172,7 +164,6 @@ def cmd_probe(args) -> int:
         raise UsageError(f"--repetitions must be ≥ 1, got {args.repetitions}")
     settings = ProbeSettings(repetitions=args.repetitions, max_calibration_age_days=args.max_calibration_age)
     if args.bench:
-        from .real_bench import open_real_bench  # drivers (pymycobot, pyrealsense2) only here
 
         bench, track, reorient, sample = open_real_bench(load_bench_config(args.bench), args)
         cube = None
@@ -278,7 +269,6 @@ def _calibrate_hand_eye(args) -> int:
     spec = handeye.BoardSpec()
     out = Path(args.out_dir) / "hand_eye.json"
     if args.bench:
-        from .real_bench import open_real_arm_and_camera
 
         arm, camera, reachable = open_real_arm_and_camera(load_bench_config(args.bench))
         intrinsics = camera.frame().intrinsics
@@ -346,7 +336,6 @@ def _calibrate_gripper(args) -> int:
     files = _calibration_files(args.out_dir, gripper)
     do_gap, do_force = (not args.force_only), (not args.gap_only)
     if args.bench:
-        from .real_bench import open_real_gripper
 
         grip = open_real_gripper(load_bench_config(args.bench))
         measure_gap = lambda r: prompt_number(input, f"caliper gap between the jaws at reading {r.joint_reading:.2f}", "mm")  # noqa: E731

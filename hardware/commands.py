@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from labcore.cli import EXIT_BAD_INPUT, EXIT_FAILURE, err_console
+from labcore.commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, err_console
 
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS
 
@@ -67,7 +67,7 @@ def run(args) -> int:
     """Run ``probe`` or ``calibrate``; faults and bad input end with a clear message. The
     implementation is imported here, not at the top: it pulls in the twin, the FEM engine, the
     tracker and Rerun (over a second), which the CLI's other commands must not pay for."""
-    from . import bench_commands as impl
+    from . import bench_commands as impl  # lazy: start-up cost of the twin and FEM for every other command
 
     try:
         return impl.cmd_probe(args) if args.command == "probe" else impl.cmd_calibrate(args)

@@ -30,9 +30,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from labcore.geometry import (REFERENCE_CUBES, Cavity, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere,
-                              other_axes)
-from labcore.locations import GROUPS, LocationGroup, parse_gripper
+from labcore.cavities import PAPER_FAMILIES, Cavity, Cuboid, Ellipsoid, Pyramid
+from labcore.reference import ELLIPSOID_HYPOTHESIS, REFERENCE_CUBES
+from labcore.locations import GROUPS, LocationGroup, as_gripper
+
+from .batch import GraspTask, Progress, run_batch
+from .fem import Material
 
 AXES = "XYZ"
 #: [choice] the force-controlled search for h_B stops at this total squeeze (12.5 mm per jaw,
@@ -83,25 +86,7 @@ class Transform:
         return LocationGroup(self.perm[g.axis], g.kind, d), self.signs[g.axis] < 0
 
     def cavity(self, c: Cavity) -> Cavity:
-        if isinstance(c, NoCavity):
-            return c
-        if isinstance(c, Sphere):
-            return Sphere(c.r, self.point(c.center))
-        if isinstance(c, (Cuboid, CubeCavity)):
-            h = self.half_lengths(c.half_lengths)
-            centre = self.point(c.center)
-            if isinstance(c, CubeCavity) and h[0] == h[1]:
-                return CubeCavity(h[0], h[2], centre)
-            return Cuboid(*h, centre)  # a rotated non-cubic "cube" is a general box
-        if isinstance(c, Pyramid):
-            axis = self.perm[c.axis]
-            sign = c.sign * self.signs[c.axis]
-            cc = c.c * self.signs[c.axis] + 0.0
-            u, v = other_axes(c.axis)
-            b_new = {self.perm[u]: c.b1, self.perm[v]: c.b2}
-            u2, v2 = other_axes(axis)
-            return Pyramid(cc, b_new[u2], b_new[v2], c.h, axis, sign)
-        raise TypeError(f"cannot transform {type(c).__name__}")
+        return c.permuted(self.perm, self.signs)
 
     def name(self) -> str:
         return ",".join(f"{'+' if self.signs[i] > 0 else '-'}{AXES[self.perm[i]]}" for i in range(3))
@@ -121,18 +106,7 @@ def cube_symmetries() -> list[Transform]:
 def geometry_key(c: Cavity, digits: int = 9) -> tuple:
     """Hashable description of the cavity *shape* (family-independent: a cube equals the
     cuboid of the same box), rounded so that transformed copies compare equal."""
-    def r(x):
-        return tuple(round(float(v), digits) + 0.0 for v in np.atleast_1d(x))
-
-    if isinstance(c, NoCavity):
-        return ("none",)
-    if isinstance(c, Sphere):
-        return ("sphere", r(c.r), r(c.center))
-    if isinstance(c, (Cuboid, CubeCavity)):
-        return ("box", r(c.half_lengths), r(c.center))
-    if isinstance(c, Pyramid):
-        return ("pyramid", tuple(sorted(r(v) for v in c.vertices())))
-    raise TypeError(f"no geometry key for {type(c).__name__}")
+    return c.shape_key(digits)
 
 
 # -- hypotheses -----------------------------------------------------------------------------------
@@ -143,25 +117,62 @@ class Hypothesis:
     cavity: Cavity
 
 
-def baseline_hypotheses() -> list[Hypothesis]:
-    """The reference cavities with their placement variants (12 hypotheses); the reference
-    placement of each family comes first, so it is the one that gets solved."""
-    ref = {k: v.cavity for k, v in REFERENCE_CUBES.items()}
-    out = [Hypothesis("none", "none", ref["M_full"]), Hypothesis("sphere", "sphere", ref["M_sphere"]),
-           Hypothesis("cube", "cube", ref["M_cube"])]
-    cub: Cuboid = ref["M_cuboid"]  # 40 x 30 x 40: short axis Y
-    long_, short = cub.ax, cub.ay
+def baseline_hypotheses(families=PAPER_FAMILIES) -> list[Hypothesis]:
+    """The reference cavities of ``families`` with their placement variants (12 hypotheses for
+    the paper's five); the reference placement of each family comes first, so it is the one
+    that gets solved."""
+    unknown = sorted(set(families) - set(_HYPOTHESES))
+    if unknown:
+        raise ValueError(f"no stage-1 hypotheses for {', '.join(map(repr, unknown))} "
+                         f"(known: {', '.join(_HYPOTHESES)})")
+    return [h for f in families for h in _HYPOTHESES[f]()]
+
+
+def _none() -> list[Hypothesis]:
+    return [Hypothesis("none", "none", REFERENCE_CUBES["M_full"].cavity)]
+
+
+def _sphere() -> list[Hypothesis]:
+    return [Hypothesis("sphere", "sphere", REFERENCE_CUBES["M_sphere"].cavity)]
+
+
+def _cube() -> list[Hypothesis]:
+    return [Hypothesis("cube", "cube", REFERENCE_CUBES["M_cube"].cavity)]
+
+
+def _cuboid() -> list[Hypothesis]:
+    cub: Cuboid = REFERENCE_CUBES["M_cuboid"].cavity  # 40 x 30 x 40: short axis Y
+    out = []
     for a in (1, 0, 2):
-        h = [long_] * 3
-        h[a] = short
+        h = [cub.ax] * 3
+        h[a] = cub.ay
         out.append(Hypothesis(f"cuboid:short={AXES[a]}", "cuboid", Cuboid(*h)))
-    pyr: Pyramid = ref["M_pyramid"]  # apex +Y, base centre at y = -20
-    dist = abs(pyr.c)
+    return out
+
+
+def _pyramid() -> list[Hypothesis]:
+    pyr: Pyramid = REFERENCE_CUBES["M_pyramid"].cavity  # apex +Y, base centre at y = -20
+    out = []
     for axis, sign in [(1, 1), (1, -1), (0, 1), (0, -1), (2, 1), (2, -1)]:
         o = ("+" if sign > 0 else "-") + AXES[axis]
         out.append(Hypothesis(f"pyramid:apex={o}", "pyramid",
-                              Pyramid(c=-sign * dist, b1=pyr.b1, b2=pyr.b2, h=pyr.h, axis=axis, sign=sign)))
+                              Pyramid(c=-sign * abs(pyr.c), b1=pyr.b1, b2=pyr.b2, h=pyr.h, axis=axis, sign=sign)))
     return out
+
+
+def _ellipsoid() -> list[Hypothesis]:
+    """The six assignments of the three semi-axes to X, Y, Z (the symmetry plan solves the
+    grasps of one and maps the others)."""
+    e = ELLIPSOID_HYPOTHESIS
+    out = []
+    for perm in itertools.permutations(range(3)):
+        c = Ellipsoid(*(e.half_lengths[list(perm)]))
+        out.append(Hypothesis(str(c), "ellipsoid", c))
+    return out
+
+
+_HYPOTHESES = {"none": _none, "sphere": _sphere, "cube": _cube, "cuboid": _cuboid, "pyramid": _pyramid,
+               "ellipsoid": _ellipsoid}
 
 
 # -- planning ---------------------------------------------------------------------------------------
@@ -238,8 +249,6 @@ class BaselineResult:
 
 def baseline_tasks(plan: BaselinePlan, gripper, h_flat_mm: float, f_max_n: float, settings=None, material=None,
                    solver=None, max_squeeze_mm: float | None = MAX_SQUEEZE_MM):
-    from .batch import GraspTask
-
     loads = (("squeeze", 2.0 * h_flat_mm), ("force", f_max_n))
     return [GraspTask(c, gripper.name, g.name, loads, settings, material, solver, label=f"{c} {g.name}",
                       max_squeeze_mm=max_squeeze_mm)
@@ -247,7 +256,7 @@ def baseline_tasks(plan: BaselinePlan, gripper, h_flat_mm: float, f_max_n: float
 
 
 def build_baseline_table(gripper="G20", settings=None, material=None, solver=None, *, cache=True,
-                         scheduler=None, workers: int | None = None, progress=None, use_symmetry: bool = True,
+                         scheduler=None, workers: int | None = None, progress: Progress | None = None, use_symmetry: bool = True,
                          hypotheses=None, groups=None, runner=None,
                          max_squeeze_mm: float | None = MAX_SQUEEZE_MM) -> BaselineResult:
     """Solve the unique grasps (batched, cached) and expand them to the full table.
@@ -255,18 +264,14 @@ def build_baseline_table(gripper="G20", settings=None, material=None, solver=Non
     ``runner(tasks) -> BatchResult`` replaces the batch runner (tests use an analytic fake).
     Raises ``RuntimeError`` listing the grasps that failed (the table must be complete).
     """
-    from .batch import run_batch
-    from .fem import Material
-
-    g = parse_gripper(gripper) if isinstance(gripper, str) else gripper
+    g = as_gripper(gripper)
     material = material or Material()
     h_flat = g.h_flat(material.E, material.nu)
     plan = plan_baseline(hypotheses, groups, use_symmetry)
     tasks = baseline_tasks(plan, g, h_flat, g.f_max_n, settings, material, solver, max_squeeze_mm)
     t0 = time.perf_counter()
     if runner is None:
-        res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress,
-                        description=f"stage 1 {g.name}")
+        res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress)
     else:
         res = runner(tasks)
     res.raise_errors()

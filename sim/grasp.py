@@ -21,6 +21,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from labcore.cavities import SIDE
+from labcore.locations import as_gripper, as_group
+
 from .fem import ConvergenceError, Material, Problem, SolverSettings, Unstable
 from .mesh import (JawLayout, MeshSettings, TetMesh, boundary_faces, build_mesh, classify_faces,
                    mirror_full)
@@ -28,6 +31,8 @@ from .mesh import (JawLayout, MeshSettings, TetMesh, boundary_faces, build_mesh,
 log = logging.getLogger(__name__)
 
 FORCE_RTOL = 1e-3  # relative tolerance on the jaw force of a force-controlled load
+#: The deepest total squeeze a grasp may reach (mm): the jaws stop 1 mm short of meeting.
+MAX_TOTAL_SQUEEZE_MM = SIDE - 1.0
 
 
 def _cells_near(cells, faces, max_cells=600):
@@ -37,25 +42,9 @@ def _cells_near(cells, faces, max_cells=600):
     return touch[::step]
 
 
-def _gripper(g):
-    if isinstance(g, str):
-        from labcore.locations import parse_gripper
-
-        return parse_gripper(g)
-    return g
-
-
-def _group(g):
-    if isinstance(g, str):
-        from labcore.locations import parse_group
-
-        return parse_group(g)
-    return g
-
-
 def jaw_layout(gripper, group) -> JawLayout:
     """Jaw geometry of a labcore ``Gripper`` and ``LocationGroup`` (or their names)."""
-    gripper, group = _gripper(gripper), _group(group)
+    gripper, group = as_gripper(gripper), as_group(group)
     centers = tuple(tuple(float(v) for v in group.jaw_center(gripper, s)) for s in (+1, -1))
     return JawLayout(axis=int(group.axis), side=float(gripper.jaw_mm), centers=centers)
 
@@ -112,7 +101,7 @@ class GraspModel:
         """``mesh`` (optional) replaces meshing, e.g. ``sim.mesh.unfold`` of a sub-model;
         ``stick=False`` makes the jaws frictionless (verification only)."""
         self.cavity = cavity
-        self.gripper, self.group = _gripper(gripper), _group(group)
+        self.gripper, self.group = as_gripper(gripper), as_group(group)
         self.settings = settings or MeshSettings()
         self.material = material or Material()
         self.jaws = jaw_layout(self.gripper, self.group)
@@ -145,8 +134,8 @@ class GraspModel:
     # -- output -------------------------------------------------------------------
     def result(self) -> GraspResult:
         p, m = self.problem, self.mesh
-        s = p.squeeze
-        t = p.mean_translation()
+        squeeze_mm = p.squeeze
+        shift_mm = p.mean_translation()  # the body's rigid shift along the squeeze axis
         u = p.u.copy()
         vm = p.von_mises()
         pts, cells, uu, vm_full = mirror_full(m.points, m.cells, m.sym_axes, u, cellwise=(vm,))
@@ -155,9 +144,9 @@ class GraspModel:
         V, pg = p.cavity_state()
         res = GraspResult(
             force_n=p.jaw_force(),
-            depth_plus_mm=s / 2 + t,
-            depth_minus_mm=s / 2 - t,
-            squeeze_mm=s,
+            depth_plus_mm=squeeze_mm / 2 + shift_mm,
+            depth_minus_mm=squeeze_mm / 2 - shift_mm,
+            squeeze_mm=squeeze_mm,
             axis=self.jaws.axis,
             gripper=self.gripper.name,
             group=self.group.name,
@@ -272,8 +261,12 @@ def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: i
     buckled wall through its collapse costs minutes per grasp (measured: 15 min for the
     40 mm cube cavity at X:edge:+Y, still short of the force at 14 mm) and the model has no
     self-contact to end the collapse; callers that can use a bound extrapolate instead.
+
+    (Longer than our ~60 lines: the secant search, its bracket and the bisection toward the
+    end of the stable range share the converged points and the bracket; it reads as one
+    search.)
     """
-    cap = min(max_squeeze_mm, 49.0) if max_squeeze_mm is not None else 49.0
+    cap = min(max_squeeze_mm, MAX_TOTAL_SQUEEZE_MM) if max_squeeze_mm is not None else MAX_TOTAL_SQUEEZE_MM
     if not (force_n > 0 and math.isfinite(force_n)):
         raise ValueError(f"target force must be positive, got {force_n!r}")
     p = model.problem
@@ -322,7 +315,7 @@ def solve_to_force(model, force_n: float, rtol: float = FORCE_RTOL, max_steps: i
                         raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
                     raise ForceNotReached(force_n, cap, pts)
                 s_new = cap
-        if not (0 < s_new < 49.0):
+        if not (0 < s_new < MAX_TOTAL_SQUEEZE_MM):
             raise ConvergenceError(f"{force_n} N needs a squeeze beyond the cube ({s_new:.3g} mm)")
         t1 = time.perf_counter()
         top = max(q[0] for q in pts)

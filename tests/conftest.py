@@ -1,4 +1,53 @@
 import os
 
-# rerun's CLI writes an analytics config under HOME on first use; keep tests hermetic.
+import pytest
+
+# rerun's CLI writes an analytics config under HOME on first use; keep tests hermetic
+# (set before anything imports rerun).
 os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+from labcore.session import estimate_samples, load_inputs  # noqa: E402
+from sim.cache import GraspCache  # noqa: E402
+from sim.mesh import MeshSettings  # noqa: E402
+
+
+def pytest_addoption(parser):
+    parser.addoption("--runslow", action="store_true", help="also run the tests marked slow (full FEM runs)")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: minutes of FEM when the grasp cache is cold; run with --runslow")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--runslow"):
+        return
+    skip = pytest.mark.skip(reason="slow (minutes of FEM cold): run with --runslow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
+
+
+# -- fixtures shared by the layers' tests ------------------------------------------------------
+@pytest.fixture(scope="session")
+def example_inputs():
+    """The built-in G20 example: (measurements, samples)."""
+    return load_inputs(None)
+
+
+@pytest.fixture(scope="session")
+def example_estimates(example_inputs):
+    """Stage 2 on the built-in example with the default settings."""
+    return estimate_samples(*example_inputs)
+
+
+@pytest.fixture
+def grasp_cache(tmp_path):
+    """An empty grasp cache of this test's own."""
+    return GraspCache(tmp_path / "grasps")
+
+
+@pytest.fixture(scope="session")
+def coarse_mesh():
+    """Element sizes doubled: about a second per grasp."""
+    return MeshSettings().scaled(2.0)
