@@ -126,7 +126,7 @@ def test_select_set_with_a_fake_batch(monkeypatch):
     """Stage 1 through the session layer, the FEM batch replaced by the analytic stand-in
     of tests/test_cache_batch.py; --families reaches the hypotheses."""
     import sim.baseline
-    from test_cache_batch import fake_runner  # tests/ is on sys.path under pytest
+    from tests.test_cache_batch import fake_runner
 
     monkeypatch.setattr(sim.baseline, "run_batch", lambda tasks, **kw: fake_runner(tasks))
     run = select_set("G20", cache=False)

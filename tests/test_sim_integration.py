@@ -231,7 +231,7 @@ def test_cli_select_with_a_fake_solver(tmp_path, capsys, monkeypatch):
     """The select command end to end, with the analytic stand-in for the FEM batch."""
     import sim.baseline
 
-    from test_cache_batch import fake_runner  # tests/ is on sys.path under pytest (rootdir conftest)
+    from tests.test_cache_batch import fake_runner
 
     monkeypatch.setattr(sim.baseline, "run_batch", lambda tasks, **kw: fake_runner(tasks))
     code, out, err = _main(["select", "--gripper", "G20", "--json"], capsys)
