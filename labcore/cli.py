@@ -170,16 +170,18 @@ def settings_from_args(args) -> EstimationSettings:
 
 
 def record_estimates(path: str, estimates: list[SampleEstimate]) -> None:
-    from . import recording
+    from . import blueprints, recording
 
     rec = recording.open_recording(path)
+    blueprints.send(rec, blueprints.estimate_blueprint([f"{e.sample}/{e.gripper}" for e in estimates],
+                                                       list(estimates[0].result.fits) if estimates else []))
     recording.log_cube(rec)
     for e in estimates:
         root = f"{e.sample}/{e.gripper}"
         recording.log_measurements(rec, root, e.result.observations, GRIPPERS[e.gripper])
         recording.log_estimation(rec, root, e.result)
         if e.truth is not None:
-            recording.log_cavity(rec, f"world/{root}/truth", e.truth, [120, 120, 120, 120])
+            recording.log_cavity(rec, f"world/{root}/truth", e.truth, [120, 120, 120, 120], static=True)
     recording.close_recording(rec)
 
 

@@ -194,6 +194,20 @@ def nodal_average(cells: np.ndarray, values: np.ndarray, n_nodes: int) -> np.nda
 
 def record_grasp(path: str, rec, cavity, gripper, group) -> None:
     """Write a Rerun recording of one solved grasp (``rec`` with its fields)."""
+    from . import blueprints, recording
+
+    rr_rec = recording.open_recording(path)
+    try:
+        blueprints.send(rr_rec, blueprints.squeeze_blueprint())
+        log_grasp(rr_rec, rec, cavity, gripper, group)
+    finally:
+        recording.close_recording(rr_rec)
+
+
+def log_grasp(rr_rec, rec, cavity, gripper, group, root: str = "world/grasp") -> None:
+    """Log one solved grasp (``rec`` with its fields) under ``root``: the deformed cube coloured
+    by von Mises stress, the jaws, the force arrows and a text line; all static (one solved
+    state, shown on every timeline)."""
     import rerun as rr
 
     from . import recording
@@ -204,48 +218,47 @@ def record_grasp(path: str, rec, cavity, gripper, group) -> None:
     tri = tri.reshape(-1, 3)
     vm_nodes = nodal_average(cells, vm, len(pts))[used]
     vmax = float(np.percentile(vm_nodes, 99)) if len(vm_nodes) else 1.0
-    rr_rec = recording.open_recording(path)
-    try:
-        root = "world/grasp"
-        rr_rec.log("world/cube/outline", rr.Boxes3D(half_sizes=[[HALF_SIDE] * 3], colors=[[150, 150, 150]]), static=True)
-        mesh = rr.Mesh3D(vertex_positions=pts[used].astype(np.float32), triangle_indices=tri.astype(np.uint32),
-                         vertex_colors=colormap(vm_nodes, 0.0, vmax))
-        rr_rec.log(f"{root}/deformed", mesh)
-        rr_rec.log(f"{root}/deformed/legend", rr.TextDocument(
-            f"von Mises stress (Cauchy), per node: 0 (purple) … {vmax * 1000:.1f} kPa (yellow, 99th percentile); "
-            f"max {float(vm.max()) * 1000:.1f} kPa"))
-        if not isinstance(cavity, NoCavity):
-            recording.log_cavity(rr_rec, f"{root}/cavity_undeformed", cavity)
-        a = group.axis
-        centers, half_sizes, origins, vectors, labels = [], [], [], [], []
-        for sign, depth in ((1, rec.depth_plus_mm), (-1, rec.depth_minus_mm)):
-            c = np.asarray(group.jaw_center(gripper, sign), float)
-            face = c.copy()
-            face[a] = sign * (HALF_SIDE - rec.squeeze_mm / 2)  # FEM frame: each jaw moved by s/2
-            box = face.copy()
-            box[a] += sign * 2.5  # 5 mm thick jaw, outside the face
-            hs = np.full(3, gripper.jaw_mm / 2)
-            hs[a] = 2.5
-            centers.append(box)
-            half_sizes.append(hs)
-            inward = np.zeros(3)
-            inward[a] = -sign
-            length = 2.0 * rec.force_n  # 2 mm per N
-            origins.append(face - inward * (5.0 + length))
-            vectors.append(inward * length)
-            labels.append(f"{'+' if sign > 0 else '-'}{'XYZ'[a]}: F = {rec.force_n:.2f} N, depth = {depth:.3f} mm")
-        rr_rec.log(f"{root}/jaws", rr.Boxes3D(centers=centers, half_sizes=half_sizes,
-                                              colors=[[90, 90, 200, 160]] * 2, fill_mode="solid"))
-        rr_rec.log(f"{root}/forces", rr.Arrows3D(origins=origins, vectors=vectors, labels=labels,
-                                                 colors=[[220, 60, 40]] * 2))
-        rr_rec.log("plots/grasp/force_n", rr.Scalars(rec.force_n))
-        rr_rec.log("plots/grasp/depth_plus_mm", rr.Scalars(rec.depth_plus_mm))
-        rr_rec.log("plots/grasp/depth_minus_mm", rr.Scalars(rec.depth_minus_mm))
-        recording.log_text(rr_rec, f"{cavity} {gripper.name} {group.name}: F = {rec.force_n:.3f} N, depths "
-                           f"+{rec.depth_plus_mm:.3f} / -{rec.depth_minus_mm:.3f} mm, {rec.elements} elements "
-                           f"({rec.model} model), {rec.newton_iterations} Newton iterations")
-    finally:
-        recording.close_recording(rr_rec)
+    rr_rec.log("world/cube/outline", rr.Boxes3D(half_sizes=[[HALF_SIDE] * 3], colors=[[150, 150, 150]],
+                                                fill_mode="majorwireframe"), static=True)
+    mesh = rr.Mesh3D(vertex_positions=pts[used].astype(np.float32), triangle_indices=tri.astype(np.uint32),
+                     vertex_colors=colormap(vm_nodes, 0.0, vmax))
+    rr_rec.log(f"{root}/deformed", mesh, static=True)
+    rr_rec.log(f"{root}/deformed/legend", rr.TextDocument(
+        f"von Mises stress (Cauchy), per node: 0 (purple) … {vmax * 1000:.1f} kPa (yellow, 99th percentile); "
+        f"max {float(vm.max()) * 1000:.1f} kPa"), static=True)
+    if not isinstance(cavity, NoCavity):
+        recording.log_cavity(rr_rec, f"{root}/cavity_undeformed", cavity, static=True)
+    a = group.axis
+    centers, half_sizes, origins, vectors, labels = [], [], [], [], []
+    for sign, depth in ((1, rec.depth_plus_mm), (-1, rec.depth_minus_mm)):
+        c = np.asarray(group.jaw_center(gripper, sign), float)
+        face = c.copy()
+        face[a] = sign * (HALF_SIDE - rec.squeeze_mm / 2)  # FEM frame: each jaw moved by s/2
+        box = face.copy()
+        box[a] += sign * 2.5  # 5 mm thick jaw, outside the face
+        hs = np.full(3, gripper.jaw_mm / 2)
+        hs[a] = 2.5
+        centers.append(box)
+        half_sizes.append(hs)
+        inward = np.zeros(3)
+        inward[a] = -sign
+        length = 2.0 * rec.force_n  # 2 mm per N
+        origins.append(face - inward * (5.0 + length))
+        vectors.append(inward * length)
+        labels.append(f"{'+' if sign > 0 else '-'}{'XYZ'[a]}: F = {rec.force_n:.2f} N, depth = {depth:.3f} mm")
+    rr_rec.log(f"{root}/jaws", rr.Boxes3D(centers=centers, half_sizes=half_sizes,
+                                          colors=[[90, 90, 200, 160]] * 2, fill_mode="solid"), static=True)
+    rr_rec.log(f"{root}/forces", rr.Arrows3D(origins=origins, vectors=vectors, labels=labels,
+                                             colors=[[220, 60, 40]] * 2), static=True)
+    recording.log_text(rr_rec, f"{cavity} {gripper.name} {group.name}: F = {rec.force_n:.3f} N, depths "
+                       f"+{rec.depth_plus_mm:.3f} / -{rec.depth_minus_mm:.3f} mm, {rec.elements} elements "
+                       f"({rec.model} model), {rec.newton_iterations} Newton iterations")
+    rr_rec.log(f"{root}/summary", rr.TextDocument(
+        f"**{cavity}**, {gripper.name} {group.name}\n\n- jaw force {rec.force_n:.3f} N\n"
+        f"- depths +{rec.depth_plus_mm:.3f} / −{rec.depth_minus_mm:.3f} mm (squeeze {rec.squeeze_mm:.3f} mm)\n"
+        f"- {rec.elements} quadratic tets ({rec.model} model), {rec.newton_iterations} Newton iterations"
+        + (f"\n- **extrapolated**: {rec.note}" if rec.extrapolated else ""), media_type=rr.MediaType.MARKDOWN),
+        static=True)
 
 
 # -- select -------------------------------------------------------------------------------------
@@ -278,11 +291,25 @@ def cmd_select(args) -> int:
         Path(args.table).parent.mkdir(parents=True, exist_ok=True)
         base.table.to_csv(args.table, index=False)
     write_json(args.out, payload)
+    if args.record:
+        record_selection(args.record, sel, gripper)
     if args.json:
         print(json.dumps(payload, indent=2, allow_nan=True))
     else:
         _print_selection(sel, base)
     return EXIT_OK
+
+
+def record_selection(path: str, sel, gripper) -> None:
+    from . import blueprints, recording
+
+    rec = recording.open_recording(path)
+    try:
+        blueprints.send(rec, blueprints.select_blueprint())
+        recording.log_cube(rec)
+        recording.log_selection(rec, sel, gripper)
+    finally:
+        recording.close_recording(rec)
 
 
 def _print_selection(sel, base) -> None:
@@ -452,10 +479,12 @@ def _print_corrections(records) -> None:
 
 
 def _record_corrections(path, estimates, corrections) -> None:
-    from . import recording
+    from . import blueprints, recording
 
     rec = recording.open_recording(path)
     try:
+        blueprints.send(rec, blueprints.correct_blueprint([f"{e.sample}/{e.gripper}" for e in estimates],
+                                                          list(estimates[0].result.fits) if estimates else []))
         recording.log_cube(rec)
         for e, res in zip(estimates, corrections):
             root = f"{e.sample}/{e.gripper}"
@@ -465,7 +494,7 @@ def _record_corrections(path, estimates, corrections) -> None:
                 recording.log_correction(rec, root, res)
                 recording.log_text(rec, f"{root}: corrected to {res.cavity} in {len(res.steps)} step(s)")
             if e.truth is not None:
-                recording.log_cavity(rec, f"world/{root}/truth", e.truth, [120, 120, 120, 120])
+                recording.log_cavity(rec, f"world/{root}/truth", e.truth, [120, 120, 120, 120], static=True)
     finally:
         recording.close_recording(rec)
 
@@ -493,6 +522,7 @@ def register(sub) -> None:
     p.add_argument("--top", type=int, default=10, help="how many ranked sets to keep per size")
     p.add_argument("--out", help="write the selection JSON here")
     p.add_argument("--table", help="write the baseline table (CSV) here")
+    p.add_argument("--record", help="write a Rerun recording (.rrd) of the selection")
     p.add_argument("--max-squeeze", type=float, default=MAX_SQUEEZE_MM,
                    help="force-controlled h_B: squeeze limit in mm (total), beyond it h_B is extrapolated "
                         f"along the secant and flagged (default {MAX_SQUEEZE_MM:g}; 0: no limit)")

@@ -1,0 +1,144 @@
+"""Rerun blueprints: how each kind of recording opens in the viewer.
+
+Without a blueprint the viewer lays out one small panel per entity group (an estimate opened on
+a flat grey face and empty panels). Each recording kind gets one function here that says what
+matters: a large 3D view framed on the cube beside the plots of that kind, BIC per family as a
+bar chart, and the time series on the timeline the blueprint opens on (``iteration`` for a fit,
+``correction_step`` for stage 3, ``repetition`` for probing). One-shot results (bars, meshes,
+jaws) are logged static by :mod:`labcore.recording`, so they show on every timeline. A
+recording with several samples gets one tab per sample, so one sample is shown at a time.
+
+The entity paths are those written by :mod:`labcore.recording`.
+"""
+
+from __future__ import annotations
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+from .geometry import HALF_SIDE
+
+# The eye sits up and to the side of the cube, far enough to see all of it and the jaws.
+_EYE = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=[3.4 * HALF_SIDE, -2.9 * HALF_SIDE, 2.2 * HALF_SIDE],
+                         look_target=[0.0, 0.0, 0.0], eye_up=[0.0, 0.0, 1.0])
+_BACKGROUND = [250, 250, 252]
+
+# The translucent cube mesh hides what is inside it in the viewer (it renders as one flat face);
+# the views show its outline instead.
+_CUBE = ["+ /world/cube/outline"]
+
+
+def cube_view(contents: list[str], name: str = "cube") -> rrb.Spatial3DView:
+    """A 3D view framed on the cube, showing the cube's outline and ``contents``."""
+    return rrb.Spatial3DView(origin="/world", contents=_CUBE + contents, name=name, eye_controls=_EYE,
+                             background=_BACKGROUND, line_grid=rrb.LineGrid3D(visible=False))
+
+
+def bic_view(root: str, families) -> rrb.BarChartView:
+    """BIC per family as bars, in the order given (named in the view's title)."""
+    return rrb.BarChartView(origin=f"/plots/{root}/bic", contents="$origin",
+                            name="BIC (lower is better), bars: " + " · ".join(families))
+
+
+def _series(origin: str, name: str) -> rrb.TimeSeriesView:
+    """A time series view; it plots against the timeline the blueprint's time panel shows."""
+    return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=rrb.Corner2D.RightTop)
+
+
+def _time_panel(timeline: str) -> rrb.TimePanel:
+    return rrb.TimePanel(timeline=timeline, state="collapsed", play_state="paused")
+
+
+def _ratio_view(root: str) -> rrb.BarChartView:
+    return rrb.BarChartView(origin=f"/plots/{root}/ratio", contents="$origin",
+                            name="depth ratio per jaw (measured / homogeneous), location order")
+
+
+def _sample_panel(root: str, families, with_correction: bool) -> rrb.Horizontal:
+    world = [f"+ /world/{root}/**"]
+    if with_correction:  # the corrected cavity and the force ratios follow correction_step
+        plots = [_series(f"/plots/{root}/force_ratio", "FEM / measured force per grasp, per correction step"),
+                 bic_view(root, families), _ratio_view(root)]
+    else:
+        plots = [bic_view(root, families), _series(f"/plots/{root}/energy", "fit energy per iteration (each family)"),
+                 _ratio_view(root)]
+    left = rrb.Vertical(cube_view(world, name=root),
+                        rrb.TextDocumentView(origin=f"/plots/{root}/summary", name="result"), row_shares=[4, 1])
+    return rrb.Horizontal(left, rrb.Vertical(*plots), column_shares=[3, 2], name=root)
+
+
+def _per_sample(roots, families, with_correction: bool) -> rrb.Blueprint:
+    panels = [_sample_panel(r, families, with_correction) for r in roots]
+    body = panels[0] if len(panels) == 1 else rrb.Tabs(*panels, name="samples")
+    return rrb.Blueprint(body, _time_panel("correction_step" if with_correction else "iteration"), collapse_panels=True)
+
+
+def estimate_blueprint(roots: list[str], families) -> rrb.Blueprint:
+    """``estimate``: per sample (``sample/gripper``), the jaws and the fitted cavity in the cube,
+    BIC per family, the energy of each fit per iteration and the depth ratios (one tab per
+    sample; opens on the ``iteration`` timeline)."""
+    return _per_sample(roots, families, with_correction=False)
+
+
+def correct_blueprint(roots: list[str], families) -> rrb.Blueprint:
+    """``correct``: per sample, the estimate (static) and the corrected cavity in the cube, the
+    FEM/measured force ratio per grasp, BIC per family and the depth ratios (opens on the
+    ``correction_step`` timeline, which the corrected cavity follows)."""
+    return _per_sample(roots, families, with_correction=True)
+
+
+def squeeze_blueprint() -> rrb.Blueprint:
+    """``squeeze``: the deformed cube coloured by von Mises stress, large, and the numbers of the
+    grasp (force, depths, mesh) as text beside it."""
+    return rrb.Blueprint(
+        rrb.Horizontal(cube_view(["+ /world/grasp/**"], name="deformed cube (von Mises)"),
+                       rrb.Vertical(rrb.TextDocumentView(origin="/world/grasp/summary", name="grasp"),
+                                    rrb.TextDocumentView(origin="/world/grasp/deformed/legend", name="stress scale")),
+                       column_shares=[3, 1]),
+        collapse_panels=True)
+
+
+def select_blueprint() -> rrb.Blueprint:
+    """``select``: the chosen grasps on the cube, the margin against set size and the ranked sets."""
+    return rrb.Blueprint(
+        rrb.Horizontal(cube_view(["+ /world/selection/**"], name="chosen grasps"),
+                       rrb.Vertical(rrb.BarChartView(origin="/plots/selection/margin", contents="$origin",
+                                                     name="best margin against set size (grasps)"),
+                                    rrb.TextDocumentView(origin="/selection/ranked", name="ranked sets")),
+                       column_shares=[3, 2]),
+        collapse_panels=True)
+
+
+def probe_blueprint() -> rrb.Blueprint:
+    """``probe``: the jaws on the cube as they squeeze, and depth and force per repetition."""
+    return rrb.Blueprint(
+        rrb.Horizontal(cube_view(["+ /world/probe/**"], name="probing"),
+                       rrb.Vertical(_series("/plots/probe/depth_mm", "depth per jaw (mm), per repetition"),
+                                    _series("/plots/probe/force_n", "jaw force (N), per repetition")),
+                       column_shares=[3, 2]),
+        _time_panel("repetition"), collapse_panels=True)
+
+
+def session_blueprint(families) -> rrb.Blueprint:
+    """A guided session: one large 3D view (selection, probing, estimate, correction, the
+    deformed cube) and one tab per step's plots; opens on the ``repetition`` timeline (probing,
+    the part that runs live); the other steps' results are static."""
+    plots = rrb.Tabs(
+        _series("/plots/probe/depth_mm", "probing: depth per jaw (mm), per repetition"),
+        rrb.BarChartView(origin="/plots/selection/margin", contents="$origin", name="selection: margin per set size"),
+        bic_view("session", families),
+        _ratio_view("session"),
+        rrb.BarChartView(origin="/plots/session/force_ratio_final", contents="$origin",
+                         name="correction: FEM / measured force per grasp (last step)"),
+        name="steps")
+    return rrb.Blueprint(
+        rrb.Horizontal(cube_view(["+ /world/**", "- /world/cube", "- /world/session/corrected"], name="session"),
+                       rrb.Vertical(plots, rrb.TextDocumentView(origin="/plots/session/summary", name="estimate"),
+                                    row_shares=[3, 1]),
+                       column_shares=[3, 2]),
+        _time_panel("repetition"), collapse_panels=True)
+
+
+def send(rec: rr.RecordingStream, blueprint: rrb.Blueprint) -> None:
+    """Attach ``blueprint`` to the recording (the viewer opens with it)."""
+    rec.send_blueprint(blueprint)

@@ -1,0 +1,129 @@
+"""Real-browser support for the app tests: Debian's chromium driven by Playwright (no browser
+download: ``executable_path``), a marimo app server and a Rerun web-viewer server on 127.0.0.1.
+
+Every server is started by these helpers and stopped by its process id."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ROOT = Path(__file__).resolve().parents[1]
+SCREENSHOTS = ROOT / "docs" / "screenshots"
+BASE_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+# the wasm viewer needs WebGL: chromium's software rasterizer
+GL_ARGS = ["--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
+
+
+def skip_without_chromium() -> None:
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"chromium not found at {CHROMIUM} (install it: apt-get install -y chromium; .ci/run does)")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        pytest.skip("the playwright package is not installed (pip install -e '.[test]')")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_http(url: str, timeout_s: float = 60.0, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode} before {url} answered")
+        try:
+            with urllib.request.urlopen(url, timeout=2):
+                return
+        except OSError:
+            time.sleep(0.3)
+    raise TimeoutError(f"{url} did not answer within {timeout_s:.0f} s")
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    """Stop a server we started (its own process group), by its id."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+
+
+def _env(home: Path) -> dict:
+    env = dict(os.environ, HOME=str(home), RERUN_ANALYTICS="0", RERUN_NOTEBOOK_ASSET="inline",
+               PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    return env
+
+
+@contextmanager
+def marimo_server(app_path: Path, home: Path, cwd: Path, args: list[str] | None = None):
+    """``marimo run APP --headless --host 127.0.0.1 --port <free>`` (no token: tests only);
+    yields the URL."""
+    port = free_port()
+    cmd = [sys.executable, "-m", "marimo", "run", str(app_path), "--headless", "--host", "127.0.0.1",
+           "--port", str(port), "--no-token"] + (["--"] + args if args else [])
+    log = open(home / f"marimo-{app_path.stem}.log", "w")
+    proc = subprocess.Popen(cmd, cwd=cwd, env=_env(home), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        url = f"http://127.0.0.1:{port}/"
+        wait_http(url, 90, proc)
+        yield url
+    finally:
+        stop_process(proc)
+        log.close()
+
+
+@contextmanager
+def rerun_web_viewer(rrd: Path, home: Path):
+    """``rerun --web-viewer`` serving one recording on 127.0.0.1; yields the viewer URL."""
+    web, grpc = free_port(), free_port()
+    rerun = Path(sys.executable).with_name("rerun")
+    cmd = [str(rerun) if rerun.exists() else "rerun", "--web-viewer", "--bind", "127.0.0.1",
+           "--web-viewer-port", str(web), "--port", str(grpc), "--hide-welcome-screen", str(rrd)]
+    log = open(home / f"rerun-{rrd.stem}.log", "w")
+    proc = subprocess.Popen(cmd, env=_env(home), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        wait_http(f"http://127.0.0.1:{web}/", 60, proc)
+        yield f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+    finally:
+        stop_process(proc)
+        log.close()
+
+
+@contextmanager
+def browser(home: Path, webgl: bool = False):
+    """A fresh headless chromium, driven by Playwright (which gives each launch a new temporary
+    profile, the --user-data-dir of app.md)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True,
+                              args=BASE_ARGS + (GL_ARGS if webgl else []))
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def screenshot(page, name: str) -> Path:
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    path = SCREENSHOTS / f"{name}.png"
+    page.screenshot(path=str(path))
+    return path
