@@ -120,22 +120,28 @@ def probe_blueprint() -> rrb.Blueprint:
 
 
 def session_blueprint(families) -> rrb.Blueprint:
-    """A guided session: one large 3D view (selection, probing, estimate, correction, the
-    deformed cube) and one tab per step's plots; opens on the ``repetition`` timeline (probing,
-    the part that runs live); the other steps' results are static."""
+    """A guided session: one large 3D view of the cube (chosen grasps, probing jaws, estimate,
+    corrected cavity, the hidden one once revealed), and one tab per step: probing depths, the
+    deformed cube coloured by stress, selection margins, BIC, depth ratios, correction force
+    ratios. Opens on the ``repetition`` timeline (probing, the part that runs live); the other
+    steps' results are static."""
+    deformed = rrb.Spatial3DView(origin="/world", contents=_CUBE + ["+ /world/session/deformed/**"],
+                                 name="correction: deformed cube (von Mises)", eye_controls=_EYE,
+                                 background=_BACKGROUND, line_grid=rrb.LineGrid3D(visible=False))
     plots = rrb.Tabs(
         _series("/plots/probe/depth_mm", "probing: depth per jaw (mm), per repetition"),
+        deformed,
         rrb.BarChartView(origin="/plots/selection/margin", contents="$origin", name="selection: margin per set size"),
         bic_view("session", families),
         _ratio_view("session"),
         rrb.BarChartView(origin="/plots/session/force_ratio_final", contents="$origin",
                          name="correction: FEM / measured force per grasp (last step)"),
         name="steps")
+    main = cube_view(["+ /world/**", "- /world/cube", "- /world/session/corrected", "- /world/session/deformed/**"],
+                     name="session")
     return rrb.Blueprint(
-        rrb.Horizontal(cube_view(["+ /world/**", "- /world/cube", "- /world/session/corrected"], name="session"),
-                       rrb.Vertical(plots, rrb.TextDocumentView(origin="/plots/session/summary", name="estimate"),
-                                    row_shares=[3, 1]),
-                       column_shares=[3, 2]),
+        rrb.Horizontal(main, rrb.Vertical(plots, rrb.TextDocumentView(origin="/plots/session/summary", name="estimate"),
+                                          row_shares=[3, 1]), column_shares=[3, 2]),
         _time_panel("repetition"), collapse_panels=True)
 
 

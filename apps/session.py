@@ -1,0 +1,337 @@
+import marimo
+
+__generated_with = "0.25.2"
+app = marimo.App(width="full", app_title="cavitylab — guided session")
+
+
+@app.cell
+def _():
+    import os
+    from pathlib import Path
+
+    os.environ.setdefault("RERUN_NOTEBOOK_ASSET", "inline")  # the viewer works offline
+
+    import altair as alt
+    import marimo as mo
+    import pandas as pd
+    import rerun as rr
+    import rerun.notebook
+
+    from labcore import guided_session as wf
+    return Path, alt, mo, pd, rr, wf
+
+
+@app.cell
+def _(mo):
+    mo.md("""
+    # Guided palpation session
+
+    Five steps, each unlocked by the one before: **calibration → selection → probing →
+    estimation → correction**. Every step can be redone. Everything the session produces
+    (the measurement log, the calibration used, the results and the `.rrd` recording) goes to
+    `recordings/<session-id>/`; an interrupted session resumes from its log.
+    """)
+    return
+
+
+@app.cell
+def _(mo):
+    bench = mo.ui.radio({"simulated bench (FEM)": "simulated", "real bench (myArm m750 + RealSense)": "real"},
+                        value="simulated bench (FEM)", label="bench")
+    hidden_choice = mo.ui.dropdown(["random", "M_full", "M_sphere", "M_cube", "M_cuboid", "M_pyramid"],
+                                   value="random", label="hidden cavity (pick one to practise)")
+    root = mo.ui.text(value="recordings", label="recordings folder")
+    resume_id = mo.ui.text(value="", label="resume session id (empty: a new session)")
+    mesh_scale = mo.ui.dropdown({"1 (default mesh)": 1.0, "2 (coarse)": 2.0, "4 (coarsest, fast trials)": 4.0},
+                                value="1 (default mesh)", label="FEM mesh")
+    sealed_air = mo.ui.checkbox(value=False, label="air sealed in the cavity (FEM)")
+    repetitions = mo.ui.slider(1, 10, value=3, label="repetitions per grasp", show_value=True)
+    port = mo.ui.text(value="/dev/ttyACM0", label="arm serial port")
+    camera_serial = mo.ui.text(value="", label="camera serial (empty: the only one)")
+    calibration_dir = mo.ui.text(value="", label="calibration folder (hand_eye.json, gripper.json)")
+    arm_enabled = mo.ui.checkbox(value=False, label="enable arm motion")
+    return (arm_enabled, bench, calibration_dir, camera_serial, hidden_choice, mesh_scale, port, repetitions,
+            resume_id, root, sealed_air)
+
+
+@app.cell
+def _(mo, wf):
+    stop = mo.ui.button(label="■ STOP", kind="danger", value=0, on_click=lambda n: (wf.stop_all(), n + 1)[1],
+                        tooltip="stops probing before the next squeeze (on the real bench: the arm at once)")
+    return (stop,)
+
+
+@app.cell
+def _(mo, stop):
+    mo.sidebar([mo.md("### cavitylab"), stop,
+                mo.md(f"stop pressed {stop.value}×" if stop.value else "nothing stopped")])
+    return
+
+
+@app.cell
+def _(mo):
+    start = mo.ui.run_button(label="start / resume session", kind="success")
+    return (start,)
+
+
+@app.cell
+def _(arm_enabled, bench, calibration_dir, camera_serial, hidden_choice, mesh_scale, mo, port, repetitions,
+      resume_id, root, sealed_air, start):
+    _real = [port, camera_serial, calibration_dir, arm_enabled] if bench.value == "real" else [hidden_choice]
+    mo.vstack([mo.hstack([bench, root, resume_id], justify="start"),
+               mo.hstack(_real + [mesh_scale, sealed_air, repetitions], justify="start"), start])
+    return
+
+
+@app.cell
+def _(Path, bench, calibration_dir, camera_serial, hidden_choice, mo, port, resume_id, root, start, wf):
+    mo.stop(not start.value, mo.md("*Set the bench up, then **start / resume session**.*"))
+    if bench.value == "real":
+        _problems = wf.real_bench_problems(port.value, camera_serial.value, calibration_dir.value)
+        mo.stop(bool(_problems), mo.callout(mo.md("**The real bench is not ready:**\n\n"
+                                                   + "\n".join(f"- {p}" for p in _problems)), kind="danger"))
+    _folder = Path(root.value) / resume_id.value.strip() if resume_id.value.strip() else None
+    if _folder is not None and (_folder / "session.json").exists():
+        session = wf.open_session(_folder)
+    elif _folder is not None:
+        mo.stop(True, mo.callout(f"no session {resume_id.value!r} under {root.value}", kind="warn"))
+    else:
+        session = wf.new_session(root.value, hidden=wf.pick_hidden(hidden_choice.value))
+    live = wf.SessionRecording(session)
+    mo.md(f"Session **{session.id}** in `{session.folder}` ({session.info['bench']} bench); "
+          f"recording `{live.path.name}`")
+    return live, session
+
+
+@app.cell
+def _(live, mo, rr):
+    viewer = rr.notebook.Viewer(recording=live.viewer_stream(), width="auto", height=520)
+    mo.vstack([mo.md("## Live 3D (Rerun)"), viewer])
+    return
+
+
+@app.cell
+def _(mesh_scale, sealed_air, session, wf):
+    simulator = wf.fem_simulator(mesh_scale.value, sealed_air.value)
+    sim_bench = wf.FemBench(simulator, seed=hash(session.id) % 1000)
+    return sim_bench, simulator
+
+
+@app.cell
+def _(mo):
+    run_calibration = mo.ui.run_button(label="run calibration")
+    return (run_calibration,)
+
+
+@app.cell
+def _(mo, repetitions, run_calibration, session, sim_bench, wf):
+    _status = mo.md("\n".join(f"- **{k}**: {v}" for k, v in wf.calibration_status().items()))
+    _head = mo.vstack([mo.md("## 1 · Calibration"), _status,
+                       mo.md("**Baseline**: the homogeneous sample squeezed at F_MAX, one grasp of each "
+                             "location kind (centre, off-centre, edge)."), run_calibration])
+    if run_calibration.value:
+        with mo.status.spinner(title="squeezing the homogeneous sample …"):
+            calibration = wf.calibrate_baseline(session, sim_bench, repetitions.value)
+    else:
+        calibration = session.load_json("calibration/baseline.json")
+    mo.stop(calibration is None, mo.vstack([_head, mo.md("*needs: a started session · produces: "
+                                                         "`calibration/baseline.json`*")]))
+    mo.vstack([_head, mo.md(f"Baseline depth at {calibration['f_max_n']} N (mm), h_flat = "
+                            f"{calibration['h_flat_mm']:.3f} mm:"),
+               mo.ui.table([{"location kind": k, "depth (mm)": round(v, 4)}
+                            for k, v in calibration["depth_mm_by_kind"].items()], selection=None),
+               mo.md("✓ written `calibration/baseline.json`")])
+    return (calibration,)
+
+
+@app.cell
+def _(mo):
+    run_selection = mo.ui.run_button(label="run selection")
+    table_source = mo.ui.dropdown({"the FEM table shipped with cavitylab (default mesh)": "shipped",
+                                   "build it now with the FEM mesh above (cached grasps reused)": "build"},
+                                  value="the FEM table shipped with cavitylab (default mesh)", label="stage-1 table")
+    kinds = mo.ui.multiselect(["center", "off", "edge"], value=["center", "off", "edge"],
+                              label="candidate grasps (location kinds)")
+    return kinds, run_selection, table_source
+
+
+@app.cell
+def _(calibration, kinds, live, mesh_scale, mo, run_selection, session, table_source, wf):
+    _head = mo.vstack([mo.md("## 2 · Selection (stage 1)\nThe minimal set of grasps that tells the "
+                             "families apart, from a stage-1 FEM table."),
+                       mo.hstack([table_source, kinds, run_selection], justify="start")])
+    mo.stop(not run_selection.value and session.load_json("selection.json") is None,
+            mo.vstack([_head, mo.md("*needs: the baseline · produces: `selection.json`*")]))
+    if session.path("stage1_table.csv").exists() and not run_selection.value:
+        _table = wf.pd.read_csv(session.path("stage1_table.csv"))  # the table this session used
+    elif table_source.value == "shipped":
+        _table = wf.shipped_table(session.gripper.name)
+        mo.stop(_table is None, mo.vstack([_head, mo.callout(f"no shipped stage-1 table for {session.gripper.name}: "
+                                                            "build it now (choose above)", kind="warn")]))
+        _table = _table[_table["group"].map(lambda g: wf.parse_group(g).kind in kinds.value)]
+        _table.to_csv(session.path("stage1_table.csv"), index=False)
+    else:
+        with mo.status.progress_bar(total=1, title="stage-1 FEM table") as _bar:
+            try:
+                _table = wf.build_table(session, mesh_scale.value, kinds.value,
+                                        progress=lambda i, n, label: _bar.update(increment=0, subtitle=f"{i}/{n} {label}"))
+            except wf.WorkflowError as _exc:
+                mo.stop(True, mo.vstack([_head, mo.callout(str(_exc), kind="danger")]))
+    selection = wf.select(session, _table, live)
+    _head
+    return (selection,)
+
+
+@app.cell
+def _(alt, mo, pd, selection, wf):
+    _m = wf.margins_by_size(selection)
+    _chart = alt.Chart(_m).mark_line(point=True).encode(
+        x=alt.X("set size (grasps):O"), y=alt.Y("best margin:Q"), tooltip=["set"]).properties(
+        height=220, width=360, title="margin against set size")
+    _rule = alt.Chart(pd.DataFrame({"γ": [selection.params["gamma"]]})).mark_rule(strokeDash=[4, 4]).encode(y="γ")
+    override = mo.ui.multiselect(sorted({g for r in selection.ranked for g in r.groups} | set(selection.selected or [])),
+                                 value=list(selection.selected or []), label="grasps to probe (override the choice)")
+    mo.hstack([_chart + _rule,
+               mo.vstack([mo.md(f"Chosen: **{', '.join(selection.selected or [])}** (margin "
+                                f"{selection.margin:.2f}, γ = {selection.params['gamma']})"),
+                          mo.ui.table([{"rank": i + 1, "grasps": ", ".join(r.groups), "margin": round(r.margin, 3)}
+                                       for i, r in enumerate(selection.ranked)], selection=None), override])])
+    return (override,)
+
+
+@app.cell
+def _(mo):
+    run_probing = mo.ui.run_button(label="start probing")
+    pause = mo.ui.button(label="pause / resume", value=0, on_click=lambda n: n + 1)
+    return pause, run_probing
+
+
+@app.cell
+def _():
+    probe_wait = False  # the headless tests set True: the cell waits for the probe run
+    return (probe_wait,)
+
+
+@app.cell
+def _(live, mo, override, probe_wait, repetitions, run_probing, session, sim_bench, wf):
+    _head = mo.vstack([mo.md("## 3 · Probing\nEach grasp squeezed to F_MAX on the simulated bench "
+                             "(FEM force-controlled grasp of the hidden cavity plus reading noise; the hardware "
+                             "twin is not wired yet). Readings go to `measurements.csv` first; a closed tab or a "
+                             "crash resumes from there."), run_probing])
+    mo.stop(not override.value, mo.vstack([_head, mo.md("*needs: at least one grasp from the selection*")]))
+    mo.stop(not run_probing.value, mo.vstack([_head, mo.md("*produces: `measurements.csv`*")]))
+    probe_run = wf.ProbeRun(session, sim_bench, override.value, repetitions.value, live)
+    if probe_wait:
+        probe_run.join()
+    _head
+    return (probe_run,)
+
+
+@app.cell
+def _(mo, probe_run):
+    refresh = mo.ui.refresh(default_interval="1s", label="") if probe_run.alive else None
+    return (refresh,)
+
+
+@app.cell
+def _(alt, mo, override, pause, probe_run, refresh, repetitions, session, wf):
+    _ = refresh.value if refresh is not None else None
+    if pause.value % 2 == 1 and not probe_run.paused:
+        probe_run.pause()
+    elif pause.value % 2 == 0 and probe_run.paused:
+        probe_run.resume()
+    _i, _n, _text = probe_run.progress
+    _readings = session.log.readings()
+    _readings = _readings[_readings["sample"] == wf.SAMPLE]
+    _state = "paused" if probe_run.paused else ("running" if probe_run.alive else "finished")
+    _done = wf.probing_complete(session, override.value, repetitions.value)
+    _chart = alt.Chart(_readings.astype({"depth_mm": float, "repetition": int})).mark_line(point=True).encode(
+        x="repetition:O", y=alt.Y("depth_mm:Q", title="depth (mm)"), color="location:N").properties(
+        height=220, width=480, title="depth per repetition") if len(_readings) else mo.md("*no reading yet*")
+    mo.vstack([mo.hstack([mo.md(f"<progress value='{_i}' max='{_n}' style='width:20em'></progress> "
+                                f"{_i}/{_n} squeezes · **{_state}** · {_text}"), pause, refresh or ""],
+                         justify="start"),
+               mo.callout(probe_run.error, kind="danger") if probe_run.error else "",
+               _chart, mo.md("✓ probing complete" if _done else "")])
+    return
+
+
+@app.cell
+def _(mo):
+    run_estimation = mo.ui.run_button(label="run estimation")
+    use_mass = mo.ui.checkbox(value=True, label="use the weighed mass")
+    return run_estimation, use_mass
+
+
+@app.cell
+def _(calibration, live, mo, override, probe_run, repetitions, run_estimation, session, use_mass, wf):
+    _head = mo.vstack([mo.md("## 4 · Estimation (stage 2)"), mo.hstack([use_mass, run_estimation], justify="start")])
+    mo.stop(not run_estimation.value, mo.vstack([_head, mo.md("*needs: every reading of the chosen grasps · "
+                                                             "produces: `estimate.json`*")]))
+    mo.stop(probe_run.alive or not wf.probing_complete(session, override.value, repetitions.value),
+            mo.vstack([_head, mo.callout("probing is not complete: finish (or resume) step 3 first", kind="warn")]))
+    mass_g = wf.hidden_mass_g(session) if use_mass.value else None
+    estimation = wf.run_estimate(session, mass_g, live, groups=override.value)
+    _head
+    return (estimation,)
+
+
+@app.cell
+def _(alt, estimation, mass_g, mo, pd, wf):
+    _bic = wf.bic_table(estimation)
+    _w = pd.DataFrame([{"location": k, "Huber weight": v} for k, v in estimation.best.huber_weights.items()])
+    _bars = alt.Chart(_bic).mark_bar().encode(x=alt.X("family:N", sort=None), y="BIC:Q",
+                                               color=alt.condition("datum.chosen == '✓'", alt.value("#d95f3b"),
+                                                                   alt.value("#8a9bb5"))).properties(
+        height=200, width=300, title="BIC per family (lower is better)")
+    _wbars = alt.Chart(_w).mark_bar().encode(x="location:N", y=alt.Y("Huber weight:Q", scale=alt.Scale(domain=[0, 1]))
+                                             ).properties(height=200, width=300, title="Huber weight per location")
+    mo.vstack([mo.md(f"Estimated: **{estimation.best.family}** `{estimation.best.cavity}`"
+                     + (f" (weighed mass {mass_g} g)" if mass_g is not None else "")),
+               mo.hstack([_bars, _wbars], justify="start"),
+               mo.ui.table(_bic.round(3), selection=None, label="families")])
+    return
+
+
+@app.cell
+def _(mo):
+    run_correction = mo.ui.run_button(label="run correction")
+    iterations = mo.ui.slider(1, 3, value=1, label="FEM-in-the-loop iterations", show_value=True)
+    return iterations, run_correction
+
+
+@app.cell
+def _(estimation, iterations, live, mo, run_correction, session, simulator, wf):
+    _head = mo.vstack([mo.md("## 5 · Correction (stage 3)\nEvery grasp replayed with FEM on the estimate; "
+                             "the cavity is scaled per axis by the robust mean of the force ratios."),
+                       mo.hstack([iterations, run_correction], justify="start")])
+    mo.stop(not run_correction.value, mo.vstack([_head, mo.md("*needs: the estimate · produces: `correction.json`, "
+                                                             "`results.json`*")]))
+    with mo.status.progress_bar(total=iterations.value, title="FEM replay", subtitle="step 1") as _bar:
+        correction = wf.run_correct(session, estimation, simulator, iterations.value, live,
+                                    on_step=lambda i, n, s: _bar.update(subtitle=f"step {i}: {s.cavity_after}"))
+        if correction.cavity.family != "none":
+            _bar.update(increment=0, subtitle="the deformed cube (von Mises)")
+            wf.deformed_grasp(session, correction.cavity, correction.steps[-1].replays[0].group, simulator, live)
+    results = wf.finish(session, live)
+    live.close()
+    _head
+    return correction, results
+
+
+@app.cell
+def _(correction, estimation, mo, results):
+    _steps = [{"step": i + 1, **{f"scale {k}": round(v, 3) for k, v in s.scales.items()},
+               "after": str(s.cavity_after)} for i, s in enumerate(correction.steps)]
+    _final = results["final"]
+    _rows = [{"": "stage 2 estimate", "family": estimation.best.family, "cavity": str(estimation.best.cavity)},
+             {"": "stage 3 corrected", "family": correction.cavity.family, "cavity": str(correction.cavity)}]
+    if _final["truth"]:
+        _rows.append({"": "hidden (revealed)", "family": _final["truth"].split(":")[0], "cavity": _final["truth"]})
+    mo.vstack([mo.ui.table(_steps, selection=None, label="scales per axis") if _steps else mo.md("*no scaling*"),
+               mo.md("### Final"), mo.ui.table(_rows, selection=None, label="final")])
+    return
+
+
+if __name__ == "__main__":
+    app.run()

@@ -1,0 +1,558 @@
+"""The session workflow the apps call: one place that wires the five steps to the library.
+
+An adapter: the session layer of labcore (issue 7) and the hardware twin (issue 9) are being
+built in parallel; until they land this module stands on what exists today, so that rewiring
+the apps is a change here only:
+
+- calibration: the baseline is the homogeneous sample squeezed on the bench (below), written to
+  ``calibration/baseline.json``; camera, hand-eye and gripper calibration need ``hardware``'s
+  procedures and say so (:func:`calibration_status`);
+- selection: ``labcore.selection.select_minimal_set`` on the stage-1 FEM table shipped with the
+  package (``labcore/data/stage1_G20.csv``, built by ``python -m labcore select --table``) or
+  rebuilt with ``sim.baseline.build_baseline_table``;
+- probing: :class:`FemBench`, the simulated bench of this module: the FEM engine's
+  force-controlled grasp to F_MAX on the hidden cavity plus reading noise, every reading going
+  through ``labcore.data.MeasurementLog`` (fsync per row) before anything else sees it;
+- estimation: ``labcore.estimation.estimate`` on the medians of the log;
+- correction: ``labcore.correction.correct`` with ``sim.simulator.FemSimulator``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+import random
+import threading
+import uuid
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import rerun as rr
+
+from . import blueprints, recording
+from .correction import CorrectionResult, correct
+from .data import MeasurementLog, depths_by_location, median_depths
+from .estimation import DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, estimate, \
+    make_observations
+from .geometry import REFERENCE_CUBES, SIDE, Cavity, NoCavity, parse_cavity
+from .locations import GROUPS, GRIPPERS, Gripper, LocationGroup, parse_group
+from .metrics import compare
+from .selection import SelectionResult, select_minimal_set
+from .sim_commands import log_grasp
+from sim.fem import Material
+from sim.mesh import MeshSettings
+from sim.simulator import FemSimulator
+
+SAMPLE = "hidden"  # the sample name of the cube under test in the measurement log
+BASELINE_SAMPLE = "homogeneous"
+# The calibration squeezes one grasp of each kind on the homogeneous cube: by its symmetry the
+# depth depends only on the kind of location (centre, off-centre, edge).
+BASELINE_GROUPS = ("X:center", "X:off:+Y", "X:edge:+Y")
+
+
+class WorkflowError(RuntimeError):
+    """A step cannot run: the message says what it needs."""
+
+
+# -- the session folder ---------------------------------------------------------------------
+@dataclass
+class Session:
+    """One guided session: everything it produces lives in ``folder``."""
+
+    folder: Path
+    gripper: Gripper
+    hidden: Cavity | None = None  # the simulated bench's cavity (None on the real bench)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def id(self) -> str:
+        return self.folder.name
+
+    @property
+    def log(self) -> MeasurementLog:
+        return MeasurementLog(self.folder / "measurements.csv")
+
+    def path(self, name: str) -> Path:
+        return self.folder / name
+
+    def save_json(self, name: str, payload: dict) -> Path:
+        """Write ``name`` atomically (a crash never leaves half a file)."""
+        p = self.path(name)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_suffix(p.suffix + ".tmp")
+        tmp.write_text(json.dumps(payload, indent=2, allow_nan=True, default=str))
+        tmp.replace(p)
+        return p
+
+    def load_json(self, name: str) -> dict | None:
+        p = self.path(name)
+        return json.loads(p.read_text()) if p.exists() else None
+
+
+def pick_hidden(choice: str = "random", seed: int | None = None) -> Cavity:
+    """The cavity hidden in the simulated cube: given by name or cavity syntax (practice), or a
+    reference cube's drawn at random (the solid M_full included)."""
+    if choice != "random":
+        return parse_cavity(choice)
+    return REFERENCE_CUBES[random.Random(seed).choice(sorted(REFERENCE_CUBES))].cavity
+
+
+def new_session(root: str | Path, gripper: str = "G20", hidden: Cavity | None = None,
+                session_id: str | None = None) -> Session:
+    """Create ``root/<session-id>/`` with its ``session.json`` (the hidden cavity is stored
+    there for the review, never shown by the session app before the estimate)."""
+    sid = session_id or dt.datetime.now(dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    folder = Path(root) / sid
+    if (folder / "session.json").exists():
+        return open_session(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    s = Session(folder, GRIPPERS[gripper], hidden,
+                {"id": sid, "gripper": gripper, "bench": "simulated" if hidden is not None else "real",
+                 "hidden": None if hidden is None else str(hidden),
+                 "started_utc": dt.datetime.now(dt.timezone.utc).isoformat()})
+    s.save_json("session.json", s.info)
+    return s
+
+
+def open_session(folder: str | Path) -> Session:
+    """Resume a session from its folder (after a crash or a closed tab)."""
+    folder = Path(folder)
+    info = json.loads((folder / "session.json").read_text())
+    hidden = parse_cavity(info["hidden"]) if info.get("hidden") else None
+    return Session(folder, GRIPPERS[info["gripper"]], hidden, info)
+
+
+def list_sessions(root: str | Path) -> list[Path]:
+    """Session folders under ``root``, newest first."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted((p.parent for p in root.glob("*/session.json")), key=lambda p: p.name, reverse=True)
+
+
+# -- the live recording -----------------------------------------------------------------------
+class SessionRecording:
+    """The session's Rerun stream: written to ``session-N.rrd`` and, when a viewer is
+    attached, shown live. The notebook viewer takes over the sinks of the stream it is given,
+    so it gets a second stream with the same recording id; ``log`` and friends go to both."""
+
+    def __init__(self, session: Session):
+        n = 1 + len(list(session.folder.glob("session-*.rrd")))
+        self.path = session.path(f"session-{n}.rrd")  # a resumed session never overwrites a file
+        self.file = recording.open_recording(self.path, recording_id=f"{session.id}-{n}")
+        self.streams = [self.file]
+        self.send_blueprint(blueprints.session_blueprint(FAMILY_ORDER))
+        recording.log_cube(self)
+
+    def viewer_stream(self):
+        import rerun as rr
+
+        live = rr.RecordingStream(recording.APP_ID, recording_id=self.file.get_recording_id())
+        self.streams.append(live)
+        live.send_blueprint(blueprints.session_blueprint(FAMILY_ORDER))
+        recording.log_cube(live)
+        return live
+
+    def __getattr__(self, name):  # log, set_time, reset_time, send_blueprint: to every stream
+        def call(*args, **kwargs):
+            for s in self.streams:
+                getattr(s, name)(*args, **kwargs)
+        return call
+
+    def close(self) -> None:
+        recording.close_recording(self.file)
+
+
+# -- the simulated bench ------------------------------------------------------------------------
+@dataclass
+class FemBench:
+    """The simulated bench: each squeeze is the FEM engine's force-controlled grasp of the cube
+    (with ``cavity``) to F_MAX, read with Gaussian noise of ``noise_rel`` of the depth plus
+    ``noise_mm``. Repetitions reuse the cached solve and differ by their noise only. This is
+    not the hardware twin (issue 9), which adds the arm, the servo-current stop and the camera."""
+
+    simulator: FemSimulator
+    noise_rel: float = 0.01
+    noise_mm: float = 0.01
+    seed: int = 0
+
+    def squeeze(self, cavity: Cavity, gripper: Gripper, group: LocationGroup, repetition: int) -> tuple[float, float, float]:
+        """(depth₊ mm, depth₋ mm, force N) of one squeeze to F_MAX."""
+        rec = self.simulator.grasp(cavity, gripper, group, "force", gripper.f_max_n)
+        rng = np.random.default_rng(abs(hash((self.seed, group.name, repetition))) % 2**32)
+        noisy = [max(0.0, d * (1 + self.noise_rel * rng.standard_normal()) + self.noise_mm * rng.standard_normal())
+                 for d in (rec.depth_plus_mm, rec.depth_minus_mm)]
+        return noisy[0], noisy[1], rec.force_n
+
+
+def fem_simulator(mesh_scale: float = 1.0, sealed_air: bool = False) -> FemSimulator:
+    """The FEM engine with element sizes × ``mesh_scale`` (1: the default mesh; 2–4: coarse,
+    for fast trials) and, optionally, the air sealed in the cavity; cached on disk."""
+    return FemSimulator(MeshSettings().scaled(mesh_scale), Material(sealed_air=sealed_air))
+
+
+def probe_groups(session: Session, bench: FemBench, cavity: Cavity, sample: str, groups, repetitions: int,
+                 rec=None, on_reading=None, should_stop=None) -> int:
+    """Squeeze each grasp ``repetitions`` times, appending every jaw reading to the session's
+    log first; readings already in the log are skipped (resume). ``on_reading(i, n, text)``
+    after each squeeze; ``should_stop()`` is asked before each one. Returns the squeezes made."""
+    log = session.log
+    done = log.done()
+    jobs = [(parse_group(g), r) for r in range(1, repetitions + 1) for g in groups]
+    made = 0
+    for i, (group, r) in enumerate(jobs):
+        plus, minus = group.locations()
+        if (sample, session.gripper.name, plus.name, r) in done and (sample, session.gripper.name, minus.name, r) in done:
+            continue
+        if should_stop is not None and should_stop():
+            break
+        d_plus, d_minus, force = bench.squeeze(cavity, session.gripper, group, r)
+        for loc, d in ((plus, d_plus), (minus, d_minus)):
+            log.append(sample, session.gripper.name, loc.name, r, d, force)
+            if rec is not None and sample == SAMPLE:
+                recording.log_probe_reading(rec, session.gripper, loc, r, d, force)
+        made += 1
+        if on_reading is not None:
+            on_reading(i + 1, len(jobs), f"{group.name} rep {r}: {d_plus:.3f} / {d_minus:.3f} mm at {force:.2f} N")
+    return made
+
+
+class ProbeRun:
+    """Probing in a background thread, so the app stays responsive: ``pause()``, ``resume()``
+    and ``stop()`` take effect before the next squeeze (a squeeze in progress finishes, and its
+    readings are logged). Progress is read from ``progress`` and the log itself."""
+
+    def __init__(self, session: Session, bench: FemBench, groups, repetitions: int, rec=None, paused: bool = False):
+        self.session, self.bench, self.groups, self.repetitions, self.rec = session, bench, list(groups), repetitions, rec
+        self.progress = (0, len(self.groups) * repetitions, "starting")
+        self.error: str | None = None
+        self._stop, self._running = threading.Event(), threading.Event()
+        if not paused:
+            self._running.set()
+        self._thread = threading.Thread(target=self._run, name="probe", daemon=True)
+        _ACTIVE.append(self)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            probe_groups(self.session, self.bench, self.session.hidden, SAMPLE, self.groups, self.repetitions,
+                         self.rec, on_reading=self._on_reading, should_stop=self._wait)
+        except Exception as exc:  # shown by the app; the readings so far are in the log
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    def _on_reading(self, i, n, text) -> None:
+        self.progress = (i, n, text)
+
+    def _wait(self) -> bool:
+        """Blocks while paused; True when stopped."""
+        while not self._running.wait(0.2):
+            if self._stop.is_set():
+                return True
+        return self._stop.is_set()
+
+    def pause(self) -> None:
+        self._running.clear()
+
+    def resume(self) -> None:
+        self._running.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._running.set()
+
+    @property
+    def paused(self) -> bool:
+        return not self._running.is_set()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def join(self, timeout_s: float | None = None) -> None:
+        self._thread.join(timeout_s)
+
+
+_ACTIVE: list[ProbeRun] = []  # every probe run of this process, for stop_all
+
+
+def stop_all() -> int:
+    """The app's stop control: stop every probe run (on the real bench, also the arm). Returns
+    how many runs were still going."""
+    alive = [r for r in _ACTIVE if r.alive]
+    for r in _ACTIVE:
+        r.stop()
+    return len(alive)
+
+
+def probing_complete(session: Session, groups, repetitions: int) -> bool:
+    done = session.log.done()
+    return all((SAMPLE, session.gripper.name, loc.name, r) in done
+               for g in groups for loc in parse_group(g).locations() for r in range(1, repetitions + 1))
+
+
+# -- step 1: calibration ------------------------------------------------------------------------
+def calibration_status() -> dict[str, str]:
+    """What each calibration needs on this branch (shown by the app beside the baseline)."""
+    return {
+        "camera and hand-eye": "needs the vision work (hardware/vision: board detections, residuals); "
+                               "not on this branch yet, and the simulated bench has no camera model",
+        "gripper gap and force": "needs the gripper calibration of the hardware twin (issue 9); the simulated "
+                                 "bench squeezes to F_MAX exactly, so no servo-current map is needed here",
+    }
+
+
+def calibrate_baseline(session: Session, bench: FemBench, repetitions: int = 3, on_reading=None) -> dict:
+    """Squeeze the homogeneous sample (one grasp per location kind) and keep the median depths
+    per location kind in ``calibration/baseline.json``."""
+    probe_groups(session, bench, NoCavity(), BASELINE_SAMPLE, BASELINE_GROUPS, repetitions, on_reading=on_reading)
+    med = median_depths(session.log.readings())
+    depths = depths_by_location(med, BASELINE_SAMPLE, session.gripper.name)
+    by_kind = {}
+    for loc, d in depths.items():
+        by_kind.setdefault(loc.group.kind, []).append(d)
+    payload = {"gripper": session.gripper.name, "f_max_n": session.gripper.f_max_n, "repetitions": repetitions,
+               "depth_mm_by_kind": {k: float(np.median(v)) for k, v in by_kind.items()},
+               "h_flat_mm": session.gripper.h_flat(), "bench": "FemBench (FEM grasp + noise)"}
+    session.save_json("calibration/baseline.json", payload)
+    return payload
+
+
+def baseline_depths(session: Session, locations) -> dict:
+    cal = session.load_json("calibration/baseline.json")
+    if cal is None:
+        raise WorkflowError("no baseline yet: run the calibration step first")
+    kinds = cal["depth_mm_by_kind"]
+    return {loc: kinds[loc.group.kind] for loc in locations}
+
+
+def hidden_mass_g(session: Session, rng_seed: int = 0) -> float | None:
+    """The weighed mass of the simulated cube: ρ (L³ − V) read on a 0.1 g scale (with its
+    resolution as noise); None on the real bench (the operator enters it)."""
+    if session.hidden is None:
+        return None
+    m = DENSITY_G_PER_MM3 * (SIDE ** 3 - session.hidden.volume())
+    return round(m + 0.05 * np.random.default_rng(rng_seed).standard_normal(), 1)
+
+
+# -- step 2: selection -----------------------------------------------------------------------------
+def shipped_table(gripper: str = "G20") -> pd.DataFrame | None:
+    """The stage-1 FEM table shipped with the package (None when there is none for ``gripper``)."""
+    f = resources.files("labcore") / "data" / f"stage1_{gripper}.csv"
+    return pd.read_csv(f) if f.is_file() else None
+
+
+def build_table(session: Session, mesh_scale: float, kinds=("center", "off", "edge"), workers: int = 1,
+                progress=None) -> pd.DataFrame:
+    """The stage-1 FEM table built now (cached grasps are reused) over the grasps of ``kinds``,
+    kept as ``stage1_table.csv`` in the session. ``progress(done, total, label)``."""
+    from sim.baseline import build_baseline_table
+
+    groups = [g for g in GROUPS if g.kind in kinds]
+    if not groups:
+        raise WorkflowError("no candidate grasps: choose at least one location kind")
+    try:
+        base = build_baseline_table(session.gripper, MeshSettings().scaled(mesh_scale), workers=workers,
+                                    progress=progress, groups=groups)
+    except RuntimeError as exc:  # a grasp failed: say which, never a half table
+        raise WorkflowError(f"the stage-1 table could not be built: {exc}") from None
+    base.table.to_csv(session.path("stage1_table.csv"), index=False)
+    return base.table
+
+
+def select(session: Session, table: pd.DataFrame, rec=None, top: int = 10) -> SelectionResult:
+    """Stage 1 on ``table``; the result goes to ``selection.json``."""
+    sel = select_minimal_set(table, session.gripper, top=top)
+    session.save_json("selection.json", sel.to_dict())
+    if rec is not None:
+        recording.log_selection(rec, sel, session.gripper)
+    return sel
+
+
+def margins_by_size(sel: SelectionResult) -> pd.DataFrame:
+    rows = [{"set size (grasps)": k, "best margin": m, "set": ", ".join(sel.primary.best_set_by_size.get(k) or [])}
+            for k, m in sorted(sel.best_margin_by_size.items()) if m is not None]
+    return pd.DataFrame(rows)
+
+
+# -- step 4: estimation -------------------------------------------------------------------------------
+def observations(session: Session, groups=None):
+    """The medians of the hidden sample's readings as observations (against the baseline)."""
+    med = median_depths(session.log.readings())
+    depths = depths_by_location(med, SAMPLE, session.gripper.name)
+    if groups is not None:
+        wanted = {loc for g in groups for loc in parse_group(g).locations()}
+        depths = {loc: d for loc, d in depths.items() if loc in wanted}
+    if not depths:
+        raise WorkflowError("no readings of the sample yet: run the probing step first")
+    return make_observations(depths, baseline_depths(session, list(depths)))
+
+
+def run_estimate(session: Session, mass_g: float | None, rec=None, settings: EstimationSettings | None = None,
+                 groups=None) -> EstimationResult:
+    """Stage 2 on the log's medians; ``estimate.json`` and, when the truth is known, the metrics."""
+    obs = observations(session, groups)
+    res = estimate(obs, session.gripper, settings or EstimationSettings(), mass_g)
+    best = res.best
+    payload = {"family": best.family, "cavity": str(best.cavity), "dimensions_mm": best.cavity.dimensions_mm(),
+               "bic_by_family": res.bic_by_family(), "fits": {f: fit.summary() for f, fit in res.fits.items()},
+               "huber_weights": best.huber_weights, "ratios": {o.location.name: o.ratio for o in obs},
+               "mass_g": mass_g, "orientation_tie": res.orientation_tie}
+    if session.hidden is not None:
+        payload["truth"] = str(session.hidden)
+        payload["metrics"] = compare(best.cavity, session.hidden)
+    session.save_json("estimate.json", payload)
+    if rec is not None:
+        recording.log_measurements(rec, "session", obs, session.gripper)
+        recording.log_estimation(rec, "session", res)
+    return res
+
+
+def bic_table(res: EstimationResult) -> pd.DataFrame:
+    best = res.best.family
+    rows = [{"family": f, "BIC": fit.bic, "ΔBIC": fit.bic - res.best.bic, "cavity": str(fit.cavity),
+             "chosen": "✓" if f == best else ""} for f, fit in res.fits.items()]
+    return pd.DataFrame(rows).sort_values("BIC").reset_index(drop=True)
+
+
+# -- step 5: correction ---------------------------------------------------------------------------------
+def run_correct(session: Session, res: EstimationResult, simulator: FemSimulator, iterations: int = 1, rec=None,
+                on_step=None) -> CorrectionResult:
+    """Stage 3 (FEM replay and per-axis scales); ``correction.json`` holds every step."""
+    obs = res.observations
+    steps_done = []
+
+    def progress(step, more):
+        steps_done.append(step)
+        if on_step is not None:
+            on_step(len(steps_done), iterations, step)
+
+    out = correct(res.best.cavity, obs, session.gripper, simulator, iterations=iterations, progress=progress)
+    payload = {"estimate": str(res.best.cavity), "corrected": str(out.cavity), "family": out.cavity.family,
+               "dimensions_mm": out.cavity.dimensions_mm(),
+               "steps": [{"cavity_before": str(s.cavity_before), "cavity_after": str(s.cavity_after), "scales": s.scales,
+                          "force_ratios": {r.group: r.ratio for r in s.replays}} for s in out.steps],
+               "fem": simulator.stats()}
+    if session.hidden is not None:
+        payload["truth"] = str(session.hidden)
+        payload["metrics"] = compare(out.cavity, session.hidden)
+    session.save_json("correction.json", payload)
+    if rec is not None:
+        recording.log_correction(rec, "session", out)
+        if out.steps:  # the last step, static: seen whichever timeline the viewer shows
+            last = out.steps[-1]
+            rec.log("plots/session/force_ratio_final", rr.BarChart([r.ratio for r in last.replays]), static=True)
+        recording.log_cavity(rec, "world/session/corrected_final", out.cavity, recording.CORRECTED_COLOR, static=True)
+    return out
+
+
+def deformed_grasp(session: Session, cavity: Cavity, group: str, simulator: FemSimulator, rec=None):
+    """The corrected cube squeezed to F_MAX at ``group``, with its fields (von Mises stress)."""
+    g = parse_group(group)
+    grasp = simulator.grasp(cavity, session.gripper, g, "force", session.gripper.f_max_n, with_fields=True)
+    if rec is not None:
+        log_grasp(rec, grasp, cavity, session.gripper, g, root="world/session/deformed")
+    return grasp
+
+
+def finish(session: Session, rec=None) -> dict:
+    """``results.json``: the session's outcome, and the hidden cavity revealed in the recording."""
+    est = session.load_json("estimate.json") or {}
+    cor = session.load_json("correction.json") or {}
+    out = {"session": session.info, "estimate": est, "correction": cor,
+           "final": {"family": cor.get("family", est.get("family")), "cavity": cor.get("corrected", est.get("cavity")),
+                     "truth": session.info.get("hidden")}}
+    session.save_json("results.json", out)
+    if rec is not None and session.hidden is not None:
+        recording.log_cavity(rec, "world/session/truth", session.hidden, [120, 120, 120, 120], static=True)
+        recording.log_text(rec, f"hidden cavity revealed: {session.hidden}")
+    return out
+
+
+# -- the real bench ---------------------------------------------------------------------------------
+def real_bench_problems(port: str, camera_serial: str, calibration_dir: str) -> list[str]:
+    """What stops a session on the real bench, one sentence each (empty: ready). Nothing here
+    moves the arm: it only looks for the devices, the driver packages and the calibration files."""
+    import importlib.util
+
+    problems = []
+    if importlib.util.find_spec("pymycobot") is None:
+        problems.append("the arm driver package pymycobot is not installed (pip install pymycobot)")
+    if not port:
+        problems.append("no serial port given for the arm (e.g. /dev/ttyACM0)")
+    elif not Path(port).exists():
+        problems.append(f"serial port {port} does not exist: is the myArm m750 plugged in and powered?")
+    if importlib.util.find_spec("pyrealsense2") is None:
+        problems.append("the camera driver package pyrealsense2 is not installed")
+    else:
+        import pyrealsense2 as rs
+
+        serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+        if not serials:
+            problems.append("no RealSense camera found on USB")
+        elif camera_serial and camera_serial not in serials:
+            problems.append(f"camera {camera_serial} not found (connected: {', '.join(serials)})")
+    cal = Path(calibration_dir) if calibration_dir else None
+    for name in ("hand_eye.json", "gripper.json"):
+        if cal is None or not (cal / name).is_file():
+            problems.append(f"calibration file {name} missing in {calibration_dir or '(no folder given)'}: "
+                            "run the calibration step on the bench first")
+    if importlib.util.find_spec("hardware.probe") is None:
+        problems.append("the bench's probe routine (hardware/probe.py, issue 9) is not part of this build")
+    return problems
+
+
+# -- the review ------------------------------------------------------------------------------------
+def session_summary(folder: Path) -> dict:
+    """One row of the review's session list."""
+    s = open_session(folder)
+    res = s.load_json("results.json") or {}
+    est = s.load_json("estimate.json") or {}
+    final = res.get("final", {})
+    n = len(s.log.readings()) if s.log.path.exists() else 0
+    steps = [name for name, f in (("calibration", "calibration/baseline.json"), ("selection", "selection.json"),
+                                  ("estimation", "estimate.json"), ("correction", "correction.json")) if s.path(f).exists()]
+    return {"session": s.id, "bench": s.info.get("bench"), "readings": n, "steps done": ", ".join(steps),
+            "estimate": est.get("cavity", ""), "final": final.get("cavity", ""), "truth": s.info.get("hidden") or "",
+            "family correct": (final.get("family") == parse_cavity(s.info["hidden"]).family)
+            if final.get("family") and s.info.get("hidden") else None, "folder": str(s.folder)}
+
+
+def result_rows(sessions: list[Session]) -> list[dict]:
+    rows = []
+    for s in sessions:
+        est, cor = s.load_json("estimate.json") or {}, s.load_json("correction.json") or {}
+        for stage, r in (("estimate", est), ("corrected", cor)):
+            if r:
+                m = r.get("metrics", {})
+                rows.append({"session": s.id, "stage": stage, "family": r.get("family"),
+                             "cavity": r.get("cavity", r.get("corrected")), "truth": r.get("truth", ""),
+                             "family correct": m.get("family_correct"), "IoU": m.get("iou"),
+                             "volume error (%)": m.get("volume_error_pct"), "RMSE (mm)": m.get("rmse_mm")})
+    return rows
+
+
+def ratio_rows(sessions: list[Session]) -> list[dict]:
+    return [{"session": s.id, "location": loc, "ratio": v}
+            for s in sessions for loc, v in ((s.load_json("estimate.json") or {}).get("ratios") or {}).items()]
+
+
+def bic_rows(sessions: list[Session]) -> list[dict]:
+    return [{"session": s.id, "family": f, "BIC": v}
+            for s in sessions for f, v in ((s.load_json("estimate.json") or {}).get("bic_by_family") or {}).items()]
+
+
+def error_rows(sessions: list[Session]) -> list[dict]:
+    """Error against the truth, when the session knows it (the simulated bench)."""
+    return [{k: r[k] for k in ("session", "stage", "volume error (%)", "IoU", "family correct")}
+            for r in result_rows(sessions) if r["truth"] and r["volume error (%)"] is not None]
+
+
+def replay_recording(path: Path):
+    """A fresh stream for showing a saved ``.rrd`` in the notebook viewer (the caller attaches
+    the viewer, then logs the file with ``log_file_from_path``)."""
+    stream = rr.RecordingStream(recording.APP_ID, recording_id=str(uuid.uuid4()))
+    return stream
