@@ -36,16 +36,25 @@ def _(mo):
 
 @app.cell
 def _(mo):
+    # defaults from the command line: marimo run apps/session.py -- --hidden M_cube --mesh-scale 4
+    args = mo.cli_args()
+    return (args,)
+
+
+@app.cell
+def _(args, mo):
+    _scales = {"1 (default mesh)": 1.0, "2 (coarse)": 2.0, "4 (coarsest, fast trials)": 4.0}
+    _scale = next((k for k, v in _scales.items() if v == float(args.get("mesh-scale") or 1)), "1 (default mesh)")
     bench = mo.ui.radio({"simulated bench (FEM)": "simulated", "real bench (myArm m750 + RealSense)": "real"},
                         value="simulated bench (FEM)", label="bench")
     hidden_choice = mo.ui.dropdown(["random", "M_full", "M_sphere", "M_cube", "M_cuboid", "M_pyramid"],
-                                   value="random", label="hidden cavity (pick one to practise)")
-    root = mo.ui.text(value="recordings", label="recordings folder")
+                                   value=args.get("hidden") or "random", label="hidden cavity (pick one to practise)")
+    root = mo.ui.text(value=args.get("root") or "recordings", label="recordings folder")
     resume_id = mo.ui.text(value="", label="resume session id (empty: a new session)")
-    mesh_scale = mo.ui.dropdown({"1 (default mesh)": 1.0, "2 (coarse)": 2.0, "4 (coarsest, fast trials)": 4.0},
-                                value="1 (default mesh)", label="FEM mesh")
+    mesh_scale = mo.ui.dropdown(_scales, value=_scale, label="FEM mesh")
     sealed_air = mo.ui.checkbox(value=False, label="air sealed in the cavity (FEM)")
-    repetitions = mo.ui.slider(1, 10, value=3, label="repetitions per grasp", show_value=True)
+    repetitions = mo.ui.slider(1, 10, value=int(args.get("repetitions") or 3), label="repetitions per grasp",
+                               show_value=True)
     port = mo.ui.text(value="/dev/ttyACM0", label="arm serial port")
     camera_serial = mo.ui.text(value="", label="camera serial (empty: the only one)")
     calibration_dir = mo.ui.text(value="", label="calibration folder (hand_eye.json, gripper.json)")
@@ -145,12 +154,13 @@ def _(mo, repetitions, run_calibration, session, sim_bench, wf):
 
 
 @app.cell
-def _(mo):
+def _(args, mo):
     run_selection = mo.ui.run_button(label="run selection")
-    table_source = mo.ui.dropdown({"the FEM table shipped with cavitylab (default mesh)": "shipped",
-                                   "build it now with the FEM mesh above (cached grasps reused)": "build"},
-                                  value="the FEM table shipped with cavitylab (default mesh)", label="stage-1 table")
-    kinds = mo.ui.multiselect(["center", "off", "edge"], value=["center", "off", "edge"],
+    _sources = {"the FEM table shipped with cavitylab (default mesh)": "shipped",
+                "build it now with the FEM mesh above (cached grasps reused)": "build"}
+    table_source = mo.ui.dropdown(_sources, value=next(k for k, v in _sources.items() if v == (args.get("table") or "shipped")),
+                                  label="stage-1 table")
+    kinds = mo.ui.multiselect(["center", "off", "edge"], value=(args.get("kinds") or "center,off,edge").split(","),
                               label="candidate grasps (location kinds)")
     return kinds, run_selection, table_source
 

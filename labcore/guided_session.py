@@ -39,7 +39,7 @@ from .data import MeasurementLog, depths_by_location, median_depths
 from .estimation import DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, estimate, \
     make_observations
 from .geometry import REFERENCE_CUBES, SIDE, Cavity, NoCavity, parse_cavity
-from .locations import GROUPS, GRIPPERS, Gripper, LocationGroup, parse_group
+from .locations import GROUPS, GRIPPERS, LOCATIONS_BY_NAME, Gripper, LocationGroup, parse_group
 from .metrics import compare
 from .selection import SelectionResult, select_minimal_set
 from .sim_commands import log_grasp
@@ -294,6 +294,23 @@ def probing_complete(session: Session, groups, repetitions: int) -> bool:
                for g in groups for loc in parse_group(g).locations() for r in range(1, repetitions + 1))
 
 
+def record_probe(session: Session, path: Path, sample: str = SAMPLE) -> Path:
+    """A ``probe`` recording replayed from the session's measurement log (the durable record):
+    the jaws on the cube and depth and force per repetition."""
+    readings = session.log.readings()
+    rec = recording.open_recording(path)
+    try:
+        blueprints.send(rec, blueprints.probe_blueprint())
+        recording.log_cube(rec)
+        for r in readings[readings["sample"] == sample].itertuples():
+            force = None if r.force_n == "" or pd.isna(r.force_n) else float(r.force_n)
+            recording.log_probe_reading(rec, session.gripper, LOCATIONS_BY_NAME[r.location], int(r.repetition),
+                                        float(r.depth_mm), force)
+    finally:
+        recording.close_recording(rec)
+    return Path(path)
+
+
 # -- step 1: calibration ------------------------------------------------------------------------
 def calibration_status() -> dict[str, str]:
     """What each calibration needs on this branch (shown by the app beside the baseline)."""
@@ -530,9 +547,14 @@ def result_rows(sessions: list[Session]) -> list[dict]:
                 m = r.get("metrics", {})
                 rows.append({"session": s.id, "stage": stage, "family": r.get("family"),
                              "cavity": r.get("cavity", r.get("corrected")), "truth": r.get("truth", ""),
-                             "family correct": m.get("family_correct"), "IoU": m.get("iou"),
-                             "volume error (%)": m.get("volume_error_pct"), "RMSE (mm)": m.get("rmse_mm")})
+                             "family correct": m.get("family_correct"), "IoU": _round(m.get("iou"), 3),
+                             "volume error (%)": _round(m.get("volume_error_pct"), 1),
+                             "RMSE (mm)": _round(m.get("rmse_mm"), 2)})
     return rows
+
+
+def _round(x, digits: int):
+    return None if x is None else round(float(x), digits)
 
 
 def ratio_rows(sessions: list[Session]) -> list[dict]:

@@ -1,0 +1,163 @@
+"""The apps and the recordings in a real browser: Debian's chromium driven by Playwright.
+
+- the session app (``marimo run``): click through all five steps on the simulated bench with a
+  hidden M_cuboid (coarsest FEM mesh, centre and off-centre grasps, two repetitions), check that
+  the final table shows the hidden cavity's family, a screenshot per step;
+- the review app on the same folder, with the session's recording in the embedded viewer;
+- one recording of each kind in the Rerun web viewer (``rerun --web-viewer`` on 127.0.0.1).
+
+Screenshots go to docs/screenshots/ (the README shows them). Skips when chromium is missing."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import browser_support as bs
+from labcore import guided_session as wf
+from labcore.geometry import parse_cavity
+from labcore.selection import select_minimal_set
+from labcore.sim_commands import record_selection
+
+pytestmark = pytest.mark.browser
+HIDDEN = "M_cuboid"
+STEP_TIMEOUT_MS = 240_000  # a cold FEM cache on 2 cores
+VIEWER_WAIT_MS = 30_000  # the wasm viewer on the software rasterizer (app.md: 30–40 s)
+
+
+@pytest.fixture(scope="module")
+def home(tmp_path_factory):
+    bs.skip_without_chromium()
+    return tmp_path_factory.mktemp("browser-home")
+
+
+@pytest.fixture(scope="module")
+def recordings(tmp_path_factory):
+    return tmp_path_factory.mktemp("recordings")
+
+
+def _shoot_step(page, heading: str, name: str) -> None:
+    """A screenshot with ``heading`` at the top of the window."""
+    page.get_by_role("heading", name=heading).first.evaluate("e => e.scrollIntoView({block: 'start'})")
+    page.wait_for_timeout(500)
+    bs.screenshot(page, name)
+
+
+def _click(page, label: str) -> None:
+    button = page.get_by_role("button", name=label).first
+    button.scroll_into_view_if_needed()
+    button.click()
+
+
+@pytest.fixture(scope="module")
+def browser_session(home, recordings):
+    """Drive the session app through its five steps; returns the session folder."""
+    args = ["--hidden", HIDDEN, "--mesh-scale", "4", "--repetitions", "2", "--root", str(recordings),
+            "--table", "build", "--kinds", "center,off"]
+    with bs.marimo_server(bs.ROOT / "apps" / "session.py", home, cwd=home, args=args) as url, \
+            bs.browser(home, webgl=True) as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 860})
+        page.goto(url)
+        page.get_by_role("button", name="start / resume session").first.wait_for(timeout=120_000)
+        _click(page, "start / resume session")
+        page.get_by_role("heading", name="Live 3D (Rerun)").first.wait_for(timeout=STEP_TIMEOUT_MS)
+        page.wait_for_timeout(VIEWER_WAIT_MS // 2)
+        _shoot_step(page, "Guided palpation session", "session-0-start")
+
+        _click(page, "run calibration")
+        page.get_by_text("written calibration/baseline.json").first.wait_for(timeout=STEP_TIMEOUT_MS)
+        _shoot_step(page, "1 · Calibration", "session-1-calibration")
+
+        _click(page, "run selection")
+        page.get_by_text("Chosen:").first.wait_for(timeout=STEP_TIMEOUT_MS)
+        _shoot_step(page, "2 · Selection", "session-2-selection")
+
+        _click(page, "start probing")
+        page.get_by_text("✓ probing complete").first.wait_for(timeout=STEP_TIMEOUT_MS)
+        _shoot_step(page, "3 · Probing", "session-3-probing")
+
+        _click(page, "run estimation")
+        page.get_by_text("Estimated:").first.wait_for(timeout=STEP_TIMEOUT_MS)
+        _shoot_step(page, "4 · Estimation", "session-4-estimation")
+
+        _click(page, "run correction")
+        final = page.get_by_text("hidden (revealed)").first
+        final.wait_for(timeout=STEP_TIMEOUT_MS)
+        _shoot_step(page, "5 · Correction", "session-5-correction")
+        _shoot_step(page, "Final", "session-6-final")
+        # the final table: stage 2, stage 3 and the hidden cavity, all of the hidden family
+        family = parse_cavity(HIDDEN).family
+        rows = page.locator("tr").filter(has_text=re.compile("stage 2 estimate|stage 3 corrected|hidden \\(revealed\\)"))
+        texts = [rows.nth(i).inner_text() for i in range(rows.count())]
+        assert len(texts) == 3, texts
+        assert all(family in t for t in texts), texts
+        page.wait_for_timeout(5_000)
+        _shoot_step(page, "Live 3D (Rerun)", "session-7-live-3d")
+    folders = wf.list_sessions(recordings)
+    assert len(folders) == 1
+    return folders[0]
+
+
+def test_session_app_five_steps_in_browser(browser_session):
+    results = json.loads((browser_session / "results.json").read_text())
+    assert results["final"]["family"] == parse_cavity(HIDDEN).family
+    assert (browser_session / "session-1.rrd").exists()
+
+
+def test_review_app_in_browser(home, recordings, browser_session):
+    with bs.marimo_server(bs.ROOT / "apps" / "review.py", home, cwd=home, args=["--root", str(recordings)]) as url, \
+            bs.browser(home, webgl=True) as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 860})
+        page.goto(url)
+        page.get_by_role("heading", name="Results side by side").first.wait_for(timeout=120_000)
+        assert page.get_by_text(browser_session.name).first.is_visible()
+        page.get_by_text("session-1.rrd").first.wait_for(timeout=60_000)
+        page.wait_for_timeout(VIEWER_WAIT_MS)
+        bs.screenshot(page, "review-0-results")
+        _shoot_step(page, "session-1.rrd", "review-1-recording")
+
+
+def _make_recording(kind: str, folder: Path, session: Path) -> Path:
+    """One recording of ``kind``, made the way a user makes it (CLI) or from the session."""
+    out = folder / f"{kind}.rrd"
+    cli = [sys.executable, "-m", "labcore"]
+    if kind == "estimate":
+        cmd = cli + ["estimate", "--record", str(out)]
+    elif kind == "squeeze":
+        cmd = cli + ["squeeze", "M_cuboid", "--gripper", "G20", "--location", "Y:center", "--force", "7.5",
+                     "--mesh-scale", "4", "--record", str(out)]
+    elif kind == "correct":
+        data = folder / "m_cuboid.csv"
+        s = wf.open_session(session)
+        readings = s.log.readings()
+        readings[readings["sample"] == wf.SAMPLE].assign(sample="M_cuboid").to_csv(data, index=False)
+        cmd = cli + ["correct", str(data), "--no-mass", "--mesh-scale", "4", "--record", str(out)]
+    elif kind == "select":
+        s = wf.open_session(session)
+        table = pd.read_csv(session / "stage1_table.csv")
+        record_selection(str(out), select_minimal_set(table, s.gripper), s.gripper)
+        return out
+    elif kind == "probe":
+        return wf.record_probe(wf.open_session(session), out)
+    else:
+        return session / "session-1.rrd"
+    subprocess.run(cmd, check=True, capture_output=True, cwd=folder)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["estimate", "correct", "squeeze", "select", "probe", "session"])
+def test_recording_in_web_viewer(kind, home, browser_session, tmp_path):
+    rrd = _make_recording(kind, tmp_path, browser_session)
+    with bs.rerun_web_viewer(rrd, home) as url, bs.browser(home, webgl=True) as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 760})
+        page.goto(url)
+        page.locator("canvas").first.wait_for(timeout=60_000)
+        page.wait_for_timeout(VIEWER_WAIT_MS)
+        path = bs.screenshot(page, f"recording-{kind}")
+    assert path.stat().st_size > 20_000  # a rendered viewer, not a blank page
