@@ -181,7 +181,7 @@ def record_estimates(path: str, estimates: list[SampleEstimate]) -> None:
         recording.log_measurements(rec, root, e.result.observations, GRIPPERS[e.gripper])
         recording.log_estimation(rec, root, e.result)
         if e.truth is not None:
-            recording.log_cavity(rec, f"world/{root}/truth", e.truth, [120, 120, 120, 120], static=True)
+            recording.log_cavity(rec, f"world/{root}/truth", e.truth, [120, 120, 120, 70], static=True)
     recording.close_recording(rec)
 
 

@@ -484,7 +484,7 @@ def finish(session: Session, rec=None) -> dict:
                      "truth": session.info.get("hidden")}}
     session.save_json("results.json", out)
     if rec is not None and session.hidden is not None:
-        recording.log_cavity(rec, "world/session/truth", session.hidden, [120, 120, 120, 120], static=True)
+        recording.log_cavity(rec, "world/session/truth", session.hidden, [120, 120, 120, 70], static=True)
         recording.log_text(rec, f"hidden cavity revealed: {session.hidden}")
     return out
 

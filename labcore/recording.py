@@ -21,7 +21,7 @@ from .locations import Gripper
 APP_ID = "cavitylab"
 CUBE_COLOR = [180, 200, 230, 60]
 CAVITY_COLOR = [230, 90, 60, 255]
-CORRECTED_COLOR = [60, 170, 90, 255]
+CORRECTED_COLOR = [60, 170, 90, 150]  # translucent: the estimate shows through
 
 
 def open_recording(path: str | Path, recording_id: str | None = None) -> rr.RecordingStream:
@@ -116,6 +116,8 @@ def log_estimation(rec: rr.RecordingStream, root: str, result) -> None:
 
 def log_correction(rec: rr.RecordingStream, root: str, result) -> None:
     """Force ratio per grasp and the cavity after every correction step."""
+    for group in {r.group for step in result.steps for r in step.replays}:  # dots: one step is one point
+        rec.log(f"plots/{root}/force_ratio/{group}", rr.SeriesPoints(marker_sizes=6.0), static=True)
     for k, step in enumerate(result.steps):
         rec.set_time("correction_step", sequence=k + 1)
         for r in step.replays:

@@ -494,7 +494,7 @@ def _record_corrections(path, estimates, corrections) -> None:
                 recording.log_correction(rec, root, res)
                 recording.log_text(rec, f"{root}: corrected to {res.cavity} in {len(res.steps)} step(s)")
             if e.truth is not None:
-                recording.log_cavity(rec, f"world/{root}/truth", e.truth, [120, 120, 120, 120], static=True)
+                recording.log_cavity(rec, f"world/{root}/truth", e.truth, [120, 120, 120, 70], static=True)
     finally:
         recording.close_recording(rec)
 

@@ -123,7 +123,14 @@ def browser(home: Path, webgl: bool = False):
 
 
 def screenshot(page, name: str) -> Path:
+    """A PNG of the window in docs/screenshots/, reduced to a 256-colour palette (about a third
+    of the size; the README shows them)."""
+    from PIL import Image
+
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     path = SCREENSHOTS / f"{name}.png"
     page.screenshot(path=str(path))
+    with Image.open(path) as im:
+        small = im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+    small.save(path, optimize=True)
     return path
