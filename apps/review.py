@@ -4,8 +4,7 @@ __generated_with = "0.25.2"
 app = marimo.App(width="full", app_title="cavitylab — review sessions")
 
 
-@app.cell
-def _():
+with app.setup:
     import os
 
     os.environ.setdefault("RERUN_NOTEBOOK_ASSET", "inline")  # the viewer works offline
@@ -17,11 +16,10 @@ def _():
     import rerun.notebook
 
     from labcore import guided_session as wf
-    return alt, mo, pd, rr, wf
 
 
 @app.cell
-def _(mo):
+def _():
     mo.md("""
     # Review sessions
 
@@ -33,14 +31,14 @@ def _(mo):
 
 
 @app.cell
-def _(mo):
+def _():
     root = mo.ui.text(value=mo.cli_args().get("root") or "recordings", label="recordings folder", full_width=False)
     root
     return (root,)
 
 
 @app.cell
-def _(mo, pd, root, wf):
+def _(root):
     summaries = pd.DataFrame([wf.session_summary(p) for p in wf.list_sessions(root.value)])
     mo.stop(summaries.empty, mo.callout(f"no sessions under {root.value!r} yet: run `marimo run apps/session.py`",
                                         kind="warn"))
@@ -51,14 +49,14 @@ def _(mo, pd, root, wf):
 
 
 @app.cell
-def _(mo, sessions, wf):
+def _(sessions):
     chosen = [wf.open_session(p) for p in sessions.value["folder"]] if len(sessions.value) else []
     mo.stop(not chosen, mo.md("*select one or more sessions*"))
     return (chosen,)
 
 
 @app.cell
-def _(alt, chosen, mo, pd, wf):
+def _(chosen):
     _ratios = pd.DataFrame(wf.ratio_rows(chosen))
     _bic = pd.DataFrame(wf.bic_rows(chosen))
     _err = pd.DataFrame(wf.error_rows(chosen))
@@ -82,7 +80,7 @@ def _(alt, chosen, mo, pd, wf):
 
 
 @app.cell
-def _(chosen, mo):
+def _(chosen):
     _files = {f"{s.id}/{p.name}": p for s in chosen for p in sorted(s.folder.glob("*.rrd"))}
     mo.stop(not _files, mo.md("*the chosen sessions have no recording yet*"))
     rrd = mo.ui.dropdown(_files, value=next(iter(_files)), label="recording")
@@ -91,7 +89,7 @@ def _(chosen, mo):
 
 
 @app.cell
-def _(mo, rr, rrd, wf):
+def _(rrd):
     _stream = wf.replay_recording(rrd.value)
     viewer = rr.notebook.Viewer(recording=_stream, width="auto", height=560)
     _stream.log_file_from_path(rrd.value)

@@ -4,8 +4,7 @@ __generated_with = "0.25.2"
 app = marimo.App(width="full", app_title="cavitylab — guided session")
 
 
-@app.cell
-def _():
+with app.setup:
     import os
     from pathlib import Path
 
@@ -18,11 +17,10 @@ def _():
     import rerun.notebook
 
     from labcore import guided_session as wf
-    return Path, alt, mo, pd, rr, wf
 
 
 @app.cell
-def _(mo):
+def _():
     mo.md("""
     # Guided palpation session
 
@@ -35,14 +33,14 @@ def _(mo):
 
 
 @app.cell
-def _(mo):
+def _():
     # defaults from the command line: marimo run apps/session.py -- --hidden M_cube --mesh-scale 4
     args = mo.cli_args()
     return (args,)
 
 
 @app.cell
-def _(args, mo):
+def _(args):
     _scales = {"1 (default mesh)": 1.0, "2 (coarse)": 2.0, "4 (coarsest, fast trials)": 4.0}
     _scale = next((k for k, v in _scales.items() if v == float(args.get("mesh-scale") or 1)), "1 (default mesh)")
     bench = mo.ui.radio({"simulated bench (FEM)": "simulated", "real bench (myArm m750 + RealSense)": "real"},
@@ -64,28 +62,27 @@ def _(args, mo):
 
 
 @app.cell
-def _(mo, wf):
+def _():
     stop = mo.ui.button(label="■ STOP", kind="danger", value=0, on_click=lambda n: (wf.stop_all(), n + 1)[1],
                         tooltip="stops probing before the next squeeze (on the real bench: the arm at once)")
     return (stop,)
 
 
 @app.cell
-def _(mo, stop):
+def _(stop):
     mo.sidebar([mo.md("### cavitylab"), stop,
                 mo.md(f"stop pressed {stop.value}×" if stop.value else "nothing stopped")])
     return
 
 
 @app.cell
-def _(mo):
+def _():
     start = mo.ui.run_button(label="start / resume session", kind="success")
     return (start,)
 
 
 @app.cell
-def _(arm_enabled, bench, calibration_dir, camera_serial, hidden_choice, mesh_scale, mo, port, repetitions,
-      resume_id, root, sealed_air, start):
+def _(arm_enabled, bench, calibration_dir, camera_serial, hidden_choice, mesh_scale, port, repetitions, resume_id, root, sealed_air, start):
     _real = [port, camera_serial, calibration_dir, arm_enabled] if bench.value == "real" else [hidden_choice]
     mo.vstack([mo.hstack([bench, root, resume_id], justify="start"),
                mo.hstack(_real + [mesh_scale, sealed_air, repetitions], justify="start"), start])
@@ -93,7 +90,7 @@ def _(arm_enabled, bench, calibration_dir, camera_serial, hidden_choice, mesh_sc
 
 
 @app.cell
-def _(Path, bench, calibration_dir, camera_serial, hidden_choice, mo, port, resume_id, root, start, wf):
+def _(bench, calibration_dir, camera_serial, hidden_choice, port, resume_id, root, start):
     mo.stop(not start.value, mo.md("*Set the bench up, then **start / resume session**.*"))
     if bench.value == "real":
         _problems = wf.real_bench_problems(port.value, camera_serial.value, calibration_dir.value)
@@ -113,27 +110,27 @@ def _(Path, bench, calibration_dir, camera_serial, hidden_choice, mo, port, resu
 
 
 @app.cell
-def _(live, mo, rr):
+def _(live):
     viewer = rr.notebook.Viewer(recording=live.viewer_stream(), width="auto", height=520)
     mo.vstack([mo.md("## Live 3D (Rerun)"), viewer])
     return
 
 
 @app.cell
-def _(mesh_scale, sealed_air, session, wf):
+def _(mesh_scale, sealed_air, session):
     simulator = wf.fem_simulator(mesh_scale.value, sealed_air.value)
     sim_bench = wf.FemBench(simulator, seed=hash(session.id) % 1000)
     return sim_bench, simulator
 
 
 @app.cell
-def _(mo):
+def _():
     run_calibration = mo.ui.run_button(label="run calibration")
     return (run_calibration,)
 
 
 @app.cell
-def _(mo, repetitions, run_calibration, session, sim_bench, wf):
+def _(repetitions, run_calibration, session, sim_bench):
     _status = mo.md("\n".join(f"- **{k}**: {v}" for k, v in wf.calibration_status().items()))
     _head = mo.vstack([mo.md("## 1 · Calibration"), _status,
                        mo.md("**Baseline**: the homogeneous sample squeezed at F_MAX, one grasp of each "
@@ -154,7 +151,7 @@ def _(mo, repetitions, run_calibration, session, sim_bench, wf):
 
 
 @app.cell
-def _(args, mo):
+def _(args):
     run_selection = mo.ui.run_button(label="run selection")
     _sources = {"the FEM table shipped with cavitylab (default mesh)": "shipped",
                 "build it now with the FEM mesh above (cached grasps reused)": "build"}
@@ -166,7 +163,7 @@ def _(args, mo):
 
 
 @app.cell
-def _(calibration, kinds, live, mesh_scale, mo, run_selection, session, table_source, wf):
+def _(calibration, kinds, live, mesh_scale, run_selection, session, table_source):
     _head = mo.vstack([mo.md("## 2 · Selection (stage 1)\nThe minimal set of grasps that tells the "
                              "families apart, from a stage-1 FEM table."),
                        mo.hstack([table_source, kinds, run_selection], justify="start")])
@@ -193,7 +190,7 @@ def _(calibration, kinds, live, mesh_scale, mo, run_selection, session, table_so
 
 
 @app.cell
-def _(alt, mo, pd, selection, wf):
+def _(selection):
     _m = wf.margins_by_size(selection)
     _chart = alt.Chart(_m).mark_line(point=True).encode(
         x=alt.X("set size (grasps):O"), y=alt.Y("best margin:Q"), tooltip=["set"]).properties(
@@ -210,7 +207,7 @@ def _(alt, mo, pd, selection, wf):
 
 
 @app.cell
-def _(mo):
+def _():
     run_probing = mo.ui.run_button(label="start probing")
     pause = mo.ui.button(label="pause / resume", value=0, on_click=lambda n: n + 1)
     return pause, run_probing
@@ -223,7 +220,7 @@ def _():
 
 
 @app.cell
-def _(live, mo, override, probe_wait, repetitions, run_probing, session, sim_bench, wf):
+def _(live, override, probe_wait, repetitions, run_probing, session, sim_bench):
     _head = mo.vstack([mo.md("## 3 · Probing\nEach grasp squeezed to F_MAX on the simulated bench "
                              "(FEM force-controlled grasp of the hidden cavity plus reading noise; the hardware "
                              "twin is not wired yet). Readings go to `measurements.csv` first; a closed tab or a "
@@ -238,13 +235,13 @@ def _(live, mo, override, probe_wait, repetitions, run_probing, session, sim_ben
 
 
 @app.cell
-def _(mo, probe_run):
+def _(probe_run):
     refresh = mo.ui.refresh(default_interval="1s", label="") if probe_run.alive else None
     return (refresh,)
 
 
 @app.cell
-def _(alt, mo, override, pause, probe_run, refresh, repetitions, session, wf):
+def _(override, pause, probe_run, refresh, repetitions, session):
     _ = refresh.value if refresh is not None else None
     if pause.value % 2 == 1 and not probe_run.paused:
         probe_run.pause()
@@ -267,14 +264,14 @@ def _(alt, mo, override, pause, probe_run, refresh, repetitions, session, wf):
 
 
 @app.cell
-def _(mo):
+def _():
     run_estimation = mo.ui.run_button(label="run estimation")
     use_mass = mo.ui.checkbox(value=True, label="use the weighed mass")
     return run_estimation, use_mass
 
 
 @app.cell
-def _(calibration, live, mo, override, probe_run, repetitions, run_estimation, session, use_mass, wf):
+def _(calibration, live, override, probe_run, repetitions, run_estimation, session, use_mass):
     _head = mo.vstack([mo.md("## 4 · Estimation (stage 2)"), mo.hstack([use_mass, run_estimation], justify="start")])
     mo.stop(not run_estimation.value, mo.vstack([_head, mo.md("*needs: every reading of the chosen grasps · "
                                                              "produces: `estimate.json`*")]))
@@ -287,7 +284,7 @@ def _(calibration, live, mo, override, probe_run, repetitions, run_estimation, s
 
 
 @app.cell
-def _(alt, estimation, mass_g, mo, pd, wf):
+def _(estimation, mass_g):
     _bic = wf.bic_table(estimation)
     _w = pd.DataFrame([{"location": k, "Huber weight": v} for k, v in estimation.best.huber_weights.items()])
     _bars = alt.Chart(_bic).mark_bar().encode(x=alt.X("family:N", sort=None), y="BIC:Q",
@@ -304,14 +301,14 @@ def _(alt, estimation, mass_g, mo, pd, wf):
 
 
 @app.cell
-def _(mo):
+def _():
     run_correction = mo.ui.run_button(label="run correction")
     iterations = mo.ui.slider(1, 3, value=1, label="FEM-in-the-loop iterations", show_value=True)
     return iterations, run_correction
 
 
 @app.cell
-def _(estimation, iterations, live, mo, run_correction, session, simulator, wf):
+def _(estimation, iterations, live, run_correction, session, simulator):
     _head = mo.vstack([mo.md("## 5 · Correction (stage 3)\nEvery grasp replayed with FEM on the estimate; "
                              "the cavity is scaled per axis by the robust mean of the force ratios."),
                        mo.hstack([iterations, run_correction], justify="start")])
@@ -330,7 +327,7 @@ def _(estimation, iterations, live, mo, run_correction, session, simulator, wf):
 
 
 @app.cell
-def _(correction, estimation, mo, results):
+def _(correction, estimation, results):
     _steps = [{"step": i + 1, **{f"scale {k}": round(v, 3) for k, v in s.scales.items()},
                "after": str(s.cavity_after)} for i, s in enumerate(correction.steps)]
     _final = results["final"]

@@ -42,7 +42,7 @@ from .geometry import REFERENCE_CUBES, SIDE, Cavity, NoCavity, parse_cavity
 from .locations import GROUPS, GRIPPERS, LOCATIONS_BY_NAME, Gripper, LocationGroup, parse_group
 from .metrics import compare
 from .selection import SelectionResult, select_minimal_set
-from .sim_commands import log_grasp
+from sim.baseline import build_baseline_table
 from sim.fem import Material
 from sim.mesh import MeshSettings
 from sim.simulator import FemSimulator
@@ -366,8 +366,6 @@ def build_table(session: Session, mesh_scale: float, kinds=("center", "off", "ed
                 progress=None) -> pd.DataFrame:
     """The stage-1 FEM table built now (cached grasps are reused) over the grasps of ``kinds``,
     kept as ``stage1_table.csv`` in the session. ``progress(done, total, label)``."""
-    from sim.baseline import build_baseline_table
-
     groups = [g for g in GROUPS if g.kind in kinds]
     if not groups:
         raise WorkflowError("no candidate grasps: choose at least one location kind")
@@ -471,7 +469,7 @@ def deformed_grasp(session: Session, cavity: Cavity, group: str, simulator: FemS
     g = parse_group(group)
     grasp = simulator.grasp(cavity, session.gripper, g, "force", session.gripper.f_max_n, with_fields=True)
     if rec is not None:
-        log_grasp(rec, grasp, cavity, session.gripper, g, root="world/session/deformed")
+        recording.log_grasp(rec, grasp, cavity, session.gripper, g, root="world/session/deformed")
     return grasp
 
 

@@ -23,7 +23,7 @@ import browser_support as bs
 from labcore import guided_session as wf
 from labcore.geometry import parse_cavity
 from labcore.selection import select_minimal_set
-from labcore.sim_commands import record_selection
+from labcore.recording import record_selection
 
 pytestmark = pytest.mark.browser
 HIDDEN = "M_cuboid"
