@@ -137,8 +137,7 @@ def session_blueprint(families) -> rrb.Blueprint:
         rrb.BarChartView(origin="/plots/session/force_ratio_final", contents="$origin",
                          name="correction: FEM / measured force per grasp (last step)"),
         name="steps")
-    main = cube_view(["+ /world/**", "- /world/cube", "- /world/selection/**", "- /world/session/corrected",
-                      "- /world/session/deformed/**"],
+    main = cube_view(["+ /world/**", "- /world/cube", "- /world/session/corrected", "- /world/session/deformed/**"],
                      name="session")
     return rrb.Blueprint(
         rrb.Horizontal(main, rrb.Vertical(plots, rrb.TextDocumentView(origin="/plots/session/summary", name="estimate"),

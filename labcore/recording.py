@@ -141,7 +141,10 @@ def log_correction(rec: rr.RecordingStream, root: str, result) -> None:
 
 # -- stage 1, probing and the deformed cube (used by `select --record`, the probe routine and
 #    the session app) --------------------------------------------------------------------------
-def _jaw_boxes(gripper: Gripper, locations, squeeze_mm: dict | None = None) -> rr.Boxes3D:
+SELECTED_COLOR = [240, 170, 40, 110]  # the chosen grasps' jaws, translucent under the probing jaws
+
+
+def _jaw_boxes(gripper: Gripper, locations, squeeze_mm: dict | None = None, color=JAW_COLOR) -> rr.Boxes3D:
     """One 5 mm thick box per jaw, outside its face (moved in by its depth when given)."""
     centers, half_sizes, labels = [], [], []
     for loc in locations:
@@ -154,7 +157,7 @@ def _jaw_boxes(gripper: Gripper, locations, squeeze_mm: dict | None = None) -> r
         half_sizes.append(hs)
         labels.append(loc.name)
     return rr.Boxes3D(centers=centers, half_sizes=half_sizes, labels=labels,
-                      colors=[JAW_COLOR] * len(centers), fill_mode="solid")
+                      colors=[color] * len(centers), fill_mode="solid")
 
 
 def log_selection(rec: rr.RecordingStream, selection, gripper: Gripper) -> None:
@@ -166,7 +169,7 @@ def log_selection(rec: rr.RecordingStream, selection, gripper: Gripper) -> None:
                                                   abscissa=[float(k) for k in sizes]), static=True)
     if search.selected:
         locs = [loc for g in search.selected for loc in parse_group(g).locations()]
-        rec.log("world/selection/jaws", _jaw_boxes(gripper, locs), static=True)
+        rec.log("world/selection/jaws", _jaw_boxes(gripper, locs, color=SELECTED_COLOR), static=True)
     lines = [f"{gripper.name}: chosen {', '.join(search.selected or ['none'])} (margin "
              f"{search.margin if search.margin is not None else float('nan'):.2f}, γ = {selection.params['gamma']})", ""]
     lines += [f"{i + 1}. {', '.join(r.groups)}: margin {r.margin:.2f}" for i, r in enumerate(search.ranked)]
