@@ -1,6 +1,6 @@
 """The apps run headless (``app.run()`` with UI elements overridden by fast settings), end to end
-on the simulated bench: the coarsest FEM mesh, centre and off-centre candidate grasps, two
-repetitions. About a minute cold."""
+on the simulated bench: the shipped stage-1 table, the coarsest FEM mesh for probing and
+correction, two repetitions. About a minute cold."""
 
 from __future__ import annotations
 
@@ -32,7 +32,8 @@ def session_defs(root: Path, hidden: str = HIDDEN, bench: str = "simulated") -> 
     settings = dict(bench=Value(bench), hidden_choice=Value(hidden), root=Value(str(root)), resume_id=Value(""),
                     mesh_scale=Value(4.0), sealed_air=Value(False), repetitions=Value(2), port=Value("/dev/nonexistent"),
                     camera_serial=Value(""), calibration_dir=Value(""), arm_enabled=Value(False))
-    return {**clicked, **settings, "table_source": Value("build"), "kinds": Value(["center", "off"]),
+    # the stage-1 table shipped with the package (the browser test builds one with FEM instead)
+    return {**clicked, **settings, "table_source": Value("shipped"), "kinds": Value(["center", "off", "edge"]),
             "pause": Value(0), "use_mass": Value(True), "iterations": Value(1), "probe_wait": True}
 
 
@@ -43,6 +44,14 @@ def session_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("recordings")
     _, defs = app.run(defs=session_defs(root))
     return root, defs
+
+
+def test_shipped_stage1_table_selects_the_centre_grasps():
+    table = wf.shipped_table("G20")
+    assert table is not None and len(table) == 648  # 12 hypotheses × 54 locations
+    assert wf.shipped_table("G25") is None
+    sel = wf.select_minimal_set(table, "G20")
+    assert sel.reached_threshold and set(sel.selected) == {"X:center", "Y:center", "Z:center"}
 
 
 def test_session_app_runs_all_five_steps(session_run):
