@@ -119,7 +119,7 @@ def _(live):
 @app.cell
 def _(mesh_scale, sealed_air, session):
     simulator = wf.fem_simulator(mesh_scale.value, sealed_air.value)
-    sim_bench = wf.FemBench(simulator, seed=hash(session.id) % 1000)
+    sim_bench = wf.simulated_bench(session, simulator)
     return sim_bench, simulator
 
 

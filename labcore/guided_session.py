@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import math
 import random
 import threading
 import uuid
+import zlib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -183,7 +183,8 @@ class FemBench:
     def squeeze(self, cavity: Cavity, gripper: Gripper, group: LocationGroup, repetition: int) -> tuple[float, float, float]:
         """(depth₊ mm, depth₋ mm, force N) of one squeeze to F_MAX."""
         rec = self.simulator.grasp(cavity, gripper, group, "force", gripper.f_max_n)
-        rng = np.random.default_rng(abs(hash((self.seed, group.name, repetition))) % 2**32)
+        # a stable seed per (bench, grasp, repetition): the same session reads the same noise
+        rng = np.random.default_rng([self.seed, zlib.crc32(group.name.encode()), repetition])
         noisy = [max(0.0, d * (1 + self.noise_rel * rng.standard_normal()) + self.noise_mm * rng.standard_normal())
                  for d in (rec.depth_plus_mm, rec.depth_minus_mm)]
         return noisy[0], noisy[1], rec.force_n
@@ -193,6 +194,12 @@ def fem_simulator(mesh_scale: float = 1.0, sealed_air: bool = False) -> FemSimul
     """The FEM engine with element sizes × ``mesh_scale`` (1: the default mesh; 2–4: coarse,
     for fast trials) and, optionally, the air sealed in the cavity; cached on disk."""
     return FemSimulator(MeshSettings().scaled(mesh_scale), Material(sealed_air=sealed_air))
+
+
+def simulated_bench(session: Session, simulator: FemSimulator) -> FemBench:
+    """The simulated bench of ``session``, its noise seeded by the session id (a resumed
+    session reads the same noise)."""
+    return FemBench(simulator, seed=zlib.crc32(session.id.encode()))
 
 
 def probe_groups(session: Session, bench: FemBench, cavity: Cavity, sample: str, groups, repetitions: int,
