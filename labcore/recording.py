@@ -9,7 +9,9 @@ Entity layout (one subtree per sample and gripper):
     log                            text log of the run
 
 Whole runs: ``record_estimates`` (stage 2), ``record_corrections`` (stages 2 + 3),
-``record_grasp`` (one grasp solved with its fields).
+``record_grasp`` (one grasp solved with its fields), ``record_selection`` (stage 1). Each
+sends its blueprint (``labcore.blueprints``); one-shot results are logged static so they show
+whichever timeline the viewer is on.
 """
 
 from __future__ import annotations
@@ -20,14 +22,15 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from . import blueprints
 from .geometry import HALF_SIDE, SIDE, Cavity, NoCavity, solid_mesh
-from .locations import GRIPPERS, Gripper, LocationGroup
+from .locations import GRIPPERS, Gripper, LocationGroup, parse_group
 
 APP_ID = "cavitylab"
 CUBE_COLOR = [180, 200, 230, 60]
 CAVITY_COLOR = [230, 90, 60, 255]
-CORRECTED_COLOR = [60, 170, 90, 255]
-TRUTH_COLOR = [120, 120, 120, 120]
+CORRECTED_COLOR = [60, 170, 90, 150]  # translucent: the estimate shows through
+TRUTH_COLOR = [120, 120, 120, 70]
 JAW_COLOR = [90, 90, 200, 160]
 FORCE_COLOR = [220, 60, 40]
 JAW_THICKNESS_MM = 5.0  # drawn outside the face
@@ -49,34 +52,40 @@ def close_recording(rec: rr.RecordingStream) -> None:
     rec.disconnect()
 
 
-def _mesh3d(vertices, faces, color) -> rr.Mesh3D:
+def _mesh3d(vertices, faces, color, normals=None) -> rr.Mesh3D:
     vertices = np.asarray(vertices, dtype=np.float32)
     return rr.Mesh3D(
         vertex_positions=vertices,
         triangle_indices=np.asarray(faces, dtype=np.uint32),
+        vertex_normals=None if normals is None else np.asarray(normals, dtype=np.float32),  # shaded, not flat
         vertex_colors=np.tile(np.asarray(color, dtype=np.uint8), (len(vertices), 1)),
     )
 
 
-def log_text(rec: rr.RecordingStream, text: str, level: str = "INFO") -> None:
-    rec.log("log", rr.TextLog(text, level=getattr(rr.TextLogLevel, level)))
+def log_text(rec: rr.RecordingStream, text: str, level: str = "INFO", entity: str = "log",
+             static: bool = False) -> None:
+    """A log line. ``static`` lines (one per entity, e.g. ``log/{root}``) show on every
+    timeline; the others only on log_time/log_tick."""
+    rec.log(entity, rr.TextLog(text, level=getattr(rr.TextLogLevel, level)), static=static)
 
 
 def log_cube(rec: rr.RecordingStream) -> None:
     """The undeformed cube, static (logged once)."""
     m = solid_mesh(NoCavity())
     rec.log("world/cube", _mesh3d(m.vertices, m.faces, CUBE_COLOR), static=True)
-    rec.log("world/cube/outline", rr.Boxes3D(half_sizes=[[SIDE / 2] * 3]), static=True)
+    rec.log("world/cube/outline", rr.Boxes3D(half_sizes=[[SIDE / 2] * 3], colors=[[110, 110, 110]],
+                                             fill_mode="majorwireframe"), static=True)
 
 
-def log_cavity(rec: rr.RecordingStream, entity: str, cavity: Cavity, color=CAVITY_COLOR) -> None:
-    """A cavity surface mesh (an empty cavity clears the entity)."""
+def log_cavity(rec: rr.RecordingStream, entity: str, cavity: Cavity, color=CAVITY_COLOR, static: bool = False) -> None:
+    """A cavity surface mesh (an empty cavity clears the entity). ``static``: shown on every
+    timeline (a one-shot result); otherwise on the timeline set by the caller."""
     if isinstance(cavity, NoCavity):
-        rec.log(entity, rr.Clear(recursive=False))
+        rec.log(entity, rr.Clear(recursive=False), static=static)
         return
     m = cavity.surface_mesh()
-    rec.log(entity, _mesh3d(m.vertices, m.faces, color))
-    rec.log(f"{entity}/label", rr.TextDocument(str(cavity)))
+    rec.log(entity, _mesh3d(m.vertices, m.faces, color, m.vertex_normals), static=static)
+    rec.log(f"{entity}/label", rr.TextDocument(str(cavity)), static=static)
 
 
 def log_measurements(rec: rr.RecordingStream, root: str, obs, gripper: Gripper) -> None:
@@ -90,10 +99,12 @@ def log_measurements(rec: rr.RecordingStream, root: str, obs, gripper: Gripper) 
         origins.append(p - inward * 8.0)
         vectors.append(inward * (8.0 + o.depth_mm))
         labels.append(f"{o.location.name}: {o.depth_mm:.2f} mm (ρ={o.ratio:.2f})")
+    # static: one-shot results show on every timeline (data without the viewer's active timeline
+    # would not show at all)
     rec.log(f"world/{root}/jaws", rr.Arrows3D(origins=origins, vectors=vectors, labels=labels,
-                                              colors=[[40, 40, 40]] * len(obs)))
-    rec.log(f"plots/{root}/depth_mm", rr.BarChart([o.depth_mm for o in obs]))
-    rec.log(f"plots/{root}/ratio", rr.BarChart([o.ratio for o in obs]))
+                                              colors=[[40, 40, 40]] * len(obs)), static=True)
+    rec.log(f"plots/{root}/depth_mm", rr.BarChart([o.depth_mm for o in obs]), static=True)
+    rec.log(f"plots/{root}/ratio", rr.BarChart([o.ratio for o in obs]), static=True)
 
 
 def log_estimation(rec: rr.RecordingStream, root: str, result) -> None:
@@ -104,20 +115,76 @@ def log_estimation(rec: rr.RecordingStream, root: str, result) -> None:
             rec.log(f"plots/{root}/energy/{family}", rr.Scalars(e))
     rec.reset_time()
     families = list(result.fits)
-    rec.log(f"plots/{root}/bic", rr.BarChart([result.fits[f].bic for f in families]))
-    rec.log(f"plots/{root}/bic/families", rr.TextDocument(", ".join(families)))
+    rec.log(f"plots/{root}/bic", rr.BarChart([result.fits[f].bic for f in families]), static=True)
+    rec.log(f"plots/{root}/bic/families", rr.TextDocument(", ".join(families)), static=True)
     best = result.best
-    log_cavity(rec, f"world/{root}/estimate", best.cavity)
+    log_cavity(rec, f"world/{root}/estimate", best.cavity, static=True)
     log_text(rec, f"{root}: {best.family} {best.cavity} (BIC {best.bic:.2f})")
+    rows = "\n".join(f"| {f} | {fit.bic:.2f} | {fit.bic - best.bic:+.2f} | `{fit.cavity}` |"
+                     for f, fit in sorted(result.fits.items(), key=lambda kv: kv[1].bic))
+    rec.log(f"plots/{root}/summary", rr.TextDocument(
+        f"**{root}: {best.family}** `{best.cavity}`\n\n| family | BIC | ΔBIC | fit |\n|---|---|---|---|\n{rows}",
+        media_type=rr.MediaType.MARKDOWN), static=True)
 
 
 def log_correction(rec: rr.RecordingStream, root: str, result) -> None:
     """Force ratio per grasp and the cavity after every correction step."""
+    for group in {r.group for step in result.steps for r in step.replays}:  # dots: one step is one point
+        rec.log(f"plots/{root}/force_ratio/{group}", rr.SeriesPoints(marker_sizes=6.0), static=True)
     for k, step in enumerate(result.steps):
         rec.set_time("correction_step", sequence=k + 1)
         for r in step.replays:
             rec.log(f"plots/{root}/force_ratio/{r.group}", rr.Scalars(r.ratio))
         log_cavity(rec, f"world/{root}/corrected", step.cavity_after, CORRECTED_COLOR)
+    rec.reset_time()
+
+
+# -- stage 1, probing and the deformed cube (used by `select --record`, the probe routine and
+#    the session app) --------------------------------------------------------------------------
+SELECTED_COLOR = [240, 170, 40, 110]  # the chosen grasps' jaws, translucent under the probing jaws
+
+
+def _jaw_boxes(gripper: Gripper, locations, squeeze_mm: dict | None = None, color=JAW_COLOR) -> rr.Boxes3D:
+    """One 5 mm thick box per jaw, outside its face (moved in by its depth when given)."""
+    centers, half_sizes, labels = [], [], []
+    for loc in locations:
+        c = np.asarray(loc.point(gripper), float)
+        depth = (squeeze_mm or {}).get(loc.name, 0.0)
+        c[loc.axis] = loc.sign * (SIDE / 2 - depth + 2.5)
+        hs = np.full(3, gripper.jaw_mm / 2)
+        hs[loc.axis] = 2.5
+        centers.append(c)
+        half_sizes.append(hs)
+        labels.append(loc.name)
+    return rr.Boxes3D(centers=centers, half_sizes=half_sizes, labels=labels,
+                      colors=[color] * len(centers), fill_mode="solid")
+
+
+def log_selection(rec: rr.RecordingStream, selection, gripper: Gripper) -> None:
+    """Stage 1: the best margin per set size (bars over the number of grasps), the chosen
+    grasps' jaws on the cube and the ranked sets as text."""
+    search = selection.primary
+    sizes = sorted(k for k, m in search.best_margin_by_size.items() if m is not None)
+    rec.log("plots/selection/margin", rr.BarChart([float(search.best_margin_by_size[k]) for k in sizes],
+                                                  abscissa=[float(k) for k in sizes]), static=True)
+    if search.selected:
+        locs = [loc for g in search.selected for loc in parse_group(g).locations()]
+        rec.log("world/selection/jaws", _jaw_boxes(gripper, locs, color=SELECTED_COLOR), static=True)
+    lines = [f"{gripper.name}: chosen {', '.join(search.selected or ['none'])} (margin "
+             f"{search.margin if search.margin is not None else float('nan'):.2f}, γ = {selection.params['gamma']})", ""]
+    lines += [f"{i + 1}. {', '.join(r.groups)}: margin {r.margin:.2f}" for i, r in enumerate(search.ranked)]
+    rec.log("selection/ranked", rr.TextDocument("\n\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
+    log_text(rec, lines[0])
+
+
+def log_probe_reading(rec: rr.RecordingStream, gripper: Gripper, location, repetition: int, depth_mm: float,
+                      force_n: float | None) -> None:
+    """One jaw reading of the probe routine, on the ``repetition`` timeline."""
+    rec.set_time("repetition", sequence=int(repetition))
+    rec.log(f"plots/probe/depth_mm/{location.name}", rr.Scalars(float(depth_mm)))
+    if force_n is not None:
+        rec.log(f"plots/probe/force_n/{location.name}", rr.Scalars(float(force_n)))
+    rec.log("world/probe/jaws", _jaw_boxes(gripper, [location, location.opposite()], {location.name: depth_mm}))
     rec.reset_time()
 
 
@@ -131,13 +198,15 @@ def _log_sample(rec: rr.RecordingStream, e, correction=None) -> None:
         log_correction(rec, root, correction)
         log_text(rec, f"{root}: corrected to {correction.cavity} in {len(correction.steps)} step(s)")
     if e.truth is not None:
-        log_cavity(rec, f"world/{root}/truth", e.truth, TRUTH_COLOR)
+        log_cavity(rec, f"world/{root}/truth", e.truth, TRUTH_COLOR, static=True)
 
 
 def record_estimates(path: str | Path, estimates) -> None:
     """A recording of stage 2 on every ``labcore.session.SampleEstimate``."""
     rec = open_recording(path)
     try:
+        blueprints.send(rec, blueprints.estimate_blueprint([f"{e.sample}/{e.gripper}" for e in estimates],
+                                                           list(estimates[0].result.fits) if estimates else []))
         log_cube(rec)
         for e in estimates:
             _log_sample(rec, e)
@@ -149,6 +218,9 @@ def record_corrections(path: str | Path, corrections) -> None:
     """A recording of stages 2 and 3 on every ``labcore.session.SampleCorrection``."""
     rec = open_recording(path)
     try:
+        blueprints.send(rec, blueprints.correct_blueprint(
+            [f"{c.estimate.sample}/{c.estimate.gripper}" for c in corrections],
+            list(corrections[0].estimate.result.fits) if corrections else []))
         log_cube(rec)
         for c in corrections:
             _log_sample(rec, c.estimate, c.result)
@@ -192,10 +264,10 @@ def _log_deformed(rec: rr.RecordingStream, root: str, fields: dict) -> None:
     vmax = float(np.percentile(vm_nodes, 99)) if len(vm_nodes) else 1.0
     rec.log(f"{root}/deformed", rr.Mesh3D(vertex_positions=pts[used].astype(np.float32),
                                           triangle_indices=tri.astype(np.uint32),
-                                          vertex_colors=colormap(vm_nodes, 0.0, vmax)))
+                                          vertex_colors=colormap(vm_nodes, 0.0, vmax)), static=True)
     rec.log(f"{root}/deformed/legend", rr.TextDocument(
         f"von Mises stress (Cauchy), per node: 0 (purple) … {vmax * 1000:.1f} kPa (yellow, 99th percentile); "
-        f"max {float(vm.max()) * 1000:.1f} kPa"))
+        f"max {float(vm.max()) * 1000:.1f} kPa"), static=True)
 
 
 def _log_jaws(rec: rr.RecordingStream, root: str, grasp, gripper: Gripper, group: LocationGroup) -> None:
@@ -218,25 +290,48 @@ def _log_jaws(rec: rr.RecordingStream, root: str, grasp, gripper: Gripper, group
         vectors.append(inward * length)
         labels.append(f"{'+' if sign > 0 else '-'}{'XYZ'[a]}: F = {grasp.force_n:.2f} N, depth = {depth:.3f} mm")
     rec.log(f"{root}/jaws", rr.Boxes3D(centers=centers, half_sizes=half_sizes, colors=[JAW_COLOR] * 2,
-                                       fill_mode="solid"))
-    rec.log(f"{root}/forces", rr.Arrows3D(origins=origins, vectors=vectors, labels=labels, colors=[FORCE_COLOR] * 2))
+                                       fill_mode="solid"), static=True)
+    rec.log(f"{root}/forces", rr.Arrows3D(origins=origins, vectors=vectors, labels=labels, colors=[FORCE_COLOR] * 2),
+            static=True)
 
 
 def record_grasp(path: str | Path, grasp, cavity: Cavity, gripper: Gripper, group: LocationGroup) -> None:
     """A recording of one solved grasp (``grasp``: a ``sim.GraspRecord`` with its fields)."""
     rec = open_recording(path)
     try:
-        root = "world/grasp"
-        rec.log("world/cube/outline", rr.Boxes3D(half_sizes=[[HALF_SIDE] * 3], colors=[[150, 150, 150]]), static=True)
-        _log_deformed(rec, root, grasp.fields)
-        if not isinstance(cavity, NoCavity):
-            log_cavity(rec, f"{root}/cavity_undeformed", cavity)
-        _log_jaws(rec, root, grasp, gripper, group)
-        rec.log("plots/grasp/force_n", rr.Scalars(grasp.force_n))
-        rec.log("plots/grasp/depth_plus_mm", rr.Scalars(grasp.depth_plus_mm))
-        rec.log("plots/grasp/depth_minus_mm", rr.Scalars(grasp.depth_minus_mm))
-        log_text(rec, f"{cavity} {gripper.name} {group.name}: F = {grasp.force_n:.3f} N, depths "
-                 f"+{grasp.depth_plus_mm:.3f} / -{grasp.depth_minus_mm:.3f} mm, {grasp.elements} elements "
-                 f"({grasp.model} model), {grasp.newton_iterations} Newton iterations")
+        blueprints.send(rec, blueprints.squeeze_blueprint())
+        log_grasp(rec, grasp, cavity, gripper, group)
+    finally:
+        close_recording(rec)
+
+
+def log_grasp(rec: rr.RecordingStream, grasp, cavity: Cavity, gripper: Gripper, group: LocationGroup,
+              root: str = "world/grasp") -> None:
+    """One solved grasp under ``root``: the deformed cube coloured by von Mises stress, the jaws,
+    the forces and a summary; all static (one solved state, shown on every timeline)."""
+    rec.log("world/cube/outline", rr.Boxes3D(half_sizes=[[HALF_SIDE] * 3], colors=[[150, 150, 150]],
+                                             fill_mode="majorwireframe"), static=True)
+    _log_deformed(rec, root, grasp.fields)
+    if not isinstance(cavity, NoCavity):
+        log_cavity(rec, f"{root}/cavity_undeformed", cavity, static=True)
+    _log_jaws(rec, root, grasp, gripper, group)
+    log_text(rec, f"{cavity} {gripper.name} {group.name}: F = {grasp.force_n:.3f} N, depths "
+             f"+{grasp.depth_plus_mm:.3f} / -{grasp.depth_minus_mm:.3f} mm, {grasp.elements} elements "
+             f"({grasp.model} model), {grasp.newton_iterations} Newton iterations")
+    rec.log(f"{root}/summary", rr.TextDocument(
+        f"**{cavity}**, {gripper.name} {group.name}\n\n- jaw force {grasp.force_n:.3f} N\n"
+        f"- depths +{grasp.depth_plus_mm:.3f} / −{grasp.depth_minus_mm:.3f} mm (squeeze {grasp.squeeze_mm:.3f} mm)\n"
+        f"- {grasp.elements} quadratic tets ({grasp.model} model), {grasp.newton_iterations} Newton iterations"
+        + (f"\n- **extrapolated**: {grasp.note}" if getattr(grasp, "extrapolated", False) else ""),
+        media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def record_selection(path: str | Path, selection, gripper: Gripper) -> None:
+    """A recording of stage 1: the chosen grasps on the cube, the margins, the ranked sets."""
+    rec = open_recording(path)
+    try:
+        blueprints.send(rec, blueprints.select_blueprint())
+        log_cube(rec)
+        log_selection(rec, selection, gripper)
     finally:
         close_recording(rec)

@@ -29,7 +29,7 @@ LAYERS: list[tuple[str, list[str]]] = [
               "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors"]),
     ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction"]),
     ("sim", ["sim", "sim.*"]),
-    ("session", ["labcore.session", "labcore.recording"]),
+    ("session", ["labcore.session", "labcore.recording", "labcore.blueprints", "labcore.guided_session"]),
     ("front", ["labcore.cli", "labcore.__main__", "labcore.commands", "labcore.commands.*",
                "apps", "apps.*", "hardware", "hardware.*"]),
 ]

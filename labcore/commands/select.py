@@ -11,7 +11,7 @@ from rich.table import Table
 
 from sim.baseline import MAX_SQUEEZE_MM
 
-from .. import session
+from .. import recording, session
 from ..errors import InputError
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
 from .options import add_families_argument, add_fem_arguments, families_arg, fem_config, gripper_arg, missing_fem_modules
@@ -26,6 +26,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--top", type=int, default=10, help="how many ranked sets to keep per size")
     p.add_argument("--out", help="write the selection JSON here")
     p.add_argument("--table", help="write the baseline table (CSV) here")
+    p.add_argument("--record", help="write a Rerun recording (.rrd) of the selection")
     p.add_argument("--max-squeeze", type=float, default=MAX_SQUEEZE_MM,
                    help="force-controlled h_B: squeeze limit in mm (total), beyond it h_B is extrapolated "
                         f"along the secant and flagged (default {MAX_SQUEEZE_MM:g}; 0: no limit)")
@@ -59,6 +60,8 @@ def run(args) -> int:
         Path(args.table).parent.mkdir(parents=True, exist_ok=True)
         stage1.baseline.table.to_csv(args.table, index=False)
     session.write_json(args.out, payload)
+    if args.record:
+        recording.record_selection(args.record, run_.selection, gripper)
     if args.json:
         print(json.dumps(payload, indent=2, allow_nan=True))
     else:
