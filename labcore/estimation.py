@@ -41,10 +41,9 @@ from .geometry import (
     Sphere,
     other_axes,
 )
-from .locations import Gripper, Location
+from .locations import DENSITY_G_PER_MM3, Gripper, Location
 
 FAMILY_ORDER = ("none", "sphere", "cube", "cuboid", "pyramid")
-DENSITY_G_PER_MM3 = 1.05e-3  # Dragon Skin 10, method.md §1
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from .geometry import AXES, HALF_SIDE
 
 E_DEFAULT = 0.25  # MPa, Dragon Skin 10 (method.md §1)
 NU_DEFAULT = 0.49
+DENSITY_G_PER_MM3 = 1.05e-3  # Dragon Skin 10, method.md §1
 F_MAX = 7.5  # N per jaw
 KINDS = ("center", "edge", "off")
 
