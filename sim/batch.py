@@ -31,7 +31,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
-from .cache import GraspCache, GraspJob, GraspRecord, as_cache
+from .cache import Claim, GraspCache, GraspJob, GraspRecord, as_cache
 from .fem import ConvergenceError
 from .grasp import FORCE_RTOL, ForceNotReached
 
@@ -232,6 +232,20 @@ def _lookup(task: GraspTask, cache: GraspCache) -> list:
     return [cache.get(j, need_fields=task.with_fields) for j in task.jobs()]
 
 
+def _claim(task: GraspTask, cache: GraspCache, wait: bool) -> list[Claim] | None:
+    """Claims on every key ``task`` would solve (sorted, so two processes claim in the same
+    order), or None (nothing held) when ``wait`` is False and another process holds one."""
+    claims = []
+    for job in sorted({j.key(): j for j in task.jobs()}.items()):
+        c = cache.acquire(job[1], wait=wait)
+        if c is None:
+            for held in claims:
+                held.release()
+            return None
+        claims.append(c)
+    return claims
+
+
 def _cost(task: GraspTask) -> float:
     """Rough relative cost, to start the slow grasps first (better load balance)."""
     fam = getattr(task.cavity, "family", "none")
@@ -246,6 +260,10 @@ def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, pro
     ``cache``: a ``GraspCache``, True (default folder), False (no cache) or a folder.
     ``scheduler``: None (local processes), a Dask scheduler address, or a ``distributed.Client``.
     ``workers``: local processes (default ``os.cpu_count()``; 1 runs in this process).
+
+    Every grasp to solve is claimed first (``GraspCache.acquire``). A task with a grasp that
+    another process is solving waits until the rest are done, then for that claim, and is
+    looked up again: normally a hit; if the other process failed or died, it is solved here.
     """
     t0 = time.perf_counter()
     tasks = list(tasks)
@@ -257,12 +275,12 @@ def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, pro
         if all(r is not None for r in recs):
             outcomes[i] = TaskOutcome(t, recs, cached=True)
         else:
-            missing = tuple(load for load, r in zip(t.loads, recs) if r is None)
-            pending.append((i, replace(t, loads=missing), recs))
+            pending.append((i, _missing(t, recs), recs))
     n_cached = len(tasks) - len(pending)
     bar = _Progress(progress, len(tasks), description)
     if n_cached:
         bar.cached(n_cached)
+    claims: dict[int, list[Claim]] = {}
 
     def finish(i: int, sub: GraspTask, known: list, out: TaskOutcome) -> None:
         it = iter(zip(sub.jobs(), out.records))
@@ -275,27 +293,61 @@ def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, pro
             if rec is not None:
                 cache.put(job, rec)
             merged.append(rec)
+        for c in claims.pop(i, ()):  # stored: a process waiting for these grasps finds them now
+            c.release()
         outcomes[i] = TaskOutcome(tasks[i], merged, out.error, cached=False, seconds=out.seconds)
         bar.advance(tasks[i].describe() + (" — FAILED" if out.error else ""))
 
-    order = sorted(pending, key=lambda p: -_cost(p[1]))
-    try:
-        if scheduler is not None:
-            backend = _run_dask(order, scheduler, finish, rtol)
+    ready, busy = [], []
+    for p in sorted(pending, key=lambda p: -_cost(p[1])):
+        held = _claim(p[1], cache, wait=False)
+        if held is None:
+            busy.append(p)
         else:
-            n = workers or os.cpu_count() or 1
-            n = max(1, min(n, len(order))) if order else 1
-            if n == 1:
-                backend = "serial"
-                for i, sub, known in order:
-                    finish(i, sub, known, run_task(sub, rtol))
+            claims[p[0]] = held
+            ready.append(p)
+    try:
+        backend = _dispatch(ready, scheduler, workers, finish, rtol)
+        for i, sub, known in busy:  # solved by another process meanwhile, unless it failed
+            claims[i] = _claim(sub, cache, wait=True)
+            recs = [r if r is not None else cache.get(j, need_fields=tasks[i].with_fields)
+                    for r, j in zip(known, tasks[i].jobs())]
+            if all(r is not None for r in recs):
+                for c in claims.pop(i):
+                    c.release()
+                outcomes[i] = TaskOutcome(tasks[i], recs, cached=True)
+                bar.advance(tasks[i].describe() + " (solved by another process)")
             else:
-                backend = f"processes({n})"
-                _run_local(order, n, finish, rtol)
+                sub = _missing(tasks[i], recs)
+                finish(i, sub, recs, run_task(sub, rtol))
+                backend = backend if ready else "serial"
     finally:
+        for held in claims.values():
+            for c in held:
+                c.release()
         bar.close()
-    return BatchResult(outcomes, time.perf_counter() - t0, len(pending), n_cached,
-                       backend if pending else "cache", cache.stats())
+    solved = sum(1 for o in outcomes if not o.cached)
+    return BatchResult(outcomes, time.perf_counter() - t0, solved, len(tasks) - solved,
+                       backend if solved else "cache", cache.stats())
+
+
+def _missing(task: GraspTask, recs: list) -> GraspTask:
+    """``task`` reduced to the loads without a record."""
+    return replace(task, loads=tuple(load for load, r in zip(task.loads, recs) if r is None))
+
+
+def _dispatch(order, scheduler, workers: int | None, finish, rtol) -> str:
+    """Run ``order`` = [(index, task, known records)] on the chosen backend; its name."""
+    if scheduler is not None:
+        return _run_dask(order, scheduler, finish, rtol) if order else "dask"
+    n = workers or os.cpu_count() or 1
+    n = max(1, min(n, len(order))) if order else 1
+    if n == 1:
+        for i, sub, known in order:
+            finish(i, sub, known, run_task(sub, rtol))
+        return "serial"
+    _run_local(order, n, finish, rtol)
+    return f"processes({n})"
 
 
 def _run_local(order, n: int, finish, rtol) -> None:

@@ -71,25 +71,33 @@ class FemSimulator:
             rec = None
         if rec is None:
             rec = self.cache.get(job, need_fields=with_fields)
+        solved = False
         if rec is None:
-            out = run_task(task, self.rtol)
-            rec = out.records[0]
-            if rec is None:
-                from .fem import ConvergenceError
-
-                raise ConvergenceError(f"{job.describe()}: {out.error}")
-            self.cache.put(job, rec)
-            self._memo[key] = rec
-            self.solves += 1
-            self.solve_seconds += out.seconds
-            if self.on_solve is not None:
-                self.on_solve(job.describe(), rec)
-        else:
+            with self.cache.claim(job):  # one solver per grasp across processes
+                rec = self.cache.get(job, need_fields=with_fields)  # solved meanwhile by whoever held it?
+                if rec is None:
+                    rec, solved = self._solve(task, job), True
+        if not solved:
             self.hits += 1
             self._memo.setdefault(key, rec)
         self.log.append({"grasp": job.describe(), "kind": kind, "value": float(value), "force_n": rec.force_n,
                          "depth_plus_mm": rec.depth_plus_mm, "depth_minus_mm": rec.depth_minus_mm,
                          "cached": rec.cached, "seconds": time.perf_counter() - t0})
+        return rec
+
+    def _solve(self, task: GraspTask, job) -> GraspRecord:
+        out = run_task(task, self.rtol)
+        rec = out.records[0]
+        if rec is None:
+            from .fem import ConvergenceError
+
+            raise ConvergenceError(f"{job.describe()}: {out.error}")
+        self.cache.put(job, rec)
+        self._memo[job.key()] = rec
+        self.solves += 1
+        self.solve_seconds += out.seconds
+        if self.on_solve is not None:
+            self.on_solve(job.describe(), rec)
         return rec
 
     # -- the Simulator protocol -------------------------------------------------------------

@@ -50,7 +50,13 @@ def test_key_is_stable_for_equal_inputs():
 ])
 def test_key_changes_with_every_input(change):
     assert _job(**change).key() != _job().key()
-    assert CubeCavity(20.0, 20.0).family != Cuboid(20.0, 20.0, 20.0).family
+
+
+def test_same_box_in_another_family_has_its_own_key():
+    cube, cuboid = CubeCavity(20.0, 20.0), Cuboid(20.0, 20.0, 20.0)
+    p = np.random.default_rng(1).uniform(-25, 25, (100, 3))
+    np.testing.assert_allclose(cube.sdf(p), cuboid.sdf(p))  # the same geometry …
+    assert _job(cavity=cube).key() != _job(cavity=cuboid).key()  # … cached apart
 
 
 def test_key_changes_with_the_code_version(monkeypatch):
@@ -144,8 +150,6 @@ def test_transformed_cavity_is_the_image_of_the_cavity(cavity):
     """sdf(T(C), T p) = sdf(C, p): the transformed cavity really is the rotated/mirrored one."""
     rng = np.random.default_rng(0)
     p = rng.uniform(-25, 25, (200, 3))
-    if isinstance(cavity, NoCavity):
-        return
     for t in cube_symmetries():
         tc = t.cavity(cavity)
         tp = p @ t.matrix().T
