@@ -376,6 +376,9 @@ def load_samples(path: str | os.PathLike | None = None) -> dict[str, SampleInfo]
                 cavity = parse_cavity(text)
             except ValueError as exc:
                 raise DataError(f"{rows.where(i, 'cavity')}: {exc}") from None
+            if not cavity.is_feasible(w_min=0.0):
+                raise DataError(f"{rows.where(i, 'cavity')}: {text!r} does not fit inside the {SIDE:g} mm cube "
+                                f"(or is below the smallest cavity size)")
         out[name] = SampleInfo(name, mass, cavity)
     return out
 
