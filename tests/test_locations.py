@@ -45,3 +45,12 @@ def test_location_and_gripper_errors():
         parse_location("X:center")
     with pytest.raises(LocationError, match="unknown gripper"):
         parse_gripper("G30")
+
+
+def test_any_spelling_parses_to_the_one_canonical_name():
+    assert parse_location(" +x:CENTER ").name == "+X:center"
+    assert parse_location("-z:Off:+y").name == "-Z:off:+Y"
+    assert parse_group("y:edge:-x").name == "Y:edge:-X"
+    assert parse_gripper(" g25 ").name == "G25"
+    with pytest.raises(LocationError, match="face sign"):
+        parse_location("x:center")
