@@ -202,20 +202,23 @@ def test_the_record_modules_import_only_listed_modules():
 
 # -- one solver per key, across real processes (#8) ---------------------------------------------------------
 SOLVER = r"""
-import os, sys, time
+import logging, os, sys, time
 import sim.simulator, sim.batch
 from sim.batch import GraspTask, TaskOutcome, run_batch
 from sim.cache import GraspCache, GraspRecord
 from sim.simulator import FemSimulator
 from labcore.geometry import Sphere
 
-root, marks, mode, hold = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+root, marks, mode, hold = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4] == "hold"
+logging.basicConfig(stream=sys.stdout, level=logging.INFO, format="log %(message)s")  # "… waiting for it"
 
 def fake_run_task(task, rtol=None):
     with open(marks, "a") as f:
         f.write(f"solve {os.getpid()}\n")
     print("solving", flush=True)
-    time.sleep(hold)
+    t0 = time.monotonic()
+    while hold and not os.path.exists(marks + ".release") and time.monotonic() - t0 < 120:
+        time.sleep(0.05)  # the solve lasts until the test releases it
     recs = [GraspRecord(9.767, 1.3, 1.25, 2.55, 0, task.gripper, task.group, str(task.cavity), "fake", 1, 4, 1)
             for _ in task.loads]
     return TaskOutcome(task, recs)
@@ -234,19 +237,23 @@ else:
 """
 
 
-def _start(tmp_path, mode, hold):
+def _start(tmp_path, mode, hold: bool):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
     return subprocess.Popen([sys.executable, "-c", SOLVER, str(tmp_path / "cache"), str(tmp_path / "marks"), mode,
-                             str(hold)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                             "hold" if hold else "go"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
 
 
-def _wait_for(proc, word, timeout_s=60):
+def _wait_for(proc, text, timeout_s=120):
     t0 = time.monotonic()
     for line in proc.stdout:
-        if line.startswith(word):
+        if text in line:
             return line
         assert time.monotonic() - t0 < timeout_s
-    raise AssertionError(f"no {word!r}: {proc.stderr.read()}")
+    raise AssertionError(f"no {text!r}: {proc.stderr.read()}")
+
+
+WAITING = "another process is solving"
 
 
 def _solves(tmp_path) -> list[str]:
@@ -257,9 +264,11 @@ def _solves(tmp_path) -> list[str]:
 @pytest.mark.skipif(cache_mod.fcntl is None, reason="needs POSIX flock")
 @pytest.mark.parametrize("first, second", [("simulator", "simulator"), ("batch", "batch"), ("batch", "simulator")])
 def test_a_second_process_waits_for_the_first_solver(tmp_path, first, second):
-    a = _start(tmp_path, first, 3.0)
-    _wait_for(a, "solving")  # a holds the claim now
-    b = _start(tmp_path, second, 0.0)
+    a = _start(tmp_path, first, hold=True)
+    _wait_for(a, "solving")  # a holds the claim now, and keeps solving until released
+    b = _start(tmp_path, second, hold=False)
+    _wait_for(b, WAITING)
+    (tmp_path / "marks.release").touch()
     out_b = _wait_for(b, "result").split()
     out_a = _wait_for(a, "result").split()
     a.wait(30), b.wait(30)
@@ -271,15 +280,16 @@ def test_a_second_process_waits_for_the_first_solver(tmp_path, first, second):
 
 @pytest.mark.skipif(cache_mod.fcntl is None, reason="needs POSIX flock")
 def test_a_killed_solver_blocks_nobody(tmp_path):
-    a = _start(tmp_path, "simulator", 600.0)
+    a = _start(tmp_path, "simulator", hold=True)
     _wait_for(a, "solving")
-    b = _start(tmp_path, "simulator", 0.0)
-    time.sleep(1.0)
+    b = _start(tmp_path, "simulator", hold=False)
+    _wait_for(b, WAITING)
     a.send_signal(signal.SIGKILL)
     a.wait(30)
     out_b = _wait_for(b, "result").split()
     b.wait(30)
-    assert out_b[1] == "9.767" and out_b[2] == "False"  # b solved it itself
+    assert out_b[1] == "9.767" and out_b[2] == "False"  # b solved it itself, after the wait
+    assert out_b[3] == "1"
     assert len(_solves(tmp_path)) == 2
 
 
