@@ -76,12 +76,20 @@ def default_cache_dir() -> Path:
 
 
 def module_source(name: str) -> bytes:
-    """The source of module ``name``, found the way ``import`` finds it (no import needed
-    beyond its parent package); ImportError when it does not exist."""
+    """The source of module ``name``, found the way ``import`` finds it (without importing it
+    beyond its parent package); for a package, every ``.py`` file under it, by relative path,
+    so that a family added to a package of families changes the key too. ImportError when
+    it does not exist."""
     spec = importlib.util.find_spec(name)
     if spec is None or not spec.origin or not os.path.isfile(spec.origin):
         raise ImportError(f"the cache key covers module {name!r}, which has no source file; update RECORD_MODULES")
-    return Path(spec.origin).read_bytes()
+    if not spec.submodule_search_locations:
+        return Path(spec.origin).read_bytes()
+    parts = []
+    for folder in spec.submodule_search_locations:
+        for path in sorted(Path(folder).rglob("*.py")):
+            parts.append(f"{path.relative_to(folder)}\n".encode() + path.read_bytes())
+    return b"\0".join(parts)
 
 
 @lru_cache(maxsize=1)

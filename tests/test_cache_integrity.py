@@ -5,6 +5,7 @@ solver per key across real processes. No FEM solves (fast)."""
 from __future__ import annotations
 
 import ast
+import importlib.util
 import json
 import logging
 import os
@@ -178,25 +179,42 @@ def test_every_record_module_resolves_and_enters_the_key(monkeypatch):
 
 
 def _imported_modules(name: str) -> set[str]:
-    """labcore/sim modules imported anywhere in module ``name`` (function-local imports too)."""
+    """labcore/sim modules imported anywhere in module ``name`` (function-local imports too;
+    ``from labcore import cavities`` counts ``labcore.cavities`` when that is a module)."""
     tree = ast.parse(module_source(name))
     package = name.rsplit(".", 1)[0]
     out = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom):
-            mod = f"{package}.{node.module}" if node.level == 1 else node.module
-            if mod and mod.split(".")[0] in ("labcore", "sim"):
-                out.add(mod)
+            mod = f"{package}.{node.module}" if node.level == 1 and node.module else (node.module or package)
+            if mod.split(".")[0] not in ("labcore", "sim"):
+                continue
+            out.add(mod)
+            if _is_package(mod):  # names imported from a package may be modules themselves
+                out |= {f"{mod}.{a.name}" for a in node.names if importlib.util.find_spec(f"{mod}.{a.name}")}
         elif isinstance(node, ast.Import):
             out |= {a.name for a in node.names if a.name.split(".")[0] in ("labcore", "sim")}
-    return out
+    return out - {"labcore", "sim"}
+
+
+def _is_package(mod: str) -> bool:
+    spec = importlib.util.find_spec(mod)
+    return spec is not None and bool(spec.submodule_search_locations)
+
+
+def _covered(mod: str) -> bool:
+    listed = set(RECORD_MODULES) | set(NOT_RECORD_MODULES)
+    parts = mod.split(".")
+    return any(".".join(parts[:k]) in listed for k in range(1, len(parts) + 1))
 
 
 def test_the_record_modules_import_only_listed_modules():
     """A module split off one of the record modules (a refactor) must join RECORD_MODULES
     (or NOT_RECORD_MODULES, saying why): otherwise its changes would not reach the key."""
     for name in RECORD_MODULES:
-        unlisted = _imported_modules(name) - set(RECORD_MODULES) - set(NOT_RECORD_MODULES)
+        if _is_package(name):
+            continue  # a package is covered whole
+        unlisted = {m for m in _imported_modules(name) if not _covered(m)}
         assert not unlisted, f"{name} imports {sorted(unlisted)}: add them to sim.cache.RECORD_MODULES"
 
 
@@ -301,3 +319,14 @@ def test_claims_in_one_process_do_not_wait_on_themselves(tmp_path):
         inner.release()
         assert GraspCache(tmp_path).acquire(_job(), wait=False) is not None  # same process, other object
     assert cache.waits == 0
+
+
+def test_a_package_in_the_key_covers_all_its_modules(tmp_path, monkeypatch):
+    pkg = tmp_path / "famtest"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("A = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = module_source("famtest")
+    (pkg / "sub" / "b.py").write_text("B = 2\n")  # a family added in a subfolder
+    assert module_source("famtest") != before and b"B = 2" in module_source("famtest")
