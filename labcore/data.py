@@ -348,7 +348,9 @@ def _load(path: Path, require_pairs: bool, allow_empty: bool) -> pd.DataFrame:
     raw, rows = _read_table(path)
     missing = [c for c in COLUMNS if c not in raw.columns]
     if missing:
-        raise DataError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(COLUMNS)}")
+        hint = ("; the header looks semicolon-separated: save the table with commas"
+                if len(raw.columns) == 1 and ";" in str(raw.columns[0]) else "")
+        raise DataError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(COLUMNS)}{hint}")
     if raw.empty and not allow_empty:
         raise DataError(f"{path}: the table has no readings")
     df = validate_readings(raw, rows)

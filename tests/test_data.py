@@ -72,6 +72,11 @@ def test_missing_column_and_missing_file(tmp_path):
         load_measurements(p)
     with pytest.raises(DataError, match="no such file"):
         load_measurements(tmp_path / "absent.csv")
+    p.write_text(";".join(COLUMNS) + "\nS;G20;+X:center;1;2,0;\n")
+    with pytest.raises(DataError, match="semicolon-separated"):
+        load_measurements(p)
+    p.write_bytes(b"\xef\xbb\xbf" + (",".join(COLUMNS) + "\r\n" + GOOD.replace("\n", "\r\n")).encode())
+    assert len(load_measurements(p)) == 2  # a byte-order mark and CRLF lines (a spreadsheet's export)
 
 
 def test_log_is_durable_and_resumable(tmp_path):
