@@ -529,10 +529,11 @@ class MeasurementLog:
             f.seek(keep)
             fragment = f.read()
             side = self.path.with_name(self.path.name + ".torn")
-            with open(side, "ab") as s:  # the fragment is kept before the log loses it
+            with open(side, "ab") as s:  # the fragment is kept (durably) before the log loses it
                 s.write(fragment + b"\n")
                 s.flush()
                 os.fsync(s.fileno())
+            _fsync_dir(side.parent)
             f.truncate(keep)
             f.flush()
             os.fsync(f.fileno())
