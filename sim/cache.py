@@ -47,6 +47,12 @@ from pathlib import Path
 
 import numpy as np
 
+from labcore.geometry import cavity_to_dict
+from labcore.locations import as_gripper, as_group
+
+from .fem import Material, SolverSettings
+from .mesh import MeshSettings
+
 try:  # POSIX advisory locks; elsewhere the claim is a no-op (concurrent solvers then duplicate work)
     import fcntl
 except ImportError:  # pragma: no cover - Windows
@@ -57,11 +63,13 @@ log = logging.getLogger(__name__)
 #: bump when a change outside ``RECORD_MODULES`` alters cached numbers or the entry format
 CODE_VERSION = "cavitylab-grasp-2"
 #: every module whose source shapes a cached record, by import name (a module that is renamed
-#: or split is a one-line change here; tests/test_cache_batch.py checks that every labcore/sim
-#: module these import is listed or exempt)
-RECORD_MODULES = ("sim.mesh", "sim.fem", "sim.grasp", "sim.batch", "labcore.locations", "labcore.geometry")
-#: imported by the record modules but shaping no number: storage and progress display only
-NOT_RECORD_MODULES = ("sim.cache", "labcore.cli")
+#: or split is a one-line change here; tests/test_cache_integrity.py checks that every
+#: labcore/sim module these import is listed or exempt); a package counts whole
+RECORD_MODULES = ("sim.mesh", "sim.fem", "sim.linsolve", "sim.sealed_air", "sim.grasp", "sim.batch",
+                  "labcore.locations", "labcore.geometry", "labcore.cavities")
+#: imported by the record modules but shaping no number: storage, progress display, and the
+#: cavity syntax and reference cubes (they name a cavity; its geometry is in the key already)
+NOT_RECORD_MODULES = ("sim.cache", "labcore.cli", "labcore.cavity_syntax", "labcore.reference")
 LOAD_KINDS = ("squeeze", "force")
 FIELD_NAMES = ("points", "undeformed_points", "cells", "surface", "von_mises")
 SUMMARY_KEYS = ("force_n", "depth_plus_mm", "depth_minus_mm", "squeeze_mm", "axis", "gripper", "group",
@@ -128,11 +136,7 @@ def canonical_json(obj) -> str:
 
 
 def _names(gripper, group) -> tuple[str, str]:
-    g = gripper if isinstance(gripper, str) else gripper.name
-    q = group if isinstance(group, str) else group.name
-    from labcore.locations import parse_gripper, parse_group
-
-    return parse_gripper(g).name, parse_group(q).name  # canonical spelling
+    return as_gripper(gripper).name, as_group(group).name  # canonical spelling
 
 
 @dataclass(frozen=True)
@@ -150,9 +154,6 @@ class GraspJob:
     max_squeeze_mm: float | None = None  # force loads: squeeze limit (extrapolated beyond)
 
     def __post_init__(self):
-        from .fem import Material, SolverSettings
-        from .mesh import MeshSettings
-
         if self.kind not in LOAD_KINDS:
             raise ValueError(f"load kind must be one of {LOAD_KINDS}, got {self.kind!r}")
         if not math.isfinite(float(self.value)):
@@ -169,8 +170,6 @@ class GraspJob:
             object.__setattr__(self, "solver", SolverSettings())
 
     def key_payload(self) -> dict:
-        from labcore.geometry import cavity_to_dict
-
         return {
             "version": CODE_VERSION,
             "engine": engine_digest(),

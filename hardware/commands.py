@@ -1,0 +1,79 @@
+"""The bench commands of ``python -m labcore`` (registered by ``labcore.cli``):
+
+    probe (--sim CAVITY | --bench CONFIG) --gripper G20 --locations X:center,Y:center,Z:center
+          --repetitions 10 --out run.csv [--record run.rrd]
+    calibrate gripper [--sim | --bench CONFIG] [--gap | --force] [--out-dir calibrations]
+    calibrate hand-eye | camera …
+
+The parsers live here; what the commands do is in ``hardware.bench_commands``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from labcore.commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, err_console
+
+from .gripper_calibration import DEFAULT_MAX_AGE_DAYS
+
+
+# -- registration -----------------------------------------------------------------------------
+def _add_twin_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("simulated twin")
+    g.add_argument("--twin-seed", type=int, default=0, help="which twin gripper (its hidden relations; default 0)")
+    g.add_argument("--seed", type=int, default=1, help="seed of the twin's per-reading noise (default 1)")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("probe", help="squeeze the cube at the locations, N times each, on the twin or the bench",
+                       description="The probe routine (hardware.probe) on the simulated twin or the real bench.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--sim", metavar="CAVITY", help="the twin, hiding this cavity (cavity syntax or M_sphere …)")
+    src.add_argument("--bench", metavar="CONFIG", help="the real bench described by this TOML file")
+    p.add_argument("--gripper", default="G20", help="G20 or G25 (default G20)")
+    p.add_argument("--locations", default="X:center,Y:center,Z:center", help="location groups, comma-separated")
+    p.add_argument("--repetitions", type=int, default=10, help="squeezes per location (default 10)")
+    p.add_argument("--out", required=True, help="measurement table to append to (CSV; resumed when it exists)")
+    p.add_argument("--record", help="write a Rerun recording (.rrd) of the run")
+    p.add_argument("--sample", help="sample name in the table (default: the --sim cavity)")
+    p.add_argument("--calibrations", default="calibrations", help="folder of the twin's gripper calibrations")
+    p.add_argument("--max-calibration-age", type=float, default=DEFAULT_MAX_AGE_DAYS,
+                   help=f"refuse calibrations older than this many days (default {DEFAULT_MAX_AGE_DAYS:g})")
+    p.add_argument("--tracking", choices=("twin", "images"), default="twin",
+                   help="twin: the cube pose from the tracker stand-in (default) or tracked on rendered RGB-D frames")
+    p.add_argument("--no-noise", action="store_true", help="twin: no per-reading noise")
+    p.add_argument("--pose-error", help="twin: the tracker's bias DX,DY,DZ in mm (cube frame)")
+    p.add_argument("--mesh-scale", type=float, default=1.0,
+                   help="twin: multiply the FEM cube's element sizes (default 1; 2 is coarse and fast, for trials)")
+    p.add_argument("--cache-dir", help="FEM grasp cache folder (default $CAVITYLAB_CACHE or ~/.cache/cavitylab/grasps)")
+    _add_twin_arguments(p)
+    p.set_defaults(func=run)
+
+    c = sub.add_parser("calibrate", help="calibrate the gripper (gap, force), the hand-eye pose or the camera",
+                       description="Calibrations, on the simulated twin unless --bench is given.")
+    c.add_argument("what", choices=("gripper", "hand-eye", "camera"))
+    c.add_argument("--bench", metavar="CONFIG", help="the real bench (interactive: prompts for caliper/load-cell values)")
+    c.add_argument("--sim", action="store_true", help="the simulated twin (the default)")
+    c.add_argument("--gripper", default="G20", help="G20 or G25 (default G20)")
+    which = c.add_mutually_exclusive_group()
+    which.add_argument("--gap", dest="gap_only", action="store_true", help="gripper: only the gap calibration")
+    which.add_argument("--force", dest="force_only", action="store_true", help="gripper: only the force calibration")
+    c.add_argument("--out-dir", default="calibrations", help="where the calibration files go (default calibrations/)")
+    _add_twin_arguments(c)
+    c.set_defaults(func=run)
+
+
+def run(args) -> int:
+    """Run ``probe`` or ``calibrate``; faults and bad input end with a clear message. The
+    implementation is imported here, not at the top: it pulls in the twin, the FEM engine, the
+    tracker and Rerun (over a second), which the CLI's other commands must not pay for."""
+    from . import bench_commands as impl  # lazy: start-up cost of the twin and FEM for every other command
+
+    try:
+        return impl.cmd_probe(args) if args.command == "probe" else impl.cmd_calibrate(args)
+    except (impl.UsageError, impl.ConfigError) as exc:
+        err_console.print(f"error: {exc}", markup=False, highlight=False)
+        return EXIT_BAD_INPUT
+    except (impl.CalibrationError, impl.DeviceMissing, impl.HardwareError) as exc:
+        err_console.print(f"error: {exc}", markup=False, highlight=False)
+        return EXIT_FAILURE
