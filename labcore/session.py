@@ -16,6 +16,9 @@ its error (``SampleCorrection.error``).
 from __future__ import annotations
 
 import json
+import math
+import os
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,7 +30,7 @@ from sim.baseline import MAX_SQUEEZE_MM, BaselineResult, baseline_hypotheses, bu
 from sim.batch import Progress
 
 from .correction import BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct, replay_loads
-from .data import depths_by_location, load_measurements, load_samples, median_depths
+from .data import check_force_at_f_max, depths_by_location, load_measurements, load_samples, median_depths
 from .errors import InputError
 from .estimation import EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate, make_observations
 from .cavities import PAPER_FAMILIES
@@ -82,8 +85,26 @@ def load_inputs(data: str | Path | None, samples_path: str | Path | None = None)
     """Measurements (validated) and sample info; the built-in example when ``data`` is None
     (its reference samples come with it)."""
     df = load_measurements(data)
+    check_force_at_f_max(df)  # the method compares depths reached at F_MAX
     samples = load_samples(samples_path) if (samples_path or data is None) else {}
     return df, samples
+
+
+def mass_note(estimates: list["SampleEstimate"], settings: EstimationSettings, data_given: bool,
+              samples_given: bool) -> str | None:
+    """One line saying for which samples the weighed mass was *not* used, and why (None when
+    it was used for all): the mass changes the answer (M_cube is a sphere without it)."""
+    unused = [e.sample for e in estimates if e.result.mass_volume_mm3 is None]
+    if not unused:
+        return None
+    if not settings.use_mass:
+        why = "--no-mass"
+    elif data_given and not samples_given:
+        why = "no sample table: give --samples (masses come with the built-in example only when DATA is omitted)"
+    else:
+        why = "no mass for them in the sample table"
+    names = ", ".join(dict.fromkeys(unused))
+    return f"note: masses not used for {len(set(unused))} of {len({e.sample for e in estimates})} sample(s) ({names}): {why}"
 
 
 def baseline_for(medians: pd.DataFrame, sample: str, gripper_name: str, baseline_sample: str | None,
@@ -243,6 +264,7 @@ def estimate_record(e: SampleEstimate) -> dict:
         "energy_history": best.energy_history,
         "ratios": {o.location.name: o.ratio for o in e.result.observations},
         "mass_g": e.mass_g,
+        "mass_used": e.result.mass_volume_mm3 is not None,  # False: no mass, or --no-mass
         "mass_volume_mm3": e.result.mass_volume_mm3,
     }
     if e.truth is not None:
@@ -277,7 +299,8 @@ def correction_record(c: SampleCorrection) -> dict:
         last = res.steps[-1]
         detail.update(scales=last.scales, force_ratios={r.group: r.ratio for r in last.replays},
                       pinned_axes=last.pinned)
-    extra = {"stage": 3, "correction": detail, "mass_g": e.mass_g}
+    extra = {"stage": 3, "correction": detail, "mass_g": e.mass_g,
+             "mass_used": e.result.mass_volume_mm3 is not None}
     if e.truth is not None:
         extra["truth"] = str(e.truth)
         extra["metrics"] = compare(c.cavity, e.truth)
@@ -297,12 +320,65 @@ def correct_payload(corrections: list[SampleCorrection], settings: EstimationSet
             "seconds": seconds, "results": [correction_record(c) for c in corrections]}
 
 
+def check_output_path(path: str | Path | None, option: str) -> None:
+    """Refuse an output path that cannot be written, before any computing: a folder, a parent
+    that is a file, a folder without write permission (InputError naming the option)."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{option} {p}: is a folder; give a file name")
+    parent = p.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"{option} {p}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{option} {p}: cannot write in {parent}")
+
+
+def _strict(obj):
+    """JSON-ready with non-finite floats as null (strict JSON: NaN is not JSON)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    return obj
+
+
 def write_json(path: str | Path | None, payload: dict) -> None:
-    """Write ``payload`` atomically: a crash never leaves half a results file."""
+    """Write ``payload`` as strict JSON (NaN as null), durably and atomically: a temporary file
+    beside it, fsynced, renamed over the target, the folder fsynced. A crash leaves the old
+    file or the new one, never half of one, and no temporary file."""
     if path is None:
         return
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, allow_nan=True))
-    tmp.replace(p)
+    text = json.dumps(_strict(payload), indent=2, allow_nan=False, default=_json_default)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    try:
+        dfd = os.open(p.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:  # not possible everywhere (Windows): the rename is still atomic
+        pass
+
+
+def _json_default(obj):
+    """numpy scalars and arrays (which the payloads may carry) as plain JSON values."""
+    if hasattr(obj, "tolist"):
+        return _strict(obj.tolist())
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")

@@ -60,7 +60,7 @@ def test_a_failure_while_computing_exits_1_not_2(monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["estimate", "--footprint", "0"], "--footprint must be ≥ 1, got 0"),
+    (["estimate", "--footprint", "0"], "--footprint must be between 1 and 9, got 0"),
     (["estimate", "--baseline-sample", "M_nothing"], "--baseline-sample 'M_nothing' is not a sample"),
     (["estimate", "no/such/file.csv"], "no/such/file.csv: no such file"),
 ])

@@ -16,10 +16,15 @@ from .estimate import estimate_from_args
 from .options import add_estimation_arguments, add_fem_arguments, fem_config, missing_fem_modules
 
 
+#: each step replays every grasp in FEM: minutes per step on 2 cores
+MAX_ITERATIONS = 20
+
+
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("correct", help="stages 2 + 3: estimate, then correct with FEM in the loop")
     add_estimation_arguments(p)
-    p.add_argument("--iterations", type=int, default=1, help="correction steps (1 = the paper's single pass)")
+    p.add_argument("--iterations", type=int, default=1,
+                   help=f"correction steps, 1 to {MAX_ITERATIONS} (1 = the paper's single pass)")
     add_fem_arguments(p, parallel=True)
     p.set_defaults(func=run)
 
@@ -39,8 +44,8 @@ def _reporter(iterations: int):
 
 
 def run(args) -> int:
-    if args.iterations < 1:
-        raise InputError(f"--iterations must be ≥ 1, got {args.iterations}")
+    if not 1 <= args.iterations <= MAX_ITERATIONS:
+        raise InputError(f"--iterations must be between 1 and {MAX_ITERATIONS}, got {args.iterations}")
     settings, material, cache = fem_config(args)
     estimates, est_settings = estimate_from_args(args)
     if missing := missing_fem_modules():

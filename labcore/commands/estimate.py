@@ -23,9 +23,14 @@ def say_orientation_ties(estimates) -> None:
 def estimate_from_args(args) -> tuple[list[session.SampleEstimate], object]:
     """Stage 2 as the options of ``add_estimation_arguments`` ask; (estimates, settings)."""
     settings = settings_from_args(args)
+    session.check_output_path(args.out, "--out")  # before any computing
+    session.check_output_path(args.record, "--record")
     df, samples = session.load_inputs(args.data, args.samples)
     with progress_reporter("estimate") as progress:
         estimates = session.estimate_samples(df, samples, settings, args.baseline_sample, progress=progress)
+    note = session.mass_note(estimates, settings, args.data is not None, args.samples is not None)
+    if note:
+        say(note)
     return estimates, settings
 
 

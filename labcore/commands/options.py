@@ -16,6 +16,10 @@ from ..estimation import EstimationSettings
 from ..locations import Gripper, LocationError, LocationGroup, as_gripper, as_group
 
 FEM_MODULES = ("gmsh", "felupe")
+#: bounds on what a user can ask for (cost grows as the square of the footprint: 200 took
+#: 55 s and 1.6 GB for one sample, 9 is 81 points per jaw, 9x the default's work)
+MAX_FOOTPRINT = 9
+MAX_WORKERS = 64
 
 
 def add_estimation_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,7 +28,8 @@ def add_estimation_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline-sample", help="use this measured homogeneous sample as the baseline depth (calibration)")
     p.add_argument("--no-mass", action="store_true", help="ignore sample masses (depth ratios only, as in the paper)")
     p.add_argument("--footprint", type=int, default=EstimationSettings.footprint,
-                   help="n×n points per jaw footprint in the influence model (1 = jaw centre only, as in the paper)")
+                   help=f"n×n points per jaw footprint in the influence model, 1 to {MAX_FOOTPRINT} "
+                        "(1 = jaw centre only, as in the paper)")
     add_families_argument(p)
     p.add_argument("--out", help="write results JSON here")
     p.add_argument("--record", help="write a Rerun recording (.rrd) here")
@@ -46,8 +51,8 @@ def families_arg(text: str) -> tuple[str, ...]:
 
 
 def settings_from_args(args) -> EstimationSettings:
-    if args.footprint < 1:
-        raise InputError(f"--footprint must be ≥ 1, got {args.footprint}")
+    if not 1 <= args.footprint <= MAX_FOOTPRINT:
+        raise InputError(f"--footprint must be between 1 and {MAX_FOOTPRINT}, got {args.footprint}")
     return EstimationSettings(footprint=args.footprint, use_mass=not args.no_mass, families=families_arg(args.families))
 
 
@@ -61,7 +66,8 @@ def add_fem_arguments(p: argparse.ArgumentParser, parallel: bool = False) -> Non
     g.add_argument("--no-cache", action="store_true", help="do not read or write the grasp cache")
     g.add_argument("--cache-dir", help="grasp cache folder (default $CAVITYLAB_CACHE or ~/.cache/cavitylab/grasps)")
     if parallel:
-        g.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
+        g.add_argument("--workers", type=int, default=None,
+                       help=f"local worker processes, 1 to {MAX_WORKERS} (default: all cores)")
         g.add_argument("--scheduler", help="Dask scheduler address (e.g. tcp://host:8786) instead of local processes")
 
 
@@ -83,8 +89,8 @@ def fem_config(args) -> tuple[MeshSettings, Material, GraspCache]:
         kw["E"] = args.young
     material = Material(sealed_air=bool(args.sealed_air), **kw)
     cache = GraspCache(args.cache_dir, enabled=not args.no_cache)
-    if getattr(args, "workers", None) is not None and args.workers < 1:
-        raise InputError(f"--workers must be ≥ 1, got {args.workers}")
+    if getattr(args, "workers", None) is not None and not 1 <= args.workers <= MAX_WORKERS:
+        raise InputError(f"--workers must be between 1 and {MAX_WORKERS}, got {args.workers}")
     return settings, material, cache
 
 

@@ -37,11 +37,14 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     gripper = gripper_arg(args.gripper)
     families = families_arg(args.families)
-    if not (math.isfinite(args.max_squeeze) and args.max_squeeze >= 0):
-        raise InputError(f"--max-squeeze must be ≥ 0 mm (0: no limit), got {args.max_squeeze}")
+    if not (math.isfinite(args.max_squeeze) and 0 <= args.max_squeeze < 50):
+        raise InputError(f"--max-squeeze must be between 0 mm (no limit) and 50 mm (the cube's side), "
+                         f"got {args.max_squeeze}")
+    session.check_output_path(args.out, "--out")  # before any computing
+    session.check_output_path(args.table, "--table")
     settings, material, cache = fem_config(args)
-    if args.top < 1:
-        raise InputError(f"--top must be ≥ 1, got {args.top}")
+    if not 1 <= args.top <= 1000:
+        raise InputError(f"--top must be between 1 and 1000, got {args.top}")
     if missing := missing_fem_modules():
         say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
         return EXIT_FAILURE

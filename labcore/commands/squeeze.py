@@ -12,12 +12,15 @@ from rich.table import Table
 from sim.fem import ConvergenceError
 from sim.simulator import FemSimulator
 
-from .. import recording
+from .. import recording, session
 from ..errors import InputError
 from ..geometry import HALF_SIDE, parse_cavity
 from .console import EXIT_FAILURE, EXIT_OK, err_console, say
 from .options import add_fem_arguments, fem_config, gripper_arg, group_arg, missing_fem_modules
 
+
+#: a jaw force bound: the 50 mm cube is squeezed to a few mm at 50 N (F_MAX is 7.5 N)
+MAX_FORCE_N = 50.0
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("squeeze", help="one FEM grasp: force at a depth or depths at a force",
@@ -43,8 +46,8 @@ def _load(args) -> tuple[str, float]:
         if not (math.isfinite(args.depth) and 0 < args.depth < HALF_SIDE):
             raise InputError(f"--depth is the depth per jaw in mm and must be in (0, {HALF_SIDE:g}), got {args.depth}")
         return "squeeze", 2.0 * args.depth
-    if not (math.isfinite(args.force) and args.force > 0):
-        raise InputError(f"--force must be a positive jaw force in N, got {args.force}")
+    if not (math.isfinite(args.force) and 0 < args.force <= MAX_FORCE_N):
+        raise InputError(f"--force must be a jaw force in (0, {MAX_FORCE_N:g}] N, got {args.force}")
     return "force", float(args.force)
 
 
@@ -78,6 +81,7 @@ def run(args) -> int:
     gripper, group = gripper_arg(args.gripper), group_arg(args.location)
     kind, value = _load(args)
     settings, material, cache = fem_config(args)
+    session.check_output_path(args.record, "--record")  # before the solve
     if missing := missing_fem_modules():
         say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
         return EXIT_FAILURE
