@@ -33,7 +33,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
-from .cache import GraspCache, GraspJob, GraspRecord, as_cache
+from .cache import Claim, GraspCache, GraspJob, GraspRecord, as_cache
 from .fem import ConvergenceError
 from .grasp import FORCE_RTOL, MAX_TOTAL_SQUEEZE_MM, ForceNotReached, GraspModel
 
@@ -209,6 +209,20 @@ def _lookup(task: GraspTask, cache: GraspCache) -> list:
     return [cache.get(j, need_fields=task.with_fields) for j in task.jobs()]
 
 
+def _claim(task: GraspTask, cache: GraspCache, wait: bool) -> list[Claim] | None:
+    """Claims on every key ``task`` would solve (sorted, so two processes claim in the same
+    order), or None (nothing held) when ``wait`` is False and another process holds one."""
+    claims = []
+    for job in sorted({j.key(): j for j in task.jobs()}.items()):
+        c = cache.acquire(job[1], wait=wait)
+        if c is None:
+            for held in claims:
+                held.release()
+            return None
+        claims.append(c)
+    return claims
+
+
 def _cost(task: GraspTask) -> float:
     """Rough relative cost, to start the slow grasps first (better load balance)."""
     fam = getattr(task.cavity, "family", "none")
@@ -224,18 +238,23 @@ def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, pro
     ``scheduler``: None (local processes), a Dask scheduler address, or a ``distributed.Client``.
     ``workers``: local processes (default ``os.cpu_count()``; 1 runs in this process).
     ``progress(done, total, label)``: called as grasps finish (see ``Progress``).
+
+    Every grasp to solve is claimed first (``GraspCache.acquire``). A task with a grasp that
+    another process is solving waits until the rest are done, then for that claim, and is
+    looked up again: normally a hit; if the other process failed or died, it is solved here.
     """
     t0 = time.perf_counter()
     tasks = list(tasks)
     cache = as_cache(cache)
     outcomes, pending = _split_cached(tasks, cache)
-    n_cached = len(tasks) - len(pending)
     counter = _Counter(progress, len(tasks))
-    if n_cached:
-        counter.cached(n_cached)
+    if len(tasks) > len(pending):
+        counter.cached(len(tasks) - len(pending))
+    claims: dict[int, list[Claim]] = {}
 
     def finish(i: int, sub: GraspTask, known: list, out: TaskOutcome) -> None:
-        """Store the new records in the cache (in this process) and merge them with the known ones."""
+        """Store the new records in the cache (in this process), release their claims and
+        merge them with the known ones."""
         it = iter(zip(sub.jobs(), out.records))
         merged = []
         for r in known:
@@ -246,12 +265,52 @@ def run_batch(tasks, cache=True, scheduler=None, workers: int | None = None, pro
             if rec is not None:
                 cache.put(job, rec)
             merged.append(rec)
+        for c in claims.pop(i, ()):  # stored: a process waiting for these grasps finds them now
+            c.release()
         outcomes[i] = TaskOutcome(tasks[i], merged, out.error, cached=False, seconds=out.seconds)
         counter.advance(tasks[i].describe() + (" — FAILED" if out.error else ""))
 
-    order = sorted(pending, key=lambda p: -_cost(p[1]))
-    backend = _dispatch(order, scheduler, workers, finish, rtol) if pending else "cache"
-    return BatchResult(outcomes, time.perf_counter() - t0, len(pending), n_cached, backend, cache.stats())
+    ready, busy = [], []
+    for p in sorted(pending, key=lambda p: -_cost(p[1])):
+        held = _claim(p[1], cache, wait=False)
+        if held is None:
+            busy.append(p)
+        else:
+            claims[p[0]] = held
+            ready.append(p)
+    try:
+        backend = _dispatch(ready, scheduler, workers, finish, rtol) if ready else "cache"
+        for i, sub, known in busy:  # solved by another process meanwhile, unless it failed
+            backend = _after_the_other_process(i, sub, known, tasks, cache, claims, outcomes, counter,
+                                               finish, rtol, backend)
+    finally:
+        for held in claims.values():
+            for c in held:
+                c.release()
+    solved = sum(1 for o in outcomes if not o.cached)
+    return BatchResult(outcomes, time.perf_counter() - t0, solved, len(tasks) - solved, backend, cache.stats())
+
+
+def _after_the_other_process(i, sub, known, tasks, cache, claims, outcomes, counter, finish, rtol, backend) -> str:
+    """Wait for the claims on task ``i``'s grasps, look them up again, and solve (here, at
+    once, while holding the claims) whatever the other process did not store."""
+    claims[i] = _claim(sub, cache, wait=True)
+    recs = [r if r is not None else cache.get(j, need_fields=tasks[i].with_fields)
+            for r, j in zip(known, tasks[i].jobs())]
+    if all(r is not None for r in recs):
+        for c in claims.pop(i):
+            c.release()
+        outcomes[i] = TaskOutcome(tasks[i], recs, cached=True)
+        counter.advance(tasks[i].describe() + " (solved by another process)")
+        return backend
+    sub = _missing(tasks[i], recs)
+    finish(i, sub, recs, run_task(sub, rtol))
+    return "serial" if backend == "cache" else backend
+
+
+def _missing(task: GraspTask, recs: list) -> GraspTask:
+    """``task`` reduced to the loads without a record."""
+    return replace(task, loads=tuple(load for load, r in zip(task.loads, recs) if r is None))
 
 
 def _split_cached(tasks: list[GraspTask], cache: GraspCache):
@@ -264,8 +323,7 @@ def _split_cached(tasks: list[GraspTask], cache: GraspCache):
         if all(r is not None for r in recs):
             outcomes[i] = TaskOutcome(t, recs, cached=True)
         else:
-            missing = tuple(load for load, r in zip(t.loads, recs) if r is None)
-            pending.append((i, replace(t, loads=missing), recs))
+            pending.append((i, _missing(t, recs), recs))
     return outcomes, pending
 
 

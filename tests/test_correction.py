@@ -30,15 +30,20 @@ def measured(truth, gripper=G20):
     """Depths at F_MAX that the stand-in simulator gives for the true cavity."""
     locs = [loc for g in CENTER_GROUPS for loc in g.locations()]
     base = analytic_baseline(locs, gripper)
-    k = SIM.stiffness_n_per_mm
     obs = []
     for g in CENTER_GROUPS:
         f_unit = SIM.force_at_squeeze(truth, gripper, g, 1.0)  # N per mm of squeeze
         f_ref = SIM.force_at_squeeze(NoCavity(), gripper, g, 1.0)
         depth = base[g.locations()[0]] * f_ref / f_unit  # same force as the homogeneous at baseline
         obs += [Observation(loc, depth, base[loc]) for loc in g.locations()]
-    assert k > 0
     return obs
+
+
+def test_the_measured_helper_is_the_baseline_for_a_homogeneous_cube_and_deeper_with_a_cavity():
+    full = measured(NoCavity())
+    assert all(o.depth_mm == pytest.approx(o.baseline_mm, rel=1e-12) for o in full)
+    hollow = measured(Sphere(15.0))
+    assert all(h.depth_mm > f.depth_mm * 1.01 for h, f in zip(hollow, full))
 
 
 def test_correction_moves_an_oversized_estimate_toward_the_truth():
