@@ -19,7 +19,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-import browser_support as bs
+from tests import browser_support as bs
 from labcore import guided_session as wf
 from labcore.geometry import parse_cavity
 from labcore.selection import select_minimal_set
