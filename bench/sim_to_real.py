@@ -1,20 +1,17 @@
-"""Sim-to-real: FEM jaw depths at F_MAX = 7.5 N against the measured G20 depths (method.md §9).
+"""Sim-to-real: the calibrated measurement model against the measured G20 depths (issue 11).
 
-For the five reference cubes and the centred grasps X, Y, Z (both jaws), the FEM depth at
-7.5 N per jaw beside the measured median, under four physics variants:
+The honest protocol: the measurement model (labcore.measurement_model: FEM depth at the
+applied force for a fitted E, + offset δ₀, sealed air on/off) is calibrated on M_full and
+M_sphere only, then predicts M_cuboid, M_cube and M_pyramid, which it never saw. Beside it,
+the same model calibrated on all five cubes (in-sample). Four variants: plain (E only),
++air (E, sealed air), +offset (E, δ₀), +both; and the nominal model (E = 0.25 MPa, no
+offset) for reference.
 
-  (a) E = 0.25 MPa, as given (method.md §1)
-  (b) E calibrated on M_full alone: the one E at which the homogeneous FEM depth at 7.5 N
-      is the measured 1.30 mm. At a fixed squeeze the Neo-Hookean stresses scale with E
-      (μ and K both ∝ E at fixed ν), so F(s; E) = (E/E0)·F(s; E0) and a secant on E
-      converges in one step; the bench runs the secant and checks it.
-  (c) E = 0.25 MPa with the cavity's air sealed (isothermal ideal gas p·V = p0·V0)
-  (d) calibrated E with sealed air (M_full has no cavity: the calibration is unchanged)
+Printed: per cube and axis, the RMS relative error of its two jaws for every variant,
+held-out beside in-sample; the overall held-out RMS on the jaws other than the pyramid's ±Y
+pair (goal ≤ 15 %), and that pair on its own. Nothing is tuned per cube.
 
-Prints the tables, the relative errors, and how much of the (a) gap each variant closes.
-Nothing is tuned per cube: the gap that remains is the model's.
-
-    python bench/sim_to_real.py [--mesh-scale 1] [--no-cache] [--workers N] [--json out.json]
+    python bench/sim_to_real.py [--no-air] [--workers N] [--mesh-scale 1] [--json out.json]
 """
 
 from __future__ import annotations
@@ -27,182 +24,107 @@ import time
 
 import numpy as np
 
-from labcore.data import load_measurements, median_depths
-from labcore.geometry import REFERENCE_CUBES
-from labcore.locations import parse_group
-from sim.baseline import Hypothesis, plan_baseline
-from sim.batch import GraspTask, run_batch
-from sim.cache import GraspCache
-from sim.fem import Material
+from labcore.calibrate_command import calibration_jaws
+from labcore.data import load_measurements, load_samples, median_depths
+from labcore.measurement_model import NOMINAL, VARIANTS, fit_variant, predict
 from sim.mesh import MeshSettings
 
 CUBES = ["M_full", "M_sphere", "M_cuboid", "M_cube", "M_pyramid"]
+CALIBRATE_ON = ["M_full", "M_sphere"]
 AXES = "XYZ"
-F_MAX = 7.5
-E0 = 0.25
 
 
-def measured() -> dict:
-    """(cube, axis) -> (depth −, depth +) from the built-in G20 example."""
-    med = median_depths(load_measurements())
-    med = med[med["gripper"] == "G20"]
-    d = {(r.sample, r.location): r.depth_mm for r in med.itertuples()}
-    return {(c, a): (d[(c, f"-{a}:center")], d[(c, f"+{a}:center")]) for c in CUBES for a in AXES}
+def rms(v) -> float:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    return float(np.sqrt(np.mean(v**2))) if v.size else math.nan
 
 
-def calibrate_e(settings, cache, target_depth: float, log) -> tuple[float, list]:
-    """Secant on E: the homogeneous depth per jaw at F_MAX equals ``target_depth``.
-
-    F is imposed through the squeeze: at the target squeeze 2·target_depth, find E with
-    F(E) = F_MAX; F is linear in E (exactly, without sealed air), so the secant through the
-    origin lands on it in one step and the second solve only confirms it."""
-    hist = []
-    e = E0
-    for _ in range(4):
-        task = GraspTask(REFERENCE_CUBES["M_full"].cavity, "G20", "X:center", (("squeeze", 2 * target_depth),),
-                         settings, Material(E=e))
-        (o,) = run_batch([task], cache=cache, workers=1).outcomes
-        if not o.ok:
-            raise RuntimeError(f"calibration solve failed: {o.error}")
-        f = o.records[0].force_n
-        hist.append((e, f))
-        log(f"  E = {e:.5f} MPa: homogeneous force at {target_depth:.3f} mm per jaw = {f:.4f} N")
-        if abs(f - F_MAX) < 1e-4 * F_MAX:
-            break
-        if len(hist) == 1:
-            e = e * F_MAX / f  # secant through the origin (F ∝ E)
-        else:
-            (e1, f1), (e2, f2) = hist[-2:]
-            e = e2 + (F_MAX - f2) * (e2 - e1) / (f2 - f1)
-    return e, hist
+def is_pyramid_y(j) -> bool:
+    return j.sample == "M_pyramid" and j.location[1] == "Y"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--mesh-scale", type=float, default=1.0)
-    ap.add_argument("--no-cache", action="store_true")
+    ap.add_argument("--no-air", action="store_true", help="skip the sealed-air variants")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--mesh-scale", type=float, default=1.0)
     ap.add_argument("--json", help="write all numbers here")
-    ap.add_argument("--max-squeeze", type=float, default=30.0,
-                    help="squeeze limit (mm, total) of the force search; beyond it the depth is extrapolated "
-                         "along the secant and marked * (default 30: 15 mm per jaw; 0: no limit)")
     args = ap.parse_args(argv)
-    settings = MeshSettings().scaled(args.mesh_scale)
-    cache = GraspCache(enabled=not args.no_cache)
-    meas = measured()
-    t_start = time.perf_counter()
-    print(f"mesh scale {args.mesh_scale}, cache {cache.root if cache.enabled else 'off'}", flush=True)
-
-    print("(b) calibrating E on M_full (measured 1.30 mm per jaw at 7.5 N):", flush=True)
-    e_cal, hist = calibrate_e(settings, cache, meas[("M_full", "X")][1], print)
-    print(f"  → E = {e_cal:.4f} MPa ({e_cal / E0:.3f} × the nominal {E0})", flush=True)
-
-    variants = {
-        "a: E=0.25": Material(E=E0),
-        f"b: E={e_cal:.3f}": Material(E=e_cal),
-        "c: E=0.25+air": Material(E=E0, sealed_air=True),
-        f"d: E={e_cal:.3f}+air": Material(E=e_cal, sealed_air=True),
-    }
-    hyps = [Hypothesis(c, REFERENCE_CUBES[c].cavity.family, REFERENCE_CUBES[c].cavity) for c in CUBES]
-    groups = [parse_group(f"{a}:center") for a in AXES]
-    plan = plan_baseline(hyps, groups)  # symmetry: 7 unique grasps per variant instead of 15
-    tasks, index = [], {}
-    for name, mat in variants.items():
-        for k, (cav, g) in enumerate(plan.solves):
-            index[(name, k)] = len(tasks)
-            tasks.append(GraspTask(cav, "G20", g.name, (("force", F_MAX),), settings, mat,
-                                   label=f"{name} {cav} {g.name}", max_squeeze_mm=args.max_squeeze or None))
-    print(f"{len(tasks)} force-controlled grasps ({plan.n_unique} per variant after symmetry)", flush=True)
-    res = run_batch(tasks, cache=cache, workers=args.workers, progress=True, description="sim-to-real")
-    print(f"solved {res.solved_tasks}, from cache {res.cached_tasks}, {res.seconds:.1f} s [{res.backend}]")
-
-    # expand to (cube, axis) -> (d−, d+), mapping through the symmetry plan
-    fem: dict = {}
-    extrapolated = set()
-    failures = {}
-    for name in variants:
-        for e in plan.entries:
-            o = res.outcomes[index[(name, e.solve)]]
-            axis = e.group[0]
-            if not o.ok:
-                fem[(name, e.hypothesis, axis)] = (math.nan, math.nan)
-                failures[(name, e.hypothesis, axis)] = o.error
-                continue
-            r = o.records[0]
-            if r.extrapolated:
-                extrapolated.add((name, e.hypothesis, axis))
-            dp, dm = (r.depth_minus_mm, r.depth_plus_mm) if e.swapped else (r.depth_plus_mm, r.depth_minus_mm)
-            fem[(name, e.hypothesis, axis)] = (dm, dp)
-
-    names = list(variants)
-    print()
-    head = f"{'cube':10} {'axis':4} {'measured −/+':>13} " + " ".join(f"{n:>21}" for n in names)
-    print("FEM depth per jaw at 7.5 N (mm), − jaw / + jaw; relative error vs measured in brackets")
-    limit = f" or the {args.max_squeeze:g} mm squeeze limit" if args.max_squeeze else ""
-    print(f"(* = 7.5 N lies beyond the stable range{limit}: depth extrapolated along the secant)")
-    print(head)
-    print("-" * len(head))
-    rel = {n: [] for n in names}
-    rel_cube = {(n, c): [] for n in names for c in CUBES}
+    t0 = time.perf_counter()
+    medians = median_depths(load_measurements())
+    truth = {s: i.cavity for s, i in load_samples().items()}
+    jaws = calibration_jaws(medians, {c: truth[c] for c in CUBES}, "G20", MeshSettings().scaled(args.mesh_scale),
+                            air=not args.no_air, workers=args.workers, progress=True)
+    train = [j for j in jaws if j.sample in CALIBRATE_ON]
+    variants = [v for v in VARIANTS if not (args.no_air and VARIANTS[v][0])]
+    meas = np.array([j.depth_mm for j in jaws])
+    errors, models = {}, {}
+    pred, _ = predict(jaws, NOMINAL)
+    errors["nominal"] = {"held-out": (pred - meas) / meas}
+    models["nominal"] = {"held-out": NOMINAL.to_dict()}
+    for v in variants:
+        errors[v], models[v] = {}, {}
+        for name, subset in (("held-out", train), ("in-sample", jaws)):
+            fit = fit_variant(subset, v)
+            pred, _ = predict(jaws, fit.model)
+            errors[v][name] = (pred - meas) / meas
+            models[v][name] = {**fit.model.to_dict(), "interval95": fit.interval95}
+    print(f"\ncalibrated on {' + '.join(CALIBRATE_ON)} (held-out) and on all five cubes (in-sample)")
+    for v in errors:
+        for name, m in models[v].items():
+            ci = m.get("interval95", {})
+            e_ci = ci.get("e_mpa")
+            print(f"  {v:8} {name:9}: E = {m['e_mpa']:.3f} MPa" + (f" [{e_ci[0]:.3f}, {e_ci[1]:.3f}]" if e_ci else "")
+                  + f", δ₀ = {m['offset_mm']:.3f} mm, sealed air {'on' if m['sealed_air'] else 'off'}")
+    print("\nRMS relative error of the two jaws, per cube and axis: held-out / in-sample (* = calibration cube)")
+    print(f"{'cube':10} {'axis':4} " + " ".join(f"{v:>15}" for v in errors))
+    per = {}
     for c in CUBES:
         for a in AXES:
-            mm, mp = meas[(c, a)]
+            idx = [k for k, j in enumerate(jaws) if j.sample == c and j.location[1] == a]
             cells = []
-            for n in names:
-                dm, dp = fem[(n, c, a)]
-                em, ep = (dm - mm) / mm, (dp - mp) / mp
-                rel[n] += [em, ep]
-                rel_cube[(n, c)] += [em, ep]
-                star = "*" if (n, c, a) in extrapolated else " "
-                cells.append(f"{dm:5.2f}/{dp:5.2f}{star}({100 * (em + ep) / 2:+5.0f}%)")
-            print(f"{c:10} {a:4} {mm:6.2f}/{mp:5.2f}  " + " ".join(f"{x:>21}" for x in cells))
-    print()
-
-    def rms(v):
-        v = np.asarray(v, float)
-        v = v[np.isfinite(v)]
-        return float(np.sqrt(np.mean(v**2))) if v.size else math.nan
-
-    print("RMS relative depth error per cube (and over all 30 jaws):")
-    print(f"{'':10} " + " ".join(f"{n:>16}" for n in names))
-    for c in CUBES:
-        print(f"{c:10} " + " ".join(f"{100 * rms(rel_cube[(n, c)]):15.1f}%" for n in names))
-    print(f"{'all':10} " + " ".join(f"{100 * rms(rel[n]):15.1f}%" for n in names))
-    n_ext = {n: 2 * sum(1 for k in extrapolated if k[0] == n) for n in names}
-    print(f"{'(extrap.)':10} " + " ".join(f"{n_ext[n]:>10d} jaws" for n in names)
-          + "   <- jaws with extrapolated depths (*), included above")
-    print()
-    base = rms(rel[names[0]])
-    print("How much of the (a) gap each variant closes (1 − RMS/RMS_a, all jaws; per cube in brackets):")
-    summary = {}
-    for n in names[1:]:
-        closed = 1 - rms(rel[n]) / base
-        per = {}
-        for c in CUBES:
-            ref = rms(rel_cube[(names[0], c)])
-            per[c] = 1 - rms(rel_cube[(n, c)]) / ref if ref else 0.0
-        summary[n] = {"closed": closed, "per_cube": per}
-        print(f"  {n:16} {100 * closed:+6.1f}%   (" + ", ".join(f"{c} {100 * v:+.0f}%" for c, v in per.items()) + ")")
-    print()
-    # signed mean errors: stiffer (−) or softer (+) than measured
-    print("Signed mean relative error per cube (− = FEM too stiff, + = FEM too soft):")
-    for c in CUBES:
-        print(f"  {c:10} " + "  ".join(f"{n}: {100 * np.nanmean(rel_cube[(n, c)]):+6.1f}%" for n in names))
-    if failures:
-        print(f"\n{len(failures)} grasp(s) failed:")
-        for k, v in failures.items():
-            print(f"  {k}: {v}")
-    print(f"\ntotal {time.perf_counter() - t_start:.1f} s")
+            for v in errors:
+                ho = rms(errors[v]["held-out"][idx])
+                ins = rms(errors[v]["in-sample"][idx]) if "in-sample" in errors[v] else math.nan
+                per[f"{c}/{a}/{v}"] = {"held_out": ho, "in_sample": ins}
+                cells.append(f"{100 * ho:6.1f}/{100 * ins:5.1f}%" if math.isfinite(ins) else f"{100 * ho:6.1f}%      ")
+            star = "*" if c in CALIBRATE_ON else " "
+            print(f"{c + star:10} {a:4} " + " ".join(f"{x:>15}" for x in cells))
+    summary = _summary(jaws, errors)
+    print("\nRMS over jaws:                       " + " ".join(f"{v:>15}" for v in errors))
+    for label, rows in summary.items():
+        print(f"  {label:34} " + " ".join(f"{_fmt(rows[v])}" for v in errors))
+    print(f"\ngoal: held-out RMS ≤ 15 % on the held-out jaws other than the pyramid's ±Y pair; "
+          f"best variant: {min(variants, key=lambda v: summary['held-out cubes, w/o pyramid ±Y'][v][0]):s}")
+    print(f"total {time.perf_counter() - t0:.1f} s")
     if args.json:
-        out = {"e_calibrated_mpa": e_cal, "calibration": hist, "mesh_scale": args.mesh_scale,
-               "measured": {f"{c}/{a}": v for (c, a), v in meas.items()},
-               "fem": {f"{n}/{c}/{a}": v for (n, c, a), v in fem.items()},
-               "rms_rel_error": {n: rms(rel[n]) for n in names}, "gap_closed": summary,
-               "failures": {"/".join(k): v for k, v in failures.items()},
-               "extrapolated": ["/".join(k) for k in sorted(extrapolated)]}
+        out = {"calibrate_on": CALIBRATE_ON, "models": models, "per_cube_axis": per,
+               "summary": {k: {v: list(x) for v, x in d.items()} for k, d in summary.items()},
+               "jaws": [{"sample": j.sample, "location": j.location, "measured_mm": j.depth_mm,
+                         **{f"{v}/{n}": float(e[k]) for v in errors for n, e in errors[v].items()}}
+                        for k, j in enumerate(jaws)]}
         with open(args.json, "w") as f:
-            json.dump(out, f, indent=1, allow_nan=True)
-    return 1 if failures else 0
+            json.dump(out, f, indent=1)
+    return 0
+
+
+def _summary(jaws, errors) -> dict:
+    held = [k for k, j in enumerate(jaws) if j.sample not in CALIBRATE_ON]
+    sets = {
+        "held-out cubes, w/o pyramid ±Y": [k for k in held if not is_pyramid_y(jaws[k])],
+        "pyramid ±Y pair alone": [k for k, j in enumerate(jaws) if is_pyramid_y(j)],
+        "all 30 jaws": list(range(len(jaws))),
+        "all, w/o pyramid ±Y (28 jaws)": [k for k, j in enumerate(jaws) if not is_pyramid_y(j)],
+    }
+    return {label: {v: (rms(errors[v]["held-out"][idx]),
+                        rms(errors[v]["in-sample"][idx]) if "in-sample" in errors[v] else math.nan)
+                    for v in errors} for label, idx in sets.items()}
+
+
+def _fmt(x) -> str:
+    ho, ins = x
+    return f"{100 * ho:6.1f}/{100 * ins:5.1f}%" if math.isfinite(ins) else f"{100 * ho:6.1f}%      "
 
 
 if __name__ == "__main__":

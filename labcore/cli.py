@@ -219,14 +219,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_estimation_arguments(p)
     p.set_defaults(func=cmd_estimate)
     try:
-        from . import sim_commands
+        from . import calibrate_command, sim_commands
     except ImportError as exc:  # the FEM commands need sim/ (gmsh, felupe)
         sim_commands = None
         _missing = str(exc)
     if sim_commands is not None:
         sim_commands.register(sub)
+        calibrate_command.add_parser(sub)
     else:
-        for name in ("squeeze", "select", "correct"):
+        for name in ("squeeze", "select", "correct", "calibrate"):
             q = sub.add_parser(name, help=f"(unavailable: {_missing})")
             q.set_defaults(func=lambda a, m=_missing: _unavailable(m))
     return parser

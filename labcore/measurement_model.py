@@ -1,0 +1,294 @@
+"""The measurement model: what a bench reads when the FEM cube is squeezed (issue 11).
+
+    depth_meas = depth_FEM(θ; E, at the applied force F) + δ₀ + c·F
+
+- E (MPa): fitted, not assumed. With ν fixed the FEM force at a given squeeze is ∝ E, so
+  the FEM depth at force F for modulus E is the E0-curve read at F·E0/E (``sim.response``).
+- δ₀ (mm): a depth that is the same on every cube — servo yield, finger bending, the
+  joint-to-gap mapping, the first-contact error (the paper computes depth from joint states).
+- c (mm/N): a series compliance, identifiable only when the data hold several forces.
+- sealed air: on or off, chosen by the data (BIC over the variants), since the cast cubes'
+  cavities may or may not be sealed.
+
+The fit is a robust (Huber) least squares on relative residuals r = (pred − meas)/meas, the
+same loss as stage 2; a jaw the model cannot explain is down-weighted and reported, never
+dropped by a rule. Intervals are from the Jacobian at the solution (Huber-weighted Gauss–
+Newton covariance, residual variance from the fit). This module is pure numpy/scipy: the FEM
+responses come in through the ``Response`` protocol (``sim.response.ResponseCurve`` meets it).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+from scipy.optimize import least_squares
+
+CALIBRATION_FORMAT = "cavitylab-calibration"
+CALIBRATION_VERSION = 1
+HUBER_SCALE = 0.15  # relative depth error where the loss turns linear (method.md §5's δ_e)
+#: [choice] floor of the relative residual scale behind the intervals: the noise of a median
+#: of ten readings (≈ 0.08 mm / √10 on 1.3 mm, method.md §9). Without it a model that fits
+#: two samples exactly (two parameters, two distinct depths) would claim zero-width intervals.
+NOISE_FLOOR = 0.025
+E_BOUNDS_MPA = (0.02, 5.0)
+Z95 = 1.959964
+
+
+class Response(Protocol):
+    """FEM depths of one grasp at a jaw force, for a modulus E."""
+
+    def depths_at(self, force_n, e_mpa: float):
+        """(depth₊, depth₋, extrapolated) in mm."""
+        ...
+
+
+@dataclass(frozen=True)
+class MeasurementModel:
+    """Calibrated bench: E, offset δ₀, series compliance c, sealed air on/off."""
+
+    e_mpa: float = 0.25
+    offset_mm: float = 0.0
+    compliance_mm_per_n: float = 0.0
+    sealed_air: bool = False
+    calibrated: bool = False  # False: nominal values, nothing fitted
+    #: relative spread of readings about the model (the calibration's residual scale): the
+    #: noise the estimates' intervals assume at least. 0.10 when uncalibrated [choice]
+    rel_sigma: float = 0.10
+
+    def measured_depth(self, fem_depth_mm, force_n):
+        """What the bench reads for an FEM depth at force ``force_n``."""
+        return np.asarray(fem_depth_mm) + self.offset_mm + self.compliance_mm_per_n * np.asarray(force_n)
+
+    def fem_depth(self, measured_depth_mm, force_n):
+        """The inverse: the FEM-side depth that a reading stands for."""
+        return np.asarray(measured_depth_mm) - self.offset_mm - self.compliance_mm_per_n * np.asarray(force_n)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MeasurementModel":
+        keys = {"e_mpa", "offset_mm", "compliance_mm_per_n", "sealed_air", "calibrated", "rel_sigma"}
+        unknown = set(d) - keys
+        if unknown:
+            raise ValueError(f"unknown measurement-model keys {sorted(unknown)}")
+        return cls(**d)
+
+
+NOMINAL = MeasurementModel()
+
+
+@dataclass(frozen=True)
+class CalibrationJaw:
+    """One measured jaw of a sample of known cavity, and the FEM response of its grasp."""
+
+    sample: str
+    gripper: str
+    location: str  # e.g. '+X:center'
+    force_n: float
+    depth_mm: float
+    response: Response  # of the whole grasp (both jaws)
+    sign: int  # +1: the response's depth₊, −1: depth₋
+    air_response: Response | None = None  # the same grasp with sealed air (None: no cavity)
+
+    def fem_depth(self, e_mpa: float, sealed_air: bool) -> tuple[float, bool]:
+        r = self.air_response if (sealed_air and self.air_response is not None) else self.response
+        dp, dm, flag = r.depths_at(self.force_n, e_mpa)
+        return float(dp if self.sign > 0 else dm), bool(np.any(flag))
+
+
+#: the model variants of the validation protocol: (sealed air, offset fitted)
+VARIANTS = {"plain": (False, False), "+air": (True, False), "+offset": (False, True), "+both": (True, True)}
+
+
+@dataclass
+class CalibrationFit:
+    """One fitted variant: the model, intervals, per-jaw residuals and the selection figures."""
+
+    variant: str
+    model: MeasurementModel
+    free: list[str]  # names of the fitted parameters
+    estimate: dict[str, float]
+    interval95: dict[str, tuple[float, float]]
+    std: dict[str, float]
+    residuals: list[dict]  # per jaw: sample, location, measured, predicted, rel_error, huber_weight
+    rms_rel: float
+    robust_cost: float
+    bic: float
+    n: int
+    success: bool = True
+    message: str = ""
+
+    def summary(self) -> dict:
+        return {"variant": self.variant, "model": self.model.to_dict(), "free": self.free,
+                "estimate": self.estimate, "interval95": {k: list(v) for k, v in self.interval95.items()},
+                "std": self.std, "rms_rel": self.rms_rel, "robust_cost": self.robust_cost, "bic": self.bic,
+                "n": self.n, "success": self.success, "message": self.message, "residuals": self.residuals}
+
+
+def predict(jaws: list[CalibrationJaw], model: MeasurementModel) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted readings (mm) and extrapolation flags of ``jaws`` under ``model``."""
+    out, flags = [], []
+    for j in jaws:
+        d, flag = j.fem_depth(model.e_mpa, model.sealed_air)
+        out.append(float(model.measured_depth(d, j.force_n)))
+        flags.append(flag)
+    return np.array(out), np.array(flags)
+
+
+def _huber_weights(r: np.ndarray, delta: float) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300))
+
+
+def _model_from(x: np.ndarray, free: list[str], base: MeasurementModel, rel_sigma: float | None = None) -> MeasurementModel:
+    vals = dict(zip(free, x))
+    return MeasurementModel(
+        e_mpa=float(math.exp(vals["log_e"])) if "log_e" in vals else base.e_mpa,
+        offset_mm=float(vals.get("offset_mm", base.offset_mm)),
+        compliance_mm_per_n=float(vals.get("compliance_mm_per_n", base.compliance_mm_per_n)),
+        sealed_air=base.sealed_air, calibrated=True,
+        rel_sigma=base.rel_sigma if rel_sigma is None else float(rel_sigma))
+
+
+def several_forces(jaws: list[CalibrationJaw]) -> bool:
+    """True when some jaw location was read at two or more forces (c is identifiable)."""
+    seen: dict[tuple, set] = {}
+    for j in jaws:
+        seen.setdefault((j.sample, j.gripper, j.location), set()).add(round(j.force_n, 6))
+    return any(len(v) > 1 for v in seen.values())
+
+
+def fit_variant(jaws: list[CalibrationJaw], variant: str = "+offset", huber_scale: float = HUBER_SCALE,
+                e_start_mpa: float = 0.5) -> CalibrationFit:
+    """Robust fit of one variant (``VARIANTS``) to ``jaws``; c is fitted when the data hold
+    several forces per location."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}: one of {', '.join(VARIANTS)}")
+    if not jaws:
+        raise ValueError("no calibration jaws")
+    air, with_offset = VARIANTS[variant]
+    if air and not any(j.air_response is not None for j in jaws):
+        raise ValueError("variant +air needs sealed-air responses for the cavity samples")
+    free = ["log_e"] + (["offset_mm"] if with_offset else []) + (["compliance_mm_per_n"] if several_forces(jaws) else [])
+    base = MeasurementModel(sealed_air=air)
+    meas = np.array([j.depth_mm for j in jaws])
+
+    def resid(x):
+        pred, _ = predict(jaws, _model_from(x, free, base))
+        return (pred - meas) / meas
+
+    x0 = np.array([math.log(e_start_mpa)] + [0.0] * (len(free) - 1))
+    lo = np.array([math.log(E_BOUNDS_MPA[0])] + [-np.inf] * (len(free) - 1))
+    hi = np.array([math.log(E_BOUNDS_MPA[1])] + [np.inf] * (len(free) - 1))
+    sol = least_squares(resid, x0, bounds=(lo, hi), loss="huber", f_scale=huber_scale, diff_step=1e-4)
+    r = resid(sol.x)
+    w = _huber_weights(r, huber_scale)
+    est, std, ci = _intervals(sol, r, w, free)
+    # the residual scale the estimates will assume: Huber-weighted, per degree of freedom
+    sigma = math.sqrt(float(np.sum(w * r**2)) / max(len(jaws) - len(free), 1))
+    model = _model_from(sol.x, free, base, rel_sigma=max(sigma, NOISE_FLOOR))
+    pred, flags = predict(jaws, model)
+    rows = [{"sample": j.sample, "gripper": j.gripper, "location": j.location, "force_n": j.force_n,
+             "measured_mm": float(m), "predicted_mm": float(p), "rel_error": float(e), "huber_weight": float(h),
+             "extrapolated": bool(f)} for j, m, p, e, h, f in zip(jaws, meas, pred, r, w, flags)]
+    n = len(jaws)
+    rss = float(np.sum(r**2))
+    bic = n * math.log(max(rss / n, NOISE_FLOOR**2)) + len(free) * math.log(n)  # log(0) guard: the noise
+    return CalibrationFit(variant, model, free, est, ci, std, rows, float(np.sqrt(np.mean(r**2))), float(sol.cost),
+                          bic, n, bool(sol.success), str(sol.message))
+
+
+def _intervals(sol, r, w, free):
+    """Estimates, standard deviations and 95 % intervals (E back-transformed from log E)."""
+    J = sol.jac
+    n, p = J.shape
+    dof = max(n - p, 1)
+    s2 = max(float(np.sum(w * r**2) / dof), NOISE_FLOOR**2)
+    try:
+        cov = s2 * np.linalg.inv(J.T @ (w[:, None] * J))
+    except np.linalg.LinAlgError:
+        cov = np.full((p, p), np.nan)
+    est, std, ci = {}, {}, {}
+    for k, name in enumerate(free):
+        sd = float(math.sqrt(cov[k, k])) if cov[k, k] >= 0 else math.nan
+        x = float(sol.x[k])
+        if name == "log_e":
+            est["e_mpa"] = math.exp(x)
+            std["e_mpa"] = math.exp(x) * sd
+            ci["e_mpa"] = (math.exp(x - Z95 * sd), math.exp(x + Z95 * sd))
+        else:
+            est[name], std[name], ci[name] = x, sd, (x - Z95 * sd, x + Z95 * sd)
+    return est, std, ci
+
+
+def fit_all(jaws: list[CalibrationJaw], variants=None, huber_scale: float = HUBER_SCALE) -> dict[str, CalibrationFit]:
+    """Every variant that the data allow (no sealed-air responses: the air variants are skipped)."""
+    has_air = any(j.air_response is not None for j in jaws)
+    names = [v for v in (variants or VARIANTS) if has_air or not VARIANTS[v][0]]
+    return {v: fit_variant(jaws, v, huber_scale) for v in names}
+
+
+def select_variant(fits: dict[str, CalibrationFit]) -> CalibrationFit:
+    """The variant with the lowest BIC: sealed air and δ₀ are on when the data pay for them."""
+    return min(fits.values(), key=lambda f: (f.bic, len(f.free)))
+
+
+# -- the calibration file -------------------------------------------------------------------
+@dataclass
+class Calibration:
+    """What ``calibrate model`` writes: one model per gripper, with how it was obtained."""
+
+    models: dict[str, MeasurementModel]  # gripper -> model
+    fits: dict[str, dict] = field(default_factory=dict)  # gripper -> {variant: summary}
+    selected: dict[str, str] = field(default_factory=dict)  # gripper -> variant
+    samples: list[str] = field(default_factory=list)
+    engine: str = ""  # FEM engine digest the responses came from
+    mesh: dict = field(default_factory=dict)
+    source: str = ""
+
+    def model_for(self, gripper: str) -> MeasurementModel:
+        if gripper not in self.models:
+            raise KeyError(f"the calibration has no model for gripper {gripper} (it has {', '.join(self.models)}); "
+                           f"run `python -m labcore calibrate model DATA` on readings taken with {gripper}")
+        return self.models[gripper]
+
+    def to_dict(self) -> dict:
+        return {"format": CALIBRATION_FORMAT, "version": CALIBRATION_VERSION, "engine": self.engine,
+                "mesh": self.mesh, "source": self.source, "samples": self.samples,
+                "models": {g: m.to_dict() for g, m in self.models.items()}, "selected": self.selected,
+                "fits": self.fits}
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "calibration") -> "Calibration":
+        if d.get("format") != CALIBRATION_FORMAT:
+            raise ValueError(f"{where}: not a cavitylab calibration file (format {d.get('format')!r})")
+        if d.get("version") != CALIBRATION_VERSION:
+            raise ValueError(f"{where}: calibration version {d.get('version')!r}, this cavitylab reads "
+                             f"{CALIBRATION_VERSION}; recalibrate with `python -m labcore calibrate model`")
+        try:
+            models = {g: MeasurementModel.from_dict(m) for g, m in d["models"].items()}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: bad 'models' entry: {exc}") from exc
+        return cls(models, d.get("fits", {}), d.get("selected", {}), list(d.get("samples", [])),
+                   d.get("engine", ""), d.get("mesh", {}), d.get("source", ""))
+
+    def save(self, path: str | os.PathLike) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=1, allow_nan=False))
+
+
+def load_calibration(path: str | os.PathLike) -> Calibration:
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"calibration file {p} not found") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{p}: not valid JSON ({exc})") from exc
+    return Calibration.from_dict(d, str(p))

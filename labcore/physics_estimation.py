@@ -1,0 +1,361 @@
+"""Stage 2 on the physics: families and sizes from measured depths through the FEM surrogate.
+
+For every family, θ is fitted so that the calibrated measurement model of the FEM response,
+
+    reading_i(θ) = depth_FEM,i(θ; E, F_i) + δ₀ + c·F_i      (labcore.measurement_model)
+
+matches the measured depths, with the robust (Huber) loss of method.md §5 on relative
+residuals r_i = (reading_i − d_i)/d_i. The FEM depths come from the surrogate table
+(``labcore.surrogate``). Unlike the influence model there is no free amplitude ψ: a 5 mm flat
+wall under a whole jaw and 5 mm only under its centre read differently, as on the bench.
+
+Selection: BIC_m = n·log(RSS_m/n) + q_m·log n, with RSS/n floored at the squared relative
+noise of the calibrated model; family probabilities are BIC weights exp(−BIC/2), normalised.
+Intervals per dimension: the Huber-weighted Gauss–Newton covariance s²(JᵀWJ)⁻¹ at the
+solution, with s² the fit's residual variance but never below the calibrated model's, so a
+perfect fit of six numbers does not claim a perfect cavity (checked against a bootstrap in
+bench/physics_estimate.py).
+
+Degenerate fits (a dimension at the 0.5 mm minimum: no cavity of that family explains the
+data) are flagged and cannot be selected; a fit at the wall bound is flagged ``at_bound``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
+                       Pyramid, Sphere)
+from .locations import F_MAX, Gripper
+from .measurement_model import MeasurementModel
+from .surrogate import SurrogateTable
+
+Z95 = 1.959964
+UPPER = HALF_SIDE - W_MIN
+PHYSICS_FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
+
+
+@dataclass(frozen=True)
+class PhysicsSettings:
+    huber_scale: float = 0.15  # relative depth error where the loss turns linear (method.md δ_e)
+    noise_floor: float = 0.025  # RSS/n floor (relative), the log(0) guard of the BIC
+    families: tuple[str, ...] = PHYSICS_FAMILIES
+    grid_points: int = 9  # per dimension of the coarse search that seeds the local fits
+    starts: int = 2  # local fits per family, from the best distinct coarse points
+    degenerate_mm: float = MIN_HALF + 0.25  # a half-length this small: the family is degenerate
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class PhysicsFit:
+    family: str
+    cavity: Cavity
+    theta: np.ndarray
+    rss: float
+    robust_cost: float
+    bic: float
+    n: int
+    q: int
+    residuals: dict[str, float]  # relative, per location
+    predicted_mm: dict[str, float]
+    huber_weights: dict[str, float]
+    std: dict[str, float]  # per parameter (half-lengths, mm)
+    interval95: dict[str, tuple[float, float]]
+    extrapolated: bool = False
+    degenerate: bool = False
+    at_bound: list[str] = field(default_factory=list)
+    probability: float = 0.0
+
+    def summary(self) -> dict:
+        return {"family": self.family, "cavity": str(self.cavity), "rss": self.rss, "bic": self.bic, "q": self.q,
+                "probability": self.probability, "std": self.std,
+                "interval95": {k: list(v) for k, v in self.interval95.items()}, "extrapolated": self.extrapolated,
+                "degenerate": self.degenerate, "at_bound": self.at_bound, "residuals": self.residuals,
+                "huber_weights": self.huber_weights}
+
+
+@dataclass
+class PhysicsResult:
+    observations: list
+    fits: dict[str, PhysicsFit]
+    model: MeasurementModel
+    warnings: list[str] = field(default_factory=list)
+    pyramid_fits: dict[str, PhysicsFit] = field(default_factory=dict)  # per orientation, '+Y' …
+
+    @property
+    def best(self) -> PhysicsFit:
+        ok = [f for f in self.fits.values() if not f.degenerate] or list(self.fits.values())
+        return min(ok, key=lambda f: (f.bic, PHYSICS_FAMILIES.index(f.family) if f.family in PHYSICS_FAMILIES else 9))
+
+    def bic_by_family(self) -> dict[str, float]:
+        return {k: f.bic for k, f in self.fits.items()}
+
+    def probabilities(self) -> dict[str, float]:
+        return {k: f.probability for k, f in self.fits.items()}
+
+
+# -- families on the surrogate's coordinates ------------------------------------------------
+@dataclass(frozen=True)
+class FamilySpec:
+    """How one family (or one pyramid orientation) is fitted through the table.
+
+    θ are the fitted parameters (mm), with box bounds; ``table_family`` and ``to_table`` map
+    θ to the table's coordinates; ``view(group)`` maps a measured grasp to the table's
+    grasp and jaw-sign flip; ``report`` gives the reported dimensions as a linear map of θ
+    (for their intervals)."""
+
+    family: str
+    params: tuple[str, ...]
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    table_family: str
+    axis: int = 1  # pyramid orientation
+    sign: int = 1
+
+    @property
+    def name(self) -> str:
+        return self.family if self.family != "pyramid" else f"pyramid{'+' if self.sign > 0 else '-'}{'XYZ'[self.axis]}"
+
+    def to_table(self, theta: np.ndarray) -> np.ndarray:
+        if self.family == "sphere":
+            return theta[:, :1]
+        if self.family == "cube":
+            return np.stack([theta[:, 0], theta[:, 0], theta[:, 1]], axis=1)
+        return theta  # cuboid (ax, ay, az); pyramid (b, t_base, t_apex)
+
+    def view(self, group: str, jaw_sign: int) -> tuple[str, int]:
+        if self.family != "pyramid":
+            return group, jaw_sign
+        if not group.endswith(":center"):
+            raise ValueError(f"the pyramid surrogate covers the centred grasps only, not {group}")
+        if "XYZ".index(group[0]) == self.axis:
+            return "Y:center", jaw_sign * self.sign
+        return "X:center", jaw_sign
+
+    def cavity(self, theta) -> Cavity:
+        t = [float(v) for v in theta]
+        if self.family == "sphere":
+            return Sphere(t[0])
+        if self.family == "cube":
+            return CubeCavity(t[0], t[1])
+        if self.family == "cuboid":
+            return Cuboid(*t)
+        if self.family == "pyramid":
+            b, tb, ta = t
+            return Pyramid(c=self.sign * tb, b1=b, b2=b, h=max(ta - tb, MIN_HALF), axis=self.axis, sign=self.sign)
+        return NoCavity()
+
+    def report(self) -> tuple[tuple[str, ...], np.ndarray]:
+        """Reported dimensions (half-lengths; the pyramid: b, offset c, height h) as A·θ."""
+        if self.family == "pyramid":
+            return ("b", "c", "h"), np.array([[1.0, 0, 0], [0, self.sign, 0], [0, -1.0, 1.0]])
+        return self.params, np.eye(len(self.params))
+
+
+def family_specs(families, table: SurrogateTable) -> list[FamilySpec]:
+    """Specs of the requested families that the table holds (the pyramid: six orientations)."""
+    out = []
+    for fam in families:
+        if fam == "none":
+            out.append(FamilySpec("none", (), (), (), next(iter(table.families))))
+        elif fam == "sphere" and "sphere" in table.families:
+            out.append(FamilySpec("sphere", ("r",), (MIN_HALF,), (UPPER,), "sphere"))
+        elif fam == "cube" and "cuboid" in table.families:
+            out.append(FamilySpec("cube", ("s", "z"), (MIN_HALF,) * 2, (UPPER,) * 2, "cuboid"))
+        elif fam == "cuboid" and "cuboid" in table.families:
+            out.append(FamilySpec("cuboid", ("ax", "ay", "az"), (MIN_HALF,) * 3, (UPPER,) * 3, "cuboid"))
+        elif fam == "pyramid" and "pyramid" in table.families:
+            for axis, sign in PYRAMID_ORIENTATIONS:
+                out.append(FamilySpec("pyramid", ("b", "t_base", "t_apex"), (MIN_HALF, -UPPER, -UPPER + MIN_HALF),
+                                      (UPPER, UPPER - MIN_HALF, UPPER), "pyramid", axis, sign))
+    return out
+
+
+class _Forward:
+    """Readings of every observation for a batch of θ of one family (the fit's inner loop)."""
+
+    def __init__(self, spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces):
+        self.spec = spec
+        views = [spec.view(o.location.group.name, o.location.sign) for o in obs]
+        self.signs = np.array([v[1] for v in views])
+        self.forces = np.asarray(forces, float)
+        self.meas = np.array([o.depth_mm for o in obs])
+        self.model = model
+        self.keys = [(v[0], f) for v, f in zip(views, self.forces)]
+        self.evals = {k: table.evaluator(spec.table_family, k[0], model.e_mpa, k[1]) for k in set(self.keys)}
+        self.ndim = next(iter(self.evals.values())).ndim
+
+    def readings(self, theta: np.ndarray):
+        """θ (B, q) -> readings (B, n) in mm and extrapolation flags (B, n)."""
+        theta = np.atleast_2d(theta)
+        coords = np.zeros((theta.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(theta)
+        out = np.empty((theta.shape[0], len(self.keys)))
+        flags = np.zeros_like(out, dtype=bool)
+        done = {}
+        for k, key in enumerate(self.keys):
+            if key not in done:
+                done[key] = self.evals[key](coords)
+            dp, dm, fl = done[key]
+            out[:, k] = dp if self.signs[k] > 0 else dm
+            flags[:, k] = fl
+        return self.model.measured_depth(out, self.forces[None, :]), flags
+
+    def residuals(self, theta):
+        theta = np.atleast_2d(theta)
+        r, fl = self.readings(theta)
+        r = (r - self.meas) / self.meas
+        if self.spec.family == "pyramid":  # the apex must lie beyond the base: h ≥ MIN_HALF
+            gap = np.maximum(0.0, MIN_HALF - (theta[:, 2] - theta[:, 1]))
+            r = np.concatenate([r, 10.0 * gap[:, None]], axis=1)
+        return r, fl
+
+
+def _huber_rho(r, delta):
+    a = np.abs(r)
+    return np.where(a <= delta, 0.5 * r**2, delta * (a - 0.5 * delta))
+
+
+def _coarse_starts(fwd: _Forward, settings: PhysicsSettings) -> np.ndarray:
+    """The best distinct points of a coarse grid over the feasible box (robust cost)."""
+    spec = fwd.spec
+    axes = []
+    for lo, hi in zip(spec.lo, spec.hi):
+        t = np.linspace(0, 1, settings.grid_points)
+        axes.append(hi - (hi - lo) * (1 - t) ** 1.5 if lo > 0 else lo + (hi - lo) * t)
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+    r, _ = fwd.residuals(grid)
+    cost = _huber_rho(r, settings.huber_scale).sum(axis=1)
+    order = np.argsort(cost)
+    picked = []
+    for i in order:
+        if all(np.max(np.abs(grid[i] - grid[j])) > 3.0 for j in picked):
+            picked.append(i)
+        if len(picked) >= settings.starts:
+            break
+    return grid[picked]
+
+
+def _fun_and_jac(fwd: _Forward, step_mm: float = 0.02):
+    """Residuals and their forward-difference Jacobian from ONE batched surrogate call per
+    point (θ and its q shifted copies), memoised so least_squares' fun(x) and jac(x) share it.
+    The step is larger than the fine grid's rounding and smaller than its cells' curvature."""
+    memo = {}
+
+    def both(x):
+        k = x.tobytes()
+        if k not in memo:
+            memo.clear()
+            q = len(x)
+            h = np.where(x + step_mm <= np.asarray(fwd.spec.hi), step_mm, -step_mm)
+            pts = np.vstack([x, x + np.diag(h)])
+            r, _ = fwd.residuals(pts)
+            memo[k] = (r[0], ((r[1:] - r[0]) / h[:, None]).T if q else np.zeros((r.shape[1], 0)))
+        return memo[k]
+
+    return (lambda x: both(x)[0]), (lambda x: both(x)[1])
+
+
+def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
+             settings: PhysicsSettings) -> PhysicsFit:
+    """Huber least squares of one family (orientation) through the surrogate: a coarse
+    search seeds a bounded trust-region fit (scipy least_squares, loss='huber')."""
+    fwd = _Forward(spec, obs, table, model, forces)
+    n, q = len(obs), len(spec.params)
+    if q == 0:
+        theta = np.zeros(0)
+        r, fl = fwd.residuals(np.zeros((1, 0)))
+        r, fl = r[0], fl[0]
+        cost, jac = float(_huber_rho(r, settings.huber_scale).sum()), np.zeros((len(r), 0))
+    else:
+        best = None
+        fun, jac_fn = _fun_and_jac(fwd)
+        for x0 in _coarse_starts(fwd, settings):
+            sol = least_squares(fun, x0, jac=jac_fn, bounds=(spec.lo, spec.hi), loss="huber",
+                                f_scale=settings.huber_scale, x_scale=5.0)
+            if best is None or sol.cost < best.cost:
+                best = sol
+        theta, cost, jac = best.x, float(best.cost), best.jac
+        r, fl = fwd.residuals(theta)
+        r, fl = r[0], fl[0]
+    return _finish(spec, theta, r[:n], fl, cost, jac[:n], obs, fwd, model, settings)
+
+
+def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings) -> PhysicsFit:
+    n, q = len(r), len(spec.params)
+    rss = float(np.sum(r**2))
+    bic = n * math.log(max(rss / n, settings.noise_floor**2)) + q * math.log(n)
+    w = np.where(np.abs(r) <= settings.huber_scale, 1.0, settings.huber_scale / np.maximum(np.abs(r), 1e-300))
+    std, ci = {}, {}
+    if q:
+        s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), model.rel_sigma**2)
+        cov = s2 * np.linalg.pinv(jac.T @ (w[:, None] * jac))
+        names, A = spec.report()
+        vals, cov_r = A @ theta, A @ cov @ A.T
+        for k, name in enumerate(names):
+            sd = float(math.sqrt(max(cov_r[k, k], 0.0)))
+            std[name] = sd
+            ci[name] = (float(vals[k] - Z95 * sd), float(vals[k] + Z95 * sd))
+    locs = [o.location.name for o in obs]
+    pred = r * fwd.meas + fwd.meas
+    sizes = [v for nm, v in zip(spec.params, theta) if not nm.startswith("t_")]
+    if spec.family == "pyramid":
+        sizes.append(theta[2] - theta[1])
+    return PhysicsFit(
+        spec.family, spec.cavity(theta), np.asarray(theta, float), rss, cost, bic, n, q,
+        dict(zip(locs, map(float, r))), dict(zip(locs, map(float, pred))), dict(zip(locs, map(float, w))), std, ci,
+        extrapolated=bool(np.any(fl)),
+        degenerate=bool(q and np.any(np.asarray(sizes) <= settings.degenerate_mm)),
+        at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3])
+
+
+def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,
+                     settings: PhysicsSettings | None = None, forces=None) -> PhysicsResult:
+    """Fit every family of ``settings.families`` the table supports and select by BIC."""
+    settings = settings or PhysicsSettings()
+    if table.gripper != gripper.name:
+        raise ValueError(f"the surrogate table is for gripper {table.gripper}, the data for {gripper.name}")
+    forces = [F_MAX] * len(obs) if forces is None else list(forces)
+    missing = sorted({o.location.group.name for o in obs} - set(table.groups))
+    if missing:
+        raise ValueError(f"the surrogate table {table.source} has no group {', '.join(missing)}; build one with "
+                         "`python -m labcore surrogate build` (README: physics-based estimation)")
+    warnings = []
+    if not model.calibrated:
+        warnings.append("the measurement model is not calibrated (E = 0.25 MPa, no offset): run "
+                        "`python -m labcore calibrate model DATA` on reference samples")
+    specs = family_specs(settings.families, table)
+    for fam in settings.families:
+        if not any(sp.family == fam for sp in specs):
+            warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
+    fits, orientations = {}, {}
+    for spec in specs:
+        fit = fit_spec(spec, obs, table, model, forces, settings)
+        if spec.family == "pyramid":
+            orientations[spec.name[len("pyramid"):]] = fit
+        if spec.family not in fits or _better(fit, fits[spec.family]):
+            fits[spec.family] = fit
+    _probabilities(fits)
+    return PhysicsResult(obs, fits, model, warnings, orientations)
+
+
+def _better(a: PhysicsFit, b: PhysicsFit) -> bool:
+    """Orientation choice: a non-degenerate fit beats a degenerate one, then the lower BIC."""
+    return (a.degenerate, a.bic) < (b.degenerate, b.bic)
+
+
+def _probabilities(fits: dict[str, PhysicsFit]) -> None:
+    """BIC weights over the non-degenerate families (a degenerate fit gets 0)."""
+    ok = {k: f.bic for k, f in fits.items() if not f.degenerate}
+    if not ok:
+        return
+    b0 = min(ok.values())
+    z = {k: math.exp(-0.5 * (b - b0)) for k, b in ok.items()}
+    s = sum(z.values())
+    for k, f in fits.items():
+        f.probability = z.get(k, 0.0) / s

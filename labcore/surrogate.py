@@ -1,0 +1,287 @@
+"""Surrogate of the FEM response: jaw depths at a force for any cavity of a family (issue 11).
+
+The table (built by ``sim.surrogate_build``, shipped for G20/G25 at the centred pairs under
+``labcore/data/surrogate/``) holds, for every node of a grid over a family's half-lengths
+and every location group, both jaw depths at a ladder of forces at E0 = 0.25 MPa. For a
+modulus E and an applied force F the FEM depth is the E0 response at F·E0/E (Neo-Hookean
+stress ∝ E at fixed ν), interpolated along the ladder (monotone PCHIP through the origin).
+
+Between grid nodes the depth is interpolated in the coordinate u = −log(L/2 − a), the log of
+the wall left by a half-length a: the depth grows steeply as the wall thins and is nearly
+polynomial in u. The interpolant is a tensor-product PCHIP (monotone, C¹, no overshoot)
+resampled once per (family, group, E, F) on a fine grid, which is then read trilinearly —
+so a stage-2 fit evaluates thousands of cavities in a few milliseconds.
+
+Flags: a node whose force lies beyond its last rung, or whose rung the FEM had to
+extrapolate (a buckling wall), and the band between the top level and the feasibility bound
+(1.25 mm wall) are marked ``extrapolated`` in every evaluation that touches them.
+
+Pure numpy/scipy: the FEM engine's digest is given by the caller (``engine_mismatch``), so
+this stage never imports ``sim``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+
+from .geometry import HALF_SIDE, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+
+TABLE_FORMAT = "cavitylab-surrogate"
+TABLE_VERSION = 1
+FINE_POINTS = 61  # per dimension of the resampled grid
+U_MAX = -math.log(W_MIN)  # u at the feasibility bound (wall W_MIN)
+UPPER_LINEAR = HALF_SIDE - W_MIN  # |coordinate| bound of the 'linear' parameters (positions)
+
+
+class SurrogateError(ValueError):
+    """The table cannot answer: unknown family, group, or a broken file."""
+
+
+def wall_u(a):
+    """u = −log(L/2 − a): the interpolation coordinate of a half-length a (mm)."""
+    return -np.log(HALF_SIDE - np.asarray(a, float))
+
+
+class SurrogateTable:
+    """One gripper's table; ``depths(cavity, group, force, E)`` and batched ``evaluator``s."""
+
+    def __init__(self, data: dict, source: str = "table"):
+        if data.get("format") != TABLE_FORMAT:
+            raise SurrogateError(f"{source}: not a cavitylab surrogate table")
+        if data.get("version") != TABLE_VERSION:
+            raise SurrogateError(f"{source}: table version {data.get('version')}, this cavitylab reads {TABLE_VERSION}")
+        self.data, self.source = data, source
+        self.gripper = data["gripper"]
+        self.e0 = float(data["e0_mpa"])
+        self.ladder = np.asarray(data["ladder_n"], float)
+        self.groups = list(data["groups"])
+        self.families = dict(data["families"])
+        self._memo: dict = {}
+
+    # -- provenance -------------------------------------------------------------------------
+    @property
+    def engine(self) -> str:
+        return self.data.get("engine", "")
+
+    def engine_mismatch(self, current_digest: str) -> str | None:
+        """A warning when the table was built by another FEM engine than ``current_digest``."""
+        if self.engine == current_digest:
+            return None
+        return (f"the surrogate table {self.source} was built by FEM engine {self.engine or '?'}, the installed engine "
+                f"is {current_digest}: its depths may differ from a fresh solve. Rebuild it with "
+                f"`python -m labcore surrogate build --gripper {self.gripper} --groups {','.join(self.groups)}` "
+                "(uses the grasp cache; see README)")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "SurrogateTable":
+        p = Path(path)
+        try:
+            return cls(json.loads(p.read_text()), str(p))
+        except FileNotFoundError:
+            raise FileNotFoundError(f"surrogate table {p} not found") from None
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise SurrogateError(f"{p}: broken surrogate table ({exc})") from exc
+
+    # -- evaluation -------------------------------------------------------------------------
+    def supports(self, family: str, group: str) -> bool:
+        fam = "cuboid" if family == "cube" else family
+        return group in self.groups and (fam in self.families or family == "none")
+
+    def evaluator(self, family: str, group: str, e_mpa: float, force_n: float) -> "GridEvaluator":
+        fam = "cuboid" if family in ("cube", "none") and "cuboid" in self.families else family
+        if family == "none" and fam not in self.families:
+            fam = next(iter(self.families))
+        if fam not in self.families:
+            raise SurrogateError(f"the surrogate table {self.source} has no {family} family "
+                                 f"(it has {', '.join(self.families)})")
+        if group not in self.groups:
+            raise SurrogateError(f"the surrogate table {self.source} has no group {group} (it has "
+                                 f"{', '.join(self.groups)}); build one with `python -m labcore surrogate build`")
+        key = (fam, group, round(float(e_mpa), 12), round(float(force_n), 12))
+        if key not in self._memo:
+            self._memo[key] = GridEvaluator(self.families[fam], group, self.ladder, force_n * self.e0 / e_mpa)
+        return self._memo[key]
+
+    def depths(self, cavity: Cavity, group: str, force_n: float, e_mpa: float) -> tuple[float, float, bool]:
+        """(depth₊, depth₋, extrapolated) of one cavity (FEM side, no measurement offset)."""
+        fam, sign = cavity.family, 1
+        if isinstance(cavity, Pyramid):
+            coords, group, sign = pyramid_coords(cavity, group)
+        else:
+            coords = family_coords(cavity)
+        ev = self.evaluator(fam, group, e_mpa, force_n)
+        if fam == "none":
+            coords = np.zeros(ev.ndim)
+        dp, dm, fl = ev(coords[None])
+        if sign < 0:
+            dp, dm = dm, dp
+        return float(dp[0]), float(dm[0]), bool(fl[0])
+
+
+def family_coords(cavity: Cavity) -> np.ndarray:
+    """The table coordinates of a cavity (half-lengths; the solid cube is all zeros)."""
+    if isinstance(cavity, NoCavity):
+        return np.zeros(3)
+    if any(c != 0.0 for c in getattr(cavity, "center", (0.0, 0.0, 0.0))):
+        raise SurrogateError(f"{cavity}: the surrogate covers centred cavities only")
+    if isinstance(cavity, Sphere):
+        return np.array([cavity.r])
+    if isinstance(cavity, (Cuboid, CubeCavity)):
+        return np.asarray(cavity.half_lengths, float)
+    raise SurrogateError(f"no surrogate coordinates for the {cavity.family} family")
+
+
+def pyramid_coords(p: Pyramid, group: str) -> tuple[np.ndarray, str, int]:
+    """Table coordinates (b, t_base, t_apex) of a square-based pyramid, the table group its
+    grasp ``group`` maps to and the jaw sign (−1: the table's jaws are swapped). The table
+    holds the apex toward +Y; a grasp along the pyramid's axis is its Y:center grasp (the +
+    jaw on the apex side when sign = +1), a grasp across it the X:center grasp."""
+    if not math.isclose(p.b1, p.b2, rel_tol=1e-9, abs_tol=1e-9):
+        raise SurrogateError(f"{p}: the surrogate covers square-based pyramids only (b1 = b2)")
+    if not group.endswith(":center"):
+        raise SurrogateError(f"the pyramid surrogate covers the centred grasps only, not {group}")
+    t_base = p.sign * p.c
+    along = LOCATION_AXIS[group[0]] == p.axis
+    return np.array([p.b1, t_base, t_base + p.h]), ("Y:center" if along else "X:center"), (p.sign if along else 1)
+
+
+LOCATION_AXIS = {"X": 0, "Y": 1, "Z": 2}
+
+
+def _fill_missing(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes with no FEM result (NaN) get the mean of their valid neighbours (repeatedly);
+    returns the filled array and the mask of filled nodes (reported as extrapolated)."""
+    a = a.copy()
+    missing = ~np.isfinite(a)
+    todo = missing.copy()
+    for _ in range(a.ndim * max(a.shape)):
+        if not todo.any():
+            break
+        acc, cnt = np.zeros_like(a), np.zeros_like(a)
+        valid = ~todo
+        for ax in range(a.ndim - 1):  # neighbours along the grid axes, not along the ladder
+            for shift in (1, -1):
+                v = np.roll(np.where(valid, a, 0.0), shift, axis=ax)
+                m = np.roll(valid, shift, axis=ax)
+                edge = [slice(None)] * a.ndim
+                edge[ax] = 0 if shift == 1 else -1
+                v[tuple(edge)], m[tuple(edge)] = 0.0, False
+                acc += v
+                cnt += m
+        fill = todo & (cnt > 0)
+        a[fill] = acc[fill] / cnt[fill]
+        todo &= ~fill
+    return a, missing
+
+
+class GridEvaluator:
+    """Depths at one (group, E, F) over a family's grid, resampled fine; call with (B, p) θ."""
+
+    def __init__(self, fam: dict, group: str, ladder: np.ndarray, q_n: float):
+        g = fam["groups"][group]
+        levels = [np.asarray(lv, float) for lv in fam["levels"]]
+        self.ndim = len(levels)
+        self.q_n = float(q_n)
+        node_vals, node_flag = [], None
+        for key in ("plus", "minus"):
+            raw = np.array(g[key], dtype=float)  # (..., rungs); JSON null -> nan
+            raw, filled = _fill_missing(raw)
+            vals, beyond = _along_ladder(raw, ladder, self.q_n)
+            node_vals.append(vals)
+            flag = np.any(filled, axis=-1) | beyond | _flag_upto(np.array(g["extrapolated"], bool), ladder, self.q_n)
+            node_flag = flag if node_flag is None else (node_flag | flag)
+        self.wall = np.array([c == "wall" for c in fam.get("coords", ["wall"] * self.ndim)])
+        u_levels = [wall_u(lv) if w else lv for lv, w in zip(levels, self.wall)]
+        self.u0 = np.array([u[0] for u in u_levels])
+        self.u_top = np.array([u[-1] for u in u_levels])
+        # the fine grid runs to the feasibility bound (wall W_MIN): the band past the top level
+        # is extrapolated, and flagged in __call__
+        u_end = np.where(self.wall, U_MAX, np.maximum(self.u_top, UPPER_LINEAR))
+        self.u_start = np.where(self.wall, self.u0, np.minimum(self.u0, -UPPER_LINEAR))
+        self.du = (u_end - self.u_start) / (FINE_POINTS - 1)
+        fine = [np.linspace(a, b, FINE_POINTS) for a, b in zip(self.u_start, u_end)]
+        vals = np.stack([node_vals[0], node_vals[1]], axis=-1)
+        smooth = _resample(vals, u_levels, fine)
+        # a fine cell is flagged when any coarse node of its coarse cell is flagged
+        flag = _resample(node_flag.astype(float), u_levels, fine, kind="nearest-up") > 0
+        self.values = np.concatenate([smooth, flag[..., None].astype(float)], axis=-1)  # (..., 3)
+
+    def __call__(self, theta: np.ndarray):
+        """θ (B, p) half-lengths → (depth₊ (B,), depth₋ (B,), extrapolated (B,) bool)."""
+        theta = np.atleast_2d(np.asarray(theta, float))
+        lo = np.where(self.wall, 0.0, -UPPER_LINEAR)
+        a = np.clip(theta, lo, UPPER_LINEAR)
+        u = np.where(self.wall, wall_u(np.where(self.wall, a, 0.0)), a)
+        beyond = (np.any((u > self.u_top + 1e-9) | (u < self.u0 - 1e-9), axis=1)
+                  | np.any((theta > UPPER_LINEAR + 1e-9) | (theta < lo - 1e-9), axis=1))
+        x = (u - self.u_start) / self.du
+        i = np.clip(np.floor(x).astype(int), 0, FINE_POINTS - 2)
+        t = np.clip(x - i, 0.0, 1.0)
+        out = _multilinear(self.values, i, t)
+        return out[:, 0], out[:, 1], (out[:, 2] > 0) | beyond
+
+
+def _along_ladder(raw: np.ndarray, ladder: np.ndarray, q: float):
+    """Depth of every node at force q (N at E0): PCHIP through the origin over the rungs;
+    beyond the last rung the last secant, flagged."""
+    f = np.concatenate([[0.0], ladder])
+    y = np.concatenate([np.zeros(raw.shape[:-1] + (1,)), raw], axis=-1)
+    if q <= f[-1]:
+        return PchipInterpolator(f, y, axis=-1)(q), np.zeros(raw.shape[:-1], bool)
+    slope = (y[..., -1] - y[..., -2]) / (f[-1] - f[-2])
+    return y[..., -1] + (q - f[-1]) * slope, np.ones(raw.shape[:-1], bool)
+
+
+def _flag_upto(flags: np.ndarray, ladder: np.ndarray, q: float) -> np.ndarray:
+    """A node is flagged at force q when a rung it needs (the ones bracketing q) is flagged."""
+    k = int(np.searchsorted(ladder, q))
+    need = flags[..., max(0, k - 1):min(len(ladder), k + 1)]
+    return need.any(axis=-1) if need.shape[-1] else flags[..., -1]
+
+
+def _resample(vals: np.ndarray, u_levels, fine, kind: str = "pchip") -> np.ndarray:
+    """Tensor-product PCHIP (or a conservative nearest-up for flags) onto the fine grid."""
+    out = vals
+    for ax, (u, uf) in enumerate(zip(u_levels, fine)):
+        if kind == "pchip":
+            out = PchipInterpolator(u, out, axis=ax, extrapolate=True)(uf)
+        else:
+            lo = np.clip(np.searchsorted(u, uf, side="right") - 1, 0, len(u) - 1)
+            hi = np.clip(lo + 1, 0, len(u) - 1)
+            out = np.maximum(np.take(out, lo, axis=ax), np.take(out, hi, axis=ax))
+    return out
+
+
+def _multilinear(arr: np.ndarray, i: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Multilinear interpolation of arr (n₁ × … × n_p × m) at cells i (B, p), fractions t (B, p)."""
+    B, p = i.shape
+    out = np.zeros((B, arr.shape[-1]))
+    for corner in range(1 << p):
+        w = np.ones(B)
+        idx = []
+        for k in range(p):
+            b = (corner >> k) & 1
+            w = w * (t[:, k] if b else 1.0 - t[:, k])
+            idx.append(i[:, k] + b)
+        out += w[:, None] * arr[tuple(idx)]
+    return out
+
+
+# -- the shipped tables ---------------------------------------------------------------------------
+@functools.lru_cache(maxsize=8)
+def builtin_table(gripper: str) -> SurrogateTable:
+    """The table shipped in the package for ``gripper`` (G20, G25: centred pairs)."""
+    name = f"surrogate_{gripper}.json"
+    ref = resources.files("labcore").joinpath("data", "surrogate", name)
+    if not ref.is_file():
+        raise FileNotFoundError(f"no built-in surrogate table for gripper {gripper}; build one with "
+                                f"`python -m labcore surrogate build --gripper {gripper} --out {name}`")
+    return SurrogateTable(json.loads(ref.read_text()), f"labcore/data/surrogate/{name}")

@@ -1,0 +1,152 @@
+"""Build the surrogate table of the FEM response (read by ``labcore.surrogate``).
+
+For one gripper and a set of location groups, every family's parameters are laid on a grid;
+every grid node is one cavity, and every (cavity, group) one response curve (``sim.response``:
+the force ladder at E0, cached per rung). The 48 signed axis permutations of the cube
+(``sim.baseline.plan_baseline``) map most (cavity, group) pairs onto others already planned:
+a cuboid squeezed along X is a permuted cuboid squeezed along Z, a sphere is the same on
+every centred axis, a box's two perpendicular half-lengths are interchangeable. Only the
+unique grasps are solved; the others are read off them (jaws swapped where a mirror flips
+the squeeze axis). A node with a zero half-length is the solid cube.
+
+Grid levels are dense toward the thin-wall end (the depth grows steeply as the wall thins),
+and the top level stops short of the feasibility bound (a 1.25 mm wall): between the top
+level and the bound the table extrapolates, flagged. Rungs where 7.5 N·E0/E lies beyond the
+stable range (a buckling wall) are stored with their extrapolation flag from the force search.
+
+    table = build_table("G20", ["X:center", "Y:center", "Z:center"], workers=2, progress=True)
+    write_table(table, "surrogate_G20.json")
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from labcore.geometry import Cuboid, NoCavity, Pyramid, Sphere
+from labcore.locations import parse_group
+
+from .baseline import Hypothesis, plan_baseline
+from .batch import run_batch
+from .cache import CODE_VERSION, engine_digest
+from .mesh import MeshSettings
+from .response import E0_MPA, curve_from_outcome, curve_task
+
+TABLE_FORMAT = "cavitylab-surrogate"
+TABLE_VERSION = 1
+#: force rungs of the surrogate (N at E0): a subset of ``sim.response.FORCE_LADDER_N``, so
+#: they share cache entries with the reference curves. 7.5 N is read at 7.5·E0/E: the rungs
+#: span E from 0.31 to 0.94 MPa without extrapolation (the bench's calibrated E is ≈ 0.5).
+SURROGATE_LADDER_N = (2.0, 3.0, 4.5, 6.0)
+#: half-length levels (mm); 0 is the solid cube. Walls: 25, 15, 8, 4, 1.5 mm.
+LEVELS_MM = {"sphere": ((0.0, 8.0, 14.0, 18.0, 21.0, 23.5),),
+             "cuboid": ((0.0, 10.0, 17.0, 21.0, 23.5),) * 3,
+             # square-based pyramid, apex toward +Y: base half-side b, then the base's and
+             # the apex's y (t_b < t_a; t_a ≤ t_b is the solid cube, h = 0)
+             "pyramid": ((0.0, 12.0, 20.0, 23.5), (-23.5, -10.0, 5.0, 23.5), (-23.5, -10.0, 5.0, 23.5))}
+PARAMS = {"sphere": ("r",), "cuboid": ("ax", "ay", "az"), "pyramid": ("b", "t_base", "t_apex")}
+#: interpolation coordinate per parameter: 'wall' (−log of the wall left) or 'linear'
+COORDS = {"sphere": ("wall",), "cuboid": ("wall",) * 3, "pyramid": ("wall", "linear", "linear")}
+
+
+def node_cavity(family: str, values) -> object:
+    """The cavity of one grid node (the solid cube when a size is zero)."""
+    if family != "pyramid" and any(v <= 0 for v in values):
+        return NoCavity()
+    if family == "pyramid" and values[0] <= 0:
+        return NoCavity()
+    if family == "sphere":
+        return Sphere(float(values[0]))
+    if family == "cuboid":
+        return Cuboid(*map(float, values))
+    if family == "pyramid":
+        b, t_base, t_apex = map(float, values)
+        if t_apex <= t_base:
+            return NoCavity()
+        return Pyramid(c=t_base, b1=b, b2=b, h=t_apex - t_base, axis=1, sign=1)
+    raise ValueError(f"no surrogate grid for family {family!r}")
+
+
+def plan_nodes(families, groups, levels=None):
+    """(nodes, plan): nodes[family] = list of (index tuple, cavity); the symmetry plan over all."""
+    levels = levels or LEVELS_MM
+    nodes, hyps = {}, []
+    for fam in families:
+        lv = levels[fam]
+        nodes[fam] = []
+        for idx in itertools.product(*[range(len(v)) for v in lv]):
+            cav = node_cavity(fam, [lv[k][i] for k, i in enumerate(idx)])
+            name = f"{fam}:{','.join(map(str, idx))}"
+            nodes[fam].append((idx, cav))
+            hyps.append(Hypothesis(name, fam, cav))
+    plan = plan_baseline(hyps, [parse_group(g) for g in groups])
+    return nodes, plan
+
+
+def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None, ladder=SURROGATE_LADDER_N,
+                settings: MeshSettings | None = None, workers: int | None = None, scheduler=None, progress=None,
+                cache=True) -> dict:
+    """Solve (or read from the cache) every unique grasp and assemble the table (JSON-ready)."""
+    levels = {**LEVELS_MM, **(levels or {})}
+    settings = settings or MeshSettings()
+    groups = [parse_group(g).name for g in groups]
+    t0 = time.perf_counter()
+    nodes, plan = plan_nodes(families, groups, levels)
+    tasks = [curve_task(cav, gripper, g.name, settings, None, ladder, label=f"surrogate {cav} {g.name}")
+             for cav, g in plan.solves]
+    res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress,
+                    description=f"surrogate {gripper}")
+    curves = [curve_from_outcome(o) for o in res.outcomes]
+    entry = {(e.hypothesis, e.group): e for e in plan.entries}
+    fam_out = {}
+    for fam in families:
+        lv = levels[fam]
+        shape = tuple(len(v) for v in lv) + (len(ladder),)
+        per_group = {}
+        for g in groups:
+            plus, minus, flag = np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, bool)
+            for idx, _cav in nodes[fam]:
+                e = entry[(f"{fam}:{','.join(map(str, idx))}", g)]
+                dp, dm, fl = _rungs(curves[e.solve], ladder)
+                if e.swapped:
+                    dp, dm = dm, dp
+                plus[idx], minus[idx], flag[idx] = dp, dm, fl
+            per_group[g] = {"plus": plus.tolist(), "minus": minus.tolist(), "extrapolated": flag.tolist()}
+        fam_out[fam] = {"params": list(PARAMS[fam]), "levels": [list(v) for v in lv], "coords": list(COORDS[fam]),
+                        "groups": per_group}
+    failed = [{"grasp": o.task.describe(), "error": o.error} for o in res.outcomes if not o.ok]
+    return {"format": TABLE_FORMAT, "version": TABLE_VERSION, "engine": engine_digest(), "code_version": CODE_VERSION,
+            "mesh": settings.to_dict(), "gripper": gripper, "e0_mpa": E0_MPA, "ladder_n": list(ladder),
+            "groups": groups, "families": fam_out,
+            "build": {"unique_grasps": plan.n_unique, "grid_grasps": len(plan.entries), "solved": res.solved_tasks,
+                      "from_cache": res.cached_tasks, "seconds": res.seconds, "backend": res.backend,
+                      "cpu_seconds": float(sum(o.seconds for o in res.outcomes)), "failed": failed}}
+
+
+def _rungs(curve, ladder):
+    """Depths at the nominal rung forces (NaN for a rung that failed)."""
+    dp, dm, fl = np.full(len(ladder), np.nan), np.full(len(ladder), np.nan), np.zeros(len(ladder), bool)
+    for k, f in enumerate(ladder):
+        hit = np.flatnonzero(np.isclose(curve.force_n, f, rtol=5e-3))
+        if hit.size:
+            i = hit[0]
+            dp[k], dm[k], fl[k] = curve.depth_plus_mm[i], curve.depth_minus_mm[i], curve.extrapolated[i]
+    return dp, dm, fl
+
+
+def write_table(table: dict, path) -> None:
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, list):
+            return [clean(v) for v in x]
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        return x
+
+    Path(path).write_text(json.dumps(clean(table), separators=(",", ":")))
