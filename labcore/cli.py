@@ -21,6 +21,7 @@ from .data import DataError, depths_by_location, load_measurements, load_samples
 from .estimation import EstimationResult, EstimationSettings, analytic_baseline, estimate, make_observations
 from .geometry import Cavity
 from .locations import GRIPPERS
+from . import physics_command
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 err_console = Console(stderr=True)
@@ -196,6 +197,8 @@ def add_estimation_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_estimate(args) -> int:
+    if args.model == "physics":
+        return physics_command.run_estimate(args)
     df, samples = load_inputs(args.data, args.samples)
     if args.baseline_sample and args.baseline_sample not in set(df["sample"]):
         raise InputError(f"--baseline-sample {args.baseline_sample!r} is not a sample of the data")
@@ -217,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("estimate", help="stage 2: cavity family and size from measured depths")
     add_estimation_arguments(p)
+    physics_command.add_arguments(p)
     p.set_defaults(func=cmd_estimate)
     try:
         from . import calibrate_command, sim_commands

@@ -1,0 +1,207 @@
+"""Measurement model, surrogate table and physics-based stage 2 (issue 11), without FEM.
+
+The surrogate table here is the synthetic one of tests/surrogate_fakes.py; the response
+curves are hand-made. What is tested is the machinery: E scaling, interpolation, the robust
+calibration fit and its intervals, the family fits and the file formats."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from labcore.estimation import Observation
+from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.locations import GRIPPERS, parse_location
+from labcore.measurement_model import (Calibration, CalibrationJaw, MeasurementModel, fit_all, fit_variant,
+                                       load_calibration, select_variant)
+from labcore.physics_estimation import PhysicsSettings, estimate_physics
+from labcore.surrogate import SurrogateError, SurrogateTable
+from sim.response import AirResponse, ResponseCurve
+from surrogate_fakes import GROUPS, LADDER, SOLID_MM_PER_N, fake_depths, fake_table
+
+
+def _curve(slope_mm_per_n, e=0.25, air=False, curvature=0.02):
+    f = np.array([1.0, 2.0, 3.0, 4.5, 6.0, 7.5, 9.5])
+    d = slope_mm_per_n * f * (1 + curvature * f)
+    return ResponseCurve("c", "G20", "X:center", e, air, f, d, d * 0.9, 1.9 * d, np.zeros(len(f), bool))
+
+
+# -- response curves ---------------------------------------------------------------------------
+def test_curve_scales_with_e_and_interpolates_through_rungs():
+    c = _curve(0.2)
+    for k, f in enumerate(c.force_n):
+        dp, dm, fl = c.depths_at(f)
+        assert dp == pytest.approx(c.depth_plus_mm[k]) and dm == pytest.approx(c.depth_minus_mm[k]) and not fl
+    # F ∝ E at fixed squeeze: at 2·E0 a force reads like half the force at E0
+    assert c.depths_at(6.0, e_mpa=0.5)[0] == pytest.approx(c.depths_at(3.0)[0])
+    dp, _, fl = c.depths_at(20.0)  # beyond the last rung: secant, flagged
+    assert fl and dp > c.depth_plus_mm[-1]
+
+
+def test_air_curve_refuses_another_e_and_air_response_interpolates_in_log_e():
+    a, b = _curve(0.3, e=0.3, air=True), _curve(0.15, e=0.7, air=True)
+    with pytest.raises(ValueError, match="own E"):
+        a.depths_at(7.5, e_mpa=0.5)
+    r = AirResponse([b, a])
+    lo, hi = r.depths_at(7.5, 0.3)[0], r.depths_at(7.5, 0.7)[0]
+    mid = r.depths_at(7.5, 0.5)[0]
+    assert lo == pytest.approx(a.depths_at(7.5)[0]) and hi == pytest.approx(b.depths_at(7.5)[0])
+    assert hi < mid < lo and not r.depths_at(7.5, 0.5)[2] and r.depths_at(7.5, 0.9)[2]
+
+
+# -- measurement model calibration -------------------------------------------------------------
+def _jaws(e_true=0.55, offset=0.9, outlier=None):
+    out = []
+    for k, slope in enumerate((0.2, 0.35, 0.5, 0.8, 1.2)):
+        c = _curve(slope)
+        for sign in (1, -1):
+            d = (c.depths_at(7.5, e_true)[0 if sign > 0 else 1]) + offset
+            if outlier == (k, sign):
+                d *= 2.5
+            out.append(CalibrationJaw(f"S{k}", "G20", f"{'+' if sign > 0 else '-'}X:center", 7.5, float(d), c, sign))
+    return out
+
+
+def test_calibration_recovers_e_and_offset_with_intervals():
+    fit = fit_variant(_jaws(), "+offset")
+    assert fit.model.e_mpa == pytest.approx(0.55, rel=1e-4)
+    assert fit.model.offset_mm == pytest.approx(0.9, abs=1e-4)
+    lo, hi = fit.interval95["e_mpa"]
+    assert lo < 0.55 < hi and hi - lo > 0  # the noise floor keeps an exact fit from claiming certainty
+    assert fit.rms_rel < 1e-4 and fit.model.calibrated
+
+
+def test_calibration_selects_offset_by_bic_and_downweights_an_outlier():
+    fits = fit_all(_jaws(outlier=(2, 1)))
+    assert set(fits) == {"plain", "+offset"}  # no air responses: the air variants are skipped
+    best = select_variant(fits)
+    assert best.variant == "+offset"
+    w = {(r["sample"], r["location"]): r["huber_weight"] for r in best.residuals}
+    assert w[("S2", "+X:center")] < 0.5 and min(v for k, v in w.items() if k != ("S2", "+X:center")) > 0.9
+    assert best.model.e_mpa == pytest.approx(0.55, rel=0.05)
+
+
+def test_calibration_file_round_trip_and_errors(tmp_path):
+    cal = Calibration({"G20": MeasurementModel(0.6, 0.98, calibrated=True, rel_sigma=0.05)}, samples=["M_full"],
+                      engine="abc")
+    p = tmp_path / "cal.json"
+    cal.save(p)
+    back = load_calibration(p)
+    assert back.models["G20"] == cal.models["G20"] and back.samples == ["M_full"]
+    with pytest.raises(KeyError, match="calibrate model"):
+        back.model_for("G25")
+    d = json.loads(p.read_text())
+    d["version"] = 99
+    p.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="version"):
+        load_calibration(p)
+    p.write_text("{")
+    with pytest.raises(ValueError, match="JSON"):
+        load_calibration(p)
+
+
+# -- the surrogate table -----------------------------------------------------------------------
+def test_table_reproduces_its_nodes_and_scales_with_e():
+    t = fake_table()
+    for cav, fam, vals in [(Sphere(18.0), "sphere", [18.0]), (Cuboid(17.0, 10.0, 21.0), "cuboid", [17, 10, 21]),
+                           (Pyramid(c=-10.0, b1=20.0, b2=20.0, h=15.0, axis=1, sign=1), "pyramid", [20, -10, 5])]:
+        for g in GROUPS:
+            fp, fm = fake_depths(fam, vals, g)
+            dp, dm, fl = t.depths(cav, g, 3.0, 0.25)  # a rung at E0
+            assert dp == pytest.approx(SOLID_MM_PER_N * 3.0 * fp, rel=2e-3)
+            assert dm == pytest.approx(SOLID_MM_PER_N * 3.0 * fm, rel=2e-3)
+            assert not fl
+    s = t.depths(NoCavity(), "X:center", 7.5, 0.625)  # 7.5 N at 0.625 MPa = 3 N at E0
+    assert s[0] == pytest.approx(SOLID_MM_PER_N * 3.0, rel=1e-6)
+
+
+def test_table_maps_pyramid_orientations_and_flags_the_wall_band():
+    t = fake_table()
+    up = Pyramid(c=-20.0, b1=20.0, b2=20.0, h=40.0, axis=1, sign=1)
+    down = Pyramid(c=20.0, b1=20.0, b2=20.0, h=40.0, axis=1, sign=-1)  # the mirror image in y
+    rot = Pyramid(c=-20.0, b1=20.0, b2=20.0, h=40.0, axis=0, sign=1)  # the same, apex toward +X
+    a, b, c = t.depths(up, "Y:center", 3.0, 0.25), t.depths(down, "Y:center", 3.0, 0.25), t.depths(rot, "X:center", 3.0, 0.25)
+    assert a[0] == pytest.approx(b[1]) and a[1] == pytest.approx(b[0]) and a[:2] == pytest.approx(c[:2])
+    assert a[0] < a[1]  # the apex side reads less than the base side
+    assert t.depths(Sphere(23.7), "X:center", 3.0, 0.25)[2]  # beyond the top level: extrapolated
+    with pytest.raises(SurrogateError, match="square-based"):
+        t.depths(Pyramid(c=-20.0, b1=20.0, b2=10.0, h=30.0), "X:center", 3.0, 0.25)
+    with pytest.raises(SurrogateError, match="no group"):
+        t.evaluator("sphere", "X:edge:+Y", 0.25, 7.5)
+
+
+def test_engine_mismatch_warns_with_the_rebuild_command():
+    t = fake_table()
+    assert t.engine_mismatch("fake") is None
+    msg = t.engine_mismatch("0123")
+    assert "surrogate build" in msg and "G20" in msg
+
+
+# -- physics stage 2 ---------------------------------------------------------------------------
+MODEL = MeasurementModel(e_mpa=0.5, offset_mm=0.9, calibrated=True, rel_sigma=0.05)
+
+
+def _observations(table, truth, model=MODEL, noise=None, rng=None):
+    obs = []
+    for a in "XYZ":
+        dp, dm, _ = table.depths(truth, f"{a}:center", 7.5, model.e_mpa)
+        for s, d in (("+", dp), ("-", dm)):
+            v = float(model.measured_depth(d, 7.5))
+            if noise:
+                v *= 1 + noise * rng.standard_normal()
+            obs.append(Observation(parse_location(f"{s}{a}:center"), v, 1.3))
+    return obs
+
+
+@pytest.mark.parametrize("truth", [NoCavity(), Sphere(19.0), Cuboid(20.0, 15.0, 20.0),
+                                   Pyramid(c=-20.0, b1=20.0, b2=20.0, h=40.0, axis=1, sign=1)])
+def test_physics_estimate_finds_the_family_of_noise_free_data(truth):
+    t = fake_table()
+    res = estimate_physics(_observations(t, truth), GRIPPERS["G20"], t, MODEL)
+    best = res.best
+    assert best.family == truth.family
+    assert sum(res.probabilities().values()) == pytest.approx(1.0)
+    if truth.family in ("sphere", "cuboid"):
+        assert best.theta == pytest.approx(truth.params(), abs=0.05)
+        for name, (lo, hi) in best.interval95.items():
+            assert lo <= dict(zip(truth.PARAMS, truth.params()))[name] <= hi
+    if truth.family == "pyramid":
+        assert best.cavity.orientation == "+Y"
+
+
+def test_physics_estimate_flags_degenerate_fits_and_uncalibrated_models():
+    t = fake_table()
+    nominal = MeasurementModel()
+    res = estimate_physics(_observations(t, NoCavity(), nominal), GRIPPERS["G20"], t, nominal)
+    assert res.best.family == "none"
+    assert any("not calibrated" in w for w in res.warnings)
+    assert all(f.probability == 0.0 for f in res.fits.values() if f.degenerate)
+
+
+def test_physics_estimate_refuses_a_table_of_another_gripper_or_group():
+    t = fake_table("G25")
+    obs = _observations(fake_table(), Sphere(15.0))
+    with pytest.raises(ValueError, match="gripper G25"):
+        estimate_physics(obs, GRIPPERS["G20"], t, MODEL)
+    off = [Observation(parse_location("+X:off:+Y"), 2.0, 1.3), Observation(parse_location("-X:off:+Y"), 2.0, 1.3)]
+    with pytest.raises(ValueError, match="no group"):
+        estimate_physics(off, GRIPPERS["G20"], fake_table(), MODEL)
+
+
+def test_physics_settings_limit_the_families():
+    t = fake_table(families=("sphere", "cuboid"))
+    res = estimate_physics(_observations(t, Sphere(18.0)), GRIPPERS["G20"], t, MODEL,
+                           PhysicsSettings(families=("none", "sphere", "pyramid")))
+    assert set(res.fits) == {"none", "sphere"}
+    assert any("pyramid" in w for w in res.warnings)
+
+
+def test_surrogate_table_file_errors(tmp_path):
+    p = tmp_path / "t.json"
+    p.write_text(json.dumps({"format": "other"}))
+    with pytest.raises(SurrogateError, match="not a cavitylab surrogate"):
+        SurrogateTable.load(p)
+    with pytest.raises(FileNotFoundError):
+        SurrogateTable.load(tmp_path / "missing.json")
