@@ -20,6 +20,9 @@ from labcore.data import depths_by_location, load_measurements, load_samples, me
 from labcore.estimation import EstimationSettings, Observation, analytic_baseline, estimate, footprint_points, influence
 from labcore.geometry import REFERENCE_CUBES
 from labcore.locations import GRIPPERS, LOCATIONS
+from labcore.physics_command import builtin_calibration
+from labcore.physics_estimation import estimate_physics
+from labcore.surrogate import builtin_table
 
 G20 = GRIPPERS["G20"]
 
@@ -59,6 +62,27 @@ def main(repeats: int = 3, solver: str = "batched") -> None:
         print(f"{name:10s} {t6:16.3f} {t54:17.3f}  {r6.best.family} / {r54.best.family}")
     print(f"median over samples: 6 locations {statistics.median(six):.3f} s, 54 locations {statistics.median(all54):.3f} s "
           "(paper: ~2 s and 25-34 s; our target 0.020 s and 0.300 s)")
+    physics_times(med, repeats)
+
+
+def physics_times(med, repeats):
+    """The physics model (labcore.physics_estimation) on the six centred jaws: all families
+    through the built-in G20 surrogate and calibration (the evaluators warmed once)."""
+    try:
+        table, model = builtin_table("G20"), builtin_calibration().model_for("G20")
+    except FileNotFoundError as exc:
+        print(f"physics model: skipped ({exc})")
+        return
+    times = []
+    print(f"physics model (surrogate {table.source}, E = {model.e_mpa:.3f} MPa, δ₀ = {model.offset_mm:.3f} mm):")
+    for name in REFERENCE_CUBES:
+        depths = depths_by_location(med, name, "G20")
+        obs = [Observation(loc, d, G20.h_flat()) for loc, d in sorted(depths.items())]
+        estimate_physics(obs, G20, table, model)
+        t, res = timed(lambda: estimate_physics(obs, G20, table, model), repeats)
+        times.append(t)
+        print(f"  {name:10s} {1000 * t:7.1f} ms  {res.best.family}")
+    print(f"  median {1000 * statistics.median(times):.1f} ms per sample (goal ≤ 50 ms)")
 
 
 if __name__ == "__main__":

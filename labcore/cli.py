@@ -223,15 +223,16 @@ def build_parser() -> argparse.ArgumentParser:
     physics_command.add_arguments(p)
     p.set_defaults(func=cmd_estimate)
     try:
-        from . import calibrate_command, sim_commands
+        from . import calibrate_command, sim_commands, surrogate_command
     except ImportError as exc:  # the FEM commands need sim/ (gmsh, felupe)
         sim_commands = None
         _missing = str(exc)
     if sim_commands is not None:
         sim_commands.register(sub)
         calibrate_command.add_parser(sub)
+        surrogate_command.add_parser(sub)
     else:
-        for name in ("squeeze", "select", "correct", "calibrate"):
+        for name in ("squeeze", "select", "correct", "calibrate", "surrogate"):
             q = sub.add_parser(name, help=f"(unavailable: {_missing})")
             q.set_defaults(func=lambda a, m=_missing: _unavailable(m))
     return parser

@@ -157,7 +157,7 @@ def print_estimates(estimates: list[PhysicsEstimate]) -> None:
                   _dims_with_intervals(best) + flag, others or "–", truth)
     out_console.print(t)
     for note in dict.fromkeys(n for e in estimates for n in e.notes):
-        err_console.print(f"note: {note}", markup=False, highlight=False)
+        err_console.print(f"note: {note}", markup=False, highlight=False, soft_wrap=True)
 
 
 def add_arguments(p) -> None:

@@ -71,6 +71,7 @@ class PhysicsFit:
     degenerate: bool = False
     at_bound: list[str] = field(default_factory=list)
     probability: float = 0.0
+    spec: "FamilySpec | None" = None  # how it was fitted (stage 3 steps θ through it)
 
     def summary(self) -> dict:
         return {"family": self.family, "cavity": str(self.cavity), "rss": self.rss, "bic": self.bic, "q": self.q,
@@ -311,7 +312,7 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings) -> Physics
         dict(zip(locs, map(float, r))), dict(zip(locs, map(float, pred))), dict(zip(locs, map(float, w))), std, ci,
         extrapolated=bool(np.any(fl)),
         degenerate=bool(q and np.any(np.asarray(sizes) <= settings.degenerate_mm)),
-        at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3])
+        at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec)
 
 
 def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,

@@ -29,6 +29,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
+from labcore.locations import parse_group
+
+from .baseline import Hypothesis, plan_baseline
 from .batch import GraspTask, run_batch
 from .fem import Material
 from .mesh import MeshSettings
@@ -174,3 +177,28 @@ class AirResponse:
         pb, mb, fb = b.depths_at(force_n)
         outside = x < es[0] - 1e-12 or x > es[-1] + 1e-12
         return (1 - t) * pa + t * pb, (1 - t) * ma + t * mb, fa | fb | outside
+
+
+class FemResponseSimulator:
+    """FEM readings for stage 3 (``labcore.physics_correction.ResponseSimulator``): the
+    response curve of each grasp of a cavity (the cube's symmetries shared, cached per rung),
+    read at (F, E). ``ladder``: the rungs (N at E0) around F·E0/E."""
+
+    def __init__(self, settings: MeshSettings | None = None, ladder=(2.0, 3.0, 4.5, 6.0), cache=True,
+                 workers: int | None = None, scheduler=None, progress=None):
+        self.settings, self.ladder, self.cache = settings, tuple(ladder), cache
+        self.workers, self.scheduler, self.progress = workers, scheduler, progress
+        self.curves_solved = 0
+
+    def depths(self, cavity, gripper: str, groups, force_n: float, e_mpa: float) -> dict:
+        plan = plan_baseline([Hypothesis("c", cavity.family, cavity)], [parse_group(g) for g in groups])
+        curves = response_curves([(c, gripper, g.name) for c, g in plan.solves], self.settings, None, self.ladder,
+                                 self.cache, self.workers, self.scheduler, self.progress)
+        self.curves_solved += len(curves)
+        out = {}
+        for e in plan.entries:
+            dp, dm, fl = curves[e.solve].depths_at(force_n, e_mpa)
+            if e.swapped:
+                dp, dm = dm, dp
+            out[e.group] = (float(dp), float(dm), bool(np.any(fl)))
+        return out

@@ -118,7 +118,7 @@ def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None
                 plus[idx], minus[idx], flag[idx] = dp, dm, fl
             per_group[g] = {"plus": plus.tolist(), "minus": minus.tolist(), "extrapolated": flag.tolist()}
         fam_out[fam] = {"params": list(PARAMS[fam]), "levels": [list(v) for v in lv], "coords": list(COORDS[fam]),
-                        "groups": per_group}
+                        "mesh": settings.to_dict(), "groups": per_group}
     failed = [{"grasp": o.task.describe(), "error": o.error} for o in res.outcomes if not o.ok]
     return {"format": TABLE_FORMAT, "version": TABLE_VERSION, "engine": engine_digest(), "code_version": CODE_VERSION,
             "mesh": settings.to_dict(), "gripper": gripper, "e0_mpa": E0_MPA, "ladder_n": list(ladder),
@@ -137,6 +137,26 @@ def _rungs(curve, ladder):
             i = hit[0]
             dp[k], dm[k], fl[k] = curve.depth_plus_mm[i], curve.depth_minus_mm[i], curve.extrapolated[i]
     return dp, dm, fl
+
+
+def merge_tables(tables: list[dict]) -> dict:
+    """One table from several builds of the same gripper, groups, ladder and engine (e.g. a
+    family built later, or on another mesh: each family keeps its own ``mesh``)."""
+    first = tables[0]
+    out = {**first, "families": {}, "build": {"parts": []}}
+    for t in tables:
+        for key in ("gripper", "groups", "ladder_n", "engine", "e0_mpa"):
+            if t[key] != first[key]:
+                raise ValueError(f"cannot merge surrogate tables with different {key}: {t[key]!r} vs {first[key]!r}")
+        for fam, d in t["families"].items():
+            out["families"][fam] = {**d, "mesh": d.get("mesh", t["mesh"])}
+        out["build"]["parts"].append({"families": list(t["families"]), **t["build"]})
+    parts = out["build"]["parts"]
+    for k in ("unique_grasps", "grid_grasps", "solved", "from_cache", "seconds", "cpu_seconds"):
+        out["build"][k] = sum(p.get(k, 0) for p in parts)
+    out["build"]["backend"] = ", ".join(dict.fromkeys(p.get("backend", "") for p in parts))
+    out["build"]["failed"] = [f for p in parts for f in p.get("failed", [])]
+    return out
 
 
 def write_table(table: dict, path) -> None:

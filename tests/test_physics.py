@@ -205,3 +205,84 @@ def test_surrogate_table_file_errors(tmp_path):
         SurrogateTable.load(p)
     with pytest.raises(FileNotFoundError):
         SurrogateTable.load(tmp_path / "missing.json")
+
+
+# -- the commands -------------------------------------------------------------------------------
+def test_estimate_model_physics_cli_writes_probabilities_and_intervals(tmp_path, capsys):
+    from labcore.cli import main
+
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps(fake_table().data))
+    out = tmp_path / "r.json"
+    assert main(["estimate", "--model", "physics", "--surrogate", str(table), "--out", str(out)]) == 0
+    res = json.loads(out.read_text())["results"]
+    assert [r["sample"] for r in res] == ["M_full", "M_sphere", "M_cuboid", "M_cube", "M_pyramid"]
+    for r in res:
+        assert sum(r["family_probabilities"].values()) == pytest.approx(1.0)
+        assert r["measurement_model"]["calibrated"] and r["model"] == "physics"
+        assert set(r["interval95"]) == set(r["std"])
+    err = " ".join(capsys.readouterr().err.split())
+    assert "FEM engine fake" in err and "surrogate build" in err  # the fake table's engine is not installed
+
+
+def test_calibrate_refuses_samples_without_a_known_cavity(tmp_path):
+    from labcore.cli import main
+
+    assert main(["calibrate", "model", "--on", "M_full,NOPE", "--out", str(tmp_path / "c.json")]) == 2
+
+
+# -- stage 3 on the calibrated model -----------------------------------------------------------
+class _TableSimulator:
+    """'FEM' = the fake table with every depth scaled by ``gain`` (a surrogate error)."""
+
+    def __init__(self, table, gain=1.0):
+        self.table, self.gain, self.calls = table, gain, 0
+
+    def depths(self, cavity, gripper, groups, force_n, e_mpa):
+        self.calls += 1
+        out = {}
+        for g in groups:
+            dp, dm, fl = self.table.depths(cavity, g, force_n, e_mpa)
+            out[g] = (self.gain * dp, self.gain * dm, fl)
+        return out
+
+
+def test_physics_correction_removes_a_surrogate_error_and_reports_before_after():
+    from labcore.physics_correction import correct_physics
+
+    t = fake_table()
+    truth = Cuboid(20.0, 15.0, 20.0)
+    sim = _TableSimulator(t, gain=0.85)  # the "FEM" reads 15 % less than the table
+    obs = []
+    for a in "XYZ":
+        d = sim.depths(truth, "G20", [f"{a}:center"], 7.5, MODEL.e_mpa)[f"{a}:center"]
+        for s, v in (("+", d[0]), ("-", d[1])):
+            obs.append(Observation(parse_location(f"{s}{a}:center"), float(MODEL.measured_depth(v, 7.5)), 1.3))
+    fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
+    res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim, max_iterations=6)
+    assert res.kept == "corrected" and res.cost_after < res.cost_before
+    assert res.rms_after <= MODEL.rel_sigma
+    err_before = np.abs(fit.theta - truth.params()).max()
+    err_after = np.abs(np.array(res.cavity.params()) - truth.params()).max()
+    assert err_after < err_before
+    assert res.summary()["fit_before"]["robust_cost"] == res.cost_before
+
+
+def test_physics_correction_never_makes_the_fit_worse():
+    from labcore.physics_correction import correct_physics
+
+    t = fake_table()
+
+    class Hostile(_TableSimulator):  # any step away from the estimate reads far off
+        def depths(self, cavity, gripper, groups, force_n, e_mpa):
+            out = super().depths(cavity, gripper, groups, force_n, e_mpa)
+            if self.calls > 1:
+                out = {g: (3 * a, 3 * b, f) for g, (a, b, f) in out.items()}
+            return out
+
+    obs = _observations(t, Sphere(17.0))  # X jaws 40 % deeper: no sphere explains that
+    obs = [Observation(o.location, o.depth_mm * (1.4 if o.location.axis == 0 else 1.0), o.baseline_mm) for o in obs]
+    fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["sphere"]
+    res = correct_physics(fit, obs, GRIPPERS["G20"], t, MeasurementModel(0.5, 0.9, calibrated=False), Hostile(t))
+    assert res.kept == "estimate" and res.cavity == fit.cavity and res.cost_after == res.cost_before
+    assert any("not calibrated" in w for w in res.warnings) and any("kept" in w for w in res.warnings)

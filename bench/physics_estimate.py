@@ -1,0 +1,140 @@
+"""Acceptance of the physics-based stage 2 on the built-in G20 example, depths only (issue 11).
+
+For each reference cube: the family the physics model names (with its BIC probability), the
+dimensions with 95 % intervals, and the mean dimension error per cube — the mean over its
+dimensions of |estimate − truth| / truth (sphere r; cube a, z; cuboid x, y, z; pyramid
+base, height, offset) — beside the paper's corrected minimal-set values (sphere 9.6 %,
+cuboid 10.1 %, cube 0.25 %, pyramid 26.6 %) and beside the influence model without masses.
+
+The measurement model is the built-in calibration, fitted on M_full and M_sphere only; the
+other three cubes are held out. Also printed: wall time per sample (median of repeats), and
+a parametric bootstrap of the intervals (readings perturbed by the calibrated relative
+noise, refitted) beside the Jacobian standard deviations.
+
+    python bench/physics_estimate.py [--calibration FILE] [--surrogate FILE] [--bootstrap 40]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
+from labcore.estimation import EstimationSettings, Observation, analytic_baseline, estimate
+from labcore.locations import GRIPPERS
+from labcore.measurement_model import load_calibration
+from labcore.physics_command import builtin_calibration, fit_report
+from labcore.physics_estimation import estimate_physics
+from labcore.surrogate import SurrogateTable, builtin_table
+
+PAPER_CORRECTED_PCT = {"M_sphere": 9.6, "M_cuboid": 10.1, "M_cube": 0.25, "M_pyramid": 26.6}
+G20 = GRIPPERS["G20"]
+
+
+def mean_dimension_error(est, truth) -> float | None:
+    """Mean |est − truth|/truth over the cube's dimensions (%); None when the family (or the
+    pyramid's orientation) is wrong."""
+    if est.family != truth.family:
+        return None
+    if truth.family == "none":
+        return 0.0
+    if truth.family == "pyramid":
+        if (est.axis, est.sign) != (truth.axis, truth.sign):
+            return None
+        pairs = [(2 * est.b1, 2 * truth.b1), (est.h, truth.h), (est.c, truth.c)]
+    else:
+        e, t = est.dimensions_mm(), truth.dimensions_mm()
+        pairs = [(e[k], t[k]) for k in t]
+    return float(100 * np.mean([abs(a - b) / abs(b) for a, b in pairs]))
+
+
+def observations(med, name):
+    depths = depths_by_location(med, name, "G20")
+    return [Observation(loc, d, analytic_baseline([loc], G20)[loc]) for loc, d in sorted(depths.items())]
+
+
+def bootstrap(obs, table, model, fit, n, rng) -> dict:
+    """Std of the refitted reported dimensions over n perturbed copies of the readings."""
+    draws = []
+    sigma = max(model.rel_sigma, float(np.sqrt(fit.rss / max(fit.n - fit.q, 1))))
+    for _ in range(n):
+        noisy = [Observation(o.location, o.depth_mm * (1 + sigma * rng.standard_normal()), o.baseline_mm) for o in obs]
+        res = estimate_physics(noisy, G20, table, model)
+        f = res.fits[fit.family]
+        if fit.family == "pyramid":
+            f = res.pyramid_fits.get(fit.cavity.orientation[0:2], f)
+        draws.append(fit_report(f)[1])
+    d = np.array(draws, float)
+    return dict(zip(fit_report(fit)[0], d.std(axis=0, ddof=1))), sigma
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--calibration")
+    ap.add_argument("--surrogate")
+    ap.add_argument("--bootstrap", type=int, default=40, help="bootstrap draws per cube (0: skip)")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+    cal = load_calibration(args.calibration) if args.calibration else builtin_calibration()
+    model = cal.model_for("G20")
+    table = SurrogateTable.load(args.surrogate) if args.surrogate else builtin_table("G20")
+    med, samples = median_depths(load_measurements()), load_samples()
+    rng = np.random.default_rng(0)
+    print(f"measurement model: E = {model.e_mpa:.3f} MPa, δ₀ = {model.offset_mm:.3f} mm, sealed air "
+          f"{'on' if model.sealed_air else 'off'}, calibrated on {', '.join(cal.samples)}; table {table.source}")
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}\n")
+    print(f"{'cube':10} {'physics family (p)':22} {'dimensions':44} {'err %':>6} {'paper %':>8} "
+          f"{'influence':>10} {'ms':>6}")
+    times, rows = [], {}
+    infl_settings = EstimationSettings(use_mass=False)
+    for name, info in samples.items():
+        obs = observations(med, name)
+        estimate_physics(obs, G20, table, model)  # warm the evaluators of this (E, F)
+        ts = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            res = estimate_physics(obs, G20, table, model)
+            ts.append(time.perf_counter() - t0)
+        times.append(statistics.median(ts))
+        best = res.best
+        err = mean_dimension_error(best.cavity, info.cavity)
+        infl = estimate(obs, G20, infl_settings).best
+        ierr = mean_dimension_error(infl.cavity, info.cavity)
+        rows[name] = (res, best, err)
+        p = res.probabilities()[best.family]
+        paper = PAPER_CORRECTED_PCT.get(name)
+        print(f"{name:10} {best.family + f' ({p:.2f})':22} {str(best.cavity):44} "
+              f"{'wrong' if err is None else f'{err:.1f}':>6} {'' if paper is None else f'{paper:g}':>8} "
+              f"{infl.family + ('' if ierr is None else f' {ierr:.0f}%'):>10} {1000 * times[-1]:6.1f}")
+    right = sum(1 for n, (_, b, _) in rows.items() if b.family == samples[n].cavity.family)
+    beat = [n for n, (_, _, e) in rows.items() if n in PAPER_CORRECTED_PCT and e is not None
+            and e <= PAPER_CORRECTED_PCT[n]]
+    print(f"\nfamilies right: {right} of {len(rows)}; no worse than the paper's corrected error: "
+          f"{', '.join(beat) or 'none'}")
+    print(f"time per sample (median over cubes of the median of {args.repeats}): "
+          f"{1000 * statistics.median(times):.1f} ms (goal ≤ 50 ms)")
+    print("\nprobabilities per family and 95 % intervals (full lengths):")
+    for name, (res, best, _) in rows.items():
+        probs = ", ".join(f"{k} {v:.3f}" for k, v in res.probabilities().items())
+        ci = ", ".join(f"{k} [{2 * lo:.1f}, {2 * hi:.1f}]" if k not in ("c", "h") else f"{k} [{lo:.1f}, {hi:.1f}]"
+                       for k, (lo, hi) in best.interval95.items())
+        print(f"  {name:10} {probs}\n  {'':10} {ci or '–'}")
+    if args.bootstrap:
+        print(f"\nbootstrap ({args.bootstrap} draws, readings × (1 + σ·N(0,1))) vs Jacobian std, half-lengths (mm):")
+        for name, (res, best, _) in rows.items():
+            if best.q == 0:
+                continue
+            obs = observations(med, name)
+            bs, sigma = bootstrap(obs, table, model, best, args.bootstrap, rng)
+            print(f"  {name:10} σ = {100 * sigma:.1f} %: " + ", ".join(
+                f"{k}: {best.std.get(k, float('nan')):.2f} (J) / {v:.2f} (boot)" for k, v in bs.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

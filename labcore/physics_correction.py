@@ -1,0 +1,136 @@
+"""Stage 3 on the calibrated model: Gauss–Newton on θ with FEM residuals (issue 11).
+
+Stage 2 (``labcore.physics_estimation``) fits θ through the surrogate table; what is left
+between the surrogate and the FEM is the table's interpolation error. Stage 3 removes it:
+the readings of the estimate are simulated by the FEM itself (``ResponseSimulator``: the
+response curve of every measured grasp, read at the calibrated E and the applied force,
+plus δ₀), and θ takes damped Gauss–Newton steps on the FEM residuals with the surrogate's
+sensitivities (cheap, and close to the FEM's, since the table interpolates FEM responses),
+until the simulated readings match within the calibrated noise or the step stops helping.
+
+A correction never silently makes an estimate worse: it reports the robust cost of the FEM
+residuals before and after, keeps whichever is lower, and says which; on an uncalibrated
+model it warns that the result rests on E = 0.25 MPa and no offset.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from .locations import F_MAX, Gripper
+from .measurement_model import MeasurementModel
+from .physics_estimation import PhysicsFit, PhysicsSettings, _Forward, _fun_and_jac, _huber_rho
+from .surrogate import SurrogateTable
+
+
+class ResponseSimulator(Protocol):
+    """FEM readings of a cavity's grasps (``sim.response.FemResponseSimulator``)."""
+
+    def depths(self, cavity, gripper: str, groups: list[str], force_n: float, e_mpa: float) -> dict:
+        """group -> (depth₊, depth₋, extrapolated) in mm, FEM side (no offset)."""
+        ...
+
+
+@dataclass
+class CorrectionStepRecord:
+    theta: list[float]
+    cavity: str
+    cost: float  # robust (Huber) cost of the FEM residuals
+    rms_rel: float
+    accepted: bool
+    damping: float
+
+
+@dataclass
+class PhysicsCorrection:
+    family: str
+    estimate: object  # the stage-2 cavity
+    cavity: object  # the kept result
+    kept: str  # 'corrected' | 'estimate'
+    cost_before: float
+    cost_after: float
+    rms_before: float
+    rms_after: float
+    steps: list[CorrectionStepRecord] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    converged: bool = False
+
+    def summary(self) -> dict:
+        return {"family": self.family, "estimate": str(self.estimate), "cavity": str(self.cavity), "kept": self.kept,
+                "fit_before": {"robust_cost": self.cost_before, "rms_rel": self.rms_before},
+                "fit_after": {"robust_cost": self.cost_after, "rms_rel": self.rms_after},
+                "converged": self.converged, "warnings": self.warnings,
+                "steps": [s.__dict__ for s in self.steps]}
+
+
+def _fem_residuals(fit: PhysicsFit, theta, obs, gripper, model, simulator, force_n):
+    """Relative residuals of the FEM readings of θ (per observation) and their cavity."""
+    cav = fit.spec.cavity(theta)
+    groups = sorted({o.location.group.name for o in obs})
+    sim = simulator.depths(cav, gripper.name, groups, force_n, model.e_mpa)
+    r = []
+    for o in obs:
+        dp, dm, _ = sim[o.location.group.name]
+        d = dp if o.location.sign > 0 else dm
+        reading = float(model.measured_depth(d, force_n))
+        r.append((reading - o.depth_mm) / o.depth_mm)
+    return np.array(r), cav
+
+
+def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,
+                    simulator: ResponseSimulator, settings: PhysicsSettings | None = None, force_n: float = F_MAX,
+                    max_iterations: int = 4) -> PhysicsCorrection:
+    """Damped Gauss–Newton on θ: FEM residuals, surrogate Jacobian, Huber weights."""
+    settings = settings or PhysicsSettings()
+    warnings = [] if model.calibrated else [
+        "the measurement model is not calibrated: this correction rests on E = 0.25 MPa and no offset "
+        "(run `python -m labcore calibrate model DATA`)"]
+    delta = settings.huber_scale
+    theta = np.asarray(fit.theta, float)
+    r0, cav0 = _fem_residuals(fit, theta, obs, gripper, model, simulator, force_n)
+    cost0 = float(_huber_rho(r0, delta).sum())
+    out = PhysicsCorrection(fit.family, fit.cavity, cav0, "estimate", cost0, cost0, _rms(r0), _rms(r0),
+                            warnings=warnings)
+    if fit.q == 0:
+        out.converged = True
+        return out
+    fwd = _Forward(fit.spec, obs, table, model, [force_n] * len(obs))
+    _, jac_fn = _fun_and_jac(fwd)
+    lo, hi = np.asarray(fit.spec.lo), np.asarray(fit.spec.hi)
+    best_theta, best_r, best_cost, lam = theta, r0, cost0, 1e-2
+    for _ in range(max_iterations):
+        if _rms(best_r) <= model.rel_sigma:
+            out.converged = True
+            break
+        J = jac_fn(best_theta)[: len(obs)]
+        w = np.where(np.abs(best_r) <= delta, 1.0, delta / np.maximum(np.abs(best_r), 1e-300))
+        A = J.T @ (w[:, None] * J)
+        g = J.T @ (w * best_r)
+        step = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+        trial = np.clip(best_theta + step, lo, hi)
+        r1, cav1 = _fem_residuals(fit, trial, obs, gripper, model, simulator, force_n)
+        cost1 = float(_huber_rho(r1, delta).sum())
+        accepted = cost1 < best_cost
+        out.steps.append(CorrectionStepRecord([float(v) for v in trial], str(cav1), cost1, _rms(r1), accepted, lam))
+        if accepted:
+            best_theta, best_r, best_cost, lam = trial, r1, cost1, lam / 3
+            if np.max(np.abs(step)) < 0.05:  # mm: below what the depths resolve
+                out.converged = True
+                break
+        else:
+            lam *= 10
+    out.cost_after, out.rms_after = best_cost, _rms(best_r)
+    if best_cost < cost0:
+        out.cavity, out.kept = fit.spec.cavity(best_theta), "corrected"
+    elif out.steps:
+        out.warnings.append("no Gauss–Newton step lowered the FEM misfit: the stage-2 estimate is kept")
+    return out
+
+
+def _rms(r) -> float:
+    r = np.asarray(r, float)
+    return float(math.sqrt(np.mean(r**2))) if r.size else 0.0
