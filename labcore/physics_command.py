@@ -32,6 +32,7 @@ except ImportError:  # pragma: no cover - exercised only without the FEM extras
     engine_digest = None
 
 MODELS = ("physics", "influence")
+DEFAULT_MODEL = "influence"  # [choice] until the physics model is shown better on held-out data (README)
 out_console, err_console = Console(), Console(stderr=True)
 BUILTIN_CALIBRATION = "calibration_G20.json"
 
@@ -162,8 +163,8 @@ def print_estimates(estimates: list[PhysicsEstimate]) -> None:
 
 def add_arguments(p) -> None:
     """``--model`` and ``--calibration`` for ``estimate``."""
-    p.add_argument("--model", choices=MODELS, default="physics",
-                   help="stage-2 forward model: physics = the calibrated FEM surrogate (default), "
+    p.add_argument("--model", choices=MODELS, default=DEFAULT_MODEL,
+                   help=f"stage-2 forward model (default {DEFAULT_MODEL}): physics = the calibrated FEM surrogate, "
                         "influence = the paper's ρ̂ = 1 + ψ·exp(−d/λ_b)")
     p.add_argument("--calibration", help="calibration file from `calibrate model` (default: the built-in G20 "
                                          "calibration, fitted on M_full and M_sphere of the example)")

@@ -47,6 +47,7 @@ class PhysicsSettings:
     grid_points: int = 9  # per dimension of the coarse search that seeds the local fits
     starts: int = 2  # local fits per family, from the best distinct coarse points
     degenerate_mm: float = MIN_HALF + 0.25  # a half-length this small: the family is degenerate
+    solver: str = "batched"  # our batched LM on all starts at once; "scipy": least_squares per start
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -188,24 +189,19 @@ class _Forward:
         self.forces = np.asarray(forces, float)
         self.meas = np.array([o.depth_mm for o in obs])
         self.model = model
-        self.keys = [(v[0], f) for v, f in zip(views, self.forces)]
-        self.evals = {k: table.evaluator(spec.table_family, k[0], model.e_mpa, k[1]) for k in set(self.keys)}
-        self.ndim = next(iter(self.evals.values())).ndim
+        keys = [(v[0], float(f)) for v, f in zip(views, self.forces)]
+        self.unique = sorted(set(keys))
+        self.column = np.array([self.unique.index(k) for k in keys])  # observation -> evaluator column
+        self.evals = table.multi_evaluator(spec.table_family, self.unique, model.e_mpa)
+        self.ndim = self.evals.ndim
 
     def readings(self, theta: np.ndarray):
         """θ (B, q) -> readings (B, n) in mm and extrapolation flags (B, n)."""
         theta = np.atleast_2d(theta)
         coords = np.zeros((theta.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(theta)
-        out = np.empty((theta.shape[0], len(self.keys)))
-        flags = np.zeros_like(out, dtype=bool)
-        done = {}
-        for k, key in enumerate(self.keys):
-            if key not in done:
-                done[key] = self.evals[key](coords)
-            dp, dm, fl = done[key]
-            out[:, k] = dp if self.signs[k] > 0 else dm
-            flags[:, k] = fl
-        return self.model.measured_depth(out, self.forces[None, :]), flags
+        dp, dm, fl = self.evals(coords)
+        out = np.where(self.signs > 0, dp[:, self.column], dm[:, self.column])
+        return self.model.measured_depth(out, self.forces[None, :]), fl[:, self.column]
 
     def residuals(self, theta):
         theta = np.atleast_2d(theta)
@@ -273,7 +269,7 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
         r, fl = fwd.residuals(np.zeros((1, 0)))
         r, fl = r[0], fl[0]
         cost, jac = float(_huber_rho(r, settings.huber_scale).sum()), np.zeros((len(r), 0))
-    else:
+    elif settings.solver == "scipy":
         best = None
         fun, jac_fn = _fun_and_jac(fwd)
         for x0 in _coarse_starts(fwd, settings):
@@ -284,7 +280,62 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
         theta, cost, jac = best.x, float(best.cost), best.jac
         r, fl = fwd.residuals(theta)
         r, fl = r[0], fl[0]
+    else:
+        theta, cost, jac = _lm_batch(fwd, _coarse_starts(fwd, settings), settings.huber_scale)
+        r, fl = fwd.residuals(theta)
+        r, fl = r[0], fl[0]
     return _finish(spec, theta, r[:n], fl, cost, jac[:n], obs, fwd, model, settings)
+
+
+def _residuals_and_jacobians(fwd: _Forward, X: np.ndarray, step_mm: float):
+    """r (S, m) and forward-difference J (S, m, q) at S points, from ONE surrogate call."""
+    S, q = X.shape
+    hi = np.asarray(fwd.spec.hi)
+    h = np.where(X + step_mm <= hi, step_mm, -step_mm)  # (S, q): stay inside the bounds
+    pts = np.repeat(X[:, None, :], q + 1, axis=1)
+    pts[:, 1:, :] += h[:, :, None] * np.eye(q)[None]
+    r, _ = fwd.residuals(pts.reshape(-1, q))
+    r = r.reshape(S, q + 1, -1)
+    J = ((r[:, 1:, :] - r[:, :1, :]) / h[:, :, None]).transpose(0, 2, 1)
+    return r[:, 0, :], J
+
+
+def _lm_batch(fwd: _Forward, X0: np.ndarray, delta: float, iterations: int = 40, step_mm: float = 0.02):
+    """Levenberg–Marquardt on the Huber cost for all starts at once (IRLS weights
+    min(1, δ/|r|)), projected onto the box bounds; returns the best start's (θ, cost, J).
+
+    Written out rather than calling least_squares per start: the surrogate answers a batch
+    of points for the price of one, and least_squares' per-call overhead dominated (10 specs
+    × 2 starts took ~0.3 s); the test suite checks it reaches least_squares' cost."""
+    lo, hi = np.asarray(fwd.spec.lo), np.asarray(fwd.spec.hi)
+    X = np.clip(np.asarray(X0, float), lo, hi)
+    r, J = _residuals_and_jacobians(fwd, X, step_mm)
+    cost = _huber_rho(r, delta).sum(axis=1)
+    lam = np.full(len(X), 1e-3)
+    active = np.ones(len(X), bool)
+    q = X.shape[1]
+    for _ in range(iterations):
+        if not active.any():
+            break
+        w = np.where(np.abs(r) <= delta, 1.0, delta / np.maximum(np.abs(r), 1e-300))
+        A = np.einsum("smi,sm,smj->sij", J, w, J)
+        g = np.einsum("smi,sm,sm->si", J, w, r)
+        D = np.einsum("sii->si", A) + 1e-9
+        step = -np.linalg.solve(A + lam[:, None, None] * (D[:, :, None] * np.eye(q)[None]), g[:, :, None])[:, :, 0]
+        trial = np.clip(X + step, lo, hi)
+        r1, J1 = _residuals_and_jacobians(fwd, trial, step_mm)
+        c1 = _huber_rho(r1, delta).sum(axis=1)
+        ok = active & (c1 < cost)
+        moved = np.max(np.abs(trial - X), axis=1)
+        # done: no move, a negligible decrease, a vanishing gradient or a perfect fit
+        # (1e-3 mm: a thousandth of what the depths resolve)
+        small = ((moved < 1e-3) | (ok & (cost - c1 <= 1e-7 * cost)) | (np.abs(g).max(axis=1) < 1e-9)
+                 | (np.minimum(cost, c1) < 1e-16))
+        X[ok], r[ok], J[ok], cost[ok] = trial[ok], r1[ok], J1[ok], c1[ok]
+        lam = np.where(ok, lam / 3, lam * 4)
+        active &= ~small & (lam < 1e12)
+    k = int(np.argmin(cost))
+    return X[k], float(cost[k]), J[k]
 
 
 def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings) -> PhysicsFit:

@@ -110,6 +110,14 @@ class SurrogateTable:
             self._memo[key] = GridEvaluator(self.families[fam], group, self.ladder, force_n * self.e0 / e_mpa)
         return self._memo[key]
 
+    def multi_evaluator(self, family: str, keys, e_mpa: float) -> MultiEvaluator:
+        """One evaluator for several (group, force) keys of a family (the fit's inner loop)."""
+        keys = tuple(keys)
+        mkey = ("multi", family, keys, round(float(e_mpa), 12))
+        if mkey not in self._memo:
+            self._memo[mkey] = MultiEvaluator([self.evaluator(family, g, e_mpa, f) for g, f in keys])
+        return self._memo[mkey]
+
     def depths(self, cavity: Cavity, group: str, force_n: float, e_mpa: float) -> tuple[float, float, bool]:
         """(depth₊, depth₋, extrapolated) of one cavity (FEM side, no measurement offset)."""
         fam, sign = cavity.family, 1
@@ -216,17 +224,39 @@ class GridEvaluator:
 
     def __call__(self, theta: np.ndarray):
         """θ (B, p) half-lengths → (depth₊ (B,), depth₋ (B,), extrapolated (B,) bool)."""
-        theta = np.atleast_2d(np.asarray(theta, float))
-        lo = np.where(self.wall, 0.0, -UPPER_LINEAR)
-        a = np.clip(theta, lo, UPPER_LINEAR)
-        u = np.where(self.wall, wall_u(np.where(self.wall, a, 0.0)), a)
-        beyond = (np.any((u > self.u_top + 1e-9) | (u < self.u0 - 1e-9), axis=1)
-                  | np.any((theta > UPPER_LINEAR + 1e-9) | (theta < lo - 1e-9), axis=1))
-        x = (u - self.u_start) / self.du
-        i = np.clip(np.floor(x).astype(int), 0, FINE_POINTS - 2)
-        t = np.clip(x - i, 0.0, 1.0)
-        out = _multilinear(self.values, i, t)
+        out, beyond = _read(self, self.values, theta)
         return out[:, 0], out[:, 1], (out[:, 2] > 0) | beyond
+
+
+class MultiEvaluator:
+    """Several (group, force) evaluators of one family read in one pass (same grid)."""
+
+    def __init__(self, evaluators: list[GridEvaluator]):
+        e0 = evaluators[0]
+        self.ndim, self.wall, self.u0, self.u_top, self.u_start, self.du = (
+            e0.ndim, e0.wall, e0.u0, e0.u_top, e0.u_start, e0.du)
+        self.values = np.concatenate([e.values for e in evaluators], axis=-1)  # (..., 3K)
+        self.k = len(evaluators)
+
+    def __call__(self, theta: np.ndarray):
+        """θ (B, p) → depth₊ (B, K), depth₋ (B, K), extrapolated (B, K)."""
+        out, beyond = _read(self, self.values, theta)
+        out = out.reshape(len(out), self.k, 3)
+        return out[:, :, 0], out[:, :, 1], (out[:, :, 2] > 0) | beyond[:, None]
+
+
+def _read(ev, values: np.ndarray, theta: np.ndarray):
+    """Multilinear read of the fine grid at θ (B, p): (B, m) values and the beyond-range flag."""
+    theta = np.atleast_2d(np.asarray(theta, float))
+    lo = np.where(ev.wall, 0.0, -UPPER_LINEAR)
+    a = np.minimum(np.maximum(theta, lo), UPPER_LINEAR)
+    u = np.where(ev.wall, -np.log(HALF_SIDE - np.where(ev.wall, a, 0.0)), a)
+    beyond = (((u > ev.u_top + 1e-9) | (u < ev.u0 - 1e-9) | (theta > UPPER_LINEAR + 1e-9) | (theta < lo - 1e-9))
+              .any(axis=1))
+    x = (u - ev.u_start) / ev.du
+    i = np.minimum(np.maximum(np.floor(x).astype(int), 0), FINE_POINTS - 2)
+    t = np.minimum(np.maximum(x - i, 0.0), 1.0)
+    return _multilinear(values, i, t), beyond
 
 
 def _along_ladder(raw: np.ndarray, ladder: np.ndarray, q: float):
@@ -260,19 +290,24 @@ def _resample(vals: np.ndarray, u_levels, fine, kind: str = "pchip") -> np.ndarr
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _corners(p: int) -> np.ndarray:
+    """(2^p, p) 0/1 offsets of a cell's corners."""
+    return np.array([[(c >> k) & 1 for k in range(p)] for c in range(1 << p)], dtype=int)
+
+
 def _multilinear(arr: np.ndarray, i: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Multilinear interpolation of arr (n₁ × … × n_p × m) at cells i (B, p), fractions t (B, p)."""
+    """Multilinear interpolation of arr (n₁ × … × n_p × m) at cells i (B, p), fractions t (B, p):
+    one gather of all 2^p corners through flat indices (the fit calls it thousands of times
+    on a handful of points, where per-corner numpy calls cost more than the arithmetic)."""
     B, p = i.shape
-    out = np.zeros((B, arr.shape[-1]))
-    for corner in range(1 << p):
-        w = np.ones(B)
-        idx = []
-        for k in range(p):
-            b = (corner >> k) & 1
-            w = w * (t[:, k] if b else 1.0 - t[:, k])
-            idx.append(i[:, k] + b)
-        out += w[:, None] * arr[tuple(idx)]
-    return out
+    shape = arr.shape[:p]
+    strides = np.cumprod((1,) + shape[::-1][:-1])[::-1]
+    bits = _corners(p)  # (C, p)
+    flat = (i[:, None, :] + bits[None]) @ strides  # (B, C)
+    w = np.where(bits[None].astype(bool), t[:, None, :], 1.0 - t[:, None, :]).prod(axis=2)  # (B, C)
+    vals = arr.reshape(-1, arr.shape[-1])[flat]  # (B, C, m)
+    return np.einsum("bc,bcm->bm", w, vals)
 
 
 # -- the shipped tables ---------------------------------------------------------------------------

@@ -38,6 +38,8 @@ def add_parser(subparsers) -> None:
     b.add_argument("--workers", type=int, default=None, help="local FEM processes (default: all cores)")
     b.add_argument("--scheduler", help="Dask scheduler address (instead of local processes)")
     b.add_argument("--mesh-scale", type=float, default=1.0)
+    b.add_argument("--cache-only", action="store_true", help="solve nothing: assemble what the grasp cache holds "
+                                                             "(missing nodes are filled from neighbours and flagged)")
     b.set_defaults(func=run_build)
     c = sub.add_parser("check", help="compare a table's FEM engine digest with the installed engine")
     c.add_argument("--gripper", default="G20")
@@ -55,7 +57,7 @@ def run_build(args) -> int:
         raise ValueError("the pyramid grid is laid out for the centred grasps only: drop pyramid from --families "
                          "for other groups")
     table = build_table(args.gripper, groups, tuple(families), settings=MeshSettings().scaled(args.mesh_scale),
-                        workers=args.workers, scheduler=args.scheduler, progress=True)
+                        workers=args.workers, scheduler=args.scheduler, progress=True, cache_only=args.cache_only)
     out = args.out or f"surrogate_{args.gripper}.json"
     write_table(table, out)
     b = table["build"]

@@ -32,8 +32,8 @@ from labcore.geometry import Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import parse_group
 
 from .baseline import Hypothesis, plan_baseline
-from .batch import run_batch
-from .cache import CODE_VERSION, engine_digest
+from .batch import BatchResult, TaskOutcome, run_batch
+from .cache import CODE_VERSION, as_cache, engine_digest
 from .mesh import MeshSettings
 from .response import E0_MPA, curve_from_outcome, curve_task
 
@@ -90,8 +90,12 @@ def plan_nodes(families, groups, levels=None):
 
 def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None, ladder=SURROGATE_LADDER_N,
                 settings: MeshSettings | None = None, workers: int | None = None, scheduler=None, progress=None,
-                cache=True) -> dict:
-    """Solve (or read from the cache) every unique grasp and assemble the table (JSON-ready)."""
+                cache=True, cache_only: bool = False) -> dict:
+    """Solve (or read from the cache) every unique grasp and assemble the table (JSON-ready).
+
+    ``cache_only``: solve nothing; grasps missing from the cache become failed nodes (filled
+    from their neighbours and flagged when the table is read) — a preview of a build that is
+    still running, or a table from a cache that another machine filled."""
     levels = {**LEVELS_MM, **(levels or {})}
     settings = settings or MeshSettings()
     groups = [parse_group(g).name for g in groups]
@@ -99,8 +103,11 @@ def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None
     nodes, plan = plan_nodes(families, groups, levels)
     tasks = [curve_task(cav, gripper, g.name, settings, None, ladder, label=f"surrogate {cav} {g.name}")
              for cav, g in plan.solves]
-    res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress,
-                    description=f"surrogate {gripper}")
+    if cache_only:
+        res = _from_cache(tasks, as_cache(cache))
+    else:
+        res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress,
+                        description=f"surrogate {gripper}")
     curves = [curve_from_outcome(o) for o in res.outcomes]
     entry = {(e.hypothesis, e.group): e for e in plan.entries}
     fam_out = {}
@@ -126,6 +133,17 @@ def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None
             "build": {"unique_grasps": plan.n_unique, "grid_grasps": len(plan.entries), "solved": res.solved_tasks,
                       "from_cache": res.cached_tasks, "seconds": res.seconds, "backend": res.backend,
                       "cpu_seconds": float(sum(o.seconds for o in res.outcomes)), "failed": failed}}
+
+
+def _from_cache(tasks, cache) -> BatchResult:
+    outcomes = []
+    for t in tasks:
+        recs = [cache.get(j) for j in t.jobs()]
+        missing = sum(r is None for r in recs)
+        outcomes.append(TaskOutcome(t, recs, f"{missing} of {len(recs)} rungs not in the cache" if missing else None,
+                                    cached=not missing))
+    done = sum(o.ok for o in outcomes)
+    return BatchResult(outcomes, 0.0, 0, done, "cache only", cache.stats())
 
 
 def _rungs(curve, ladder):

@@ -286,3 +286,13 @@ def test_physics_correction_never_makes_the_fit_worse():
     res = correct_physics(fit, obs, GRIPPERS["G20"], t, MeasurementModel(0.5, 0.9, calibrated=False), Hostile(t))
     assert res.kept == "estimate" and res.cavity == fit.cavity and res.cost_after == res.cost_before
     assert any("not calibrated" in w for w in res.warnings) and any("kept" in w for w in res.warnings)
+
+
+def test_batched_solver_reaches_least_squares_cost():
+    t = fake_table()
+    obs = _observations(t, Cuboid(20.0, 15.0, 20.0))
+    obs = [Observation(o.location, o.depth_mm * (1.05 if o.location.axis == 0 else 1.0), o.baseline_mm) for o in obs]
+    a = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(solver="batched"))
+    b = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(solver="scipy"))
+    for fam in a.fits:
+        assert a.fits[fam].robust_cost <= b.fits[fam].robust_cost * (1 + 1e-3) + 1e-9
