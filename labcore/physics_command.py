@@ -196,3 +196,44 @@ def run_estimate(args) -> int:
     if args.record:
         err_console.print("note: --record is not yet written by the physics model", markup=False)
     return 0
+
+
+def run_correct(args) -> int:
+    """``correct --model physics``: stage 2 through the surrogate, then Gauss–Newton on θ with
+    FEM residuals (labcore.physics_correction); before/after fits printed and in the JSON."""
+    from sim.mesh import MeshSettings  # the FEM engine is optional for labcore (see the import guard above)
+    from sim.response import FemResponseSimulator
+
+    from .physics_correction import correct_physics
+
+    df = load_measurements(args.data)
+    samples = load_samples(args.samples) if (args.samples or args.data is None) else {}
+    estimates = estimate_samples(df, samples, calibration_from_args(args), args.surrogate)
+    sim = FemResponseSimulator(MeshSettings().scaled(getattr(args, "mesh_scale", 1.0)),
+                               workers=getattr(args, "workers", None), progress=True)
+    records = []
+    t = Table(title="Stage 3 (physics): Gauss–Newton on the calibrated FEM")
+    for c in ("sample", "estimate", "corrected", "kept", "FEM misfit before → after (RMS rel.)", "truth"):
+        t.add_column(c)
+    for e in estimates:
+        best = e.result.best
+        table, _ = table_for(e.gripper, args.surrogate)
+        corr = correct_physics(best, e.result.observations, GRIPPERS[e.gripper], table, e.result.model, sim,
+                               max_iterations=args.iterations if getattr(args, "iterations", 1) > 1 else 4)
+        rec = record(e)
+        rec["correction"] = corr.summary()
+        rec["cavity"], rec["dimensions_mm"] = str(corr.cavity), corr.cavity.dimensions_mm()
+        if e.truth is not None:
+            from .metrics import compare
+
+            rec["metrics_stage2"], rec["metrics"] = rec.get("metrics"), compare(corr.cavity, e.truth)
+        records.append(rec)
+        t.add_row(e.sample, str(best.cavity), str(corr.cavity), corr.kept,
+                  f"{100 * corr.rms_before:.1f} % → {100 * corr.rms_after:.1f} %", str(e.truth or ""))
+        for w in corr.warnings:
+            err_console.print(f"note: {e.sample}/{e.gripper}: {w}", markup=False, soft_wrap=True)
+    out_console.print(t)
+    if args.out:
+        Path(args.out).write_text(json.dumps({"command": "correct", "model": "physics", "results": records},
+                                             indent=2, allow_nan=True))
+    return 0

@@ -34,6 +34,7 @@ for _mod in ("gmsh", "felupe"):
 
 from .cli import (EXIT_FAILURE, EXIT_OK, InputError, add_estimation_arguments, err_console, estimate_all,
                   load_inputs, print_results, result_record, settings_from_args, write_json)
+from . import physics_command
 from .geometry import HALF_SIDE, NoCavity, parse_cavity
 from .locations import GRIPPERS, LocationError, parse_gripper, parse_group, parse_location
 
@@ -358,6 +359,8 @@ def _step_record(step) -> dict:
 
 
 def cmd_correct(args) -> int:
+    if args.model == "physics":
+        return physics_command.run_correct(args)
     from sim.simulator import FemSimulator
 
     from .correction import correct
@@ -503,6 +506,7 @@ def register(sub) -> None:
     add_estimation_arguments(p)
     p.add_argument("--iterations", type=int, default=1, help="correction steps (1 = the paper's single pass)")
     _add_fem_arguments(p, parallel=True)
+    physics_command.add_arguments(p)
     p.set_defaults(func=cmd_correct)
 
 

@@ -43,12 +43,16 @@ TABLE_VERSION = 1
 #: they share cache entries with the reference curves. 7.5 N is read at 7.5·E0/E: the rungs
 #: span E from 0.31 to 0.94 MPa without extrapolation (the bench's calibrated E is ≈ 0.5).
 SURROGATE_LADDER_N = (2.0, 3.0, 4.5, 6.0)
-#: half-length levels (mm); 0 is the solid cube. Walls: 25, 15, 8, 4, 1.5 mm.
-LEVELS_MM = {"sphere": ((0.0, 8.0, 14.0, 18.0, 21.0, 23.5),),
-             "cuboid": ((0.0, 10.0, 17.0, 21.0, 23.5),) * 3,
+#: half-length levels (mm); 0 is the solid cube. Walls: 25, 17, 11, 8, 4 mm. [choice] The
+#: top level stops at a 4 mm wall: walls of 1.5 mm (half-length 23.5) cost several times
+#: more per solve (thin-wall meshes, buckling) and did not fit in the build budget of the
+#: shipped tables; the band from 4 mm down to the 1.25 mm bound is extrapolated (PCHIP in
+#: u = −log wall) and flagged. ``surrogate build`` takes other levels (``levels=``).
+LEVELS_MM = {"sphere": ((0.0, 8.0, 14.0, 17.0, 21.0),),
+             "cuboid": ((0.0, 10.0, 17.0, 21.0),) * 3,
              # square-based pyramid, apex toward +Y: base half-side b, then the base's and
              # the apex's y (t_b < t_a; t_a ≤ t_b is the solid cube, h = 0)
-             "pyramid": ((0.0, 12.0, 20.0, 23.5), (-23.5, -10.0, 5.0, 23.5), (-23.5, -10.0, 5.0, 23.5))}
+             "pyramid": ((0.0, 12.0, 20.0), (-23.5, -10.0, 5.0, 23.5), (-23.5, -10.0, 5.0, 23.5))}
 PARAMS = {"sphere": ("r",), "cuboid": ("ax", "ay", "az"), "pyramid": ("b", "t_base", "t_apex")}
 #: interpolation coordinate per parameter: 'wall' (−log of the wall left) or 'linear'
 COORDS = {"sphere": ("wall",), "cuboid": ("wall",) * 3, "pyramid": ("wall", "linear", "linear")}

@@ -1,0 +1,151 @@
+"""Estimation study beyond five cubes (issue 11): physics vs influence on simulated benches.
+
+Draws ``--n`` cavities across the five families and their feasible ranges (the pyramid:
+square bases, six orientations), simulates the centred grasps with the FEM on a FINER mesh
+than the surrogate's (``--mesh-scale``, default 0.8 of the default sizes), and turns the FEM
+depths into bench readings with E, δ₀ and noise drawn around the calibrated values:
+
+    reading = depth_FEM(θ; E_k, 7.5 N) + δ₀,k,   × (1 + σ·N(0, 1)) per jaw
+
+E_k ~ E_cal·exp(0.05·N), δ₀,k ~ δ₀,cal + 0.05 mm·N, σ = the calibrated relative noise.
+Each simulated bench is estimated by the physics model (calibrated E, δ₀: the estimator
+does not know the draws) and by the influence model without masses. Printed: confusion
+matrices, mean dimension errors per family, and the coverage of the 95 % intervals.
+
+    python bench/estimation_study.py [--n 50] [--seed 0] [--workers 2] [--mesh-scale 0.8]
+
+Cost: one response curve per unique grasp (2–3 per cavity) on the finer mesh, cached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import Counter
+
+import numpy as np
+
+from labcore.estimation import EstimationSettings, Observation, estimate
+from labcore.geometry import HALF_SIDE, W_MIN, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.locations import GRIPPERS, parse_group, parse_location
+from labcore.physics_command import builtin_calibration, fit_report
+from labcore.physics_estimation import estimate_physics
+from labcore.surrogate import builtin_table
+from sim.baseline import Hypothesis, plan_baseline
+from sim.mesh import MeshSettings
+from sim.response import response_curves
+from sim.surrogate_build import SURROGATE_LADDER_N
+
+FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
+GROUPS = ("X:center", "Y:center", "Z:center")
+UPPER = HALF_SIDE - W_MIN
+
+
+def draw_cavity(family: str, rng) -> object:
+    """A feasible cavity of ``family``, half-lengths uniform over [4, UPPER − 1] mm."""
+    def u():
+        return float(rng.uniform(4.0, UPPER - 1.0))
+
+    if family == "none":
+        return NoCavity()
+    if family == "sphere":
+        return Sphere(u())
+    if family == "cube":
+        return CubeCavity(u(), u())
+    if family == "cuboid":
+        return Cuboid(u(), u(), u())
+    b = u()
+    t_base = float(rng.uniform(-UPPER, UPPER - 10.0))
+    t_apex = float(rng.uniform(t_base + 8.0, UPPER))
+    axis, sign = int(rng.integers(3)), int(rng.choice((-1, 1)))
+    return Pyramid(c=sign * t_base, b1=b, b2=b, h=t_apex - t_base, axis=axis, sign=sign)
+
+
+def simulate(cavities, settings, workers) -> list[dict]:
+    """FEM depths (E0 curves) of every cavity's centred grasps: group -> curve, jaws swapped."""
+    hyps = [Hypothesis(f"c{k}", c.family, c) for k, c in enumerate(cavities)]
+    plan = plan_baseline(hyps, [parse_group(g) for g in GROUPS])
+    curves = response_curves([(c, "G20", g.name) for c, g in plan.solves], settings, ladder=SURROGATE_LADDER_N,
+                             workers=workers, progress=True)
+    out = [dict() for _ in cavities]
+    for e in plan.entries:
+        out[int(e.hypothesis[1:])][e.group] = (curves[e.solve], e.swapped)
+    return out
+
+
+def readings(sim: dict, e_mpa: float, offset: float, sigma: float, rng) -> list[Observation]:
+    obs = []
+    for g in GROUPS:
+        curve, swapped = sim[g]
+        dp, dm, _ = curve.depths_at(7.5, e_mpa)
+        if swapped:
+            dp, dm = dm, dp
+        for s, d in (("+", dp), ("-", dm)):
+            v = (float(d) + offset) * (1 + sigma * rng.standard_normal())
+            obs.append(Observation(parse_location(f"{s}{g[0]}:center"), v, GRIPPERS["G20"].h_flat()))
+    return obs
+
+
+def rel_errors(est, truth) -> list[float] | None:
+    if est.family != truth.family or truth.family == "none":
+        return None
+    if truth.family == "pyramid":
+        if (est.axis, est.sign) != (truth.axis, truth.sign):
+            return None
+        return [abs(2 * est.b1 - 2 * truth.b1) / (2 * truth.b1), abs(est.h - truth.h) / truth.h,
+                abs(est.c - truth.c) / max(abs(truth.c), 1.0)]
+    e, t = est.dimensions_mm(), truth.dimensions_mm()
+    return [abs(e[k] - t[k]) / t[k] for k in t]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--mesh-scale", type=float, default=0.8)
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    model = builtin_calibration().model_for("G20")
+    table = builtin_table("G20")
+    fams = [FAMILIES[k % len(FAMILIES)] for k in range(args.n)]
+    truths = [draw_cavity(f, rng) for f in fams]
+    sims = simulate(truths, MeshSettings().scaled(args.mesh_scale), args.workers)
+    conf = {m: Counter() for m in ("physics", "influence")}
+    errs = {m: {f: [] for f in FAMILIES} for m in conf}
+    covered, total = 0, 0
+    for truth, sim in zip(truths, sims):
+        e_k = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
+        d_k = model.offset_mm + 0.05 * float(rng.standard_normal())
+        obs = readings(sim, e_k, d_k, model.rel_sigma, rng)
+        phys = estimate_physics(obs, GRIPPERS["G20"], table, model).best
+        infl = estimate(obs, GRIPPERS["G20"], EstimationSettings(use_mass=False)).best
+        for name, est in (("physics", phys.cavity), ("influence", infl.cavity)):
+            conf[name][(truth.family, est.family)] += 1
+            r = rel_errors(est, truth)
+            if r is not None:
+                errs[name][truth.family].append(100 * float(np.mean(r)))
+        if phys.family == truth.family and truth.family not in ("none", "pyramid"):
+            names, vals = fit_report(phys)
+            true_vals = dict(zip(truth.PARAMS, truth.params()))
+            for nm in names:
+                if nm in true_vals and nm in phys.interval95:
+                    lo, hi = phys.interval95[nm]
+                    covered += lo <= true_vals[nm] <= hi
+                    total += 1
+    for name in conf:
+        print(f"\n{name}: confusion (rows truth, columns estimate)")
+        print(f"{'':9}" + "".join(f"{f:>9}" for f in FAMILIES))
+        for f in FAMILIES:
+            print(f"{f:9}" + "".join(f"{conf[name][(f, g)]:9d}" for g in FAMILIES))
+        right = sum(conf[name][(f, f)] for f in FAMILIES)
+        print(f"families right: {right}/{args.n}; mean dimension error per family (family right): "
+              + ", ".join(f"{f} {np.mean(v):.1f} % (n={len(v)})" for f, v in errs[name].items() if v))
+    if total:
+        print(f"\nphysics 95 % interval coverage (sphere/cube/cuboid half-lengths): {covered}/{total} "
+              f"= {100 * covered / total:.0f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
