@@ -25,8 +25,8 @@ from sim.response import FORCE_LADDER_N, response_curves
 from sim.surrogate_build import SURROGATE_LADDER_N
 
 GROUPS = ["X:center", "Y:center", "Z:center"]
-EXTRA = {"sphere r=11": Sphere(11.0), "sphere r=22.5": Sphere(22.5), "cuboid 14x8x19": Cuboid(14.0, 8.0, 19.0),
-         "cuboid 22.5x19x12": Cuboid(22.5, 19.0, 12.0),
+#: off-grid checks beside the reference cubes (one per family; each costs 1-3 FEM curves)
+EXTRA = {"sphere r=11": Sphere(11.0), "cuboid 14x8x19": Cuboid(14.0, 8.0, 19.0),
          "pyramid b=16": Pyramid(c=-15.0, b1=16.0, b2=16.0, h=27.0, axis=1, sign=1)}
 
 

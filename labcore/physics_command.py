@@ -78,6 +78,7 @@ def table_for(gripper: str, path: str | None) -> tuple[SurrogateTable, list[str]
 
 def estimate_samples(df, samples, calibration: Calibration | None, table_path: str | None = None,
                      settings: PhysicsSettings | None = None) -> list[PhysicsEstimate]:
+    settings = settings or PhysicsSettings()
     medians = median_depths(df)
     out = []
     for sample, gname in dict.fromkeys(zip(medians["sample"], medians["gripper"])):
@@ -90,8 +91,9 @@ def estimate_samples(df, samples, calibration: Calibration | None, table_path: s
         model, notes = model_for(calibration, gname)
         table, tnotes = table_for(gname, table_path)
         t0 = time.perf_counter()
-        res = estimate_physics(obs, gripper, table, model, settings, forces=[force[o.location.name] for o in obs])
         info = samples.get(sample)
+        res = estimate_physics(obs, gripper, table, model, settings, forces=[force[o.location.name] for o in obs],
+                               mass_g=info.mass_g if info else None)
         out.append(PhysicsEstimate(sample, gname, res, info.cavity if info else None, time.perf_counter() - t0,
                                    notes + tnotes + res.warnings))
     return out
@@ -170,6 +172,8 @@ def add_arguments(p) -> None:
                                          "calibration, fitted on M_full and M_sphere of the example)")
     p.add_argument("--surrogate", help="surrogate table file (default: the built-in table of the gripper)")
     p.add_argument("--uncalibrated", action="store_true", help="physics with the nominal model (E = 0.25 MPa, no offset)")
+    p.add_argument("--with-mass", action="store_true", help="physics: add the sample mass as one more residual "
+                                                            "(off by default: families from depths alone)")
 
 
 def calibration_from_args(args) -> Calibration | None:
@@ -184,7 +188,8 @@ def run_estimate(args) -> int:
     if getattr(args, "baseline_sample", None):
         err_console.print("note: --baseline-sample is not used by the physics model (the measurement model "
                           "replaces the baseline ratio)", markup=False)
-    estimates = estimate_samples(df, samples, calibration_from_args(args), args.surrogate)
+    estimates = estimate_samples(df, samples, calibration_from_args(args), args.surrogate,
+                                 PhysicsSettings(use_mass=bool(getattr(args, "with_mass", False))))
     print_estimates(estimates)
     if args.out:
         p = Path(args.out)
@@ -208,7 +213,8 @@ def run_correct(args) -> int:
 
     df = load_measurements(args.data)
     samples = load_samples(args.samples) if (args.samples or args.data is None) else {}
-    estimates = estimate_samples(df, samples, calibration_from_args(args), args.surrogate)
+    estimates = estimate_samples(df, samples, calibration_from_args(args), args.surrogate,
+                                 PhysicsSettings(use_mass=bool(getattr(args, "with_mass", False))))
     sim = FemResponseSimulator(MeshSettings().scaled(getattr(args, "mesh_scale", 1.0)),
                                workers=getattr(args, "workers", None), progress=True)
     records = []

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
+from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, SIDE, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
                        Pyramid, Sphere)
 from .locations import F_MAX, Gripper
 from .measurement_model import MeasurementModel
@@ -48,6 +48,13 @@ class PhysicsSettings:
     starts: int = 2  # local fits per family, from the best distinct coarse points
     degenerate_mm: float = MIN_HALF + 0.25  # a half-length this small: the family is degenerate
     solver: str = "batched"  # our batched LM on all starts at once; "scipy": least_squares per start
+    # [ours] optional mass residual (off by default: the families must come from depths alone).
+    # 2 % of L³: the density of cast Dragon Skin 10 is known to about ±2 % (1.05 g/cm³), which
+    # dominates the ±1 g of the scale; the residual is scaled to the calibrated depth noise so
+    # it counts as one more measurement of that weight.
+    use_mass: bool = False
+    volume_noise: float = 0.02
+    density_g_mm3: float = 1.05e-3
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -153,6 +160,18 @@ class FamilySpec:
             return Pyramid(c=self.sign * tb, b1=b, b2=b, h=max(ta - tb, MIN_HALF), axis=self.axis, sign=self.sign)
         return NoCavity()
 
+    def volume(self, theta: np.ndarray) -> np.ndarray:
+        """Cavity volume (mm³) of a batch of θ (B, q)."""
+        if self.family == "sphere":
+            return 4.0 / 3.0 * math.pi * theta[:, 0] ** 3
+        if self.family == "cube":
+            return 8.0 * theta[:, 0] ** 2 * theta[:, 1]
+        if self.family == "cuboid":
+            return 8.0 * theta.prod(axis=1)
+        if self.family == "pyramid":
+            return 4.0 / 3.0 * theta[:, 0] ** 2 * np.maximum(theta[:, 2] - theta[:, 1], 0.0)
+        return np.zeros(len(theta))
+
     def report(self) -> tuple[tuple[str, ...], np.ndarray]:
         """Reported dimensions (half-lengths; the pyramid: b, offset c, height h) as A·θ."""
         if self.family == "pyramid":
@@ -182,8 +201,10 @@ def family_specs(families, table: SurrogateTable) -> list[FamilySpec]:
 class _Forward:
     """Readings of every observation for a batch of θ of one family (the fit's inner loop)."""
 
-    def __init__(self, spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces):
+    def __init__(self, spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
+                 target_volume: float | None = None, volume_noise: float = 0.02):
         self.spec = spec
+        self.target_volume, self.volume_noise = target_volume, volume_noise
         views = [spec.view(o.location.group.name, o.location.sign) for o in obs]
         self.signs = np.array([v[1] for v in views])
         self.forces = np.asarray(forces, float)
@@ -207,6 +228,9 @@ class _Forward:
         theta = np.atleast_2d(theta)
         r, fl = self.readings(theta)
         r = (r - self.meas) / self.meas
+        if self.target_volume is not None:  # one more measurement, at the depths' noise level
+            dv = (self.spec.volume(theta) - self.target_volume) / (self.volume_noise * SIDE**3)
+            r = np.concatenate([r, self.model.rel_sigma * dv[:, None]], axis=1)
         if self.spec.family == "pyramid":  # the apex must lie beyond the base: h ≥ MIN_HALF
             gap = np.maximum(0.0, MIN_HALF - (theta[:, 2] - theta[:, 1]))
             r = np.concatenate([r, 10.0 * gap[:, None]], axis=1)
@@ -259,11 +283,11 @@ def _fun_and_jac(fwd: _Forward, step_mm: float = 0.02):
 
 
 def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
-             settings: PhysicsSettings) -> PhysicsFit:
+             settings: PhysicsSettings, target_volume: float | None = None) -> PhysicsFit:
     """Huber least squares of one family (orientation) through the surrogate: a coarse
     search seeds a bounded trust-region fit (scipy least_squares, loss='huber')."""
-    fwd = _Forward(spec, obs, table, model, forces)
-    n, q = len(obs), len(spec.params)
+    fwd = _Forward(spec, obs, table, model, forces, target_volume, settings.volume_noise)
+    n, q = len(obs) + (target_volume is not None), len(spec.params)
     if q == 0:
         theta = np.zeros(0)
         r, fl = fwd.residuals(np.zeros((1, 0)))
@@ -354,7 +378,7 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings) -> Physics
             std[name] = sd
             ci[name] = (float(vals[k] - Z95 * sd), float(vals[k] + Z95 * sd))
     locs = [o.location.name for o in obs]
-    pred = r * fwd.meas + fwd.meas
+    pred = r[: len(obs)] * fwd.meas + fwd.meas
     sizes = [v for nm, v in zip(spec.params, theta) if not nm.startswith("t_")]
     if spec.family == "pyramid":
         sizes.append(theta[2] - theta[1])
@@ -367,7 +391,7 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings) -> Physics
 
 
 def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,
-                     settings: PhysicsSettings | None = None, forces=None) -> PhysicsResult:
+                     settings: PhysicsSettings | None = None, forces=None, mass_g: float | None = None) -> PhysicsResult:
     """Fit every family of ``settings.families`` the table supports and select by BIC."""
     settings = settings or PhysicsSettings()
     if table.gripper != gripper.name:
@@ -381,13 +405,14 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     if not model.calibrated:
         warnings.append("the measurement model is not calibrated (E = 0.25 MPa, no offset): run "
                         "`python -m labcore calibrate model DATA` on reference samples")
+    target = (SIDE**3 - mass_g / settings.density_g_mm3) if (settings.use_mass and mass_g is not None) else None
     specs = family_specs(settings.families, table)
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
     fits, orientations = {}, {}
     for spec in specs:
-        fit = fit_spec(spec, obs, table, model, forces, settings)
+        fit = fit_spec(spec, obs, table, model, forces, settings, target)
         if spec.family == "pyramid":
             orientations[spec.name[len("pyramid"):]] = fit
         if spec.family not in fits or _better(fit, fits[spec.family]):

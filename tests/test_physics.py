@@ -296,3 +296,16 @@ def test_batched_solver_reaches_least_squares_cost():
     b = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(solver="scipy"))
     for fam in a.fits:
         assert a.fits[fam].robust_cost <= b.fits[fam].robust_cost * (1 + 1e-3) + 1e-9
+
+
+def test_mass_residual_is_optional_and_separates_a_sphere_from_a_cube():
+    t = fake_table()
+    obs = _observations(t, CubeCavity(20.0, 20.0))
+    plain = estimate_physics(obs, GRIPPERS["G20"], t, MODEL)
+    assert plain.best.family == "sphere"  # the fake's centred depths cannot tell them apart
+    mass = (50.0**3 - 40.0**3) * 1.05e-3
+    ignored = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, mass_g=mass)
+    assert ignored.best.family == "sphere"  # off by default
+    res = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(use_mass=True), mass_g=mass)
+    assert res.best.family == "cube" and res.best.n == 7
+    assert res.best.cavity.volume() == pytest.approx(40.0**3, rel=0.02)
