@@ -8,8 +8,10 @@ stress ∝ E at fixed ν), interpolated along the ladder (monotone PCHIP through
 
 Between grid nodes the depth is interpolated in the coordinate u = −log(L/2 − a), the log of
 the wall left by a half-length a: the depth grows steeply as the wall thins and is nearly
-polynomial in u. The interpolant is a tensor-product PCHIP (monotone, C¹, no overshoot)
-resampled once per (family, group, E, F) on a fine grid, which is then read trilinearly —
+polynomial in u. The interpolant is a tensor-product PCHIP of log(depth) (monotone, C¹, no
+overshoot; averaged over the axis orders, since PCHIP is nonlinear and the order would
+otherwise break the cube's symmetry) resampled once per (family, group, E, F) on a fine
+grid, which is then read multilinearly —
 so a stage-2 fit evaluates thousands of cavities in a few milliseconds.
 
 Flags: a node whose force lies beyond its last rung, or whose rung the FEM had to
@@ -23,6 +25,7 @@ this stage never imports ``sim``.
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 import os
@@ -37,6 +40,10 @@ from .geometry import HALF_SIDE, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity, Py
 TABLE_FORMAT = "cavitylab-surrogate"
 TABLE_VERSION = 1
 FINE_POINTS = 61  # per dimension of the resampled grid
+#: interpolate log(depth) between nodes: a thinning wall multiplies the depth, and on the
+#: reference cubes the log form halved the interpolation error (RMS 1.5 % vs 2.3 % of the
+#: reading, bench/surrogate_error.py)
+LOG_DEPTH = True
 U_MAX = -math.log(W_MIN)  # u at the feasibility bound (wall W_MIN)
 UPPER_LINEAR = HALF_SIDE - W_MIN  # |coordinate| bound of the 'linear' parameters (positions)
 
@@ -217,7 +224,10 @@ class GridEvaluator:
         self.du = (u_end - self.u_start) / (FINE_POINTS - 1)
         fine = [np.linspace(a, b, FINE_POINTS) for a, b in zip(self.u_start, u_end)]
         vals = np.stack([node_vals[0], node_vals[1]], axis=-1)
-        smooth = _resample(vals, u_levels, fine)
+        if LOG_DEPTH:
+            smooth = np.exp(_resample(np.log(np.maximum(vals, 1e-9)), u_levels, fine))
+        else:
+            smooth = _resample(vals, u_levels, fine)
         # a fine cell is flagged when any coarse node of its coarse cell is flagged
         flag = _resample(node_flag.astype(float), u_levels, fine, kind="nearest-up") > 0
         self.values = np.concatenate([smooth, flag[..., None].astype(float)], axis=-1)  # (..., 3)
@@ -278,9 +288,20 @@ def _flag_upto(flags: np.ndarray, ladder: np.ndarray, q: float) -> np.ndarray:
 
 
 def _resample(vals: np.ndarray, u_levels, fine, kind: str = "pchip") -> np.ndarray:
-    """Tensor-product PCHIP (or a conservative nearest-up for flags) onto the fine grid."""
+    """Tensor-product PCHIP (or a conservative nearest-up for flags) onto the fine grid.
+
+    PCHIP is nonlinear in the data, so resampling axis after axis depends on the order; the
+    mean over every order keeps the result symmetric (a cube cavity reads alike on X, Y, Z)."""
+    if kind != "pchip":
+        return _resample_order(vals, u_levels, fine, kind, range(len(u_levels)))
+    orders = list(itertools.permutations(range(len(u_levels))))
+    return sum(_resample_order(vals, u_levels, fine, kind, o) for o in orders) / len(orders)
+
+
+def _resample_order(vals, u_levels, fine, kind, order) -> np.ndarray:
     out = vals
-    for ax, (u, uf) in enumerate(zip(u_levels, fine)):
+    for ax in order:
+        u, uf = u_levels[ax], fine[ax]
         if kind == "pchip":
             out = PchipInterpolator(u, out, axis=ax, extrapolate=True)(uf)
         else:
