@@ -30,9 +30,10 @@ EXTRA = {"sphere r=11": Sphere(11.0), "cuboid 14x8x19": Cuboid(14.0, 8.0, 19.0),
          "pyramid b=16": Pyramid(c=-15.0, b1=16.0, b2=16.0, h=27.0, axis=1, sign=1)}
 
 
-def check_cavities(families) -> dict:
+def check_cavities(families, extra: bool = True) -> dict:
     out = {k: v.cavity for k, v in REFERENCE_CUBES.items() if v.cavity.family != "none"}
-    out.update(EXTRA)
+    if extra:
+        out.update(EXTRA)
     fam_of = {"cube": "cuboid"}
     return {k: c for k, c in out.items() if fam_of.get(c.family, c.family) in families}
 
@@ -42,11 +43,13 @@ def main(argv=None) -> int:
     ap.add_argument("--gripper", default="G20")
     ap.add_argument("--surrogate")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--no-extra", action="store_true", help="only the reference cubes (no new FEM solves when "
+                                                             "their curves are cached)")
     args = ap.parse_args(argv)
     table = SurrogateTable.load(args.surrogate) if args.surrogate else builtin_table(args.gripper)
     cal = builtin_calibration()
     model = cal.models.get(args.gripper) or next(iter(cal.models.values()))
-    cavs = check_cavities(set(table.families))
+    cavs = check_cavities(set(table.families), extra=not args.no_extra)
     plan = plan_baseline([Hypothesis(k, c.family, c) for k, c in cavs.items()], [parse_group(g) for g in GROUPS])
     # the reference cubes' curves hold the full ladder (cached by the calibration), so the check
     # includes the interpolation along the force ladder; the extra points hold the table's rungs

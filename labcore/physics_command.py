@@ -32,7 +32,11 @@ except ImportError:  # pragma: no cover - exercised only without the FEM extras
     engine_digest = None
 
 MODELS = ("physics", "influence")
-DEFAULT_MODEL = "influence"  # [choice] until the physics model is shown better on held-out data (README)
+#: [choice] estimate: physics (on the example it names the families from depths alone and sizes the
+#: held-out cubes better than the influence model, README); correct: influence (the paper's
+#: IRLS) until the FEM Gauss–Newton has been run on more than the example
+DEFAULT_MODEL = "physics"
+DEFAULT_CORRECT_MODEL = "influence"
 out_console, err_console = Console(), Console(stderr=True)
 BUILTIN_CALIBRATION = "calibration_G20.json"
 
@@ -163,10 +167,11 @@ def print_estimates(estimates: list[PhysicsEstimate]) -> None:
         err_console.print(f"note: {note}", markup=False, highlight=False, soft_wrap=True)
 
 
-def add_arguments(p) -> None:
-    """``--model`` and ``--calibration`` for ``estimate``."""
-    p.add_argument("--model", choices=MODELS, default=DEFAULT_MODEL,
-                   help=f"stage-2 forward model (default {DEFAULT_MODEL}): physics = the calibrated FEM surrogate, "
+def add_arguments(p, default: str | None = None) -> None:
+    """``--model`` and ``--calibration`` for ``estimate`` and ``correct``."""
+    default = default or DEFAULT_MODEL
+    p.add_argument("--model", choices=MODELS, default=default,
+                   help=f"stage-2 forward model (default {default}): physics = the calibrated FEM surrogate, "
                         "influence = the paper's ρ̂ = 1 + ψ·exp(−d/λ_b)")
     p.add_argument("--calibration", help="calibration file from `calibrate model` (default: the built-in G20 "
                                          "calibration, fitted on M_full and M_sphere of the example)")

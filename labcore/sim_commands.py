@@ -506,7 +506,7 @@ def register(sub) -> None:
     add_estimation_arguments(p)
     p.add_argument("--iterations", type=int, default=1, help="correction steps (1 = the paper's single pass)")
     _add_fem_arguments(p, parallel=True)
-    physics_command.add_arguments(p)
+    physics_command.add_arguments(p, physics_command.DEFAULT_CORRECT_MODEL)
     p.set_defaults(func=cmd_correct)
 
 

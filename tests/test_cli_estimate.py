@@ -9,7 +9,7 @@ from labcore.cli import main
 
 def test_estimate_on_the_built_in_example(tmp_path, capsys):
     out, rrd = tmp_path / "results.json", tmp_path / "run.rrd"
-    assert main(["estimate", "--out", str(out), "--record", str(rrd)]) == 0
+    assert main(["estimate", "--model", "influence", "--out", str(out), "--record", str(rrd)]) == 0
     results = json.loads(out.read_text())["results"]
     got = {r["sample"]: (r["family"], r["cavity"]) for r in results}
     assert {k: v[0] for k, v in got.items()} == {
