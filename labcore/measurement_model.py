@@ -236,8 +236,10 @@ def fit_all(jaws: list[CalibrationJaw], variants=None, huber_scale: float = HUBE
 
 
 def select_variant(fits: dict[str, CalibrationFit]) -> CalibrationFit:
-    """The variant with the lowest BIC: sealed air and δ₀ are on when the data pay for them."""
-    return min(fits.values(), key=lambda f: (f.bic, len(f.free)))
+    """The variant with the lowest BIC: sealed air and δ₀ are on when the data pay for them.
+    On a tie (e.g. two calibration cubes that +offset and +both both fit exactly) the simpler
+    model wins: fewer parameters, then no sealed air."""
+    return min(fits.values(), key=lambda f: (round(f.bic, 6), len(f.free), f.model.sealed_air))
 
 
 # -- the calibration file -------------------------------------------------------------------
