@@ -4,6 +4,7 @@
           --repetitions 10 --out run.csv [--record run.rrd]
     calibrate gripper [--sim | --bench CONFIG] [--gap | --force] [--out-dir calibrations]
     calibrate hand-eye | camera …
+    calibrate model [DATA] …     the physics model's measurement model (labcore.commands.calibrate_model)
 
 The parsers live here; what the commands do is in ``hardware.bench_commands``.
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 
+from labcore.commands import calibrate_model
 from labcore.commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, err_console
 
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS
@@ -49,17 +51,22 @@ def add_parser(sub) -> None:
     _add_twin_arguments(p)
     p.set_defaults(func=run)
 
-    c = sub.add_parser("calibrate", help="calibrate the gripper (gap, force), the hand-eye pose or the camera",
-                       description="Calibrations, on the simulated twin unless --bench is given.")
-    c.add_argument("what", choices=("gripper", "hand-eye", "camera"))
+    c = sub.add_parser("calibrate", help="calibrate the gripper (gap, force), the hand-eye pose, the camera, "
+                                         "or the physics model's measurement model",
+                       description="Calibrations: gripper, hand-eye and camera on the simulated twin unless --bench "
+                                   "is given; model: the measurement model of `estimate --model physics`, fitted on "
+                                   "measured reference samples (FEM).")
+    c.add_argument("what", choices=("gripper", "hand-eye", "camera", "model"))
     c.add_argument("--bench", metavar="CONFIG", help="the real bench (interactive: prompts for caliper/load-cell values)")
     c.add_argument("--sim", action="store_true", help="the simulated twin (the default)")
-    c.add_argument("--gripper", default="G20", help="G20 or G25 (default G20)")
+    c.add_argument("--gripper", help="G20 or G25 (default G20; model: comma-separated, default every gripper "
+                                     "of the data)")
     which = c.add_mutually_exclusive_group()
     which.add_argument("--gap", dest="gap_only", action="store_true", help="gripper: only the gap calibration")
     which.add_argument("--force", dest="force_only", action="store_true", help="gripper: only the force calibration")
     c.add_argument("--out-dir", default="calibrations", help="where the calibration files go (default calibrations/)")
     _add_twin_arguments(c)
+    calibrate_model.add_model_arguments(c)
     c.set_defaults(func=run)
 
 
@@ -67,6 +74,14 @@ def run(args) -> int:
     """Run ``probe`` or ``calibrate``; faults and bad input end with a clear message. The
     implementation is imported here, not at the top: it pulls in the twin, the FEM engine, the
     tracker and Rerun (over a second), which the CLI's other commands must not pay for."""
+    if args.command == "calibrate" and args.what == "model":
+        return calibrate_model.run(args)  # the physics code (labcore); its errors are the CLI's
+    if args.command == "calibrate":
+        misuse = calibrate_model.bench_kind_misuse(args)
+        if misuse:
+            err_console.print(f"error: {misuse}", markup=False, highlight=False)
+            return EXIT_BAD_INPUT
+        args.gripper = args.gripper or "G20"
     from . import bench_commands as impl  # lazy: start-up cost of the twin and FEM for every other command
 
     try:

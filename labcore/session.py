@@ -37,6 +37,9 @@ from .cavities import PAPER_FAMILIES
 from .geometry import Cavity, NoCavity
 from .locations import GRIPPERS, Gripper, Location, as_gripper
 from .metrics import compare
+from .physics_estimation import PhysicsSettings
+from .physics_session import (BUILTIN, MODELS, PhysicsEstimate, PhysicsSampleCorrection, correct_physics_samples,
+                              estimate_physics_samples, load_model_calibration)
 from .selection import SelectionResult, select_minimal_set
 
 #: A grasp request of ``FemSimulator.prefetch``: (cavity, gripper, group, 'squeeze'|'force', value).
@@ -129,10 +132,27 @@ def baseline_for(medians: pd.DataFrame, sample: str, gripper_name: str, baseline
 # -- stage 2 -----------------------------------------------------------------------------------
 def estimate_samples(measurements: pd.DataFrame, samples: dict | None = None,
                      settings: EstimationSettings | None = None, baseline_sample: str | None = None,
-                     progress: Progress | None = None) -> list[SampleEstimate]:
+                     progress: Progress | None = None, *, model: str = "influence", calibration=BUILTIN,
+                     surrogate: str | None = None,
+                     physics_settings: PhysicsSettings | None = None) -> list[SampleEstimate] | list[PhysicsEstimate]:
     """Stage 2 for every (sample, gripper) of ``measurements`` (a validated table), in table
     order. ``samples`` (sample → SampleInfo) adds masses and true cavities; ``baseline_sample``
-    names a measured homogeneous sample to use as the baseline (it is not estimated)."""
+    names a measured homogeneous sample to use as the baseline (it is not estimated).
+
+    ``model``: 'influence' (default: the paper's ρ̂ = 1 + ψ·exp(−d/λ_b), with ``settings``) or
+    'physics' (the calibrated FEM surrogate, ``labcore.physics_session``: ``calibration`` is a
+    ``Calibration``, a calibration file, ``BUILTIN`` (the shipped G20 calibration) or None (the
+    nominal model); ``surrogate`` a table file (default: the built-in table of the gripper);
+    ``physics_settings`` its settings). The physics model returns ``PhysicsEstimate``s."""
+    if model not in MODELS:
+        raise InputError(f"--model: unknown model {model!r} (known: {', '.join(MODELS)})")
+    if model == "physics":
+        if baseline_sample is not None:
+            raise InputError("--baseline-sample is not used by the physics model (its measurement model replaces "
+                             "the baseline ratio): drop it or use --model influence")
+        if isinstance(calibration, (str, Path)):
+            calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
+        return estimate_physics_samples(measurements, samples or {}, calibration, surrogate, physics_settings, progress)
     settings = settings or EstimationSettings()
     samples = samples or {}
     if baseline_sample is not None and baseline_sample not in set(measurements["sample"]):
@@ -197,8 +217,13 @@ def replay_requests(cavity: Cavity, obs: list[Observation], gripper: Gripper) ->
 def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, iterations: int = 1,
                     settings: CorrectionSettings | None = None,
                     on_step: Callable[[CorrectionEvent], None] | None = None,
-                    progress: Progress | None = None) -> list[SampleCorrection]:
+                    progress: Progress | None = None, model: str = "influence",
+                    surrogate: str | None = None) -> list[SampleCorrection] | list[PhysicsSampleCorrection]:
     """Stage 3 on every estimate (cavity-free ones pass through unchanged).
+
+    ``model='physics'`` (estimates from ``estimate_samples(model='physics')``, a simulator such
+    as ``sim.response.FemResponseSimulator``): Gauss–Newton on θ with FEM residuals, up to
+    ``max(iterations, 4)`` steps; the better fit of before/after is kept and says so.
 
     A simulator that can batch (``prefetch``, as ``sim.FemSimulator``) gets every sample's
     first-step grasps at once, then each next step's grasps as soon as the step before is
@@ -206,6 +231,15 @@ def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, it
     ``CorrectionEvent`` per sample start, step and failure."""
     if iterations < 1:
         raise InputError(f"--iterations must be ≥ 1, got {iterations}")
+    if model not in MODELS:
+        raise InputError(f"--model: unknown model {model!r} (known: {', '.join(MODELS)})")
+    if model == "physics":
+        wrong = [e.sample for e in estimates if not isinstance(e, PhysicsEstimate)]
+        if wrong:
+            raise InputError(f"correct_samples(model='physics') needs physics estimates; {', '.join(wrong)} are not")
+        notify = on_step or (lambda event: None)
+        return correct_physics_samples(estimates, simulator, table_path=surrogate, max_iterations=max(iterations, 4),
+                                       on_step=lambda e: notify(CorrectionEvent("start", e)))
     batching = isinstance(simulator, BatchSimulator)
     if batching:
         first = [r for e in estimates if e.result.best.family != "none"

@@ -1,9 +1,11 @@
 """Layers import downward only (issue 7 §1), checked on the source with ``ast``:
 
     core     geometry, cavities, locations, data, metrics, errors    (no sim, rich, argparse, rerun)
-    stages   selection, estimation, correction (the Simulator protocol)
+    stages   selection, estimation, correction (the Simulator protocol); the physics model's
+             measurement model, surrogate table, estimator and correction
     sim      the FEM engine, cache and batch runner: core only         (never prints: no rich)
-    session  labcore.session (the workflow), labcore.recording (Rerun)
+    session  labcore.session (the workflow), labcore.recording (Rerun), the physics model's
+             workflow (labcore.physics_session) and calibration (labcore.model_calibration)
     front    labcore.cli, labcore.commands, apps/, hardware/, bench/
 
 A module imports only from its own layer or the ones above it in this list. Project imports
@@ -27,9 +29,12 @@ PROJECT = ("labcore", "sim", "hardware", "apps")
 LAYERS: list[tuple[str, list[str]]] = [
     ("core", ["labcore.geometry", "labcore.cavities", "labcore.cavities.*", "labcore.cavity_syntax", "labcore.reference",
               "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors"]),
-    ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction"]),
+    ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction",
+                "labcore.measurement_model", "labcore.surrogate", "labcore.physics_estimation",
+                "labcore.physics_correction"]),
     ("sim", ["sim", "sim.*"]),
-    ("session", ["labcore.session", "labcore.recording", "labcore.blueprints", "labcore.guided_session"]),
+    ("session", ["labcore.session", "labcore.recording", "labcore.blueprints", "labcore.guided_session",
+                 "labcore.physics_session", "labcore.model_calibration"]),
     ("front", ["labcore.cli", "labcore.__main__", "labcore.commands", "labcore.commands.*",
                "apps", "apps.*", "hardware", "hardware.*"]),
 ]

@@ -1,0 +1,190 @@
+"""The physics model's workflow (issue 11): stage 2 through the calibrated FEM surrogate on a
+measurement table, and stage 3 as Gauss–Newton on the calibrated FEM, for every front end
+(``labcore.session.estimate_samples(model="physics")`` calls this; so do the CLI and the
+bench scripts). It picks the surrogate table and the measurement model for each gripper and
+says in ``notes`` when either is a fallback (another gripper's calibration, a table built by
+another FEM engine). Nothing here prints.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from importlib import resources
+
+from sim.cache import engine_digest
+from sim.response import FemResponseSimulator
+
+from .data import depths_by_location, median_depths
+from .estimation import Observation
+from .locations import GRIPPERS
+from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
+from .metrics import compare
+from .physics_correction import PhysicsCorrection, correct_physics
+from .physics_estimation import PhysicsResult, PhysicsSettings, estimate_physics
+from .surrogate import SurrogateTable, builtin_table
+
+
+MODELS = ("influence", "physics")
+#: [choice] influence (the paper's method) for estimate and correct; physics is opt-in: on 20
+#: held-out simulated cavities (bench/estimation_study.py) physics named 10/20 families right
+#: against influence's 12/20, though on the built-in example depths-only it names 5/5 (README)
+DEFAULT_MODEL = "influence"
+BUILTIN_CALIBRATION = "calibration_G20.json"
+#: ``calibration=BUILTIN``: the calibration shipped with the package
+BUILTIN = "builtin"
+
+
+@dataclass
+class PhysicsEstimate:
+    sample: str
+    gripper: str
+    result: PhysicsResult
+    truth: object | None
+    seconds: float
+    notes: list[str]
+
+
+def builtin_calibration() -> Calibration:
+    """The calibration shipped with the package: the built-in G20 example, fitted on M_full
+    and M_sphere only (``calibrate model --on M_full,M_sphere``), so the other three cubes
+    stay held out."""
+    ref = resources.files("labcore").joinpath("data", BUILTIN_CALIBRATION)
+    return Calibration.from_dict(json.loads(ref.read_text()), f"labcore/data/{BUILTIN_CALIBRATION}")
+
+
+def model_for(cal: Calibration | None, gripper: str) -> tuple[MeasurementModel, list[str]]:
+    """The measurement model for ``gripper`` and notes on any fallback."""
+    if cal is None:
+        return NOMINAL, [f"{gripper}: no calibration: nominal model (E = 0.25 MPa, no offset)"]
+    if gripper in cal.models:
+        return cal.models[gripper], []
+    other = next(iter(cal.models))
+    return cal.models[other], [f"{gripper}: the calibration has no {gripper} model; using {other}'s (E is the material's, "
+                               f"δ₀ the bench's): run `python -m labcore calibrate model DATA` on {gripper} readings"]
+
+
+def table_for(gripper: str, path: str | None) -> tuple[SurrogateTable, list[str]]:
+    table = SurrogateTable.load(path) if path else builtin_table(gripper)
+    notes = []
+    msg = table.engine_mismatch(engine_digest())
+    if msg:
+        notes.append(msg)
+    return table, notes
+
+
+def estimate_physics_samples(df, samples, calibration: Calibration | None, table_path: str | None = None,
+                             settings: PhysicsSettings | None = None, progress=None) -> list[PhysicsEstimate]:
+    """Stage 2 through the surrogate for every (sample, gripper) of ``df``, in table order;
+    ``progress(done, total, label)`` as each is done."""
+    settings = settings or PhysicsSettings()
+    medians = median_depths(df)
+    out = []
+    keys = list(dict.fromkeys(zip(medians["sample"], medians["gripper"])))
+    for done, (sample, gname) in enumerate(keys):
+        gripper = GRIPPERS[gname]
+        depths = depths_by_location(medians, sample, gname)
+        sel = medians[(medians["sample"] == sample) & (medians["gripper"] == gname)]
+        force = {r.location: (7.5 if r.force_n is None or math.isnan(r.force_n) else float(r.force_n))
+                 for r in sel.itertuples()}
+        obs = [Observation(loc, d, gripper.h_flat()) for loc, d in sorted(depths.items())]
+        model, notes = model_for(calibration, gname)
+        table, tnotes = table_for(gname, table_path)
+        t0 = time.perf_counter()
+        info = samples.get(sample)
+        res = estimate_physics(obs, gripper, table, model, settings, forces=[force[o.location.name] for o in obs],
+                               mass_g=info.mass_g if info else None)
+        out.append(PhysicsEstimate(sample, gname, res, info.cavity if info else None, time.perf_counter() - t0,
+                                   notes + tnotes + res.warnings))
+        if progress is not None:
+            progress(done + 1, len(keys), f"{sample}/{gname}")
+    return out
+
+
+def _dims_with_intervals(fit) -> str:
+    full = {"r": ("r", 1), "s": ("a", 2), "z": ("z", 2), "ax": ("x", 2), "ay": ("y", 2), "az": ("z", 2),
+            "b": ("base", 2), "c": ("offset", 1), "h": ("h", 1)}
+    vals = dict(zip(*fit_report(fit)))
+    parts = []
+    for k, v in vals.items():
+        name, m = full.get(k, (k, 1))
+        lo, hi = fit.interval95.get(k, (math.nan, math.nan))
+        parts.append(f"{name}={m * v:.1f} [{m * lo:.1f}, {m * hi:.1f}]")
+    if fit.family == "pyramid":
+        parts.append(f"apex={fit.cavity.orientation}")
+    return ", ".join(parts) or "–"
+
+
+def fit_report(fit):
+    """(names, values) of the reported dimensions (half-lengths; pyramid b, c, h)."""
+    if fit.family == "pyramid":
+        p = fit.cavity
+        return ("b", "c", "h"), (p.b1, p.c, p.h)
+    return tuple(fit.std), tuple(float(v) for v in fit.theta)
+
+
+def record(e: PhysicsEstimate) -> dict:
+    best = e.result.best
+    names, vals = fit_report(best)
+    rec = {
+        "sample": e.sample, "gripper": e.gripper, "model": "physics", "family": best.family,
+        "cavity": str(best.cavity), "dimensions_mm": best.cavity.dimensions_mm(),
+        "params": dict(zip(names, map(float, vals))),
+        "interval95": {k: list(v) for k, v in best.interval95.items()}, "std": best.std,
+        "family_probabilities": e.result.probabilities(), "bic_by_family": e.result.bic_by_family(),
+        "bic": best.bic, "huber_weights": best.huber_weights, "residuals": best.residuals,
+        "extrapolated": best.extrapolated, "fits": {f: fit.summary() for f, fit in e.result.fits.items()},
+        "pyramid_orientations": {k: v.bic for k, v in e.result.pyramid_fits.items()},
+        "measurement_model": e.result.model.to_dict(), "notes": e.notes, "seconds": e.seconds,
+    }
+    if e.truth is not None:
+        rec["truth"] = str(e.truth)
+        rec["metrics"] = compare(best.cavity, e.truth)
+    return rec
+
+
+def load_model_calibration(path: str | None, uncalibrated: bool = False) -> Calibration | None:
+    """The calibration file at ``path`` (default: the built-in one); None = the nominal model."""
+    if uncalibrated:
+        return None
+    return load_calibration(path) if path else builtin_calibration()
+
+
+@dataclass
+class PhysicsSampleCorrection:
+    """Stage 3 (physics) on one estimate."""
+
+    estimate: PhysicsEstimate
+    result: PhysicsCorrection
+
+    @property
+    def cavity(self):
+        return self.result.cavity
+
+
+def correct_physics_samples(estimates: list[PhysicsEstimate], simulator: FemResponseSimulator, *,
+                            table_path: str | None = None, max_iterations: int = 4,
+                            on_step=None) -> list[PhysicsSampleCorrection]:
+    """Gauss–Newton on θ with FEM residuals for every estimate (labcore.physics_correction);
+    the better of before/after is kept and the correction says which. ``on_step(estimate)``
+    is called as each sample starts."""
+    out = []
+    for e in estimates:
+        if on_step is not None:
+            on_step(e)
+        table, _ = table_for(e.gripper, table_path)
+        corr = correct_physics(e.result.best, e.result.observations, GRIPPERS[e.gripper], table, e.result.model,
+                               simulator, max_iterations=max_iterations)
+        out.append(PhysicsSampleCorrection(e, corr))
+    return out
+
+
+def correction_record(c: PhysicsSampleCorrection) -> dict:
+    rec = record(c.estimate)
+    rec["correction"] = c.result.summary()
+    rec["cavity"], rec["dimensions_mm"] = str(c.cavity), c.cavity.dimensions_mm()
+    if c.estimate.truth is not None:
+        rec["metrics_stage2"], rec["metrics"] = rec.get("metrics"), compare(c.cavity, c.estimate.truth)
+    return rec
