@@ -191,3 +191,62 @@ def write_table(table: dict, path) -> None:
         return x
 
     Path(path).write_text(json.dumps(clean(table), separators=(",", ":")))
+
+
+# -- re-checking a table against the installed engine ----------------------------------------
+def check_points(table: dict, n_points: int = 3) -> list[tuple[str, tuple, str]]:
+    """(family, node index, group) of ``n_points`` grid nodes to re-solve: per family in the
+    table's order, the node at the middle level of every parameter (a cavity, not the solid
+    cube), cycling through the table's groups."""
+    out = []
+    fams = list(table["families"])
+    for k in range(n_points):
+        fam = fams[k % len(fams)]
+        lv = table["families"][fam]["levels"]
+        if fam == "pyramid":  # base at its middle level, its base plane at the middle, the apex at the top
+            idx = (len(lv[0]) // 2, len(lv[1]) // 2, len(lv[2]) - 1)
+        else:
+            idx = tuple(len(v) // 2 for v in lv)
+        out.append((fam, idx, table["groups"][(k // len(fams)) % len(table["groups"])]))
+    return out
+
+
+def check_table(table: dict, points, workers: int | None = None, scheduler=None, progress=None, cache=True) -> list[dict]:
+    """Solve the grid nodes ``points`` ((family, index, group), see ``check_points``) afresh with
+    the installed engine, at the table's own mesh settings and force ladder, through the same
+    symmetry plan as ``build_table``, and compare every rung with the table. One dict per point:
+    its cavity, the table's and the fresh depths, and the largest relative difference (NaN
+    where a rung failed)."""
+    ladder = tuple(table["ladder_n"])
+    tasks, where = [], []
+    for fam, idx, group in points:
+        fam_data = table["families"][fam]
+        levels = {fam: tuple(tuple(v) for v in fam_data["levels"])}
+        nodes, plan = plan_nodes([fam], [group], levels)
+        e = next(e for e in plan.entries if e.hypothesis == f"{fam}:{','.join(map(str, idx))}" and e.group == group)
+        cav, g = plan.solves[e.solve]
+        settings = MeshSettings.from_dict(fam_data.get("mesh", table["mesh"]))
+        tasks.append(curve_task(cav, table["gripper"], g.name, settings, None, ladder, label=f"check {cav} {g.name}"))
+        where.append((fam, idx, group, e.swapped, str(dict(nodes[fam])[idx])))
+    res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress)
+    out = []
+    for (fam, idx, group, swapped, cav), o in zip(where, res.outcomes):
+        dp, dm, _fl = _rungs(curve_from_outcome(o), ladder)
+        if swapped:
+            dp, dm = dm, dp
+        g = table["families"][fam]["groups"][group]
+        tp, tm = (np.array(_at(g[k], idx), dtype=float) for k in ("plus", "minus"))
+        fresh, stored = np.concatenate([dp, dm]), np.concatenate([tp, tm])
+        rel = np.abs(fresh - stored) / np.maximum(np.abs(stored), 1e-9)
+        out.append({"family": fam, "node": list(idx), "group": group, "cavity": cav, "ladder_n": list(ladder),
+                    "table_plus_mm": tp.tolist(), "table_minus_mm": tm.tolist(),
+                    "fresh_plus_mm": dp.tolist(), "fresh_minus_mm": dm.tolist(),
+                    "max_rel_error": float(np.max(rel)) if np.all(np.isfinite(rel)) else math.nan,
+                    "error": o.error, "from_cache": bool(o.cached), "seconds": float(o.seconds)})
+    return out
+
+
+def _at(nested, idx):
+    for i in idx:
+        nested = nested[i]
+    return [math.nan if v is None else v for v in nested]

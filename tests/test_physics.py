@@ -309,3 +309,64 @@ def test_mass_residual_is_optional_and_separates_a_sphere_from_a_cube():
     res = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(use_mass=True), mass_g=mass)
     assert res.best.family == "cube" and res.best.n == 7
     assert res.best.cavity.volume() == pytest.approx(40.0**3, rel=0.02)
+
+
+# -- the session layer and the one calibrate command ---------------------------------------------
+def test_session_takes_the_model_choice_for_estimate_and_correct(tmp_path):
+    """Scripts and the apps get the physics model through labcore.session, as the CLI does."""
+    from labcore import session
+    from labcore.errors import InputError
+    from labcore.physics_session import PhysicsEstimate, PhysicsSampleCorrection
+
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps(fake_table().data))
+    df, samples = session.load_inputs(None)
+    influence = session.estimate_samples(df, samples)  # the default stays the paper's model
+    assert all(isinstance(e, session.SampleEstimate) for e in influence)
+    seen = []
+    physics = session.estimate_samples(df, samples, model="physics", surrogate=str(table),
+                                       progress=lambda d, n, label: seen.append((d, n)))
+    assert all(isinstance(e, PhysicsEstimate) for e in physics) and seen[-1] == (5, 5)
+    assert [e.sample for e in physics] == [e.sample for e in influence]
+    assert physics[0].result.model.calibrated  # the built-in calibration by default
+    nominal = session.estimate_samples(df, samples, model="physics", surrogate=str(table), calibration=None)
+    assert not nominal[0].result.model.calibrated
+    with pytest.raises(InputError, match="unknown model"):
+        session.estimate_samples(df, samples, model="fem")
+    with pytest.raises(InputError, match="baseline-sample"):
+        session.estimate_samples(df, samples, model="physics", baseline_sample="M_full")
+    one = [e for e in physics if e.sample == "M_sphere"]
+    starts = []
+    corr = session.correct_samples(one, _TableSimulator(fake_table()), model="physics", surrogate=str(table),
+                                   on_step=lambda ev: starts.append(ev.kind))
+    assert isinstance(corr[0], PhysicsSampleCorrection) and starts == ["start"]
+    assert corr[0].result.rms_after <= corr[0].result.rms_before
+    with pytest.raises(InputError, match="physics estimates"):
+        session.correct_samples(influence[:1], _TableSimulator(fake_table()), model="physics")
+
+
+def test_calibrate_is_one_command_and_its_bench_kinds_refuse_model_options(capsys):
+    from labcore.cli import build_parser, main
+
+    parser = build_parser()
+    assert parser.parse_args(["calibrate", "model", "data.csv", "--on", "M_full"]).what == "model"
+    assert parser.parse_args(["calibrate", "gripper"]).gripper is None  # G20 is set when the bench kind runs
+    assert main(["calibrate", "gripper", "--on", "M_full"]) == 2
+    assert "calibrate model" in capsys.readouterr().err
+    assert main(["calibrate", "camera", "data.csv"]) == 2
+
+
+def test_surrogate_check_picks_cavity_nodes_and_refuses_a_restamp_without_fresh_solves(tmp_path):
+    from labcore.cli import main
+    from sim.surrogate_build import check_points, node_cavity
+
+    data = fake_table().data
+    points = check_points(data, 3)
+    assert [p[0] for p in points] == list(data["families"])
+    for fam, idx, group in points:
+        lv = data["families"][fam]["levels"]
+        assert node_cavity(fam, [lv[k][i] for k, i in enumerate(idx)]).family != "none" and group in data["groups"]
+    table = tmp_path / "t.json"
+    table.write_text(json.dumps(data))
+    assert main(["surrogate", "check", "--table", str(table), "--restamp"]) == 2
+    assert main(["surrogate", "check", "--table", str(table)]) == 1  # the fake engine is not installed

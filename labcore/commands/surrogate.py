@@ -2,22 +2,32 @@
 
     surrogate build --gripper G20 [--groups X:center,Y:center,Z:center] [--families sphere,cuboid,pyramid]
                     [--out surrogate_G20.json] [--workers N] [--scheduler ADDR]
-    surrogate check [--gripper G20 | --table FILE]   # engine digest of a table vs the installed engine
+    surrogate check [--gripper G20 | --table FILE] [--fem N [--restamp --out FILE]]
 
 ``build`` solves (or reads from the grasp cache) one response curve per unique grasp of the
 grid (``sim.surrogate_build``) and writes the table; pass the file to
 ``estimate --surrogate FILE``. The built-in tables (G20, G25, centred pairs) live in
 ``labcore/data/surrogate/``; a table built by another FEM engine still loads, with a
 warning naming this command.
+
+``check --fem N`` re-solves N grid nodes of the table with the installed engine (the table's
+own mesh settings, ladder and symmetry plan) and compares every rung. When the engine's
+sources changed without changing its numbers (a refactor), every rung agrees within
+``--tolerance`` and ``--restamp`` writes the table with the installed engine's digest,
+recording in it which check it passed (points, errors, date, the previous digest): no
+40-minute rebuild for a change that moves no number, and no silent re-stamp for one that does.
 """
 
 from __future__ import annotations
+
+import datetime
+import math
 
 from rich.console import Console
 
 from sim.cache import engine_digest
 from sim.mesh import MeshSettings
-from sim.surrogate_build import LEVELS_MM, build_table, write_table
+from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_table, write_table
 
 from ..errors import InputError
 from ..locations import CENTER_GROUPS, parse_group
@@ -26,6 +36,9 @@ from .console import progress_reporter, say
 
 out_console = Console()
 CENTRED = ",".join(g.name for g in CENTER_GROUPS)
+#: [choice] a re-stamp needs every rung within 0.5 %: five times the force search's 1e-3
+#: tolerance, a tenth of the surrogate's own 2 % error goal
+CHECK_TOLERANCE = 0.005
 
 
 def add_parser(subparsers) -> None:
@@ -43,9 +56,20 @@ def add_parser(subparsers) -> None:
     b.add_argument("--cache-only", action="store_true", help="solve nothing: assemble what the grasp cache holds "
                                                              "(missing nodes are filled from neighbours and flagged)")
     b.set_defaults(func=run_build)
-    c = sub.add_parser("check", help="compare a table's FEM engine digest with the installed engine")
+    c = sub.add_parser("check", help="compare a table's FEM engine digest with the installed engine; re-solve "
+                                     "grid nodes to re-stamp it")
     c.add_argument("--gripper", default="G20")
     c.add_argument("--table", help="a table file (default: the built-in table of --gripper)")
+    c.add_argument("--fem", type=int, default=0, metavar="N",
+                   help="re-solve N grid nodes with the installed engine and compare (FEM: about a minute each)")
+    c.add_argument("--tolerance", type=float, default=CHECK_TOLERANCE,
+                   help=f"largest relative depth difference that passes (default {CHECK_TOLERANCE:g})")
+    c.add_argument("--restamp", action="store_true", help="with --fem: when every node passes, write the table "
+                                                          "with the installed engine's digest and the check")
+    c.add_argument("--out", help="with --restamp: the table file to write (default: --table)")
+    c.add_argument("--workers", type=int, default=None, help="local FEM processes (default: all cores)")
+    c.add_argument("--no-cache", action="store_true", help="with --fem: solve afresh even when the grasp cache "
+                                                           "holds the nodes (it is keyed by the installed engine)")
     c.set_defaults(func=run_check)
 
 
@@ -75,9 +99,42 @@ def run_build(args) -> int:
 
 def run_check(args) -> int:
     table = SurrogateTable.load(args.table) if args.table else builtin_table(args.gripper)
-    msg = table.engine_mismatch(engine_digest())
-    if msg:
-        say(f"warning: {msg}")
+    if args.restamp and not args.fem:
+        raise InputError("--restamp needs --fem N: a table is re-stamped only after fresh solves agree with it")
+    if args.restamp and not (args.out or args.table):
+        raise InputError("--restamp: give --out FILE (or --table FILE to rewrite that file)")
+    if not (0 < args.tolerance < 1):
+        raise InputError(f"--tolerance must be between 0 and 1, got {args.tolerance}")
+    current = engine_digest()
+    msg = table.engine_mismatch(current)
+    if not args.fem:
+        if msg:
+            say(f"warning: {msg}")
+            return 1
+        out_console.print(f"{table.source}: built by the installed FEM engine ({table.engine})", markup=False)
+        return 0
+    with progress_reporter("surrogate check") as progress:
+        points = check_table(table.data, check_points(table.data, args.fem), workers=args.workers, progress=progress,
+                             cache=not args.no_cache)
+    worst = max((p["max_rel_error"] for p in points), default=math.nan)
+    for p in points:
+        how = "from the cache" if p["from_cache"] else f"solved, {p['seconds']:.0f} s"
+        out_console.print(f"{p['family']} node {p['node']} {p['group']} ({p['cavity']}): largest difference "
+                          f"{100 * p['max_rel_error']:.3f} % ({how})" + (f" — {p['error']}" if p["error"] else ""),
+                          markup=False)
+    passed = bool(math.isfinite(worst) and worst <= args.tolerance)
+    out_console.print(f"{'passed' if passed else 'FAILED'}: largest difference {100 * worst:.3f} % "
+                      f"(tolerance {100 * args.tolerance:g} %)", markup=False)
+    if not passed:
+        say(f"the installed engine does not reproduce {table.source}: rebuild it (`surrogate build`)")
         return 1
-    out_console.print(f"{table.source}: built by the installed FEM engine ({table.engine})", markup=False)
+    if args.restamp:
+        data = dict(table.data)
+        check = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                 "from_engine": table.engine, "to_engine": current, "tolerance": args.tolerance,
+                 "max_rel_error": worst, "command": f"surrogate check --fem {args.fem}"
+                 + (" --no-cache" if args.no_cache else ""), "points": points}
+        data["engine"], data["engine_checks"] = current, [*data.get("engine_checks", []), check]
+        write_table(data, args.out or args.table)
+        out_console.print(f"wrote {args.out or args.table}: engine {table.engine} → {current}", markup=False)
     return 0
