@@ -18,12 +18,13 @@ from sim.cache import engine_digest
 from sim.response import FemResponseSimulator
 
 from .data import depths_by_location, median_depths
+from .errors import InputError
 from .estimation import Observation
 from .locations import GRIPPERS
 from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .physics_correction import PhysicsCorrection, correct_physics
-from .physics_estimation import PhysicsResult, PhysicsSettings, estimate_physics
+from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics
 from .surrogate import SurrogateTable, builtin_table
 
 
@@ -80,6 +81,10 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
     """Stage 2 through the surrogate for every (sample, gripper) of ``df``, in table order;
     ``progress(done, total, label)`` as each is done."""
     settings = settings or PhysicsSettings()
+    missing = [f for f in settings.families if f not in PHYSICS_FAMILIES]
+    if missing:
+        raise InputError(f"--families: the physics model has no surrogate for {', '.join(missing)} (it has "
+                         f"{', '.join(PHYSICS_FAMILIES)}); use --model influence for it")
     medians = median_depths(df)
     out = []
     keys = list(dict.fromkeys(zip(medians["sample"], medians["gripper"])))

@@ -16,6 +16,7 @@ from sim.response import FemResponseSimulator
 from .. import physics_session, session
 from ..physics_estimation import PhysicsSettings
 from .console import EXIT_OK, progress_reporter, say
+from .options import families_arg
 
 out_console = Console()
 
@@ -78,7 +79,8 @@ def estimate_from_args(args):
     with progress_reporter("estimate (physics)") as progress:
         return session.estimate_samples(df, samples, baseline_sample=args.baseline_sample, progress=progress,
                                         model="physics", calibration=calibration, surrogate=args.surrogate,
-                                        physics_settings=PhysicsSettings(use_mass=args.with_mass))
+                                        physics_settings=PhysicsSettings(use_mass=args.with_mass,
+                                                                         families=families_arg(args.families)))
 
 
 def run_estimate(args) -> int:
