@@ -354,6 +354,7 @@ def test_calibrate_is_one_command_and_its_bench_kinds_refuse_model_options(capsy
     assert main(["calibrate", "gripper", "--on", "M_full"]) == 2
     assert "calibrate model" in capsys.readouterr().err
     assert main(["calibrate", "camera", "data.csv"]) == 2
+    assert main(["calibrate", "model", "--bench", "bench.toml"]) == 2
 
 
 def test_surrogate_check_picks_cavity_nodes_and_refuses_a_restamp_without_fresh_solves(tmp_path):
@@ -370,3 +371,10 @@ def test_surrogate_check_picks_cavity_nodes_and_refuses_a_restamp_without_fresh_
     table.write_text(json.dumps(data))
     assert main(["surrogate", "check", "--table", str(table), "--restamp"]) == 2
     assert main(["surrogate", "check", "--table", str(table)]) == 1  # the fake engine is not installed
+
+
+def test_physics_refuses_a_family_it_has_no_surrogate_for(capsys):
+    from labcore.cli import main
+
+    assert main(["estimate", "--model", "physics", "--families", "none,sphere,ellipsoid"]) == 2
+    assert "no surrogate for ellipsoid" in " ".join(capsys.readouterr().err.split())

@@ -77,6 +77,9 @@ def run(args) -> int:
     grippers = [g.strip() for g in args.gripper.split(",") if g.strip()] if args.gripper else None
     if args.out_dir != "calibrations":
         raise InputError("calibrate model: --out-dir is for the bench kinds; give the file with --out")
+    if args.bench or args.gap_only or args.force_only:
+        raise InputError("calibrate model: --bench, --gap and --force are for the bench kinds; the model is fitted "
+                         "on measured data (DATA)")
     args.young, args.sealed_air, args.cache_dir = None, False, None  # fem_config's other options
     settings, _material, cache = fem_config(args)
     out = args.out or "calibration.json"
