@@ -223,7 +223,8 @@ def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, it
 
     ``model='physics'`` (estimates from ``estimate_samples(model='physics')``, a simulator such
     as ``sim.response.FemResponseSimulator``): Gauss–Newton on θ with FEM residuals, up to
-    ``max(iterations, 4)`` steps; the better fit of before/after is kept and says so.
+    ``iterations`` steps (4 when left at 1: it stops once the FEM matches within noise); the
+    better fit of before/after is kept and says so.
 
     A simulator that can batch (``prefetch``, as ``sim.FemSimulator``) gets every sample's
     first-step grasps at once, then each next step's grasps as soon as the step before is
@@ -238,7 +239,8 @@ def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, it
         if wrong:
             raise InputError(f"correct_samples(model='physics') needs physics estimates; {', '.join(wrong)} are not")
         notify = on_step or (lambda event: None)
-        return correct_physics_samples(estimates, simulator, table_path=surrogate, max_iterations=max(iterations, 4),
+        steps = iterations if iterations > 1 else 4
+        return correct_physics_samples(estimates, simulator, table_path=surrogate, max_iterations=steps,
                                        on_step=lambda e: notify(CorrectionEvent("start", e)))
     batching = isinstance(simulator, BatchSimulator)
     if batching:

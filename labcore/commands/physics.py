@@ -97,10 +97,13 @@ def run_correct(args, settings: MeshSettings, cache) -> int:
     """Stage 2 through the surrogate, then Gauss–Newton on θ with FEM residuals; the fits of
     the data before and after are printed and in the JSON."""
     estimates = estimate_from_args(args)
-    sim = FemResponseSimulator(settings, cache=cache, workers=args.workers, scheduler=args.scheduler)
-    corrections = session.correct_samples(
-        estimates, sim, iterations=args.iterations, model="physics", surrogate=args.surrogate,
-        on_step=lambda ev: say(f"correcting {ev.estimate.sample}/{ev.estimate.gripper}: {ev.estimate.result.best.cavity}"))
+    with progress_reporter("stage 3 (physics) FEM curves") as progress:
+        sim = FemResponseSimulator(settings, cache=cache, workers=args.workers, scheduler=args.scheduler,
+                                   progress=progress)
+        corrections = session.correct_samples(
+            estimates, sim, iterations=args.iterations, model="physics", surrogate=args.surrogate,
+            on_step=lambda ev: say(f"correcting {ev.estimate.sample}/{ev.estimate.gripper}: "
+                                   f"{ev.estimate.result.best.cavity}"))
     t = Table(title="Stage 3 (physics): Gauss–Newton on the calibrated FEM")
     for c in ("sample", "estimate", "corrected", "kept", "FEM misfit before → after (RMS rel.)", "truth"):
         t.add_column(c)
