@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from .geometry import HALF_SIDE, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from .geometry import HALF_SIDE, W_MIN, Cavity, Pyramid
 
 TABLE_FORMAT = "cavitylab-surrogate"
 TABLE_VERSION = 1
@@ -99,13 +99,13 @@ class SurrogateTable:
 
     # -- evaluation -------------------------------------------------------------------------
     def supports(self, family: str, group: str) -> bool:
-        fam = "cuboid" if family == "cube" else family
+        fam = table_family(family)
         return group in self.groups and (fam in self.families or family == "none")
 
     def evaluator(self, family: str, group: str, e_mpa: float, force_n: float) -> "GridEvaluator":
-        fam = "cuboid" if family in ("cube", "none") and "cuboid" in self.families else family
-        if family == "none" and fam not in self.families:
-            fam = next(iter(self.families))
+        fam = table_family(family)
+        if family == "none":  # the solid cube: any grid's zero node, the cuboid's when there is one
+            fam = "cuboid" if "cuboid" in self.families else next(iter(self.families))
         if fam not in self.families:
             raise SurrogateError(f"the surrogate table {self.source} has no {family} family "
                                  f"(it has {', '.join(self.families)})")
@@ -128,7 +128,7 @@ class SurrogateTable:
     def depths(self, cavity: Cavity, group: str, force_n: float, e_mpa: float) -> tuple[float, float, bool]:
         """(depth₊, depth₋, extrapolated) of one cavity (FEM side, no measurement offset)."""
         fam, sign = cavity.family, 1
-        if isinstance(cavity, Pyramid):
+        if cavity.family == "pyramid":
             coords, group, sign = pyramid_coords(cavity, group)
         else:
             coords = family_coords(cavity)
@@ -141,17 +141,31 @@ class SurrogateTable:
         return float(dp[0]), float(dm[0]), bool(fl[0])
 
 
+#: [choice] what each family is on the surrogate's grid: the table it is read from and its
+#: coordinates there. One keyed table, not methods on the cavity classes: this is the
+#: surrogate's layout (a cube cavity is read from the cuboid grid; the pyramid maps its six
+#: orientations onto one, ``pyramid_coords``), which the core families must not depend on.
+#: A family missing here has no surrogate (the ellipsoid: ``surrogate build`` has no grid).
+TABLE_COORDINATES = {
+    "none": ("none", lambda c: np.zeros(3)),
+    "sphere": ("sphere", lambda c: np.array([c.r])),
+    "cube": ("cuboid", lambda c: np.asarray(c.half_lengths, float)),
+    "cuboid": ("cuboid", lambda c: np.asarray(c.half_lengths, float)),
+}
+
+
+def table_family(family: str) -> str:
+    """The grid a family is read from (``TABLE_COORDINATES``; the pyramid: its own)."""
+    return TABLE_COORDINATES[family][0] if family in TABLE_COORDINATES else family
+
+
 def family_coords(cavity: Cavity) -> np.ndarray:
     """The table coordinates of a cavity (half-lengths; the solid cube is all zeros)."""
-    if isinstance(cavity, NoCavity):
-        return np.zeros(3)
-    if any(c != 0.0 for c in getattr(cavity, "center", (0.0, 0.0, 0.0))):
+    if cavity.family not in TABLE_COORDINATES:
+        raise SurrogateError(f"no surrogate coordinates for the {cavity.family} family")
+    if cavity.family != "none" and any(c != 0.0 for c in getattr(cavity, "center", (0.0, 0.0, 0.0))):
         raise SurrogateError(f"{cavity}: the surrogate covers centred cavities only")
-    if isinstance(cavity, Sphere):
-        return np.array([cavity.r])
-    if isinstance(cavity, (Cuboid, CubeCavity)):
-        return np.asarray(cavity.half_lengths, float)
-    raise SurrogateError(f"no surrogate coordinates for the {cavity.family} family")
+    return TABLE_COORDINATES[cavity.family][1](cavity)
 
 
 def pyramid_coords(p: Pyramid, group: str) -> tuple[np.ndarray, str, int]:
