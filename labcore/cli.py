@@ -17,7 +17,7 @@ import argparse
 from hardware import commands as bench  # the CLI is a front end: it may drive the bench
 
 from . import session
-from .commands import correct, estimate, select, squeeze
+from .commands import correct, estimate, select, squeeze, surrogate
 from .commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, err_console, print_results, say
 from .commands.options import add_estimation_arguments, settings_from_args
 from .data import DataError
@@ -33,7 +33,7 @@ __all__ = ["COMMAND_MODULES", "EXIT_BAD_INPUT", "EXIT_FAILURE", "EXIT_OK", "Inpu
            "err_console", "SampleEstimate", "add_estimation_arguments", "baseline_for", "estimate_all",
            "estimate_record", "load_inputs", "print_results", "result_record", "settings_from_args", "write_json"]
 
-COMMAND_MODULES = [estimate, squeeze, select, correct, bench]
+COMMAND_MODULES = [estimate, squeeze, select, correct, surrogate, bench]
 
 #: Errors that mean the input is wrong (exit 2); their messages name what is wrong.
 BAD_INPUT = (InputError, DataError, CavitySyntaxError, LocationError, SelectionError, FileNotFoundError)

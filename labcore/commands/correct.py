@@ -11,6 +11,7 @@ from sim.simulator import FemSimulator
 
 from .. import recording, session
 from ..errors import InputError
+from . import physics
 from .console import EXIT_FAILURE, EXIT_OK, print_results, progress_reporter, say
 from .estimate import estimate_from_args
 from .options import add_estimation_arguments, add_fem_arguments, fem_config, missing_fem_modules
@@ -26,6 +27,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--iterations", type=int, default=1,
                    help=f"correction steps, 1 to {MAX_ITERATIONS} (1 = the paper's single pass)")
     add_fem_arguments(p, parallel=True)
+    physics.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -47,6 +49,14 @@ def run(args) -> int:
     if not 1 <= args.iterations <= MAX_ITERATIONS:
         raise InputError(f"--iterations must be between 1 and {MAX_ITERATIONS}, got {args.iterations}")
     settings, material, cache = fem_config(args)
+    if args.model == "physics":
+        if args.young is not None or args.sealed_air:
+            raise InputError("--E and --sealed-air do not apply to --model physics: its E, offset and air come "
+                             "from the calibration (--calibration)")
+        if missing := missing_fem_modules():
+            say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
+            return EXIT_FAILURE
+        return physics.run_correct(args, settings, cache)
     estimates, est_settings = estimate_from_args(args)
     if missing := missing_fem_modules():
         say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")

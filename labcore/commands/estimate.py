@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from .. import recording, session
+from . import physics
 from .console import EXIT_OK, print_results, progress_reporter, say
 from .options import add_estimation_arguments, settings_from_args
 
@@ -10,6 +11,7 @@ from .options import add_estimation_arguments, settings_from_args
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("estimate", help="stage 2: cavity family and size from measured depths")
     add_estimation_arguments(p)
+    physics.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -35,6 +37,8 @@ def estimate_from_args(args) -> tuple[list[session.SampleEstimate], object]:
 
 
 def run(args) -> int:
+    if args.model == "physics":
+        return physics.run_estimate(args)
     estimates, settings = estimate_from_args(args)
     payload = session.estimate_payload(estimates, settings)
     print_results(payload["results"], "Stage 2 — estimated cavities")

@@ -1,0 +1,140 @@
+"""``python -m labcore surrogate build|check``: the FEM surrogate tables of the physics model.
+
+    surrogate build --gripper G20 [--groups X:center,Y:center,Z:center] [--families sphere,cuboid,pyramid]
+                    [--out surrogate_G20.json] [--workers N] [--scheduler ADDR]
+    surrogate check [--gripper G20 | --table FILE] [--fem N [--restamp --out FILE]]
+
+``build`` solves (or reads from the grasp cache) one response curve per unique grasp of the
+grid (``sim.surrogate_build``) and writes the table; pass the file to
+``estimate --surrogate FILE``. The built-in tables (G20, G25, centred pairs) live in
+``labcore/data/surrogate/``; a table built by another FEM engine still loads, with a
+warning naming this command.
+
+``check --fem N`` re-solves N grid nodes of the table with the installed engine (the table's
+own mesh settings, ladder and symmetry plan) and compares every rung. When the engine's
+sources changed without changing its numbers (a refactor), every rung agrees within
+``--tolerance`` and ``--restamp`` writes the table with the installed engine's digest,
+recording in it which check it passed (points, errors, date, the previous digest): no
+40-minute rebuild for a change that moves no number, and no silent re-stamp for one that does.
+"""
+
+from __future__ import annotations
+
+import datetime
+import math
+
+from rich.console import Console
+
+from sim.cache import engine_digest
+from sim.mesh import MeshSettings
+from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_table, write_table
+
+from ..errors import InputError
+from ..locations import CENTER_GROUPS, parse_group
+from ..surrogate import SurrogateTable, builtin_table
+from .console import progress_reporter, say
+
+out_console = Console()
+CENTRED = ",".join(g.name for g in CENTER_GROUPS)
+#: [choice] a re-stamp needs every rung within 0.5 %: five times the force search's 1e-3
+#: tolerance, a tenth of the surrogate's own 2 % error goal
+CHECK_TOLERANCE = 0.005
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("surrogate", help="build or check the FEM surrogate table of the physics model")
+    sub = p.add_subparsers(dest="what", required=True)
+    b = sub.add_parser("build", help="build a surrogate table (FEM response curves on a grid, cached)")
+    b.add_argument("--gripper", required=True, help="G20 or G25")
+    b.add_argument("--groups", default=CENTRED, help=f"comma-separated location groups (default {CENTRED})")
+    b.add_argument("--families", default=",".join(LEVELS_MM), help="comma-separated families "
+                                                                  f"(default {','.join(LEVELS_MM)})")
+    b.add_argument("--out", help="table file (default surrogate_GRIPPER.json)")
+    b.add_argument("--workers", type=int, default=None, help="local FEM processes (default: all cores)")
+    b.add_argument("--scheduler", help="Dask scheduler address (instead of local processes)")
+    b.add_argument("--mesh-scale", type=float, default=1.0)
+    b.add_argument("--cache-only", action="store_true", help="solve nothing: assemble what the grasp cache holds "
+                                                             "(missing nodes are filled from neighbours and flagged)")
+    b.set_defaults(func=run_build)
+    c = sub.add_parser("check", help="compare a table's FEM engine digest with the installed engine; re-solve "
+                                     "grid nodes to re-stamp it")
+    c.add_argument("--gripper", default="G20")
+    c.add_argument("--table", help="a table file (default: the built-in table of --gripper)")
+    c.add_argument("--fem", type=int, default=0, metavar="N",
+                   help="re-solve N grid nodes with the installed engine and compare (FEM: about a minute each)")
+    c.add_argument("--tolerance", type=float, default=CHECK_TOLERANCE,
+                   help=f"largest relative depth difference that passes (default {CHECK_TOLERANCE:g})")
+    c.add_argument("--restamp", action="store_true", help="with --fem: when every node passes, write the table "
+                                                          "with the installed engine's digest and the check")
+    c.add_argument("--out", help="with --restamp: the table file to write (default: --table)")
+    c.add_argument("--workers", type=int, default=None, help="local FEM processes (default: all cores)")
+    c.add_argument("--no-cache", action="store_true", help="with --fem: solve afresh even when the grasp cache "
+                                                           "holds the nodes (it is keyed by the installed engine)")
+    c.set_defaults(func=run_check)
+
+
+def run_build(args) -> int:
+    groups = [parse_group(g.strip()).name for g in args.groups.split(",") if g.strip()]
+    families = [f.strip() for f in args.families.split(",") if f.strip()]
+    unknown = [f for f in families if f not in LEVELS_MM]
+    if unknown:
+        raise InputError(f"--families: no surrogate grid for {', '.join(unknown)} (have {', '.join(LEVELS_MM)})")
+    if "pyramid" in families and any(not g.endswith(":center") for g in groups):
+        raise InputError("the pyramid grid is laid out for the centred grasps only: drop pyramid from --families "
+                         "for other groups")
+    with progress_reporter(f"surrogate {args.gripper}") as progress:
+        table = build_table(args.gripper, groups, tuple(families), settings=MeshSettings().scaled(args.mesh_scale),
+                            workers=args.workers, scheduler=args.scheduler, progress=progress,
+                            cache_only=args.cache_only)
+    out = args.out or f"surrogate_{args.gripper}.json"
+    write_table(table, out)
+    b = table["build"]
+    out_console.print(f"wrote {out}: {b['unique_grasps']} unique grasps for {b['grid_grasps']} grid grasps "
+                      f"({b['solved']} solved, {b['from_cache']} from the cache) in {b['seconds']:.0f} s "
+                      f"[{b['backend']}]", markup=False)
+    for f in b["failed"]:
+        say(f"warning: {f['grasp']}: {f['error']} (nodes filled from their neighbours, flagged)")
+    return 0
+
+
+def run_check(args) -> int:
+    table = SurrogateTable.load(args.table) if args.table else builtin_table(args.gripper)
+    if args.restamp and not args.fem:
+        raise InputError("--restamp needs --fem N: a table is re-stamped only after fresh solves agree with it")
+    if args.restamp and not (args.out or args.table):
+        raise InputError("--restamp: give --out FILE (or --table FILE to rewrite that file)")
+    if not (0 < args.tolerance < 1):
+        raise InputError(f"--tolerance must be between 0 and 1, got {args.tolerance}")
+    current = engine_digest()
+    msg = table.engine_mismatch(current)
+    if not args.fem:
+        if msg:
+            say(f"warning: {msg}")
+            return 1
+        out_console.print(f"{table.source}: built by the installed FEM engine ({table.engine})", markup=False)
+        return 0
+    with progress_reporter("surrogate check") as progress:
+        points = check_table(table.data, check_points(table.data, args.fem), workers=args.workers, progress=progress,
+                             cache=not args.no_cache)
+    worst = max((p["max_rel_error"] for p in points), default=math.nan)
+    for p in points:
+        how = "from the cache" if p["from_cache"] else f"solved, {p['seconds']:.0f} s"
+        out_console.print(f"{p['family']} node {p['node']} {p['group']} ({p['cavity']}): largest difference "
+                          f"{100 * p['max_rel_error']:.3f} % ({how})" + (f" — {p['error']}" if p["error"] else ""),
+                          markup=False)
+    passed = bool(math.isfinite(worst) and worst <= args.tolerance)
+    out_console.print(f"{'passed' if passed else 'FAILED'}: largest difference {100 * worst:.3f} % "
+                      f"(tolerance {100 * args.tolerance:g} %)", markup=False)
+    if not passed:
+        say(f"the installed engine does not reproduce {table.source}: rebuild it (`surrogate build`)")
+        return 1
+    if args.restamp:
+        data = dict(table.data)
+        check = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                 "from_engine": table.engine, "to_engine": current, "tolerance": args.tolerance,
+                 "max_rel_error": worst, "command": f"surrogate check --fem {args.fem}"
+                 + (" --no-cache" if args.no_cache else ""), "points": points}
+        data["engine"], data["engine_checks"] = current, [*data.get("engine_checks", []), check]
+        write_table(data, args.out or args.table)
+        out_console.print(f"wrote {args.out or args.table}: engine {table.engine} → {current}", markup=False)
+    return 0

@@ -1,0 +1,380 @@
+"""Measurement model, surrogate table and physics-based stage 2 (issue 11), without FEM.
+
+The surrogate table here is the synthetic one of tests/surrogate_fakes.py; the response
+curves are hand-made. What is tested is the machinery: E scaling, interpolation, the robust
+calibration fit and its intervals, the family fits and the file formats."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from labcore.estimation import Observation
+from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.locations import GRIPPERS, parse_location
+from labcore.measurement_model import (Calibration, CalibrationJaw, MeasurementModel, fit_all, fit_variant,
+                                       load_calibration, select_variant)
+from labcore.physics_estimation import PhysicsSettings, estimate_physics
+from labcore.surrogate import SurrogateError, SurrogateTable
+from sim.response import AirResponse, ResponseCurve
+from tests.surrogate_fakes import GROUPS, LADDER, SOLID_MM_PER_N, fake_depths, fake_table
+
+
+def _curve(slope_mm_per_n, e=0.25, air=False, curvature=0.02):
+    f = np.array([1.0, 2.0, 3.0, 4.5, 6.0, 7.5, 9.5])
+    d = slope_mm_per_n * f * (1 + curvature * f)
+    return ResponseCurve("c", "G20", "X:center", e, air, f, d, d * 0.9, 1.9 * d, np.zeros(len(f), bool))
+
+
+# -- response curves ---------------------------------------------------------------------------
+def test_curve_scales_with_e_and_interpolates_through_rungs():
+    c = _curve(0.2)
+    for k, f in enumerate(c.force_n):
+        dp, dm, fl = c.depths_at(f)
+        assert dp == pytest.approx(c.depth_plus_mm[k]) and dm == pytest.approx(c.depth_minus_mm[k]) and not fl
+    # F ∝ E at fixed squeeze: at 2·E0 a force reads like half the force at E0
+    assert c.depths_at(6.0, e_mpa=0.5)[0] == pytest.approx(c.depths_at(3.0)[0])
+    dp, _, fl = c.depths_at(20.0)  # beyond the last rung: secant, flagged
+    assert fl and dp > c.depth_plus_mm[-1]
+
+
+def test_air_curve_refuses_another_e_and_air_response_interpolates_in_log_e():
+    a, b = _curve(0.3, e=0.3, air=True), _curve(0.15, e=0.7, air=True)
+    with pytest.raises(ValueError, match="own E"):
+        a.depths_at(7.5, e_mpa=0.5)
+    r = AirResponse([b, a])
+    lo, hi = r.depths_at(7.5, 0.3)[0], r.depths_at(7.5, 0.7)[0]
+    mid = r.depths_at(7.5, 0.5)[0]
+    assert lo == pytest.approx(a.depths_at(7.5)[0]) and hi == pytest.approx(b.depths_at(7.5)[0])
+    assert hi < mid < lo and not r.depths_at(7.5, 0.5)[2] and r.depths_at(7.5, 0.9)[2]
+
+
+# -- measurement model calibration -------------------------------------------------------------
+def _jaws(e_true=0.55, offset=0.9, outlier=None):
+    out = []
+    for k, slope in enumerate((0.2, 0.35, 0.5, 0.8, 1.2)):
+        c = _curve(slope)
+        for sign in (1, -1):
+            d = (c.depths_at(7.5, e_true)[0 if sign > 0 else 1]) + offset
+            if outlier == (k, sign):
+                d *= 2.5
+            out.append(CalibrationJaw(f"S{k}", "G20", f"{'+' if sign > 0 else '-'}X:center", 7.5, float(d), c, sign))
+    return out
+
+
+def test_calibration_recovers_e_and_offset_with_intervals():
+    fit = fit_variant(_jaws(), "+offset")
+    assert fit.model.e_mpa == pytest.approx(0.55, rel=1e-4)
+    assert fit.model.offset_mm == pytest.approx(0.9, abs=1e-4)
+    lo, hi = fit.interval95["e_mpa"]
+    assert lo < 0.55 < hi and hi - lo > 0  # the noise floor keeps an exact fit from claiming certainty
+    assert fit.rms_rel < 1e-4 and fit.model.calibrated
+
+
+def test_calibration_selects_offset_by_bic_and_downweights_an_outlier():
+    fits = fit_all(_jaws(outlier=(2, 1)))
+    assert set(fits) == {"plain", "+offset"}  # no air responses: the air variants are skipped
+    best = select_variant(fits)
+    assert best.variant == "+offset"
+    w = {(r["sample"], r["location"]): r["huber_weight"] for r in best.residuals}
+    assert w[("S2", "+X:center")] < 0.5 and min(v for k, v in w.items() if k != ("S2", "+X:center")) > 0.9
+    assert best.model.e_mpa == pytest.approx(0.55, rel=0.05)
+
+
+def test_calibration_file_round_trip_and_errors(tmp_path):
+    cal = Calibration({"G20": MeasurementModel(0.6, 0.98, calibrated=True, rel_sigma=0.05)}, samples=["M_full"],
+                      engine="abc")
+    p = tmp_path / "cal.json"
+    cal.save(p)
+    back = load_calibration(p)
+    assert back.models["G20"] == cal.models["G20"] and back.samples == ["M_full"]
+    with pytest.raises(KeyError, match="calibrate model"):
+        back.model_for("G25")
+    d = json.loads(p.read_text())
+    d["version"] = 99
+    p.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="version"):
+        load_calibration(p)
+    p.write_text("{")
+    with pytest.raises(ValueError, match="JSON"):
+        load_calibration(p)
+
+
+# -- the surrogate table -----------------------------------------------------------------------
+def test_table_reproduces_its_nodes_and_scales_with_e():
+    t = fake_table()
+    for cav, fam, vals in [(Sphere(18.0), "sphere", [18.0]), (Cuboid(17.0, 10.0, 21.0), "cuboid", [17, 10, 21]),
+                           (Pyramid(c=-10.0, b1=20.0, b2=20.0, h=15.0, axis=1, sign=1), "pyramid", [20, -10, 5])]:
+        for g in GROUPS:
+            fp, fm = fake_depths(fam, vals, g)
+            dp, dm, fl = t.depths(cav, g, 3.0, 0.25)  # a rung at E0
+            assert dp == pytest.approx(SOLID_MM_PER_N * 3.0 * fp, rel=2e-3)
+            assert dm == pytest.approx(SOLID_MM_PER_N * 3.0 * fm, rel=2e-3)
+            assert not fl
+    s = t.depths(NoCavity(), "X:center", 7.5, 0.625)  # 7.5 N at 0.625 MPa = 3 N at E0
+    assert s[0] == pytest.approx(SOLID_MM_PER_N * 3.0, rel=1e-6)
+
+
+def test_table_maps_pyramid_orientations_and_flags_the_wall_band():
+    t = fake_table()
+    up = Pyramid(c=-20.0, b1=20.0, b2=20.0, h=40.0, axis=1, sign=1)
+    down = Pyramid(c=20.0, b1=20.0, b2=20.0, h=40.0, axis=1, sign=-1)  # the mirror image in y
+    rot = Pyramid(c=-20.0, b1=20.0, b2=20.0, h=40.0, axis=0, sign=1)  # the same, apex toward +X
+    a, b, c = t.depths(up, "Y:center", 3.0, 0.25), t.depths(down, "Y:center", 3.0, 0.25), t.depths(rot, "X:center", 3.0, 0.25)
+    assert a[0] == pytest.approx(b[1]) and a[1] == pytest.approx(b[0]) and a[:2] == pytest.approx(c[:2])
+    assert a[0] < a[1]  # the apex side reads less than the base side
+    assert t.depths(Sphere(23.7), "X:center", 3.0, 0.25)[2]  # beyond the top level: extrapolated
+    with pytest.raises(SurrogateError, match="square-based"):
+        t.depths(Pyramid(c=-20.0, b1=20.0, b2=10.0, h=30.0), "X:center", 3.0, 0.25)
+    with pytest.raises(SurrogateError, match="no group"):
+        t.evaluator("sphere", "X:edge:+Y", 0.25, 7.5)
+
+
+def test_engine_mismatch_warns_with_the_rebuild_command():
+    t = fake_table()
+    assert t.engine_mismatch("fake") is None
+    msg = t.engine_mismatch("0123")
+    assert "surrogate build" in msg and "G20" in msg
+
+
+# -- physics stage 2 ---------------------------------------------------------------------------
+MODEL = MeasurementModel(e_mpa=0.5, offset_mm=0.9, calibrated=True, rel_sigma=0.05)
+
+
+def _observations(table, truth, model=MODEL, noise=None, rng=None):
+    obs = []
+    for a in "XYZ":
+        dp, dm, _ = table.depths(truth, f"{a}:center", 7.5, model.e_mpa)
+        for s, d in (("+", dp), ("-", dm)):
+            v = float(model.measured_depth(d, 7.5))
+            if noise:
+                v *= 1 + noise * rng.standard_normal()
+            obs.append(Observation(parse_location(f"{s}{a}:center"), v, 1.3))
+    return obs
+
+
+@pytest.mark.parametrize("truth", [NoCavity(), Sphere(19.0), Cuboid(20.0, 15.0, 20.0),
+                                   Pyramid(c=-20.0, b1=20.0, b2=20.0, h=40.0, axis=1, sign=1)])
+def test_physics_estimate_finds_the_family_of_noise_free_data(truth):
+    t = fake_table()
+    res = estimate_physics(_observations(t, truth), GRIPPERS["G20"], t, MODEL)
+    best = res.best
+    assert best.family == truth.family
+    assert sum(res.probabilities().values()) == pytest.approx(1.0)
+    if truth.family in ("sphere", "cuboid"):
+        assert best.theta == pytest.approx(truth.params(), abs=0.05)
+        for name, (lo, hi) in best.interval95.items():
+            assert lo <= dict(zip(truth.PARAMS, truth.params()))[name] <= hi
+    if truth.family == "pyramid":
+        assert best.cavity.orientation == "+Y"
+
+
+def test_physics_estimate_flags_degenerate_fits_and_uncalibrated_models():
+    t = fake_table()
+    nominal = MeasurementModel()
+    res = estimate_physics(_observations(t, NoCavity(), nominal), GRIPPERS["G20"], t, nominal)
+    assert res.best.family == "none"
+    assert any("not calibrated" in w for w in res.warnings)
+    assert all(f.probability == 0.0 for f in res.fits.values() if f.degenerate)
+
+
+def test_physics_estimate_refuses_a_table_of_another_gripper_or_group():
+    t = fake_table("G25")
+    obs = _observations(fake_table(), Sphere(15.0))
+    with pytest.raises(ValueError, match="gripper G25"):
+        estimate_physics(obs, GRIPPERS["G20"], t, MODEL)
+    off = [Observation(parse_location("+X:off:+Y"), 2.0, 1.3), Observation(parse_location("-X:off:+Y"), 2.0, 1.3)]
+    with pytest.raises(ValueError, match="no group"):
+        estimate_physics(off, GRIPPERS["G20"], fake_table(), MODEL)
+
+
+def test_physics_settings_limit_the_families():
+    t = fake_table(families=("sphere", "cuboid"))
+    res = estimate_physics(_observations(t, Sphere(18.0)), GRIPPERS["G20"], t, MODEL,
+                           PhysicsSettings(families=("none", "sphere", "pyramid")))
+    assert set(res.fits) == {"none", "sphere"}
+    assert any("pyramid" in w for w in res.warnings)
+
+
+def test_surrogate_table_file_errors(tmp_path):
+    p = tmp_path / "t.json"
+    p.write_text(json.dumps({"format": "other"}))
+    with pytest.raises(SurrogateError, match="not a cavitylab surrogate"):
+        SurrogateTable.load(p)
+    with pytest.raises(FileNotFoundError):
+        SurrogateTable.load(tmp_path / "missing.json")
+
+
+# -- the commands -------------------------------------------------------------------------------
+def test_estimate_model_physics_cli_writes_probabilities_and_intervals(tmp_path, capsys):
+    from labcore.cli import main
+
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps(fake_table().data))
+    out = tmp_path / "r.json"
+    assert main(["estimate", "--model", "physics", "--surrogate", str(table), "--out", str(out)]) == 0
+    res = json.loads(out.read_text())["results"]
+    assert [r["sample"] for r in res] == ["M_full", "M_sphere", "M_cuboid", "M_cube", "M_pyramid"]
+    for r in res:
+        assert sum(r["family_probabilities"].values()) == pytest.approx(1.0)
+        assert r["measurement_model"]["calibrated"] and r["model"] == "physics"
+        assert set(r["interval95"]) == set(r["std"])
+    err = " ".join(capsys.readouterr().err.split())
+    assert "FEM engine fake" in err and "surrogate build" in err  # the fake table's engine is not installed
+
+
+def test_calibrate_refuses_samples_without_a_known_cavity(tmp_path):
+    from labcore.cli import main
+
+    assert main(["calibrate", "model", "--on", "M_full,NOPE", "--out", str(tmp_path / "c.json")]) == 2
+
+
+# -- stage 3 on the calibrated model -----------------------------------------------------------
+class _TableSimulator:
+    """'FEM' = the fake table with every depth scaled by ``gain`` (a surrogate error)."""
+
+    def __init__(self, table, gain=1.0):
+        self.table, self.gain, self.calls = table, gain, 0
+
+    def depths(self, cavity, gripper, groups, force_n, e_mpa):
+        self.calls += 1
+        out = {}
+        for g in groups:
+            dp, dm, fl = self.table.depths(cavity, g, force_n, e_mpa)
+            out[g] = (self.gain * dp, self.gain * dm, fl)
+        return out
+
+
+def test_physics_correction_removes_a_surrogate_error_and_reports_before_after():
+    from labcore.physics_correction import correct_physics
+
+    t = fake_table()
+    truth = Cuboid(20.0, 15.0, 20.0)
+    sim = _TableSimulator(t, gain=0.85)  # the "FEM" reads 15 % less than the table
+    obs = []
+    for a in "XYZ":
+        d = sim.depths(truth, "G20", [f"{a}:center"], 7.5, MODEL.e_mpa)[f"{a}:center"]
+        for s, v in (("+", d[0]), ("-", d[1])):
+            obs.append(Observation(parse_location(f"{s}{a}:center"), float(MODEL.measured_depth(v, 7.5)), 1.3))
+    fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
+    res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim, max_iterations=6)
+    assert res.kept == "corrected" and res.cost_after < res.cost_before
+    assert res.rms_after <= MODEL.rel_sigma
+    err_before = np.abs(fit.theta - truth.params()).max()
+    err_after = np.abs(np.array(res.cavity.params()) - truth.params()).max()
+    assert err_after < err_before
+    assert res.summary()["fit_before"]["robust_cost"] == res.cost_before
+
+
+def test_physics_correction_never_makes_the_fit_worse():
+    from labcore.physics_correction import correct_physics
+
+    t = fake_table()
+
+    class Hostile(_TableSimulator):  # any step away from the estimate reads far off
+        def depths(self, cavity, gripper, groups, force_n, e_mpa):
+            out = super().depths(cavity, gripper, groups, force_n, e_mpa)
+            if self.calls > 1:
+                out = {g: (3 * a, 3 * b, f) for g, (a, b, f) in out.items()}
+            return out
+
+    obs = _observations(t, Sphere(17.0))  # X jaws 40 % deeper: no sphere explains that
+    obs = [Observation(o.location, o.depth_mm * (1.4 if o.location.axis == 0 else 1.0), o.baseline_mm) for o in obs]
+    fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["sphere"]
+    res = correct_physics(fit, obs, GRIPPERS["G20"], t, MeasurementModel(0.5, 0.9, calibrated=False), Hostile(t))
+    assert res.kept == "estimate" and res.cavity == fit.cavity and res.cost_after == res.cost_before
+    assert any("not calibrated" in w for w in res.warnings) and any("kept" in w for w in res.warnings)
+
+
+def test_batched_solver_reaches_least_squares_cost():
+    t = fake_table()
+    obs = _observations(t, Cuboid(20.0, 15.0, 20.0))
+    obs = [Observation(o.location, o.depth_mm * (1.05 if o.location.axis == 0 else 1.0), o.baseline_mm) for o in obs]
+    a = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(solver="batched"))
+    b = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(solver="scipy"))
+    for fam in a.fits:
+        assert a.fits[fam].robust_cost <= b.fits[fam].robust_cost * (1 + 1e-3) + 1e-9
+
+
+def test_mass_residual_is_optional_and_separates_a_sphere_from_a_cube():
+    t = fake_table()
+    obs = _observations(t, CubeCavity(20.0, 20.0))
+    plain = estimate_physics(obs, GRIPPERS["G20"], t, MODEL)
+    assert plain.best.family == "sphere"  # the fake's centred depths cannot tell them apart
+    mass = (50.0**3 - 40.0**3) * 1.05e-3
+    ignored = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, mass_g=mass)
+    assert ignored.best.family == "sphere"  # off by default
+    res = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(use_mass=True), mass_g=mass)
+    assert res.best.family == "cube" and res.best.n == 7
+    assert res.best.cavity.volume() == pytest.approx(40.0**3, rel=0.02)
+
+
+# -- the session layer and the one calibrate command ---------------------------------------------
+def test_session_takes_the_model_choice_for_estimate_and_correct(tmp_path):
+    """Scripts and the apps get the physics model through labcore.session, as the CLI does."""
+    from labcore import session
+    from labcore.errors import InputError
+    from labcore.physics_session import PhysicsEstimate, PhysicsSampleCorrection
+
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps(fake_table().data))
+    df, samples = session.load_inputs(None)
+    influence = session.estimate_samples(df, samples)  # the default stays the paper's model
+    assert all(isinstance(e, session.SampleEstimate) for e in influence)
+    seen = []
+    physics = session.estimate_samples(df, samples, model="physics", surrogate=str(table),
+                                       progress=lambda d, n, label: seen.append((d, n)))
+    assert all(isinstance(e, PhysicsEstimate) for e in physics) and seen[-1] == (5, 5)
+    assert [e.sample for e in physics] == [e.sample for e in influence]
+    assert physics[0].result.model.calibrated  # the built-in calibration by default
+    nominal = session.estimate_samples(df, samples, model="physics", surrogate=str(table), calibration=None)
+    assert not nominal[0].result.model.calibrated
+    with pytest.raises(InputError, match="unknown model"):
+        session.estimate_samples(df, samples, model="fem")
+    with pytest.raises(InputError, match="baseline-sample"):
+        session.estimate_samples(df, samples, model="physics", baseline_sample="M_full")
+    one = [e for e in physics if e.sample == "M_sphere"]
+    starts = []
+    corr = session.correct_samples(one, _TableSimulator(fake_table()), model="physics", surrogate=str(table),
+                                   on_step=lambda ev: starts.append(ev.kind))
+    assert isinstance(corr[0], PhysicsSampleCorrection) and starts == ["start"]
+    assert corr[0].result.rms_after <= corr[0].result.rms_before
+    with pytest.raises(InputError, match="physics estimates"):
+        session.correct_samples(influence[:1], _TableSimulator(fake_table()), model="physics")
+
+
+def test_calibrate_is_one_command_and_its_bench_kinds_refuse_model_options(capsys):
+    from labcore.cli import build_parser, main
+
+    parser = build_parser()
+    assert parser.parse_args(["calibrate", "model", "data.csv", "--on", "M_full"]).what == "model"
+    assert parser.parse_args(["calibrate", "gripper"]).gripper is None  # G20 is set when the bench kind runs
+    assert main(["calibrate", "gripper", "--on", "M_full"]) == 2
+    assert "calibrate model" in capsys.readouterr().err
+    assert main(["calibrate", "camera", "data.csv"]) == 2
+    assert main(["calibrate", "model", "--bench", "bench.toml"]) == 2
+
+
+def test_surrogate_check_picks_cavity_nodes_and_refuses_a_restamp_without_fresh_solves(tmp_path):
+    from labcore.cli import main
+    from sim.surrogate_build import check_points, node_cavity
+
+    data = fake_table().data
+    points = check_points(data, 3)
+    assert [p[0] for p in points] == list(data["families"])
+    for fam, idx, group in points:
+        lv = data["families"][fam]["levels"]
+        assert node_cavity(fam, [lv[k][i] for k, i in enumerate(idx)]).family != "none" and group in data["groups"]
+    table = tmp_path / "t.json"
+    table.write_text(json.dumps(data))
+    assert main(["surrogate", "check", "--table", str(table), "--restamp"]) == 2
+    assert main(["surrogate", "check", "--table", str(table)]) == 1  # the fake engine is not installed
+
+
+def test_physics_refuses_a_family_it_has_no_surrogate_for(capsys):
+    from labcore.cli import main
+
+    assert main(["estimate", "--model", "physics", "--families", "none,sphere,ellipsoid"]) == 2
+    assert "no surrogate for ellipsoid" in " ".join(capsys.readouterr().err.split())
