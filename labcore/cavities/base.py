@@ -288,3 +288,34 @@ def permute_half_lengths(h, perm) -> tuple[float, float, float]:
     for i in range(3):
         out[perm[i]] = float(h[i])
     return tuple(out)  # type: ignore[return-value]
+
+
+class ThreeHalfLengths:
+    """What a cavity with three independent half-lengths ``ax, ay, az`` (the cuboid, the
+    ellipsoid) means for stage 3, the report and the syntax: each length scales with its own
+    axis, reports as a full length, and is written ``x=…,y=…,z=…``."""
+
+    PARAMS = ("ax", "ay", "az")
+    SYNTAX_KEYS = frozenset({"x", "y", "z"}) | CENTER_KEYS
+    SYNTAX_REQUIRED = frozenset({"x", "y", "z"})
+
+    @property
+    def half_lengths(self) -> np.ndarray:
+        return np.array([self.ax, self.ay, self.az])
+
+    def scaled(self, scale, w_min: float = W_MIN):
+        clamp = AxisClamp()
+        vals = [clamp(h * scale.get(a, 1.0), a, axis_limit(self.center, a, w_min))
+                for a, h in enumerate(self.half_lengths)]
+        return replace(self, ax=vals[0], ay=vals[1], az=vals[2]), clamp.pinned
+
+    def dimensions_mm(self) -> dict:
+        return {"x": 2 * self.ax, "y": 2 * self.ay, "z": 2 * self.az}
+
+    @classmethod
+    def from_syntax(cls, kv, spec):
+        x, y, z = (syntax_positive(kv[k], k, spec) for k in ("x", "y", "z"))
+        return cls(x / 2, y / 2, z / 2, syntax_center(kv, spec))
+
+    def syntax_parts(self) -> list[str]:
+        return [f"x={fmt(2 * self.ax)}", f"y={fmt(2 * self.ay)}", f"z={fmt(2 * self.az)}"] + center_parts(self.center)

@@ -11,7 +11,7 @@ from typing import ClassVar
 import numpy as np
 import trimesh
 
-from .base import (CENTER_KEYS, MIN_HALF, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit,
+from .base import (ThreeHalfLengths, CENTER_KEYS, MIN_HALF, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit,
                    center_parts, fmt, permute_half_lengths, permute_point, rounded, syntax_center, syntax_positive,
                    wall_constraints)
 
@@ -142,20 +142,13 @@ class CubeCavity(_Box):
 
 
 @dataclass(frozen=True)
-class Cuboid(_Box):
+class Cuboid(ThreeHalfLengths, _Box):
     ax: float
     ay: float
     az: float
     center: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     family: ClassVar[str] = "cuboid"
-    PARAMS: ClassVar[tuple[str, ...]] = ("ax", "ay", "az")
-    SYNTAX_KEYS: ClassVar[frozenset[str]] = frozenset({"x", "y", "z"}) | CENTER_KEYS
-    SYNTAX_REQUIRED: ClassVar[frozenset[str]] = frozenset({"x", "y", "z"})
-
-    @property
-    def half_lengths(self) -> np.ndarray:
-        return np.array([self.ax, self.ay, self.az])
 
     @classmethod
     def fit_templates(cls) -> list[Cuboid]:
@@ -164,20 +157,3 @@ class Cuboid(_Box):
     @classmethod
     def distance_model(cls, points, variants) -> BoxModel:
         return BoxModel(points, np.eye(3))
-
-    def scaled(self, scale, w_min: float = W_MIN):
-        clamp = AxisClamp()
-        vals = [clamp(h * scale.get(a, 1.0), a, axis_limit(self.center, a, w_min))
-                for a, h in enumerate(self.half_lengths)]
-        return replace(self, ax=vals[0], ay=vals[1], az=vals[2]), clamp.pinned
-
-    def dimensions_mm(self) -> dict:
-        return {"x": 2 * self.ax, "y": 2 * self.ay, "z": 2 * self.az}
-
-    @classmethod
-    def from_syntax(cls, kv, spec) -> Cuboid:
-        x, y, z = (syntax_positive(kv[k], k, spec) for k in ("x", "y", "z"))
-        return cls(x / 2, y / 2, z / 2, syntax_center(kv, spec))
-
-    def syntax_parts(self) -> list[str]:
-        return [f"x={fmt(2 * self.ax)}", f"y={fmt(2 * self.ay)}", f"z={fmt(2 * self.az)}"] + center_parts(self.center)

@@ -27,7 +27,7 @@ from typing import ClassVar
 import numpy as np
 import trimesh
 
-from .base import (CENTER_KEYS, MIN_HALF, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit,
+from .base import (ThreeHalfLengths, CENTER_KEYS, MIN_HALF, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit,
                    center_parts, fmt, permute_half_lengths, permute_point, rounded, syntax_center, syntax_positive,
                    wall_constraints)
 
@@ -106,7 +106,7 @@ class EllipsoidModel(BatchedDistance):
 
 
 @dataclass(frozen=True)
-class Ellipsoid(Cavity):
+class Ellipsoid(ThreeHalfLengths, Cavity):
     """Axis-aligned ellipsoid with semi-axes (ax, ay, az)."""
 
     ax: float
@@ -115,14 +115,7 @@ class Ellipsoid(Cavity):
     center: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     family: ClassVar[str] = "ellipsoid"
-    PARAMS: ClassVar[tuple[str, ...]] = ("ax", "ay", "az")
-    SYNTAX_KEYS: ClassVar[frozenset[str]] = frozenset({"x", "y", "z"}) | CENTER_KEYS
-    SYNTAX_REQUIRED: ClassVar[frozenset[str]] = frozenset({"x", "y", "z"})
     SMOOTH: ClassVar[bool] = True
-
-    @property
-    def half_lengths(self) -> np.ndarray:
-        return np.array([self.ax, self.ay, self.az])
 
     def sdf(self, points) -> np.ndarray:
         p = as_points(points) - np.asarray(self.center)
@@ -170,21 +163,3 @@ class Ellipsoid(Cavity):
     @classmethod
     def distance_model(cls, points, variants) -> EllipsoidModel:
         return EllipsoidModel(points)
-
-    def scaled(self, scale, w_min: float = W_MIN):
-        """Each semi-axis scales with its own axis (as the cuboid's half-lengths)."""
-        clamp = AxisClamp()
-        vals = [clamp(h * scale.get(a, 1.0), a, axis_limit(self.center, a, w_min))
-                for a, h in enumerate(self.half_lengths)]
-        return replace(self, ax=vals[0], ay=vals[1], az=vals[2]), clamp.pinned
-
-    def dimensions_mm(self) -> dict:
-        return {"x": 2 * self.ax, "y": 2 * self.ay, "z": 2 * self.az}
-
-    @classmethod
-    def from_syntax(cls, kv, spec) -> Ellipsoid:
-        x, y, z = (syntax_positive(kv[k], k, spec) for k in ("x", "y", "z"))
-        return cls(x / 2, y / 2, z / 2, syntax_center(kv, spec))
-
-    def syntax_parts(self) -> list[str]:
-        return [f"x={fmt(2 * self.ax)}", f"y={fmt(2 * self.ay)}", f"z={fmt(2 * self.az)}"] + center_parts(self.center)
