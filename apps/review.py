@@ -83,7 +83,9 @@ def _(chosen):
 def _(chosen):
     _files = {f"{s.id}/{p.name}": p for s in chosen for p in sorted(s.folder.glob("*.rrd"))}
     mo.stop(not _files, mo.md("*the chosen sessions have no recording yet*"))
-    rrd = mo.ui.dropdown(_files, value=next(iter(_files)), label="recording")
+    # the session's own recording first (the probe and baseline runs' recordings are listed too)
+    _first = next((k for k, p in _files.items() if p.name.startswith("session-")), next(iter(_files)))
+    rrd = mo.ui.dropdown(_files, value=_first, label="recording")
     rrd
     return (rrd,)
 

@@ -16,6 +16,10 @@ with app.setup:
     import rerun as rr
     import rerun.notebook
 
+    import cv2
+
+    from hardware import session_bench as hb
+    from hardware.interfaces import HardwareError
     from labcore import guided_session as wf
 
 
@@ -53,24 +57,32 @@ def _(args):
     sealed_air = mo.ui.checkbox(value=False, label="air sealed in the cavity (FEM)")
     repetitions = mo.ui.slider(1, 10, value=int(args.get("repetitions") or 3), label="repetitions per grasp",
                                show_value=True)
-    port = mo.ui.text(value="/dev/ttyACM0", label="arm serial port")
-    camera_serial = mo.ui.text(value="", label="camera serial (empty: the only one)")
-    calibration_dir = mo.ui.text(value="", label="calibration folder (hand_eye.json, gripper.json)")
-    arm_enabled = mo.ui.checkbox(value=False, label="enable arm motion")
-    return (arm_enabled, bench, calibration_dir, camera_serial, hidden_choice, mesh_scale, port, repetitions,
-            resume_id, root, sealed_air)
+    bench_config = mo.ui.text(value=args.get("bench-config") or "bench.toml", full_width=False,
+                              label="bench configuration (TOML: serial port, camera serial, calibration files)")
+    arm_enabled = mo.ui.checkbox(value=False, label="enable arm motion (real bench)")
+    return (arm_enabled, bench, bench_config, hidden_choice, mesh_scale, repetitions, resume_id, root, sealed_air)
 
 
 @app.cell
 def _():
-    stop = mo.ui.button(label="■ STOP", kind="danger", value=0, on_click=lambda n: (wf.stop_all(), n + 1)[1],
-                        tooltip="stops probing before the next squeeze (on the real bench: the arm at once)")
+    stop = mo.ui.button(label="■ STOP", kind="danger", value=0, on_click=lambda n: (hb.stop_all(), n + 1)[1],
+                        tooltip="stops the arm at once and ends the run (the readings so far are in the log)")
     return (stop,)
 
 
 @app.cell
-def _(stop):
-    mo.sidebar([mo.md("### cavitylab"), stop,
+def _(arm_enabled, bench):
+    # the real bench's switch, read by the gate before every arm or gripper command; unticking
+    # it stops the arm at once
+    hb.set_motion_enabled(bench.value == "real" and arm_enabled.value)
+    motion_state = ("simulated twin" if bench.value != "real" else
+                    "arm motion **enabled**" if arm_enabled.value else "arm motion **disabled**")
+    return (motion_state,)
+
+
+@app.cell
+def _(motion_state, stop):
+    mo.sidebar([mo.md("### cavitylab"), stop, mo.md(motion_state),
                 mo.md(f"stop pressed {stop.value}×" if stop.value else "nothing stopped")])
     return
 
@@ -82,18 +94,18 @@ def _():
 
 
 @app.cell
-def _(arm_enabled, bench, calibration_dir, camera_serial, hidden_choice, mesh_scale, port, repetitions, resume_id, root, sealed_air, start):
-    _real = [port, camera_serial, calibration_dir, arm_enabled] if bench.value == "real" else [hidden_choice]
+def _(arm_enabled, bench, bench_config, hidden_choice, mesh_scale, repetitions, resume_id, root, sealed_air, start):
+    _real = [bench_config, arm_enabled] if bench.value == "real" else [hidden_choice]
     mo.vstack([mo.hstack([bench, root, resume_id], justify="start"),
                mo.hstack(_real + [mesh_scale, sealed_air, repetitions], justify="start"), start])
     return
 
 
 @app.cell
-def _(bench, calibration_dir, camera_serial, hidden_choice, port, resume_id, root, start):
+def _(bench, bench_config, hidden_choice, resume_id, root, start):
     mo.stop(not start.value, mo.md("*Set the bench up, then **start / resume session**.*"))
     if bench.value == "real":
-        _problems = wf.real_bench_problems(port.value, camera_serial.value, calibration_dir.value)
+        _problems = hb.real_bench_problems(bench_config.value)
         mo.stop(bool(_problems), mo.callout(mo.md("**The real bench is not ready:**\n\n"
                                                    + "\n".join(f"- {p}" for p in _problems)), kind="danger"))
     _folder = Path(root.value) / resume_id.value.strip() if resume_id.value.strip() else None
@@ -117,30 +129,125 @@ def _(live):
 
 
 @app.cell
-def _(mesh_scale, sealed_air, session):
+def _(bench_config, mesh_scale, sealed_air, session):
     simulator = wf.fem_simulator(mesh_scale.value, sealed_air.value)
-    sim_bench = wf.simulated_bench(session, simulator)
-    return sim_bench, simulator
+    on_twin = session.hidden is not None
+    # on the real bench every command asks the operator's switch (hb.motion_enabled)
+    allow_motion = (lambda: True) if on_twin else hb.motion_enabled
+
+    def make_bench(cavity):
+        """A fresh bench for one run: the twin around ``cavity`` (the FEM cube), or the real one."""
+        if on_twin:
+            return hb.twin_bench(session, simulator, cavity, seed=len(list(session.folder.glob("*.rrd"))))
+        return hb.real_bench(bench_config.value)
+    return allow_motion, make_bench, on_twin, simulator
+
+
+@app.cell
+def _(on_twin):
+    _sources = {"run the procedure on the twin (caliper + load cell)": "twin", "load calibration files": "files"}
+    gripper_source = mo.ui.dropdown(_sources, value=next(iter(_sources)) if on_twin else "load calibration files",
+                                    label="gripper calibration")
+    gap_file = mo.ui.text(value="calibrations/gripper_gap_G20.json", label="gap file", full_width=False)
+    force_file = mo.ui.text(value="calibrations/gripper_force_G20.json", label="force file", full_width=False)
+    run_gripper = mo.ui.run_button(label="calibrate the gripper")
+    hand_eye_file = mo.ui.text(value="calibrations/hand_eye.json", label="hand-eye file (real bench)", full_width=False)
+    run_hand_eye = mo.ui.run_button(label="calibrate camera + hand-eye" if on_twin else "load the hand-eye file")
+    run_calibration = mo.ui.run_button(label="squeeze the homogeneous cube (baseline)")
+    return force_file, gap_file, gripper_source, hand_eye_file, run_calibration, run_gripper, run_hand_eye
 
 
 @app.cell
 def _():
-    run_calibration = mo.ui.run_button(label="run calibration")
-    return (run_calibration,)
+    mo.md("""
+    ## 1 · Calibration
+    Three parts, each written into `calibration/` of the session: the **gripper** (jaw gap against
+    the joint reading, and jaw force against the servo current: the stop condition for F_MAX),
+    the **camera and hand-eye** (the ChArUco board held by the arm), and the **baseline** (the
+    homogeneous cube squeezed by the probe routine).
+    """)
+    return
 
 
 @app.cell
-def _(repetitions, run_calibration, session, sim_bench):
-    _status = mo.md("\n".join(f"- **{k}**: {v}" for k, v in wf.calibration_status().items()))
-    _head = mo.vstack([mo.md("## 1 · Calibration"), _status,
-                       mo.md("**Baseline**: the homogeneous sample squeezed at F_MAX, one grasp of each "
-                             "location kind (centre, off-centre, edge)."), run_calibration])
+def _(force_file, gap_file, gripper_source, on_twin, run_gripper, session):
+    _head = mo.vstack([mo.md("### Gripper gap and force"),
+                       mo.hstack([gripper_source, gap_file, force_file, run_gripper], justify="start")])
+    if run_gripper.value and gripper_source.value == "twin" and on_twin:
+        with mo.status.progress_bar(total=1, title="gripper calibration on the twin") as _bar:
+            hb.calibrate_twin_gripper(session, progress=lambda i, n, t: _bar.update(increment=0, subtitle=f"{i}/{n} {t}"))
+    elif run_gripper.value:
+        try:
+            hb.import_calibration(session, gap_file.value, "gripper_gap")
+            hb.import_calibration(session, force_file.value, "gripper_force")
+        except (HardwareError, ValueError, OSError) as _exc:
+            mo.stop(True, mo.vstack([_head, mo.callout(str(_exc), kind="danger")]))
+    try:
+        gripper_cals = hb.load_gripper_calibrations(session, twin=on_twin)
+    except (HardwareError, ValueError, OSError) as _exc:
+        mo.stop(True, mo.vstack([_head, mo.md(f"*needs: a started session · produces: "
+                                              f"`calibration/gripper_gap_*.json`, `gripper_force_*.json`* ({_exc})")]))
+    _charts = []
+    for _cal, _x, _y in ((gripper_cals["gripper_gap"], "joint_reading", "gap_mm"),
+                         (gripper_cals["gripper_force"], "threshold_ma", "force_n")):
+        _d = pd.DataFrame(hb.calibration_table(_cal))
+        _base = alt.Chart(_d).encode(x=alt.X(f"{_x}:Q", scale=alt.Scale(zero=False)))
+        _fit = _base.mark_line(color="#d95f3b").encode(y=alt.Y("fit:Q", title=_y)) + _base.mark_point().encode(y=f"{_y}:Q")
+        _res = _base.mark_bar().encode(y=alt.Y("residual:Q"))
+        _charts.append(mo.vstack([(_fit.properties(height=160, width=300, title=f"{_cal.kind}: points and fit")),
+                                  _res.properties(height=80, width=300, title=f"residuals (rms {_cal.rms_residual:.3f})")]))
+    _stop = gripper_cals["gripper_force"].extra.get("stop_current_ma")
+    mo.vstack([_head, mo.hstack(_charts, justify="start"),
+               mo.md(f"✓ {gripper_cals['gripper_gap'].source} calibration of {session.gripper.name}; stop current for "
+                     f"F_MAX = {session.gripper.f_max_n} N: **{_stop:.1f} mA**")])
+    return (gripper_cals,)
+
+
+@app.cell
+def _(hand_eye_file, on_twin, run_hand_eye, session):
+    _head = mo.vstack([mo.md("### Camera and hand-eye (eye-to-hand, ChArUco board in the jaws)"),
+                       mo.hstack([run_hand_eye] if on_twin else [hand_eye_file, run_hand_eye], justify="start")])
+    _file = hb.calibration_files(session)["hand_eye"]
+    _shown = []
+    try:
+        if run_hand_eye.value and on_twin:
+            with mo.status.progress_bar(total=1, title="hand-eye on the twin (rendered views)") as _bar:
+                _res, _image, _err = hb.twin_hand_eye(session, progress=lambda i, n, t: _bar.update(
+                    increment=0, subtitle=f"pose {i}/{n}: {t}"))
+            _shown = [mo.image(cv2.imencode(".png", cv2.cvtColor(_image, cv2.COLOR_RGB2BGR))[1].tobytes(), width=480),
+                      mo.md(f"{_res.summary()}\n\nagainst the twin's true camera pose: "
+                            f"{_err['rotation_deg']:.3f}° and {_err['translation_mm']:.2f} mm")]
+        elif run_hand_eye.value:
+            hb.import_calibration(session, hand_eye_file.value, "hand_eye")
+        hand_eye_rows, _summary = hb.hand_eye_residuals(_file) if _file.exists() else (None, None)
+    except (HardwareError, ValueError, OSError) as _exc:
+        mo.stop(True, mo.vstack([_head, mo.callout(str(_exc), kind="danger")]))
+    mo.stop(hand_eye_rows is None, mo.vstack([_head, mo.md("*needs: a started session · produces: "
+                                                           "`calibration/hand_eye.json`*")]))
+    mo.vstack([_head, mo.hstack(_shown + [mo.ui.table(hand_eye_rows, selection=None, label="residuals per pose")],
+                                justify="start"),
+               mo.md(f"✓ `calibration/hand_eye.json`: {_summary['poses']} poses, reprojection "
+                     f"{_summary['reprojection_rms_px']:.2f} px RMS, conditioning {_summary['conditioning']:.2f}")])
+    return (hand_eye_rows,)
+
+
+@app.cell
+def _(allow_motion, gripper_cals, hand_eye_rows, live, make_bench, repetitions, run_calibration, session):
+    _head = mo.vstack([mo.md("### Baseline\nThe homogeneous cube squeezed at F_MAX by the probe routine, one grasp "
+                             "of each location kind (centre, off-centre, edge)."), run_calibration])
+    mo.stop(gripper_cals is None or hand_eye_rows is None, _head)
     if run_calibration.value:
-        with mo.status.spinner(title="squeezing the homogeneous sample …"):
-            calibration = wf.calibrate_baseline(session, sim_bench, repetitions.value)
+        with mo.status.progress_bar(total=1, title="squeezing the homogeneous cube") as _bar:
+            try:
+                calibration = hb.calibrate_baseline(session, make_bench(hb.NoCavity()), repetitions.value, live=live,
+                                                    allow_motion=allow_motion,
+                                                    progress=lambda i, n, t: _bar.update(increment=0,
+                                                                                         subtitle=f"{i}/{n} {t}"))
+            except (HardwareError, ValueError, OSError) as _exc:
+                mo.stop(True, mo.vstack([_head, mo.callout(str(_exc), kind="danger")]))
     else:
         calibration = session.load_json("calibration/baseline.json")
-    mo.stop(calibration is None, mo.vstack([_head, mo.md("*needs: a started session · produces: "
+    mo.stop(calibration is None, mo.vstack([_head, mo.md("*needs: the gripper calibration · produces: "
                                                          "`calibration/baseline.json`*")]))
     mo.vstack([_head, mo.md(f"Baseline depth at {calibration['f_max_n']} N (mm), h_flat = "
                             f"{calibration['h_flat_mm']:.3f} mm:"),
@@ -220,14 +327,21 @@ def _():
 
 
 @app.cell
-def _(live, override, probe_wait, repetitions, run_probing, session, sim_bench):
-    _head = mo.vstack([mo.md("## 3 · Probing\nEach grasp squeezed to F_MAX on the simulated bench "
-                             "(FEM force-controlled grasp of the hidden cavity plus reading noise; the hardware "
-                             "twin is not wired yet). Readings go to `measurements.csv` first; a closed tab or a "
-                             "crash resumes from there."), run_probing])
+def _(allow_motion, calibration, live, make_bench, override, probe_wait, repetitions, run_probing, session):
+    _head = mo.vstack([mo.md("## 3 · Probing\nThe probe routine (`hardware.probe`): for each grasp the arm "
+                             "approaches along the face normal, the gripper closes until the calibrated stop "
+                             "current (F_MAX), the jaw depths are read from the gap and the tracked cube pose, "
+                             "then it opens and retreats; on the simulated twin the cube answers with the FEM "
+                             "engine for the hidden cavity. Every reading goes to `measurements.csv` (raw signals "
+                             "beside it) first; a closed tab or a crash resumes from there."), run_probing])
     mo.stop(not override.value, mo.vstack([_head, mo.md("*needs: at least one grasp from the selection*")]))
-    mo.stop(not run_probing.value, mo.vstack([_head, mo.md("*produces: `measurements.csv`*")]))
-    probe_run = wf.ProbeRun(session, sim_bench, override.value, repetitions.value, live)
+    mo.stop(not run_probing.value, mo.vstack([_head, mo.md("*produces: `measurements.csv`, `probe-N.rrd`*")]))
+    try:
+        _parts = make_bench(session.hidden)
+    except (HardwareError, ValueError, OSError) as _exc:
+        mo.stop(True, mo.vstack([_head, mo.callout(str(_exc), kind="danger")]))
+    probe_run = hb.BenchProbe(session, _parts, override.value, repetitions.value, live=live,
+                              rrd_name=hb.next_rrd(session, "probe"), allow_motion=allow_motion).start()
     if probe_wait:
         probe_run.join()
     _head
@@ -250,7 +364,8 @@ def _(override, pause, probe_run, refresh, repetitions, session):
     _i, _n, _text = probe_run.progress
     _readings = session.log.readings()
     _readings = _readings[_readings["sample"] == wf.SAMPLE]
-    _state = "paused" if probe_run.paused else ("running" if probe_run.alive else "finished")
+    _state = ("paused" if probe_run.paused else "running") if probe_run.alive else (
+        "stopped" if probe_run.stopped else "finished")
     _done = wf.probing_complete(session, override.value, repetitions.value)
     _chart = alt.Chart(_readings.astype({"depth_mm": float, "repetition": int})).mark_line(point=True).encode(
         x="repetition:O", y=alt.Y("depth_mm:Q", title="depth (mm)"), color="location:N").properties(

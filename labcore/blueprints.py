@@ -123,13 +123,17 @@ def session_blueprint(families) -> rrb.Blueprint:
     """A guided session: one large 3D view of the cube (chosen grasps, probing jaws, estimate,
     corrected cavity, the hidden one once revealed), and one tab per step: probing depths, the
     deformed cube coloured by stress, selection margins, BIC, depth ratios, correction force
-    ratios. Opens on the ``repetition`` timeline (probing, the part that runs live); the other
+    ratios, and the bench of the probe routine (under ``/bench``: the arm moving, the jaws, the
+    tracked cube, on the ``sim_time`` timeline). Opens on the ``repetition`` timeline (probing, the part that runs live); the other
     steps' results are static."""
     deformed = rrb.Spatial3DView(origin="/world", contents=_CUBE + ["+ /world/session/deformed/**"],
                                  name="correction: deformed cube (von Mises)", eye_controls=_EYE,
                                  background=_BACKGROUND, line_grid=rrb.LineGrid3D(visible=False))
+    bench = rrb.Spatial3DView(origin="/bench/world", name="probing: the bench (arm, jaws, tracked cube; metres)",
+                              background=_BACKGROUND)
     plots = rrb.Tabs(
         _series("/plots/probe/depth_mm", "probing: depth per jaw (mm), per repetition"),
+        bench,
         deformed,
         rrb.BarChartView(origin="/plots/selection/margin", contents="$origin", name="selection: margin per set size"),
         bic_view("session", families),

@@ -1,18 +1,17 @@
 """The session workflow the apps call: one place that wires the five steps to the library.
 
-An adapter: the session layer of labcore (issue 7) and the hardware twin (issue 9) are being
-built in parallel; until they land this module stands on what exists today, so that rewiring
-the apps is a change here only:
+The session layer: it never imports a driver (``hardware``); the bench side of the apps
+(calibration procedures and the probe routine on the twin or the real bench) is
+``apps/_bench.py``, which writes into the same session folder and log. Here:
 
-- calibration: the baseline is the homogeneous sample squeezed on the bench (below), written to
-  ``calibration/baseline.json``; camera, hand-eye and gripper calibration need ``hardware``'s
-  procedures and say so (:func:`calibration_status`);
+- the session folder ``recordings/<session-id>/`` (``session.json``, the measurement log, the
+  calibration files, results JSON) and its live Rerun recording;
+- calibration: the baseline from the homogeneous sample's readings in the log
+  (``calibration/baseline.json``);
 - selection: ``labcore.selection.select_minimal_set`` on the stage-1 FEM table shipped with the
   package (``labcore/data/stage1_G20.csv``, built by ``python -m labcore select --table``) or
   rebuilt with ``sim.baseline.build_baseline_table``;
-- probing: :class:`FemBench`, the simulated bench of this module: the FEM engine's
-  force-controlled grasp to F_MAX on the hidden cavity plus reading noise, every reading going
-  through ``labcore.data.MeasurementLog`` (fsync per row) before anything else sees it;
+- probing: whether the log holds every reading of the chosen grasps;
 - estimation: ``labcore.estimation.estimate`` on the medians of the log;
 - correction: ``labcore.correction.correct`` with ``sim.simulator.FemSimulator``.
 """
@@ -22,9 +21,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import random
-import threading
 import uuid
-import zlib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -38,8 +35,8 @@ from .correction import CorrectionResult, correct
 from .data import MeasurementLog, depths_by_location, median_depths
 from .estimation import DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, estimate, \
     make_observations
-from .geometry import REFERENCE_CUBES, SIDE, Cavity, NoCavity, parse_cavity
-from .locations import GROUPS, GRIPPERS, LOCATIONS_BY_NAME, Gripper, LocationGroup, parse_group
+from .geometry import REFERENCE_CUBES, SIDE, Cavity, parse_cavity
+from .locations import GROUPS, GRIPPERS, LOCATIONS_BY_NAME, Gripper, parse_group
 from .metrics import compare
 from .selection import SelectionResult, select_minimal_set
 from sim.baseline import build_baseline_table
@@ -167,132 +164,11 @@ class SessionRecording:
         recording.close_recording(self.file)
 
 
-# -- the simulated bench ------------------------------------------------------------------------
-@dataclass
-class FemBench:
-    """The simulated bench: each squeeze is the FEM engine's force-controlled grasp of the cube
-    (with ``cavity``) to F_MAX, read with Gaussian noise of ``noise_rel`` of the depth plus
-    ``noise_mm``. Repetitions reuse the cached solve and differ by their noise only. This is
-    not the hardware twin (issue 9), which adds the arm, the servo-current stop and the camera."""
-
-    simulator: FemSimulator
-    noise_rel: float = 0.01
-    noise_mm: float = 0.01
-    seed: int = 0
-
-    def squeeze(self, cavity: Cavity, gripper: Gripper, group: LocationGroup, repetition: int) -> tuple[float, float, float]:
-        """(depth₊ mm, depth₋ mm, force N) of one squeeze to F_MAX."""
-        rec = self.simulator.grasp(cavity, gripper, group, "force", gripper.f_max_n)
-        # a stable seed per (bench, grasp, repetition): the same session reads the same noise
-        rng = np.random.default_rng([self.seed, zlib.crc32(group.name.encode()), repetition])
-        noisy = [max(0.0, d * (1 + self.noise_rel * rng.standard_normal()) + self.noise_mm * rng.standard_normal())
-                 for d in (rec.depth_plus_mm, rec.depth_minus_mm)]
-        return noisy[0], noisy[1], rec.force_n
-
-
+# -- the FEM engine ----------------------------------------------------------------------------
 def fem_simulator(mesh_scale: float = 1.0, sealed_air: bool = False) -> FemSimulator:
     """The FEM engine with element sizes × ``mesh_scale`` (1: the default mesh; 2–4: coarse,
     for fast trials) and, optionally, the air sealed in the cavity; cached on disk."""
     return FemSimulator(MeshSettings().scaled(mesh_scale), Material(sealed_air=sealed_air))
-
-
-def simulated_bench(session: Session, simulator: FemSimulator) -> FemBench:
-    """The simulated bench of ``session``, its noise seeded by the session id (a resumed
-    session reads the same noise)."""
-    return FemBench(simulator, seed=zlib.crc32(session.id.encode()))
-
-
-def probe_groups(session: Session, bench: FemBench, cavity: Cavity, sample: str, groups, repetitions: int,
-                 rec=None, on_reading=None, should_stop=None) -> int:
-    """Squeeze each grasp ``repetitions`` times, appending every jaw reading to the session's
-    log first; readings already in the log are skipped (resume). ``on_reading(i, n, text)``
-    after each squeeze; ``should_stop()`` is asked before each one. Returns the squeezes made."""
-    log = session.log
-    done = log.done()
-    jobs = [(parse_group(g), r) for r in range(1, repetitions + 1) for g in groups]
-    made = 0
-    for i, (group, r) in enumerate(jobs):
-        plus, minus = group.locations()
-        if (sample, session.gripper.name, plus.name, r) in done and (sample, session.gripper.name, minus.name, r) in done:
-            continue
-        if should_stop is not None and should_stop():
-            break
-        d_plus, d_minus, force = bench.squeeze(cavity, session.gripper, group, r)
-        for loc, d in ((plus, d_plus), (minus, d_minus)):
-            log.append(sample, session.gripper.name, loc.name, r, d, force)
-            if rec is not None and sample == SAMPLE:
-                recording.log_probe_reading(rec, session.gripper, loc, r, d, force)
-        made += 1
-        if on_reading is not None:
-            on_reading(i + 1, len(jobs), f"{group.name} rep {r}: {d_plus:.3f} / {d_minus:.3f} mm at {force:.2f} N")
-    return made
-
-
-class ProbeRun:
-    """Probing in a background thread, so the app stays responsive: ``pause()``, ``resume()``
-    and ``stop()`` take effect before the next squeeze (a squeeze in progress finishes, and its
-    readings are logged). Progress is read from ``progress`` and the log itself."""
-
-    def __init__(self, session: Session, bench: FemBench, groups, repetitions: int, rec=None, paused: bool = False):
-        self.session, self.bench, self.groups, self.repetitions, self.rec = session, bench, list(groups), repetitions, rec
-        self.progress = (0, len(self.groups) * repetitions, "starting")
-        self.error: str | None = None
-        self._stop, self._running = threading.Event(), threading.Event()
-        if not paused:
-            self._running.set()
-        self._thread = threading.Thread(target=self._run, name="probe", daemon=True)
-        _ACTIVE.append(self)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            probe_groups(self.session, self.bench, self.session.hidden, SAMPLE, self.groups, self.repetitions,
-                         self.rec, on_reading=self._on_reading, should_stop=self._wait)
-        except Exception as exc:  # shown by the app; the readings so far are in the log
-            self.error = f"{type(exc).__name__}: {exc}"
-
-    def _on_reading(self, i, n, text) -> None:
-        self.progress = (i, n, text)
-
-    def _wait(self) -> bool:
-        """Blocks while paused; True when stopped."""
-        while not self._running.wait(0.2):
-            if self._stop.is_set():
-                return True
-        return self._stop.is_set()
-
-    def pause(self) -> None:
-        self._running.clear()
-
-    def resume(self) -> None:
-        self._running.set()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._running.set()
-
-    @property
-    def paused(self) -> bool:
-        return not self._running.is_set()
-
-    @property
-    def alive(self) -> bool:
-        return self._thread.is_alive()
-
-    def join(self, timeout_s: float | None = None) -> None:
-        self._thread.join(timeout_s)
-
-
-_ACTIVE: list[ProbeRun] = []  # every probe run of this process, for stop_all
-
-
-def stop_all() -> int:
-    """The app's stop control: stop every probe run (on the real bench, also the arm). Returns
-    how many runs were still going."""
-    alive = [r for r in _ACTIVE if r.alive]
-    for r in _ACTIVE:
-        r.stop()
-    return len(alive)
 
 
 def probing_complete(session: Session, groups, repetitions: int) -> bool:
@@ -319,28 +195,20 @@ def record_probe(session: Session, path: Path, sample: str = SAMPLE) -> Path:
 
 
 # -- step 1: calibration ------------------------------------------------------------------------
-def calibration_status() -> dict[str, str]:
-    """What each calibration needs on this branch (shown by the app beside the baseline)."""
-    return {
-        "camera and hand-eye": "needs the vision work (hardware/vision: board detections, residuals); "
-                               "not on this branch yet, and the simulated bench has no camera model",
-        "gripper gap and force": "needs the gripper calibration of the hardware twin (issue 9); the simulated "
-                                 "bench squeezes to F_MAX exactly, so no servo-current map is needed here",
-    }
-
-
-def calibrate_baseline(session: Session, bench: FemBench, repetitions: int = 3, on_reading=None) -> dict:
-    """Squeeze the homogeneous sample (one grasp per location kind) and keep the median depths
-    per location kind in ``calibration/baseline.json``."""
-    probe_groups(session, bench, NoCavity(), BASELINE_SAMPLE, BASELINE_GROUPS, repetitions, on_reading=on_reading)
+def baseline_from_log(session: Session, repetitions: int, bench: str) -> dict:
+    """The baseline from the homogeneous sample's readings in the session's log (squeezed by
+    the bench's probe routine, one grasp per location kind): the median depth per location
+    kind, kept in ``calibration/baseline.json``."""
     med = median_depths(session.log.readings())
     depths = depths_by_location(med, BASELINE_SAMPLE, session.gripper.name)
+    if not depths:
+        raise WorkflowError("no readings of the homogeneous sample in the log: squeeze it first")
     by_kind = {}
     for loc, d in depths.items():
         by_kind.setdefault(loc.group.kind, []).append(d)
     payload = {"gripper": session.gripper.name, "f_max_n": session.gripper.f_max_n, "repetitions": repetitions,
                "depth_mm_by_kind": {k: float(np.median(v)) for k, v in by_kind.items()},
-               "h_flat_mm": session.gripper.h_flat(), "bench": "FemBench (FEM grasp + noise)"}
+               "h_flat_mm": session.gripper.h_flat(), "bench": bench}
     session.save_json("calibration/baseline.json", payload)
     return payload
 
@@ -492,39 +360,6 @@ def finish(session: Session, rec=None) -> dict:
         recording.log_cavity(rec, "world/session/truth", session.hidden, [120, 120, 120, 70], static=True)
         recording.log_text(rec, f"hidden cavity revealed: {session.hidden}")
     return out
-
-
-# -- the real bench ---------------------------------------------------------------------------------
-def real_bench_problems(port: str, camera_serial: str, calibration_dir: str) -> list[str]:
-    """What stops a session on the real bench, one sentence each (empty: ready). Nothing here
-    moves the arm: it only looks for the devices, the driver packages and the calibration files."""
-    import importlib.util
-
-    problems = []
-    if importlib.util.find_spec("pymycobot") is None:
-        problems.append("the arm driver package pymycobot is not installed (pip install pymycobot)")
-    if not port:
-        problems.append("no serial port given for the arm (e.g. /dev/ttyACM0)")
-    elif not Path(port).exists():
-        problems.append(f"serial port {port} does not exist: is the myArm m750 plugged in and powered?")
-    if importlib.util.find_spec("pyrealsense2") is None:
-        problems.append("the camera driver package pyrealsense2 is not installed")
-    else:
-        import pyrealsense2 as rs
-
-        serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
-        if not serials:
-            problems.append("no RealSense camera found on USB")
-        elif camera_serial and camera_serial not in serials:
-            problems.append(f"camera {camera_serial} not found (connected: {', '.join(serials)})")
-    cal = Path(calibration_dir) if calibration_dir else None
-    for name in ("hand_eye.json", "gripper.json"):
-        if cal is None or not (cal / name).is_file():
-            problems.append(f"calibration file {name} missing in {calibration_dir or '(no folder given)'}: "
-                            "run the calibration step on the bench first")
-    if importlib.util.find_spec("hardware.probe") is None:
-        problems.append("the bench's probe routine (hardware/probe.py, issue 9) is not part of this build")
-    return problems
 
 
 # -- the review ------------------------------------------------------------------------------------

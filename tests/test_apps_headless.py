@@ -1,6 +1,7 @@
 """The apps run headless (``app.run()`` with UI elements overridden by fast settings), end to end
-on the simulated bench: the shipped stage-1 table, the coarsest FEM mesh for probing and
-correction, two repetitions. About a minute cold."""
+on the simulated twin: the gripper and hand-eye calibrations run on the twin, the probe routine
+(``hardware.probe``) squeezes the FEM cube, the shipped stage-1 table, the coarsest FEM mesh for
+probing and correction, two repetitions. About a minute cold."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from pathlib import Path
 import pytest
 from rerun.chunk import RrdReader
 
+from hardware import session_bench as hb
 from labcore import guided_session as wf
 from labcore.geometry import parse_cavity
 
@@ -27,13 +29,14 @@ class Value:
 
 
 def session_defs(root: Path, hidden: str = HIDDEN, bench: str = "simulated") -> dict:
-    clicked = {name: Value(True) for name in ("start", "run_calibration", "run_selection", "run_probing",
-                                              "run_estimation", "run_correction")}
+    clicked = {name: Value(True) for name in ("start", "run_gripper", "run_hand_eye", "run_calibration", "run_selection",
+                                              "run_probing", "run_estimation", "run_correction")}
     settings = dict(bench=Value(bench), hidden_choice=Value(hidden), root=Value(str(root)), resume_id=Value(""),
-                    mesh_scale=Value(4.0), sealed_air=Value(False), repetitions=Value(2), port=Value("/dev/nonexistent"),
-                    camera_serial=Value(""), calibration_dir=Value(""), arm_enabled=Value(False))
+                    mesh_scale=Value(4.0), sealed_air=Value(False), repetitions=Value(2),
+                    bench_config=Value(str(root / "no-such-bench.toml")), arm_enabled=Value(False))
     # the stage-1 table shipped with the package (the browser test builds one with FEM instead)
-    return {**clicked, **settings, "table_source": Value("shipped"), "kinds": Value(["center", "off", "edge"]),
+    return {**clicked, **settings, "gripper_source": Value("twin"), "gap_file": Value(""), "force_file": Value(""),
+            "hand_eye_file": Value(""), "table_source": Value("shipped"), "kinds": Value(["center", "off", "edge"]),
             "pause": Value(0), "use_mass": Value(True), "iterations": Value(1), "probe_wait": True}
 
 
@@ -58,18 +61,29 @@ def test_session_app_runs_all_five_steps(session_run):
     root, defs = session_run
     session = defs["session"]
     assert session.folder.parent == root
-    for name in ("session.json", "calibration/baseline.json", "stage1_table.csv", "selection.json",
-                 "measurements.csv", "estimate.json", "correction.json", "results.json", "session-1.rrd"):
+    for name in ("session.json", "calibration/gripper_gap_G20.json", "calibration/gripper_force_G20.json",
+                 "calibration/hand_eye.json", "calibration/baseline.json", "stage1_table.csv", "selection.json",
+                 "measurements.csv", "measurements.csv.raw.jsonl", "baseline-1.rrd", "probe-1.rrd", "estimate.json",
+                 "correction.json", "results.json", "session-1.rrd"):
         assert session.path(name).exists(), name
     results = json.loads(session.path("results.json").read_text())
     truth = parse_cavity(HIDDEN)
     assert results["final"]["truth"] == str(truth)
-    assert results["final"]["family"] == truth.family  # the coarse FEM bench still tells a cuboid
-    # every reading went through the log: 2 repetitions × 2 jaws × the chosen grasps
+    assert results["final"]["family"] == truth.family  # the coarse FEM twin still tells a cuboid
+    # every reading went through the log: 2 repetitions × 2 jaws × the chosen grasps, with its raw signals
     readings = session.log.readings()
     hidden = readings[readings["sample"] == wf.SAMPLE]
     assert len(hidden) == 2 * 2 * len(defs["override"].value)
     assert set(defs["override"].value) == set(defs["selection"].selected)
+    raw = [json.loads(line) for line in session.path("measurements.csv.raw.jsonl").read_text().splitlines()]
+    assert {(r["group"], r["repetition"]) for r in raw if r["sample"] == wf.SAMPLE} == {
+        (g, k) for g in defs["override"].value for k in (1, 2)}
+    assert all(r["stopped_by"] == "current" and len(r["joint_rad"]) == 6 for r in raw)
+    baseline = readings[readings["sample"] == wf.BASELINE_SAMPLE]
+    assert len(baseline) == 2 * 2 * len(wf.BASELINE_GROUPS)
+    # the twin's calibration: the gripper's points and fit, the hand-eye residuals
+    assert defs["gripper_cals"]["gripper_force"].extra["stop_current_ma"] > 0
+    assert len(defs["hand_eye_rows"]) == 10
 
 
 def test_session_recording_has_every_step(session_run):
@@ -80,26 +94,61 @@ def test_session_recording_has_every_step(session_run):
             "/world/session/corrected_final", "/world/session/deformed/deformed", "/world/session/truth",
             "/plots/session/bic", "/plots/selection/margin"} <= paths
     assert any(p.startswith("/plots/probe/depth_mm/") for p in paths)
+    # the probe routine's bench, live in the session stream: the arm moving, the jaws, the cube
+    assert {"/bench/world/arm/chain", "/bench/world/arm/gripper_left/pad", "/bench/world/tracked_cube",
+            "/bench/world/cube/deformed"} <= paths
+    probe = set(RrdReader(str(defs["session"].path("probe-1.rrd"))).store().schema().entity_paths())
+    assert {"/world/arm/chain", "/world/tracked_cube", "/world/cube/deformed"} <= probe
+    assert any(p.endswith("/depth_mm") for p in probe) and any(p.endswith("/force_n") for p in probe)
+
+
+def _probe(defs, repetitions, **kwargs):
+    session = wf.open_session(defs["session"].folder)
+    parts = hb.twin_bench(session, defs["simulator"], session.hidden)
+    return session, hb.BenchProbe(session, parts, defs["override"].value, repetitions, **kwargs)
 
 
 def test_probing_resumes_from_the_log(session_run):
     _, defs = session_run
-    session, bench, groups = defs["session"], defs["sim_bench"], defs["override"].value
-    # everything is in the log already: a resumed run squeezes nothing
-    assert wf.probe_groups(session, bench, session.hidden, wf.SAMPLE, groups, 2) == 0
+    groups = defs["override"].value
+    session, run = _probe(defs, 2)
+    q0 = run.bench.world.q.copy()
+    run.run()  # everything is in the log already: the resumed run squeezes nothing
+    assert run.error is None and run.progress[:2] == (2 * len(groups), 2 * len(groups))
+    assert (run.bench.world.q == q0).all()
     assert wf.probing_complete(session, groups, 2)
     assert not wf.probing_complete(session, groups, 3)
 
 
-def test_stop_ends_a_probe_run_before_the_next_squeeze(session_run):
+def test_stop_stops_the_arm_and_ends_the_run(session_run):
     _, defs = session_run
-    session = wf.open_session(defs["session"].folder)
-    run = wf.ProbeRun(session, defs["sim_bench"], defs["override"].value, 50, paused=True)
+    session, run = _probe(defs, 50, paused=True)
+    run.start()
     assert run.paused
-    assert wf.stop_all() >= 1
+    assert hb.stop_all() >= 1
     run.join(60)
-    assert not run.alive and run.error is None
+    assert not run.alive and run.stopped
+    assert run.bench.arm.stopped  # Bench.stop reached the twin's arm
     assert not wf.probing_complete(session, defs["override"].value, 50)
+
+
+def test_disabled_arm_motion_refuses_every_command(session_run):
+    _, defs = session_run
+    hb.set_motion_enabled(False)
+    session, run = _probe(defs, 3, allow_motion=hb.motion_enabled)
+    q0, gap0 = run.bench.world.q.copy(), run.bench.world.gap_mm
+    before = len(session.log.readings())
+    run.run()
+    assert "arm motion is not enabled" in run.error and "Nothing moved" in run.error
+    assert (run.bench.world.q == q0).all() and run.bench.world.gap_mm == gap0
+    assert len(session.log.readings()) == before
+    for call in (lambda: run.bench.arm.move_joints(q0, speed_fraction=0.1, timeout_s=1),
+                 lambda: run.bench.arm.move_tool(run.bench.arm.tool_pose(), speed_fraction=0.1, timeout_s=1),
+                 lambda: run.bench.gripper.open(timeout_s=1),
+                 lambda: run.bench.gripper.move_to_reading(-50.0, speed_fraction=0.1, timeout_s=1)):
+        with pytest.raises(hb.MotionRefused):
+            call()
+    run.bench.stop()  # stop always passes
 
 
 def test_review_app_shows_the_session(session_run):
@@ -118,12 +167,16 @@ def test_review_app_shows_the_session(session_run):
 def test_real_bench_says_what_is_missing(tmp_path):
     from apps.session import app
 
-    problems = wf.real_bench_problems("/dev/nonexistent", "", "")
+    assert "does not exist" in hb.real_bench_problems(str(tmp_path / "none.toml"))[0]
+    cfg = tmp_path / "bench.toml"
+    cfg.write_text('[arm]\nport = "/dev/nonexistent"\n[calibration]\nhand_eye = "cal/hand_eye.json"\n')
+    problems = hb.real_bench_problems(str(cfg))
     assert any("/dev/nonexistent does not exist" in p for p in problems)
-    assert any("hand_eye.json" in p for p in problems)
-    _, defs = app.run(defs=session_defs(tmp_path, bench="real"))
+    assert any("hand eye calibration file" in p for p in problems)
+    assert any("gripper gap calibration file" in p for p in problems)
+    _, defs = app.run(defs={**session_defs(tmp_path, bench="real"), "bench_config": Value(str(cfg))})
     assert "session" not in defs  # stopped with the message, no session, the arm never moved
-    assert not list(tmp_path.iterdir())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bench.toml"]
 
 
 def test_marimo_check_is_clean():
