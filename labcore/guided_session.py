@@ -36,7 +36,7 @@ from .data import MeasurementLog, depths_by_location, median_depths
 from .estimation import DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, estimate, \
     make_observations
 from .geometry import REFERENCE_CUBES, SIDE, Cavity, parse_cavity
-from .locations import GROUPS, GRIPPERS, LOCATIONS_BY_NAME, Gripper, parse_group
+from .locations import GROUPS, GRIPPERS, Gripper, parse_group
 from .metrics import compare
 from .selection import SelectionResult, select_minimal_set
 from sim.baseline import build_baseline_table
@@ -175,23 +175,6 @@ def probing_complete(session: Session, groups, repetitions: int) -> bool:
     done = session.log.done()
     return all((SAMPLE, session.gripper.name, loc.name, r) in done
                for g in groups for loc in parse_group(g).locations() for r in range(1, repetitions + 1))
-
-
-def record_probe(session: Session, path: Path, sample: str = SAMPLE) -> Path:
-    """A ``probe`` recording replayed from the session's measurement log (the durable record):
-    the jaws on the cube and depth and force per repetition."""
-    readings = session.log.readings()
-    rec = recording.open_recording(path)
-    try:
-        blueprints.send(rec, blueprints.probe_blueprint())
-        recording.log_cube(rec)
-        for r in readings[readings["sample"] == sample].itertuples():
-            force = None if r.force_n == "" or pd.isna(r.force_n) else float(r.force_n)
-            recording.log_probe_reading(rec, session.gripper, LOCATIONS_BY_NAME[r.location], int(r.repetition),
-                                        float(r.depth_mm), force)
-    finally:
-        recording.close_recording(rec)
-    return Path(path)
 
 
 # -- step 1: calibration ------------------------------------------------------------------------

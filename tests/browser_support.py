@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from contextlib import contextmanager
@@ -20,7 +21,10 @@ import pytest
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ROOT = Path(__file__).resolve().parents[1]
-SCREENSHOTS = ROOT / "docs" / "screenshots"
+# a test run writes its screenshots to a temporary folder (the checkout stays clean) unless
+# CAVITYLAB_SCREENSHOTS names one (relative to the repository): =docs/screenshots refreshes the README's
+SCREENSHOTS = (ROOT / os.environ["CAVITYLAB_SCREENSHOTS"] if os.environ.get("CAVITYLAB_SCREENSHOTS")
+               else Path(tempfile.gettempdir()) / "cavitylab-screenshots")
 BASE_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
              "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 # the wasm viewer needs WebGL: chromium's software rasterizer
@@ -123,7 +127,7 @@ def browser(home: Path, webgl: bool = False):
 
 
 def screenshot(page, name: str) -> Path:
-    """A PNG of the window in docs/screenshots/, reduced to a 256-colour palette (about a third
+    """A PNG of the window in ``SCREENSHOTS``, reduced to a 256-colour palette (about a third
     of the size; the README shows them)."""
     from PIL import Image
 

@@ -1,12 +1,14 @@
 """The apps and the recordings in a real browser: Debian's chromium driven by Playwright.
 
-- the session app (``marimo run``): click through all five steps on the simulated bench with a
-  hidden M_cuboid (coarsest FEM mesh, centre and off-centre grasps, two repetitions), check that
+- the session app (``marimo run``): click through all five steps on the simulated twin with a
+  hidden M_cuboid (the gripper and hand-eye calibrations on the twin, the baseline and the probing
+  by the probe routine; coarsest FEM mesh, centre and off-centre grasps, two repetitions), check that
   the final table shows the hidden cavity's family, a screenshot per step;
 - the review app on the same folder, with the session's recording in the embedded viewer;
 - one recording of each kind in the Rerun web viewer (``rerun --web-viewer`` on 127.0.0.1).
 
-Screenshots go to docs/screenshots/ (the README shows them). Skips when chromium is missing."""
+Screenshots go to a temporary folder, or to the one CAVITYLAB_SCREENSHOTS names:
+``CAVITYLAB_SCREENSHOTS=docs/screenshots`` refreshes the README's. Skips when chromium is missing."""
 
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-import browser_support as bs
+from tests import browser_support as bs
 from labcore import guided_session as wf
 from labcore.geometry import parse_cavity
 from labcore.selection import select_minimal_set
@@ -70,9 +72,14 @@ def browser_session(home, recordings):
         page.wait_for_timeout(VIEWER_WAIT_MS // 2)
         _shoot_step(page, "Guided palpation session", "session-0-start")
 
-        _click(page, "run calibration")
+        _click(page, "calibrate the gripper")
+        page.get_by_text("stop current for").first.wait_for(timeout=STEP_TIMEOUT_MS)
+        _click(page, "calibrate camera + hand-eye")
+        page.get_by_text("poses, reprojection").first.wait_for(timeout=STEP_TIMEOUT_MS)
+        _click(page, "squeeze the homogeneous cube (baseline)")
         page.get_by_text("written calibration/baseline.json").first.wait_for(timeout=STEP_TIMEOUT_MS)
         _shoot_step(page, "1 · Calibration", "session-1-calibration")
+        _shoot_step(page, "Camera and hand-eye (eye-to-hand, ChArUco board in the jaws)", "session-1-hand-eye")
 
         _click(page, "run selection")
         page.get_by_text("Chosen:").first.wait_for(timeout=STEP_TIMEOUT_MS)
@@ -107,7 +114,9 @@ def browser_session(home, recordings):
 def test_session_app_five_steps_in_browser(browser_session):
     results = json.loads((browser_session / "results.json").read_text())
     assert results["final"]["family"] == parse_cavity(HIDDEN).family
-    assert (browser_session / "session-1.rrd").exists()
+    for name in ("session-1.rrd", "probe-1.rrd", "calibration/hand_eye.json", "calibration/gripper_force_G20.json",
+                 "measurements.csv.raw.jsonl"):
+        assert (browser_session / name).exists(), name
 
 
 def test_review_app_in_browser(home, recordings, browser_session):
@@ -144,7 +153,7 @@ def _make_recording(kind: str, folder: Path, session: Path) -> Path:
         record_selection(str(out), select_minimal_set(table, s.gripper), s.gripper)
         return out
     elif kind == "probe":
-        return wf.record_probe(wf.open_session(session), out)
+        return session / "probe-1.rrd"  # the probe routine's own recording (hardware.probe_record)
     else:
         return session / "session-1.rrd"
     subprocess.run(cmd, check=True, capture_output=True, cwd=folder)

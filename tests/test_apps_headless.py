@@ -123,8 +123,10 @@ def test_probing_resumes_from_the_log(session_run):
 def test_stop_stops_the_arm_and_ends_the_run(session_run):
     _, defs = session_run
     session, run = _probe(defs, 50, paused=True)
+    q0 = run.bench.world.q.copy()
     run.start()
-    assert run.paused
+    run.join(1.0)
+    assert run.alive and run.paused and (run.bench.world.q == q0).all()  # paused before the first grasp
     assert hb.stop_all() >= 1
     run.join(60)
     assert not run.alive and run.stopped
