@@ -208,15 +208,15 @@ def _(hand_eye_file, on_twin, run_hand_eye, session):
     _head = mo.vstack([mo.md("### Camera and hand-eye (eye-to-hand, ChArUco board in the jaws)"),
                        mo.hstack([run_hand_eye] if on_twin else [hand_eye_file, run_hand_eye], justify="start")])
     _file = hb.calibration_files(session)["hand_eye"]
-    _shown = []
+    _shown, _text = [], ""
     try:
         if run_hand_eye.value and on_twin:
             with mo.status.progress_bar(total=1, title="hand-eye on the twin (rendered views)") as _bar:
                 _res, _image, _err = hb.twin_hand_eye(session, progress=lambda i, n, t: _bar.update(
                     increment=0, subtitle=f"pose {i}/{n}: {t}"))
-            _shown = [mo.image(cv2.imencode(".png", cv2.cvtColor(_image, cv2.COLOR_RGB2BGR))[1].tobytes(), width=480),
-                      mo.md(f"{_res.summary()}\n\nagainst the twin's true camera pose: "
-                            f"{_err['rotation_deg']:.3f}° and {_err['translation_mm']:.2f} mm")]
+            _shown = [mo.image(cv2.imencode(".png", cv2.cvtColor(_image, cv2.COLOR_RGB2BGR))[1].tobytes(), width=480)]
+            _text = (f"{_res.summary()}; against the twin's true camera pose: {_err['rotation_deg']:.3f}° and "
+                     f"{_err['translation_mm']:.2f} mm")
         elif run_hand_eye.value:
             hb.import_calibration(session, hand_eye_file.value, "hand_eye")
         hand_eye_rows, _summary = hb.hand_eye_residuals(_file) if _file.exists() else (None, None)
@@ -225,7 +225,7 @@ def _(hand_eye_file, on_twin, run_hand_eye, session):
     mo.stop(hand_eye_rows is None, mo.vstack([_head, mo.md("*needs: a started session · produces: "
                                                            "`calibration/hand_eye.json`*")]))
     mo.vstack([_head, mo.hstack(_shown + [mo.ui.table(hand_eye_rows, selection=None, label="residuals per pose")],
-                                justify="start"),
+                                justify="start"), mo.md(_text),
                mo.md(f"✓ `calibration/hand_eye.json`: {_summary['poses']} poses, reprojection "
                      f"{_summary['reprojection_rms_px']:.2f} px RMS, conditioning {_summary['conditioning']:.2f}")])
     return (hand_eye_rows,)

@@ -7,9 +7,11 @@ Entity layout:
     world/arm/gripper_left/pad, …/gripper_right/pad  the jaws
     world/cube, world/cube/deformed                   the twin's true cube; the FEM cube of the grasp (von Mises colours)
     world/tracked_cube                                the tracked cube pose (box outline), per grasp
-    plots/{group}/{jaw}/depth_mm, …/force_n           per grasp (timelines "grasp", "repetition")
+    plots/depth_mm/{location}, plots/force_n/{location}  per jaw and grasp (timelines "grasp", "repetition")
+    plots/current_ma/{group}                          the stop current read back, per grasp
     log                                               phases of the run
-Positions are in metres (the robot's base frame).
+Positions are in metres (the robot's base frame). The recording opens on
+``labcore.blueprints.bench_probe_blueprint``.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import rerun as rr
 
 from labcore.geometry import HALF_SIDE
 from labcore.locations import GRIPPERS
+from labcore.blueprints import bench_probe_blueprint, send
 from labcore.recording import close_recording, open_recording
 
 JAW_THICKNESS_M = 0.005
@@ -59,6 +62,7 @@ class ProbeRecorder:
 
     def __init__(self, path, link_poses, jaw_side_mm: float, *, table=None, sample: str = ""):
         self.rec = open_recording(path)
+        send(self.rec, bench_probe_blueprint())
         self.link_poses = link_poses
         self.side_m = jaw_side_mm / 1000.0
         self.sample = sample
@@ -107,10 +111,9 @@ class ProbeRecorder:
         self.rec.log("world/tracked_cube", _transform(np.asarray(record["T_base_cube"])))
         force = record.get("force_n_est", math.nan)
         for jaw, key in (("+", "depth_plus_mm"), ("-", "depth_minus_mm")):
-            base = f"plots/{g}/{jaw}{g.split(':')[0]}"
-            self.rec.log(f"{base}/depth_mm", rr.Scalars([record[key]]))
-            self.rec.log(f"{base}/force_n", rr.Scalars([force]))
-        self.rec.log(f"plots/{g}/current_ma", rr.Scalars([record["current_ma"]]))
+            self.rec.log(f"plots/depth_mm/{jaw}{g}", rr.Scalars([record[key]]))
+            self.rec.log(f"plots/force_n/{jaw}{g}", rr.Scalars([force]))
+        self.rec.log(f"plots/current_ma/{g}", rr.Scalars([record["current_ma"]]))
         world = getattr(bench, "world", None)
         if world is not None:
             self._deformed(world)

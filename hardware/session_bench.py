@@ -247,6 +247,9 @@ class _Prefixed:
     def log(self, path, *args, **kwargs):
         self.stream.log(self.prefix + path, *args, **kwargs)
 
+    def send_blueprint(self, *args, **kwargs):  # the session stream keeps the session's blueprint
+        pass
+
     def __getattr__(self, name):
         return getattr(self.stream, name)
 

@@ -119,6 +119,21 @@ def probe_blueprint() -> rrb.Blueprint:
         _time_panel("repetition"), collapse_panels=True)
 
 
+def bench_probe_blueprint() -> rrb.Blueprint:
+    """The probe routine on the bench (``hardware.probe_record``, metres in the arm's base
+    frame): the arm, the jaws, the true and tracked cube and the deformed FEM cube in one large
+    3D view; beside it depth and force per jaw and the stop current per grasp, and the routine's
+    log. Opens on ``sim_time`` (the arm's motion; the plots carry the ``repetition`` and
+    ``grasp`` timelines as well)."""
+    plots = rrb.Vertical(_series("/plots/depth_mm", "depth per jaw (mm)"),
+                         _series("/plots/force_n", "jaw force from the current (N)"),
+                         _series("/plots/current_ma", "stop current per grasp (mA)"),
+                         rrb.TextLogView(origin="/log", name="probe routine"))
+    bench = rrb.Spatial3DView(origin="/world", name="bench: arm, jaws, cube", background=_BACKGROUND)
+    return rrb.Blueprint(rrb.Horizontal(bench, plots, column_shares=[3, 2]), _time_panel("sim_time"),
+                         collapse_panels=True)
+
+
 def session_blueprint(families) -> rrb.Blueprint:
     """A guided session: one large 3D view of the cube (chosen grasps, probing jaws, estimate,
     corrected cavity, the hidden one once revealed), and one tab per step: probing depths, the

@@ -99,7 +99,7 @@ def test_session_recording_has_every_step(session_run):
             "/bench/world/cube/deformed"} <= paths
     probe = set(RrdReader(str(defs["session"].path("probe-1.rrd"))).store().schema().entity_paths())
     assert {"/world/arm/chain", "/world/tracked_cube", "/world/cube/deformed"} <= probe
-    assert any(p.endswith("/depth_mm") for p in probe) and any(p.endswith("/force_n") for p in probe)
+    assert any(p.startswith("/plots/depth_mm/") for p in probe) and any(p.startswith("/plots/force_n/") for p in probe)
 
 
 def _probe(defs, repetitions, **kwargs):
