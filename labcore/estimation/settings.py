@@ -6,13 +6,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ..cavities import FAMILIES, PAPER_FAMILIES, SIDE, W_MIN, Cavity
-from ..locations import E_DEFAULT, NU_DEFAULT, Gripper, Location
+from ..locations import DENSITY_G_PER_MM3, E_DEFAULT, NU_DEFAULT, Gripper, Location
 
 
 #: The families stage 2 fits by default: the paper's five (others, such as the ellipsoid,
 #: are added with EstimationSettings.families or the CLI's --families).
 FAMILY_ORDER = PAPER_FAMILIES
-DENSITY_G_PER_MM3 = 1.05e-3  # Dragon Skin 10, method.md §1
 
 
 @dataclass(frozen=True)
