@@ -49,6 +49,18 @@ def calibrations(scene, twin_seed: int):
     return {"gripper_gap": gap, "gripper_force": force}
 
 
+def _watch_stop_force(bench, forces: list) -> None:
+    """Record the twin's true jaw force after every close (hidden from the probe): how far the
+    calibrated stop condition lands from F_MAX on each cube."""
+    close, world = bench.gripper.close_until, bench.world
+
+    def watched(*a, **kw):
+        r = close(*a, **kw)
+        forces.append(world.hold.force_n)
+        return r
+    bench.gripper.close_until = watched
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repetitions", type=int, default=10)
@@ -64,7 +76,7 @@ def main(argv=None) -> int:
         (work / "run.csv.raw.jsonl").unlink(missing_ok=True)
     scene = BenchScene("G20")
     cals = calibrations(scene, args.twin_seed)
-    per_grasp, fem_s = [], 0.0
+    per_grasp, fem_s, stop_forces = [], 0.0, {}
     for i, name in enumerate(CUBES):
         cube = FemCube(parse_cavity(name), "G20", FemSimulator())
         t0 = time.perf_counter()
@@ -74,6 +86,7 @@ def main(argv=None) -> int:
         bench = build_sim_bench(cube, "G20", truth=GripperTruth.drawn(args.twin_seed), noise=TwinNoise(), seed=args.seed + i,
                                 gap_calibration=cals["gripper_gap"], scene=scene)
         bench.calibrations = cals
+        _watch_stop_force(bench, stop_forces.setdefault(name, []))
         run = ProbeRun(bench, bench.tracker.cube_pose, bench.reorient_cube, name, out,
                        ProbeSettings(repetitions=args.repetitions))
         run.run(GROUPS)
@@ -97,6 +110,11 @@ def main(argv=None) -> int:
     print(f"\nright family with masses: {ok} / {len(CUBES)}")
     print(f"time per simulated grasp beyond the FEM (wall, {len(per_grasp)} grasps): mean "
           f"{statistics.mean(per_grasp):.3f} s, max {max(per_grasp):.3f} s; FEM answers {fem_s:.1f} s (cache)")
+    f = np.concatenate([np.asarray(v) for v in stop_forces.values()])
+    print(f"true jaw force at the stop (F_MAX 7.5 N, {f.size} grasps): bias {f.mean() - 7.5:+.3f} N, "
+          f"scatter (std) {f.std(ddof=1):.3f} N")
+    for name, v in stop_forces.items():
+        print(f"  {name:10} bias {np.mean(v) - 7.5:+.3f} N, std {np.std(v, ddof=1):.3f} N")
     print(f"table: {out}")
     return 0
 

@@ -8,12 +8,15 @@ trusts a command (hardware.md):
 - **force**: the jaw force (N, from a load cell between the jaws) against the current
   threshold the gripper closed until, for a series of thresholds. The fit inverted at F_MAX
   gives the stop condition of every grasp (``StopCondition.current_ma``). The fit is against
-  the *threshold*, not the current read back afterwards: the stop fires on the first noisy
-  sample above the threshold and the jaw overshoots by a control period, and both biases are
-  part of what the stop condition does, so the calibration must include them. Both biases
-  depend on how fast the force ramps, so calibrate at the probe's closing speed on a load cell
-  padded to a cube-like stiffness (a silicone block on the cell). The read-back current is kept
-  in the points (and its fit reported) for diagnosis.
+  the *threshold*, not the current read back afterwards: the stop is judged by the drivers'
+  ``StopDetector`` (a line fitted through the last samples, ``hardware.stop_detector``) and the
+  jaw moves on for up to a control period, and whatever bias that leaves is part of what the
+  stop condition does, so the calibration includes it by closing with the very same rule. The
+  rule is written into the file (``stop_rule``) and ``stop_condition`` refuses a calibration
+  made with another one. The remaining bias depends a little on how fast the force ramps, so
+  calibrate at the probe's closing speed on a load cell padded to a cube-like stiffness (a
+  silicone block on the cell). The read-back current is kept in the points (and its fit
+  reported) for diagnosis.
 
 Why a monotone regression spline (cubic B-spline, coefficients constrained non-decreasing by
 ``scipy.optimize.lsq_linear``) and not isotonic regression or an interpolating PCHIP: the
@@ -49,6 +52,7 @@ from scipy.interpolate import BSpline
 from scipy.optimize import brentq, lsq_linear
 
 from .interfaces import CalibrationError, GripperReading, StopCondition
+from .stop_detector import RULE as STOP_RULE
 
 SCHEMA_VERSION = 1
 KINDS = ("gripper_gap", "gripper_force")
@@ -193,6 +197,11 @@ class Calibration:
     def stop_condition(self, min_gap_mm: float) -> StopCondition:
         if self.kind != "gripper_force":
             raise CalibrationError(f"{self.kind} calibration gives no stop condition")
+        rule = self.extra.get("stop_rule")
+        if rule != STOP_RULE:
+            raise CalibrationError(f"this force calibration was made with the stop rule {rule or 'first sample over'} "
+                                   f"but the gripper stops by {STOP_RULE}: the stop would not be at F_MAX; run "
+                                   "`python -m labcore calibrate gripper --force` again")
         return StopCondition(current_ma=float(self.extra["stop_current_ma"]), min_gap_mm=min_gap_mm)
 
 
@@ -301,7 +310,7 @@ def calibrate_force(gripper: CalibratableGripper, currents_ma, measure_force_n: 
     res = (y - fit(x)).tolist()
     return Calibration("gripper_force", gripper_name, _now(), source, points, fit, res,
                        {"f_max_n": float(f_max_n), "stop_current_ma": float(stop), "fit_x": "threshold_ma",
-                        "readback_fit": readback.to_dict()})
+                        "readback_fit": readback.to_dict(), "stop_rule": dict(STOP_RULE)})
 
 
 def prompt_number(prompt: Callable[[str], str], question: str, unit: str) -> float:

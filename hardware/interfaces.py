@@ -76,7 +76,8 @@ class Arm(Protocol):
 @dataclass(frozen=True)
 class StopCondition:
     """When closing stops: the first of a servo current threshold (from the force calibration,
-    for F_MAX) or a minimum jaw gap (never squeeze through the cube)."""
+    for F_MAX; judged by ``hardware.stop_detector.StopDetector``, not by one sample) or a
+    minimum jaw gap (never squeeze through the cube)."""
 
     current_ma: float
     min_gap_mm: float

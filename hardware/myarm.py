@@ -33,6 +33,7 @@ from hardware import fake_myarm, safety
 from hardware.interfaces import (ArmLimits, DeviceMissing, GapCalibration, GripperReading, HardwareError,
                                  LimitError, MoveTimeout, StopCondition)
 from hardware.kinematics import Kinematics, m750
+from hardware.stop_detector import StopDetector
 from sim.m750 import FINGER_TRAVEL_M, GRIPPERS_MM, JAW_GAP_AT_ZERO_M
 
 FIRMWARES = {"stock": ("MyArmM", 1000000), "coordinate": ("MyArmMControl", 115200)}
@@ -411,7 +412,8 @@ class MyGripper:
     @_stops_on_escape
     def close_until(self, stop: StopCondition, *, speed_fraction: float, timeout_s: float) -> GripperReading:
         """Ramp the commanded reading towards the minimum gap at the speed; at the first poll
-        where the current reaches the threshold (or the gap the minimum) stop ramping, so the
+        where the current, judged by ``StopDetector`` (a line through the last samples, not
+        one noisy sample), reaches the threshold (or the gap the minimum) stop ramping, so the
         servo holds its last command: a position servo's force follows its command, and
         holding the read-back instead would let the squeeze relax."""
         if not (stop.current_ma > 0 and stop.min_gap_mm > 0):
@@ -422,12 +424,14 @@ class MyGripper:
         rate = self.config.gripper_ramp_per_s * speed_fraction  # reading units per second
         command = self.read().joint_reading
         direction = 1.0 if end > command else -1.0
+        detector = StopDetector(stop.current_ma)
         t0 = t_last = time.monotonic()
         while True:
             self.watchdog.check(self._stop_note)
             r = self.read()
+            over = detector.update(time.monotonic() - t0, r.current_ma)
             at_end = command == end and abs(r.joint_reading - end) <= self.config.gripper_tolerance
-            reason = ("current" if r.current_ma >= stop.current_ma else
+            reason = ("current" if over else
                       "min_gap" if r.gap_mm <= stop.min_gap_mm or at_end else "")
             if reason:
                 time.sleep(self.config.gripper_settle_s)

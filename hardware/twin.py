@@ -7,7 +7,8 @@ seed, so no procedure can be tuned to constants):
 - the gripper joint reading against the jaw gap: a linkage-like monotone curve (sine blended
   with a line), read back through an encoder of 4096 counts per turn;
 - the servo current against the jaw force: idle current plus a convex monotone term, with
-  per-sample noise; the gripper stops on a 3-sample mean of the current (as the real driver);
+  per-sample noise; the gripper stops when the line fitted to its last samples reaches the
+  threshold (``hardware.stop_detector``, shared with the real driver);
 - the servo's yield under load: position control of finite stiffness, so the jaw stops short
   of the command and only the read-back tells where it is.
 
@@ -39,6 +40,7 @@ from .probe import quarter_turn
 from .interfaces import (ArmLimits, Bench, GripperReading, HardwareError, Intrinsics, LimitError, MoveTimeout, RGBDFrame,
                          StopCondition)
 from .render import DepthNoise, d435_color_intrinsics
+from .stop_detector import StopDetector
 
 CUBE_SIDE_MM = 2 * HALF_SIDE
 ENCODER_STEP_DEG = 360.0 / 4096
@@ -420,9 +422,10 @@ class SimGripper:
         return self.read()
 
     def close_until(self, stop: StopCondition, *, speed_fraction: float, timeout_s: float) -> GripperReading:
-        """Close at ``speed_fraction`` until a current sample reaches ``stop.current_ma`` or the
-        gap (from the calibration) reaches ``stop.min_gap_mm``, polled every control period as
-        the real driver (``hardware.myarm.MyGripper``) does."""
+        """Close at ``speed_fraction`` until the current, judged by the shared ``StopDetector``,
+        reaches ``stop.current_ma`` or the gap (from the calibration) reaches
+        ``stop.min_gap_mm``, polled every control period as the real driver
+        (``hardware.myarm.MyGripper``) does."""
         w, t = self.world, self.world.truth
         if not (0 < speed_fraction <= 1):
             raise LimitError(f"gripper speed fraction {speed_fraction} outside (0, 1]")
@@ -436,6 +439,7 @@ class SimGripper:
         k_s = t.servo_stiffness_n_per_mm
         step = speed_fraction * t.top_speed_mm_s * t.control_period_s
         cmd, gap, force, t_s, reason = w.gap_mm, w.gap_mm, 0.0, 0.0, ""
+        detector = StopDetector(stop.current_ma)
         while True:
             cmd -= step
             t_s += t.control_period_s
@@ -446,7 +450,7 @@ class SimGripper:
                 gap, force = contact_mm - s, k_obj * s
             current = self._current(force)
             gap_read = (self.gap_calibration.gap_mm(t.reading(gap)) if self.gap_calibration is not None else gap)
-            if current >= stop.current_ma:
+            if detector.update(t_s, current):
                 reason = "current"
             elif gap_read <= stop.min_gap_mm or gap <= t.gap_closed_mm:
                 reason = "min_gap"

@@ -82,6 +82,12 @@ def test_calibration_files_round_trip_and_refuse_what_they_must(tmp_path, scene)
     back = load_calibration(p, "gripper_gap", gripper="G20")
     assert back.gap_mm(-50.0) == pytest.approx(gap.gap_mm(-50.0))
     assert load_calibration(f, "gripper_force").stop_condition(20.0).current_ma == force.extra["stop_current_ma"]
+    fd = json.loads(f.read_text())
+    del fd["stop_rule"]  # a file made before the windowed stop rule: its stop current is not F_MAX's
+    old_rule = tmp_path / "force_old_rule.json"
+    old_rule.write_text(json.dumps(fd))
+    with pytest.raises(CalibrationError, match="stop rule first sample over .*calibrate gripper --force"):
+        load_calibration(old_rule, "gripper_force").stop_condition(20.0)
     with pytest.raises(CalibrationError, match="no gripper_gap calibration at .*calibrate gripper"):
         load_calibration(tmp_path / "missing.json", "gripper_gap")
     with pytest.raises(CalibrationError, match="is a 'gripper_force' calibration"):
