@@ -75,11 +75,12 @@ class StopDetector:
         self._t.append(float(t_s))
         self._i.append(float(current_ma))
         if len(self._t) == self.window and not self.fired:
-            t = np.asarray(self._t) - self._t[-1]  # the end point is the intercept at t = 0
+            # least-squares line in closed form (np.polyfit's SVD costs 10x more, on every poll)
+            t = np.asarray(self._t) - self._t[-1]  # the end point is the line at t = 0
             i = np.asarray(self._i)
-            if np.ptp(t) > 0:
-                self.level_ma = float(np.polyfit(t, i, 1)[1])
-            else:  # a burst of reads within the clock's resolution: no slope to fit
-                self.level_ma = float(i.mean())
+            dt = t - t.mean()
+            sxx = float(dt @ dt)
+            slope = float(dt @ (i - i.mean())) / sxx if sxx > 0 else 0.0  # 0: reads within the clock's resolution
+            self.level_ma = float(i.mean() - slope * t.mean())
             self.fired = self.level_ma >= self.threshold_ma
         return self.fired
