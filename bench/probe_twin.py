@@ -2,8 +2,9 @@
 three centred pairs and 10 repetitions, noise on, then ``estimate`` with the cubes' masses.
 
 Prints, per cube: the median depth per jaw and the repetitions' std, the family estimate
-returns (with and without the masses), and the wall time per simulated grasp beyond the FEM
-solve (the FEM answers are cached across repetitions; a cold cache solves 15 grasps first,
+returns (with and without the masses), the twin's true jaw force at the stop (hidden from the
+probe: how far the calibrated stop lands from F_MAX on each cube), and the wall time per
+simulated grasp beyond the FEM solve (the FEM answers are cached across repetitions; a cold cache solves 15 grasps first,
 about 7 min on 2 cores).
 
     python bench/probe_twin.py [--repetitions 10] [--workdir DIR] [--twin-seed 0]
