@@ -21,9 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hardware.gripper_calibration import calibrate_force, calibrate_gap
 from hardware.probe import ProbeRun, ProbeSettings
-from hardware.twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
+from hardware.twin import FemCube, GripperTruth, TwinNoise, build_sim_bench, calibrate_twin_gripper
 from labcore.cli import estimate_all
 from labcore.data import example_samples_path, load_measurements, load_samples
 from labcore.estimation import EstimationSettings
@@ -40,14 +39,11 @@ TRUE_FAMILY = {"M_full": "none", "M_sphere": "sphere", "M_cuboid": "cuboid", "M_
 def calibrations(scene, twin_seed: int):
     bench = build_sim_bench(None, "G20", truth=GripperTruth.drawn(twin_seed), seed=99, scene=scene)
     w = bench.world
-    gap = calibrate_gap(bench.gripper, np.linspace(-115, 0, 14), sim_caliper(w), gripper_name="G20", source="twin")
-    bench.gripper.gap_calibration = gap
-    w.fixture = LoadCell()
-    force = calibrate_force(bench.gripper, np.linspace(100, 700, 13), sim_load_cell(w), gripper_name="G20",
-                            source="twin", f_max_n=7.5)
+    cals = calibrate_twin_gripper(bench)
+    gap, force = cals["gripper_gap"], cals["gripper_force"]
     print(f"calibrations: gap rms {gap.rms_residual:.3f} mm; force rms {force.rms_residual:.3f} N, stop "
           f"{force.extra['stop_current_ma']:.1f} mA (true {w.truth.current_ma(7.5):.1f} mA)")
-    return {"gripper_gap": gap, "gripper_force": force}
+    return cals
 
 
 def _watch_stop_force(bench, forces: list) -> None:

@@ -34,15 +34,14 @@ from sim.simulator import FemSimulator
 from . import handeye
 from .bench_config import ConfigError, load_bench_config
 from .cube_pose import TrackedCube
-from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, calibrate_force, calibrate_gap, load_calibration, prompt_number
+from .gripper_calibration import (DEFAULT_MAX_AGE_DAYS, FORCE_CURRENTS_MA, GAP_POSITIONS, calibrate_force, calibrate_gap,
+                                  load_calibration, prompt_number)
 from .interfaces import CalibrationError, DeviceMissing, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings
 from .probe_record import ProbeRecorder
 from .real_bench import open_real_arm_and_camera, open_real_bench, open_real_gripper
 from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
 
-GAP_POSITIONS = 14  # caliper points, evenly over the gripper's travel
-FORCE_CURRENTS_MA = np.linspace(100.0, 700.0, 13)
 
 
 class UsageError(ValueError):

@@ -54,6 +54,11 @@ from scipy.optimize import brentq, lsq_linear
 from .interfaces import CalibrationError, GripperReading, StopCondition
 from .stop_detector import RULE as STOP_RULE
 
+#: The procedures' default points: caliper positions over the gripper's travel, and the current
+#: thresholds closed until on the load cell (they bracket F_MAX on the m750's gripper).
+GAP_POSITIONS = 14
+FORCE_CURRENTS_MA = np.linspace(100.0, 700.0, 13)
+
 SCHEMA_VERSION = 1
 KINDS = ("gripper_gap", "gripper_force")
 DEFAULT_MAX_AGE_DAYS = 30.0

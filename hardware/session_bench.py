@@ -26,18 +26,18 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from . import handeye
-from .bench_commands import FORCE_CURRENTS_MA, GAP_POSITIONS, hand_eye, twin_for_hand_eye
+from . import handeye, twin
+from .bench_commands import hand_eye, twin_for_hand_eye
 from .bench_config import ConfigError, load_bench_config
-from .gripper_calibration import calibrate_force, calibrate_gap, load_calibration
+from .gripper_calibration import load_calibration
 from .interfaces import CalibrationError, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings
 from .probe_record import ProbeRecorder
 from .real_bench import open_real_bench
-from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
+from .twin import FemCube, GripperTruth, TwinNoise, build_sim_bench
 from labcore import guided_session as wf
 from labcore import recording
-from labcore.geometry import Cavity, NoCavity
+from labcore.geometry import Cavity, NoCavity  # NoCavity: the homogeneous cube the app calibrates on
 from labcore.locations import LOCATIONS_BY_NAME, parse_group
 
 TWIN_SEED = 0  # the twin gripper's hidden relations (GripperTruth.drawn); its calibration remembers it
@@ -96,22 +96,14 @@ def load_gripper_calibrations(session: wf.Session, *, twin: bool) -> dict:
 def calibrate_twin_gripper(session: wf.Session, progress=None) -> dict:
     """Gap (caliper points) and force (load cell) calibration of the twin's gripper, written
     into the session's ``calibration/``. ``progress(i, n, text)``."""
-    g = session.gripper.name
-    bench = build_sim_bench(None, g, truth=GripperTruth.drawn(TWIN_SEED), noise=TwinNoise(), seed=TWIN_SEED)
-    grip, world, files = bench.gripper, bench.world, calibration_files(session)
-    n = GAP_POSITIONS + len(FORCE_CURRENTS_MA)
-    step = (lambda off: (lambda i, _n, text: progress(off + i, n, text))) if progress else (lambda off: None)
-    readings = np.linspace(grip.open_reading, grip.closed_reading, GAP_POSITIONS)
-    gap = calibrate_gap(grip, readings, sim_caliper(world), gripper_name=g, source="twin", progress=step(0))
-    gap.extra["twin_seed"] = TWIN_SEED
-    gap.write(files["gripper_gap"])
-    grip.gap_calibration = gap
-    world.fixture = LoadCell()
-    force = calibrate_force(grip, FORCE_CURRENTS_MA, sim_load_cell(world), gripper_name=g, source="twin",
-                            f_max_n=session.gripper.f_max_n, progress=step(GAP_POSITIONS))
-    force.extra["twin_seed"] = TWIN_SEED
-    force.write(files["gripper_force"])
-    return {"gripper_gap": gap, "gripper_force": force}
+    bench = build_sim_bench(None, session.gripper.name, truth=GripperTruth.drawn(TWIN_SEED), noise=TwinNoise(),
+                            seed=TWIN_SEED)
+    cals = twin.calibrate_twin_gripper(bench, f_max_n=session.gripper.f_max_n, progress=progress)
+    files = calibration_files(session)
+    for kind, cal in cals.items():
+        cal.extra["twin_seed"] = TWIN_SEED
+        cal.write(files[kind])
+    return cals
 
 
 def import_calibration(session: wf.Session, source: str | Path, kind: str) -> Path:

@@ -37,6 +37,7 @@ from sim.simulator import FemSimulator
 
 from . import render, safety
 from .probe import quarter_turn
+from .gripper_calibration import FORCE_CURRENTS_MA, GAP_POSITIONS, calibrate_force, calibrate_gap
 from .interfaces import (ArmLimits, Bench, GripperReading, HardwareError, Intrinsics, LimitError, MoveTimeout, RGBDFrame,
                          StopCondition)
 from .render import DepthNoise, d435_color_intrinsics
@@ -504,6 +505,25 @@ def sim_load_cell(world: SimWorld):
         noise = world.fixture.noise_n if world.fixture is not None else 0.0
         return float(max(f + world.rng.normal(0, noise), 0.0))
     return measure
+
+
+def calibrate_twin_gripper(bench: SimBench, *, f_max_n: float = 7.5, progress=None) -> dict:
+    """Both gripper calibrations on the twin, as on the bench: the gap against the simulated
+    caliper over the gripper's travel, then the force against the simulated load cell (the
+    jaws closed on it until each current threshold). The fitted gap calibration is handed to
+    the gripper before the force procedure, which needs the gap. ``progress(i, n, text)``
+    counts both procedures together. Returns ``{"gripper_gap": …, "gripper_force": …}``."""
+    grip, world = bench.gripper, bench.world
+    n = GAP_POSITIONS + len(FORCE_CURRENTS_MA)
+    step = (lambda off: (lambda i, _n, text: progress(off + i, n, text))) if progress else (lambda off: None)
+    readings = np.linspace(grip.open_reading, grip.closed_reading, GAP_POSITIONS)
+    gap = calibrate_gap(grip, readings, sim_caliper(world), gripper_name=bench.gripper_name, source="twin",
+                        progress=step(0))
+    grip.gap_calibration = gap
+    world.fixture = LoadCell()
+    force = calibrate_force(grip, FORCE_CURRENTS_MA, sim_load_cell(world), gripper_name=bench.gripper_name,
+                            source="twin", f_max_n=f_max_n, progress=step(GAP_POSITIONS))
+    return {"gripper_gap": gap, "gripper_force": force}
 
 
 class SimCamera:

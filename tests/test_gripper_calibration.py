@@ -12,7 +12,7 @@ from hardware.gripper_calibration import (Calibration, calibrate_force, calibrat
                                           prompt_number)
 from hardware.interfaces import CalibrationError, StopCondition
 from sim.scene import BenchScene
-from hardware.twin import GripperTruth, LoadCell, build_sim_bench, sim_caliper, sim_load_cell
+from hardware.twin import GripperTruth, LoadCell, build_sim_bench, calibrate_twin_gripper, sim_load_cell
 
 
 @pytest.fixture(scope="module")
@@ -47,13 +47,8 @@ def test_monotone_fit_refuses_too_few_or_bad_points():
 
 def _twin_calibrations(scene, seed=0):
     bench = build_sim_bench(None, "G20", truth=GripperTruth.drawn(seed), seed=5, scene=scene)
-    w = bench.world
-    gap = calibrate_gap(bench.gripper, np.linspace(-115, 0, 14), sim_caliper(w), gripper_name="G20", source="twin")
-    bench.gripper.gap_calibration = gap
-    w.fixture = LoadCell()
-    force = calibrate_force(bench.gripper, np.linspace(100, 700, 13), sim_load_cell(w), gripper_name="G20",
-                            source="twin", f_max_n=7.5)
-    return bench, gap, force
+    cals = calibrate_twin_gripper(bench)
+    return bench, cals["gripper_gap"], cals["gripper_force"]
 
 
 def test_twin_calibrations_recover_the_hidden_relations(scene):

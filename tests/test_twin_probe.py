@@ -9,11 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hardware.gripper_calibration import calibrate_force, calibrate_gap
 from hardware.interfaces import CalibrationError
 from hardware.probe import PlanningError, ProbeAborted, ProbeRun, ProbeSettings, check_calibrations, plan_grasp
-from hardware.twin import (FemCube, GripperTruth, LoadCell, TableCube, TwinNoise, build_sim_bench, sim_caliper,
-                           sim_load_cell)
+from hardware.twin import (FemCube, calibrate_twin_gripper, GripperTruth, TableCube, TwinNoise, build_sim_bench)
 from labcore.data import load_measurements
 from labcore.locations import parse_group
 from sim.scene import BenchScene
@@ -29,13 +27,7 @@ def scene():
 @pytest.fixture(scope="module")
 def calibrations(scene):
     bench = build_sim_bench(None, "G20", truth=GripperTruth.drawn(0), seed=7, scene=scene)
-    w = bench.world
-    gap = calibrate_gap(bench.gripper, np.linspace(-115, 0, 14), sim_caliper(w), gripper_name="G20", source="twin")
-    bench.gripper.gap_calibration = gap
-    w.fixture = LoadCell()
-    force = calibrate_force(bench.gripper, np.linspace(100, 700, 13), sim_load_cell(w), gripper_name="G20",
-                            source="twin", f_max_n=7.5)
-    return {"gripper_gap": gap, "gripper_force": force}
+    return calibrate_twin_gripper(bench)
 
 
 def _bench(scene, calibrations, cube=None, noise=None, seed=1):
