@@ -382,20 +382,49 @@ def _(override, pause, probe_run, refresh, repetitions, session):
 def _():
     run_estimation = mo.ui.run_button(label="run estimation")
     use_mass = mo.ui.checkbox(value=True, label="use the weighed mass")
-    return run_estimation, use_mass
+    estimation_model = mo.ui.dropdown({"influence (the paper's method, default)": "influence",
+                                       "physics (FEM surrogate, opt-in)": "physics"},
+                                      value="influence (the paper's method, default)", label="model")
+    return estimation_model, run_estimation, use_mass
 
 
 @app.cell
-def _(calibration, live, override, probe_run, repetitions, run_estimation, session, use_mass):
-    _head = mo.vstack([mo.md("## 4 · Estimation (stage 2)"), mo.hstack([use_mass, run_estimation], justify="start")])
+def _(calibration, estimation_model, live, override, probe_run, repetitions, run_estimation, sealed_air, session,
+      use_mass):
+    _head = mo.vstack([mo.md("## 4 · Estimation (stage 2)"),
+                       mo.hstack([estimation_model, use_mass, run_estimation], justify="start")])
     mo.stop(not run_estimation.value, mo.vstack([_head, mo.md("*needs: every reading of the chosen grasps · "
                                                              "produces: `estimate.json`*")]))
     mo.stop(probe_run.alive or not wf.probing_complete(session, override.value, repetitions.value),
             mo.vstack([_head, mo.callout("probing is not complete: finish (or resume) step 3 first", kind="warn")]))
     mass_g = wf.hidden_mass_g(session) if use_mass.value else None
-    estimation = wf.run_estimate(session, mass_g, live, groups=override.value)
+    try:
+        if estimation_model.value == "physics":
+            estimation = wf.run_estimate_physics(session, mass_g, live, groups=override.value,
+                                                 sealed_air=sealed_air.value)
+        else:
+            estimation = wf.run_estimate(session, mass_g, live, groups=override.value)
+    except wf.WorkflowError as _exc:
+        mo.stop(True, mo.vstack([_head, mo.callout(str(_exc), kind="danger")]))
     _head
     return (estimation,)
+
+
+@app.cell
+def _(estimation):
+    # the physics model: family probabilities (BIC weights) and the 95 % intervals of the chosen fit
+    mo.stop(not isinstance(estimation, wf.PhysicsSessionEstimate))
+    _fam = wf.physics_family_table(estimation)
+    _iv = wf.physics_intervals(estimation)
+    _p = alt.Chart(_fam).mark_bar().encode(
+        x=alt.X("family:N", sort=None), y=alt.Y("probability:Q", scale=alt.Scale(domain=[0, 1])),
+        color=alt.condition("datum.chosen == '✓'", alt.value("#d95f3b"), alt.value("#8a9bb5"))).properties(
+        height=200, width=300, title="family probability (BIC weights)")
+    mo.vstack([mo.md(f"**Measurement model:** {estimation.choice.source}: {estimation.choice.why}."),
+               mo.hstack([_p, mo.ui.table(_iv.round(2), selection=None, label="95 % intervals (chosen fit)")],
+                         justify="start"),
+               *[mo.callout(_n, kind="warn") for _n in estimation.notes]])
+    return
 
 
 @app.cell

@@ -12,7 +12,9 @@ The session layer: it never imports a driver (``hardware``); the bench side of t
   package (``labcore/data/stage1_G20.csv``, built by ``python -m labcore select --table``) or
   rebuilt with ``sim.baseline.build_baseline_table``;
 - probing: whether the log holds every reading of the chosen grasps;
-- estimation: ``labcore.estimation.estimate`` on the medians of the log;
+- estimation: ``labcore.estimation.estimate`` on the medians of the log (the influence model,
+  the default) or, opt-in, the physics model (``labcore.physics_session``: the FEM surrogate
+  read through a measurement model that matches the bench, ``measurement_model_for``);
 - correction: ``labcore.correction.correct`` with ``sim.simulator.FemSimulator``.
 """
 
@@ -32,12 +34,16 @@ import rerun as rr
 
 from . import blueprints, recording
 from .correction import CorrectionResult, correct
-from .data import MeasurementLog, depths_by_location, median_depths
+from .data import MeasurementLog, SampleInfo, depths_by_location, median_depths
 from .estimation import DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, estimate, \
     make_observations
 from .geometry import REFERENCE_CUBES, SIDE, Cavity, parse_cavity
 from .locations import GROUPS, GRIPPERS, Gripper, parse_group
+from .measurement_model import Calibration, MeasurementModel, load_calibration
 from .metrics import compare
+from .physics_estimation import PhysicsFit, PhysicsResult, PhysicsSettings
+from .physics_session import BUILTIN_CALIBRATION, MODELS, builtin_calibration, estimate_physics_samples, \
+    fit_report, record
 from .selection import SelectionResult, select_minimal_set
 from sim.baseline import build_baseline_table
 from sim.fem import Material
@@ -282,6 +288,148 @@ def run_estimate(session: Session, mass_g: float | None, rec=None, settings: Est
         recording.log_measurements(rec, "session", obs, session.gripper)
         recording.log_estimation(rec, "session", res)
     return res
+
+
+# the physics model (opt-in, as in the CLI) ------------------------------------------------------
+ESTIMATION_MODELS = MODELS  # ('influence', 'physics'): the influence model is the default
+#: a measurement-model calibration (``python -m labcore calibrate model``) put in the session's
+#: calibration folder; on the real bench it takes precedence over the shipped one
+MODEL_CALIBRATION = "calibration/measurement_model.json"
+
+
+@dataclass
+class ModelChoice:
+    """The measurement model the physics estimate reads the FEM through, and why that one."""
+
+    calibration: Calibration
+    source: str
+    why: str
+
+
+def measurement_model_for(session: Session, sealed_air: bool = False) -> ModelChoice:
+    """The measurement model that matches the session's bench. The simulated twin's cube answers
+    with the plain FEM (the engine's material, no offset δ₀), so the twin gets exactly that; the
+    shipped calibration (fitted on the paper's real bench) would add its δ₀ ≈ 1 mm to every depth
+    and misread the twin. The real bench gets the session's ``calibration/measurement_model.json``
+    when there is one, otherwise the calibration shipped with the package."""
+    g = session.gripper.name
+    if session.hidden is not None:
+        model = MeasurementModel(e_mpa=Material().E, offset_mm=0.0)  # not fitted: calibrated=False
+        why = (f"the simulated twin's cube answers with the plain FEM (E = {model.e_mpa:g} MPa, no offset δ₀), "
+               f"so the model is the twin's own; the shipped calibration ({BUILTIN_CALIBRATION}) describes the "
+               "real bench and would misread it")
+        if sealed_air:
+            why += "; the surrogate has no sealed-air variant, so the air the twin seals in is not modelled"
+        return ModelChoice(Calibration({g: model}, source="the twin's FEM material"), "nominal (the twin's FEM)", why)
+    own = session.path(MODEL_CALIBRATION)
+    if own.exists():
+        try:
+            cal = load_calibration(own)
+        except ValueError as exc:
+            raise WorkflowError(f"{MODEL_CALIBRATION}: {exc}") from None
+        return ModelChoice(cal, MODEL_CALIBRATION, "the session's own calibration of this bench")
+    return ModelChoice(builtin_calibration(), f"labcore/data/{BUILTIN_CALIBRATION} (shipped)",
+                       f"no {MODEL_CALIBRATION} in the session: the calibration shipped with cavitylab (the paper's "
+                       "bench, fitted on M_full and M_sphere); calibrate this bench with `python -m labcore "
+                       "calibrate model` for better numbers")
+
+
+@dataclass
+class PhysicsSessionEstimate:
+    """Stage 2 by the physics model, in the shape stage 3 takes: ``best`` (the chosen fit) and
+    ``observations`` against the session's baseline (the FEM replay needs the baseline squeeze)."""
+
+    result: PhysicsResult
+    observations: list
+    choice: ModelChoice
+    notes: list[str]
+
+    @property
+    def best(self) -> PhysicsFit:
+        return self.result.best
+
+    @property
+    def fits(self) -> dict[str, PhysicsFit]:  # bic_table reads both models' results
+        return self.result.fits
+
+
+def _hidden_readings(session: Session, groups=None) -> pd.DataFrame:
+    df = session.log.readings()
+    df = df[(df["sample"] == SAMPLE) & (df["gripper"] == session.gripper.name)]
+    if groups is not None:
+        wanted = {loc.name for g in groups for loc in parse_group(g).locations()}
+        df = df[df["location"].isin(wanted)]
+    if df.empty:
+        raise WorkflowError("no readings of the sample yet: run the probing step first")
+    return df
+
+
+def run_estimate_physics(session: Session, mass_g: float | None, rec=None, groups=None,
+                         sealed_air: bool = False) -> PhysicsSessionEstimate:
+    """Stage 2 by the physics model on the log's medians (the weighed mass, when given, is one
+    more residual, as ``--with-mass``); ``estimate.json`` holds its record (family probabilities,
+    95 % intervals, the measurement model and where it came from)."""
+    choice = measurement_model_for(session, sealed_air)
+    obs = observations(session, groups)
+    info = {SAMPLE: SampleInfo(SAMPLE, mass_g, session.hidden)}
+    try:
+        (e,) = estimate_physics_samples(_hidden_readings(session, groups), info, choice.calibration,
+                                        settings=PhysicsSettings(use_mass=mass_g is not None))
+    except ValueError as exc:  # e.g. a grasp the surrogate table has no group for
+        raise WorkflowError(f"the physics model cannot estimate these grasps: {exc}") from None
+    # on the twin the model is deliberately not fitted: the 'not calibrated' warning is replaced by the reason
+    notes = [n for n in e.notes if not (session.hidden is not None and "not calibrated" in n)]
+    payload = {**record(e), "notes": notes, "measurement_model_source": choice.source,
+               "measurement_model_why": choice.why, "ratios": {o.location.name: o.ratio for o in obs}, "mass_g": mass_g}
+    session.save_json("estimate.json", payload)
+    out = PhysicsSessionEstimate(e.result, obs, choice, notes)
+    if rec is not None:
+        recording.log_measurements(rec, "session", obs, session.gripper)
+        _log_physics(rec, out)
+    return out
+
+
+def _log_physics(rec, est: PhysicsSessionEstimate) -> None:
+    """BIC per family (the session blueprint's bars, in its family order), the estimate, and the
+    probabilities with the intervals as text."""
+    fits = est.result.fits
+    families = [f for f in FAMILY_ORDER if f in fits]
+    rec.log("plots/session/bic", rr.BarChart([fits[f].bic for f in families]), static=True)
+    rec.log("plots/session/bic/families", rr.TextDocument(", ".join(families)), static=True)
+    recording.log_cavity(rec, "world/session/estimate", est.best.cavity, static=True)
+    rows = "\n".join(f"| {r['family']} | {r['probability']:.3f} | {r['BIC']:.2f} | `{r['cavity']}` |"
+                     for r in physics_family_table(est).to_dict("records"))
+    rec.log("plots/session/summary", rr.TextDocument(
+        f"**physics: {est.best.family}** `{est.best.cavity}` ({est.choice.source})\n\n"
+        f"| family | probability | BIC | fit |\n|---|---|---|---|\n{rows}", media_type=rr.MediaType.MARKDOWN),
+        static=True)
+    recording.log_text(rec, f"session (physics): {est.best.family} {est.best.cavity} (BIC {est.best.bic:.2f})")
+
+
+_DIMENSION_NAMES = {"r": "radius r", "s": "half side a/2", "z": "half height z/2", "ax": "half x", "ay": "half y",
+                    "az": "half z", "b": "half base", "c": "offset", "h": "height h"}
+
+
+def physics_family_table(est: PhysicsSessionEstimate) -> pd.DataFrame:
+    """One row per family: probability (BIC weight), BIC, ΔBIC, the fit; best first."""
+    best = est.best
+    rows = [{"family": f, "probability": fit.probability, "BIC": fit.bic, "ΔBIC": fit.bic - best.bic,
+             "cavity": str(fit.cavity), "degenerate": "yes" if fit.degenerate else "",
+             "chosen": "✓" if f == best.family else ""} for f, fit in est.result.fits.items()]
+    return pd.DataFrame(rows).sort_values("BIC").reset_index(drop=True)
+
+
+def physics_intervals(est: PhysicsSessionEstimate) -> pd.DataFrame:
+    """The chosen fit's dimensions (mm) with their 95 % intervals (half-lengths as fitted; the
+    pyramid's base, offset and height)."""
+    fit = est.best
+    names, values = fit_report(fit)
+    rows = []
+    for k, v in zip(names, values):
+        lo, hi = fit.interval95.get(k, (np.nan, np.nan))
+        rows.append({"dimension": _DIMENSION_NAMES.get(k, k), "estimate (mm)": float(v), "95 % low (mm)": float(lo),
+                     "95 % high (mm)": float(hi), "std (mm)": float(fit.std.get(k, np.nan))})
+    return pd.DataFrame(rows, columns=["dimension", "estimate (mm)", "95 % low (mm)", "95 % high (mm)", "std (mm)"])
 
 
 def bic_table(res: EstimationResult) -> pd.DataFrame:

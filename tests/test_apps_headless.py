@@ -37,7 +37,8 @@ def session_defs(root: Path, hidden: str = HIDDEN, bench: str = "simulated") -> 
     # the stage-1 table shipped with the package (the browser test builds one with FEM instead)
     return {**clicked, **settings, "gripper_source": Value("twin"), "gap_file": Value(""), "force_file": Value(""),
             "hand_eye_file": Value(""), "table_source": Value("shipped"), "kinds": Value(["center", "off", "edge"]),
-            "pause": Value(0), "use_mass": Value(True), "iterations": Value(1), "probe_wait": True}
+            "pause": Value(0), "use_mass": Value(True), "estimation_model": Value("influence"), "iterations": Value(1),
+            "probe_wait": True}
 
 
 @pytest.fixture(scope="module")
@@ -164,6 +165,37 @@ def test_review_app_shows_the_session(session_run):
     rows = wf.result_rows(rdefs["chosen"])
     assert {r["stage"] for r in rows} == {"estimate", "corrected"}
     assert wf.ratio_rows(rdefs["chosen"]) and wf.bic_rows(rdefs["chosen"]) and wf.error_rows(rdefs["chosen"])
+
+
+def test_physics_estimation_on_the_twin(session_run):
+    """The session resumed from its folder, the estimation redone with the physics model: the
+    twin's own measurement model (E of the FEM, no δ₀), probabilities that sum to 1, intervals
+    around the estimate. Runs after the review test: it rewrites estimate.json."""
+    from apps.session import app
+
+    root, defs = session_run
+    session = defs["session"]
+    redo = {name: Value(False) for name in ("run_gripper", "run_hand_eye", "run_calibration", "run_selection",
+                                            "run_correction")}
+    _, pdefs = app.run(defs={**session_defs(root), **redo, "resume_id": Value(session.id),
+                             "estimation_model": Value("physics")})
+    est = pdefs["estimation"]
+    assert isinstance(est, wf.PhysicsSessionEstimate)
+    model = est.choice.calibration.model_for("G20")
+    assert model.e_mpa == pytest.approx(0.25) and model.offset_mm == 0.0 and "twin" in est.choice.why
+    probabilities = wf.physics_family_table(est)["probability"]
+    assert probabilities.sum() == pytest.approx(1.0) and (probabilities >= 0).all()
+    intervals = wf.physics_intervals(est)
+    assert len(intervals) >= 1
+    assert (intervals["95 % low (mm)"] <= intervals["estimate (mm)"]).all()
+    assert (intervals["estimate (mm)"] <= intervals["95 % high (mm)"]).all()
+    assert (intervals["95 % high (mm)"] > intervals["95 % low (mm)"]).all()
+    saved = json.loads(session.path("estimate.json").read_text())
+    assert saved["model"] == "physics" and saved["measurement_model"]["offset_mm"] == 0.0
+    assert saved["family"] == est.best.family and sum(saved["family_probabilities"].values()) == pytest.approx(1.0)
+    # the real bench: the shipped calibration unless the session has its own
+    real = wf.Session(session.folder, session.gripper, None, {})
+    assert wf.measurement_model_for(real).source.endswith("(shipped)")
 
 
 def test_real_bench_says_what_is_missing(tmp_path):
