@@ -196,6 +196,14 @@ def test_physics_estimation_on_the_twin(session_run):
     # the real bench: the shipped calibration unless the session has its own
     real = wf.Session(session.folder, session.gripper, None, {})
     assert wf.measurement_model_for(real).source.endswith("(shipped)")
+    own = wf.builtin_calibration()
+    own.models["G20"] = wf.MeasurementModel(e_mpa=0.5, offset_mm=0.5, calibrated=True)
+    own.save(session.path(wf.MODEL_CALIBRATION))
+    choice = wf.measurement_model_for(real)
+    assert choice.source == wf.MODEL_CALIBRATION and choice.calibration.model_for("G20").offset_mm == 0.5
+    session.path(wf.MODEL_CALIBRATION).write_text("{not json")
+    with pytest.raises(wf.WorkflowError, match="measurement_model.json"):
+        wf.measurement_model_for(real)
 
 
 def test_real_bench_says_what_is_missing(tmp_path):
