@@ -509,7 +509,7 @@ def sim_load_cell(world: SimWorld):
 class SimCamera:
     """The twin's D435i: aligned RGB-D frames of the table, the cube and the jaws, seen from the
     scene's camera pose. Rendered by SAPIEN when a Vulkan device exists (``sim.scene``), else
-    ray-cast (``hardware.render``) with the D435's depth noise."""
+    ray-cast (``hardware.render``); the D435's depth noise is applied to either."""
 
     def __init__(self, world: SimWorld, intrinsics: Intrinsics | None = None, noise: DepthNoise | None = DepthNoise(),
                  use_sapien: bool | None = None):
@@ -536,8 +536,12 @@ class SimCamera:
         return objects
 
     def frame(self, *, timeout_s: float = 2.0) -> RGBDFrame:
-        if self.use_sapien:
-            color, depth = self.world.scene.render_rgbd(self.T_base_cam, self.intrinsics)
+        # a carried object (the ChArUco board) exists only as a ray-caster object, not in the
+        # SAPIEN scene: those frames are ray-cast so the board is seen
+        if self.use_sapien and not self.world.carried:
+            color, depth, cos_incidence = self.world.scene.render_rgbd(self.T_base_cam, self.intrinsics)
+            if self.noise is not None:
+                depth = self.noise.apply(depth, cos_incidence, self.world.rng)
             return RGBDFrame(color, depth, self.intrinsics, self.world.clock_s)
         out = render.Renderer(self.objects()).render(self.intrinsics, self.T_base_cam, noise=self.noise,
                                                      rng=self.world.rng, timestamp_s=self.world.clock_s)

@@ -15,7 +15,10 @@ only and images come from a ray-caster. Units: metres and radians (as URDF and S
 
 from __future__ import annotations
 
+import functools
 import math
+import subprocess
+import sys
 import warnings
 from dataclasses import dataclass
 
@@ -24,6 +27,9 @@ import numpy as np
 from .m750 import ARM_JOINTS, FINGER_JOINT, FINGER_MIMIC_JOINT, TOOL_LINK, finger_q_for_gap_m, jaw_gap_m, urdf_path
 
 CUBE_SIDE_M = 0.050
+#: the visuals' colours (RGB 0..1), as the ray-caster's (``hardware.render``: TABLE_BGR, CUBE_BGR)
+TABLE_RGB = (150 / 255, 135 / 255, 120 / 255)
+CUBE_RGB = (225 / 255, 215 / 255, 205 / 255)  # pale silicone
 
 
 def _sapien():
@@ -36,14 +42,33 @@ def _sapien():
     return sapien
 
 
-def render_device_available() -> bool:
-    """True when SAPIEN finds a Vulkan device (GPU, or Mesa ≥ 25 lavapipe on a CPU)."""
-    sapien = _sapien()
+#: what the probe runs: creating SAPIEN's render system is what fails without a Vulkan device
+_PROBE = ("import warnings; warnings.filterwarnings('ignore'); import sapien; "
+          "sapien.render.RenderSystem(); print('vulkan ok')")
+NO_DEVICE_HINT = "install mesa-vulkan-drivers >= 25 (Debian: bookworm-backports) for SAPIEN rendering on a CPU"
+
+
+@functools.cache
+def render_device_status(timeout_s: float = 60.0) -> tuple[bool, str]:
+    """(available, reason): whether SAPIEN finds a Vulkan device (GPU, or Mesa >= 25 lavapipe
+    on a CPU). Probed once per process in a child process with a timeout, because a broken
+    Vulkan driver can crash or hang the process that creates the device, not just raise."""
     try:
-        sapien.render.RenderSystem()
-    except RuntimeError:
-        return False
-    return True
+        run = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return False, f"no Vulkan device: the probe did not answer within {timeout_s:g} s; {NO_DEVICE_HINT}"
+    except OSError as e:
+        return False, f"no Vulkan device: the probe could not run ({e}); {NO_DEVICE_HINT}"
+    if run.returncode == 0 and "vulkan ok" in run.stdout:
+        return True, "a Vulkan device is available"
+    lines = [ln for ln in run.stderr.strip().splitlines() if ln.strip()]
+    why = lines[-1].strip() if lines else f"exit status {run.returncode}"
+    return False, f"no Vulkan device ({why}): {NO_DEVICE_HINT}"
+
+
+def render_device_available() -> bool:
+    """True when SAPIEN finds a Vulkan device (``render_device_status``)."""
+    return render_device_status()[0]
 
 
 def pose_matrix(pose) -> np.ndarray:
@@ -61,7 +86,7 @@ class Layout:
     z = ``table_z_m``; the arm's base sits on it."""
 
     table_z_m: float = 0.0
-    table_size_m: tuple[float, float, float] = (0.8, 0.8, 0.03)
+    table_size_m: tuple[float, float, float] = (1.2, 1.2, 0.02)  # as the ray-caster's table
     table_center_xy_m: tuple[float, float] = (0.2, 0.0)
     cube_xy_m: tuple[float, float] = (0.26, 0.0)
     cube_yaw_rad: float = 0.0
@@ -119,7 +144,7 @@ class BenchScene:
         half = np.asarray(lay.table_size_m) / 2
         b.add_box_collision(half_size=half)
         if self.render_ok:
-            b.add_box_visual(half_size=half, material=[0.55, 0.45, 0.35])
+            b.add_box_visual(half_size=half, material=TABLE_RGB)
         b.set_initial_pose(sapien_pose(_translation([*lay.table_center_xy_m, lay.table_z_m - half[2]])))
         self.table = b.build_static(name="table")
 
@@ -128,7 +153,7 @@ class BenchScene:
         half = [CUBE_SIDE_M / 2] * 3
         b.add_box_collision(half_size=half)
         if self.render_ok:
-            b.add_box_visual(half_size=half, material=[0.85, 0.35, 0.3])
+            b.add_box_visual(half_size=half, material=CUBE_RGB)
         return b.build_kinematic(name="cube")
 
     def _load_robot(self):
@@ -221,29 +246,49 @@ class BenchScene:
         yield 0.5 * (self.q_min + self.q_max)
 
     # -- rendering (only with a Vulkan device) -----------------------------------------
-    def render_rgbd(self, T_base_cam: np.ndarray, intrinsics) -> tuple[np.ndarray, np.ndarray]:
-        """(BGR uint8, depth in m) from SAPIEN's rasteriser at an OpenCV camera pose. Needs a
-        render device (``render_ok``); not exercised on machines without one."""
+    def render_rgbd(self, T_base_cam: np.ndarray, intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(BGR uint8, depth in m (0 where nothing is hit), cosine of the incidence angle) from
+        SAPIEN's rasteriser at an OpenCV camera pose with OpenCV/RealSense intrinsics. Needs a
+        render device (``render_ok``). The first frame compiles the shaders (seconds on lavapipe)."""
         if not self.render_ok:
-            raise RuntimeError("SAPIEN rendering needs a Vulkan device (a GPU, or Mesa >= 25 lavapipe on a CPU)")
-        k = intrinsics
-        if getattr(self, "_camera", None) is None:
-            fovy = 2 * math.atan(k.height / (2 * k.fy))
-            self._camera = self.scene.add_camera("d435", k.width, k.height, fovy, 0.1, 5.0)
-            self._camera.set_focal_lengths(k.fx, k.fy)
-            self._camera.set_principal_point(k.ppx, k.ppy)
-            self.scene.add_directional_light([0.3, 0.3, -1.0], [1.0, 1.0, 1.0])
-            self.scene.set_ambient_light([0.35, 0.35, 0.35])
+            raise RuntimeError(f"SAPIEN rendering needs a Vulkan device: {render_device_status()[1]}")
+        camera = self._render_camera(intrinsics)
         # SAPIEN's camera looks along its x with y left and z up; OpenCV's along z, x right, y down
         cv_from_sapien = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], float)
-        self._camera.entity.set_pose(sapien_pose(T_base_cam @ cv_from_sapien))
+        camera.entity.set_pose(sapien_pose(T_base_cam @ cv_from_sapien))
         self.scene.update_render()
-        self._camera.take_picture()
-        rgba = np.asarray(self._camera.get_picture("Color"))
-        pos = np.asarray(self._camera.get_picture("Position"))  # OpenGL camera frame: z backward
-        depth = np.where(pos[..., 3] < 1.0, -pos[..., 2], 0.0).astype(np.float32)
-        bgr = (np.clip(rgba[..., [2, 1, 0]], 0, 1) * 255).astype(np.uint8)
-        return bgr, depth
+        camera.take_picture()
+        rgba = np.asarray(camera.get_picture("Color"))
+        pos = np.asarray(camera.get_picture("Position"))  # OpenGL camera frame (z backward); w = 1 on the far plane
+        normal = np.asarray(camera.get_picture("Normal"))[..., :3]  # same frame
+        hit = pos[..., 3] < 1.0
+        depth = np.where(hit, -pos[..., 2], 0.0).astype(np.float32)
+        ray = pos[..., :3] / np.maximum(np.linalg.norm(pos[..., :3], axis=-1, keepdims=True), 1e-12)
+        n = normal / np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+        cos_incidence = np.where(hit, np.abs(np.sum(ray * n, axis=-1)), 0.0)
+        bgr = (np.clip(rgba[..., [2, 1, 0]], 0, 1) * 255).round().astype(np.uint8)
+        return bgr, depth, cos_incidence
+
+    def _render_camera(self, k):
+        """The scene's camera for these intrinsics (made again when they change), and the lights.
+        SAPIEN (OpenGL) puts pixel centres at half-integers, OpenCV and RealSense at integers: the
+        principal point is shifted by half a pixel so a point projects to the same pixel in both."""
+        key = (k.width, k.height, k.fx, k.fy, k.ppx, k.ppy)
+        if getattr(self, "_camera_key", None) == key:
+            return self._camera
+        if any(getattr(k, "coeffs", ()) or ()):
+            raise ValueError("SAPIEN renders an ideal pinhole: intrinsics with distortion coefficients are not supported")
+        if getattr(self, "_camera", None) is None:
+            self.scene.add_directional_light([0.3, 0.3, -1.0], [1.0, 1.0, 1.0])
+            self.scene.set_ambient_light([0.35, 0.35, 0.35])
+        else:
+            self.scene.remove_camera(self._camera)
+        fovy = 2 * math.atan(k.height / (2 * k.fy))
+        self._camera = self.scene.add_camera("d435", k.width, k.height, fovy, 0.1, 5.0)
+        self._camera.set_focal_lengths(k.fx, k.fy)
+        self._camera.set_principal_point(k.ppx + 0.5, k.ppy + 0.5)
+        self._camera_key = key
+        return self._camera
 
     # -- collisions (PhysX) ------------------------------------------------------------
     def collisions(self, q_arm_rad, gap_m: float, *, ignore_cube: bool = False,
