@@ -194,7 +194,9 @@ def test_probe_with_the_cube_tracked_on_rendered_frames(scene, calibrations, tmp
     from hardware.twin import SimCamera
 
     bench = _bench(scene, calibrations)
-    camera = SimCamera(bench.world, d435_color_intrinsics(424, 240))
+    # the ray-cast frames (jaws, table, cube): with a Vulkan device SimCamera would render the
+    # whole arm through SAPIEN, whose wrist hides most of the cube mid-squeeze (tracker not ready for it)
+    camera = SimCamera(bench.world, d435_color_intrinsics(424, 240), use_sapien=False)
     tracked = TrackedCube(camera, bench.arm, bench.gripper, bench.T_base_cam, 20.0)
     tracked.expect(bench.world.T_base_cube[:3, :3])
     ProbeRun(bench, tracked, bench.reorient_cube, "S", tmp_path / "i.csv", ProbeSettings(repetitions=1)).run(["Y:center"])
