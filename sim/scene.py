@@ -54,7 +54,8 @@ def render_device_status(timeout_s: float = 60.0) -> tuple[bool, str]:
     on a CPU). Probed once per process in a child process with a timeout, because a broken
     Vulkan driver can crash or hang the process that creates the device, not just raise."""
     try:
-        run = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=timeout_s)
+        run = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=timeout_s,
+                             check=False)
     except subprocess.TimeoutExpired:
         return False, f"no Vulkan device: the probe did not answer within {timeout_s:g} s; {NO_DEVICE_HINT}"
     except OSError as e:

@@ -51,8 +51,8 @@ def rendered():
     ids = {e.name: e.per_scene_id for e in scene.scene.entities}
     names = [o.name for o in objects]
     masks = {n: (seg == ids[n]) & (ray.object_index == names.index(n)) for n in ("table", "cube")}
-    return dict(bench=bench, cam=cam, k=k, bgr=bgr, depth=depth, cos=cos_incidence, ray=ray, seg=seg, ids=ids,
-                names=names, masks=masks)
+    return {"bench": bench, "cam": cam, "k": k, "bgr": bgr, "depth": depth, "cos": cos_incidence, "ray": ray,
+            "seg": seg, "ids": ids, "names": names, "masks": masks}
 
 
 def test_sapien_depth_and_silhouette_match_the_ray_caster(rendered):
