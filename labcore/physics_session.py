@@ -108,7 +108,8 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
     return out
 
 
-def _dims_with_intervals(fit) -> str:
+def dims_with_intervals(fit) -> str:
+    """The fitted dimensions in full lengths, each with its 95 % interval, for a table cell."""
     full = {"r": ("r", 1), "s": ("a", 2), "z": ("z", 2), "ax": ("x", 2), "ay": ("y", 2), "az": ("z", 2),
             "b": ("base", 2), "c": ("offset", 1), "h": ("h", 1)}
     vals = dict(zip(*fit_report(fit)))

@@ -5,7 +5,6 @@ which calls ``labcore.physics_session``); this module only parses and prints.
 
 from __future__ import annotations
 
-import math
 
 from rich.console import Console
 from rich.table import Table
@@ -37,20 +36,6 @@ def add_arguments(p) -> None:
                                                             "(off by default: families from depths alone)")
 
 
-def _dims_with_intervals(fit) -> str:
-    full = {"r": ("r", 1), "s": ("a", 2), "z": ("z", 2), "ax": ("x", 2), "ay": ("y", 2), "az": ("z", 2),
-            "b": ("base", 2), "c": ("offset", 1), "h": ("h", 1)}
-    vals = dict(zip(*physics_session.fit_report(fit)))
-    parts = []
-    for k, v in vals.items():
-        name, m = full.get(k, (k, 1))
-        lo, hi = fit.interval95.get(k, (math.nan, math.nan))
-        parts.append(f"{name}={m * v:.1f} [{m * lo:.1f}, {m * hi:.1f}]")
-    if fit.family == "pyramid":
-        parts.append(f"apex={fit.cavity.orientation}")
-    return ", ".join(parts) or "–"
-
-
 def print_estimates(estimates) -> None:
     t = Table(title="Stage 2 (physics: calibrated FEM surrogate) — estimated cavities")
     for c in ("sample", "gripper", "family (p)", "dimensions, mm [95 %]", "other families", "truth"):
@@ -65,7 +50,7 @@ def print_estimates(estimates) -> None:
             truth += " ✓" if e.truth.family == best.family else " ✗"
         flag = " (extrapolated)" if best.extrapolated else ""
         t.add_row(e.sample, e.gripper, f"{best.family} ({probs.get(best.family, 0):.2f})",
-                  _dims_with_intervals(best) + flag, others or "–", truth)
+                  physics_session.dims_with_intervals(best) + flag, others or "–", truth)
     out_console.print(t)
     for note in dict.fromkeys(n for e in estimates for n in e.notes):
         say(f"note: {note}")
