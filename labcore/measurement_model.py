@@ -29,6 +29,8 @@ from typing import Protocol
 import numpy as np
 from scipy.optimize import least_squares
 
+from .errors import InputError
+
 CALIBRATION_FORMAT = "cavitylab-calibration"
 CALIBRATION_VERSION = 1
 HUBER_SCALE = 0.15  # relative depth error where the loss turns linear (method.md §5's δ_e)
@@ -292,5 +294,5 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
     except FileNotFoundError:
         raise FileNotFoundError(f"calibration file {p} not found") from None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{p}: not valid JSON ({exc})") from exc
+        raise InputError(f"{p}: not valid JSON ({exc})") from exc
     return Calibration.from_dict(d, str(p))

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
+from .errors import InputError
 from .geometry import HALF_SIDE, W_MIN, Cavity, Pyramid
 
 TABLE_FORMAT = "cavitylab-surrogate"
@@ -52,6 +53,10 @@ class SurrogateError(ValueError):
     """The table cannot answer: unknown family, group, or a broken file."""
 
 
+class SurrogateFileError(SurrogateError, InputError):
+    """The table file itself is not one cavitylab reads: bad input (exit 2), naming the file."""
+
+
 def wall_u(a):
     """u = −log(L/2 − a): the interpolation coordinate of a half-length a (mm)."""
     return -np.log(HALF_SIDE - np.asarray(a, float))
@@ -62,9 +67,9 @@ class SurrogateTable:
 
     def __init__(self, data: dict, source: str = "table"):
         if data.get("format") != TABLE_FORMAT:
-            raise SurrogateError(f"{source}: not a cavitylab surrogate table")
+            raise SurrogateFileError(f"{source}: not a cavitylab surrogate table")
         if data.get("version") != TABLE_VERSION:
-            raise SurrogateError(f"{source}: table version {data.get('version')}, this cavitylab reads {TABLE_VERSION}")
+            raise SurrogateFileError(f"{source}: table version {data.get('version')}, this cavitylab reads {TABLE_VERSION}")
         self.data, self.source = data, source
         self.gripper = data["gripper"]
         self.e0 = float(data["e0_mpa"])
@@ -95,7 +100,7 @@ class SurrogateTable:
         except FileNotFoundError:
             raise FileNotFoundError(f"surrogate table {p} not found") from None
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise SurrogateError(f"{p}: broken surrogate table ({exc})") from exc
+            raise SurrogateFileError(f"{p}: broken surrogate table ({exc})") from exc
 
     # -- evaluation -------------------------------------------------------------------------
     def supports(self, family: str, group: str) -> bool:

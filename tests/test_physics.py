@@ -378,3 +378,13 @@ def test_physics_refuses_a_family_it_has_no_surrogate_for(capsys):
 
     assert main(["estimate", "--model", "physics", "--families", "none,sphere,ellipsoid"]) == 2
     assert "no surrogate for ellipsoid" in " ".join(capsys.readouterr().err.split())
+
+
+@pytest.mark.parametrize("option", ["--calibration", "--surrogate"])
+def test_a_broken_calibration_or_surrogate_file_is_bad_input(tmp_path, capsys, option):
+    from labcore.cli import main
+
+    broken = tmp_path / "broken.json"
+    broken.write_text("{not json")
+    assert main(["estimate", "--model", "physics", option, str(broken)]) == 2
+    assert str(broken) in capsys.readouterr().err.replace("\n", "")
