@@ -10,10 +10,17 @@ seed, so no procedure can be tuned to constants):
   per-sample noise; the gripper stops when the line fitted to its last samples reaches the
   threshold (``hardware.stop_detector``, shared with the real driver);
 - the servo's yield under load: position control of finite stiffness, so the jaw stops short
-  of the command and only the read-back tells where it is.
+  of the command and only the read-back tells where it is;
+- the fingers' bending under load (``finger_compliance_mm_per_n``): the encoder sits on the
+  servo's shaft, so under a jaw force F the read-back gap is 2·c·F smaller than the real gap
+  between the jaw faces, and every depth computed from it reads c·F too deep. The caliper (free
+  jaws) and the load cell (force, not gap) cannot see it; at F_MAX it is the per-bench offset
+  δ₀ of the measurement model (``labcore.measurement_model``), which ``calibrate model`` fits.
 
-The cube's answer to a squeeze comes from the FEM engine (``sim.simulator.FemSimulator``: the
-force-controlled grasp at F_MAX for the hidden cavity, cached, so repetitions cost nothing).
+The cube's answer to a squeeze comes from the FEM engine for the hidden cavity in a silicone of
+modulus E (``FemCube``): the response curve of the grasp at the engine's E0 read at F_MAX·E0/E
+(``sim.response``; cached, so repetitions cost nothing). With the defaults (``TWIN_E_MPA``,
+``TWIN_OFFSET_MM``) the twin reads like the paper's bench, not like the plain FEM at 0.25 MPa.
 Between contact and F_MAX the cube's force is taken linear in the squeeze through that point
 (the FEM's F(s) is nearly linear, ``sim.grasp.solve_to_force``); a stop a little above or
 below F_MAX thus moves both depths in proportion, as a real cube would. Per-reading noise, like
@@ -31,7 +38,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from labcore.geometry import HALF_SIDE, Cavity
-from labcore.locations import GROUPS, GRIPPERS, LocationGroup
+from labcore.locations import F_MAX, GROUPS, GRIPPERS, LocationGroup
+from sim.response import FORCE_LADDER_N, FemResponseSimulator
+from sim.fem import ConvergenceError
 from sim.scene import BenchScene
 from sim.simulator import FemSimulator
 
@@ -47,6 +56,12 @@ CUBE_SIDE_MM = 2 * HALF_SIDE
 ENCODER_STEP_DEG = 360.0 / 4096
 COLLISION_TOLERANCE_M = 1e-4  # PhysX reports grazing contacts at ~0 separation: not a collision
 SNAP_MM = 2.0  # jaw centre within this of a location group: the FEM grasp of that group
+#: the twin's hidden cube modulus and per-bench offset δ₀ (mm per jaw at F_MAX): bench-like
+#: defaults, rounded from what the paper's G20 bench calibrates to (labcore/data/
+#: calibration_G20.json: E ≈ 0.62 MPa, δ₀ ≈ 0.99 mm), not tuned to any result. E = E0 of the
+#: engine (0.25 MPa) and δ₀ = 0 give the plain-FEM twin of before (``GripperTruth.with_offset``).
+TWIN_E_MPA = 0.6
+TWIN_OFFSET_MM = 1.0
 
 
 # -- the hidden truth ---------------------------------------------------------------------
@@ -65,6 +80,8 @@ class GripperTruth:
     current_per_n2: float = 1.2  # mA/N²: the servo's losses grow with load
     current_noise_ma: float = 6.0  # per sample
     servo_stiffness_n_per_mm: float = 4.0  # position loop under load (the servo yields)
+    #: each finger's bending per newton of jaw force, between the shaft (the encoder) and the jaw face
+    finger_compliance_mm_per_n: float = TWIN_OFFSET_MM / F_MAX
     top_speed_mm_s: float = 25.0  # jaw closing speed at speed_fraction 1
     control_period_s: float = 0.02
 
@@ -78,6 +95,21 @@ class GripperTruth:
                        current_per_n=b.current_per_n * r.uniform(0.88, 1.12),
                        current_per_n2=b.current_per_n2 * r.uniform(0.8, 1.2),
                        servo_stiffness_n_per_mm=b.servo_stiffness_n_per_mm * r.uniform(0.85, 1.15))
+
+    def with_offset(self, offset_mm: float, f_max_n: float = F_MAX) -> "GripperTruth":
+        """The same gripper with fingers that bend by ``offset_mm`` each at ``f_max_n`` (δ₀)."""
+        if not (math.isfinite(offset_mm) and offset_mm >= 0):
+            raise ValueError(f"the twin's offset δ₀ must be a depth >= 0 mm, got {offset_mm}")
+        return replace(self, finger_compliance_mm_per_n=offset_mm / f_max_n)
+
+    def offset_mm(self, force_n: float = F_MAX) -> float:
+        """How much deeper than the real one each jaw's depth reads at ``force_n`` (δ₀ at F_MAX)."""
+        return self.finger_compliance_mm_per_n * max(force_n, 0.0)
+
+    def shaft_gap_mm(self, gap_mm: float, force_n: float) -> float:
+        """The gap the servo's shaft (and so the encoder) stands for when the jaw faces are
+        ``gap_mm`` apart under ``force_n``: both fingers bend outward, away from the object."""
+        return gap_mm - 2 * self.offset_mm(force_n)
 
     def gap_mm(self, reading) -> np.ndarray:
         u = np.clip((self.reading_closed - np.asarray(reading, float)) / (self.reading_closed - self.reading_open), 0, 1)
@@ -137,22 +169,60 @@ class CubeAnswer:
 
 
 class FemCube:
-    """The hidden cavity's answer from the FEM engine (cached on disk and in memory)."""
+    """The hidden cavity's answer from the FEM engine, for a silicone of modulus ``e_mpa``
+    (cached on disk and in memory).
 
-    def __init__(self, cavity: Cavity, gripper: str, simulator=None, with_fields: bool = False):
+    With ν fixed the Neo-Hookean force at a given squeeze is ∝ E (``sim.response``), so the
+    answer at F_MAX for E is the simulator's E0 answer at F_MAX·E0/E: it is read off the
+    grasp's response curve (the force ladder ``FORCE_LADDER_N``, the cube's symmetries
+    shared), the very curve that ``calibrate model`` and ``bench/sim_to_real.py`` solve, and one
+    curve serves every E. At E = the simulator's own E the grasp is solved at F_MAX directly (the
+    plain-FEM twin); sealed air breaks the scaling, so with air it is solved at E itself.
+    ``with_fields`` (the recording's deformed cube) adds a direct solve at F_MAX·E0/E, whose
+    stress is scaled by E/E0 (same strains, stress ∝ E)."""
+
+    def __init__(self, cavity: Cavity, gripper: str, simulator=None, with_fields: bool = False,
+                 e_mpa: float = TWIN_E_MPA):
+        if not (math.isfinite(e_mpa) and e_mpa > 0):
+            raise ValueError(f"the twin's modulus E must be > 0 MPa, got {e_mpa}")
         self.cavity, self.gripper = cavity, gripper
         self.simulator = simulator or FemSimulator()
         self.with_fields = with_fields
+        self.e_mpa = float(e_mpa)
+        sim = self.simulator
+        self.curves = FemResponseSimulator(sim.settings, ladder=FORCE_LADDER_N, cache=sim.cache, workers=1)
         self._memo: dict[str, CubeAnswer] = {}
         self.solves = 0
 
     def answer(self, group: LocationGroup) -> CubeAnswer:
         if group.name not in self._memo:
-            rec = self.simulator.grasp(self.cavity, self.gripper, group.name, "force", GRIPPERS[self.gripper].f_max_n,
-                                       with_fields=self.with_fields)
-            self.solves += 0 if rec.cached else 1
-            self._memo[group.name] = CubeAnswer(rec.depth_plus_mm, rec.depth_minus_mm, rec.fields, rec.extrapolated)
+            self._memo[group.name] = self._solve(group)
         return self._memo[group.name]
+
+    def _direct(self, simulator, group: LocationGroup, force_n: float):
+        rec = simulator.grasp(self.cavity, self.gripper, group.name, "force", force_n, with_fields=self.with_fields)
+        self.solves += 0 if rec.cached else 1
+        return rec
+
+    def _solve(self, group: LocationGroup) -> CubeAnswer:
+        sim, f_max = self.simulator, GRIPPERS[self.gripper].f_max_n
+        e0 = sim.material.E
+        if math.isclose(self.e_mpa, e0, rel_tol=1e-9) or sim.material.sealed_air:
+            if not math.isclose(self.e_mpa, e0, rel_tol=1e-9):  # air: the grasp at E itself
+                sim = FemSimulator(sim.settings, replace(sim.material, E=self.e_mpa), sim.solver, sim.cache)
+            rec = self._direct(sim, group, f_max)
+            return CubeAnswer(rec.depth_plus_mm, rec.depth_minus_mm, rec.fields, rec.extrapolated)
+        try:
+            d_plus, d_minus, flag = self.curves.depths(self.cavity, self.gripper, [group.name], f_max,
+                                                       self.e_mpa)[group.name]
+        except ValueError as exc:  # fewer than two rungs solved (sim.response)
+            raise ConvergenceError(f"{self.cavity} {group.name}: no response curve: {exc}") from exc
+        fields = None
+        if self.with_fields:
+            fields = dict(self._direct(sim, group, f_max * e0 / self.e_mpa).fields or {})
+            if "von_mises" in fields:
+                fields["von_mises"] = np.asarray(fields["von_mises"]) * (self.e_mpa / e0)
+        return CubeAnswer(d_plus, d_minus, fields or None, flag)
 
 
 class TableCube:
@@ -391,9 +461,9 @@ class SimGripper:
 
     def read(self, stopped_by: str = "") -> GripperReading:
         w = self.world
-        reading = w.truth.reading(w.gap_mm)
-        gap = self.gap_calibration.gap_mm(reading) if self.gap_calibration is not None else math.nan
         force = w.hold.force_n if w.hold is not None else 0.0
+        reading = w.truth.reading(w.truth.shaft_gap_mm(w.gap_mm, force))  # the encoder is on the shaft
+        gap = self.gap_calibration.gap_mm(reading) if self.gap_calibration is not None else math.nan
         return GripperReading(float(reading), float(self._current(force)), float(gap), w.clock_s, stopped_by)
 
     def _travel(self, target_gap_mm: float, speed_fraction: float, timeout_s: float) -> None:
@@ -437,7 +507,8 @@ class SimGripper:
             k_obj = GRIPPERS[w.gripper_name].f_max_n / max(answer.squeeze_mm, 1e-6)
         else:
             answer, k_obj = None, k_fix
-        k_s = t.servo_stiffness_n_per_mm
+        # the servo's position loop and the two bending fingers in series
+        k_s = 1.0 / (1.0 / t.servo_stiffness_n_per_mm + 2 * t.finger_compliance_mm_per_n)
         step = speed_fraction * t.top_speed_mm_s * t.control_period_s
         cmd, gap, force, t_s, reason = w.gap_mm, w.gap_mm, 0.0, 0.0, ""
         detector = StopDetector(stop.current_ma)
@@ -446,11 +517,12 @@ class SimGripper:
             t_s += t.control_period_s
             if target is None or cmd >= contact_mm:
                 gap, force = max(cmd, t.gap_closed_mm), 0.0
-            else:  # servo spring against the object's: the jaw yields short of the command
+            else:  # servo and finger springs against the object's: the jaw yields short of the command
                 s = k_s * (contact_mm - cmd) / (k_s + k_obj)
                 gap, force = contact_mm - s, k_obj * s
             current = self._current(force)
-            gap_read = (self.gap_calibration.gap_mm(t.reading(gap)) if self.gap_calibration is not None else gap)
+            shaft = t.shaft_gap_mm(gap, force)
+            gap_read = (self.gap_calibration.gap_mm(t.reading(shaft)) if self.gap_calibration is not None else shaft)
             if detector.update(t_s, current):
                 reason = "current"
             elif gap_read <= stop.min_gap_mm or gap <= t.gap_closed_mm:

@@ -30,8 +30,9 @@ def calibrations(scene):
     return calibrate_twin_gripper(bench)
 
 
-def _bench(scene, calibrations, cube=None, noise=None, seed=1):
-    bench = build_sim_bench(cube if cube is not None else TableCube(ANSWERS), "G20", truth=GripperTruth.drawn(0),
+def _bench(scene, calibrations, cube=None, noise=None, seed=1, truth=None):
+    truth = truth or GripperTruth.drawn(0)  # the bench-like twin: its fingers bend by δ₀ = 1 mm at F_MAX
+    bench = build_sim_bench(cube if cube is not None else TableCube(ANSWERS), "G20", truth=truth,
                             noise=noise or TwinNoise.off(), seed=seed, gap_calibration=calibrations["gripper_gap"],
                             scene=scene)
     bench.calibrations = calibrations
@@ -60,18 +61,20 @@ def test_scene_ik_round_trips_and_collisions_see_the_jaws_in_the_cube(scene):
 
 
 # -- the probe on the twin -----------------------------------------------------------------
-def test_probe_reads_the_cube_depths_from_the_read_back_gap_and_tracked_pose(scene, calibrations, tmp_path):
-    bench = _bench(scene, calibrations)
+@pytest.mark.parametrize("offset_mm", [0.0, 1.0])
+def test_probe_reads_the_cube_depths_from_the_read_back_gap_and_tracked_pose(scene, calibrations, tmp_path, offset_mm):
+    bench = _bench(scene, calibrations, truth=GripperTruth.drawn(0).with_offset(offset_mm))
     run = _run(bench, tmp_path / "run.csv", reps=2)
     recs = run.run(["X:center", "Y:center", "Z:center"])
     assert len(recs) == 6
     df = load_measurements(tmp_path / "run.csv")
     med = df.groupby("location")["depth_mm"].median()
     # noise off: the twin's answers back through gap calibration, encoder counts, FK and tracking;
-    # the stop lands within the calibration's accuracy of F_MAX, which scales the depths
+    # the stop lands within the calibration's accuracy of F_MAX, which scales the depths; the
+    # fingers' bending makes the read-back gap short by 2·δ₀, so each jaw reads δ₀ deeper
     for g, (dp, dm) in ANSWERS.items():
-        assert med["+" + g] == pytest.approx(dp, rel=0.04, abs=0.03)
-        assert med["-" + g] == pytest.approx(dm, rel=0.04, abs=0.03)
+        assert med["+" + g] == pytest.approx(dp + offset_mm, rel=0.04, abs=0.03)
+        assert med["-" + g] == pytest.approx(dm + offset_mm, rel=0.04, abs=0.03)
     raw = [json.loads(line) for line in (tmp_path / "run.csv.raw.jsonl").read_text().splitlines()]
     assert len(raw) == 6 and {"joint_rad", "current_ma", "gap_mm", "joint_reading", "T_base_cube"} <= set(raw[0])
     assert all(r["stopped_by"] == "current" for r in raw)
@@ -86,7 +89,7 @@ def test_tracker_bias_moves_the_split_not_the_sum(scene, calibrations, tmp_path)
     _run(bench, tmp_path / "b.csv", reps=1).run(["X:center"])
     d = load_measurements(tmp_path / "b.csv").set_index("location")["depth_mm"]
     assert d["+X:center"] - d["-X:center"] == pytest.approx(2 * bias, abs=0.05)
-    assert d["+X:center"] + d["-X:center"] == pytest.approx(1.6, rel=0.04)
+    assert d["+X:center"] + d["-X:center"] == pytest.approx(1.6 + 2 * GripperTruth.drawn(0).offset_mm(), rel=0.04)
 
 
 def test_repetitions_scatter_like_the_papers(scene, calibrations, tmp_path):
@@ -159,7 +162,7 @@ def test_the_fem_cube_answers_through_the_twin(scene, calibrations, tmp_path):
     bench = _bench(scene, calibrations, cube=cube)
     _run(bench, tmp_path / "f.csv", reps=1).run(["X:center"])
     d = load_measurements(tmp_path / "f.csv").set_index("location")["depth_mm"]
-    assert d["+X:center"] == pytest.approx(answer.depth_plus_mm, rel=0.04)
+    assert d["+X:center"] == pytest.approx(answer.depth_plus_mm + bench.world.truth.offset_mm(), rel=0.04)
     assert bench.world.hold is None and answer.fields is not None  # opened after the reading
 
 
