@@ -40,7 +40,8 @@ from .interfaces import CalibrationError, DeviceMissing, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings
 from .probe_record import ProbeRecorder
 from .real_bench import open_real_arm_and_camera, open_real_bench, open_real_gripper
-from .twin import FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench, sim_caliper, sim_load_cell
+from .twin import (TWIN_E_MPA, TWIN_OFFSET_MM, FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench,
+                   sim_caliper, sim_load_cell)
 
 
 
@@ -86,6 +87,17 @@ def _noise(args) -> TwinNoise:
     return noise
 
 
+def _twin_model(args) -> tuple[float, float]:
+    """(E in MPa, δ₀ in mm) of the twin's hidden measurement model: --twin-young, --twin-offset."""
+    e = TWIN_E_MPA if args.twin_young is None else args.twin_young
+    d0 = TWIN_OFFSET_MM if args.twin_offset is None else args.twin_offset
+    if not (math.isfinite(e) and 0.02 <= e <= 5.0):
+        raise UsageError(f"--twin-young is the twin cube's modulus in MPa, between 0.02 and 5, got {e}")
+    if not (math.isfinite(d0) and 0.0 <= d0 <= 5.0):
+        raise UsageError(f"--twin-offset is δ₀ in mm per jaw, between 0 and 5, got {d0}")
+    return e, d0
+
+
 def _calibration_files(out_dir: str, gripper: str) -> dict:
     d = Path(out_dir)
     return {"gripper_gap": d / f"gripper_gap_{gripper}.json", "gripper_force": d / f"gripper_force_{gripper}.json"}
@@ -109,7 +121,8 @@ def _sim_bench_for_probe(args, gripper: str):
     if not (math.isfinite(args.mesh_scale) and 0.25 <= args.mesh_scale <= 8):
         raise UsageError(f"--mesh-scale must be between 0.25 and 8, got {args.mesh_scale}")
     fem = FemSimulator(settings=MeshSettings().scaled(args.mesh_scale), cache=args.cache_dir or True)
-    cube = FemCube(cavity, gripper, fem, with_fields=bool(args.record))
+    e_mpa, offset_mm = _twin_model(args)
+    cube = FemCube(cavity, gripper, fem, with_fields=bool(args.record), e_mpa=e_mpa)
     files = _calibration_files(args.calibrations, gripper)
     cals = {k: load_calibration(p, k, gripper=gripper, max_age_days=args.max_calibration_age) for k, p in files.items()}
     for kind, cal in cals.items():
@@ -117,8 +130,9 @@ def _sim_bench_for_probe(args, gripper: str):
             raise CalibrationError(f"{files[kind]} was made on {cal.source} gripper (twin seed "
                                    f"{cal.extra.get('twin_seed')}), not on this twin (seed {args.twin_seed}): "
                                    f"run `python -m labcore calibrate gripper --twin-seed {args.twin_seed}`")
-    bench = build_sim_bench(cube, gripper, truth=GripperTruth.drawn(args.twin_seed), noise=_noise(args),
-                            seed=args.seed, gap_calibration=cals["gripper_gap"])
+    truth = GripperTruth.drawn(args.twin_seed).with_offset(offset_mm, GRIPPERS[gripper].f_max_n)
+    bench = build_sim_bench(cube, gripper, truth=truth, noise=_noise(args), seed=args.seed,
+                            gap_calibration=cals["gripper_gap"])
     bench.calibrations = cals
     return bench, cube, cavity
 

@@ -49,6 +49,14 @@ def add_parser(sub) -> None:
                    help="twin: multiply the FEM cube's element sizes (default 1; 2 is coarse and fast, for trials)")
     p.add_argument("--cache-dir", help="FEM grasp cache folder (default $CAVITYLAB_CACHE or ~/.cache/cavitylab/grasps)")
     _add_twin_arguments(p)
+    g = p.add_argument_group("the twin's hidden measurement model (bench-like defaults, not tuned)")
+    # defaults None: hardware.twin's TWIN_E_MPA and TWIN_OFFSET_MM (not imported here, see run)
+    g.add_argument("--twin-young", type=float, default=None,
+                   help="the twin cube's modulus E in MPa (default 0.6; 0.25, the FEM's own, with --twin-offset 0 "
+                        "is the plain-FEM twin)")
+    g.add_argument("--twin-offset", type=float, default=None,
+                   help="δ₀: how much deeper each jaw reads at F_MAX because the fingers bend between the encoder "
+                        "and the jaw faces, mm (default 1.0)")
     p.set_defaults(func=run)
 
     c = sub.add_parser("calibrate", help="calibrate the gripper (gap, force), the hand-eye pose, the camera, "

@@ -196,7 +196,8 @@ def test_probe_with_the_cube_tracked_on_rendered_frames(scene, calibrations, tmp
     tracked.expect(bench.world.T_base_cube[:3, :3])
     ProbeRun(bench, tracked, bench.reorient_cube, "S", tmp_path / "i.csv", ProbeSettings(repetitions=1)).run(["Y:center"])
     d = load_measurements(tmp_path / "i.csv").set_index("location")["depth_mm"]
-    assert d["+Y:center"] == pytest.approx(1.0, abs=0.3) and d["-Y:center"] == pytest.approx(0.6, abs=0.3)
+    d0 = bench.world.truth.offset_mm()  # the fingers' bending: each jaw reads δ₀ deeper
+    assert d["+Y:center"] == pytest.approx(1.0 + d0, abs=0.3) and d["-Y:center"] == pytest.approx(0.6 + d0, abs=0.3)
     assert tracked.last.masked_faces  # the jaws' faces were left out of the fit
 
 
@@ -235,15 +236,18 @@ def test_calibrate_then_probe_then_estimate_from_the_command_line(tmp_path, monk
     assert main(["probe", "--sim", "none", "--twin-seed", "3", "--out", "x.csv", "--repetitions", "1"]) == 1
     assert "not on this twin (seed 3)" in capsys.readouterr().err
     assert main(["probe", "--sim", "none", "--locations", "X:center,Y:center,Z:center", "--repetitions", "2",
-                 "--out", "run.csv", "--sample", "M_full", "--record", "run.rrd", "--mesh-scale", "2"]) == 0
+                 "--out", "run.csv", "--sample", "M_full", "--record", "run.rrd", "--mesh-scale", "2", "--no-noise"]) == 0
     df = pd.read_csv("run.csv")
     assert len(df) == 12 and set(df["sample"]) == {"M_full"}
     schema = RrdReader("run.rrd").store().schema()
     assert {"rerun.archetypes.Mesh3D", "rerun.archetypes.Scalars", "rerun.archetypes.Transform3D",
             "rerun.archetypes.LineStrips3D"} <= set(schema.archetypes())
+    # noise off: the bench-like twin reads M_full as the paper's bench (1.30 mm, the built-in baseline)
     assert main(["estimate", "run.csv", "--out", "est.json"]) == 0
     assert json.loads((tmp_path / "est.json").read_text())["results"][0]["family"] == "none"
     assert main(["probe", "--sim", "none", "--locations", "Q:center", "--out", "run.csv"]) == 2
+    assert main(["probe", "--sim", "none", "--twin-young", "-1", "--out", "run.csv"]) == 2
+    assert "--twin-young" in capsys.readouterr().err
     # the real bench: same calibration files, no arm on the port -> a clear message, exit 1
     (tmp_path / "bench.toml").write_text('[arm]\nport = "/dev/ttyNO-SUCH-ARM"\n')
     capsys.readouterr()
