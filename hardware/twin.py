@@ -39,7 +39,8 @@ import numpy as np
 
 from labcore.geometry import HALF_SIDE, Cavity
 from labcore.locations import F_MAX, GROUPS, GRIPPERS, LocationGroup
-from sim.response import FORCE_LADDER_N, FemResponseSimulator
+from sim.baseline import Hypothesis, plan_baseline
+from sim.response import FORCE_LADDER_N, response_curves
 from sim.fem import ConvergenceError
 from sim.scene import BenchScene
 from sim.simulator import FemSimulator
@@ -189,8 +190,6 @@ class FemCube:
         self.simulator = simulator or FemSimulator()
         self.with_fields = with_fields
         self.e_mpa = float(e_mpa)
-        sim = self.simulator
-        self.curves = FemResponseSimulator(sim.settings, ladder=FORCE_LADDER_N, cache=sim.cache, workers=1)
         self._memo: dict[str, CubeAnswer] = {}
         self.solves = 0
 
@@ -212,17 +211,30 @@ class FemCube:
                 sim = FemSimulator(sim.settings, replace(sim.material, E=self.e_mpa), sim.solver, sim.cache)
             rec = self._direct(sim, group, f_max)
             return CubeAnswer(rec.depth_plus_mm, rec.depth_minus_mm, rec.fields, rec.extrapolated)
-        try:
-            d_plus, d_minus, flag = self.curves.depths(self.cavity, self.gripper, [group.name], f_max,
-                                                       self.e_mpa)[group.name]
-        except ValueError as exc:  # fewer than two rungs solved (sim.response)
-            raise ConvergenceError(f"{self.cavity} {group.name}: no response curve: {exc}") from exc
+        d_plus, d_minus, flag = self._curve_depths(group, f_max)
         fields = None
         if self.with_fields:
             fields = dict(self._direct(sim, group, f_max * e0 / self.e_mpa).fields or {})
             if "von_mises" in fields:
                 fields["von_mises"] = np.asarray(fields["von_mises"]) * (self.e_mpa / e0)
-        return CubeAnswer(d_plus, d_minus, fields or None, flag)
+        return CubeAnswer(d_plus, d_minus, fields or None, bool(flag))
+
+    def _curve_depths(self, group: LocationGroup, force_n: float):
+        """(depth₊, depth₋, extrapolated) at ``force_n`` for E off the grasp's response curve. The
+        grasp is mapped by the cube's symmetries onto the first equivalent one in ``GROUPS``
+        order, whatever order the probe asks in, so every caller shares one cached curve."""
+        plan = plan_baseline([Hypothesis("twin", self.cavity.family, self.cavity)], GROUPS)
+        entry = next(e for e in plan.entries if e.group == group.name)
+        cavity, solved = plan.solves[entry.solve]
+        sim = self.simulator
+        (curve,) = response_curves([(cavity, self.gripper, solved.name)], sim.settings, ladder=FORCE_LADDER_N,
+                                   cache=sim.cache, workers=1)
+        try:
+            d_plus, d_minus, flag = curve.depths_at(force_n, self.e_mpa)
+        except ValueError as exc:  # fewer than two rungs solved (sim.response)
+            raise ConvergenceError(f"{self.cavity} {group.name}: no response curve: {exc}; "
+                                   f"failed rungs {curve.failed}") from exc
+        return (float(d_minus), float(d_plus), flag) if entry.swapped else (float(d_plus), float(d_minus), flag)
 
 
 class TableCube:
