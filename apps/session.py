@@ -401,7 +401,8 @@ def _(calibration, estimation_model, live, override, probe_run, repetitions, run
     try:
         if estimation_model.value == "physics":
             estimation = wf.run_estimate_physics(session, mass_g, live, groups=override.value,
-                                                 sealed_air=sealed_air.value)
+                                                 sealed_air=sealed_air.value,
+                                                 twin_truth=hb.twin_measurement_model() if session.hidden else None)
         else:
             estimation = wf.run_estimate(session, mass_g, live, groups=override.value)
     except wf.WorkflowError as _exc:

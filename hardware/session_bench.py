@@ -39,6 +39,7 @@ from labcore import guided_session as wf
 from labcore import recording
 from labcore.geometry import Cavity, NoCavity  # NoCavity: the homogeneous cube the app calibrates on
 from labcore.locations import LOCATIONS_BY_NAME, parse_group
+from labcore.measurement_model import MeasurementModel
 
 TWIN_SEED = 0  # the twin gripper's hidden relations (GripperTruth.drawn); its calibration remembers it
 GATED = ("move_joints", "move_tool", "open", "close_until", "move_to_reading")
@@ -162,13 +163,21 @@ def hand_eye_residuals(path: Path) -> tuple[list[dict], dict]:
 
 
 # -- the benches ------------------------------------------------------------------------------
+def twin_measurement_model() -> MeasurementModel:
+    """The twin's hidden measurement model, as ``twin_bench`` builds it: its cube's modulus and
+    its fingers' bending δ₀ at F_MAX (``hardware.twin``'s bench-like defaults)."""
+    return MeasurementModel(e_mpa=twin.TWIN_E_MPA, offset_mm=twin.TWIN_OFFSET_MM)
+
+
 def twin_bench(session: wf.Session, simulator, cavity: Cavity, seed: int = 0):
     """(bench, track, reorient, table) of the twin around ``cavity`` (the FEM cube, cached),
     with the session's gripper calibrations (CalibrationError when there are none)."""
     cals = load_gripper_calibrations(session, twin=True)
-    cube = FemCube(cavity, session.gripper.name, simulator, with_fields=True)
-    bench = build_sim_bench(cube, session.gripper.name, truth=GripperTruth.drawn(TWIN_SEED), noise=TwinNoise(),
-                            seed=seed, gap_calibration=cals["gripper_gap"])
+    truth = twin_measurement_model()
+    cube = FemCube(cavity, session.gripper.name, simulator, with_fields=True, e_mpa=truth.e_mpa)
+    gripper = GripperTruth.drawn(TWIN_SEED).with_offset(truth.offset_mm, session.gripper.f_max_n)
+    bench = build_sim_bench(cube, session.gripper.name, truth=gripper, noise=TwinNoise(), seed=seed,
+                            gap_calibration=cals["gripper_gap"])
     bench.calibrations = cals
     lay = bench.world.scene.layout
     table = ([*lay.table_center_xy_m, lay.table_z_m - lay.table_size_m[2] / 2], [v / 2 for v in lay.table_size_m])

@@ -24,7 +24,7 @@ import datetime as dt
 import json
 import random
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
@@ -306,21 +306,27 @@ class ModelChoice:
     why: str
 
 
-def measurement_model_for(session: Session, sealed_air: bool = False) -> ModelChoice:
-    """The measurement model that matches the session's bench. The simulated twin's cube answers
-    with the plain FEM (the engine's material, no offset δ₀), so the twin gets exactly that; the
-    shipped calibration (fitted on the paper's real bench) would add its δ₀ ≈ 1 mm to every depth
-    and misread the twin. The real bench gets the session's ``calibration/measurement_model.json``
-    when there is one, otherwise the calibration shipped with the package."""
+def measurement_model_for(session: Session, sealed_air: bool = False,
+                          twin_truth: MeasurementModel | None = None) -> ModelChoice:
+    """The measurement model that matches the session's bench. On the simulated twin it is the
+    twin's hidden truth ``twin_truth`` (its cube's E, its fingers' δ₀; the front end that built
+    the twin gives it), labelled as such: the session's calibration step squeezes M_full alone,
+    one depth, which cannot separate E from δ₀, so nothing on the twin calibrates it. The real
+    bench gets the session's ``calibration/measurement_model.json`` when there is one,
+    otherwise the calibration shipped with the package."""
     g = session.gripper.name
     if session.hidden is not None:
-        model = MeasurementModel(e_mpa=Material().E, offset_mm=0.0)  # not fitted: calibrated=False
-        why = (f"the simulated twin's cube answers with the plain FEM (E = {model.e_mpa:g} MPa, no offset δ₀), "
-               f"so the model is the twin's own; the shipped calibration ({BUILTIN_CALIBRATION}) describes the "
-               "real bench and would misread it")
+        if twin_truth is None:
+            raise WorkflowError("the physics model on the twin needs the twin's measurement model (its hidden E "
+                                "and δ₀; hardware.session_bench.twin_measurement_model)")
+        model = replace(twin_truth, calibrated=False)  # not fitted
+        why = (f"the twin's hidden truth, not a calibration: its cube's E = {model.e_mpa:g} MPa and its fingers' "
+               f"δ₀ = {model.offset_mm:g} mm; the session's calibration squeezes M_full alone, one depth, which "
+               "cannot separate E from δ₀ (`calibrate model` on M_full and M_sphere runs can: bench/probe_twin.py)")
         if sealed_air:
             why += "; the surrogate has no sealed-air variant, so the air the twin seals in is not modelled"
-        return ModelChoice(Calibration({g: model}, source="the twin's FEM material"), "nominal (the twin's FEM)", why)
+        return ModelChoice(Calibration({g: model}, source="the twin's hidden truth"), "the twin's truth (not calibrated)",
+                           why)
     own = session.path(MODEL_CALIBRATION)
     if own.exists():
         try:
@@ -365,11 +371,11 @@ def _hidden_readings(session: Session, groups=None) -> pd.DataFrame:
 
 
 def run_estimate_physics(session: Session, mass_g: float | None, rec=None, groups=None,
-                         sealed_air: bool = False) -> PhysicsSessionEstimate:
+                         sealed_air: bool = False, twin_truth: MeasurementModel | None = None) -> PhysicsSessionEstimate:
     """Stage 2 by the physics model on the log's medians (the weighed mass, when given, is one
     more residual, as ``--with-mass``); ``estimate.json`` holds its record (family probabilities,
     95 % intervals, the measurement model and where it came from)."""
-    choice = measurement_model_for(session, sealed_air)
+    choice = measurement_model_for(session, sealed_air, twin_truth)
     obs = observations(session, groups)
     info = {SAMPLE: SampleInfo(SAMPLE, mass_g, session.hidden)}
     try:

@@ -169,7 +169,7 @@ def test_review_app_shows_the_session(session_run):
 
 def test_physics_estimation_on_the_twin(session_run):
     """The session resumed from its folder, the estimation redone with the physics model: the
-    twin's own measurement model (E of the FEM, no δ₀), probabilities that sum to 1, intervals
+    twin's hidden measurement model (its E and δ₀, labelled as truth), probabilities that sum to 1, intervals
     around the estimate. Runs after the review test: it rewrites estimate.json."""
     from apps.session import app
 
@@ -182,7 +182,9 @@ def test_physics_estimation_on_the_twin(session_run):
     est = pdefs["estimation"]
     assert isinstance(est, wf.PhysicsSessionEstimate)
     model = est.choice.calibration.model_for("G20")
-    assert model.e_mpa == pytest.approx(0.25) and model.offset_mm == 0.0 and "twin" in est.choice.why
+    truth = hb.twin_measurement_model()
+    assert (model.e_mpa, model.offset_mm) == (truth.e_mpa, truth.offset_mm) == (0.6, 1.0)
+    assert "truth, not a calibration" in est.choice.why
     probabilities = wf.physics_family_table(est)["probability"]
     assert probabilities.sum() == pytest.approx(1.0) and (probabilities >= 0).all()
     intervals = wf.physics_intervals(est)
@@ -191,7 +193,7 @@ def test_physics_estimation_on_the_twin(session_run):
     assert (intervals["estimate (mm)"] <= intervals["95 % high (mm)"]).all()
     assert (intervals["95 % high (mm)"] > intervals["95 % low (mm)"]).all()
     saved = json.loads(session.path("estimate.json").read_text())
-    assert saved["model"] == "physics" and saved["measurement_model"]["offset_mm"] == 0.0
+    assert saved["model"] == "physics" and saved["measurement_model"]["offset_mm"] == truth.offset_mm
     assert saved["family"] == est.best.family and sum(saved["family_probabilities"].values()) == pytest.approx(1.0)
     # the real bench: the shipped calibration unless the session has its own
     real = wf.Session(session.folder, session.gripper, None, {})
