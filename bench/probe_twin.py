@@ -10,8 +10,10 @@ bend by a hidden δ₀ per jaw at F_MAX (defaults 0.6 MPa and 1.0 mm). Per noise
 2. fit the measurement model on the twin's M_full and M_sphere runs only
    (``labcore.model_calibration.calibrate``, what ``calibrate model --on M_full,M_sphere
    --no-air`` runs; the twin's cube seals no air), and print it beside the hidden truth;
-3. estimate all five: the influence model with the masses and without, and the physics model
-   (``estimate --model physics``) on depths alone through that calibration.
+3. estimate all five: the influence model with the masses (against the built-in baseline, as
+   ``estimate`` does by default, and against the twin's own M_full, the paper's protocol) and
+   without, and the physics model (``estimate --model physics``) on depths alone through that
+   calibration (M_full and M_sphere are in its calibration set; the other three are held out).
 
 Per cube: the family, the dimensions, the mean dimension error against the truth (the mean
 over the cube's dimensions of |estimate − truth| / truth, as ``bench/physics_estimate.py``),
@@ -53,6 +55,12 @@ from sim.simulator import FemSimulator
 CUBES = tuple(REFERENCE_CUBES)
 GROUPS = ("X:center", "Y:center", "Z:center")
 CALIBRATION_SAMPLES = ["M_full", "M_sphere"]
+#: (label, masses, baseline sample) of the influence model's runs: as ``estimate`` runs by default
+#: (the built-in baseline: the paper's bench's M_full, 1.30 mm), and as the paper's protocol (the
+#: bench's own M_full is the baseline, so M_full itself is not estimated)
+INFLUENCE_RUNS = (("influence, with masses", True, None),
+                  ("influence, with masses, the twin's M_full as baseline", True, "M_full"),
+                  ("influence, depths only, the twin's M_full as baseline", False, "M_full"))
 
 
 def gripper_calibrations(scene, twin_seed: int):
@@ -124,10 +132,10 @@ def _err(est, truth) -> str:
 def estimates(df, samples, cal) -> dict[str, dict[str, bool]]:
     """Print every estimate; returns {estimator: {cube: family right}}."""
     right: dict[str, dict[str, bool]] = {}
-    for label, use_mass in (("influence, with masses", True), ("influence, depths only", False)):
+    for label, use_mass, baseline in INFLUENCE_RUNS:
         print(f"  {label}:")
         right[label] = {}
-        for e in estimate_samples(df, samples, EstimationSettings(use_mass=use_mass)):
+        for e in estimate_samples(df, samples, EstimationSettings(use_mass=use_mass), baseline):
             truth = REFERENCE_CUBES[e.sample].cavity
             best = e.result.best
             right[label][e.sample] = best.family == truth.family
@@ -179,12 +187,13 @@ def main(argv=None) -> int:
                         workers=1)
         e, d0 = print_model(cal, args.twin_young, args.twin_offset, float(forces.mean()))
         right = estimates(df, samples, cal)
-        summary.append((seed, e, d0, {k: sum(v.values()) for k, v in right.items()}))
-    print(f"\n=== summary over noise seeds (families right of {len(CUBES)}; calibrated E, δ₀; "
+        summary.append((seed, e, d0, {k: (sum(v.values()), len(v)) for k, v in right.items()}))
+    print(f"\n=== summary over noise seeds (families right; calibrated E, δ₀; "
           f"twin {args.twin_young:g} MPa, {args.twin_offset:g} mm) ===")
     for seed, e, d0, counts in summary:
-        print(f"  seed {seed}: " + "; ".join(f"{k} {v}/{len(CUBES)}" for k, v in counts.items()) +
-              f"; E {e:.3f} MPa, δ₀ {d0:.3f} mm")
+        print(f"  seed {seed}: E {e:.3f} MPa, δ₀ {d0:.3f} mm")
+        for k, (n_right, n) in counts.items():
+            print(f"    {k}: {n_right}/{n}")
     g = stats["grasp_s"]
     print(f"time per simulated grasp beyond the FEM (wall, {len(g)} grasps): mean {statistics.mean(g):.3f} s, "
           f"max {max(g):.3f} s; FEM answers {stats['fem_s']:.1f} s (cache)")
