@@ -89,3 +89,26 @@ def test_calibrate_model_on_the_twin_recovers_its_hidden_e_and_offset(scene, cal
     assert fit["estimate"]["offset_mm"] == pytest.approx(TWIN_OFFSET_MM, abs=0.15)
     # the plain FEM (no δ₀) cannot read this bench: it needs a much softer E and fits worse
     assert cal.fits["G20"]["plain"]["rms_rel"] > 3 * fit["rms_rel"]
+
+
+def test_with_sealed_air_the_twin_solves_at_its_own_e(fem):
+    """Air (p0 absolute) breaks F ∝ E: the sealed-air twin's grasp is solved at E itself."""
+    from sim.fem import Material
+
+    air = FemSimulator(settings=COARSE, material=Material(sealed_air=True), cache=fem.cache)
+    answer = FemCube(REFERENCE_CUBES["M_sphere"].cavity, "G20", air).answer(parse_group("X:center"))
+    at_e = FemSimulator(settings=COARSE, material=Material(E=TWIN_E_MPA, sealed_air=True), cache=fem.cache)
+    rec = at_e.grasp(REFERENCE_CUBES["M_sphere"].cavity, "G20", "X:center", "force", 7.5)
+    assert rec.cached and answer.depth_plus_mm == rec.depth_plus_mm
+
+
+def test_the_probe_help_states_the_twin_defaults(capsys):
+    import re
+
+    from labcore.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["probe", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert re.search(rf"--twin-young .*default {TWIN_E_MPA:g};", out)
+    assert re.search(rf"--twin-offset .*default {TWIN_OFFSET_MM:.1f}\)", out)
