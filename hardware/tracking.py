@@ -48,6 +48,76 @@ class JawBox:
 
 
 @dataclass(frozen=True)
+class ArmMask:
+    """The arm in the camera frame, already inflated by the mask's margin: oriented boxes,
+    cylinders (along their own z) and spheres, and the jaw boxes (not inflated) whose touched
+    cube faces are left out of the fit. ``hardware.arm_geometry`` builds it from the URDF and
+    the arm's joints; ``from_jaws`` from jaw boxes alone."""
+
+    box_R: np.ndarray  # (nb, 3, 3) columns: the box's axes in the camera frame
+    box_t: np.ndarray  # (nb, 3)
+    box_half_m: np.ndarray  # (nb, 3)
+    cyl_R: np.ndarray  # (nc, 3, 3)
+    cyl_t: np.ndarray  # (nc, 3)
+    cyl_radius_m: np.ndarray  # (nc,)
+    cyl_half_length_m: np.ndarray  # (nc,)
+    sphere_t: np.ndarray  # (ns, 3)
+    sphere_radius_m: np.ndarray  # (ns,)
+    jaws: tuple[JawBox, ...] = ()
+
+    @classmethod
+    def from_shapes(cls, shapes, margin_m: float, jaws: Sequence[JawBox] = ()) -> "ArmMask":
+        """From ``(kind, size, T_cam_shape)`` triples (URDF sizes: box full extents, cylinder
+        (radius, length), sphere (radius,)), each inflated by ``margin_m``."""
+        by = {"box": [], "cylinder": [], "sphere": []}
+        for kind, size, T in shapes:
+            if kind not in by:
+                raise ValueError(f"arm mask: unknown shape kind {kind!r}")
+            by[kind].append((np.asarray(size, float), np.asarray(T, float)))
+        box, cyl, sph = by["box"], by["cylinder"], by["sphere"]
+        return cls(_rotations(box), _origins(box), np.array([s / 2 + margin_m for s, _ in box]).reshape(-1, 3),
+                   _rotations(cyl), _origins(cyl), np.array([s[0] + margin_m for s, _ in cyl]),
+                   np.array([s[1] / 2 + margin_m for s, _ in cyl]),
+                   _origins(sph), np.array([s[0] + margin_m for s, _ in sph]), tuple(jaws))
+
+    @classmethod
+    def from_jaws(cls, jaws: Sequence[JawBox], margin_m: float) -> "ArmMask":
+        """The jaws alone (no arm model): each jaw box inflated by ``margin_m``."""
+        return cls.from_shapes([("box", 2 * np.asarray(j.half_extents_m), j.T_cam_jaw) for j in jaws],
+                               margin_m, jaws)
+
+    def on_arm(self, points: np.ndarray) -> np.ndarray:
+        """True for the points inside any (inflated) shape. Shapes whose bounding sphere misses
+        the points' bounding sphere are skipped, so only the links near the cube cost time."""
+        hit = np.zeros(len(points), bool)
+        if len(points) == 0:
+            return hit
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        centre, reach = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
+        near = np.linalg.norm(self.box_t - centre, axis=1) < reach + np.linalg.norm(self.box_half_m, axis=1)
+        if near.any():
+            local = np.einsum("bpi,bij->bpj", points[None, :, :] - self.box_t[near, None, :], self.box_R[near])
+            hit |= np.any(np.all(np.abs(local) < self.box_half_m[near, None, :], axis=2), axis=0)
+        near = np.linalg.norm(self.cyl_t - centre, axis=1) < reach + np.hypot(self.cyl_radius_m, self.cyl_half_length_m)
+        if near.any():
+            local = np.einsum("bpi,bij->bpj", points[None, :, :] - self.cyl_t[near, None, :], self.cyl_R[near])
+            radial2 = local[..., 0] ** 2 + local[..., 1] ** 2
+            hit |= np.any((radial2 < self.cyl_radius_m[near, None] ** 2)
+                          & (np.abs(local[..., 2]) < self.cyl_half_length_m[near, None]), axis=0)
+        for c, r in zip(self.sphere_t, self.sphere_radius_m):
+            hit |= np.einsum("pi,pi->p", points - c, points - c) < r * r
+        return hit
+
+
+def _rotations(items) -> np.ndarray:
+    return np.array([T[:3, :3] for _, T in items]).reshape(-1, 3, 3)
+
+
+def _origins(items) -> np.ndarray:
+    return np.array([T[:3, 3] for _, T in items]).reshape(-1, 3)
+
+
+@dataclass(frozen=True)
 class Plane:
     """n · p + d = 0 in the camera frame, n pointing to the camera's side (up from the table)."""
 
@@ -66,6 +136,7 @@ class CubePose:
     n_points: int
     plane: Plane
     masked_faces: tuple[str, ...]  # faces left out because a jaw touches them, e.g. ("+x", "-x")
+    faces_fitted: tuple[str, ...] = ()  # faces with enough points in the fit, e.g. ("+y", "+z")
 
 
 # -- geometry helpers ----------------------------------------------------------------------
@@ -182,12 +253,13 @@ class CubeTracker:
 
     def __init__(self, side_m: float = CUBE_SIDE_M, *, stride: int = 2, max_points: int = 3000,
                  min_height_m: float = 0.004, f_scale_m: float = 0.0015, jaw_margin_m: float = 0.004,
-                 reference_R_cam_cube: np.ndarray | None = None, seed: int = 0):
+                 min_face_points: int = 30, reference_R_cam_cube: np.ndarray | None = None, seed: int = 0):
         if side_m <= 0 or stride < 1 or max_points < 50:
             raise ValueError(f"bad tracker settings: side {side_m} m, stride {stride}, max_points {max_points}")
         self.half_m = side_m / 2
         self.stride, self.max_points = stride, max_points
         self.min_height_m, self.f_scale_m, self.jaw_margin_m = min_height_m, f_scale_m, jaw_margin_m
+        self.min_face_points = min_face_points
         self.reference_R = reference_R_cam_cube
         self.rng = np.random.default_rng(seed)
         self.previous: CubePose | None = None
@@ -195,13 +267,16 @@ class CubeTracker:
     def reset(self) -> None:
         self.previous = None
 
-    def track(self, frame: RGBDFrame, jaws: Sequence[JawBox] = ()) -> CubePose:
+    def track(self, frame: RGBDFrame, jaws: Sequence[JawBox] = (), arm: ArmMask | None = None) -> CubePose:
+        """The cube's pose in this frame. ``arm``: the arm (links, gripper, jaws) in the camera
+        frame, whose points are left out; or only ``jaws``, masked with ``jaw_margin_m``."""
+        if arm is None:
+            arm = ArmMask.from_jaws(jaws, self.jaw_margin_m)
         if self.previous is None:
-            plane, cube_pts, T0 = self._initialise(frame)
+            plane, cube_pts, T0 = self._initialise(frame, arm)
         else:
-            plane, cube_pts, T0 = self._follow(frame)
-        cube_pts = _outside_jaws(cube_pts, jaws, self.jaw_margin_m)
-        cube_pts, masked = self._drop_touched_faces(cube_pts, T0, jaws)
+            plane, cube_pts, T0 = self._follow(frame, arm)
+        cube_pts, masked = self._drop_touched_faces(cube_pts, T0, arm.jaws)
         if len(cube_pts) < 30:
             raise TrackingLost(f"only {len(cube_pts)} cube points above the table")
         if len(cube_pts) > self.max_points:
@@ -214,15 +289,18 @@ class CubeTracker:
         height = plane.height(points)
         return (height > self.min_height_m) & (height < 4 * self.half_m)
 
-    def _initialise(self, frame: RGBDFrame):
-        """Whole image on the stride grid: RANSAC table, largest blob above it, minAreaRect."""
+    def _initialise(self, frame: RGBDFrame, arm: ArmMask):
+        """Whole image on the stride grid: RANSAC table, largest blob above it (the arm's points
+        left out: a hand near the cube would merge with it), minAreaRect."""
         points, grid_index = deproject(frame, self.stride)
         plane = fit_plane_ransac(points, self.rng)[0]
         above = self._above(points, plane)
+        candidates = np.flatnonzero(above)
+        above[candidates[arm.on_arm(points[candidates])]] = False
         cube_pts = points[self._largest_blob(frame, grid_index, above)]
         return plane, cube_pts, self._initial_pose(cube_pts, plane)
 
-    def _follow(self, frame: RGBDFrame):
+    def _follow(self, frame: RGBDFrame, arm: ArmMask):
         """From the previous pose: the table refitted on a random pixel sample (it is static),
         the cube's points at full resolution in the image box around its previous pose."""
         T0 = self.previous.T_cam_cube
@@ -235,8 +313,8 @@ class CubeTracker:
         rows, cols = _image_box(T0, self.half_m + 0.01, frame.intrinsics)
         pts = _points(frame.depth_m[rows, cols].ravel(), x[rows, cols].ravel(), y[rows, cols].ravel())
         pts = pts[self._above(pts, plane)]
-        near = box_sdf(_box_frame(pts, T0), self.half_m)[0] < 0.012
-        return plane, pts[near], T0
+        pts = pts[box_sdf(_box_frame(pts, T0), self.half_m)[0] < 0.012]
+        return plane, pts[~arm.on_arm(pts)], T0
 
     def _largest_blob(self, frame: RGBDFrame, grid_index: np.ndarray, above: np.ndarray) -> np.ndarray:
         """Indices (into the points) of the largest image-connected region above the table."""
@@ -281,29 +359,30 @@ class CubeTracker:
         x /= np.linalg.norm(x)
         return np.stack([x, np.cross(n, x), n], axis=1)
 
+    def touched_faces(self, T_cam_cube: np.ndarray, jaws: Sequence[JawBox]) -> tuple[str, ...]:
+        """The faces of the cube at ``T_cam_cube`` that a jaw presses on (its centre within its
+        half thickness plus ``jaw_margin_m`` of the surface), e.g. ("+x", "-x")."""
+        faces = []
+        for jaw in jaws:
+            c = _box_frame(jaw.T_cam_jaw[None, :3, 3], T_cam_cube)
+            if box_sdf(c, self.half_m)[0][0] > min(jaw.half_extents_m) + self.jaw_margin_m:
+                continue  # a finger or a jaw clear of the cube
+            axis = int(np.argmax(np.abs(c[0])))
+            faces.append(("+" if c[0, axis] > 0 else "-") + "xyz"[axis])
+        return tuple(dict.fromkeys(faces))  # a jaw's pad and stem touch the same face
+
     def _drop_touched_faces(self, pts: np.ndarray, T0: np.ndarray, jaws: Sequence[JawBox]):
         """Leave out the points of the faces a jaw presses on (nearest face, at the pose T0).
         Points within ``EDGE_BAND_M`` of a face's edge stay: they belong to the free faces as
         much as to the touched one, and along the squeeze only those edges locate the cube."""
-        if not jaws:
+        touched = self.touched_faces(T0, jaws)
+        if not touched:
             return pts, ()
         local = _box_frame(pts, T0)
         q = np.sort(np.abs(local) - self.half_m, axis=1)
         interior = q[:, 1] < -EDGE_BAND_M  # the second-nearest face is not within the band
-        face_axis = np.argmax(np.abs(local), axis=1)
-        face_sign = np.where(interior, np.sign(local[np.arange(len(local)), face_axis]), 0.0)
-        keep = np.ones(len(pts), bool)
-        masked = []
-        for jaw in jaws:
-            c = _box_frame(jaw.T_cam_jaw[None, :3, 3], T0)
-            if box_sdf(c, self.half_m)[0][0] > min(jaw.half_extents_m) + self.jaw_margin_m:
-                continue  # a finger or a jaw clear of the cube: masked above, touches no face
-            c = c[0]
-            axis = int(np.argmax(np.abs(c)))
-            sign = float(np.sign(c[axis]))
-            keep &= ~((face_axis == axis) & (face_sign == sign))
-            masked.append(("+" if sign > 0 else "-") + "xyz"[axis])
-        return pts[keep], tuple(masked)
+        labels = np.where(interior, _face_labels(local), "")
+        return pts[~np.isin(labels, touched)], touched
 
     def _refine(self, pts: np.ndarray, T0: np.ndarray, plane: Plane, masked) -> CubePose:
         """Robust least squares over a pose increment (rotation vector, translation) applied in
@@ -339,7 +418,21 @@ class CubeTracker:
         if inliers.mean() < 0.5:
             raise TrackingLost(f"the box explains only {inliers.mean():.0%} of the points above the table")
         rms = float(np.sqrt(np.mean(r[inliers] ** 2)))
-        return CubePose(T, rms, float(inliers.mean()), len(pts), plane, tuple(masked))
+        fitted = self._faces_seen(_box_frame(pts[inliers], T))
+        return CubePose(T, rms, float(inliers.mean()), len(pts), plane, tuple(masked), fitted)
+
+    def _faces_seen(self, local: np.ndarray) -> tuple[str, ...]:
+        """The faces with at least ``min_face_points`` fitted points. Faces along two axes at
+        least must be seen: one face alone fixes only its own plane (a translation and two
+        tilts); where it lies in that plane would come from its outline alone, i.e. from the
+        pixels at the arm's and the cube's silhouettes, which are the least trustworthy."""
+        labels, counts = np.unique(_face_labels(local), return_counts=True)
+        seen = tuple(str(f) for f, n in zip(labels, counts) if n >= self.min_face_points)
+        if len({f[1] for f in seen}) < 2:
+            detail = ", ".join(f"{f} {n}" for f, n in zip(labels, counts)) or "none"
+            raise TrackingLost(f"too little of the cube is visible to fit: faces along fewer than two axes have "
+                               f"{self.min_face_points} points each (points per face: {detail})")
+        return seen
 
 
 def _points(z: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -366,9 +459,8 @@ def _box_frame(points: np.ndarray, T: np.ndarray) -> np.ndarray:
     return (points - T[:3, 3]) @ T[:3, :3]
 
 
-def _outside_jaws(points: np.ndarray, jaws: Sequence[JawBox], margin_m: float) -> np.ndarray:
-    keep = np.ones(len(points), bool)
-    for jaw in jaws:
-        local = np.abs(_box_frame(points, jaw.T_cam_jaw))
-        keep &= ~np.all(local < np.asarray(jaw.half_extents_m) + margin_m, axis=1)
-    return points[keep]
+def _face_labels(local: np.ndarray) -> np.ndarray:
+    """The nearest face ("+x", "-y", …) of each cube-frame point (largest coordinate)."""
+    axis = np.argmax(np.abs(local), axis=1)
+    positive = local[np.arange(len(local)), axis] > 0
+    return np.char.add(np.where(positive, "+", "-"), np.array(list("xyz"))[axis])

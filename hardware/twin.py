@@ -36,6 +36,7 @@ from sim.scene import BenchScene
 from sim.simulator import FemSimulator
 
 from . import render, safety
+from .arm_geometry import ArmGeometry
 from .probe import quarter_turn
 from .gripper_calibration import FORCE_CURRENTS_MA, GAP_POSITIONS, calibrate_force, calibrate_gap
 from .interfaces import (ArmLimits, Bench, GripperReading, HardwareError, Intrinsics, LimitError, MoveTimeout, RGBDFrame,
@@ -538,17 +539,19 @@ class SimCamera:
         self.noise = noise
         self.use_sapien = world.scene.render_ok if use_sapien is None else use_sapien
         self.T_base_cam = world.scene.T_base_cam
+        self.arm_geometry = ArmGeometry(world.gripper_name)
 
     def objects(self) -> list:
+        """The ray-caster's scene: the table, the whole arm (our URDF's link shapes, as SAPIEN
+        draws them, placed by SAPIEN's Pinocchio link poses), the cube, what the jaws carry."""
         w = self.world
-        side = GRIPPERS[w.gripper_name].jaw_mm / 1000.0
         T_table = np.eye(4)
         T_table[:2, 3] = w.scene.layout.table_center_xy_m
         T_table[2, 3] = w.scene.layout.table_z_m
         tab = render.table()
         tab.T_world_obj = T_table @ tab.T_world_obj
         T_tool = w.tool_pose()
-        objects = [tab, *render.jaw_pair(T_tool, w.gap_mm / 1000.0, face_m=side)]
+        objects = [tab, *self.arm_geometry.scene_objects(w.scene.link_poses(w.q, w.gap_mm / 1000.0))]
         if w.cube_present:
             objects.append(render.cube(w.T_base_cube, CUBE_SIDE_MM / 1000.0))
         for carried in w.carried:
