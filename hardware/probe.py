@@ -226,6 +226,9 @@ class ProbeRun:
                   "force_n_est": self._force_estimate(held.current_ma),
                   "depth_plus_mm": d_plus,
                   "depth_minus_mm": d_minus}
+        tracking = getattr(self.track_cube, "signals", None)  # how the image tracker got the pose, if it says
+        if tracking:
+            record["tracking"] = dict(tracking)
         if self.recorder is not None:
             self.recorder.grasp(record, self.bench)
         self._note("open", group, repetition)

@@ -178,23 +178,30 @@ def test_the_twin_camera_sees_the_cube_where_it_is(scene):
     assert frame.depth_m.shape == (120, 212) and frame.color_bgr.dtype == np.uint8
 
 
-def test_probe_with_the_cube_tracked_on_rendered_frames(scene, calibrations, tmp_path):
-    """The bench's tracking path (hardware.cube_pose: tracker on RGB-D, jaws masked by FK) on
-    the twin's rendered frames, at half the D435's resolution to keep the test short."""
+@pytest.mark.parametrize("renderer", ["sapien", "ray-cast"])
+def test_probe_with_the_cube_tracked_on_rendered_frames(scene, calibrations, tmp_path, renderer):
+    """The bench's tracking path (hardware.cube_pose: tracker on RGB-D, the whole arm masked by
+    FK and the hand-eye pose) on the twin's rendered frames, at half the D435's resolution to
+    keep the test short: through SAPIEN when a Vulkan device exists, and through the ray-caster
+    (which draws the same URDF links) everywhere."""
     from hardware.cube_pose import TrackedCube
     from hardware.render import d435_color_intrinsics
     from hardware.twin import SimCamera
+    from sim.scene import render_device_status
 
+    if renderer == "sapien" and not scene.render_ok:
+        pytest.skip(render_device_status()[1])
     bench = _bench(scene, calibrations)
-    # the ray-cast frames (jaws, table, cube): with a Vulkan device SimCamera would render the
-    # whole arm through SAPIEN, whose wrist hides most of the cube mid-squeeze (tracker not ready for it)
-    camera = SimCamera(bench.world, d435_color_intrinsics(424, 240), use_sapien=False)
+    camera = SimCamera(bench.world, d435_color_intrinsics(424, 240), use_sapien=renderer == "sapien")
     tracked = TrackedCube(camera, bench.arm, bench.gripper, bench.T_base_cam, 20.0)
     tracked.expect(bench.world.T_base_cube[:3, :3])
     ProbeRun(bench, tracked, bench.reorient_cube, "S", tmp_path / "i.csv", ProbeSettings(repetitions=1)).run(["Y:center"])
     d = load_measurements(tmp_path / "i.csv").set_index("location")["depth_mm"]
     assert d["+Y:center"] == pytest.approx(1.0, abs=0.3) and d["-Y:center"] == pytest.approx(0.6, abs=0.3)
-    assert tracked.last.masked_faces  # the jaws' faces were left out of the fit
+    raw = json.loads((tmp_path / "i.csv.raw.jsonl").read_text().splitlines()[0])
+    assert raw["tracking"]["pose"] == "fitted"  # mid-squeeze, not the last free pose held
+    assert sorted(raw["tracking"]["faces_masked"]) == ["+y", "-y"]  # the jaws' faces were left out of the fit
+    assert np.linalg.norm(np.subtract(raw["T_base_cube"], bench.world.T_base_cube)[:3, 3]) < 1.5e-3
 
 
 def test_hand_eye_on_the_twin_recovers_the_camera(scene, tmp_path):
