@@ -137,6 +137,7 @@ class CubePose:
     plane: Plane
     masked_faces: tuple[str, ...]  # faces left out because a jaw touches them, e.g. ("+x", "-x")
     faces_fitted: tuple[str, ...] = ()  # faces with enough points in the fit, e.g. ("+y", "+z")
+    fit: str = "free"  # "free": all six degrees of freedom; "on_table": standing on the table plane (3)
 
 
 # -- geometry helpers ----------------------------------------------------------------------
@@ -413,26 +414,76 @@ class CubeTracker:
         dT[:3, 3] = sol.x[3:]
         T = T0 @ dT
         T[:3, :3] = closest_symmetric(T[:3, :3], T0[:3, :3])
-        r = np.abs(sol.fun)
+        inliers, rms = self._inliers(sol.fun)
+        fitted = self._faces_fitted(_box_frame(pts[inliers], T), masked)
+        if len({f[1] for f in fitted}) < 2:
+            return self._refine_on_table(pts, T0, plane, masked)
+        return CubePose(T, rms, float(inliers.mean()), len(pts), plane, tuple(masked), fitted, "free")
+
+    def _refine_on_table(self, pts: np.ndarray, T0: np.ndarray, plane: Plane, masked) -> CubePose:
+        """The fit with the cube standing on the table (its face nearest the table on the plane):
+        only its turn about the table normal and its place on the table are fitted. For when the
+        visible faces span fewer than two axes: one face alone fixes only its own plane, and the
+        height and tilt the free fit would then take from the face's outline (the pixels at the
+        arm's and the cube's silhouettes) come here from the table's thousands of points. The
+        cube rests on the table while it is probed (the jaws close horizontally, above it)."""
+        T_seat = _seated(T0, plane, self.half_m)
+        n = plane.normal
+        up = int(np.argmax(np.abs(T_seat[:3, :3].T @ n)))
+        e1 = T_seat[:3, (up + 1) % 3]
+        e2 = np.cross(n, e1)
+
+        def pose(x) -> np.ndarray:
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_rotvec(x[0] * n).as_matrix() @ T_seat[:3, :3]
+            T[:3, 3] = T_seat[:3, 3] + x[1] * e1 + x[2] * e2
+            return T
+
+        def residuals(x):
+            return box_distance(_box_frame(pts, pose(x)), self.half_m)
+
+        sol = least_squares(residuals, np.zeros(3), loss="soft_l1", f_scale=self.f_scale_m,
+                            x_scale=np.array([0.05, 0.003, 0.003]), xtol=1e-8, ftol=1e-8, max_nfev=60)
+        if not sol.success and sol.status <= 0:
+            raise TrackingLost(f"the cube fit on the table did not converge: {sol.message}")
+        T = pose(sol.x)
+        inliers, rms = self._inliers(sol.fun)
+        local = _box_frame(pts[inliers], T)
+        fitted = self._faces_fitted(local, masked)
+        if not any(f[1] != "xyz"[up] for f in fitted):
+            labels, counts = np.unique(_face_labels(local), return_counts=True)
+            detail = ", ".join(f"{f} {c}" for f, c in zip(labels, counts)) or "none"
+            raise TrackingLost(f"too little of the cube is visible to fit: no free side face has {self.min_face_points} "
+                               f"points, even with the cube standing on the table (points per face: {detail}; "
+                               f"pressed by the jaws: {', '.join(masked) or 'none'})")
+        return CubePose(T, rms, float(inliers.mean()), len(pts), plane, tuple(masked), fitted, "on_table")
+
+    def _inliers(self, residuals: np.ndarray) -> tuple[np.ndarray, float]:
+        """The points the fitted box explains (within 3 f_scale) and their RMS distance."""
+        r = np.abs(residuals)
         inliers = r < 3 * self.f_scale_m
         if inliers.mean() < 0.5:
             raise TrackingLost(f"the box explains only {inliers.mean():.0%} of the points above the table")
-        rms = float(np.sqrt(np.mean(r[inliers] ** 2)))
-        fitted = self._faces_seen(_box_frame(pts[inliers], T))
-        return CubePose(T, rms, float(inliers.mean()), len(pts), plane, tuple(masked), fitted)
+        return inliers, float(np.sqrt(np.mean(r[inliers] ** 2)))
 
-    def _faces_seen(self, local: np.ndarray) -> tuple[str, ...]:
-        """The faces with at least ``min_face_points`` fitted points. Faces along two axes at
-        least must be seen: one face alone fixes only its own plane (a translation and two
-        tilts); where it lies in that plane would come from its outline alone, i.e. from the
-        pixels at the arm's and the cube's silhouettes, which are the least trustworthy."""
+    def _faces_fitted(self, local: np.ndarray, masked) -> tuple[str, ...]:
+        """The free faces ("+x", …) with at least ``min_face_points`` fitted points. The edge
+        strips kept of the faces the jaws press on do not count: they locate the cube along
+        the squeeze, but do not fix a face's plane."""
         labels, counts = np.unique(_face_labels(local), return_counts=True)
-        seen = tuple(str(f) for f, n in zip(labels, counts) if n >= self.min_face_points)
-        if len({f[1] for f in seen}) < 2:
-            detail = ", ".join(f"{f} {n}" for f, n in zip(labels, counts)) or "none"
-            raise TrackingLost(f"too little of the cube is visible to fit: faces along fewer than two axes have "
-                               f"{self.min_face_points} points each (points per face: {detail})")
-        return seen
+        return tuple(str(f) for f, c in zip(labels, counts) if c >= self.min_face_points and f not in masked)
+
+
+def _seated(T: np.ndarray, plane: Plane, half_m: float) -> np.ndarray:
+    """The pose nearest T with the cube's face nearest the table lying on the plane."""
+    R = T[:3, :3]
+    k = int(np.argmax(np.abs(R.T @ plane.normal)))
+    axis = R[:, k] * np.sign(R[:, k] @ plane.normal)
+    align = Rotation.align_vectors(plane.normal[None, :], axis[None, :])[0].as_matrix()
+    out = np.eye(4)
+    out[:3, :3] = align @ R
+    out[:3, 3] = T[:3, 3] - (plane.height(T[:3, 3]) - half_m) * plane.normal
+    return out
 
 
 def _points(z: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:

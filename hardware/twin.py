@@ -48,6 +48,9 @@ CUBE_SIDE_MM = 2 * HALF_SIDE
 ENCODER_STEP_DEG = 360.0 / 4096
 COLLISION_TOLERANCE_M = 1e-4  # PhysX reports grazing contacts at ~0 separation: not a collision
 SNAP_MM = 2.0  # jaw centre within this of a location group: the FEM grasp of that group
+#: the twin arm's home: the tool 0.25 m above the table over the cube's spot, pointing down, the
+#: hand out of the camera's view (its base and shoulder stand in it, masked by the tracker)
+HOME_Q_DEG = (0.0, -22.0, -40.0, 0.0, 73.0, -90.0)
 
 
 # -- the hidden truth ---------------------------------------------------------------------
@@ -204,9 +207,7 @@ class SimWorld:
         self.noise = noise or TwinNoise()
         self.rng = np.random.default_rng(seed)
         self.clock_s = 0.0
-        # home: the tool 0.25 m above the table over the cube's spot, pointing down, out of the
-        # camera's view (so the tracker's first frame sees the cube alone)
-        self.q = np.radians([0.0, -22.0, -40.0, 0.0, 73.0, -90.0])
+        self.q = np.radians(HOME_Q_DEG)
         self.gap_mm = self.truth.gap_open_mm
         self.T_base_cube = scene.layout.cube_pose()  # a fresh bench: the cube on its spot
         scene.set_cube_pose(self.T_base_cube)

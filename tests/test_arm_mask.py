@@ -12,7 +12,7 @@ from hardware.interfaces import GripperReading
 from hardware.probe import plan_grasp
 from hardware.render import d435_color_intrinsics
 from hardware.tracking import ArmMask, CubeTracker, TrackingLost, closest_symmetric, rotation_angle_deg
-from hardware.twin import SimCamera, TwinNoise, build_sim_bench
+from hardware.twin import HOME_Q_DEG, SimCamera, TwinNoise, build_sim_bench
 from labcore.locations import parse_group
 from sim.scene import BenchScene
 
@@ -89,7 +89,7 @@ def _tracked(squeeze, **kw):
     gripper = _Gripper()
     tracked = TrackedCube(camera, bench.arm, gripper, bench.T_base_cam, 20.0, **kw)
     tracked.expect(bench.world.T_base_cube[:3, :3])
-    home_q = np.radians([0.0, -22.0, -40.0, 0.0, 73.0, -90.0])
+    home_q = np.radians(HOME_Q_DEG)
     q_squeeze = bench.world.q.copy()
     bench.world.q = home_q  # the free frame was taken with the arm at home
     tracked()
