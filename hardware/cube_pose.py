@@ -65,7 +65,7 @@ class TrackedCube:
         except TrackingLost as exc:
             return self._held(exc, mask, frame.timestamp_s)
         self._last_fit_s = frame.timestamp_s
-        self.signals = {"pose": "fitted", "points": self.last.n_points, "residual_rms_mm": 1e3 * self.last.residual_rms_m,
+        self.signals = {"pose": "fitted", "fit": self.last.fit, "points": self.last.n_points, "residual_rms_mm": 1e3 * self.last.residual_rms_m,
                         "inlier_fraction": self.last.inlier_fraction, "faces_fitted": list(self.last.faces_fitted),
                         "faces_masked": list(self.last.masked_faces)}
         return self.T_base_cam @ self.last.T_cam_cube

@@ -4,9 +4,11 @@ The paper tracked the cube with ViSP, which is not on PyPI. This does what ViSP'
 does for a box, with numpy, OpenCV and scipy: deproject the depth, find the table plane by
 RANSAC, keep the points above it, initialise from their centroid and ``cv2.minAreaRect``, and
 refine with ``scipy.optimize.least_squares`` on the box's signed distance with a robust loss.
-While the cube is squeezed, the jaws (their boxes in the camera frame, from the arm's forward
-kinematics and the hand-eye result) are masked out and only the faces they do not touch are
-fitted: the touched faces are indented and would pull the fit.
+The arm's points are masked out (``ArmMask``: its links, gripper and jaws in the camera frame,
+from forward kinematics and the hand-eye result; ``hardware.arm_geometry`` builds it), and
+while the cube is squeezed only the faces the jaws do not touch are fitted: the touched faces
+are indented and would pull the fit. When the free faces seen span fewer than two axes (the
+hand hides the rest), the cube is fitted standing on the table plane (3 degrees of freedom).
 
 The vectorised RANSAC and the box signed distance with its Jacobian are written here because
 no installed library offers them for a few thousand points at camera rate (Open3D's plane

@@ -108,6 +108,9 @@ def test_the_arm_over_a_squeezed_cube_is_masked(squeeze):
     mm, deg = _error(tracked(), truth)
     assert mm < 1.0 and deg < 1.0, (mm, deg)
     assert tracked.signals["pose"] == "fitted" and sorted(tracked.signals["faces_masked"]) == ["+y", "-y"]
+    # the gripper body hides the top and the jaws press on ±y: one free face (+x) is left, so
+    # the cube is fitted standing on the table
+    assert tracked.signals["fit"] == "on_table" and tracked.signals["faces_fitted"] == ["+x"]
 
 
 def test_without_the_arm_mask_the_squeezed_fit_fails(squeeze):

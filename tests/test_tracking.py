@@ -66,6 +66,7 @@ def test_tracks_a_free_cube_from_frame_to_frame():
         dt_mm, dr_deg = errors(pose, T)
         assert dt_mm <= 1.0 and dr_deg <= 1.0, (step, dt_mm, dr_deg)
         assert pose.inlier_fraction > 0.9 and pose.masked_faces == ()
+        assert pose.fit == "free" and len({f[1] for f in pose.faces_fitted}) >= 2
 
 
 def test_squeezed_cube_fits_the_faces_the_jaws_leave_free():
