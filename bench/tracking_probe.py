@@ -74,14 +74,16 @@ def main() -> None:
     wall = time.perf_counter() - t0
     print(f"probe --sim {args.sim} --tracking images on {args.renderer} frames {k.width}x{k.height}, noise off, "
           f"{len(records)} grasps in {wall:.0f} s")
-    print(f"  {'grasp':12} {'pose':9} {'fit':9} {'err x/y/z (cube frame) mm':>28} {'deg':>5}  depth err +/- mm")
+    print(f"  {'grasp':12} {'pose':9} {'fit':9} {'err x/y/z (cube frame) mm':>28} {'deg':>5}  depth err +/- mm  "
+          "faces fitted / masked")
     for rec, s in zip(records, squeezes):
         how = s["how"]
         fit = how.get("fit", "-") if how["pose"] == "fitted" else "-"
         e = s["err_mm"]
         dp, dm = rec["depth_plus_mm"] - s["true"][0], rec["depth_minus_mm"] - s["true"][1]
         print(f"  {rec['group'] + ' #' + str(rec['repetition']):12} {how['pose']:9} {fit:9} "
-              f"{e[0]:+8.2f} {e[1]:+8.2f} {e[2]:+8.2f}       {s['deg']:5.2f}  {dp:+.3f} / {dm:+.3f}")
+              f"{e[0]:+8.2f} {e[1]:+8.2f} {e[2]:+8.2f}       {s['deg']:5.2f}  {dp:+.3f} / {dm:+.3f}   "
+              f"{','.join(how.get('faces_fitted', []))} / {','.join(how.get('faces_masked', []))}")
     errs = np.array([np.linalg.norm(s["err_mm"]) for s in squeezes])
     along = np.array([abs(s["err_mm"][s["axis"]]) for s in squeezes])
     print(f"  squeezed pose error: mean {errs.mean():.2f} mm, max {errs.max():.2f} mm; along the squeeze "

@@ -184,7 +184,7 @@ def cmd_probe(args) -> int:
     cb, close = _bar_progress(len(groups) * args.repetitions, "probe")
     run = ProbeRun(bench, track, reorient, sample, Path(args.out), settings, progress=cb, recorder=recorder)
     try:
-        run.run(groups)
+        records = run.run(groups)
     except ProbeAborted as exc:
         err_console.print(f"error: {exc}", markup=False, highlight=False)
         return EXIT_FAILURE
@@ -193,6 +193,11 @@ def cmd_probe(args) -> int:
         if recorder is not None:
             recorder.close()
     _print_probe_summary(run, groups)
+    held = [f"{r['group']} #{r['repetition']}" for r in records if r.get("tracking", {}).get("pose") == "held"]
+    if held:
+        err_console.print(f"note: {len(held)} of {len(records)} squeezed cube poses were the last good pose held by the "
+                          f"jaws (too little of the cube visible to fit): {', '.join(held)}; see 'tracking' in "
+                          f"{run.raw.path}", markup=False, highlight=False)
     return EXIT_OK
 
 

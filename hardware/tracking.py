@@ -389,7 +389,8 @@ class CubeTracker:
 
     def _refine(self, pts: np.ndarray, T0: np.ndarray, plane: Plane, masked) -> CubePose:
         """Robust least squares over a pose increment (rotation vector, translation) applied in
-        the cube frame: T = T0 · exp(δ)."""
+        the cube frame: T = T0 · exp(δ). Refitted standing on the table when it does not converge,
+        explains too few points, or sees free faces along fewer than two axes."""
         local0 = _box_frame(pts, T0)
 
         def transform(x):
@@ -409,15 +410,18 @@ class CubeTracker:
         sol = least_squares(residuals, np.zeros(6), jac=jacobian, loss="soft_l1",
                             f_scale=self.f_scale_m, x_scale=np.array([0.05, 0.05, 0.05, 0.003, 0.003, 0.003]),
                             xtol=1e-8, ftol=1e-8, max_nfev=40, tr_solver="lsmr")
-        if not sol.success and sol.status <= 0:
-            raise TrackingLost(f"the cube fit did not converge: {sol.message}")
+        if not sol.success and sol.status <= 0:  # six unknowns the points do not pin down
+            return self._refine_on_table(pts, T0, plane, masked)
         dT = np.eye(4)
         dT[:3, :3] = Rotation.from_rotvec(sol.x[:3]).as_matrix()
         dT[:3, 3] = sol.x[3:]
         T = T0 @ dT
         T[:3, :3] = closest_symmetric(T[:3, :3], T0[:3, :3])
-        inliers, rms = self._inliers(sol.fun)
-        fitted = self._faces_fitted(_box_frame(pts[inliers], T), masked)
+        try:
+            inliers, rms = self._inliers(sol.fun)
+        except TrackingLost:  # a fit gone astray along what the points do not fix
+            return self._refine_on_table(pts, T0, plane, masked)
+        fitted = self._faces_fitted(_box_frame(pts[inliers], T), masked, T, plane)
         if len({f[1] for f in fitted}) < 2:
             return self._refine_on_table(pts, T0, plane, masked)
         return CubePose(T, rms, float(inliers.mean()), len(pts), plane, tuple(masked), fitted, "free")
@@ -451,7 +455,7 @@ class CubeTracker:
         T = pose(sol.x)
         inliers, rms = self._inliers(sol.fun)
         local = _box_frame(pts[inliers], T)
-        fitted = self._faces_fitted(local, masked)
+        fitted = self._faces_fitted(local, masked, T, plane)
         if not any(f[1] != "xyz"[up] for f in fitted):
             labels, counts = np.unique(_face_labels(local), return_counts=True)
             detail = ", ".join(f"{f} {c}" for f, c in zip(labels, counts)) or "none"
@@ -468,12 +472,17 @@ class CubeTracker:
             raise TrackingLost(f"the box explains only {inliers.mean():.0%} of the points above the table")
         return inliers, float(np.sqrt(np.mean(r[inliers] ** 2)))
 
-    def _faces_fitted(self, local: np.ndarray, masked) -> tuple[str, ...]:
+    def _faces_fitted(self, local: np.ndarray, masked, T_cam_cube: np.ndarray, plane: Plane) -> tuple[str, ...]:
         """The free faces ("+x", …) with at least ``min_face_points`` fitted points. The edge
         strips kept of the faces the jaws press on do not count: they locate the cube along
-        the squeeze, but do not fix a face's plane."""
+        the squeeze, but do not fix a face's plane. Nor does the face on the table, which no
+        camera above it sees: points it gets are a side face's, below a box fitted too high."""
+        down = T_cam_cube[:3, :3].T @ -plane.normal
+        axis = int(np.argmax(np.abs(down)))
+        bottom = ("+" if down[axis] > 0 else "-") + "xyz"[axis]
         labels, counts = np.unique(_face_labels(local), return_counts=True)
-        return tuple(str(f) for f, c in zip(labels, counts) if c >= self.min_face_points and f not in masked)
+        return tuple(str(f) for f, c in zip(labels, counts)
+                     if c >= self.min_face_points and f not in masked and f != bottom)
 
 
 def _seated(T: np.ndarray, plane: Plane, half_m: float) -> np.ndarray:
