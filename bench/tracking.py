@@ -85,6 +85,22 @@ def render_frames(path, n_free: int, intrinsics, rng):
     return out
 
 
+MASK_CPU_S = [0.0]  # CPU time spent in the arm mask's point test (ArmMask.on_arm), summed
+
+
+def _timed_on_arm(on_arm):
+    def timed(self, points):
+        c = time.process_time()
+        try:
+            return on_arm(self, points)
+        finally:
+            MASK_CPU_S[0] += time.process_time() - c
+    return timed
+
+
+ArmMask.on_arm = _timed_on_arm(ArmMask.on_arm)
+
+
 def track_all(frames, jaws_only_when_squeezed: bool):
     """Errors (mm, deg), wall and CPU seconds per frame (mask built + tracked) and squeezed flag
     per frame; NaN errors where the fit was refused."""
@@ -130,6 +146,7 @@ def main() -> None:
     intrinsics = render.d435_color_intrinsics(848, 480)
     frames = render_frames(cube_path(args.frames + args.squeezed, rng), args.frames, intrinsics, rng)
     rows = track_all(frames, jaws_only_when_squeezed=False)
+    mask_ms = MASK_CPU_S[0] / len(rows) * 1e3
     sq = rows[:, 4] > 0
     print(f"tracking at {intrinsics.width}x{intrinsics.height}, D435-like noise, cube 0.45 m away, whole arm in view")
     report("free (arm at home)", rows[~sq])
@@ -138,7 +155,8 @@ def main() -> None:
         report("squeezed, jaws only", track_all(frames, jaws_only_when_squeezed=True)[sq])
     print(f"  speed: {1 / rows[:, 2].mean():.1f} frames/s (median {np.median(rows[:, 2]) * 1e3:.1f} ms per frame, "
           f"max {rows[:, 2].max() * 1e3:.1f} ms, arm mask included); CPU time {rows[:, 3].mean() * 1e3:.1f} ms per "
-          f"frame (wall-clock figures drop when other jobs share the cores)")
+          f"frame, of which the arm mask's point test {mask_ms:.1f} ms (wall-clock figures drop when other jobs "
+          f"share the cores)")
 
 
 if __name__ == "__main__":

@@ -98,17 +98,26 @@ class ArmMask:
         centre, reach = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
         near = np.linalg.norm(self.box_t - centre, axis=1) < reach + np.linalg.norm(self.box_half_m, axis=1)
         if near.any():
-            local = np.einsum("bpi,bij->bpj", points[None, :, :] - self.box_t[near, None, :], self.box_R[near])
-            hit |= np.any(np.all(np.abs(local) < self.box_half_m[near, None, :], axis=2), axis=0)
+            local = _in_frames(points, self.box_R[near], self.box_t[near])
+            hit |= np.any(np.all(np.abs(local) < self.box_half_m[near], axis=2), axis=1)
         near = np.linalg.norm(self.cyl_t - centre, axis=1) < reach + np.hypot(self.cyl_radius_m, self.cyl_half_length_m)
         if near.any():
-            local = np.einsum("bpi,bij->bpj", points[None, :, :] - self.cyl_t[near, None, :], self.cyl_R[near])
+            local = _in_frames(points, self.cyl_R[near], self.cyl_t[near])
             radial2 = local[..., 0] ** 2 + local[..., 1] ** 2
-            hit |= np.any((radial2 < self.cyl_radius_m[near, None] ** 2)
-                          & (np.abs(local[..., 2]) < self.cyl_half_length_m[near, None]), axis=0)
+            hit |= np.any((radial2 < self.cyl_radius_m[near] ** 2)
+                          & (np.abs(local[..., 2]) < self.cyl_half_length_m[near]), axis=1)
         for c, r in zip(self.sphere_t, self.sphere_radius_m):
             hit |= np.einsum("pi,pi->p", points - c, points - c) < r * r
         return hit
+
+
+def _in_frames(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Points (n, 3) in each of k frames (R (k, 3, 3), t (k, 3)) -> (n, k, 3), by one matrix
+    product (R^T (p - t) = R^T p - R^T t for every frame at once)."""
+    k = len(R)
+    axes = R.transpose(1, 0, 2).reshape(3, 3 * k)  # columns: the frames' axes, frame after frame
+    offsets = np.einsum("ki,kij->kj", t, R).reshape(3 * k)
+    return (points @ axes - offsets).reshape(len(points), k, 3)
 
 
 def _rotations(items) -> np.ndarray:
