@@ -46,6 +46,7 @@ from sim.scene import BenchScene
 from sim.simulator import FemSimulator
 
 from . import render, safety
+from .arm_geometry import ArmGeometry
 from .probe import quarter_turn
 from .gripper_calibration import FORCE_CURRENTS_MA, GAP_POSITIONS, calibrate_force, calibrate_gap
 from .interfaces import (ArmLimits, Bench, GripperReading, HardwareError, Intrinsics, LimitError, MoveTimeout, RGBDFrame,
@@ -57,6 +58,9 @@ CUBE_SIDE_MM = 2 * HALF_SIDE
 ENCODER_STEP_DEG = 360.0 / 4096
 COLLISION_TOLERANCE_M = 1e-4  # PhysX reports grazing contacts at ~0 separation: not a collision
 SNAP_MM = 2.0  # jaw centre within this of a location group: the FEM grasp of that group
+#: the twin arm's home: the tool 0.25 m above the table over the cube's spot, pointing down, the
+#: hand out of the camera's view (its base and shoulder stand in it, masked by the tracker)
+HOME_Q_DEG = (0.0, -22.0, -40.0, 0.0, 73.0, -90.0)
 #: the twin's hidden cube modulus and per-bench offset δ₀ (mm per jaw at F_MAX): bench-like
 #: defaults, rounded from what the paper's G20 bench calibrates to (labcore/data/
 #: calibration_G20.json: E ≈ 0.62 MPa, δ₀ ≈ 0.99 mm), not tuned to any result. E = E0 of the
@@ -285,9 +289,7 @@ class SimWorld:
         self.noise = noise or TwinNoise()
         self.rng = np.random.default_rng(seed)
         self.clock_s = 0.0
-        # home: the tool 0.25 m above the table over the cube's spot, pointing down, out of the
-        # camera's view (so the tracker's first frame sees the cube alone)
-        self.q = np.radians([0.0, -22.0, -40.0, 0.0, 73.0, -90.0])
+        self.q = np.radians(HOME_Q_DEG)
         self.gap_mm = self.truth.gap_open_mm
         self.T_base_cube = scene.layout.cube_pose()  # a fresh bench: the cube on its spot
         scene.set_cube_pose(self.T_base_cube)
@@ -622,17 +624,19 @@ class SimCamera:
         self.noise = noise
         self.use_sapien = world.scene.render_ok if use_sapien is None else use_sapien
         self.T_base_cam = world.scene.T_base_cam
+        self.arm_geometry = ArmGeometry(world.gripper_name)
 
     def objects(self) -> list:
+        """The ray-caster's scene: the table, the whole arm (our URDF's link shapes, as SAPIEN
+        draws them, placed by SAPIEN's Pinocchio link poses), the cube, what the jaws carry."""
         w = self.world
-        side = GRIPPERS[w.gripper_name].jaw_mm / 1000.0
         T_table = np.eye(4)
         T_table[:2, 3] = w.scene.layout.table_center_xy_m
         T_table[2, 3] = w.scene.layout.table_z_m
         tab = render.table()
         tab.T_world_obj = T_table @ tab.T_world_obj
         T_tool = w.tool_pose()
-        objects = [tab, *render.jaw_pair(T_tool, w.gap_mm / 1000.0, face_m=side)]
+        objects = [tab, *self.arm_geometry.scene_objects(w.scene.link_poses(w.q, w.gap_mm / 1000.0))]
         if w.cube_present:
             objects.append(render.cube(w.T_base_cube, CUBE_SIDE_MM / 1000.0))
         for carried in w.carried:
