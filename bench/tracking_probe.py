@@ -7,8 +7,9 @@ standing on the table, or the last pose held), and the depth error that results,
         [--resolution 848]
 
 The FEM answers come from the shared cache (a cold cache solves the three grasps first). Depth
-errors are against the twin's true depths at the stop (``world.hold``), so they include the
-gap calibration's and the encoder's errors, not only the tracker's; noise is off.
+errors are against the twin's true depths at the stop (``world.hold``) plus its fingers'
+bending δ₀ (what a perfect tracker would read), so they include the gap calibration's and the
+encoder's errors, not only the tracker's; noise is off.
 """
 
 from __future__ import annotations
@@ -61,7 +62,10 @@ def main() -> None:
             R = closest_symmetric(truth[:3, :3], T[:3, :3])
             err = truth[:3, :3].T @ (T[:3, 3] - truth[:3, 3]) * 1e3  # in the cube's frame, mm
             squeezes.append({"err_mm": err, "deg": rotation_angle_deg(R, T[:3, :3]), "how": dict(tracked.signals),
-                             "true": (w.hold.answer.depth_plus_mm, w.hold.answer.depth_minus_mm), "axis": w.hold.group.axis})
+                             # what a perfect tracker reads: the cube's depths plus the fingers' bending δ₀
+                             "true": tuple(d + w.truth.offset_mm(w.hold.force_n) for d in
+                                           (w.hold.answer.depth_plus_mm, w.hold.answer.depth_minus_mm)),
+                             "axis": w.hold.group.axis})
         return T
 
     def reorient(axis: int) -> None:
