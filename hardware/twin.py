@@ -40,8 +40,8 @@ import numpy as np
 from labcore.geometry import HALF_SIDE, Cavity
 from labcore.locations import F_MAX, GROUPS, GRIPPERS, LocationGroup
 from sim.baseline import Hypothesis, plan_baseline
-from sim.response import FORCE_LADDER_N, response_curves
 from sim.fem import ConvergenceError
+from sim.response import FORCE_LADDER_N, response_curves
 from sim.scene import BenchScene
 from sim.simulator import FemSimulator
 
