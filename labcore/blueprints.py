@@ -87,6 +87,41 @@ def correct_blueprint(roots: list[str], families) -> rrb.Blueprint:
     return _per_sample(roots, families, with_correction=True)
 
 
+def _physics_panel(root: str, families, with_correction: bool) -> rrb.Horizontal:
+    """One sample of the physics model: the cube with the jaws and cavities, the summary (the
+    intervals, the measured and fitted depth per jaw), and the family probabilities, BIC, the
+    measured and the fitted depths (and the FEM misfit per step after a correction)."""
+    plots = [rrb.BarChartView(origin=f"/plots/{root}/probability", contents="$origin",
+                              name="family probability (BIC weights), bars: " + " · ".join(families)),
+             bic_view(root, families),
+             rrb.BarChartView(origin=f"/plots/{root}/depth_mm", contents="$origin", name="measured depth per jaw (mm)"),
+             rrb.BarChartView(origin=f"/plots/{root}/depth_fitted_mm", contents="$origin",
+                              name="fitted depth per jaw (mm), same order")]
+    if with_correction:
+        plots.insert(0, _series(f"/plots/{root}/fem_misfit", "FEM misfit (RMS relative) per Gauss–Newton step"))
+    left = rrb.Vertical(cube_view([f"+ /world/{root}/**"], name=root),
+                        rrb.TextDocumentView(origin=f"/plots/{root}/summary", name="result"), row_shares=[3, 2])
+    return rrb.Horizontal(left, rrb.Vertical(*plots), column_shares=[3, 2], name=root)
+
+
+def _physics_per_sample(roots, families, with_correction: bool) -> rrb.Blueprint:
+    panels = [_physics_panel(r, families, with_correction) for r in roots]
+    body = panels[0] if len(panels) == 1 else rrb.Tabs(*panels, name="samples")
+    return rrb.Blueprint(body, _time_panel("correction_step"), collapse_panels=True)
+
+
+def physics_estimate_blueprint(roots: list[str], families) -> rrb.Blueprint:
+    """``estimate --model physics``: per sample, the fitted cavity in the cube, family
+    probabilities, BIC, measured and fitted depths (one tab per sample)."""
+    return _physics_per_sample(roots, families, with_correction=False)
+
+
+def physics_correct_blueprint(roots: list[str], families) -> rrb.Blueprint:
+    """``correct --model physics``: as the estimate, with the corrected cavity and the FEM
+    misfit per Gauss–Newton step (opens on the ``correction_step`` timeline)."""
+    return _physics_per_sample(roots, families, with_correction=True)
+
+
 def squeeze_blueprint() -> rrb.Blueprint:
     """``squeeze``: the deformed cube coloured by von Mises stress, large, and the numbers of the
     grasp (force, depths, mesh) as text beside it."""

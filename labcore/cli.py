@@ -62,4 +62,4 @@ def main(argv: list[str] | None = None) -> int:
 
 def estimate_all(df, samples, settings, baseline_sample=None, use_progress: bool = True):
     """The old name of ``labcore.session.estimate_samples`` (no progress display)."""
-    return session.estimate_samples(df, samples, settings, baseline_sample)
+    return session.estimate_samples(df, samples, settings, baseline_sample, model="influence")

@@ -20,7 +20,7 @@ from sim.response import FemResponseSimulator
 from .data import depths_by_location, median_depths
 from .errors import InputError
 from .estimation import Observation
-from .locations import GRIPPERS
+from .locations import GRIPPERS, LOCATIONS_BY_NAME
 from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .physics_correction import PhysicsCorrection, correct_physics
@@ -28,11 +28,16 @@ from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings
 from .surrogate import SurrogateTable, builtin_table
 
 
-MODELS = ("influence", "physics")
-#: [choice] influence (the paper's method) for estimate and correct; physics is opt-in: on 20
-#: held-out simulated cavities (bench/estimation_study.py) physics named 10/20 families right
-#: against influence's 12/20, though on the built-in example depths-only it names 5/5 (README)
-DEFAULT_MODEL = "influence"
+#: stage-2 forward models: "auto" picks one of the other two for the data (``choose_model``)
+MODELS = ("auto", "influence", "physics")
+DEFAULT_MODEL = "auto"
+#: [decision] THE ONE LINE THAT DECIDES ``--model auto``: True = the physics model wherever it
+#: can run (a surrogate table of the gripper for every observed location group and a
+#: calibration of that gripper), False = always the influence model (the paper's method).
+#: Evidence so far: on the built-in example, depths only, physics names 5/5 families against
+#: influence's 4/5; on 20 held-out simulated cavities (bench/estimation_study.py, n = 20)
+#: physics named 10/20 against influence's 12/20. The n = 50 study decides (README).
+AUTO_PICKS_PHYSICS = True
 BUILTIN_CALIBRATION = "calibration_G20.json"
 #: ``calibration=BUILTIN``: the calibration shipped with the package
 BUILTIN = "builtin"
@@ -46,6 +51,9 @@ class PhysicsEstimate:
     truth: object | None
     seconds: float
     notes: list[str]
+    mass_used: bool = False  # the weighed mass entered the fit (PhysicsSettings.use_mass and a known mass)
+    model_reason: str = ""  # why the physics model was used (``choose_model``)
+    model = "physics"
 
 
 def builtin_calibration() -> Calibration:
@@ -76,6 +84,57 @@ def table_for(gripper: str, path: str | None) -> tuple[SurrogateTable, list[str]
     return table, notes
 
 
+@dataclass(frozen=True)
+class ModelChoice:
+    """The stage-2 model a run uses ('influence' or 'physics') and why, for the output."""
+
+    model: str
+    reason: str
+
+
+def choose_model(requested: str, measurements, calibration: Calibration | None, table_path: str | None = None,
+                 influence_only: tuple[str, ...] = ()) -> ModelChoice:
+    """Resolve ``--model`` for a measurement table. 'influence' and 'physics' are taken as
+    asked; 'auto' is physics when every gripper of the data has a surrogate table covering its
+    observed location groups and a calibration of its own (and ``AUTO_PICKS_PHYSICS``), the
+    influence model otherwise. ``influence_only`` names options given that only the influence
+    model honours (``--baseline-sample``, a family without a surrogate, …): auto then keeps it."""
+    if requested not in MODELS:
+        raise InputError(f"--model: unknown model {requested!r} (known: {', '.join(MODELS)})")
+    if requested != "auto":
+        return ModelChoice(requested, f"--model {requested} was asked for")
+    if influence_only:
+        return ModelChoice("influence", f"auto: {', '.join(influence_only)} apply to the influence model only")
+    if not AUTO_PICKS_PHYSICS:
+        return ModelChoice("influence", "auto: the influence model (the paper's) is the default "
+                                        "(physics_session.AUTO_PICKS_PHYSICS is off)")
+    if calibration is None:
+        return ModelChoice("influence", "auto: no calibration of the measurement model (give --calibration FILE "
+                                        "from `calibrate model`)")
+    groups_by_gripper: dict[str, set[str]] = {}
+    for gname, loc in zip(measurements["gripper"], measurements["location"]):
+        groups_by_gripper.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)
+    sources = []
+    for gname, groups in groups_by_gripper.items():
+        if gname not in calibration.models:
+            return ModelChoice("influence", f"auto: the calibration has no {gname} model (only {', '.join(calibration.models)}; "
+                                            f"`python -m labcore calibrate model DATA` on {gname} readings)")
+        try:
+            table = SurrogateTable.load(table_path) if table_path else builtin_table(gname)
+        except FileNotFoundError:
+            return ModelChoice("influence", f"auto: no surrogate table for {gname} (`python -m labcore surrogate build "
+                                            f"--gripper {gname}`)")
+        missing = sorted(groups - set(table.groups))
+        if table.gripper != gname or missing:
+            what = f"is for {table.gripper}" if table.gripper != gname else f"lacks {', '.join(missing)}"
+            return ModelChoice("influence", f"auto: the surrogate table {table.source} {what} (`python -m labcore "
+                                            f"surrogate build --gripper {gname} --groups …`)")
+        sources.append(f"{gname}: {table.source} for {', '.join(sorted(groups))}")
+    fitted_on = f" fitted on {', '.join(calibration.samples)}" if calibration.samples else ""
+    return ModelChoice("physics", f"auto: a surrogate table ({'; '.join(sources)}) and a calibration"
+                                  f"{fitted_on} cover the data")
+
+
 def estimate_physics_samples(df, samples, calibration: Calibration | None, table_path: str | None = None,
                              settings: PhysicsSettings | None = None, progress=None) -> list[PhysicsEstimate]:
     """Stage 2 through the surrogate for every (sample, gripper) of ``df``, in table order;
@@ -102,7 +161,8 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
         res = estimate_physics(obs, gripper, table, model, settings, forces=[force[o.location.name] for o in obs],
                                mass_g=info.mass_g if info else None)
         out.append(PhysicsEstimate(sample, gname, res, info.cavity if info else None, time.perf_counter() - t0,
-                                   notes + tnotes + res.warnings))
+                                   notes + tnotes + res.warnings,
+                                   mass_used=bool(settings.use_mass and info and info.mass_g is not None)))
         if progress is not None:
             progress(done + 1, len(keys), f"{sample}/{gname}")
     return out
@@ -144,6 +204,7 @@ def record(e: PhysicsEstimate) -> dict:
         "extrapolated": best.extrapolated, "fits": {f: fit.summary() for f, fit in e.result.fits.items()},
         "pyramid_orientations": {k: v.bic for k, v in e.result.pyramid_fits.items()},
         "measurement_model": e.result.model.to_dict(), "notes": e.notes, "seconds": e.seconds,
+        "mass_used": e.mass_used, "model_reason": e.model_reason,
     }
     if e.truth is not None:
         rec["truth"] = str(e.truth)

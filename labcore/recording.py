@@ -8,7 +8,9 @@ Entity layout (one subtree per sample and gripper):
     world/grasp/...                one FEM grasp: deformed mesh (von Mises), jaws, forces
     log                            text log of the run
 
-Whole runs: ``record_estimates`` (stage 2), ``record_corrections`` (stages 2 + 3),
+Whole runs: ``record_estimates`` (stage 2), ``record_corrections`` (stages 2 + 3), their
+physics-model forms ``record_physics_estimates`` / ``record_physics_corrections`` (family
+probabilities, fitted against measured depths, FEM misfit per Gauss–Newton step),
 ``record_grasp`` (one grasp solved with its fields), ``record_selection`` (stage 1). Each
 sends its blueprint (``labcore.blueprints``); one-shot results are logged static so they show
 whichever timeline the viewer is on.
@@ -224,6 +226,96 @@ def record_corrections(path: str | Path, corrections) -> None:
         log_cube(rec)
         for c in corrections:
             _log_sample(rec, c.estimate, c.result)
+    finally:
+        close_recording(rec)
+
+
+# -- the physics model (issue 11) -----------------------------------------------------------------
+def log_physics_estimation(rec: rr.RecordingStream, root: str, result, reason: str = "") -> None:
+    """Stage 2 through the calibrated FEM surrogate: family probabilities and BIC per family,
+    the fitted against the measured depth of every jaw, the chosen cavity, and a summary with
+    the 95 % intervals and the measurement model."""
+    families = list(result.fits)
+    probs = result.probabilities()
+    rec.log(f"plots/{root}/probability", rr.BarChart([probs.get(f, 0.0) for f in families]), static=True)
+    rec.log(f"plots/{root}/bic", rr.BarChart([result.fits[f].bic for f in families]), static=True)
+    rec.log(f"plots/{root}/bic/families", rr.TextDocument(", ".join(families)), static=True)
+    best = result.best
+    obs = result.observations
+    rec.log(f"plots/{root}/depth_fitted_mm",
+            rr.BarChart([best.predicted_mm.get(o.location.name, float("nan")) for o in obs]), static=True)
+    log_cavity(rec, f"world/{root}/estimate", best.cavity, static=True)
+    log_text(rec, f"{root}: {best.family} {best.cavity} (p = {probs.get(best.family, 0.0):.2f}, BIC {best.bic:.2f})")
+    rec.log(f"plots/{root}/summary", rr.TextDocument(_physics_summary(root, result, reason),
+                                                     media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def _physics_summary(root: str, result, reason: str) -> str:
+    best, probs, m = result.best, result.probabilities(), result.model
+    intervals = ", ".join(f"{k} [{lo:.1f}, {hi:.1f}]" for k, (lo, hi) in best.interval95.items()) or "–"
+    fams = "\n".join(f"| {f} | {probs.get(f, 0.0):.3f} | {fit.bic:.2f} | `{fit.cavity}` |"
+                      for f, fit in sorted(result.fits.items(), key=lambda kv: kv[1].bic))
+    jaws = "\n".join(f"| {o.location.name} | {o.depth_mm:.3f} | {best.predicted_mm.get(o.location.name, float('nan')):.3f} |"
+                      for o in result.observations)
+    return (f"**{root}: {best.family}** `{best.cavity}` (physics model{': ' + reason if reason else ''})\n\n"
+            f"95 % intervals (half-lengths, mm): {intervals}\n\n"
+            f"measurement model: E = {m.e_mpa:.3f} MPa, δ₀ = {m.offset_mm:.3f} mm"
+            f"{'' if m.calibrated else ' (not calibrated)'}\n\n"
+            f"| family | p | BIC | fit |\n|---|---|---|---|\n{fams}\n\n"
+            f"| jaw | measured (mm) | fitted (mm) |\n|---|---|---|\n{jaws}")
+
+
+def log_physics_correction(rec: rr.RecordingStream, root: str, correction) -> None:
+    """Stage 3 on the calibrated FEM: the FEM misfit (RMS relative) per Gauss–Newton step, the
+    cavity after each accepted step, and the fit before/after with the one kept."""
+    rec.log(f"plots/{root}/fem_misfit", rr.SeriesPoints(marker_sizes=6.0), static=True)
+    rec.set_time("correction_step", sequence=0)
+    rec.log(f"plots/{root}/fem_misfit", rr.Scalars(correction.rms_before))
+    for k, step in enumerate(correction.steps):
+        rec.set_time("correction_step", sequence=k + 1)
+        rec.log(f"plots/{root}/fem_misfit", rr.Scalars(step.rms_rel))
+    rec.reset_time()
+    log_cavity(rec, f"world/{root}/corrected", correction.cavity, CORRECTED_COLOR, static=True)
+    log_text(rec, f"{root}: FEM misfit {100 * correction.rms_before:.1f} % → {100 * correction.rms_after:.1f} %, "
+             f"kept the {correction.kept} ({correction.cavity})"
+             + "".join(f"; {w}" for w in correction.warnings), level="WARN" if correction.warnings else "INFO")
+
+
+def _log_physics_sample(rec: rr.RecordingStream, e, correction=None) -> None:
+    root = f"{e.sample}/{e.gripper}"
+    log_measurements(rec, root, e.result.observations, GRIPPERS[e.gripper])
+    log_physics_estimation(rec, root, e.result, e.model_reason)
+    for note in e.notes:
+        log_text(rec, f"{root}: {note}", level="WARN")
+    if correction is not None:
+        log_physics_correction(rec, root, correction)
+    if e.truth is not None:
+        log_cavity(rec, f"world/{root}/truth", e.truth, TRUTH_COLOR, static=True)
+
+
+def record_physics_estimates(path: str | Path, estimates) -> None:
+    """A recording of stage 2 with the physics model (``labcore.physics_session.PhysicsEstimate``)."""
+    rec = open_recording(path)
+    try:
+        blueprints.send(rec, blueprints.physics_estimate_blueprint(
+            [f"{e.sample}/{e.gripper}" for e in estimates], list(estimates[0].result.fits) if estimates else []))
+        log_cube(rec)
+        for e in estimates:
+            _log_physics_sample(rec, e)
+    finally:
+        close_recording(rec)
+
+
+def record_physics_corrections(path: str | Path, corrections) -> None:
+    """A recording of stages 2 and 3 with the physics model (``PhysicsSampleCorrection``)."""
+    rec = open_recording(path)
+    try:
+        blueprints.send(rec, blueprints.physics_correct_blueprint(
+            [f"{c.estimate.sample}/{c.estimate.gripper}" for c in corrections],
+            list(corrections[0].estimate.result.fits) if corrections else []))
+        log_cube(rec)
+        for c in corrections:
+            _log_physics_sample(rec, c.estimate, c.result)
     finally:
         close_recording(rec)
 

@@ -37,9 +37,9 @@ from .cavities import PAPER_FAMILIES
 from .geometry import Cavity, NoCavity
 from .locations import GRIPPERS, Gripper, Location, as_gripper
 from .metrics import compare
-from .physics_estimation import PhysicsSettings
-from .physics_session import (BUILTIN, MODELS, PhysicsEstimate, PhysicsSampleCorrection, correct_physics_samples,
-                              estimate_physics_samples, load_model_calibration)
+from .physics_estimation import PHYSICS_FAMILIES, PhysicsSettings
+from .physics_session import (BUILTIN, DEFAULT_MODEL, MODELS, ModelChoice, PhysicsEstimate, PhysicsSampleCorrection,
+                              choose_model, correct_physics_samples, estimate_physics_samples, load_model_calibration)
 from .selection import SelectionResult, select_minimal_set
 
 #: A grasp request of ``FemSimulator.prefetch``: (cavity, gripper, group, 'squeeze'|'force', value).
@@ -55,6 +55,8 @@ class SampleEstimate:
     result: EstimationResult
     mass_g: float | None
     truth: Cavity | None
+    model_reason: str = ""  # why the influence model was used (``physics_session.choose_model``)
+    model = "influence"
 
 
 @dataclass
@@ -132,27 +134,63 @@ def baseline_for(medians: pd.DataFrame, sample: str, gripper_name: str, baseline
 # -- stage 2 -----------------------------------------------------------------------------------
 def estimate_samples(measurements: pd.DataFrame, samples: dict | None = None,
                      settings: EstimationSettings | None = None, baseline_sample: str | None = None,
-                     progress: Progress | None = None, *, model: str = "influence", calibration=BUILTIN,
+                     progress: Progress | None = None, *, model: str = DEFAULT_MODEL, calibration=BUILTIN,
                      surrogate: str | None = None,
                      physics_settings: PhysicsSettings | None = None) -> list[SampleEstimate] | list[PhysicsEstimate]:
     """Stage 2 for every (sample, gripper) of ``measurements`` (a validated table), in table
     order. ``samples`` (sample → SampleInfo) adds masses and true cavities; ``baseline_sample``
     names a measured homogeneous sample to use as the baseline (it is not estimated).
 
-    ``model``: 'influence' (default: the paper's ρ̂ = 1 + ψ·exp(−d/λ_b), with ``settings``) or
-    'physics' (the calibrated FEM surrogate, ``labcore.physics_session``: ``calibration`` is a
-    ``Calibration``, a calibration file, ``BUILTIN`` (the shipped G20 calibration) or None (the
-    nominal model); ``surrogate`` a table file (default: the built-in table of the gripper);
-    ``physics_settings`` its settings). The physics model returns ``PhysicsEstimate``s."""
-    if model not in MODELS:
-        raise InputError(f"--model: unknown model {model!r} (known: {', '.join(MODELS)})")
-    if model == "physics":
+    ``model``: 'auto' (default: ``choose_model`` picks one of the two below for the data, and
+    every estimate's ``model_reason`` says which and why), 'influence' (the paper's
+    ρ̂ = 1 + ψ·exp(−d/λ_b), with ``settings``) or 'physics' (the calibrated FEM surrogate,
+    ``labcore.physics_session``: ``calibration`` is a ``Calibration``, a calibration file,
+    ``BUILTIN`` (the shipped G20 calibration) or None (the nominal model); ``surrogate`` a
+    table file (default: the built-in table of the gripper); ``physics_settings`` its
+    settings). The physics model returns ``PhysicsEstimate``s."""
+    choice = resolve_model(model, measurements, settings, baseline_sample, calibration, surrogate)
+    if choice.model == "physics":
         if baseline_sample is not None:
             raise InputError("--baseline-sample is not used by the physics model (its measurement model replaces "
                              "the baseline ratio): drop it or use --model influence")
         if isinstance(calibration, (str, Path)):
             calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
-        return estimate_physics_samples(measurements, samples or {}, calibration, surrogate, physics_settings, progress)
+        if physics_settings is None and settings is not None:
+            physics_settings = PhysicsSettings(families=settings.families)
+        out = estimate_physics_samples(measurements, samples or {}, calibration, surrogate, physics_settings, progress)
+    else:
+        out = _estimate_influence(measurements, samples, settings, baseline_sample, progress)
+    for e in out:
+        e.model_reason = choice.reason
+    return out
+
+
+def resolve_model(model: str, measurements: pd.DataFrame, settings: EstimationSettings | None = None,
+                  baseline_sample: str | None = None, calibration=BUILTIN, surrogate: str | None = None,
+                  influence_only: tuple[str, ...] = ()) -> ModelChoice:
+    """Which stage-2 model ``estimate_samples`` uses for these inputs, and why (``--model auto``
+    keeps the influence model when an option only it honours is given: ``baseline_sample``, a
+    non-default footprint or a family without a surrogate in ``settings``, or any option
+    named in ``influence_only``)."""
+    if model != "auto":
+        return choose_model(model, measurements, None)
+    influence_only = list(influence_only)
+    if baseline_sample is not None:
+        influence_only.append("--baseline-sample")
+    if settings is not None:
+        if settings.footprint != EstimationSettings.footprint:
+            influence_only.append("--footprint")
+        extra = [f for f in settings.families if f not in PHYSICS_FAMILIES]
+        if extra:
+            influence_only.append(f"--families {','.join(extra)} (no surrogate)")
+    if isinstance(calibration, (str, Path)):
+        calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
+    return choose_model("auto", measurements, calibration, surrogate, tuple(influence_only))
+
+
+def _estimate_influence(measurements: pd.DataFrame, samples: dict | None, settings: EstimationSettings | None,
+                        baseline_sample: str | None, progress: Progress | None) -> list[SampleEstimate]:
+    """Stage 2 with the influence model (the paper's)."""
     settings = settings or EstimationSettings()
     samples = samples or {}
     if baseline_sample is not None and baseline_sample not in set(measurements["sample"]):
@@ -217,9 +255,10 @@ def replay_requests(cavity: Cavity, obs: list[Observation], gripper: Gripper) ->
 def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, iterations: int = 1,
                     settings: CorrectionSettings | None = None,
                     on_step: Callable[[CorrectionEvent], None] | None = None,
-                    progress: Progress | None = None, model: str = "influence",
+                    progress: Progress | None = None, model: str = "auto",
                     surrogate: str | None = None) -> list[SampleCorrection] | list[PhysicsSampleCorrection]:
-    """Stage 3 on every estimate (cavity-free ones pass through unchanged).
+    """Stage 3 on every estimate (cavity-free ones pass through unchanged), with the model the
+    estimates were made with (``model='auto'``) or the one named.
 
     ``model='physics'`` (estimates from ``estimate_samples(model='physics')``, a simulator such
     as ``sim.response.FemResponseSimulator``): Gauss–Newton on θ with FEM residuals, up to
@@ -234,6 +273,11 @@ def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, it
         raise InputError(f"--iterations must be ≥ 1, got {iterations}")
     if model not in MODELS:
         raise InputError(f"--model: unknown model {model!r} (known: {', '.join(MODELS)})")
+    if model == "auto":
+        model = "physics" if estimates and all(isinstance(e, PhysicsEstimate) for e in estimates) else "influence"
+    if model == "influence" and any(isinstance(e, PhysicsEstimate) for e in estimates):
+        raise InputError("correct_samples(model='influence') needs influence estimates "
+                         "(estimate_samples(model='influence'))")
     if model == "physics":
         wrong = [e.sample for e in estimates if not isinstance(e, PhysicsEstimate)]
         if wrong:
@@ -302,6 +346,7 @@ def estimate_record(e: SampleEstimate) -> dict:
         "mass_g": e.mass_g,
         "mass_used": e.result.mass_volume_mm3 is not None,  # False: no mass, or --no-mass
         "mass_volume_mm3": e.result.mass_volume_mm3,
+        "model": "influence", "model_reason": e.model_reason,
     }
     if e.truth is not None:
         extra["truth"] = str(e.truth)
@@ -336,7 +381,7 @@ def correction_record(c: SampleCorrection) -> dict:
         detail.update(scales=last.scales, force_ratios={r.group: r.ratio for r in last.replays},
                       pinned_axes=last.pinned)
     extra = {"stage": 3, "correction": detail, "mass_g": e.mass_g,
-             "mass_used": e.result.mass_volume_mm3 is not None}
+             "mass_used": e.result.mass_volume_mm3 is not None, "model": "influence", "model_reason": e.model_reason}
     if e.truth is not None:
         extra["truth"] = str(e.truth)
         extra["metrics"] = compare(c.cavity, e.truth)
@@ -344,16 +389,24 @@ def correction_record(c: SampleCorrection) -> dict:
     return result_record(e.sample, e.gripper, c.cavity, best, extra)
 
 
+def model_fields(estimates) -> dict:
+    """``model_used`` and ``model_reason`` of a results file (one model per run)."""
+    first = estimates[0] if estimates else None
+    return {"model_used": first.model if first else None, "model_reason": first.model_reason if first else ""}
+
+
 def estimate_payload(estimates: list[SampleEstimate], settings: EstimationSettings) -> dict:
-    """The results file of ``estimate``."""
-    return {"command": "estimate", "settings": settings.to_dict(), "results": [estimate_record(e) for e in estimates]}
+    """The results file of ``estimate`` (influence model)."""
+    return {"command": "estimate", **model_fields(estimates), "settings": settings.to_dict(),
+            "results": [estimate_record(e) for e in estimates]}
 
 
 def correct_payload(corrections: list[SampleCorrection], settings: EstimationSettings, iterations: int,
                     fem: dict | None, seconds: float) -> dict:
     """The results file of ``correct``; ``fem``: the simulator's settings and statistics."""
-    return {"command": "correct", "settings": settings.to_dict(), "iterations": iterations, "fem": fem,
-            "seconds": seconds, "results": [correction_record(c) for c in corrections]}
+    return {"command": "correct", **model_fields([c.estimate for c in corrections]), "settings": settings.to_dict(),
+            "iterations": iterations, "fem": fem, "seconds": seconds,
+            "results": [correction_record(c) for c in corrections]}
 
 
 def check_output_path(path: str | Path | None, option: str) -> None:

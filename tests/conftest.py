@@ -37,8 +37,8 @@ def example_inputs():
 
 @pytest.fixture(scope="session")
 def example_estimates(example_inputs):
-    """Stage 2 on the built-in example with the default settings."""
-    return estimate_samples(*example_inputs)
+    """Stage 2 on the built-in example with the influence model's default settings."""
+    return estimate_samples(*example_inputs, model="influence")
 
 
 @pytest.fixture

@@ -137,7 +137,7 @@ def _make_recording(kind: str, folder: Path, session: Path) -> Path:
     out = folder / f"{kind}.rrd"
     cli = [sys.executable, "-m", "labcore"]
     if kind == "estimate":
-        cmd = cli + ["estimate", "--record", str(out)]
+        cmd = cli + ["estimate", "--model", "influence", "--record", str(out)]
     elif kind == "squeeze":
         cmd = cli + ["squeeze", "M_cuboid", "--gripper", "G20", "--location", "Y:center", "--force", "7.5",
                      "--mesh-scale", "4", "--record", str(out)]
@@ -146,7 +146,8 @@ def _make_recording(kind: str, folder: Path, session: Path) -> Path:
         s = wf.open_session(session)
         readings = s.log.readings()
         readings[readings["sample"] == wf.SAMPLE].assign(sample="M_cuboid").to_csv(data, index=False)
-        cmd = cli + ["correct", str(data), "--no-mass", "--mesh-scale", "4", "--record", str(out)]
+        cmd = cli + ["correct", str(data), "--model", "influence", "--no-mass", "--mesh-scale", "4", "--record",
+                     str(out)]
     elif kind == "select":
         s = wf.open_session(session)
         table = pd.read_csv(session / "stage1_table.csv")

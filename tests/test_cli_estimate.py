@@ -55,7 +55,7 @@ def test_a_failure_while_computing_exits_1_not_2(monkeypatch, capsys):
         raise ValueError("the fit diverged")
 
     monkeypatch.setattr(labcore.session, "estimate", broken)
-    assert main(["estimate"]) == 1
+    assert main(["estimate", "--model", "influence"]) == 1
     assert "error: ValueError: the fit diverged" in capsys.readouterr().err
 
 

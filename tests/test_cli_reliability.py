@@ -42,16 +42,16 @@ def test_readings_not_at_f_max_are_bad_input(tmp_path, capsys):
 
 def test_whether_masses_were_used_is_said_on_stderr_and_in_the_json(tmp_path, capsys):
     out = tmp_path / "r.json"
-    assert main(["estimate", str(example_measurements_path()), "--out", str(out)]) == 0
+    assert main(["estimate", str(example_measurements_path()), "--model", "influence", "--out", str(out)]) == 0
     err = " ".join(capsys.readouterr().err.split())
     assert "masses not used for 5 of 5 sample(s)" in err and "--samples" in err
     results = _strict_json(out)["results"]
     assert {r["sample"]: r["mass_used"] for r in results} == dict.fromkeys(
         ["M_full", "M_sphere", "M_cuboid", "M_cube", "M_pyramid"], False)
-    assert main(["estimate", "--out", str(out)]) == 0  # the example with its reference masses
+    assert main(["estimate", "--model", "influence", "--out", str(out)]) == 0  # the example with its masses
     assert "masses not used" not in capsys.readouterr().err
     assert all(r["mass_used"] for r in _strict_json(out)["results"])
-    assert main(["estimate", "--no-mass", "--out", str(out)]) == 0
+    assert main(["estimate", "--model", "influence", "--no-mass", "--out", str(out)]) == 0
     assert "--no-mass" in capsys.readouterr().err
 
 

@@ -321,7 +321,7 @@ def test_session_takes_the_model_choice_for_estimate_and_correct(tmp_path):
     table = tmp_path / "table.json"
     table.write_text(json.dumps(fake_table().data))
     df, samples = session.load_inputs(None)
-    influence = session.estimate_samples(df, samples)  # the default stays the paper's model
+    influence = session.estimate_samples(df, samples, model="influence")
     assert all(isinstance(e, session.SampleEstimate) for e in influence)
     seen = []
     physics = session.estimate_samples(df, samples, model="physics", surrogate=str(table),

@@ -32,7 +32,7 @@ def _close(a, b, rel=REL, abs_=1e-9) -> bool:
 
 def _run_estimate(tmp_path, *flags) -> dict:
     out = tmp_path / "est.json"
-    assert main(["estimate", "--out", str(out), *flags]) == 0
+    assert main(["estimate", "--model", "influence", "--out", str(out), *flags]) == 0
     return {r["sample"]: r for r in json.loads(out.read_text())["results"]}
 
 
@@ -52,7 +52,8 @@ def test_estimate_on_the_example_is_pinned(tmp_path, variant, flags):
 def _correct_influence(iterations: int) -> list[dict]:
     df, samples = load_inputs(None)
     rows = []
-    for c in correct_samples(estimate_samples(df, samples), InfluenceSimulator(), iterations=iterations):
+    for c in correct_samples(estimate_samples(df, samples, model="influence"), InfluenceSimulator(),
+                             iterations=iterations):
         assert c.error is None, c.error
         cav = c.cavity
         steps = c.result.steps
@@ -101,7 +102,7 @@ def test_correct_one_sample_with_fem_is_pinned(tmp_path, monkeypatch):
     data.write_text("\n".join([lines[0], *[ln for ln in lines if ln.startswith("M_sphere,")]]) + "\n")
     out = tmp_path / "correct.json"
     assert main(["correct", str(data), "--samples", str(ROOT / "labcore/data/reference_samples.csv"),
-                 "--mesh-scale", "2", "--workers", "1", "--out", str(out)]) == 0
+                 "--model", "influence", "--mesh-scale", "2", "--workers", "1", "--out", str(out)]) == 0
     pinned = json.loads((PINNED / "correct_fem_example.json").read_text())["sphere_mesh_scale_2"]
     _check_fem_pin(json.loads(out.read_text())["results"], pinned, rel=1e-6)
 
@@ -111,6 +112,6 @@ def test_correct_on_the_example_with_fem_is_pinned(tmp_path):
     """``correct`` on the whole example with the default mesh: ~5 min on 2 cores cold, seconds
     from the grasp cache (the default one, shared). Run with ``pytest --runslow``."""
     out = tmp_path / "correct.json"
-    assert main(["correct", "--out", str(out)]) == 0
+    assert main(["correct", "--model", "influence", "--out", str(out)]) == 0
     pinned = json.loads((PINNED / "correct_fem_example.json").read_text())["default_mesh"]
     _check_fem_pin(json.loads(out.read_text())["results"], pinned, rel=1e-6)

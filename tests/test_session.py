@@ -27,7 +27,8 @@ def estimates(example_estimates):
 
 def test_estimate_samples_reports_progress_and_keeps_table_order(example):
     seen = []
-    out = estimate_samples(*example, progress=lambda done, total, label: seen.append((done, total, label)))
+    out = estimate_samples(*example, progress=lambda done, total, label: seen.append((done, total, label)),
+                           model="influence")
     assert [e.sample for e in out] == ["M_full", "M_sphere", "M_cuboid", "M_cube", "M_pyramid"]
     assert seen == [(k + 1, 5, f"{e.sample}/G20") for k, e in enumerate(out)]
     assert [e.result.best.family for e in out] == ["none", "sphere", "cuboid", "cube", "pyramid"]

@@ -13,7 +13,7 @@ from .. import recording, session
 from ..errors import InputError
 from . import physics
 from .console import EXIT_FAILURE, EXIT_OK, print_results, progress_reporter, say
-from .estimate import estimate_from_args
+from .estimate import estimate_from_args, inputs_from_args
 from .options import add_estimation_arguments, add_fem_arguments, fem_config, missing_fem_modules
 
 
@@ -49,15 +49,19 @@ def run(args) -> int:
     if not 1 <= args.iterations <= MAX_ITERATIONS:
         raise InputError(f"--iterations must be between 1 and {MAX_ITERATIONS}, got {args.iterations}")
     settings, material, cache = fem_config(args)
-    if args.model == "physics":
-        if args.young is not None or args.sealed_air:
-            raise InputError("--E and --sealed-air do not apply to --model physics: its E, offset and air come "
-                             "from the calibration (--calibration)")
+    fem_options = tuple(name for name, given in (("--E", args.young is not None), ("--sealed-air", args.sealed_air))
+                        if given)
+    if args.model == "physics" and fem_options:
+        raise InputError("--E and --sealed-air do not apply to --model physics: its E, offset and air come "
+                         "from the calibration (--calibration)")
+    df, samples, choice = inputs_from_args(args, fem_options)
+    if choice.model == "physics":
         if missing := missing_fem_modules():
             say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
             return EXIT_FAILURE
-        return physics.run_correct(args, settings, cache)
-    estimates, est_settings = estimate_from_args(args)
+        return physics.run_correct(args, settings, cache, df, samples, choice)
+    say_uncalibrated_influence(material)
+    estimates, est_settings = estimate_from_args(args, df, samples, choice)
     if missing := missing_fem_modules():
         say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
         return EXIT_FAILURE
@@ -78,6 +82,14 @@ def run(args) -> int:
         say(f"error: the correction failed for {', '.join(failed)} (see above)")
         return EXIT_FAILURE
     return EXIT_OK
+
+
+def say_uncalibrated_influence(material) -> None:
+    """The influence model's stage 3 replays the grasps on the nominal FEM (no measurement
+    model): say that its result rests on an uncalibrated model (issue 11)."""
+    say(f"warning: this correction rests on an uncalibrated model: the FEM at E = {material.E:g} MPa"
+        f"{' with sealed air' if material.sealed_air else ''} and no measurement offset δ₀ (the influence "
+        "model's stage 3); `--model physics` corrects on the calibrated measurement model")
 
 
 def _print_corrections(records) -> None:

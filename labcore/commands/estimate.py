@@ -22,14 +22,23 @@ def say_orientation_ties(estimates) -> None:
                 "fit equally well; the base was put toward the softer jaw (README: stage 2)")
 
 
-def estimate_from_args(args) -> tuple[list[session.SampleEstimate], object]:
-    """Stage 2 as the options of ``add_estimation_arguments`` ask; (estimates, settings)."""
-    settings = settings_from_args(args)
-    session.check_output_path(args.out, "--out")  # before any computing
+def inputs_from_args(args, influence_only: tuple[str, ...] = ()):
+    """The checked output paths, the inputs and the model to use: (df, samples, ModelChoice)."""
+    settings_from_args(args)  # bad options before any reading or computing
+    session.check_output_path(args.out, "--out")
     session.check_output_path(args.record, "--record")
     df, samples = session.load_inputs(args.data, args.samples)
+    return df, samples, physics.choose_model_from_args(args, df, influence_only)
+
+
+def estimate_from_args(args, df, samples, choice) -> tuple[list[session.SampleEstimate], object]:
+    """Stage 2 (influence model) as the options of ``add_estimation_arguments`` ask; (estimates, settings)."""
+    settings = settings_from_args(args)
     with progress_reporter("estimate") as progress:
-        estimates = session.estimate_samples(df, samples, settings, args.baseline_sample, progress=progress)
+        estimates = session.estimate_samples(df, samples, settings, args.baseline_sample, progress=progress,
+                                             model="influence")
+    for e in estimates:
+        e.model_reason = choice.reason
     note = session.mass_note(estimates, settings, args.data is not None, args.samples is not None)
     if note:
         say(note)
@@ -37,9 +46,10 @@ def estimate_from_args(args) -> tuple[list[session.SampleEstimate], object]:
 
 
 def run(args) -> int:
-    if args.model == "physics":
-        return physics.run_estimate(args)
-    estimates, settings = estimate_from_args(args)
+    df, samples, choice = inputs_from_args(args)
+    if choice.model == "physics":
+        return physics.run_estimate(args, df, samples, choice)
+    estimates, settings = estimate_from_args(args, df, samples, choice)
     payload = session.estimate_payload(estimates, settings)
     print_results(payload["results"], "Stage 2 — estimated cavities")
     say_orientation_ties(estimates)

@@ -12,10 +12,10 @@ from rich.table import Table
 from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
-from .. import physics_session, session
+from .. import physics_session, recording, session
 from ..physics_estimation import PhysicsSettings
 from .console import EXIT_OK, progress_reporter, say
-from .options import families_arg
+from .options import families_arg, settings_from_args
 
 out_console = Console()
 
@@ -25,8 +25,10 @@ def add_arguments(p) -> None:
     default = physics_session.DEFAULT_MODEL
     g = p.add_argument_group("model")
     g.add_argument("--model", choices=physics_session.MODELS, default=default,
-                   help=f"stage-2 forward model (default {default}, the paper's ρ̂ = 1 + ψ·exp(−d/λ_b)); "
-                        "physics = the calibrated FEM surrogate (README: physics-based estimation)")
+                   help=f"stage-2 forward model (default {default}: physics where the gripper has a surrogate "
+                        "table for the measured groups and a calibration, else influence; the output says "
+                        "which and why); influence = the paper's ρ̂ = 1 + ψ·exp(−d/λ_b); physics = the "
+                        "calibrated FEM surrogate (README: physics-based estimation)")
     g.add_argument("--calibration", help="physics: calibration file from `calibrate model` (default: the built-in "
                                          "G20 calibration, fitted on M_full and M_sphere of the example)")
     g.add_argument("--surrogate", help="physics: surrogate table file (default: the built-in table of the gripper)")
@@ -56,32 +58,58 @@ def print_estimates(estimates) -> None:
         say(f"note: {note}")
 
 
-def estimate_from_args(args):
+def calibration_from_args(args):
+    """The calibration the options name: --calibration FILE, the built-in one, or None (--uncalibrated)."""
+    return physics_session.load_model_calibration(args.calibration, args.uncalibrated)
+
+
+def choose_model_from_args(args, df, influence_only: tuple[str, ...] = ()) -> physics_session.ModelChoice:
+    """``--model`` resolved for the data (auto: physics_session.choose_model), said on stderr."""
+    settings = settings_from_args(args) if args.model == "auto" else None
+    calibration = calibration_from_args(args) if args.model == "auto" else None
+    choice = session.resolve_model(args.model, df, settings, args.baseline_sample, calibration, args.surrogate,
+                                   influence_only)
+    say(f"model: {choice.model} ({choice.reason})")
+    return choice
+
+
+def estimate_from_args(args, df, samples, choice):
     """Stage 2 (physics) as the options ask: the estimates."""
-    session.check_output_path(args.out, "--out")
-    df, samples = session.load_inputs(args.data, args.samples)
-    calibration = physics_session.load_model_calibration(args.calibration, args.uncalibrated)
+    calibration = calibration_from_args(args)
     with progress_reporter("estimate (physics)") as progress:
-        return session.estimate_samples(df, samples, baseline_sample=args.baseline_sample, progress=progress,
-                                        model="physics", calibration=calibration, surrogate=args.surrogate,
-                                        physics_settings=PhysicsSettings(use_mass=args.with_mass,
-                                                                         families=families_arg(args.families)))
+        estimates = session.estimate_samples(
+            df, samples, baseline_sample=args.baseline_sample, progress=progress, model="physics",
+            calibration=calibration, surrogate=args.surrogate,
+            physics_settings=PhysicsSettings(use_mass=args.with_mass, families=families_arg(args.families)))
+    for e in estimates:
+        e.model_reason = choice.reason
+    unused = [e.sample for e in estimates if not e.mass_used]
+    if unused:
+        why = "--with-mass not given: families from depths alone" if not args.with_mass else "no mass for them"
+        say(f"note: masses not used for {len(set(unused))} of {len({e.sample for e in estimates})} sample(s) "
+            f"({', '.join(dict.fromkeys(unused))}): {why}")
+    return estimates
 
 
-def run_estimate(args) -> int:
-    estimates = estimate_from_args(args)
+def payload(command: str, records: list[dict], choice, **extra) -> dict:
+    """The results file of the physics model's ``estimate`` and ``correct``."""
+    return {"command": command, "model": "physics", "model_used": choice.model, "model_reason": choice.reason,
+            **extra, "results": records}
+
+
+def run_estimate(args, df, samples, choice) -> int:
+    estimates = estimate_from_args(args, df, samples, choice)
     print_estimates(estimates)
-    session.write_json(args.out, {"command": "estimate", "model": "physics",
-                                  "results": [physics_session.record(e) for e in estimates]})
+    session.write_json(args.out, payload("estimate", [physics_session.record(e) for e in estimates], choice))
     if args.record:
-        say("note: --record is not yet written by the physics model")
+        recording.record_physics_estimates(args.record, estimates)
     return EXIT_OK
 
 
-def run_correct(args, settings: MeshSettings, cache) -> int:
+def run_correct(args, settings: MeshSettings, cache, df, samples, choice) -> int:
     """Stage 2 through the surrogate, then Gauss–Newton on θ with FEM residuals; the fits of
     the data before and after are printed and in the JSON."""
-    estimates = estimate_from_args(args)
+    estimates = estimate_from_args(args, df, samples, choice)
     with progress_reporter("stage 3 (physics) FEM curves") as progress:
         sim = FemResponseSimulator(settings, cache=cache, workers=args.workers, scheduler=args.scheduler,
                                    progress=progress)
@@ -99,6 +127,8 @@ def run_correct(args, settings: MeshSettings, cache) -> int:
         for w in corr.warnings:
             say(f"note: {e.sample}/{e.gripper}: {w}")
     out_console.print(t)
-    session.write_json(args.out, {"command": "correct", "model": "physics", "fem": {"mesh_settings": settings.to_dict()},
-                                  "results": [physics_session.correction_record(c) for c in corrections]})
+    session.write_json(args.out, payload("correct", [physics_session.correction_record(c) for c in corrections],
+                                         choice, fem={"mesh_settings": settings.to_dict()}))
+    if args.record:
+        recording.record_physics_corrections(args.record, corrections)
     return EXIT_OK

@@ -1,0 +1,130 @@
+"""``--model auto`` (issue 11 item 3): physics where a surrogate table and a calibration cover
+the data, the influence model otherwise, and the output says which and why; the physics
+model's recordings. The tests set ``AUTO_PICKS_PHYSICS`` themselves, so they hold whichever
+way that one line is decided."""
+
+import json
+
+import pandas as pd
+import pytest
+from rerun.chunk import RrdReader
+
+from labcore import physics_session, session
+from labcore.cli import main
+from labcore.estimation import EstimationSettings
+from labcore.physics_session import BUILTIN, builtin_calibration, choose_model
+
+from .surrogate_fakes import fake_table
+
+
+@pytest.fixture
+def physics_allowed(monkeypatch):
+    monkeypatch.setattr(physics_session, "AUTO_PICKS_PHYSICS", True)
+
+
+def _readings(gripper="G20", locations=("+X:center", "-X:center", "+Y:center", "-Y:center")):
+    return pd.DataFrame({"sample": "S", "gripper": gripper, "location": list(locations)})
+
+
+def test_explicit_models_are_taken_as_asked():
+    for model in ("influence", "physics"):
+        choice = choose_model(model, _readings(), None)
+        assert choice.model == model and f"--model {model}" in choice.reason
+    with pytest.raises(session.InputError, match="unknown model 'fem'"):
+        choose_model("fem", _readings(), None)
+
+
+def test_auto_is_physics_only_where_a_table_and_a_calibration_cover_the_data(physics_allowed):
+    cal = builtin_calibration()
+    yes = choose_model("auto", _readings(), cal)
+    assert yes.model == "physics" and "surrogate_G20.json" in yes.reason and "M_full, M_sphere" in yes.reason
+    no_cal = choose_model("auto", _readings(), None)
+    assert no_cal.model == "influence" and "no calibration" in no_cal.reason
+    g25 = choose_model("auto", _readings("G25"), cal)  # G25 has a table but no calibration of its own
+    assert g25.model == "influence" and "no G25 model" in g25.reason
+    edge = choose_model("auto", _readings(locations=("+X:edge:+Y", "-X:edge:+Y")), cal)
+    assert edge.model == "influence" and "lacks X:edge:+Y" in edge.reason
+    mixed = pd.concat([_readings(), _readings("G25")])  # one model per run: every gripper must qualify
+    assert choose_model("auto", mixed, cal).model == "influence"
+
+
+def test_auto_keeps_the_influence_model_for_its_own_options(physics_allowed, example_inputs):
+    df, _ = example_inputs
+    assert session.resolve_model("auto", df).model == "physics"
+    for kwargs, named in ((dict(baseline_sample="M_full"), "--baseline-sample"),
+                          (dict(settings=EstimationSettings(footprint=1)), "--footprint"),
+                          (dict(settings=EstimationSettings(families=("none", "ellipsoid"))), "ellipsoid"),
+                          (dict(influence_only=("--E",)), "--E")):
+        choice = session.resolve_model("auto", df, **kwargs)
+        assert choice.model == "influence" and named in choice.reason, kwargs
+    assert session.resolve_model("auto", df, calibration=None).model == "influence"
+
+
+def test_the_switch_is_one_line(monkeypatch, example_inputs):
+    df, _ = example_inputs
+    monkeypatch.setattr(physics_session, "AUTO_PICKS_PHYSICS", False)
+    choice = session.resolve_model("auto", df, calibration=BUILTIN)
+    assert choice.model == "influence" and "AUTO_PICKS_PHYSICS" in choice.reason
+    assert all(isinstance(e, session.SampleEstimate) for e in session.estimate_samples(*example_inputs))
+
+
+@pytest.mark.parametrize("picks_physics", [True, False])
+def test_estimate_says_which_model_and_why_on_stderr_and_in_the_json(tmp_path, capsys, monkeypatch, picks_physics):
+    monkeypatch.setattr(physics_session, "AUTO_PICKS_PHYSICS", picks_physics)
+    out = tmp_path / "r.json"
+    assert main(["estimate", "--out", str(out)]) == 0
+    payload = json.loads(out.read_text())
+    used = "physics" if picks_physics else "influence"
+    assert payload["model_used"] == used and payload["model_reason"].startswith("auto:")
+    assert all(r["model"] == used and r["model_reason"] == payload["model_reason"] for r in payload["results"])
+    assert f"model: {used} (auto:" in " ".join(capsys.readouterr().err.split())
+    assert main(["estimate", "--model", "influence", "--out", str(out)]) == 0  # the paper's method stays
+    assert json.loads(out.read_text())["model_reason"] == "--model influence was asked for"
+
+
+def test_correct_on_auto_follows_the_estimates_and_refuses_a_mismatch(example_inputs):
+    df, samples = example_inputs
+    influence = session.estimate_samples(df, samples, model="influence")
+    with pytest.raises(session.InputError, match="needs influence estimates"):
+        session.correct_samples(session.estimate_samples(df, samples, model="physics")[:1], None, model="influence")
+    with pytest.raises(session.InputError, match="needs physics estimates"):
+        session.correct_samples(influence[:1], None, model="physics")
+
+
+def test_estimate_model_physics_writes_a_recording(tmp_path):
+    """``estimate --model physics --record``: per sample the fitted cavity, the family
+    probabilities and BIC, the measured and fitted depths and the summary, with a blueprint."""
+    rrd = tmp_path / "phys.rrd"
+    assert main(["estimate", "--model", "physics", "--record", str(rrd)]) == 0
+    paths = set(RrdReader(str(rrd)).store().schema().entity_paths())
+    for name in ("probability", "bic", "depth_mm", "depth_fitted_mm", "summary"):
+        assert f"/plots/M_cube/G20/{name}" in paths, name
+    assert {"/world/M_cube/G20/estimate", "/world/M_cube/G20/jaws", "/world/M_cube/G20/truth", "/world/cube"} <= paths
+    assert "/world/M_full/G20/estimate" in paths  # cleared (no cavity), still logged
+
+
+class _TableSimulator:
+    """FEM stand-in: the readings of a cavity from a surrogate table (no FEM)."""
+
+    def __init__(self, table):
+        self.table = table
+
+    def depths(self, cavity, gripper, groups, force_n, e_mpa):
+        return {g: self.table.depths(cavity, g, force_n, e_mpa) for g in groups}
+
+
+def test_physics_correction_recording_and_its_before_after(tmp_path):
+    from labcore.recording import record_physics_corrections
+
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps(fake_table().data))
+    df, samples = session.load_inputs(None)
+    est = [e for e in session.estimate_samples(df, samples, model="physics", surrogate=str(table))
+           if e.sample in ("M_sphere", "M_cuboid")]
+    corr = session.correct_samples(est, _TableSimulator(fake_table()), surrogate=str(table))  # auto: physics
+    for c in corr:
+        assert c.result.kept in ("estimate", "corrected") and c.result.rms_after <= c.result.rms_before
+    rrd = tmp_path / "c.rrd"
+    record_physics_corrections(rrd, corr)
+    paths = set(RrdReader(str(rrd)).store().schema().entity_paths())
+    assert {"/plots/M_cuboid/G20/fem_misfit", "/world/M_cuboid/G20/corrected", "/plots/M_sphere/G20/probability"} <= paths
