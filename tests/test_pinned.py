@@ -115,3 +115,23 @@ def test_correct_on_the_example_with_fem_is_pinned(tmp_path):
     assert main(["correct", "--model", "influence", "--out", str(out)]) == 0
     pinned = json.loads((PINNED / "correct_fem_example.json").read_text())["default_mesh"]
     _check_fem_pin(json.loads(out.read_text())["results"], pinned, rel=1e-6)
+
+
+@pytest.mark.parametrize("variant,flags", [("depths_only", ()), ("with_mass", ("--with-mass",))])
+def test_estimate_with_the_physics_model_is_pinned(tmp_path, variant, flags):
+    """``estimate --model physics`` on the example through the shipped surrogate table and
+    calibration (regenerate this pin when either, or the physics fit, changes on purpose)."""
+    pinned = json.loads((PINNED / "estimate_physics_example.json").read_text())[variant]
+    got = _run_physics(tmp_path, *flags)
+    assert sorted(got) == sorted(p["sample"] for p in pinned)
+    for p in pinned:
+        g = got[p["sample"]]
+        assert g["family"] == p["family"] and g["cavity"].split(",apex")[1:] == p["cavity"].split(",apex")[1:]
+        for key in ("params", "bic_by_family", "family_probabilities", "pyramid_orientations"):
+            assert _close(g[key], p[key], rel=1e-4, abs_=1e-6), (p["sample"], key, g[key], p[key])
+
+
+def _run_physics(tmp_path, *flags) -> dict:
+    out = tmp_path / "phys.json"
+    assert main(["estimate", "--model", "physics", "--out", str(out), *flags]) == 0
+    return {r["sample"]: r for r in json.loads(out.read_text())["results"]}
