@@ -34,6 +34,7 @@ import pyarrow.compute as pc
 
 from .geometry import HALF_SIDE, SIDE, Cavity, finite_float, parse_cavity
 from .locations import DENSITY_G_PER_MM3, GRIPPERS, LOCATIONS_BY_NAME, Location, LocationError, parse_location
+from .weighing import DENSITY_RTOL
 
 COLUMNS = ["sample", "gripper", "location", "repetition", "depth_mm", "force_n"]
 KEY = ["sample", "gripper", "location", "repetition"]  # one reading per key
@@ -47,8 +48,8 @@ FORCE_RTOL = 0.01
 SOLID_MASS_G = SIDE**3 * DENSITY_G_PER_MM3
 #: a weighed mass may exceed ``SOLID_MASS_G`` by this fraction (the density is nominal: the
 #: Dragon Skin 10 datasheet gives 1.07 g/cm³ where method.md uses 1.05) before it is refused
-#: as implying a negative cavity volume
-MASS_RTOL = 0.02
+#: as implying a negative cavity volume (the same ±2 % as the mass residual's, labcore.weighing)
+MASS_RTOL = DENSITY_RTOL
 _OPPOSITE = {name: loc.opposite().name for name, loc in LOCATIONS_BY_NAME.items()}
 _F_MAX = {name: g.f_max_n for name, g in GRIPPERS.items()}
 

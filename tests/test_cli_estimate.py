@@ -16,12 +16,15 @@ def test_estimate_on_the_built_in_example(tmp_path, capsys):
     got = {r["sample"]: (r["family"], r["cavity"]) for r in results}
     assert {k: v[0] for k, v in got.items()} == {
         "M_full": "none", "M_sphere": "sphere", "M_cuboid": "cuboid", "M_cube": "cube", "M_pyramid": "pyramid"}
-    assert got["M_pyramid"][1].endswith("apex=+Y")
+    pyramid = next(r for r in results if r["sample"] == "M_pyramid")
+    assert set(pyramid["orientation_tie"]) == {"+Y", "-Y"}  # a tie, reported (stderr and JSON), not broken
+    assert got["M_pyramid"][1].endswith(f"apex={pyramid['orientation_tie'][0]}")
     for r in results:
         assert set(r) >= {"sample", "gripper", "family", "cavity", "params", "dimensions_mm", "bic", "huber_weights"}
     cube = next(r for r in results if r["sample"] == "M_cube")
     assert set(cube["dimensions_mm"]) == {"a", "z"}
-    assert "M_pyramid" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "M_pyramid" in captured.out and "pyramid's orientation is not determined" in captured.err
 
     schema = RrdReader(str(rrd)).store().schema()
     paths = set(schema.entity_paths())

@@ -81,5 +81,33 @@ def test_reference_data_selects_the_right_family_for_all_five_cubes():
         depths = depths_by_location(med, name, "G20")
         res = estimate(make_observations(depths, analytic_baseline(depths, G20)), G20, mass_g=samples[name].mass_g)
         assert res.best.family == ref.cavity.family, name
-        if name == "M_pyramid":
-            assert res.best.cavity.orientation == "+Y"
+        if name == "M_pyramid":  # ±Y tie: reported with both orientations, not broken by a rule
+            assert set(res.orientation_tie) == {"+Y", "-Y"} and res.best.cavity.orientation == res.orientation_tie[0]
+            bics = [res.pyramid_fits[o].bic for o in res.orientation_tie]
+            assert bics == sorted(bics) and bics[1] - bics[0] <= EstimationSettings.orientation_tie_bic
+
+
+def test_the_softer_jaw_rule_is_an_option_off_by_default():
+    """The rule read off M_pyramid's ratios (base toward the softer jaw) is no longer the
+    default; asked for, it still puts the apex toward +Y on M_pyramid."""
+    df = load_measurements()
+    depths = depths_by_location(median_depths(df), "M_pyramid", "G20")
+    obs = make_observations(depths, analytic_baseline(depths, G20))
+    assert not EstimationSettings().orientation_rule
+    ruled = estimate(obs, G20, EstimationSettings(orientation_rule=True, orientation_tie_bic=0.5), mass_g=111)
+    assert ruled.best.cavity.orientation == "+Y" and set(ruled.orientation_tie) == {"+Y", "-Y"}
+
+
+def test_the_mass_uncertainty_comes_from_the_density_and_the_scale():
+    """σ_V = √((δρ·m/ρ)² + (q/√12/ρ)²), by hand for M_cube (65 g) and M_full (130 g); a fixed
+    volume_noise still overrides it."""
+    from labcore.estimation.problem import volume_sigma
+    from labcore.weighing import cavity_volume_mm3, volume_sigma_mm3
+
+    rho = 1.05e-3
+    assert volume_sigma_mm3(65) == pytest.approx(math.hypot(0.02 * 65 / rho, 1 / math.sqrt(12) / rho))
+    assert volume_sigma_mm3(65) / 50**3 == pytest.approx(0.0101, abs=1e-4)
+    assert volume_sigma_mm3(130) / 50**3 == pytest.approx(0.0199, abs=1e-4)
+    target = cavity_volume_mm3(65)
+    assert volume_sigma(target, EstimationSettings()) == pytest.approx(volume_sigma_mm3(65))
+    assert volume_sigma(target, EstimationSettings(volume_noise=0.01)) == pytest.approx(0.01 * 50**3)

@@ -168,10 +168,21 @@ def estimate(obs: list[Observation], gripper: Gripper, settings: EstimationSetti
         variants = all_variants[family]
         if family == "pyramid":
             pyramid_fits = {v.cavity.orientation: v for v in variants}
-            fits[family], tie = _break_orientation_tie(variants, obs, settings.orientation_tie_bic)
+            fits[family], tie = _orientation(variants, obs, settings)
         else:
             fits[family] = min(variants, key=lambda f: f.bic)
     return EstimationResult(obs, fits, pyramid_fits, target, orientation_tie=tie if "pyramid" in fits else [])
+
+
+def _orientation(variants: list[FamilyFit], obs: list[Observation], settings: EstimationSettings):
+    """The pyramid orientation of lowest BIC and the orientations tied with it (within
+    ``settings.orientation_tie_bic``), best first; the tie is reported, not broken, unless
+    ``settings.orientation_rule`` asks for the softer-jaw rule."""
+    if settings.orientation_rule:
+        return _break_orientation_tie(variants, obs, settings.orientation_tie_bic)
+    ranked = sorted(variants, key=lambda f: f.bic)
+    tied = [v.cavity.orientation for v in ranked if v.bic - ranked[0].bic <= settings.orientation_tie_bic]
+    return ranked[0], tied if len(tied) > 1 else []
 
 
 def _break_orientation_tie(variants: list[FamilyFit], obs: list[Observation], margin: float):

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..cavities import FAMILIES, SIDE, BatchedDistance, Cavity, NoCavity
 from ..locations import Gripper
+from ..weighing import volume_sigma_mm3
 from .settings import Observation
 
 
@@ -117,7 +118,7 @@ class _FitProblem:
         self.w_point = math.sqrt(settings.omega_point)
         self.w_pair = np.sqrt(self.omega_pair)
         self.w_bc = math.sqrt(settings.beta)
-        self.sigma_v = settings.volume_noise * SIDE**3
+        self.sigma_v = volume_sigma(target_volume, settings)
         self._set_template(template)
 
     def _set_template(self, template) -> None:
@@ -217,6 +218,16 @@ class _FitProblem:
         """E_m(θ, ψ) of method.md §5 (plus the volume term when used), non-robust."""
         r = self.residuals(x)
         return float(r @ r)
+
+
+def volume_sigma(target_volume: float | None, settings) -> float:
+    """σ of the mass-derived volume: from the density and the scale (``labcore.weighing``), or
+    the fixed fraction ``settings.volume_noise`` of L³ when one is set."""
+    if settings.volume_noise is not None:
+        return settings.volume_noise * SIDE**3
+    if target_volume is None:
+        return math.nan  # no mass residual
+    return volume_sigma_mm3(settings.density_g_mm3 * (SIDE**3 - target_volume), settings.density_g_mm3)
 
 
 def _huber_weights(r: np.ndarray, delta: float) -> np.ndarray:

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from ..cavities import FAMILIES, PAPER_FAMILIES, SIDE, W_MIN, Cavity
 from ..locations import DENSITY_G_PER_MM3, E_DEFAULT, NU_DEFAULT, Gripper, Location
+from ..weighing import cavity_volume_mm3
 
 
 #: The families stage 2 fits by default: the paper's five (others, such as the ellipsoid,
@@ -30,18 +31,26 @@ class EstimationSettings:
     ratio_noise: float = 0.025
     # [ours] jaw-footprint sampling: 1 = the jaw centre (the paper), n = an n×n grid on the jaw
     footprint: int = 3
-    # [ours] mass residual: relative uncertainty of the mass-derived volume (of L³)
+    # [ours] mass residual. volume_noise None: the volume's uncertainty from its physical
+    # sources, the density (±2 %) and the scale (labcore.weighing.volume_sigma_mm3: 1.0–2.0 % of
+    # L³ on the example); a number: a fixed fraction of L³ (the earlier 0.01 was chosen on the
+    # example, where M_cube turns into a sphere at 0.02)
     use_mass: bool = True
-    volume_noise: float = 0.01
+    volume_noise: float | None = None
     density_g_mm3: float = DENSITY_G_PER_MM3
     families: tuple[str, ...] = FAMILY_ORDER
     max_nfev: int = 400  # per start
     # [ours] "batched": our Levenberg–Marquardt on all starts and variants of a family at once;
     # "scipy": least_squares per start (the paper's solver), kept for comparison
     solver: str = "batched"
-    # [ours] pyramid orientations whose BIC lies within this of the best are a tie (the
-    # influence model treats a flat base and a pointed apex alike); see _break_orientation_tie
-    orientation_tie_bic: float = 0.5
+    # [ours] pyramid orientations whose BIC lies within this of the best are a tie, reported as
+    # one (both orientations and their BIC): ΔBIC < 2 is "not worth more than a bare mention"
+    # (Kass & Raftery 1995), and the influence model treats a flat base and a pointed apex alike
+    orientation_tie_bic: float = 2.0
+    # [ours, off] break such a tie by putting the pyramid's base toward the softer jaw. The rule
+    # was read off M_pyramid's own ratios (1.32 over the base, 0.82 over the apex), so it is not
+    # in the default path; the BIC's own order decides, and the tie is reported
+    orientation_rule: bool = False
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -138,4 +147,4 @@ def analytic_baseline(locations, gripper: Gripper, e_mpa: float = E_DEFAULT, nu:
 
 def mass_volume(mass_g: float, density_g_mm3: float = DENSITY_G_PER_MM3) -> float:
     """Cavity volume implied by the weighed mass: V = L³ − m/ρ (method.md §7)."""
-    return SIDE**3 - mass_g / density_g_mm3
+    return cavity_volume_mm3(mass_g, density_g_mm3)
