@@ -109,8 +109,9 @@ def choose_model(requested: str, measurements, calibration: Calibration | None, 
         return ModelChoice("influence", "auto: the influence model (the paper's) is the default "
                                         "(physics_session.AUTO_PICKS_PHYSICS is off)")
     if calibration is None:
-        return ModelChoice("influence", "auto: no calibration of the measurement model (give --calibration FILE "
-                                        "from `calibrate model`)")
+        return ModelChoice("influence", "auto: no calibration of this bench's measurement model (the shipped one "
+                                        "is the built-in example's bench; give --calibration FILE from "
+                                        "`calibrate model`)")
     groups_by_gripper: dict[str, set[str]] = {}
     for gname, loc in zip(measurements["gripper"], measurements["location"]):
         groups_by_gripper.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)

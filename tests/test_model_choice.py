@@ -128,3 +128,18 @@ def test_physics_correction_recording_and_its_before_after(tmp_path):
     record_physics_corrections(rrd, corr)
     paths = set(RrdReader(str(rrd)).store().schema().entity_paths())
     assert {"/plots/M_cuboid/G20/fem_misfit", "/world/M_cuboid/G20/corrected", "/plots/M_sphere/G20/probability"} <= paths
+
+
+def test_auto_applies_the_shipped_calibration_to_the_example_only(tmp_path, capsys, physics_allowed):
+    """Another table (another bench, the twin) is not read through the example's bench's E and
+    δ₀: auto keeps the influence model there unless --calibration names a file."""
+    from labcore.data import example_measurements_path
+
+    out = tmp_path / "r.json"
+    assert main(["estimate", str(example_measurements_path()), "--out", str(out)]) == 0
+    payload = json.loads(out.read_text())
+    assert payload["model_used"] == "influence" and "no calibration of this bench" in payload["model_reason"]
+    cal = tmp_path / "cal.json"
+    builtin_calibration().save(cal)
+    assert main(["estimate", str(example_measurements_path()), "--calibration", str(cal), "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["model_used"] == "physics"

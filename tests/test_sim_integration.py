@@ -253,7 +253,8 @@ def test_cli_correct_one_sample(tmp_path, capsys, monkeypatch):
     data.write_text("\n".join(rows) + "\n")
     out_json = tmp_path / "results.json"
     code, out, err = _main(["correct", str(data), "--samples", str(ROOT / "labcore/data/reference_samples.csv"),
-                            "--mesh-scale", "2", "--out", str(out_json), "--workers", "1"], capsys)
+                            "--model", "influence", "--mesh-scale", "2", "--out", str(out_json), "--workers", "1"],
+                           capsys)
     assert code == 0, err
     d = json.loads(out_json.read_text())
     (r,) = d["results"]

@@ -66,7 +66,10 @@ def calibration_from_args(args):
 def choose_model_from_args(args, df, influence_only: tuple[str, ...] = ()) -> physics_session.ModelChoice:
     """``--model`` resolved for the data (auto: physics_session.choose_model), said on stderr."""
     settings = settings_from_args(args) if args.model == "auto" else None
-    calibration = calibration_from_args(args) if args.model == "auto" else None
+    # the shipped calibration is the built-in example's bench: auto applies it to that data only;
+    # another table (another bench, the twin) needs its own --calibration FILE
+    own_bench = args.data is None or args.calibration is not None
+    calibration = calibration_from_args(args) if args.model == "auto" and own_bench else None
     choice = session.resolve_model(args.model, df, settings, args.baseline_sample, calibration, args.surrogate,
                                    influence_only)
     say(f"model: {choice.model} ({choice.reason})")
