@@ -28,7 +28,9 @@ import pandas as pd
 
 from sim.baseline import MAX_SQUEEZE_MM, BaselineResult, baseline_hypotheses, build_baseline_table
 from sim.batch import Progress
+from sim.fem import Material
 
+from .calibrated_baseline import calibrated_baseline_table
 from .correction import BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct, replay_loads
 from .data import check_force_at_f_max, depths_by_location, load_measurements, load_samples, median_depths
 from .errors import InputError
@@ -218,26 +220,46 @@ class SelectionRun:
 
     selection: SelectionResult
     baseline: BaselineResult
+    measurement_model: object | None = None  # the calibrated model the table is on (None: nominal FEM)
 
     def to_dict(self) -> dict:
         payload = self.selection.to_dict()
         payload["baseline"] = self.baseline.summary()
         payload["baseline"]["solves"] = self.baseline.solves
+        payload["measurement_model"] = self.measurement_model.to_dict() if self.measurement_model else None
         return payload
 
 
 def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cache=True, scheduler=None,
                workers: int | None = None, max_squeeze_mm: float | None = MAX_SQUEEZE_MM,
                identifiability: bool = True, top: int = 10, families=PAPER_FAMILIES,
-               progress: Progress | None = None) -> SelectionRun:
+               progress: Progress | None = None, calibration=None, groups=None) -> SelectionRun:
     """Stage 1: build the FEM baseline table of ``families`` (batched, cached) and pick the
-    minimal informative set. Raises ``RuntimeError`` when grasps of the table fail."""
+    minimal informative set. Raises ``RuntimeError`` when grasps of the table fail.
+
+    ``calibration`` (a ``Calibration``, a calibration file or ``BUILTIN``): the table on the
+    calibrated measurement model of the gripper (``labcore.calibrated_baseline``: readings with
+    the fitted E and δ₀, from force–squeeze curves); None: the nominal FEM (E of ``material``,
+    no offset). ``groups`` limits the candidate grasps (default all 27)."""
     g = as_gripper(gripper)
-    base = build_baseline_table(g, mesh_settings, material, cache=cache, scheduler=scheduler, workers=workers,
-                                progress=progress, max_squeeze_mm=max_squeeze_mm,
-                                hypotheses=baseline_hypotheses(families))
+    if calibration is not None:
+        if material is not None and (material.sealed_air or material.E != Material().E):
+            raise InputError("--E and --sealed-air do not apply with a calibration: its E, offset and air are used")
+        if isinstance(calibration, (str, Path)):
+            calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
+        try:
+            model = calibration.model_for(g.name)
+        except KeyError as exc:
+            raise InputError(str(exc).strip("'\"")) from None
+        base = calibrated_baseline_table(g, model, mesh_settings, families=families, groups=groups, cache=cache,
+                                         scheduler=scheduler, workers=workers, progress=progress,
+                                         max_squeeze_mm=max_squeeze_mm)
+    else:
+        base = build_baseline_table(g, mesh_settings, material, cache=cache, scheduler=scheduler, workers=workers,
+                                    progress=progress, max_squeeze_mm=max_squeeze_mm,
+                                    hypotheses=baseline_hypotheses(families), groups=groups)
     sel = select_minimal_set(base.table, g, identifiability=identifiability, h_flat_mm=base.h_flat_mm, top=top)
-    return SelectionRun(sel, base)
+    return SelectionRun(sel, base, model if calibration is not None else None)
 
 
 # -- stage 3 -----------------------------------------------------------------------------------

@@ -14,7 +14,8 @@ from sim.baseline import MAX_SQUEEZE_MM
 from .. import recording, session
 from ..errors import InputError
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
-from .options import add_families_argument, add_fem_arguments, families_arg, fem_config, gripper_arg, missing_fem_modules
+from .options import (add_families_argument, add_fem_arguments, families_arg, fem_config, gripper_arg, group_arg,
+                      missing_fem_modules)
 
 
 def add_parser(subparsers) -> None:
@@ -30,6 +31,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--max-squeeze", type=float, default=MAX_SQUEEZE_MM,
                    help="force-controlled h_B: squeeze limit in mm (total), beyond it h_B is extrapolated "
                         f"along the secant and flagged (default {MAX_SQUEEZE_MM:g}; 0: no limit)")
+    p.add_argument("--calibration",
+                   help="the table on a calibrated measurement model: a file from `calibrate model`, or 'builtin' "
+                        "(the shipped G20 calibration of the built-in example's bench); default: the nominal FEM "
+                        "(E = 0.25 MPa, no offset). Needs force–squeeze curves, solved the first time")
+    p.add_argument("--groups", help="candidate grasps, comma-separated (default: all 27 location groups)")
     add_families_argument(p)
     add_fem_arguments(p, parallel=True)
     p.set_defaults(func=run)
@@ -49,12 +55,24 @@ def run(args) -> int:
     if missing := missing_fem_modules():
         say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
         return EXIT_FAILURE
+    calibration = None
+    if args.calibration:
+        calibration = session.BUILTIN if args.calibration == "builtin" else args.calibration
+        if args.young is not None or args.sealed_air:
+            raise InputError("--E and --sealed-air do not apply with --calibration: its E, offset and air are used")
+    groups = [group_arg(x.strip()) for x in args.groups.split(",") if x.strip()] if args.groups else None
+    if calibration:
+        say(f"stage 1 on the calibrated measurement model ({args.calibration})")
+    else:
+        say(f"stage 1 on the nominal FEM (E = {material.E:g} MPa, no offset δ₀); --calibration FILE|builtin "
+            "puts it on a calibrated bench's readings")
     try:
         with progress_reporter(f"stage 1 {gripper.name}") as progress:
-            stage1 = session.select_set(gripper, settings, material, cache=cache, scheduler=args.scheduler,
-                                      workers=args.workers, max_squeeze_mm=args.max_squeeze or None,
-                                      identifiability=not args.no_identifiability, top=args.top,
-                                      families=families, progress=progress)
+            stage1 = session.select_set(gripper, settings, None if calibration else material, cache=cache,
+                                        scheduler=args.scheduler, workers=args.workers,
+                                        max_squeeze_mm=args.max_squeeze or None,
+                                        identifiability=not args.no_identifiability, top=args.top,
+                                        families=families, progress=progress, calibration=calibration, groups=groups)
     except RuntimeError as exc:
         say(f"error: {exc}")
         return EXIT_FAILURE
@@ -64,7 +82,7 @@ def run(args) -> int:
         stage1.baseline.table.to_csv(args.table, index=False)
     session.write_json(args.out, payload)
     if args.record:
-        recording.record_selection(args.record, run_.selection, gripper)
+        recording.record_selection(args.record, stage1.selection, gripper)
     if args.json:
         print(json.dumps(payload, indent=2, allow_nan=True))
     else:
