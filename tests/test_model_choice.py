@@ -143,3 +143,44 @@ def test_auto_applies_the_shipped_calibration_to_the_example_only(tmp_path, caps
     builtin_calibration().save(cal)
     assert main(["estimate", str(example_measurements_path()), "--calibration", str(cal), "--out", str(out)]) == 0
     assert json.loads(out.read_text())["model_used"] == "physics"
+
+
+class _FakeResponse(_TableSimulator):
+    """``FemResponseSimulator``'s place in ``correct --model physics``: the fake table, 10 % deeper."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(fake_table())
+
+    def depths(self, cavity, gripper, groups, force_n, e_mpa):
+        return {g: (1.1 * dp, 1.1 * dm, fl) for g, (dp, dm, fl) in super().depths(cavity, gripper, groups, force_n,
+                                                                                     e_mpa).items()}
+
+
+@pytest.mark.parametrize("calibrated", [True, False])
+def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tmp_path, capsys, monkeypatch,
+                                                                             calibrated):
+    """``correct --model physics``: the FEM misfit before and after and which result was kept,
+    on stdout and in the JSON; without a calibration, a warning that the result rests on an
+    uncalibrated model (and none with one)."""
+    import labcore.commands.physics as cmd
+
+    monkeypatch.setattr(cmd, "FemResponseSimulator", _FakeResponse)
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps(fake_table().data))
+    data = tmp_path / "cuboid.csv"
+    lines = (__import__("labcore.data", fromlist=["x"]).example_measurements_path()).read_text().splitlines()
+    data.write_text("\n".join([lines[0], *[ln for ln in lines if ln.startswith("M_cuboid,")]]) + "\n")
+    out = tmp_path / "c.json"
+    flags = [] if calibrated else ["--uncalibrated"]
+    assert main(["correct", str(data), "--model", "physics", "--surrogate", str(table), "--out", str(out),
+                 *flags]) == 0
+    captured = capsys.readouterr()
+    (r,) = json.loads(out.read_text())["results"]
+    c = r["correction"]
+    assert c["kept"] in ("estimate", "corrected") and c["fit_after"]["robust_cost"] <= c["fit_before"]["robust_cost"]
+    assert r["cavity"] == (c["cavity"] if c["kept"] == "corrected" else c["estimate"])
+    err = " ".join(captured.err.split())
+    assert f"before, {100 * c['fit_after']['rms_rel']:.1f} % after: kept the {c['kept']}" in err
+    assert ("warning: M_cuboid/G20: the measurement model is not calibrated: this correction rests on E = 0.25 MPa"
+            in err) == (not calibrated)
+    assert ("UNCALIBRATED" in captured.out) == (not calibrated)

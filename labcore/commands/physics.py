@@ -120,15 +120,18 @@ def run_correct(args, settings: MeshSettings, cache, df, samples, choice) -> int
             estimates, sim, iterations=args.iterations, model="physics", surrogate=args.surrogate,
             on_step=lambda ev: say(f"correcting {ev.estimate.sample}/{ev.estimate.gripper}: "
                                    f"{ev.estimate.result.best.cavity}"))
-    t = Table(title="Stage 3 (physics): Gauss–Newton on the calibrated FEM")
+    calibrated = all(c.estimate.result.model.calibrated for c in corrections)
+    t = Table(title=f"Stage 3 (physics): Gauss–Newton on the {'calibrated' if calibrated else 'UNCALIBRATED'} FEM")
     for c in ("sample", "estimate", "corrected", "kept", "FEM misfit before → after (RMS rel.)", "truth"):
         t.add_column(c)
     for c in corrections:
         e, corr = c.estimate, c.result
         t.add_row(e.sample, str(e.result.best.cavity), str(corr.cavity), corr.kept,
                   f"{100 * corr.rms_before:.1f} % → {100 * corr.rms_after:.1f} %", str(e.truth or ""))
+        say(f"{e.sample}/{e.gripper}: fit of the data on the FEM (RMS relative) {100 * corr.rms_before:.1f} % before, "
+            f"{100 * corr.rms_after:.1f} % after: kept the {corr.kept}")
         for w in corr.warnings:
-            say(f"note: {e.sample}/{e.gripper}: {w}")
+            say(f"{'warning' if not e.result.model.calibrated else 'note'}: {e.sample}/{e.gripper}: {w}")
     out_console.print(t)
     session.write_json(args.out, payload("correct", [physics_session.correction_record(c) for c in corrections],
                                          choice, fem={"mesh_settings": settings.to_dict()}))
