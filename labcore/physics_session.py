@@ -169,6 +169,21 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
     return out
 
 
+#: pyramid orientations within this BIC of the best are reported as a tie (as the influence
+#: model's EstimationSettings.orientation_tie_bic: ΔBIC < 2, Kass & Raftery 1995)
+ORIENTATION_TIE_BIC = 2.0
+
+
+def orientation_tie(result: PhysicsResult) -> list[str]:
+    """The non-degenerate pyramid orientations within ``ORIENTATION_TIE_BIC`` of the best, best
+    first, when the chosen family is the pyramid and more than one qualifies (else [])."""
+    if result.best.family != "pyramid":
+        return []
+    fits = sorted(((o, f) for o, f in result.pyramid_fits.items() if not f.degenerate), key=lambda kv: kv[1].bic)
+    tied = [o for o, f in fits if f.bic - fits[0][1].bic <= ORIENTATION_TIE_BIC] if fits else []
+    return tied if len(tied) > 1 else []
+
+
 def dims_with_intervals(fit) -> str:
     """The fitted dimensions in full lengths, each with its 95 % interval, for a table cell."""
     full = {"r": ("r", 1), "s": ("a", 2), "z": ("z", 2), "ax": ("x", 2), "ay": ("y", 2), "az": ("z", 2),
@@ -204,6 +219,7 @@ def record(e: PhysicsEstimate) -> dict:
         "bic": best.bic, "huber_weights": best.huber_weights, "residuals": best.residuals,
         "extrapolated": best.extrapolated, "fits": {f: fit.summary() for f, fit in e.result.fits.items()},
         "pyramid_orientations": {k: v.bic for k, v in e.result.pyramid_fits.items()},
+        "orientation_tie": orientation_tie(e.result),
         "measurement_model": e.result.model.to_dict(), "notes": e.notes, "seconds": e.seconds,
         "mass_used": e.mass_used, "model_reason": e.model_reason,
     }

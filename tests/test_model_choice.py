@@ -184,3 +184,17 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     assert ("warning: M_cuboid/G20: the measurement model is not calibrated: this correction rests on E = 0.25 MPa"
             in err) == (not calibrated)
     assert ("UNCALIBRATED" in captured.out) == (not calibrated)
+
+
+def test_physics_reports_an_orientation_tie_and_not_a_clear_choice():
+    from types import SimpleNamespace as NS
+
+    from labcore.physics_session import orientation_tie
+
+    def result(bics, family="pyramid"):
+        fits = {o: NS(bic=b, degenerate=False) for o, b in bics.items()}
+        return NS(best=NS(family=family), pyramid_fits=fits)
+
+    assert orientation_tie(result({"+Y": -20.0, "-Y": -21.5, "+X": -10.0})) == ["-Y", "+Y"]
+    assert orientation_tie(result({"+Y": -15.6, "-Y": -38.9})) == []  # M_pyramid on the physics model: clear
+    assert orientation_tie(result({"+Y": -20.0, "-Y": -21.5}, family="cube")) == []

@@ -56,6 +56,12 @@ def print_estimates(estimates) -> None:
     out_console.print(t)
     for note in dict.fromkeys(n for e in estimates for n in e.notes):
         say(f"note: {note}")
+    for e in estimates:
+        tied = physics_session.orientation_tie(e.result)
+        if tied:
+            bics = ", ".join(f"{o} (BIC {e.result.pyramid_fits[o].bic:.2f})" for o in tied)
+            say(f"warning: {e.sample}/{e.gripper}: the pyramid's orientation is not determined: {bics} lie within "
+                f"ΔBIC {physics_session.ORIENTATION_TIE_BIC:g}; the table shows the lowest BIC")
 
 
 def calibration_from_args(args):
