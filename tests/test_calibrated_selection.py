@@ -70,3 +70,23 @@ def test_select_set_takes_a_calibration_and_refuses_a_gripper_it_lacks():
     with pytest.raises(ValueError, match="sealed-air"):
         calibrated_baseline_table("G20", MeasurementModel(sealed_air=True), groups=GROUPS)
     assert not math.isnan(builtin_calibration().model_for("G20").e_mpa)
+
+
+def test_select_command_on_the_shipped_calibration(tmp_path, capsys):
+    """``select --calibration builtin`` end to end on two centred grasps, coarse mesh: the JSON
+    names the measurement model, h_flat is the calibrated h_ref, and --record writes."""
+    import json
+
+    from labcore.cli import main
+
+    out, rrd = tmp_path / "sel.json", tmp_path / "sel.rrd"
+    code = main(["select", "--gripper", "G20", "--calibration", "builtin", "--groups", "X:center,Y:center",
+                 "--families", "none,sphere", "--no-identifiability", "--mesh-scale", "2", "--workers", "1",
+                 "--cache-dir", str(tmp_path / "cache"), "--out", str(out), "--record", str(rrd)])
+    assert code == 0, capsys.readouterr().err
+    d = json.loads(out.read_text())
+    assert d["measurement_model"]["calibrated"] and d["measurement_model"]["e_mpa"] == pytest.approx(0.6157, abs=1e-3)
+    assert d["baseline"]["h_flat_mm"] > d["measurement_model"]["offset_mm"] and d["selected"]
+    assert "calibrated measurement model (builtin)" in " ".join(capsys.readouterr().err.split())
+    assert rrd.stat().st_size > 0
+    assert main(["select", "--calibration", "builtin", "--E", "0.5"]) == 2
