@@ -15,7 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from ..errors import InputError
-from ..measurement_model import VARIANTS
+from ..measurement_model import VARIANTS, Calibration
 from ..model_calibration import calibrate
 from .console import EXIT_OK, progress_reporter, say
 from .options import fem_config

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ..cavities import FAMILIES, PAPER_FAMILIES, SIDE, W_MIN, Cavity
+from ..cavities import FAMILIES, PAPER_FAMILIES, W_MIN, Cavity
 from ..locations import DENSITY_G_PER_MM3, E_DEFAULT, NU_DEFAULT, Gripper, Location
 from ..weighing import cavity_volume_mm3
 
