@@ -31,7 +31,8 @@ from sim.batch import Progress
 from sim.fem import Material
 
 from .calibrated_baseline import calibrated_baseline_table
-from .correction import BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct, replay_loads
+from .correction import (BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct,
+                         replay, replay_loads)
 from .data import check_force_at_f_max, depths_by_location, load_measurements, load_samples, median_depths
 from .errors import InputError
 from .estimation import EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate, make_observations
@@ -61,6 +62,17 @@ class SampleEstimate:
     model = "influence"
 
 
+@dataclass(frozen=True)
+class FitCheck:
+    """How well the simulator reproduces the measured grasps before and after stage 3: the RMS
+    over the grasps of ln(F_sim / F_ref) (0 = every replayed force matches), and which result
+    was kept ('corrected' or 'estimate')."""
+
+    before: float
+    after: float
+    kept: str
+
+
 @dataclass
 class SampleCorrection:
     """Stage 3 on one estimate: the correction, or the error that stopped it."""
@@ -69,11 +81,15 @@ class SampleCorrection:
     result: CorrectionResult | None
     error: str | None
     seconds: float
+    fit: FitCheck | None = None
 
     @property
     def cavity(self) -> Cavity:
-        """The corrected cavity; the stage-2 estimate when the correction failed."""
-        return self.result.cavity if self.result is not None else self.estimate.result.best.cavity
+        """The kept cavity: the corrected one, unless the correction fitted the data worse
+        (``fit.kept``) or failed; then the stage-2 estimate."""
+        if self.result is None or (self.fit is not None and self.fit.kept == "estimate"):
+            return self.estimate.result.best.cavity
+        return self.result.cavity
 
 
 @dataclass(frozen=True)
@@ -278,7 +294,8 @@ def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, it
                     settings: CorrectionSettings | None = None,
                     on_step: Callable[[CorrectionEvent], None] | None = None,
                     progress: Progress | None = None, model: str = "auto",
-                    surrogate: str | None = None) -> list[SampleCorrection] | list[PhysicsSampleCorrection]:
+                    surrogate: str | None = None,
+                    keep_better: bool = True) -> list[SampleCorrection] | list[PhysicsSampleCorrection]:
     """Stage 3 on every estimate (cavity-free ones pass through unchanged), with the model the
     estimates were made with (``model='auto'``) or the one named.
 
@@ -290,7 +307,12 @@ def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, it
     A simulator that can batch (``prefetch``, as ``sim.FemSimulator``) gets every sample's
     first-step grasps at once, then each next step's grasps as soon as the step before is
     done; ``progress(done, total, label)`` follows the first batch. ``on_step`` receives a
-    ``CorrectionEvent`` per sample start, step and failure."""
+    ``CorrectionEvent`` per sample start, step and failure.
+
+    The influence model's correction replays the corrected cavity once more and reports the
+    fit of the data before and after (``SampleCorrection.fit``); with ``keep_better`` (default)
+    a correction that fits worse is not kept: the stage-2 estimate is, and the record says so.
+    ``keep_better=False`` is the paper's (the corrected cavity, always)."""
     if iterations < 1:
         raise InputError(f"--iterations must be ≥ 1, got {iterations}")
     if model not in MODELS:
@@ -313,11 +335,11 @@ def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, it
         first = [r for e in estimates if e.result.best.family != "none"
                  for r in replay_requests(e.result.best.cavity, e.result.observations, GRIPPERS[e.gripper])]
         simulator.prefetch(first, progress=progress)
-    return [_correct_one(e, simulator, iterations, settings, on_step, batching) for e in estimates]
+    return [_correct_one(e, simulator, iterations, settings, on_step, batching, keep_better) for e in estimates]
 
 
 def _correct_one(e: SampleEstimate, simulator: Simulator, iterations: int, settings, on_step,
-                 batching: bool) -> SampleCorrection:
+                 batching: bool, keep_better: bool = True) -> SampleCorrection:
     gripper = GRIPPERS[e.gripper]
     notify = on_step or (lambda event: None)
 
@@ -328,14 +350,34 @@ def _correct_one(e: SampleEstimate, simulator: Simulator, iterations: int, setti
 
     t0 = time.perf_counter()
     notify(CorrectionEvent("start", e))
+    fit = None
     try:
         res = correct(e.result.best.cavity, e.result.observations, gripper, simulator, settings,
                       iterations=iterations, progress=after_step)
+        if res.steps:
+            fit = _fit_check(res, e.result.observations, gripper, simulator, batching, keep_better)
         error = None
     except (RuntimeError, ValueError) as exc:  # sim.ConvergenceError is a RuntimeError
         res, error = None, f"{type(exc).__name__}: {exc}"
         notify(CorrectionEvent("failed", e, error=error))
-    return SampleCorrection(e, res, error, time.perf_counter() - t0)
+    return SampleCorrection(e, res, error, time.perf_counter() - t0, fit)
+
+
+def _log_rms(replays) -> float:
+    x = [math.log(r.ratio) for r in replays]
+    return math.sqrt(sum(v * v for v in x) / len(x)) if x else 0.0
+
+
+def _fit_check(res: CorrectionResult, obs, gripper: Gripper, simulator: Simulator, batching: bool,
+               keep_better: bool) -> FitCheck:
+    """The fit before (the first step's replays: the estimate's) and after (one more replay,
+    of the corrected cavity); the corrected cavity is kept unless it fits worse and
+    ``keep_better`` (False: the paper's, which always keeps it)."""
+    before = _log_rms(res.steps[0].replays)
+    if batching:
+        simulator.prefetch(replay_requests(res.cavity, obs, gripper))
+    after = _log_rms(replay(res.cavity, obs, gripper, simulator).values())
+    return FitCheck(before, after, "estimate" if keep_better and after > before else "corrected")
 
 
 # -- result records: the one JSON schema ----------------------------------------------------------
@@ -397,6 +439,9 @@ def correction_record(c: SampleCorrection) -> dict:
         "iterations": len(res.steps) if res else 0,
         "steps": [step_record(s) for s in res.steps] if res else [],
         "error": c.error, "seconds": c.seconds,
+        # the fit of the data on the simulator (RMS of ln F_sim/F_ref over the grasps), and the result kept
+        "fit_before": c.fit.before if c.fit else None, "fit_after": c.fit.after if c.fit else None,
+        "kept": c.fit.kept if c.fit else "estimate",  # no fit: nothing to correct, or the correction failed
     }
     if res is not None and res.steps:
         last = res.steps[-1]

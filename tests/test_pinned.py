@@ -57,7 +57,7 @@ def _correct_influence(iterations: int) -> list[dict]:
         assert c.error is None, c.error
         cav = c.cavity
         steps = c.result.steps
-        rows.append({"sample": c.estimate.sample, "family": cav.family,
+        rows.append({"sample": c.estimate.sample, "family": cav.family, "kept": c.fit.kept if c.fit else None,
                      "params": {n: float(v) for n, v in zip(cav.PARAMS, cav.params())},
                      "steps": [{"scales": s.scales, "pinned": s.pinned, "redistributed": s.redistributed,
                                 "force_ratios": {r.group: r.ratio for r in s.replays}} for s in steps]})
@@ -73,7 +73,7 @@ def test_correct_with_the_influence_simulator_is_pinned(iterations):
     assert sorted(got) == sorted(pinned)
     for name, p in pinned.items():
         g = got[name]
-        assert g["family"] == p["family"], name
+        assert g["family"] == p["family"] and g["kept"] == p["kept"], name
         assert _close(g["params"], p["params"]), (name, g["params"], p["params"])
         assert len(g["steps"]) == len(p["steps"]), name
         for gs, ps in zip(g["steps"], p["steps"]):
@@ -87,6 +87,7 @@ def _check_fem_pin(results: list[dict], pinned: list[dict], rel: float) -> None:
     for p in pinned:
         g, c = got[p["sample"]], got[p["sample"]]["correction"]
         assert g["family"] == p["family"] and c["error"] is None and c["iterations"] == p["iterations"], p["sample"]
+        assert c["kept"] == p["kept"], p["sample"]
         assert c.get("pinned_axes", []) == p["pinned_axes"], p["sample"]
         for key, value in (("params", g["params"]), ("scales", c.get("scales", {})),
                            ("force_ratios", c.get("force_ratios", {})), ("bic", g["bic"])):

@@ -97,8 +97,27 @@ def test_a_batching_simulator_gets_the_first_steps_at_once_then_each_next_step(e
     # 4 samples with a cavity × 3 grasps × (estimate, homogeneous reference)
     assert len(first) == 4 * 3 * 2 and seen == [(24, 24)]
     assert {r[3] for r in first} == {"squeeze"} and any(isinstance(r[0], NoCavity) for r in first)
-    # then one batch per sample for its second step (each after the first step is done)
-    assert len(sim.batches) == 1 + 4 and all(len(b) == 6 for b in sim.batches[1:])
+    # then per sample one batch for its second step (after the first is done) and one for the
+    # replay of its corrected cavity (the fit after)
+    assert len(sim.batches) == 1 + 4 * 2 and all(len(b) == 6 for b in sim.batches[1:])
+
+
+def test_a_correction_that_fits_the_data_worse_is_not_kept(estimates):
+    """The fit before/after (RMS of ln F_sim/F_ref) is reported; the worse one is not kept
+    unless keep_better=False (the paper's)."""
+    kept = correct_samples(estimates, InfluenceSimulator())
+    paper = correct_samples(estimates, InfluenceSimulator(), keep_better=False)
+    for k, p in zip(kept, paper):
+        if k.fit is None:
+            continue
+        assert k.fit.before == p.fit.before and k.fit.after == p.fit.after
+        assert p.cavity == p.result.cavity
+        worse = k.fit.after > k.fit.before
+        assert k.fit.kept == ("estimate" if worse else "corrected")
+        assert k.cavity == (k.estimate.result.best.cavity if worse else k.result.cavity)
+        assert correction_record(k)["correction"]["kept"] == k.fit.kept
+        assert str(k.cavity) == correction_record(k)["cavity"]
+    assert any(k.fit and k.fit.kept == "estimate" for k in kept)  # M_sphere on the stand-in
 
 
 def test_the_records_are_the_cli_schema_and_the_recordings_hold_the_run(estimates, tmp_path):

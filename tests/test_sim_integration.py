@@ -261,8 +261,10 @@ def test_cli_correct_one_sample(tmp_path, capsys, monkeypatch):
     assert r["sample"] == "M_sphere" and r["family"] == "sphere"
     c = r["correction"]
     assert c["iterations"] == 1 and set(c["scales"]) == {"X", "Y", "Z"} and len(c["force_ratios"]) == 3
-    assert "pinned_axes" in c and r["cavity"] == c["steps"][0]["cavity_after"]
-    assert d["fem"]["solves"] == 6
+    assert "pinned_axes" in c and c["kept"] in ("corrected", "estimate")
+    assert r["cavity"] == (c["steps"][0]["cavity_after"] if c["kept"] == "corrected" else c["estimate"])
+    assert c["fit_before"] >= 0 and c["fit_after"] >= 0
+    assert d["fem"]["solves"] == 9  # 3 grasps of the estimate, 3 homogeneous, 3 of the corrected cavity (fit after)
 
 
 def test_a_grasp_that_failed_in_the_prefetch_is_not_solved_again(tmp_path, monkeypatch):

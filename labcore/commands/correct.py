@@ -26,6 +26,9 @@ def add_parser(subparsers) -> None:
     add_estimation_arguments(p)
     p.add_argument("--iterations", type=int, default=1,
                    help=f"correction steps, 1 to {MAX_ITERATIONS} (1 = the paper's single pass)")
+    p.add_argument("--always-correct", action="store_true",
+                   help="influence model: keep the corrected cavity even when it fits the data worse than the "
+                        "estimate (the paper's; by default the better fit is kept, and the output says which)")
     add_fem_arguments(p, parallel=True)
     physics.add_arguments(p)
     p.set_defaults(func=run)
@@ -69,11 +72,16 @@ def run(args) -> int:
     t0 = time.perf_counter()
     with progress_reporter("stage 3 replays") as progress:
         corrections = session.correct_samples(estimates, sim, iterations=args.iterations,
-                                              on_step=_reporter(args.iterations), progress=progress)
+                                              on_step=_reporter(args.iterations), progress=progress,
+                                              keep_better=not args.always_correct)
     fem = {"mesh_settings": settings.to_dict(), "material": material.to_dict(), **sim.stats()}
     payload = session.correct_payload(corrections, est_settings, args.iterations, fem, time.perf_counter() - t0)
     print_results(payload["results"], "Stage 3 — corrected cavities (FEM)")
     _print_corrections(payload["results"])
+    for c in corrections:
+        if c.fit is not None:
+            say(f"{c.estimate.sample}/{c.estimate.gripper}: fit of the data on the FEM (RMS of ln F_FEM/F_ref) "
+                f"{c.fit.before:.3f} before, {c.fit.after:.3f} after: kept the {c.fit.kept}")
     session.write_json(args.out, payload)
     if args.record:
         recording.record_corrections(args.record, corrections)
@@ -94,7 +102,7 @@ def say_uncalibrated_influence(material) -> None:
 
 def _print_corrections(records) -> None:
     t = Table(title="correction details (last step)")
-    for c in ("sample", "steps", "stage 2 estimate", "scales X/Y/Z", "force ratios", "pinned"):
+    for c in ("sample", "steps", "stage 2 estimate", "scales X/Y/Z", "force ratios", "pinned", "fit before → after, kept"):
         t.add_column(c)
     for r in records:
         c = r["correction"]
@@ -103,5 +111,7 @@ def _print_corrections(records) -> None:
         t.add_row(r["sample"], str(c["iterations"]), c["estimate"],
                   " / ".join(f"{sc[a]:.3f}" if a in sc else "–" for a in "XYZ"),
                   ", ".join(f"{g}: {v:.3f}" for g, v in ratios.items()) or ("–" if not c["error"] else c["error"][:40]),
-                  ",".join(c.get("pinned_axes", [])) or "–")
+                  ",".join(c.get("pinned_axes", [])) or "–",
+                  f"{c['fit_before']:.3f} → {c['fit_after']:.3f}, {c['kept']}" if c.get("fit_after") is not None
+                  else c.get("kept", "–"))
     Console().print(t)
