@@ -28,8 +28,11 @@ import pandas as pd
 
 from sim.baseline import MAX_SQUEEZE_MM, BaselineResult, baseline_hypotheses, build_baseline_table
 from sim.batch import Progress
+from sim.fem import Material
 
-from .correction import BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct, replay_loads
+from .calibrated_baseline import calibrated_baseline_table
+from .correction import (BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct,
+                         replay, replay_loads)
 from .data import check_force_at_f_max, depths_by_location, load_measurements, load_samples, median_depths
 from .errors import InputError
 from .estimation import EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate, make_observations
@@ -37,9 +40,9 @@ from .cavities import PAPER_FAMILIES
 from .geometry import Cavity, NoCavity
 from .locations import GRIPPERS, Gripper, Location, as_gripper
 from .metrics import compare
-from .physics_estimation import PhysicsSettings
-from .physics_session import (BUILTIN, MODELS, PhysicsEstimate, PhysicsSampleCorrection, correct_physics_samples,
-                              estimate_physics_samples, load_model_calibration)
+from .physics_estimation import PHYSICS_FAMILIES, PhysicsSettings
+from .physics_session import (BUILTIN, DEFAULT_MODEL, MODELS, ModelChoice, PhysicsEstimate, PhysicsSampleCorrection,
+                              choose_model, correct_physics_samples, estimate_physics_samples, load_model_calibration)
 from .selection import SelectionResult, select_minimal_set
 
 #: A grasp request of ``FemSimulator.prefetch``: (cavity, gripper, group, 'squeeze'|'force', value).
@@ -55,6 +58,19 @@ class SampleEstimate:
     result: EstimationResult
     mass_g: float | None
     truth: Cavity | None
+    model_reason: str = ""  # why the influence model was used (``physics_session.choose_model``)
+    model = "influence"
+
+
+@dataclass(frozen=True)
+class FitCheck:
+    """How well the simulator reproduces the measured grasps before and after stage 3: the RMS
+    over the grasps of ln(F_sim / F_ref) (0 = every replayed force matches), and which result
+    was kept ('corrected' or 'estimate')."""
+
+    before: float
+    after: float
+    kept: str
 
 
 @dataclass
@@ -65,11 +81,15 @@ class SampleCorrection:
     result: CorrectionResult | None
     error: str | None
     seconds: float
+    fit: FitCheck | None = None
 
     @property
     def cavity(self) -> Cavity:
-        """The corrected cavity; the stage-2 estimate when the correction failed."""
-        return self.result.cavity if self.result is not None else self.estimate.result.best.cavity
+        """The kept cavity: the corrected one, unless the correction fitted the data worse
+        (``fit.kept``) or failed; then the stage-2 estimate."""
+        if self.result is None or (self.fit is not None and self.fit.kept == "estimate"):
+            return self.estimate.result.best.cavity
+        return self.result.cavity
 
 
 @dataclass(frozen=True)
@@ -132,27 +152,63 @@ def baseline_for(medians: pd.DataFrame, sample: str, gripper_name: str, baseline
 # -- stage 2 -----------------------------------------------------------------------------------
 def estimate_samples(measurements: pd.DataFrame, samples: dict | None = None,
                      settings: EstimationSettings | None = None, baseline_sample: str | None = None,
-                     progress: Progress | None = None, *, model: str = "influence", calibration=BUILTIN,
+                     progress: Progress | None = None, *, model: str = DEFAULT_MODEL, calibration=BUILTIN,
                      surrogate: str | None = None,
                      physics_settings: PhysicsSettings | None = None) -> list[SampleEstimate] | list[PhysicsEstimate]:
     """Stage 2 for every (sample, gripper) of ``measurements`` (a validated table), in table
     order. ``samples`` (sample → SampleInfo) adds masses and true cavities; ``baseline_sample``
     names a measured homogeneous sample to use as the baseline (it is not estimated).
 
-    ``model``: 'influence' (default: the paper's ρ̂ = 1 + ψ·exp(−d/λ_b), with ``settings``) or
-    'physics' (the calibrated FEM surrogate, ``labcore.physics_session``: ``calibration`` is a
-    ``Calibration``, a calibration file, ``BUILTIN`` (the shipped G20 calibration) or None (the
-    nominal model); ``surrogate`` a table file (default: the built-in table of the gripper);
-    ``physics_settings`` its settings). The physics model returns ``PhysicsEstimate``s."""
-    if model not in MODELS:
-        raise InputError(f"--model: unknown model {model!r} (known: {', '.join(MODELS)})")
-    if model == "physics":
+    ``model``: 'auto' (default: ``choose_model`` picks one of the two below for the data, and
+    every estimate's ``model_reason`` says which and why), 'influence' (the paper's
+    ρ̂ = 1 + ψ·exp(−d/λ_b), with ``settings``) or 'physics' (the calibrated FEM surrogate,
+    ``labcore.physics_session``: ``calibration`` is a ``Calibration``, a calibration file,
+    ``BUILTIN`` (the shipped G20 calibration) or None (the nominal model); ``surrogate`` a
+    table file (default: the built-in table of the gripper); ``physics_settings`` its
+    settings). The physics model returns ``PhysicsEstimate``s."""
+    choice = resolve_model(model, measurements, settings, baseline_sample, calibration, surrogate)
+    if choice.model == "physics":
         if baseline_sample is not None:
             raise InputError("--baseline-sample is not used by the physics model (its measurement model replaces "
                              "the baseline ratio): drop it or use --model influence")
         if isinstance(calibration, (str, Path)):
             calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
-        return estimate_physics_samples(measurements, samples or {}, calibration, surrogate, physics_settings, progress)
+        if physics_settings is None and settings is not None:
+            physics_settings = PhysicsSettings(families=settings.families)
+        out = estimate_physics_samples(measurements, samples or {}, calibration, surrogate, physics_settings, progress)
+    else:
+        out = _estimate_influence(measurements, samples, settings, baseline_sample, progress)
+    for e in out:
+        e.model_reason = choice.reason
+    return out
+
+
+def resolve_model(model: str, measurements: pd.DataFrame, settings: EstimationSettings | None = None,
+                  baseline_sample: str | None = None, calibration=BUILTIN, surrogate: str | None = None,
+                  influence_only: tuple[str, ...] = ()) -> ModelChoice:
+    """Which stage-2 model ``estimate_samples`` uses for these inputs, and why (``--model auto``
+    keeps the influence model when an option only it honours is given: ``baseline_sample``, a
+    non-default footprint or a family without a surrogate in ``settings``, or any option
+    named in ``influence_only``)."""
+    if model != "auto":
+        return choose_model(model, measurements, None)
+    influence_only = list(influence_only)
+    if baseline_sample is not None:
+        influence_only.append("--baseline-sample")
+    if settings is not None:
+        if settings.footprint != EstimationSettings.footprint:
+            influence_only.append("--footprint")
+        extra = [f for f in settings.families if f not in PHYSICS_FAMILIES]
+        if extra:
+            influence_only.append(f"--families {','.join(extra)} (no surrogate)")
+    if isinstance(calibration, (str, Path)):
+        calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
+    return choose_model("auto", measurements, calibration, surrogate, tuple(influence_only))
+
+
+def _estimate_influence(measurements: pd.DataFrame, samples: dict | None, settings: EstimationSettings | None,
+                        baseline_sample: str | None, progress: Progress | None) -> list[SampleEstimate]:
+    """Stage 2 with the influence model (the paper's)."""
     settings = settings or EstimationSettings()
     samples = samples or {}
     if baseline_sample is not None and baseline_sample not in set(measurements["sample"]):
@@ -180,26 +236,46 @@ class SelectionRun:
 
     selection: SelectionResult
     baseline: BaselineResult
+    measurement_model: object | None = None  # the calibrated model the table is on (None: nominal FEM)
 
     def to_dict(self) -> dict:
         payload = self.selection.to_dict()
         payload["baseline"] = self.baseline.summary()
         payload["baseline"]["solves"] = self.baseline.solves
+        payload["measurement_model"] = self.measurement_model.to_dict() if self.measurement_model else None
         return payload
 
 
 def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cache=True, scheduler=None,
                workers: int | None = None, max_squeeze_mm: float | None = MAX_SQUEEZE_MM,
                identifiability: bool = True, top: int = 10, families=PAPER_FAMILIES,
-               progress: Progress | None = None) -> SelectionRun:
+               progress: Progress | None = None, calibration=None, groups=None) -> SelectionRun:
     """Stage 1: build the FEM baseline table of ``families`` (batched, cached) and pick the
-    minimal informative set. Raises ``RuntimeError`` when grasps of the table fail."""
+    minimal informative set. Raises ``RuntimeError`` when grasps of the table fail.
+
+    ``calibration`` (a ``Calibration``, a calibration file or ``BUILTIN``): the table on the
+    calibrated measurement model of the gripper (``labcore.calibrated_baseline``: readings with
+    the fitted E and δ₀, from force–squeeze curves); None: the nominal FEM (E of ``material``,
+    no offset). ``groups`` limits the candidate grasps (default all 27)."""
     g = as_gripper(gripper)
-    base = build_baseline_table(g, mesh_settings, material, cache=cache, scheduler=scheduler, workers=workers,
-                                progress=progress, max_squeeze_mm=max_squeeze_mm,
-                                hypotheses=baseline_hypotheses(families))
+    if calibration is not None:
+        if material is not None and (material.sealed_air or material.E != Material().E):
+            raise InputError("--E and --sealed-air do not apply with a calibration: its E, offset and air are used")
+        if isinstance(calibration, (str, Path)):
+            calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
+        try:
+            model = calibration.model_for(g.name)
+        except KeyError as exc:
+            raise InputError(str(exc).strip("'\"")) from None
+        base = calibrated_baseline_table(g, model, mesh_settings, families=families, groups=groups, cache=cache,
+                                         scheduler=scheduler, workers=workers, progress=progress,
+                                         max_squeeze_mm=max_squeeze_mm)
+    else:
+        base = build_baseline_table(g, mesh_settings, material, cache=cache, scheduler=scheduler, workers=workers,
+                                    progress=progress, max_squeeze_mm=max_squeeze_mm,
+                                    hypotheses=baseline_hypotheses(families), groups=groups)
     sel = select_minimal_set(base.table, g, identifiability=identifiability, h_flat_mm=base.h_flat_mm, top=top)
-    return SelectionRun(sel, base)
+    return SelectionRun(sel, base, model if calibration is not None else None)
 
 
 # -- stage 3 -----------------------------------------------------------------------------------
@@ -217,9 +293,11 @@ def replay_requests(cavity: Cavity, obs: list[Observation], gripper: Gripper) ->
 def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, iterations: int = 1,
                     settings: CorrectionSettings | None = None,
                     on_step: Callable[[CorrectionEvent], None] | None = None,
-                    progress: Progress | None = None, model: str = "influence",
-                    surrogate: str | None = None) -> list[SampleCorrection] | list[PhysicsSampleCorrection]:
-    """Stage 3 on every estimate (cavity-free ones pass through unchanged).
+                    progress: Progress | None = None, model: str = "auto",
+                    surrogate: str | None = None,
+                    keep_better: bool = True) -> list[SampleCorrection] | list[PhysicsSampleCorrection]:
+    """Stage 3 on every estimate (cavity-free ones pass through unchanged), with the model the
+    estimates were made with (``model='auto'``) or the one named.
 
     ``model='physics'`` (estimates from ``estimate_samples(model='physics')``, a simulator such
     as ``sim.response.FemResponseSimulator``): Gauss–Newton on θ with FEM residuals, up to
@@ -229,11 +307,21 @@ def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, it
     A simulator that can batch (``prefetch``, as ``sim.FemSimulator``) gets every sample's
     first-step grasps at once, then each next step's grasps as soon as the step before is
     done; ``progress(done, total, label)`` follows the first batch. ``on_step`` receives a
-    ``CorrectionEvent`` per sample start, step and failure."""
+    ``CorrectionEvent`` per sample start, step and failure.
+
+    The influence model's correction replays the corrected cavity once more and reports the
+    fit of the data before and after (``SampleCorrection.fit``); with ``keep_better`` (default)
+    a correction that fits worse is not kept: the stage-2 estimate is, and the record says so.
+    ``keep_better=False`` is the paper's (the corrected cavity, always)."""
     if iterations < 1:
         raise InputError(f"--iterations must be ≥ 1, got {iterations}")
     if model not in MODELS:
         raise InputError(f"--model: unknown model {model!r} (known: {', '.join(MODELS)})")
+    if model == "auto":
+        model = "physics" if estimates and all(isinstance(e, PhysicsEstimate) for e in estimates) else "influence"
+    if model == "influence" and any(isinstance(e, PhysicsEstimate) for e in estimates):
+        raise InputError("correct_samples(model='influence') needs influence estimates "
+                         "(estimate_samples(model='influence'))")
     if model == "physics":
         wrong = [e.sample for e in estimates if not isinstance(e, PhysicsEstimate)]
         if wrong:
@@ -247,11 +335,11 @@ def correct_samples(estimates: list[SampleEstimate], simulator: Simulator, *, it
         first = [r for e in estimates if e.result.best.family != "none"
                  for r in replay_requests(e.result.best.cavity, e.result.observations, GRIPPERS[e.gripper])]
         simulator.prefetch(first, progress=progress)
-    return [_correct_one(e, simulator, iterations, settings, on_step, batching) for e in estimates]
+    return [_correct_one(e, simulator, iterations, settings, on_step, batching, keep_better) for e in estimates]
 
 
 def _correct_one(e: SampleEstimate, simulator: Simulator, iterations: int, settings, on_step,
-                 batching: bool) -> SampleCorrection:
+                 batching: bool, keep_better: bool = True) -> SampleCorrection:
     gripper = GRIPPERS[e.gripper]
     notify = on_step or (lambda event: None)
 
@@ -262,14 +350,34 @@ def _correct_one(e: SampleEstimate, simulator: Simulator, iterations: int, setti
 
     t0 = time.perf_counter()
     notify(CorrectionEvent("start", e))
+    fit = None
     try:
         res = correct(e.result.best.cavity, e.result.observations, gripper, simulator, settings,
                       iterations=iterations, progress=after_step)
+        if res.steps:
+            fit = _fit_check(res, e.result.observations, gripper, simulator, batching, keep_better)
         error = None
     except (RuntimeError, ValueError) as exc:  # sim.ConvergenceError is a RuntimeError
         res, error = None, f"{type(exc).__name__}: {exc}"
         notify(CorrectionEvent("failed", e, error=error))
-    return SampleCorrection(e, res, error, time.perf_counter() - t0)
+    return SampleCorrection(e, res, error, time.perf_counter() - t0, fit)
+
+
+def _log_rms(replays) -> float:
+    x = [math.log(r.ratio) for r in replays]
+    return math.sqrt(sum(v * v for v in x) / len(x)) if x else 0.0
+
+
+def _fit_check(res: CorrectionResult, obs, gripper: Gripper, simulator: Simulator, batching: bool,
+               keep_better: bool) -> FitCheck:
+    """The fit before (the first step's replays: the estimate's) and after (one more replay,
+    of the corrected cavity); the corrected cavity is kept unless it fits worse and
+    ``keep_better`` (False: the paper's, which always keeps it)."""
+    before = _log_rms(res.steps[0].replays)
+    if batching:
+        simulator.prefetch(replay_requests(res.cavity, obs, gripper))
+    after = _log_rms(replay(res.cavity, obs, gripper, simulator).values())
+    return FitCheck(before, after, "estimate" if keep_better and after > before else "corrected")
 
 
 # -- result records: the one JSON schema ----------------------------------------------------------
@@ -302,6 +410,7 @@ def estimate_record(e: SampleEstimate) -> dict:
         "mass_g": e.mass_g,
         "mass_used": e.result.mass_volume_mm3 is not None,  # False: no mass, or --no-mass
         "mass_volume_mm3": e.result.mass_volume_mm3,
+        "model": "influence", "model_reason": e.model_reason,
     }
     if e.truth is not None:
         extra["truth"] = str(e.truth)
@@ -330,13 +439,16 @@ def correction_record(c: SampleCorrection) -> dict:
         "iterations": len(res.steps) if res else 0,
         "steps": [step_record(s) for s in res.steps] if res else [],
         "error": c.error, "seconds": c.seconds,
+        # the fit of the data on the simulator (RMS of ln F_sim/F_ref over the grasps), and the result kept
+        "fit_before": c.fit.before if c.fit else None, "fit_after": c.fit.after if c.fit else None,
+        "kept": c.fit.kept if c.fit else "estimate",  # no fit: nothing to correct, or the correction failed
     }
     if res is not None and res.steps:
         last = res.steps[-1]
         detail.update(scales=last.scales, force_ratios={r.group: r.ratio for r in last.replays},
                       pinned_axes=last.pinned)
     extra = {"stage": 3, "correction": detail, "mass_g": e.mass_g,
-             "mass_used": e.result.mass_volume_mm3 is not None}
+             "mass_used": e.result.mass_volume_mm3 is not None, "model": "influence", "model_reason": e.model_reason}
     if e.truth is not None:
         extra["truth"] = str(e.truth)
         extra["metrics"] = compare(c.cavity, e.truth)
@@ -344,16 +456,24 @@ def correction_record(c: SampleCorrection) -> dict:
     return result_record(e.sample, e.gripper, c.cavity, best, extra)
 
 
+def model_fields(estimates) -> dict:
+    """``model_used`` and ``model_reason`` of a results file (one model per run)."""
+    first = estimates[0] if estimates else None
+    return {"model_used": first.model if first else None, "model_reason": first.model_reason if first else ""}
+
+
 def estimate_payload(estimates: list[SampleEstimate], settings: EstimationSettings) -> dict:
-    """The results file of ``estimate``."""
-    return {"command": "estimate", "settings": settings.to_dict(), "results": [estimate_record(e) for e in estimates]}
+    """The results file of ``estimate`` (influence model)."""
+    return {"command": "estimate", **model_fields(estimates), "settings": settings.to_dict(),
+            "results": [estimate_record(e) for e in estimates]}
 
 
 def correct_payload(corrections: list[SampleCorrection], settings: EstimationSettings, iterations: int,
                     fem: dict | None, seconds: float) -> dict:
     """The results file of ``correct``; ``fem``: the simulator's settings and statistics."""
-    return {"command": "correct", "settings": settings.to_dict(), "iterations": iterations, "fem": fem,
-            "seconds": seconds, "results": [correction_record(c) for c in corrections]}
+    return {"command": "correct", **model_fields([c.estimate for c in corrections]), "settings": settings.to_dict(),
+            "iterations": iterations, "fem": fem, "seconds": seconds,
+            "results": [correction_record(c) for c in corrections]}
 
 
 def check_output_path(path: str | Path | None, option: str) -> None:

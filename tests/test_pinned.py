@@ -32,7 +32,7 @@ def _close(a, b, rel=REL, abs_=1e-9) -> bool:
 
 def _run_estimate(tmp_path, *flags) -> dict:
     out = tmp_path / "est.json"
-    assert main(["estimate", "--out", str(out), *flags]) == 0
+    assert main(["estimate", "--model", "influence", "--out", str(out), *flags]) == 0
     return {r["sample"]: r for r in json.loads(out.read_text())["results"]}
 
 
@@ -52,11 +52,12 @@ def test_estimate_on_the_example_is_pinned(tmp_path, variant, flags):
 def _correct_influence(iterations: int) -> list[dict]:
     df, samples = load_inputs(None)
     rows = []
-    for c in correct_samples(estimate_samples(df, samples), InfluenceSimulator(), iterations=iterations):
+    for c in correct_samples(estimate_samples(df, samples, model="influence"), InfluenceSimulator(),
+                             iterations=iterations):
         assert c.error is None, c.error
         cav = c.cavity
         steps = c.result.steps
-        rows.append({"sample": c.estimate.sample, "family": cav.family,
+        rows.append({"sample": c.estimate.sample, "family": cav.family, "kept": c.fit.kept if c.fit else None,
                      "params": {n: float(v) for n, v in zip(cav.PARAMS, cav.params())},
                      "steps": [{"scales": s.scales, "pinned": s.pinned, "redistributed": s.redistributed,
                                 "force_ratios": {r.group: r.ratio for r in s.replays}} for s in steps]})
@@ -72,7 +73,7 @@ def test_correct_with_the_influence_simulator_is_pinned(iterations):
     assert sorted(got) == sorted(pinned)
     for name, p in pinned.items():
         g = got[name]
-        assert g["family"] == p["family"], name
+        assert g["family"] == p["family"] and g["kept"] == p["kept"], name
         assert _close(g["params"], p["params"]), (name, g["params"], p["params"])
         assert len(g["steps"]) == len(p["steps"]), name
         for gs, ps in zip(g["steps"], p["steps"]):
@@ -86,6 +87,7 @@ def _check_fem_pin(results: list[dict], pinned: list[dict], rel: float) -> None:
     for p in pinned:
         g, c = got[p["sample"]], got[p["sample"]]["correction"]
         assert g["family"] == p["family"] and c["error"] is None and c["iterations"] == p["iterations"], p["sample"]
+        assert c["kept"] == p["kept"], p["sample"]
         assert c.get("pinned_axes", []) == p["pinned_axes"], p["sample"]
         for key, value in (("params", g["params"]), ("scales", c.get("scales", {})),
                            ("force_ratios", c.get("force_ratios", {})), ("bic", g["bic"])):
@@ -101,7 +103,7 @@ def test_correct_one_sample_with_fem_is_pinned(tmp_path, monkeypatch):
     data.write_text("\n".join([lines[0], *[ln for ln in lines if ln.startswith("M_sphere,")]]) + "\n")
     out = tmp_path / "correct.json"
     assert main(["correct", str(data), "--samples", str(ROOT / "labcore/data/reference_samples.csv"),
-                 "--mesh-scale", "2", "--workers", "1", "--out", str(out)]) == 0
+                 "--model", "influence", "--mesh-scale", "2", "--workers", "1", "--out", str(out)]) == 0
     pinned = json.loads((PINNED / "correct_fem_example.json").read_text())["sphere_mesh_scale_2"]
     _check_fem_pin(json.loads(out.read_text())["results"], pinned, rel=1e-6)
 
@@ -111,6 +113,26 @@ def test_correct_on_the_example_with_fem_is_pinned(tmp_path):
     """``correct`` on the whole example with the default mesh: ~5 min on 2 cores cold, seconds
     from the grasp cache (the default one, shared). Run with ``pytest --runslow``."""
     out = tmp_path / "correct.json"
-    assert main(["correct", "--out", str(out)]) == 0
+    assert main(["correct", "--model", "influence", "--out", str(out)]) == 0
     pinned = json.loads((PINNED / "correct_fem_example.json").read_text())["default_mesh"]
     _check_fem_pin(json.loads(out.read_text())["results"], pinned, rel=1e-6)
+
+
+@pytest.mark.parametrize("variant,flags", [("depths_only", ()), ("with_mass", ("--with-mass",))])
+def test_estimate_with_the_physics_model_is_pinned(tmp_path, variant, flags):
+    """``estimate --model physics`` on the example through the shipped surrogate table and
+    calibration (regenerate this pin when either, or the physics fit, changes on purpose)."""
+    pinned = json.loads((PINNED / "estimate_physics_example.json").read_text())[variant]
+    got = _run_physics(tmp_path, *flags)
+    assert sorted(got) == sorted(p["sample"] for p in pinned)
+    for p in pinned:
+        g = got[p["sample"]]
+        assert g["family"] == p["family"] and g["cavity"].split(",apex")[1:] == p["cavity"].split(",apex")[1:]
+        for key in ("params", "bic_by_family", "family_probabilities", "pyramid_orientations"):
+            assert _close(g[key], p[key], rel=1e-4, abs_=1e-6), (p["sample"], key, g[key], p[key])
+
+
+def _run_physics(tmp_path, *flags) -> dict:
+    out = tmp_path / "phys.json"
+    assert main(["estimate", "--model", "physics", "--out", str(out), *flags]) == 0
+    return {r["sample"]: r for r in json.loads(out.read_text())["results"]}

@@ -13,7 +13,7 @@ from .. import recording, session
 from ..errors import InputError
 from . import physics
 from .console import EXIT_FAILURE, EXIT_OK, print_results, progress_reporter, say
-from .estimate import estimate_from_args
+from .estimate import estimate_from_args, inputs_from_args
 from .options import add_estimation_arguments, add_fem_arguments, fem_config, missing_fem_modules
 
 
@@ -26,6 +26,9 @@ def add_parser(subparsers) -> None:
     add_estimation_arguments(p)
     p.add_argument("--iterations", type=int, default=1,
                    help=f"correction steps, 1 to {MAX_ITERATIONS} (1 = the paper's single pass)")
+    p.add_argument("--always-correct", action="store_true",
+                   help="influence model: keep the corrected cavity even when it fits the data worse than the "
+                        "estimate (the paper's; by default the better fit is kept, and the output says which)")
     add_fem_arguments(p, parallel=True)
     physics.add_arguments(p)
     p.set_defaults(func=run)
@@ -49,15 +52,19 @@ def run(args) -> int:
     if not 1 <= args.iterations <= MAX_ITERATIONS:
         raise InputError(f"--iterations must be between 1 and {MAX_ITERATIONS}, got {args.iterations}")
     settings, material, cache = fem_config(args)
-    if args.model == "physics":
-        if args.young is not None or args.sealed_air:
-            raise InputError("--E and --sealed-air do not apply to --model physics: its E, offset and air come "
-                             "from the calibration (--calibration)")
+    fem_options = tuple(name for name, given in (("--E", args.young is not None), ("--sealed-air", args.sealed_air))
+                        if given)
+    if args.model == "physics" and fem_options:
+        raise InputError("--E and --sealed-air do not apply to --model physics: its E, offset and air come "
+                         "from the calibration (--calibration)")
+    df, samples, choice = inputs_from_args(args, fem_options)
+    if choice.model == "physics":
         if missing := missing_fem_modules():
             say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
             return EXIT_FAILURE
-        return physics.run_correct(args, settings, cache)
-    estimates, est_settings = estimate_from_args(args)
+        return physics.run_correct(args, settings, cache, df, samples, choice)
+    say_uncalibrated_influence(material)
+    estimates, est_settings = estimate_from_args(args, df, samples, choice)
     if missing := missing_fem_modules():
         say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
         return EXIT_FAILURE
@@ -65,11 +72,16 @@ def run(args) -> int:
     t0 = time.perf_counter()
     with progress_reporter("stage 3 replays") as progress:
         corrections = session.correct_samples(estimates, sim, iterations=args.iterations,
-                                              on_step=_reporter(args.iterations), progress=progress)
+                                              on_step=_reporter(args.iterations), progress=progress,
+                                              keep_better=not args.always_correct)
     fem = {"mesh_settings": settings.to_dict(), "material": material.to_dict(), **sim.stats()}
     payload = session.correct_payload(corrections, est_settings, args.iterations, fem, time.perf_counter() - t0)
     print_results(payload["results"], "Stage 3 — corrected cavities (FEM)")
     _print_corrections(payload["results"])
+    for c in corrections:
+        if c.fit is not None:
+            say(f"{c.estimate.sample}/{c.estimate.gripper}: fit of the data on the FEM (RMS of ln F_FEM/F_ref) "
+                f"{c.fit.before:.3f} before, {c.fit.after:.3f} after: kept the {c.fit.kept}")
     session.write_json(args.out, payload)
     if args.record:
         recording.record_corrections(args.record, corrections)
@@ -80,9 +92,17 @@ def run(args) -> int:
     return EXIT_OK
 
 
+def say_uncalibrated_influence(material) -> None:
+    """The influence model's stage 3 replays the grasps on the nominal FEM (no measurement
+    model): say that its result rests on an uncalibrated model (issue 11)."""
+    say(f"warning: this correction rests on an uncalibrated model: the FEM at E = {material.E:g} MPa"
+        f"{' with sealed air' if material.sealed_air else ''} and no measurement offset δ₀ (the influence "
+        "model's stage 3); `--model physics` corrects on the calibrated measurement model")
+
+
 def _print_corrections(records) -> None:
     t = Table(title="correction details (last step)")
-    for c in ("sample", "steps", "stage 2 estimate", "scales X/Y/Z", "force ratios", "pinned"):
+    for c in ("sample", "steps", "stage 2 estimate", "scales X/Y/Z", "force ratios", "pinned", "fit before → after, kept"):
         t.add_column(c)
     for r in records:
         c = r["correction"]
@@ -91,5 +111,7 @@ def _print_corrections(records) -> None:
         t.add_row(r["sample"], str(c["iterations"]), c["estimate"],
                   " / ".join(f"{sc[a]:.3f}" if a in sc else "–" for a in "XYZ"),
                   ", ".join(f"{g}: {v:.3f}" for g, v in ratios.items()) or ("–" if not c["error"] else c["error"][:40]),
-                  ",".join(c.get("pinned_axes", [])) or "–")
+                  ",".join(c.get("pinned_axes", [])) or "–",
+                  f"{c['fit_before']:.3f} → {c['fit_after']:.3f}, {c['kept']}" if c.get("fit_after") is not None
+                  else c.get("kept", "–"))
     Console().print(t)
