@@ -85,13 +85,20 @@ def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, wo
                          "(the calibration needs the true cavity of each sample)")
     if not names:
         raise InputError("no sample of the data has a known cavity: give a sample table with a 'cavity' column")
+    return calibrate_table(df, {s: known[s] for s in names}, grippers, air, settings, workers, progress, cache,
+                           variants, source=str(data or "built-in example"))
+
+
+def calibrate_table(df, cavities: dict, grippers=None, air=True, settings=None, workers=None, progress=None,
+                    cache=True, variants=None, source: str = "measurements") -> Calibration:
+    """The calibration of every gripper of the measurement table ``df`` (or ``grippers``) on
+    the samples of ``cavities`` (sample -> true cavity)."""
     medians = median_depths(df)
     grippers = grippers or list(dict.fromkeys(medians["gripper"]))
     settings = settings or MeshSettings()
-    cal = Calibration({}, samples=list(names), engine=engine_digest(), mesh=settings.to_dict(),
-                      source=str(data or "built-in example"))
+    cal = Calibration({}, samples=list(cavities), engine=engine_digest(), mesh=settings.to_dict(), source=source)
     for g in grippers:
-        jaws = calibration_jaws(medians, {s: known[s] for s in names}, g, settings, air, workers, progress, cache)
+        jaws = calibration_jaws(medians, cavities, g, settings, air, workers, progress, cache)
         fits = fit_all(jaws, variants)
         best = select_variant(fits)
         cal.models[g] = best.model

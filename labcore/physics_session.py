@@ -23,8 +23,10 @@ from .estimation import Observation
 from .locations import GRIPPERS, LOCATIONS_BY_NAME
 from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
 from .metrics import compare
+from .model_calibration import calibrate_table
 from .physics_correction import PhysicsCorrection, correct_physics
 from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics
+from .reference import REFERENCE_CUBES
 from .surrogate import SurrogateTable, builtin_table
 
 
@@ -86,10 +88,43 @@ def table_for(gripper: str, path: str | None) -> tuple[SurrogateTable, list[str]
 
 @dataclass(frozen=True)
 class ModelChoice:
-    """The stage-2 model a run uses ('influence' or 'physics') and why, for the output."""
+    """The stage-2 model a run uses ('influence' or 'physics') and why, for the output; the
+    calibration the physics model is to use when the choice made one (``own_calibration``)."""
 
     model: str
     reason: str
+    calibration: Calibration | None = None
+
+
+#: [protocol] the samples a measurement table calibrates its own bench on when no calibration
+#: file is given: a homogeneous cube and the sphere, the held-out protocol of issue 11
+#: (bench/sim_to_real.py: calibrated on these two, the other cubes predicted to 14.5 % RMS), so
+#: every other sample of the table stays held out.
+OWN_CALIBRATION_SAMPLES = ("M_full", "M_sphere")
+
+
+def own_calibration_cavities(df, samples: dict) -> dict | None:
+    """sample -> true cavity of ``OWN_CALIBRATION_SAMPLES`` when the table measured all of them
+    and their cavities are known (from the sample table, else the reference cubes of
+    ``labcore.reference`` by name); None otherwise."""
+    present = set(df["sample"])
+    out = {}
+    for name in OWN_CALIBRATION_SAMPLES:
+        info = samples.get(name)
+        cavity = info.cavity if info is not None and info.cavity is not None else None
+        if cavity is None and name in REFERENCE_CUBES:
+            cavity = REFERENCE_CUBES[name].cavity
+        if name not in present or cavity is None:
+            return None
+        out[name] = cavity
+    return out
+
+
+def own_calibration(df, cavities: dict, progress=None, workers: int | None = None) -> Calibration:
+    """The measurement model fitted on the table's own calibration samples (plain and + offset;
+    the sealed-air variants cost twice the FEM and are left to `calibrate model`)."""
+    return calibrate_table(df, cavities, air=False, progress=progress, workers=workers,
+                           source=f"own samples {', '.join(cavities)}")
 
 
 def choose_model(requested: str, measurements, calibration: Calibration | None, table_path: str | None = None,
@@ -133,7 +168,7 @@ def choose_model(requested: str, measurements, calibration: Calibration | None, 
         sources.append(f"{gname}: {table.source} for {', '.join(sorted(groups))}")
     fitted_on = f" fitted on {', '.join(calibration.samples)}" if calibration.samples else ""
     return ModelChoice("physics", f"auto: a surrogate table ({'; '.join(sources)}) and a calibration"
-                                  f"{fitted_on} cover the data")
+                                  f"{fitted_on} cover the data", calibration)
 
 
 def estimate_physics_samples(df, samples, calibration: Calibration | None, table_path: str | None = None,

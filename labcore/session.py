@@ -192,18 +192,25 @@ def resolve_model(model: str, measurements: pd.DataFrame, settings: EstimationSe
     named in ``influence_only``)."""
     if model != "auto":
         return choose_model(model, measurements, None)
-    influence_only = list(influence_only)
-    if baseline_sample is not None:
-        influence_only.append("--baseline-sample")
-    if settings is not None:
-        if settings.footprint != EstimationSettings.footprint:
-            influence_only.append("--footprint")
-        extra = [f for f in settings.families if f not in PHYSICS_FAMILIES]
-        if extra:
-            influence_only.append(f"--families {','.join(extra)} (no surrogate)")
     if isinstance(calibration, (str, Path)):
         calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
-    return choose_model("auto", measurements, calibration, surrogate, tuple(influence_only))
+    return choose_model("auto", measurements, calibration, surrogate,
+                        influence_only_options(settings, baseline_sample, influence_only))
+
+
+def influence_only_options(settings: EstimationSettings | None = None, baseline_sample: str | None = None,
+                           influence_only: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The options given that only the influence model honours (``--model auto`` then keeps it)."""
+    out = list(influence_only)
+    if baseline_sample is not None:
+        out.append("--baseline-sample")
+    if settings is not None:
+        if settings.footprint != EstimationSettings.footprint:
+            out.append("--footprint")
+        extra = [f for f in settings.families if f not in PHYSICS_FAMILIES]
+        if extra:
+            out.append(f"--families {','.join(extra)} (no surrogate)")
+    return tuple(out)
 
 
 def _estimate_influence(measurements: pd.DataFrame, samples: dict | None, settings: EstimationSettings | None,

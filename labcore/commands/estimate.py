@@ -33,7 +33,7 @@ def inputs_from_args(args, influence_only: tuple[str, ...] = ()):
     session.check_output_path(args.out, "--out")
     session.check_output_path(args.record, "--record")
     df, samples = session.load_inputs(args.data, args.samples)
-    return df, samples, physics.choose_model_from_args(args, df, influence_only)
+    return df, samples, physics.choose_model_from_args(args, df, samples, influence_only)
 
 
 def estimate_from_args(args, df, samples, choice) -> tuple[list[session.SampleEstimate], object]:

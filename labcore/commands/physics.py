@@ -5,6 +5,7 @@ which calls ``labcore.physics_session``); this module only parses and prints.
 
 from __future__ import annotations
 
+import dataclasses
 
 from rich.console import Console
 from rich.table import Table
@@ -71,22 +72,49 @@ def calibration_from_args(args):
     return physics_session.load_model_calibration(args.calibration, args.uncalibrated)
 
 
-def choose_model_from_args(args, df, influence_only: tuple[str, ...] = ()) -> physics_session.ModelChoice:
-    """``--model`` resolved for the data (auto: physics_session.choose_model), said on stderr."""
+def choose_model_from_args(args, df, samples=None, influence_only: tuple[str, ...] = ()) -> physics_session.ModelChoice:
+    """``--model`` resolved for the data (auto: physics_session.choose_model), said on stderr.
+
+    The calibration: --calibration FILE; for the built-in example the shipped one; for a DATA
+    table without one, the table's own bench calibrated on its ``OWN_CALIBRATION_SAMPLES``
+    when it measured them (FEM curves, cached), else none (auto: the influence model). The
+    shipped calibration is the example's bench, not another's."""
     settings = settings_from_args(args) if args.model == "auto" else None
-    # the shipped calibration is the built-in example's bench: auto applies it to that data only;
-    # another table (another bench, the twin) needs its own --calibration FILE
-    own_bench = args.data is None or args.calibration is not None
-    calibration = calibration_from_args(args) if args.model == "auto" and own_bench else None
+    calibration = None
+    if args.model == "auto" and not session.influence_only_options(settings, args.baseline_sample, influence_only):
+        own_bench = args.data is None or args.calibration is not None or args.uncalibrated
+        calibration = calibration_from_args(args) if own_bench else own_calibration_from_args(args, df, samples)
+    elif args.model == "physics" and args.data is not None and args.calibration is None and not args.uncalibrated:
+        calibration = own_calibration_from_args(args, df, samples)
     choice = session.resolve_model(args.model, df, settings, args.baseline_sample, calibration, args.surrogate,
                                    influence_only)
+    if choice.model == "physics" and calibration is not None and choice.calibration is None:
+        choice = dataclasses.replace(choice, calibration=calibration)
     say(f"model: {choice.model} ({choice.reason})")
     return choice
 
 
+def own_calibration_from_args(args, df, samples):
+    """The DATA table's own bench calibrated on its reference samples, or None (said why)."""
+    cavities = physics_session.own_calibration_cavities(df, samples or {})
+    if cavities is None:
+        say(f"note: no calibration for this table: it lacks the samples {', '.join(physics_session.OWN_CALIBRATION_SAMPLES)} "
+            "with known cavities that its bench would be calibrated on; give --calibration FILE "
+            "(`python -m labcore calibrate model DATA --on …`)")
+        return None
+    with progress_reporter("calibrate the measurement model (FEM curves)") as progress:
+        cal = physics_session.own_calibration(df, cavities, progress=progress, workers=getattr(args, "workers", None))
+    for g, m in cal.models.items():
+        say(f"calibrated {g} on this table's {', '.join(cavities)} ({cal.selected[g]}): E = {m.e_mpa:.3f} MPa, "
+            f"δ₀ = {m.offset_mm:.3f} mm; those samples are in-sample, the others held out "
+            "(reuse it: `python -m labcore calibrate model DATA --on "
+            f"{','.join(cavities)} --no-air --out cal.json`, then --calibration cal.json)")
+    return cal
+
+
 def estimate_from_args(args, df, samples, choice):
     """Stage 2 (physics) as the options ask: the estimates."""
-    calibration = calibration_from_args(args)
+    calibration = choice.calibration if choice.calibration is not None else calibration_from_args(args)
     with progress_reporter("estimate (physics)") as progress:
         estimates = session.estimate_samples(
             df, samples, baseline_sample=args.baseline_sample, progress=progress, model="physics",
@@ -104,8 +132,11 @@ def estimate_from_args(args, df, samples, choice):
 
 def payload(command: str, records: list[dict], choice, **extra) -> dict:
     """The results file of the physics model's ``estimate`` and ``correct``."""
+    cal = choice.calibration
+    used = None if cal is None else {"source": cal.source, "samples": cal.samples,
+                                     "models": {g: m.to_dict() for g, m in cal.models.items()}}
     return {"command": command, "model": "physics", "model_used": choice.model, "model_reason": choice.reason,
-            **extra, "results": records}
+            **({"calibration": used} if used is not None else {}), **extra, "results": records}
 
 
 def run_estimate(args, df, samples, choice) -> int:
