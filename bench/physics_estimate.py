@@ -17,6 +17,7 @@ noise, refitted) beside the Jacobian standard deviations.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import sys
@@ -29,7 +30,7 @@ from labcore.estimation import EstimationSettings, Observation, analytic_baselin
 from labcore.locations import GRIPPERS
 from labcore.measurement_model import load_calibration
 from labcore.physics_session import builtin_calibration, fit_report
-from labcore.physics_estimation import estimate_physics
+from labcore.physics_estimation import PhysicsSettings, estimate_physics
 from labcore.surrogate import SurrogateTable, builtin_table
 
 PAPER_CORRECTED_PCT = {"M_sphere": 9.6, "M_cuboid": 10.1, "M_cube": 0.25, "M_pyramid": 26.6}
@@ -58,19 +59,45 @@ def observations(med, name):
     return [Observation(loc, d, analytic_baseline([loc], G20)[loc]) for loc, d in sorted(depths.items())]
 
 
-def bootstrap(obs, table, model, fit, n, rng) -> dict:
-    """Std of the refitted reported dimensions over n perturbed copies of the readings."""
+def bootstrap(obs, table, model, fit, n, rng, sigma, common) -> dict:
+    """Std of the refitted reported dimensions over n perturbed copies of the readings:
+    each reading × (1 + ε + σ·N(0,1)), ε ~ N(0, common²) shared by the sample's jaws."""
     draws = []
-    sigma = max(model.rel_sigma, float(np.sqrt(fit.rss / max(fit.n - fit.q, 1))))
     for _ in range(n):
-        noisy = [Observation(o.location, o.depth_mm * (1 + sigma * rng.standard_normal()), o.baseline_mm) for o in obs]
+        eps = common * rng.standard_normal()
+        noisy = [Observation(o.location, o.depth_mm * (1 + eps + sigma * rng.standard_normal()), o.baseline_mm)
+                 for o in obs]
         res = estimate_physics(noisy, G20, table, model)
         f = res.fits[fit.family]
         if fit.family == "pyramid":
-            f = res.pyramid_fits.get(fit.cavity.orientation[0:2], f)
+            f = res.pyramid_fits.get(fit.cavity.orientation, f)
         draws.append(fit_report(f)[1])
     d = np.array(draws, float)
-    return dict(zip(fit_report(fit)[0], d.std(axis=0, ddof=1))), sigma
+    return dict(zip(fit_report(fit)[0], d.std(axis=0, ddof=1)))
+
+
+def print_bootstrap(rows, med, table, model, draws, rng) -> None:
+    """Jacobian vs bootstrap std, with the repetition noise alone (the intervals before the
+    model-error terms) and with the model's full error (repetition + table per jaw, the
+    model error common to a sample's jaws)."""
+    noise_only = dataclasses.replace(model, sample_rel_error=0.0, model_rel_error=0.0)
+    cases = {"repetition noise only": (noise_only, PhysicsSettings(surrogate_error=0.0), model.rel_sigma, 0.0),
+             "noise + table + model error": (model, PhysicsSettings(), None, model.sample_rel_error)}
+    for label, (m, settings, sigma, common) in cases.items():
+        print(f"\nbootstrap ({draws} draws) vs Jacobian std, {label}, half-lengths (mm):")
+        for name, (_, best, _) in rows.items():
+            if best.q == 0:
+                continue
+            obs = observations(med, name)
+            res = estimate_physics(obs, G20, table, m, settings)
+            fit = res.fits[best.family]
+            if best.family == "pyramid":
+                fit = res.pyramid_fits[best.cavity.orientation]
+            sig = fit.sigma_rel if sigma is None else sigma
+            bs = bootstrap(obs, table, m, fit, draws, rng, sig, common)
+            print(f"  {name:10} σ/jaw {100 * sig:.1f} %, common {100 * common:.1f} %: " + ", ".join(
+                f"{k}: {fit.std[k]:.2f} (J) / {v:.2f} (boot)" + (f" = {fit.std[k] / v:.2f}" if v > 1e-9 else "")
+                for k, v in bs.items()))
 
 
 def main(argv=None) -> int:
@@ -125,14 +152,7 @@ def main(argv=None) -> int:
                        for k, (lo, hi) in best.interval95.items())
         print(f"  {name:10} {probs}\n  {'':10} {ci or '–'}")
     if args.bootstrap:
-        print(f"\nbootstrap ({args.bootstrap} draws, readings × (1 + σ·N(0,1))) vs Jacobian std, half-lengths (mm):")
-        for name, (res, best, _) in rows.items():
-            if best.q == 0:
-                continue
-            obs = observations(med, name)
-            bs, sigma = bootstrap(obs, table, model, best, args.bootstrap, rng)
-            print(f"  {name:10} σ = {100 * sigma:.1f} %: " + ", ".join(
-                f"{k}: {best.std.get(k, float('nan')):.2f} (J) / {v:.2f} (boot)" for k, v in bs.items()))
+        print_bootstrap(rows, med, table, model, args.bootstrap, rng)
     return 0
 
 

@@ -62,6 +62,19 @@ class MeasurementModel:
     #: relative spread of readings about the model (the calibration's residual scale): the
     #: noise the estimates' intervals assume at least. 0.10 when uncalibrated [choice]
     rel_sigma: float = 0.10
+    #: the model's own error (FEM vs bench) as the calibration measured it on held-out samples
+    #: of known cavity (``validate``), what an in-sample fit cannot see; 0: not measured.
+    #: ``sample_rel_error``: common to all jaws of a sample (a relative scale of its readings:
+    #: on G20 the held-out cubes read 2-23 % off, each cube nearly uniformly, as a casting's
+    #: own modulus would make them); ``model_rel_error``: independent per jaw, beyond rel_sigma
+    sample_rel_error: float = 0.0
+    model_rel_error: float = 0.0
+
+    def jaw_rel_sigma(self, surrogate_rel_error: float = 0.0) -> float:
+        """Relative std of one reading about the model's prediction, the part independent
+        from jaw to jaw: repetition noise, per-jaw model error and (when the prediction comes
+        from the surrogate table) its interpolation error, as independent variances."""
+        return math.sqrt(self.rel_sigma**2 + self.model_rel_error**2 + surrogate_rel_error**2)
 
     def measured_depth(self, fem_depth_mm, force_n):
         """What the bench reads for an FEM depth at force ``force_n``."""
@@ -76,7 +89,8 @@ class MeasurementModel:
 
     @classmethod
     def from_dict(cls, d: dict) -> "MeasurementModel":
-        keys = {"e_mpa", "offset_mm", "compliance_mm_per_n", "sealed_air", "calibrated", "rel_sigma"}
+        keys = {"e_mpa", "offset_mm", "compliance_mm_per_n", "sealed_air", "calibrated", "rel_sigma",
+                "sample_rel_error", "model_rel_error"}
         unknown = set(d) - keys
         if unknown:
             raise ValueError(f"unknown measurement-model keys {sorted(unknown)}")
@@ -228,6 +242,33 @@ def _intervals(sol, r, w, free):
         else:
             est[name], std[name], ci[name] = x, sd, (x - Z95 * sd, x + Z95 * sd)
     return est, std, ci
+
+
+def validate(jaws: list[CalibrationJaw], model: MeasurementModel) -> dict:
+    """The calibrated model against jaws it was not fitted to (held-out samples of known
+    cavity): per-jaw residuals, their RMS, and the model error split into a part common to
+    a sample's jaws and a part independent per jaw.
+
+    Common: the RMS over samples of each sample's median relative residual. Per jaw: the
+    robust spread (1.4826 · MAD) of the residuals about their sample's median, less the
+    in-sample scale ``rel_sigma`` (in quadrature). Medians, so a jaw that fits no model (the
+    G20 pyramid's ±Y pair) neither sets a sample's scale nor inflates every jaw's spread; it
+    stays in the rows and the RMS."""
+    if not jaws:
+        raise ValueError("no held-out jaws to validate on")
+    pred, flags = predict(jaws, model)
+    meas = np.array([j.depth_mm for j in jaws])
+    r = (pred - meas) / meas
+    samples = list(dict.fromkeys(j.sample for j in jaws))
+    med = {s: float(np.median([e for j, e in zip(jaws, r) if j.sample == s])) for s in samples}
+    dev = np.array([e - med[j.sample] for j, e in zip(jaws, r)])
+    spread = 1.4826 * float(np.median(np.abs(dev)))
+    rows = [{"sample": j.sample, "location": j.location, "measured_mm": float(m), "predicted_mm": float(p),
+             "rel_error": float(e), "extrapolated": bool(f)} for j, m, p, e, f in zip(jaws, meas, pred, r, flags)]
+    return {"samples": samples, "n": len(jaws), "rms_rel": float(np.sqrt(np.mean(r**2))),
+            "sample_median_rel": med, "jaw_spread_rel": spread,
+            "sample_rel_error": float(np.sqrt(np.mean(np.square(list(med.values()))))),
+            "model_rel_error": math.sqrt(max(spread**2 - model.rel_sigma**2, 0.0)), "residuals": rows}
 
 
 def fit_all(jaws: list[CalibrationJaw], variants=None, huber_scale: float = HUBER_SCALE) -> dict[str, CalibrationFit]:

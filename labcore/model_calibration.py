@@ -9,6 +9,7 @@ and writes the calibration file that ``estimate --model physics`` reads.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from sim.baseline import Hypothesis, plan_baseline
 from sim.cache import engine_digest
@@ -19,7 +20,7 @@ from sim.response import FORCE_LADDER_N, AirResponse, response_curves
 from .data import load_measurements, load_samples, median_depths
 from .errors import InputError
 from .locations import parse_group, parse_location
-from .measurement_model import Calibration, CalibrationJaw, fit_all, select_variant
+from .measurement_model import Calibration, CalibrationJaw, fit_all, select_variant, validate
 
 #: [choice] E of the sealed-air curves: the air's share is interpolated in log E between them
 AIR_E_MPA = (0.3, 0.7)
@@ -71,10 +72,12 @@ def failed_rungs(jaws) -> list[str]:
 
 
 def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, workers=None, progress=None,
-              cache=True, variants=None) -> Calibration:
+              cache=True, variants=None, validate_held_out=True) -> Calibration:
     """The calibration of every gripper of ``data`` (or ``grippers``) on the samples ``on``
     (default: every sample with a known cavity); ``progress(done, total, label)`` follows the
-    FEM solves."""
+    FEM solves. Samples of known cavity left out of ``on`` validate the fitted model
+    (``measurement_model.validate``): their residual scale becomes the model's
+    ``model_rel_error``, which widens every estimate's intervals."""
     df = load_measurements(data)
     samples = load_samples(samples_path) if (samples_path or data is None) else {}
     known = {s: i.cavity for s, i in samples.items() if i.cavity is not None}
@@ -98,4 +101,12 @@ def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, wo
         cal.selected[g] = best.variant
         cal.fits[g] = {k: f.summary() for k, f in fits.items()}
         cal.fits[g]["failed_rungs"] = failed_rungs(jaws)
+        held = [s for s in dict.fromkeys(medians.loc[medians["gripper"] == g, "sample"]) if s in known and s not in names]
+        if validate_held_out and held:
+            ho = calibration_jaws(medians, {s: known[s] for s in held}, g, settings, best.model.sealed_air, workers,
+                                  progress, cache)
+            v = validate(ho, best.model)
+            cal.models[g] = replace(best.model, sample_rel_error=v["sample_rel_error"],
+                                    model_rel_error=v["model_rel_error"])
+            cal.fits[g]["validation"] = v
     return cal

@@ -12,9 +12,15 @@ wall under a whole jaw and 5 mm only under its centre read differently, as on th
 Selection: BIC_m = n·log(RSS_m/n) + q_m·log n, with RSS/n floored at the squared relative
 noise of the calibrated model; family probabilities are BIC weights exp(−BIC/2), normalised.
 Intervals per dimension: the Huber-weighted Gauss–Newton covariance s²(JᵀWJ)⁻¹ at the
-solution, with s² the fit's residual variance but never below the calibrated model's, so a
-perfect fit of six numbers does not claim a perfect cavity (checked against a bootstrap in
-bench/physics_estimate.py).
+solution, with s² the fit's residual variance but never below the variance of one reading
+about the surrogate's prediction — the calibrated repetition noise, the per-jaw model error
+the calibration measured on held-out samples (``MeasurementModel.model_rel_error``) and the
+table's interpolation error (``surrogate_rel_error``), as independent per-jaw variances —
+plus the share of the model error common to a sample's jaws (``sample_rel_error``, FEM vs
+bench: a cube that reads uniformly 20 % off), propagated to θ by the delta method. So a
+perfect fit of six numbers does not claim a perfect cavity (checked
+against a bootstrap in bench/physics_estimate.py and by coverage on simulated held-out
+cavities in bench/physics_coverage.py).
 
 Degenerate fits (a dimension at the 0.5 mm minimum: no cavity of that family explains the
 data) are flagged and cannot be selected; a fit at the wall bound is flagged ``at_bound``.
@@ -36,6 +42,19 @@ from .surrogate import SurrogateTable
 
 Z95 = 1.959964
 UPPER = HALF_SIDE - W_MIN
+#: [measured] the G20 table against fresh FEM solves at cavities it was not built on (the
+#: reference cubes, bench/surrogate_error.py, default mesh): RMS 2.1 % of the reading
+#: depth_FEM + δ₀ (4.6 % of the FEM depth). Used when the table records no error of its own.
+SURROGATE_REL_ERROR = 0.021
+
+
+def surrogate_rel_error(table: SurrogateTable) -> float:
+    """The table's interpolation error, relative to the reading: its own record
+    (``error.rms_rel_reading``, written by the check against fresh FEM) when it has one,
+    else ``SURROGATE_REL_ERROR``."""
+    rec = table.data.get("error") if isinstance(table.data.get("error"), dict) else {}
+    v = rec.get("rms_rel_reading")
+    return float(v) if isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 else SURROGATE_REL_ERROR
 PHYSICS_FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
 
 
@@ -55,6 +74,8 @@ class PhysicsSettings:
     use_mass: bool = False
     volume_noise: float = 0.02
     density_g_mm3: float = 1.05e-3
+    #: relative interpolation error of the table per reading (None: the table's record)
+    surrogate_error: float | None = None
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -80,12 +101,14 @@ class PhysicsFit:
     at_bound: list[str] = field(default_factory=list)
     probability: float = 0.0
     spec: "FamilySpec | None" = None  # how it was fitted (stage 3 steps θ through it)
+    sigma_rel: float = 0.0  # relative std per reading behind the intervals (≥ noise + model + table)
 
     def summary(self) -> dict:
         return {"family": self.family, "cavity": str(self.cavity), "rss": self.rss, "bic": self.bic, "q": self.q,
                 "probability": self.probability, "std": self.std,
                 "interval95": {k: list(v) for k, v in self.interval95.items()}, "extrapolated": self.extrapolated,
                 "degenerate": self.degenerate, "at_bound": self.at_bound, "residuals": self.residuals,
+                "sigma_rel": self.sigma_rel,
                 "huber_weights": self.huber_weights}
 
 
@@ -171,6 +194,12 @@ class FamilySpec:
         if self.family == "pyramid":
             return 4.0 / 3.0 * theta[:, 0] ** 2 * np.maximum(theta[:, 2] - theta[:, 1], 0.0)
         return np.zeros(len(theta))
+
+    def report_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Feasible range of each reported dimension (the pyramid: b, c, h)."""
+        if self.family == "pyramid":
+            return (self.lo[0], -UPPER, MIN_HALF), (self.hi[0], UPPER, 2 * UPPER)
+        return self.lo, self.hi
 
     def report(self) -> tuple[tuple[str, ...], np.ndarray]:
         """Reported dimensions (half-lengths; the pyramid: b, offset c, height h) as A·θ."""
@@ -308,7 +337,8 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
         theta, cost, jac = _lm_batch(fwd, _coarse_starts(fwd, settings), settings.huber_scale)
         r, fl = fwd.residuals(theta)
         r, fl = r[0], fl[0]
-    return _finish(spec, theta, r[:n], fl, cost, jac[:n], obs, fwd, model, settings)
+    surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table)
+    return _finish(spec, theta, r[:n], fl, cost, jac[:n], obs, fwd, model, settings, surr)
 
 
 def _residuals_and_jacobians(fwd: _Forward, X: np.ndarray, step_mm: float):
@@ -362,21 +392,23 @@ def _lm_batch(fwd: _Forward, X0: np.ndarray, delta: float, iterations: int = 40,
     return X[k], float(cost[k]), J[k]
 
 
-def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings) -> PhysicsFit:
+def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error) -> PhysicsFit:
     n, q = len(r), len(spec.params)
     rss = float(np.sum(r**2))
     bic = n * math.log(max(rss / n, settings.noise_floor**2)) + q * math.log(n)
     w = np.where(np.abs(r) <= settings.huber_scale, 1.0, settings.huber_scale / np.maximum(np.abs(r), 1e-300))
     std, ci = {}, {}
+    sigma = model.jaw_rel_sigma(surr_error)
     if q:
-        s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), model.rel_sigma**2)
-        cov = s2 * np.linalg.pinv(jac.T @ (w[:, None] * jac))
+        s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), sigma**2)
+        cov = _covariance(jac, w, s2, model.sample_rel_error, len(obs))
         names, A = spec.report()
         vals, cov_r = A @ theta, A @ cov @ A.T
+        lo_r, hi_r = spec.report_bounds()
         for k, name in enumerate(names):
             sd = float(math.sqrt(max(cov_r[k, k], 0.0)))
-            std[name] = sd
-            ci[name] = (float(vals[k] - Z95 * sd), float(vals[k] + Z95 * sd))
+            std[name] = sd  # the interval stops at the feasible range: no cavity lies beyond it
+            ci[name] = (float(max(vals[k] - Z95 * sd, lo_r[k])), float(min(vals[k] + Z95 * sd, hi_r[k])))
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
     sizes = [v for nm, v in zip(spec.params, theta) if not nm.startswith("t_")]
@@ -387,7 +419,20 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings) -> Physics
         dict(zip(locs, map(float, r))), dict(zip(locs, map(float, pred))), dict(zip(locs, map(float, w))), std, ci,
         extrapolated=bool(np.any(fl)),
         degenerate=bool(q and np.any(np.asarray(sizes) <= settings.degenerate_mm)),
-        at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec)
+        at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec,
+        sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma)
+
+
+def _covariance(jac: np.ndarray, w: np.ndarray, s2: float, sample_rel: float, n_readings: int) -> np.ndarray:
+    """Covariance of θ: s²(JᵀWJ)⁻¹ from the errors independent per reading, plus the delta-
+    method share of an error common to all readings of the sample (a relative scale ε of
+    std ``sample_rel``): θ moves by k·ε with k = −(JᵀWJ)⁻¹JᵀW·g, g = 1 on the readings (0 on
+    a mass row)."""
+    A_inv = np.linalg.pinv(jac.T @ (w[:, None] * jac))
+    g = np.zeros(len(w))
+    g[:n_readings] = 1.0
+    k = A_inv @ (jac.T @ (w * g))
+    return s2 * A_inv + sample_rel**2 * np.outer(k, k)
 
 
 def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,
