@@ -14,7 +14,7 @@ noise only: what the intervals were before), on the same draws.
 What this cannot check: model errors of another shape than these (a jaw-specific FEM bias,
 the pyramid's ±Y pair) or the FEM's own bias; the FEM study (bench/estimation_study.py) does.
 
-    python bench/physics_coverage.py [--n 30] [--seed 1]
+    python bench/physics_coverage.py [--n 30] [--seed 1] [--selection robust|gaussian]
 """
 
 from __future__ import annotations
@@ -80,6 +80,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=30, help="cavities per family")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--selection", choices=("robust", "gaussian"), default="robust", help="family selection criterion")
     args = ap.parse_args(argv)
     table, model = builtin_table("G20"), builtin_calibration().model_for("G20")
     surr = surrogate_rel_error(table)
@@ -90,8 +91,8 @@ def main(argv=None) -> int:
           f"{100 * surr:.1f} % -> {100 * sigma:.1f} %; "
           f"{args.n} cavities per family; load {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     before = dataclasses.replace(model, model_rel_error=0.0, sample_rel_error=0.0)
-    variants = {"noise only (before)": (before, PhysicsSettings(surrogate_error=0.0)),
-                "noise + model + table": (model, PhysicsSettings())}
+    variants = {"noise only (before)": (before, PhysicsSettings(surrogate_error=0.0, selection=args.selection)),
+                "noise + model + table": (model, PhysicsSettings(selection=args.selection))}
     rng = np.random.default_rng(args.seed)
     cases = [(f, draw(f, top, rng)) for f in FAMILIES for _ in range(args.n)]
     data = [readings(c, table, model, sigma, model.sample_rel_error, rng) for _, c in cases]

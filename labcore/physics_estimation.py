@@ -76,6 +76,14 @@ class PhysicsSettings:
     density_g_mm3: float = 1.05e-3
     #: relative interpolation error of the table per reading (None: the table's record)
     surrogate_error: float | None = None
+    #: family (and orientation) selection: "robust" — Machado's robust BIC, 2·Σρ(rᵢ)/σ² + q·log n
+    #: with the fit's own Huber ρ and the per-jaw σ the model states (one scale for every
+    #: family), so a jaw that no family explains weighs alike in all of them instead of
+    #: deciding the choice; "gaussian" — n·log(RSS/n) + q·log n (RSS/n floored at noise_floor²)
+    selection: str = "robust"
+    #: the best orientation needs at least this BIC probability among the six, else the
+    #: result warns that the data cannot decide it [choice: a 9:1 odds, the usual "strong"]
+    orientation_confidence: float = 0.9
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -130,6 +138,10 @@ class PhysicsResult:
 
     def probabilities(self) -> dict[str, float]:
         return {k: f.probability for k, f in self.fits.items()}
+
+    def orientation_probabilities(self) -> dict[str, float]:
+        """BIC weights of the pyramid's six orientations ('+Y' …), degenerate fits excluded."""
+        return _weights({k: f.bic for k, f in self.pyramid_fits.items() if not f.degenerate})
 
 
 # -- families on the surrogate's coordinates ------------------------------------------------
@@ -208,22 +220,45 @@ class FamilySpec:
         return self.params, np.eye(len(self.params))
 
 
+def support_hi(table: SurrogateTable, family: str, upper: tuple[float, ...]) -> tuple[float, ...]:
+    """Upper bounds of a family's θ inside the table's FEM support: its outermost nodes.
+
+    Beyond the top node the table's values are extrapolations with no FEM solve behind them
+    and an error nobody measured; on the G20 pyramid they invert the physics (at t_base =
+    −21.6 the jaw over the base reads 6.47 mm at the top node b = 20 and 1.08 mm at b = 23.75),
+    and a fit there matched M_pyramid's inconsistent ±Y pair with the apex on the wrong side."""
+    fam = table.families[table_family_of(family)]
+    top = [float(lv[-1]) for lv in fam["levels"]]
+    if family == "cube":
+        top = [min(top[0], top[1]), top[2]]
+    return tuple(min(u, t) for u, t in zip(upper, top))
+
+
+def table_family_of(family: str) -> str:
+    return "cuboid" if family in ("cube", "cuboid") else family
+
+
 def family_specs(families, table: SurrogateTable) -> list[FamilySpec]:
-    """Specs of the requested families that the table holds (the pyramid: six orientations)."""
+    """Specs of the requested families that the table holds (the pyramid: six orientations),
+    bounded to the table's FEM support (``support_hi``)."""
     out = []
     for fam in families:
         if fam == "none":
             out.append(FamilySpec("none", (), (), (), next(iter(table.families))))
         elif fam == "sphere" and "sphere" in table.families:
-            out.append(FamilySpec("sphere", ("r",), (MIN_HALF,), (UPPER,), "sphere"))
+            out.append(FamilySpec("sphere", ("r",), (MIN_HALF,), support_hi(table, "sphere", (UPPER,)), "sphere"))
         elif fam == "cube" and "cuboid" in table.families:
-            out.append(FamilySpec("cube", ("s", "z"), (MIN_HALF,) * 2, (UPPER,) * 2, "cuboid"))
+            out.append(FamilySpec("cube", ("s", "z"), (MIN_HALF,) * 2, support_hi(table, "cube", (UPPER,) * 2), "cuboid"))
         elif fam == "cuboid" and "cuboid" in table.families:
-            out.append(FamilySpec("cuboid", ("ax", "ay", "az"), (MIN_HALF,) * 3, (UPPER,) * 3, "cuboid"))
+            out.append(FamilySpec("cuboid", ("ax", "ay", "az"), (MIN_HALF,) * 3, support_hi(table, "cuboid", (UPPER,) * 3),
+                                  "cuboid"))
         elif fam == "pyramid" and "pyramid" in table.families:
+            hi = support_hi(table, "pyramid", (UPPER, UPPER - MIN_HALF, UPPER))
+            lo = [max(v, float(lv[0])) for v, lv in zip((MIN_HALF, -UPPER, -UPPER + MIN_HALF),
+                                                          table.families["pyramid"]["levels"])]
+            lo[0] = MIN_HALF  # b: the zero node is the solid cube, the fit's floor is MIN_HALF
             for axis, sign in PYRAMID_ORIENTATIONS:
-                out.append(FamilySpec("pyramid", ("b", "t_base", "t_apex"), (MIN_HALF, -UPPER, -UPPER + MIN_HALF),
-                                      (UPPER, UPPER - MIN_HALF, UPPER), "pyramid", axis, sign))
+                out.append(FamilySpec("pyramid", ("b", "t_base", "t_apex"), tuple(lo), hi, "pyramid", axis, sign))
     return out
 
 
@@ -395,10 +430,15 @@ def _lm_batch(fwd: _Forward, X0: np.ndarray, delta: float, iterations: int = 40,
 def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error) -> PhysicsFit:
     n, q = len(r), len(spec.params)
     rss = float(np.sum(r**2))
-    bic = n * math.log(max(rss / n, settings.noise_floor**2)) + q * math.log(n)
     w = np.where(np.abs(r) <= settings.huber_scale, 1.0, settings.huber_scale / np.maximum(np.abs(r), 1e-300))
     std, ci = {}, {}
     sigma = model.jaw_rel_sigma(surr_error)
+    if settings.selection == "robust":  # Machado (1993): the fit's ρ at one stated scale
+        bic = 2.0 * float(_huber_rho(r, settings.huber_scale).sum()) / sigma**2 + q * math.log(n)
+    elif settings.selection == "gaussian":
+        bic = n * math.log(max(rss / n, settings.noise_floor**2)) + q * math.log(n)
+    else:
+        raise ValueError(f"unknown selection {settings.selection!r}: 'robust' or 'gaussian'")
     if q:
         s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), sigma**2)
         cov = _covariance(jac, w, s2, model.sample_rel_error, len(obs))
@@ -446,7 +486,7 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     if missing:
         raise ValueError(f"the surrogate table {table.source} has no group {', '.join(missing)}; build one with "
                          "`python -m labcore surrogate build` (README: physics-based estimation)")
-    warnings = []
+    warnings: list[str] = []
     if not model.calibrated:
         warnings.append("the measurement model is not calibrated (E = 0.25 MPa, no offset): run "
                         "`python -m labcore calibrate model DATA` on reference samples")
@@ -463,7 +503,30 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
         if spec.family not in fits or _better(fit, fits[spec.family]):
             fits[spec.family] = fit
     _probabilities(fits)
-    return PhysicsResult(obs, fits, model, warnings, orientations)
+    result = PhysicsResult(obs, fits, model, warnings, orientations)
+    warnings.extend(_fit_warnings(result, settings))
+    return result
+
+
+def _fit_warnings(result: PhysicsResult, settings: PhysicsSettings) -> list[str]:
+    """What the selected fit cannot vouch for: an orientation the data do not decide, jaws
+    it treats as inconsistent (beyond the Huber scale), dimensions at the table's edge."""
+    best, out = result.best, []
+    if best.family == "pyramid" and result.pyramid_fits:
+        probs = result.orientation_probabilities()
+        top = max(probs, key=probs.get) if probs else None
+        if top is not None and probs[top] < settings.orientation_confidence:
+            out.append("pyramid: the data do not decide the orientation (apex "
+                       + ", ".join(f"{k} {v:.2f}" for k, v in sorted(probs.items(), key=lambda kv: -kv[1]))
+                       + f"); {best.cavity.orientation} is only the likeliest")
+    bad = {loc: r for loc, r in best.residuals.items() if abs(r) > settings.huber_scale}
+    if bad:
+        out.append(f"{best.family}: no fit explains " + ", ".join(f"{k} ({100 * v:+.0f} %)" for k, v in bad.items())
+                   + f": down-weighted (Huber, beyond {100 * settings.huber_scale:.0f} %), the estimate rests on the other jaws")
+    if best.at_bound:
+        out.append(f"{best.family}: {', '.join(best.at_bound)} at the edge of the surrogate table's FEM support: "
+                   "the cavity may be larger than the table covers")
+    return out
 
 
 def _better(a: PhysicsFit, b: PhysicsFit) -> bool:
@@ -471,13 +534,18 @@ def _better(a: PhysicsFit, b: PhysicsFit) -> bool:
     return (a.degenerate, a.bic) < (b.degenerate, b.bic)
 
 
+def _weights(bics: dict[str, float]) -> dict[str, float]:
+    """BIC weights exp(−BIC/2), normalised."""
+    if not bics:
+        return {}
+    b0 = min(bics.values())
+    z = {k: math.exp(-0.5 * (b - b0)) for k, b in bics.items()}
+    s = sum(z.values())
+    return {k: v / s for k, v in z.items()}
+
+
 def _probabilities(fits: dict[str, PhysicsFit]) -> None:
     """BIC weights over the non-degenerate families (a degenerate fit gets 0)."""
-    ok = {k: f.bic for k, f in fits.items() if not f.degenerate}
-    if not ok:
-        return
-    b0 = min(ok.values())
-    z = {k: math.exp(-0.5 * (b - b0)) for k, b in ok.items()}
-    s = sum(z.values())
+    p = _weights({k: f.bic for k, f in fits.items() if not f.degenerate})
     for k, f in fits.items():
-        f.probability = z.get(k, 0.0) / s
+        f.probability = p.get(k, 0.0)

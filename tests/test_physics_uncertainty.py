@@ -100,3 +100,55 @@ def test_the_table_error_comes_from_the_table_when_it_records_one():
     assert surrogate_rel_error(t) == SURROGATE_REL_ERROR
     t.data["error"] = {"rms_rel_reading": 0.04}
     assert surrogate_rel_error(t) == 0.04
+
+
+# -- orientation and inconsistent jaws (issue 11, items 4, 6, 8) ---------------------------------
+from labcore.geometry import Pyramid  # noqa: E402
+from labcore.physics_estimation import family_specs  # noqa: E402
+
+
+def test_fits_stay_inside_the_tables_fem_support():
+    t = fake_table()
+    for spec in family_specs(("sphere", "cube", "cuboid", "pyramid"), t):
+        fam = t.families["cuboid" if spec.family == "cube" else spec.family]
+        tops = [lv[-1] for lv in fam["levels"]]
+        assert all(h <= max(tops) + 1e-12 for h in spec.hi)
+    t.families["sphere"]["levels"][0] = t.families["sphere"]["levels"][0][:-1]  # top node now 21
+    (sphere,) = family_specs(("sphere",), t)
+    assert sphere.hi == (21.0,)
+
+
+def test_a_jaw_that_fits_no_model_is_reported_and_does_not_flip_the_orientation():
+    t = fake_table()
+    truth = Pyramid(c=-12.0, b1=17.0, b2=17.0, h=30.0, axis=1, sign=1)
+    obs = _readings(t, truth)
+    # the apex jaw reads 40 % below the solid cube: no cavity of this table explains that
+    obs = [Observation(o.location, 0.6 * 1.3 if o.location.name == "+Y:center" else o.depth_mm, o.baseline_mm)
+           for o in obs]
+    res = estimate_physics(obs, G20, t, MODEL)
+    assert res.best.family == "pyramid" and res.best.cavity.orientation == "+Y"
+    assert res.best.huber_weights["+Y:center"] < 0.5
+    assert any("+Y:center" in w and "down-weighted" in w for w in res.warnings)
+    probs = res.orientation_probabilities()
+    assert sum(probs.values()) == pytest.approx(1.0) and max(probs, key=probs.get) == "+Y"
+
+
+def test_an_orientation_the_data_cannot_decide_is_reported_as_such():
+    t = fake_table()
+    # a flat pyramid in the middle of the cube: the apex and base jaws read nearly alike, and
+    # a 6 % model error common to the cube hides the rest
+    truth = Pyramid(c=-3.0, b1=12.0, b2=12.0, h=6.0, axis=1, sign=1)
+    model = dataclasses.replace(MODEL, rel_sigma=0.05)
+    res = estimate_physics(_readings(t, truth), G20, t, model, PhysicsSettings(families=("pyramid",)))
+    probs = res.orientation_probabilities()
+    assert max(probs.values()) < 0.9
+    assert any("do not decide the orientation" in w for w in res.warnings)
+
+
+def test_a_degenerate_fit_is_caught_in_stage_2():
+    t = fake_table()
+    obs = _readings(t, Sphere(0.0001 + 0.0))  # the solid cube's readings
+    res = estimate_physics(obs, G20, t, MODEL)
+    assert res.best.family == "none"
+    pyr = res.fits["pyramid"]
+    assert pyr.degenerate and pyr.probability == 0.0
