@@ -67,22 +67,32 @@ def main(repeats: int = 3, solver: str = "batched") -> None:
 
 def physics_times(med, repeats):
     """The physics model (labcore.physics_estimation) on the six centred jaws: all families
-    through the built-in G20 surrogate and calibration (the evaluators warmed once)."""
+    through the built-in G20 surrogate and calibration (the evaluators warmed once). Wall
+    and CPU time per sample: on a shared machine the wall time also counts other processes'
+    turns, the CPU time only this one's work."""
     try:
         table, model = builtin_table("G20"), builtin_calibration().model_for("G20")
     except FileNotFoundError as exc:
         print(f"physics model: skipped ({exc})")
         return
-    times = []
-    print(f"physics model (surrogate {table.source}, E = {model.e_mpa:.3f} MPa, δ₀ = {model.offset_mm:.3f} mm):")
+    walls, cpus = [], []
+    print(f"physics model (surrogate {table.source}, E = {model.e_mpa:.3f} MPa, δ₀ = {model.offset_mm:.3f} mm), "
+          f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}:")
     for name in REFERENCE_CUBES:
         depths = depths_by_location(med, name, "G20")
         obs = [Observation(loc, d, G20.h_flat()) for loc, d in sorted(depths.items())]
         estimate_physics(obs, G20, table, model)
-        t, res = timed(lambda: estimate_physics(obs, G20, table, model), repeats)
-        times.append(t)
-        print(f"  {name:10s} {1000 * t:7.1f} ms  {res.best.family}")
-    print(f"  median {1000 * statistics.median(times):.1f} ms per sample (goal ≤ 50 ms)")
+        wall, cpu = [], []
+        for _ in range(repeats):
+            t, c = time.perf_counter(), time.process_time()
+            res = estimate_physics(obs, G20, table, model)
+            wall.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
+        walls.append(statistics.median(wall))
+        cpus.append(statistics.median(cpu))
+        print(f"  {name:10s} wall {1000 * walls[-1]:7.1f} ms, CPU {1000 * cpus[-1]:7.1f} ms  {res.best.family}")
+    print(f"  median per sample: wall {1000 * statistics.median(walls):.1f} ms, CPU {1000 * statistics.median(cpus):.1f} ms "
+          f"(goal ≤ 50 ms); load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

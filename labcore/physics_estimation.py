@@ -280,17 +280,26 @@ class _Forward:
         self.evals = table.multi_evaluator(spec.table_family, self.unique, model.e_mpa)
         self.ndim = self.evals.ndim
 
-    def readings(self, theta: np.ndarray):
-        """θ (B, q) -> readings (B, n) in mm and extrapolation flags (B, n)."""
+    def readings(self, theta: np.ndarray, shared: dict | None = None, key=None):
+        """θ (B, q) -> readings (B, n) in mm and extrapolation flags (B, n). With ``shared``
+        and ``key``, the table's answers for this θ batch are kept in (or read from)
+        ``shared``: the six pyramid orientations search the same coarse grid of the same
+        table grasps, so it is evaluated once."""
         theta = np.atleast_2d(theta)
-        coords = np.zeros((theta.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(theta)
-        dp, dm, fl = self.evals(coords)
+        mkey = None if shared is None else (self.spec.table_family, tuple(self.unique), self.model.e_mpa, key)
+        if mkey is not None and mkey in shared:
+            dp, dm, fl = shared[mkey]
+        else:
+            coords = np.zeros((theta.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(theta)
+            dp, dm, fl = self.evals(coords)
+            if mkey is not None:
+                shared[mkey] = (dp, dm, fl)
         out = np.where(self.signs > 0, dp[:, self.column], dm[:, self.column])
         return self.model.measured_depth(out, self.forces[None, :]), fl[:, self.column]
 
-    def residuals(self, theta):
+    def residuals(self, theta, shared: dict | None = None, key=None):
         theta = np.atleast_2d(theta)
-        r, fl = self.readings(theta)
+        r, fl = self.readings(theta, shared, key)
         r = (r - self.meas) / self.meas
         if self.target_volume is not None:  # one more measurement, at the depths' noise level
             dv = (self.spec.volume(theta) - self.target_volume) / (self.volume_noise * SIDE**3)
@@ -306,15 +315,16 @@ def _huber_rho(r, delta):
     return np.where(a <= delta, 0.5 * r**2, delta * (a - 0.5 * delta))
 
 
-def _coarse_starts(fwd: _Forward, settings: PhysicsSettings) -> np.ndarray:
-    """The best distinct points of a coarse grid over the feasible box (robust cost)."""
+def _coarse_starts(fwd: _Forward, settings: PhysicsSettings, shared: dict | None = None) -> np.ndarray:
+    """The best distinct points of a coarse grid over the feasible box (robust cost); the
+    table's answers on the grid shared between specs of one table family (``shared``)."""
     spec = fwd.spec
     axes = []
     for lo, hi in zip(spec.lo, spec.hi):
         t = np.linspace(0, 1, settings.grid_points)
         axes.append(hi - (hi - lo) * (1 - t) ** 1.5 if lo > 0 else lo + (hi - lo) * t)
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
-    r, _ = fwd.residuals(grid)
+    r, _ = fwd.residuals(grid, shared, ("coarse", spec.lo, spec.hi, settings.grid_points))
     cost = _huber_rho(r, settings.huber_scale).sum(axis=1)
     order = np.argsort(cost)
     picked = []
@@ -347,7 +357,7 @@ def _fun_and_jac(fwd: _Forward, step_mm: float = 0.02):
 
 
 def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
-             settings: PhysicsSettings, target_volume: float | None = None) -> PhysicsFit:
+             settings: PhysicsSettings, target_volume: float | None = None, shared: dict | None = None) -> PhysicsFit:
     """Huber least squares of one family (orientation) through the surrogate: a coarse
     search seeds a bounded trust-region fit (scipy least_squares, loss='huber')."""
     fwd = _Forward(spec, obs, table, model, forces, target_volume, settings.volume_noise)
@@ -360,7 +370,7 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
     elif settings.solver == "scipy":
         best = None
         fun, jac_fn = _fun_and_jac(fwd)
-        for x0 in _coarse_starts(fwd, settings):
+        for x0 in _coarse_starts(fwd, settings, shared):
             sol = least_squares(fun, x0, jac=jac_fn, bounds=(spec.lo, spec.hi), loss="huber",
                                 f_scale=settings.huber_scale, x_scale=5.0)
             if best is None or sol.cost < best.cost:
@@ -369,7 +379,7 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
         r, fl = fwd.residuals(theta)
         r, fl = r[0], fl[0]
     else:
-        theta, cost, jac = _lm_batch(fwd, _coarse_starts(fwd, settings), settings.huber_scale)
+        theta, cost, jac = _lm_batch(fwd, _coarse_starts(fwd, settings, shared), settings.huber_scale)
         r, fl = fwd.residuals(theta)
         r, fl = r[0], fl[0]
     surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table)
@@ -402,27 +412,39 @@ def _lm_batch(fwd: _Forward, X0: np.ndarray, delta: float, iterations: int = 40,
     cost = _huber_rho(r, delta).sum(axis=1)
     lam = np.full(len(X), 1e-3)
     active = np.ones(len(X), bool)
-    q = X.shape[1]
+    eye = np.eye(X.shape[1])
     for _ in range(iterations):
-        if not active.any():
+        idx = np.flatnonzero(active)  # only the starts still moving are evaluated
+        if not idx.size:
             break
-        w = np.where(np.abs(r) <= delta, 1.0, delta / np.maximum(np.abs(r), 1e-300))
-        A = np.einsum("smi,sm,smj->sij", J, w, J)
-        g = np.einsum("smi,sm,sm->si", J, w, r)
-        D = np.einsum("sii->si", A) + 1e-9
-        step = -np.linalg.solve(A + lam[:, None, None] * (D[:, :, None] * np.eye(q)[None]), g[:, :, None])[:, :, 0]
-        trial = np.clip(X + step, lo, hi)
+        Ja, ra = J[idx], r[idx]
+        w = np.where(np.abs(ra) <= delta, 1.0, delta / np.maximum(np.abs(ra), 1e-300))
+        JtW = Ja.transpose(0, 2, 1) * w[:, None, :]
+        A = JtW @ Ja
+        g = (JtW @ ra[:, :, None])[:, :, 0]
+        # active set: a parameter on its bound whose descent direction leaves the box is held
+        # there, so the step of the others is the Gauss–Newton step of the free problem (the
+        # clipped full step is not, and crept along a bound for 40 iterations)
+        Xa = X[idx]
+        held = ((Xa <= lo + 1e-9) & (g > 0)) | ((Xa >= hi - 1e-9) & (g < 0))
+        free = (~held).astype(float)
+        A = A * free[:, :, None] * free[:, None, :] + held[:, :, None] * eye
+        g = g * free
+        D = np.diagonal(A, axis1=1, axis2=2) + 1e-9
+        step = -np.linalg.solve(A + lam[idx, None, None] * D[:, :, None] * eye, g[:, :, None])[:, :, 0]
+        trial = np.clip(Xa + step, lo, hi)
         r1, J1 = _residuals_and_jacobians(fwd, trial, step_mm)
         c1 = _huber_rho(r1, delta).sum(axis=1)
-        ok = active & (c1 < cost)
-        moved = np.max(np.abs(trial - X), axis=1)
+        ok = c1 < cost[idx]
+        moved = np.max(np.abs(trial - Xa), axis=1)
         # done: no move, a negligible decrease, a vanishing gradient or a perfect fit
         # (1e-3 mm: a thousandth of what the depths resolve)
-        small = ((moved < 1e-3) | (ok & (cost - c1 <= 1e-7 * cost)) | (np.abs(g).max(axis=1) < 1e-9)
-                 | (np.minimum(cost, c1) < 1e-16))
-        X[ok], r[ok], J[ok], cost[ok] = trial[ok], r1[ok], J1[ok], c1[ok]
-        lam = np.where(ok, lam / 3, lam * 4)
-        active &= ~small & (lam < 1e12)
+        small = ((moved < 1e-3) | (ok & (cost[idx] - c1 <= 1e-7 * cost[idx])) | (np.abs(g).max(axis=1) < 1e-9)
+                 | (np.minimum(cost[idx], c1) < 1e-16))
+        acc = idx[ok]
+        X[acc], r[acc], J[acc], cost[acc] = trial[ok], r1[ok], J1[ok], c1[ok]
+        lam[idx] = np.where(ok, lam[idx] / 3, lam[idx] * 4)
+        active[idx] = ~small & (lam[idx] < 1e12)
     k = int(np.argmin(cost))
     return X[k], float(cost[k]), J[k]
 
@@ -495,9 +517,9 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
-    fits, orientations = {}, {}
+    fits, orientations, shared = {}, {}, {}
     for spec in specs:
-        fit = fit_spec(spec, obs, table, model, forces, settings, target)
+        fit = fit_spec(spec, obs, table, model, forces, settings, target, shared)
         if spec.family == "pyramid":
             orientations[spec.name[len("pyramid"):]] = fit
         if spec.family not in fits or _better(fit, fits[spec.family]):
