@@ -104,7 +104,7 @@ def main(argv=None) -> int:
             res = estimate_physics(obs, G20, table, m, settings)
             right[fam] += res.best.family == fam
             fit = res.pyramid_fits[cav.orientation] if fam == "pyramid" else res.fits[fam]
-            names, vals = fit_report(fit)
+            names = fit_report(fit)[0]
             truth = truth_dims(cav)
             for k in names:
                 lo, hi = fit.interval95[k]

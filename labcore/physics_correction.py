@@ -103,7 +103,7 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
     lo, hi = np.asarray(fit.spec.lo), np.asarray(fit.spec.hi)
     best_theta, best_r, best_cost, lam = theta, r0, cost0, 1e-2
     for _ in range(max_iterations):
-        if _rms(best_r) <= model.rel_sigma:
+        if _rms(best_r) <= model.jaw_rel_sigma():  # within the noise the model states per jaw
             out.converged = True
             break
         J = jac_fn(best_theta)[: len(obs)]

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from labcore.estimation import Observation
-from labcore.geometry import Cuboid, Sphere
+from labcore.geometry import Cuboid, Pyramid, Sphere
 from labcore.locations import GRIPPERS, parse_location
 from labcore.measurement_model import CalibrationJaw, MeasurementModel, validate
-from labcore.physics_estimation import PhysicsSettings, estimate_physics, surrogate_rel_error, SURROGATE_REL_ERROR
+from labcore.physics_estimation import (SURROGATE_REL_ERROR, PhysicsSettings, estimate_physics, family_specs,
+                                       surrogate_rel_error)
 from tests.surrogate_fakes import fake_table
 
 G20 = GRIPPERS["G20"]
@@ -103,10 +104,6 @@ def test_the_table_error_comes_from_the_table_when_it_records_one():
 
 
 # -- orientation and inconsistent jaws (issue 11, items 4, 6, 8) ---------------------------------
-from labcore.geometry import Pyramid  # noqa: E402
-from labcore.physics_estimation import family_specs  # noqa: E402
-
-
 def test_fits_stay_inside_the_tables_fem_support():
     t = fake_table()
     for spec in family_specs(("sphere", "cube", "cuboid", "pyramid"), t):
