@@ -438,9 +438,11 @@ def _lm_batch(fwd: _Forward, X0: np.ndarray, delta: float, iterations: int = 40,
         ok = c1 < cost[idx]
         moved = np.max(np.abs(trial - Xa), axis=1)
         # done: no move, a negligible decrease, a vanishing gradient or a perfect fit
-        # (1e-3 mm: a thousandth of what the depths resolve)
-        small = ((moved < 1e-3) | (ok & (cost[idx] - c1 <= 1e-7 * cost[idx])) | (np.abs(g).max(axis=1) < 1e-9)
-                 | (np.minimum(cost[idx], c1) < 1e-16))
+        # (1e-3 mm: a thousandth of what the depths resolve; a gradient of 1e-7 per mm: a
+        # millimetre's move would change the cost by ~1/5000 of one jaw's noise variance — the
+        # flat directions of a vanishing cavity; a cost of 1e-10: relative residuals of ~1e-5)
+        small = ((moved < 1e-3) | (ok & (cost[idx] - c1 <= 1e-7 * cost[idx])) | (np.abs(g).max(axis=1) < 1e-7)
+                 | (np.minimum(cost[idx], c1) < 1e-10))
         acc = idx[ok]
         X[acc], r[acc], J[acc], cost[acc] = trial[ok], r1[ok], J1[ok], c1[ok]
         lam[idx] = np.where(ok, lam[idx] / 3, lam[idx] * 4)
