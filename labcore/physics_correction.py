@@ -90,6 +90,13 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
         "the measurement model is not calibrated: this correction rests on E = 0.25 MPa and no offset "
         "(run `python -m labcore calibrate model DATA`)"]
     delta = settings.huber_scale
+    if fit.degenerate:  # caught in stage 2: a vanishing dimension has no FEM replay (walls meet)
+        r = np.array(list(fit.residuals.values()), float)
+        out = PhysicsCorrection(fit.family, fit.cavity, fit.cavity, "estimate", fit.robust_cost, fit.robust_cost,
+                                _rms(r), _rms(r), warnings=warnings)
+        out.warnings.append(f"the stage-2 {fit.family} fit is degenerate ({fit.cavity}): not replayed in FEM; "
+                            "the estimate is kept")
+        return out
     theta = np.asarray(fit.theta, float)
     r0, cav0 = _fem_residuals(fit, theta, obs, gripper, model, simulator, force_n)
     cost0 = float(_huber_rho(r0, delta).sum())

@@ -143,6 +143,7 @@ def record(e: PhysicsEstimate) -> dict:
         "bic": best.bic, "huber_weights": best.huber_weights, "residuals": best.residuals,
         "extrapolated": best.extrapolated, "fits": {f: fit.summary() for f, fit in e.result.fits.items()},
         "pyramid_orientations": {k: v.bic for k, v in e.result.pyramid_fits.items()},
+        "pyramid_orientation_probabilities": e.result.orientation_probabilities(),
         "measurement_model": e.result.model.to_dict(), "notes": e.notes, "seconds": e.seconds,
     }
     if e.truth is not None:

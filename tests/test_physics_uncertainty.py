@@ -149,3 +149,18 @@ def test_a_degenerate_fit_is_caught_in_stage_2():
     assert res.best.family == "none"
     pyr = res.fits["pyramid"]
     assert pyr.degenerate and pyr.probability == 0.0
+
+
+def test_the_correction_does_not_replay_a_degenerate_fit():
+    from labcore.physics_correction import correct_physics
+
+    class NoFem:
+        def depths(self, *a, **k):
+            raise AssertionError("a degenerate fit must not reach the FEM")
+
+    t = fake_table()
+    res = estimate_physics(_readings(t, Sphere(0.0001)), G20, t, MODEL)
+    pyr = res.fits["pyramid"]
+    assert pyr.degenerate
+    out = correct_physics(pyr, res.observations, G20, t, MODEL, NoFem())
+    assert out.kept == "estimate" and out.cavity == pyr.cavity and any("degenerate" in w for w in out.warnings)
