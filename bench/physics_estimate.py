@@ -76,14 +76,31 @@ def bootstrap(obs, table, model, fit, n, rng, sigma, common) -> dict:
     return dict(zip(fit_report(fit)[0], d.std(axis=0, ddof=1)))
 
 
+def print_orientations(rows) -> None:
+    """The pyramid's six orientations where it was chosen: robust BIC, probability, θ, and
+    per jaw the relative residual and Huber weight; then the result's warnings."""
+    for name, (res, best, _) in rows.items():
+        if best.family != "pyramid":
+            continue
+        probs = res.orientation_probabilities()
+        print(f"\n{name}: pyramid orientations (robust BIC, probability, θ = b, t_base, t_apex; residual % / weight):")
+        for k, f in sorted(res.pyramid_fits.items(), key=lambda kv: kv[1].bic):
+            jaws = ", ".join(f"{loc.split(':')[0]} {100 * r:+.0f}/{f.huber_weights[loc]:.2f}" for loc, r in f.residuals.items())
+            print(f"  apex {k}: {f.bic:7.2f}  p {probs.get(k, 0.0):.3f}  θ {' '.join(f'{v:6.2f}' for v in f.theta)}"
+                  f"{'  degenerate' if f.degenerate else ''}  {jaws}")
+        for w in res.warnings:
+            print(f"  ! {w}")
+
+
 def print_bootstrap(rows, med, table, model, draws, rng) -> None:
     """Jacobian vs bootstrap std, with the repetition noise alone (the intervals before the
     model-error terms) and with the model's full error (repetition + table per jaw, the
-    model error common to a sample's jaws)."""
+    model error common to a sample's jaws). The readings are perturbed per jaw by the σ the
+    intervals assume (the larger of the stated noise and the fit's own residual scale)."""
     noise_only = dataclasses.replace(model, sample_rel_error=0.0, model_rel_error=0.0)
-    cases = {"repetition noise only": (noise_only, PhysicsSettings(surrogate_error=0.0), model.rel_sigma, 0.0),
-             "noise + table + model error": (model, PhysicsSettings(), None, model.sample_rel_error)}
-    for label, (m, settings, sigma, common) in cases.items():
+    cases = {"repetition noise only": (noise_only, PhysicsSettings(surrogate_error=0.0), 0.0),
+             "noise + table + model error": (model, PhysicsSettings(), model.sample_rel_error)}
+    for label, (m, settings, common) in cases.items():
         print(f"\nbootstrap ({draws} draws) vs Jacobian std, {label}, half-lengths (mm):")
         for name, (_, best, _) in rows.items():
             if best.q == 0:
@@ -93,7 +110,7 @@ def print_bootstrap(rows, med, table, model, draws, rng) -> None:
             fit = res.fits[best.family]
             if best.family == "pyramid":
                 fit = res.pyramid_fits[best.cavity.orientation]
-            sig = fit.sigma_rel if sigma is None else sigma
+            sig = fit.sigma_rel  # per jaw, as the intervals assume it (≥ the fit's own residual scale)
             bs = bootstrap(obs, table, m, fit, draws, rng, sig, common)
             print(f"  {name:10} σ/jaw {100 * sig:.1f} %, common {100 * common:.1f} %: " + ", ".join(
                 f"{k}: {fit.std[k]:.2f} (J) / {v:.2f} (boot)" + (f" = {fit.std[k] / v:.2f}" if v > 1e-9 else "")
@@ -151,6 +168,7 @@ def main(argv=None) -> int:
         ci = ", ".join(f"{k} [{2 * lo:.1f}, {2 * hi:.1f}]" if k not in ("c", "h") else f"{k} [{lo:.1f}, {hi:.1f}]"
                        for k, (lo, hi) in best.interval95.items())
         print(f"  {name:10} {probs}\n  {'':10} {ci or '–'}")
+    print_orientations(rows)
     if args.bootstrap:
         print_bootstrap(rows, med, table, model, args.bootstrap, rng)
     return 0
