@@ -9,8 +9,17 @@ residuals r_i = (reading_i − d_i)/d_i. The FEM depths come from the surrogate 
 (``labcore.surrogate``). Unlike the influence model there is no free amplitude ψ: a 5 mm flat
 wall under a whole jaw and 5 mm only under its centre read differently, as on the bench.
 
-Selection: BIC_m = n·log(RSS_m/n) + q_m·log n, with RSS/n floored at the squared relative
-noise of the calibrated model; family probabilities are BIC weights exp(−BIC/2), normalised.
+Selection: the robust BIC of Machado (1993), BIC_m = 2·Σρ(r_i)/σ² + q_m·log n, with ρ the
+fit's own Huber loss and σ the per-jaw scale the model states (one scale for every family):
+a jaw that no family explains (the G20 pyramid's ±Y pair) then weighs alike in all of them
+instead of deciding the choice, as it did in n·log(RSS/n) (still ``selection="gaussian"``).
+Family probabilities are BIC weights exp(−BIC/2), normalised; the pyramid's six orientations
+get theirs too, and the result warns when the likeliest has less than 0.9, when the chosen
+fit down-weights jaws, or when it sits on the edge of the table.
+
+The fits stay inside the table's FEM support (its outermost nodes, ``support_hi``): beyond
+them the table extrapolates with an error nobody measured.
+
 Intervals per dimension: the Huber-weighted Gauss–Newton covariance s²(JᵀWJ)⁻¹ at the
 solution, with s² the fit's residual variance but never below the variance of one reading
 about the surrogate's prediction — the calibrated repetition noise, the per-jaw model error
@@ -18,12 +27,13 @@ the calibration measured on held-out samples (``MeasurementModel.model_rel_error
 table's interpolation error (``surrogate_rel_error``), as independent per-jaw variances —
 plus the share of the model error common to a sample's jaws (``sample_rel_error``, FEM vs
 bench: a cube that reads uniformly 20 % off), propagated to θ by the delta method. So a
-perfect fit of six numbers does not claim a perfect cavity (checked
-against a bootstrap in bench/physics_estimate.py and by coverage on simulated held-out
-cavities in bench/physics_coverage.py).
+perfect fit of six numbers does not claim a perfect cavity (checked against a bootstrap in
+bench/physics_estimate.py and by coverage on simulated held-out cavities in
+bench/physics_coverage.py). Intervals stop at the feasible range.
 
 Degenerate fits (a dimension at the 0.5 mm minimum: no cavity of that family explains the
-data) are flagged and cannot be selected; a fit at the wall bound is flagged ``at_bound``.
+data) are flagged and cannot be selected, nor replayed in FEM by stage 3; a fit at the
+table's edge is flagged ``at_bound``.
 """
 
 from __future__ import annotations
