@@ -9,7 +9,8 @@ interpolation error and the repetition noise (``rel_sigma``). Stage 2 then fits 
 pyramid: its true orientation) and the script counts how often each reported dimension's
 95 % interval holds the truth; also the family named by BIC. Run twice: with the model and
 table error terms in the intervals (the estimator as shipped) and without them (repetition
-noise only: what the intervals were before), on the same draws.
+noise only: what the intervals were before), on the same draws. Last, the two family-selection criteria (robust and gaussian BIC) on
+clean readings and with one inconsistent jaw per case.
 
 What this cannot check: model errors of another shape than these (a jaw-specific FEM bias,
 the pyramid's ±Y pair) or the FEM's own bias; the FEM study (bench/estimation_study.py) does.
@@ -117,8 +118,41 @@ def main(argv=None) -> int:
                   f"median 95 % width {np.median(widths[f]):5.2f} mm, family right {right[f]}/{args.n}")
         h, n = sum(hit.values()), sum(tot.values())
         print(f"  all      coverage {h}/{n} = {100 * h / n:.1f} %")
+    selection_check(table, model, surr, args.n, np.random.default_rng(args.seed + 1))
     print(f"\n{time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def selection_check(table, model, surr, n, rng) -> None:
+    """Families (and pyramid orientations) right under both selection criteria, on clean
+    readings (per-jaw noise only) and with one jaw per case made inconsistent (× 0.6–0.75 or
+    × 1.35–1.6, a pair like the G20 pyramid's ±Y that no model fits)."""
+    top = {f: table.families[f]["levels"][0][-1] for f in table.families}
+    sigma = model.jaw_rel_sigma(surr)
+    print("\nselection criteria, families right (pyramid orientation right of pyramids named):")
+    for outlier in (False, True):
+        cases = []
+        for fam in FAMILIES:
+            for _ in range(n):
+                cav = draw(fam, top, rng)
+                obs = readings(cav, table, model, sigma, 0.0, rng)
+                if outlier:
+                    k = int(rng.integers(len(obs)))
+                    f = float(rng.uniform(0.6, 0.75) if rng.random() < 0.5 else rng.uniform(1.35, 1.6))
+                    obs[k] = Observation(obs[k].location, obs[k].depth_mm * f, obs[k].baseline_mm)
+                cases.append((fam, cav, obs))
+        for sel in ("robust", "gaussian"):
+            right = {f: 0 for f in FAMILIES}
+            named = oriented = 0
+            for fam, cav, obs in cases:
+                best = estimate_physics(obs, G20, table, model, PhysicsSettings(selection=sel)).best
+                right[fam] += best.family == fam
+                if fam == "pyramid" and best.family == "pyramid":
+                    named += 1
+                    oriented += best.cavity.orientation == cav.orientation
+            print(f"  {'one inconsistent jaw' if outlier else 'clean':20} {sel:8} "
+                  + ", ".join(f"{f} {v}/{n}" for f, v in right.items())
+                  + f"; total {sum(right.values())}/{len(cases)}; orientation {oriented}/{named}")
 
 
 if __name__ == "__main__":

@@ -71,7 +71,7 @@ PHYSICS_FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
 @dataclass(frozen=True)
 class PhysicsSettings:
     huber_scale: float = 0.15  # relative depth error where the loss turns linear (method.md δ_e)
-    noise_floor: float = 0.025  # RSS/n floor (relative), the log(0) guard of the BIC
+    noise_floor: float = 0.025  # RSS/n floor (relative), the log(0) guard of the gaussian BIC
     families: tuple[str, ...] = PHYSICS_FAMILIES
     grid_points: int = 9  # per dimension of the coarse search that seeds the local fits
     starts: int = 2  # local fits per family, from the best distinct coarse points
