@@ -529,6 +529,15 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
+    fits, orientations = _fit_families(specs, obs, table, model, forces, settings, target)
+    result = PhysicsResult(obs, fits, model, warnings, orientations)
+    warnings.extend(_fit_warnings(result, settings))
+    warnings.extend(_without_worst_jaw(result, specs, table, model, forces, settings, target))
+    return result
+
+
+def _fit_families(specs, obs, table, model, forces, settings, target):
+    """Every spec fitted; per family the best orientation; BIC probabilities set."""
     fits, orientations, shared = {}, {}, {}
     for spec in specs:
         fit = fit_spec(spec, obs, table, model, forces, settings, target, shared)
@@ -537,9 +546,25 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
         if spec.family not in fits or _better(fit, fits[spec.family]):
             fits[spec.family] = fit
     _probabilities(fits)
-    result = PhysicsResult(obs, fits, model, warnings, orientations)
-    warnings.extend(_fit_warnings(result, settings))
-    return result
+    return fits, orientations
+
+
+def _without_worst_jaw(result: PhysicsResult, specs, table, model, forces, settings, target) -> list[str]:
+    """Sensitivity of the choice to the jaw the chosen fit explains worst, when it lies beyond
+    the Huber scale: the families are refitted without it, and a changed family or pyramid
+    orientation is reported — the answer then rests on a jaw that no model explains."""
+    best, obs = result.best, result.observations
+    worst = max(best.residuals, key=lambda k: abs(best.residuals[k]), default=None)
+    if worst is None or abs(best.residuals[worst]) <= settings.huber_scale or len(obs) <= 3:
+        return []
+    keep = [k for k, o in enumerate(obs) if o.location.name != worst]
+    fits, _ = _fit_families(specs, [obs[k] for k in keep], table, model, [forces[k] for k in keep], settings, target)
+    alt = PhysicsResult([obs[k] for k in keep], fits, model).best
+    same = alt.family == best.family and (best.family != "pyramid" or alt.cavity.orientation == best.cavity.orientation)
+    if same:
+        return []
+    return [f"without {worst} the data name {alt.family} {alt.cavity} (p {alt.probability:.2f}) instead of "
+            f"{best.family}: the choice rests on a jaw that no model explains"]
 
 
 def _fit_warnings(result: PhysicsResult, settings: PhysicsSettings) -> list[str]:

@@ -164,3 +164,17 @@ def test_the_correction_does_not_replay_a_degenerate_fit():
     assert pyr.degenerate
     out = correct_physics(pyr, res.observations, G20, t, MODEL, NoFem())
     assert out.kept == "estimate" and out.cavity == pyr.cavity and any("degenerate" in w for w in out.warnings)
+
+
+def test_a_family_that_rests_on_one_inconsistent_jaw_is_reported():
+    t = fake_table()
+    obs = _readings(t, Sphere(17.0))
+    # one jaw reads 40 % below the solid cube: no cavity explains it, an asymmetric fit leans on it
+    obs = [Observation(o.location, 0.6 * 1.3 if o.location.name == "+X:center" else o.depth_mm, o.baseline_mm)
+           for o in obs]
+    res = estimate_physics(obs, G20, t, MODEL)
+    assert res.best.family != "sphere"  # the robust BIC's known lean (bench/physics_coverage.py)
+    without = [w for w in res.warnings if w.startswith("without +X:center")]
+    assert without and "name sphere" in without[0]
+    clean = estimate_physics(_readings(t, Sphere(17.0)), G20, t, MODEL)
+    assert clean.best.family == "sphere" and not any(w.startswith("without") for w in clean.warnings)
