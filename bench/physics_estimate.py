@@ -7,9 +7,12 @@ base, height, offset) — beside the paper's corrected minimal-set values (spher
 cuboid 10.1 %, cube 0.25 %, pyramid 26.6 %) and beside the influence model without masses.
 
 The measurement model is the built-in calibration, fitted on M_full and M_sphere only; the
-other three cubes are held out. Also printed: wall time per sample (median of repeats), and
-a parametric bootstrap of the intervals (readings perturbed by the calibrated relative
-noise, refitted) beside the Jacobian standard deviations.
+other three cubes are held out. Also printed: wall time per sample (median of repeats); where
+the pyramid is chosen, its six orientations (robust BIC, probability, θ, each jaw's residual
+and Huber weight) and the result's warnings; and a parametric bootstrap of the intervals
+(readings perturbed per jaw by the σ the intervals assume and, in the second table, by the
+model error common to a sample; refitted) beside the Jacobian standard deviations, once with
+the repetition noise alone (the intervals before the model-error terms) and once with all.
 
     python bench/physics_estimate.py [--calibration FILE] [--surrogate FILE] [--bootstrap 40]
 """
