@@ -10,10 +10,17 @@ seed, so no procedure can be tuned to constants):
   per-sample noise; the gripper stops when the line fitted to its last samples reaches the
   threshold (``hardware.stop_detector``, shared with the real driver);
 - the servo's yield under load: position control of finite stiffness, so the jaw stops short
-  of the command and only the read-back tells where it is.
+  of the command and only the read-back tells where it is;
+- the fingers' bending under load (``finger_compliance_mm_per_n``): the encoder sits on the
+  servo's shaft, so under a jaw force F the read-back gap is 2·c·F smaller than the real gap
+  between the jaw faces, and every depth computed from it reads c·F too deep. The caliper (free
+  jaws) and the load cell (force, not gap) cannot see it; at F_MAX it is the per-bench offset
+  δ₀ of the measurement model (``labcore.measurement_model``), which ``calibrate model`` fits.
 
-The cube's answer to a squeeze comes from the FEM engine (``sim.simulator.FemSimulator``: the
-force-controlled grasp at F_MAX for the hidden cavity, cached, so repetitions cost nothing).
+The cube's answer to a squeeze comes from the FEM engine for the hidden cavity in a silicone of
+modulus E (``FemCube``): the response curve of the grasp at the engine's E0 read at F_MAX·E0/E
+(``sim.response``; cached, so repetitions cost nothing). With the defaults (``TWIN_E_MPA``,
+``TWIN_OFFSET_MM``) the twin reads like the paper's bench, not like the plain FEM at 0.25 MPa.
 Between contact and F_MAX the cube's force is taken linear in the squeeze through that point
 (the FEM's F(s) is nearly linear, ``sim.grasp.solve_to_force``); a stop a little above or
 below F_MAX thus moves both depths in proportion, as a real cube would. Per-reading noise, like
@@ -31,11 +38,15 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from labcore.geometry import HALF_SIDE, Cavity
-from labcore.locations import GROUPS, GRIPPERS, LocationGroup
+from labcore.locations import F_MAX, GROUPS, GRIPPERS, LocationGroup
+from sim.baseline import Hypothesis, plan_baseline
+from sim.fem import ConvergenceError
+from sim.response import FORCE_LADDER_N, response_curves
 from sim.scene import BenchScene
 from sim.simulator import FemSimulator
 
 from . import render, safety
+from .arm_geometry import ArmGeometry
 from .probe import quarter_turn
 from .gripper_calibration import FORCE_CURRENTS_MA, GAP_POSITIONS, calibrate_force, calibrate_gap
 from .interfaces import (ArmLimits, Bench, GripperReading, HardwareError, Intrinsics, LimitError, MoveTimeout, RGBDFrame,
@@ -47,6 +58,15 @@ CUBE_SIDE_MM = 2 * HALF_SIDE
 ENCODER_STEP_DEG = 360.0 / 4096
 COLLISION_TOLERANCE_M = 1e-4  # PhysX reports grazing contacts at ~0 separation: not a collision
 SNAP_MM = 2.0  # jaw centre within this of a location group: the FEM grasp of that group
+#: the twin arm's home: the tool 0.25 m above the table over the cube's spot, pointing down, the
+#: hand out of the camera's view (its base and shoulder stand in it, masked by the tracker)
+HOME_Q_DEG = (0.0, -22.0, -40.0, 0.0, 73.0, -90.0)
+#: the twin's hidden cube modulus and per-bench offset δ₀ (mm per jaw at F_MAX): bench-like
+#: defaults, rounded from what the paper's G20 bench calibrates to (labcore/data/
+#: calibration_G20.json: E ≈ 0.62 MPa, δ₀ ≈ 0.99 mm), not tuned to any result. E = E0 of the
+#: engine (0.25 MPa) and δ₀ = 0 give the plain-FEM twin of before (``GripperTruth.with_offset``).
+TWIN_E_MPA = 0.6
+TWIN_OFFSET_MM = 1.0
 
 
 # -- the hidden truth ---------------------------------------------------------------------
@@ -65,6 +85,8 @@ class GripperTruth:
     current_per_n2: float = 1.2  # mA/N²: the servo's losses grow with load
     current_noise_ma: float = 6.0  # per sample
     servo_stiffness_n_per_mm: float = 4.0  # position loop under load (the servo yields)
+    #: each finger's bending per newton of jaw force, between the shaft (the encoder) and the jaw face
+    finger_compliance_mm_per_n: float = TWIN_OFFSET_MM / F_MAX
     top_speed_mm_s: float = 25.0  # jaw closing speed at speed_fraction 1
     control_period_s: float = 0.02
 
@@ -78,6 +100,21 @@ class GripperTruth:
                        current_per_n=b.current_per_n * r.uniform(0.88, 1.12),
                        current_per_n2=b.current_per_n2 * r.uniform(0.8, 1.2),
                        servo_stiffness_n_per_mm=b.servo_stiffness_n_per_mm * r.uniform(0.85, 1.15))
+
+    def with_offset(self, offset_mm: float, f_max_n: float = F_MAX) -> "GripperTruth":
+        """The same gripper with fingers that bend by ``offset_mm`` each at ``f_max_n`` (δ₀)."""
+        if not (math.isfinite(offset_mm) and offset_mm >= 0):
+            raise ValueError(f"the twin's offset δ₀ must be a depth >= 0 mm, got {offset_mm}")
+        return replace(self, finger_compliance_mm_per_n=offset_mm / f_max_n)
+
+    def offset_mm(self, force_n: float = F_MAX) -> float:
+        """How much deeper than the real one each jaw's depth reads at ``force_n`` (δ₀ at F_MAX)."""
+        return self.finger_compliance_mm_per_n * max(force_n, 0.0)
+
+    def shaft_gap_mm(self, gap_mm: float, force_n: float) -> float:
+        """The gap the servo's shaft (and so the encoder) stands for when the jaw faces are
+        ``gap_mm`` apart under ``force_n``: both fingers bend outward, away from the object."""
+        return gap_mm - 2 * self.offset_mm(force_n)
 
     def gap_mm(self, reading) -> np.ndarray:
         u = np.clip((self.reading_closed - np.asarray(reading, float)) / (self.reading_closed - self.reading_open), 0, 1)
@@ -137,22 +174,71 @@ class CubeAnswer:
 
 
 class FemCube:
-    """The hidden cavity's answer from the FEM engine (cached on disk and in memory)."""
+    """The hidden cavity's answer from the FEM engine, for a silicone of modulus ``e_mpa``
+    (cached on disk and in memory).
 
-    def __init__(self, cavity: Cavity, gripper: str, simulator=None, with_fields: bool = False):
+    With ν fixed the Neo-Hookean force at a given squeeze is ∝ E (``sim.response``), so the
+    answer at F_MAX for E is the simulator's E0 answer at F_MAX·E0/E: it is read off the
+    grasp's response curve (the force ladder ``FORCE_LADDER_N``, the cube's symmetries
+    shared), the very curve that ``calibrate model`` and ``bench/sim_to_real.py`` solve, and one
+    curve serves every E. At E = the simulator's own E the grasp is solved at F_MAX directly (the
+    plain-FEM twin); sealed air breaks the scaling, so with air it is solved at E itself.
+    ``with_fields`` (the recording's deformed cube) adds a direct solve at F_MAX·E0/E, whose
+    stress is scaled by E/E0 (same strains, stress ∝ E)."""
+
+    def __init__(self, cavity: Cavity, gripper: str, simulator=None, with_fields: bool = False,
+                 e_mpa: float = TWIN_E_MPA):
+        if not (math.isfinite(e_mpa) and e_mpa > 0):
+            raise ValueError(f"the twin's modulus E must be > 0 MPa, got {e_mpa}")
         self.cavity, self.gripper = cavity, gripper
         self.simulator = simulator or FemSimulator()
         self.with_fields = with_fields
+        self.e_mpa = float(e_mpa)
         self._memo: dict[str, CubeAnswer] = {}
         self.solves = 0
 
     def answer(self, group: LocationGroup) -> CubeAnswer:
         if group.name not in self._memo:
-            rec = self.simulator.grasp(self.cavity, self.gripper, group.name, "force", GRIPPERS[self.gripper].f_max_n,
-                                       with_fields=self.with_fields)
-            self.solves += 0 if rec.cached else 1
-            self._memo[group.name] = CubeAnswer(rec.depth_plus_mm, rec.depth_minus_mm, rec.fields, rec.extrapolated)
+            self._memo[group.name] = self._solve(group)
         return self._memo[group.name]
+
+    def _direct(self, simulator, group: LocationGroup, force_n: float):
+        rec = simulator.grasp(self.cavity, self.gripper, group.name, "force", force_n, with_fields=self.with_fields)
+        self.solves += 0 if rec.cached else 1
+        return rec
+
+    def _solve(self, group: LocationGroup) -> CubeAnswer:
+        sim, f_max = self.simulator, GRIPPERS[self.gripper].f_max_n
+        e0 = sim.material.E
+        if math.isclose(self.e_mpa, e0, rel_tol=1e-9) or sim.material.sealed_air:
+            if not math.isclose(self.e_mpa, e0, rel_tol=1e-9):  # air: the grasp at E itself
+                sim = FemSimulator(sim.settings, replace(sim.material, E=self.e_mpa), sim.solver, sim.cache)
+            rec = self._direct(sim, group, f_max)
+            return CubeAnswer(rec.depth_plus_mm, rec.depth_minus_mm, rec.fields, rec.extrapolated)
+        d_plus, d_minus, flag = self._curve_depths(group, f_max)
+        fields = None
+        if self.with_fields:
+            fields = dict(self._direct(sim, group, f_max * e0 / self.e_mpa).fields or {})
+            if "von_mises" in fields:
+                fields["von_mises"] = np.asarray(fields["von_mises"]) * (self.e_mpa / e0)
+        return CubeAnswer(d_plus, d_minus, fields or None, bool(flag))
+
+    def _curve_depths(self, group: LocationGroup, force_n: float):
+        """(depth₊, depth₋, extrapolated) at ``force_n`` for E off the grasp's response curve. The
+        grasp is mapped by the cube's symmetries onto the first equivalent one in ``GROUPS``
+        order, whatever order the probe asks in, so every caller shares one cached curve."""
+        plan = plan_baseline([Hypothesis("twin", self.cavity.family, self.cavity)], GROUPS)
+        entry = next(e for e in plan.entries if e.group == group.name)
+        cavity, solved = plan.solves[entry.solve]
+        sim = self.simulator
+        (curve,) = response_curves([(cavity, self.gripper, solved.name)], sim.settings, ladder=FORCE_LADDER_N,
+                                   cache=sim.cache, workers=1)
+        try:
+            d_plus, d_minus, flag = curve.depths_at(force_n, self.e_mpa)
+        except ValueError as exc:  # fewer than two rungs solved (sim.response)
+            raise ConvergenceError(f"{self.cavity} {group.name}: no response curve: {exc}; "
+                                   f"failed rungs {curve.failed}") from exc
+        return (float(d_minus), float(d_plus), flag) if entry.swapped else (float(d_plus), float(d_minus), flag)
 
 
 class TableCube:
@@ -203,9 +289,7 @@ class SimWorld:
         self.noise = noise or TwinNoise()
         self.rng = np.random.default_rng(seed)
         self.clock_s = 0.0
-        # home: the tool 0.25 m above the table over the cube's spot, pointing down, out of the
-        # camera's view (so the tracker's first frame sees the cube alone)
-        self.q = np.radians([0.0, -22.0, -40.0, 0.0, 73.0, -90.0])
+        self.q = np.radians(HOME_Q_DEG)
         self.gap_mm = self.truth.gap_open_mm
         self.T_base_cube = scene.layout.cube_pose()  # a fresh bench: the cube on its spot
         scene.set_cube_pose(self.T_base_cube)
@@ -391,9 +475,9 @@ class SimGripper:
 
     def read(self, stopped_by: str = "") -> GripperReading:
         w = self.world
-        reading = w.truth.reading(w.gap_mm)
-        gap = self.gap_calibration.gap_mm(reading) if self.gap_calibration is not None else math.nan
         force = w.hold.force_n if w.hold is not None else 0.0
+        reading = w.truth.reading(w.truth.shaft_gap_mm(w.gap_mm, force))  # the encoder is on the shaft
+        gap = self.gap_calibration.gap_mm(reading) if self.gap_calibration is not None else math.nan
         return GripperReading(float(reading), float(self._current(force)), float(gap), w.clock_s, stopped_by)
 
     def _travel(self, target_gap_mm: float, speed_fraction: float, timeout_s: float) -> None:
@@ -437,7 +521,8 @@ class SimGripper:
             k_obj = GRIPPERS[w.gripper_name].f_max_n / max(answer.squeeze_mm, 1e-6)
         else:
             answer, k_obj = None, k_fix
-        k_s = t.servo_stiffness_n_per_mm
+        # the servo's position loop and the two bending fingers in series
+        k_s = 1.0 / (1.0 / t.servo_stiffness_n_per_mm + 2 * t.finger_compliance_mm_per_n)
         step = speed_fraction * t.top_speed_mm_s * t.control_period_s
         cmd, gap, force, t_s, reason = w.gap_mm, w.gap_mm, 0.0, 0.0, ""
         detector = StopDetector(stop.current_ma)
@@ -446,11 +531,12 @@ class SimGripper:
             t_s += t.control_period_s
             if target is None or cmd >= contact_mm:
                 gap, force = max(cmd, t.gap_closed_mm), 0.0
-            else:  # servo spring against the object's: the jaw yields short of the command
+            else:  # servo and finger springs against the object's: the jaw yields short of the command
                 s = k_s * (contact_mm - cmd) / (k_s + k_obj)
                 gap, force = contact_mm - s, k_obj * s
             current = self._current(force)
-            gap_read = (self.gap_calibration.gap_mm(t.reading(gap)) if self.gap_calibration is not None else gap)
+            shaft = t.shaft_gap_mm(gap, force)
+            gap_read = (self.gap_calibration.gap_mm(t.reading(shaft)) if self.gap_calibration is not None else shaft)
             if detector.update(t_s, current):
                 reason = "current"
             elif gap_read <= stop.min_gap_mm or gap <= t.gap_closed_mm:
@@ -538,17 +624,19 @@ class SimCamera:
         self.noise = noise
         self.use_sapien = world.scene.render_ok if use_sapien is None else use_sapien
         self.T_base_cam = world.scene.T_base_cam
+        self.arm_geometry = ArmGeometry(world.gripper_name)
 
     def objects(self) -> list:
+        """The ray-caster's scene: the table, the whole arm (our URDF's link shapes, as SAPIEN
+        draws them, placed by SAPIEN's Pinocchio link poses), the cube, what the jaws carry."""
         w = self.world
-        side = GRIPPERS[w.gripper_name].jaw_mm / 1000.0
         T_table = np.eye(4)
         T_table[:2, 3] = w.scene.layout.table_center_xy_m
         T_table[2, 3] = w.scene.layout.table_z_m
         tab = render.table()
         tab.T_world_obj = T_table @ tab.T_world_obj
         T_tool = w.tool_pose()
-        objects = [tab, *render.jaw_pair(T_tool, w.gap_mm / 1000.0, face_m=side)]
+        objects = [tab, *self.arm_geometry.scene_objects(w.scene.link_poses(w.q, w.gap_mm / 1000.0))]
         if w.cube_present:
             objects.append(render.cube(w.T_base_cube, CUBE_SIDE_MM / 1000.0))
         for carried in w.carried:

@@ -30,8 +30,9 @@ def calibrations(scene):
     return calibrate_twin_gripper(bench)
 
 
-def _bench(scene, calibrations, cube=None, noise=None, seed=1):
-    bench = build_sim_bench(cube if cube is not None else TableCube(ANSWERS), "G20", truth=GripperTruth.drawn(0),
+def _bench(scene, calibrations, cube=None, noise=None, seed=1, truth=None):
+    truth = truth or GripperTruth.drawn(0)  # the bench-like twin: its fingers bend by δ₀ = 1 mm at F_MAX
+    bench = build_sim_bench(cube if cube is not None else TableCube(ANSWERS), "G20", truth=truth,
                             noise=noise or TwinNoise.off(), seed=seed, gap_calibration=calibrations["gripper_gap"],
                             scene=scene)
     bench.calibrations = calibrations
@@ -60,18 +61,20 @@ def test_scene_ik_round_trips_and_collisions_see_the_jaws_in_the_cube(scene):
 
 
 # -- the probe on the twin -----------------------------------------------------------------
-def test_probe_reads_the_cube_depths_from_the_read_back_gap_and_tracked_pose(scene, calibrations, tmp_path):
-    bench = _bench(scene, calibrations)
+@pytest.mark.parametrize("offset_mm", [0.0, 1.0])
+def test_probe_reads_the_cube_depths_from_the_read_back_gap_and_tracked_pose(scene, calibrations, tmp_path, offset_mm):
+    bench = _bench(scene, calibrations, truth=GripperTruth.drawn(0).with_offset(offset_mm))
     run = _run(bench, tmp_path / "run.csv", reps=2)
     recs = run.run(["X:center", "Y:center", "Z:center"])
     assert len(recs) == 6
     df = load_measurements(tmp_path / "run.csv")
     med = df.groupby("location")["depth_mm"].median()
     # noise off: the twin's answers back through gap calibration, encoder counts, FK and tracking;
-    # the stop lands within the calibration's accuracy of F_MAX, which scales the depths
+    # the stop lands within the calibration's accuracy of F_MAX, which scales the depths; the
+    # fingers' bending makes the read-back gap short by 2·δ₀, so each jaw reads δ₀ deeper
     for g, (dp, dm) in ANSWERS.items():
-        assert med["+" + g] == pytest.approx(dp, rel=0.04, abs=0.03)
-        assert med["-" + g] == pytest.approx(dm, rel=0.04, abs=0.03)
+        assert med["+" + g] == pytest.approx(dp + offset_mm, rel=0.04, abs=0.03)
+        assert med["-" + g] == pytest.approx(dm + offset_mm, rel=0.04, abs=0.03)
     raw = [json.loads(line) for line in (tmp_path / "run.csv.raw.jsonl").read_text().splitlines()]
     assert len(raw) == 6 and {"joint_rad", "current_ma", "gap_mm", "joint_reading", "T_base_cube"} <= set(raw[0])
     assert all(r["stopped_by"] == "current" for r in raw)
@@ -86,7 +89,7 @@ def test_tracker_bias_moves_the_split_not_the_sum(scene, calibrations, tmp_path)
     _run(bench, tmp_path / "b.csv", reps=1).run(["X:center"])
     d = load_measurements(tmp_path / "b.csv").set_index("location")["depth_mm"]
     assert d["+X:center"] - d["-X:center"] == pytest.approx(2 * bias, abs=0.05)
-    assert d["+X:center"] + d["-X:center"] == pytest.approx(1.6, rel=0.04)
+    assert d["+X:center"] + d["-X:center"] == pytest.approx(1.6 + 2 * GripperTruth.drawn(0).offset_mm(), rel=0.04)
 
 
 def test_repetitions_scatter_like_the_papers(scene, calibrations, tmp_path):
@@ -159,7 +162,7 @@ def test_the_fem_cube_answers_through_the_twin(scene, calibrations, tmp_path):
     bench = _bench(scene, calibrations, cube=cube)
     _run(bench, tmp_path / "f.csv", reps=1).run(["X:center"])
     d = load_measurements(tmp_path / "f.csv").set_index("location")["depth_mm"]
-    assert d["+X:center"] == pytest.approx(answer.depth_plus_mm, rel=0.04)
+    assert d["+X:center"] == pytest.approx(answer.depth_plus_mm + bench.world.truth.offset_mm(), rel=0.04)
     assert bench.world.hold is None and answer.fields is not None  # opened after the reading
 
 
@@ -178,23 +181,31 @@ def test_the_twin_camera_sees_the_cube_where_it_is(scene):
     assert frame.depth_m.shape == (120, 212) and frame.color_bgr.dtype == np.uint8
 
 
-def test_probe_with_the_cube_tracked_on_rendered_frames(scene, calibrations, tmp_path):
-    """The bench's tracking path (hardware.cube_pose: tracker on RGB-D, jaws masked by FK) on
-    the twin's rendered frames, at half the D435's resolution to keep the test short."""
+@pytest.mark.parametrize("renderer", ["sapien", "ray-cast"])
+def test_probe_with_the_cube_tracked_on_rendered_frames(scene, calibrations, tmp_path, renderer):
+    """The bench's tracking path (hardware.cube_pose: tracker on RGB-D, the whole arm masked by
+    FK and the hand-eye pose) on the twin's rendered frames, at half the D435's resolution to
+    keep the test short: through SAPIEN when a Vulkan device exists, and through the ray-caster
+    (which draws the same URDF links) everywhere."""
     from hardware.cube_pose import TrackedCube
     from hardware.render import d435_color_intrinsics
     from hardware.twin import SimCamera
+    from sim.scene import render_device_status
 
+    if renderer == "sapien" and not scene.render_ok:
+        pytest.skip(render_device_status()[1])
     bench = _bench(scene, calibrations)
-    # the ray-cast frames (jaws, table, cube): with a Vulkan device SimCamera would render the
-    # whole arm through SAPIEN, whose wrist hides most of the cube mid-squeeze (tracker not ready for it)
-    camera = SimCamera(bench.world, d435_color_intrinsics(424, 240), use_sapien=False)
+    camera = SimCamera(bench.world, d435_color_intrinsics(424, 240), use_sapien=renderer == "sapien")
     tracked = TrackedCube(camera, bench.arm, bench.gripper, bench.T_base_cam, 20.0)
     tracked.expect(bench.world.T_base_cube[:3, :3])
     ProbeRun(bench, tracked, bench.reorient_cube, "S", tmp_path / "i.csv", ProbeSettings(repetitions=1)).run(["Y:center"])
     d = load_measurements(tmp_path / "i.csv").set_index("location")["depth_mm"]
-    assert d["+Y:center"] == pytest.approx(1.0, abs=0.3) and d["-Y:center"] == pytest.approx(0.6, abs=0.3)
-    assert tracked.last.masked_faces  # the jaws' faces were left out of the fit
+    d0 = bench.world.truth.offset_mm()  # the fingers' bending: each jaw reads δ₀ deeper
+    assert d["+Y:center"] == pytest.approx(1.0 + d0, abs=0.3) and d["-Y:center"] == pytest.approx(0.6 + d0, abs=0.3)
+    raw = json.loads((tmp_path / "i.csv.raw.jsonl").read_text().splitlines()[0])
+    assert raw["tracking"]["pose"] == "fitted"  # mid-squeeze, not the last free pose held
+    assert sorted(raw["tracking"]["faces_masked"]) == ["+y", "-y"]  # the jaws' faces were left out of the fit
+    assert np.linalg.norm(np.subtract(raw["T_base_cube"], bench.world.T_base_cube)[:3, 3]) < 1.5e-3
 
 
 def test_hand_eye_on_the_twin_recovers_the_camera(scene, tmp_path):
@@ -232,15 +243,18 @@ def test_calibrate_then_probe_then_estimate_from_the_command_line(tmp_path, monk
     assert main(["probe", "--sim", "none", "--twin-seed", "3", "--out", "x.csv", "--repetitions", "1"]) == 1
     assert "not on this twin (seed 3)" in capsys.readouterr().err
     assert main(["probe", "--sim", "none", "--locations", "X:center,Y:center,Z:center", "--repetitions", "2",
-                 "--out", "run.csv", "--sample", "M_full", "--record", "run.rrd", "--mesh-scale", "2"]) == 0
+                 "--out", "run.csv", "--sample", "M_full", "--record", "run.rrd", "--mesh-scale", "2", "--no-noise"]) == 0
     df = pd.read_csv("run.csv")
     assert len(df) == 12 and set(df["sample"]) == {"M_full"}
     schema = RrdReader("run.rrd").store().schema()
     assert {"rerun.archetypes.Mesh3D", "rerun.archetypes.Scalars", "rerun.archetypes.Transform3D",
             "rerun.archetypes.LineStrips3D"} <= set(schema.archetypes())
+    # noise off: the bench-like twin reads M_full as the paper's bench (1.30 mm, the built-in baseline)
     assert main(["estimate", "run.csv", "--out", "est.json"]) == 0
     assert json.loads((tmp_path / "est.json").read_text())["results"][0]["family"] == "none"
     assert main(["probe", "--sim", "none", "--locations", "Q:center", "--out", "run.csv"]) == 2
+    assert main(["probe", "--sim", "none", "--twin-young", "-1", "--out", "run.csv"]) == 2
+    assert "--twin-young" in capsys.readouterr().err
     # the real bench: same calibration files, no arm on the port -> a clear message, exit 1
     (tmp_path / "bench.toml").write_text('[arm]\nport = "/dev/ttyNO-SUCH-ARM"\n')
     capsys.readouterr()
