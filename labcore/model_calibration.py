@@ -9,6 +9,7 @@ and writes the calibration file that ``estimate --model physics`` reads.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from sim.baseline import Hypothesis, plan_baseline
 from sim.cache import engine_digest
@@ -19,7 +20,7 @@ from sim.response import FORCE_LADDER_N, AirResponse, response_curves
 from .data import load_measurements, load_samples, median_depths
 from .errors import InputError
 from .locations import parse_group, parse_location
-from .measurement_model import Calibration, CalibrationJaw, fit_all, select_variant
+from .measurement_model import Calibration, CalibrationJaw, fit_all, select_variant, validate
 
 #: [choice] E of the sealed-air curves: the air's share is interpolated in log E between them
 AIR_E_MPA = (0.3, 0.7)
@@ -71,10 +72,12 @@ def failed_rungs(jaws) -> list[str]:
 
 
 def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, workers=None, progress=None,
-              cache=True, variants=None) -> Calibration:
+              cache=True, variants=None, validate_held_out=True) -> Calibration:
     """The calibration of every gripper of ``data`` (or ``grippers``) on the samples ``on``
     (default: every sample with a known cavity); ``progress(done, total, label)`` follows the
-    FEM solves."""
+    FEM solves. Samples of known cavity left out of ``on`` validate the fitted model
+    (``measurement_model.validate``): their residual scale becomes the model's
+    ``model_rel_error``, which widens every estimate's intervals."""
     df = load_measurements(data)
     samples = load_samples(samples_path) if (samples_path or data is None) else {}
     known = {s: i.cavity for s, i in samples.items() if i.cavity is not None}
@@ -85,14 +88,17 @@ def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, wo
                          "(the calibration needs the true cavity of each sample)")
     if not names:
         raise InputError("no sample of the data has a known cavity: give a sample table with a 'cavity' column")
+    held_out = {s: known[s] for s in dict.fromkeys(df["sample"]) if s in known and s not in names}
     return calibrate_table(df, {s: known[s] for s in names}, grippers, air, settings, workers, progress, cache,
-                           variants, source=str(data or "built-in example"))
+                           variants, source=str(data or "built-in example"),
+                           held_out=held_out if validate_held_out else None)
 
 
 def calibrate_table(df, cavities: dict, grippers=None, air=True, settings=None, workers=None, progress=None,
-                    cache=True, variants=None, source: str = "measurements") -> Calibration:
+                    cache=True, variants=None, source: str = "measurements", held_out: dict | None = None) -> Calibration:
     """The calibration of every gripper of the measurement table ``df`` (or ``grippers``) on
-    the samples of ``cavities`` (sample -> true cavity)."""
+    the samples of ``cavities`` (sample -> true cavity); the samples of ``held_out`` (sample ->
+    true cavity, not fitted) validate it (``measurement_model.validate``)."""
     medians = median_depths(df)
     grippers = grippers or list(dict.fromkeys(medians["gripper"]))
     settings = settings or MeshSettings()
@@ -105,4 +111,12 @@ def calibrate_table(df, cavities: dict, grippers=None, air=True, settings=None, 
         cal.selected[g] = best.variant
         cal.fits[g] = {k: f.summary() for k, f in fits.items()}
         cal.fits[g]["failed_rungs"] = failed_rungs(jaws)
+        held = [s for s in dict.fromkeys(medians.loc[medians["gripper"] == g, "sample"]) if s in (held_out or {})]
+        if held:
+            ho = calibration_jaws(medians, {s: held_out[s] for s in held}, g, settings, best.model.sealed_air, workers,
+                                  progress, cache)
+            v = validate(ho, best.model)
+            cal.models[g] = replace(best.model, sample_rel_error=v["sample_rel_error"],
+                                    model_rel_error=v["model_rel_error"])
+            cal.fits[g]["validation"] = v
     return cal

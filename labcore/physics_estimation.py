@@ -9,15 +9,31 @@ residuals r_i = (reading_i − d_i)/d_i. The FEM depths come from the surrogate 
 (``labcore.surrogate``). Unlike the influence model there is no free amplitude ψ: a 5 mm flat
 wall under a whole jaw and 5 mm only under its centre read differently, as on the bench.
 
-Selection: BIC_m = n·log(RSS_m/n) + q_m·log n, with RSS/n floored at the squared relative
-noise of the calibrated model; family probabilities are BIC weights exp(−BIC/2), normalised.
+Selection: the robust BIC of Machado (1993), BIC_m = 2·Σρ(r_i)/σ² + q_m·log n, with ρ the
+fit's own Huber loss and σ the per-jaw scale the model states (one scale for every family):
+a jaw that no family explains (the G20 pyramid's ±Y pair) then weighs alike in all of them
+instead of deciding the choice, as it did in n·log(RSS/n) (still ``selection="gaussian"``).
+Family probabilities are BIC weights exp(−BIC/2), normalised; the pyramid's six orientations
+get theirs too, and the result warns when the likeliest has less than 0.9, when the chosen
+fit down-weights jaws, or when it sits on the edge of the table.
+
+The fits stay inside the table's FEM support (its outermost nodes, ``support_hi``): beyond
+them the table extrapolates with an error nobody measured.
+
 Intervals per dimension: the Huber-weighted Gauss–Newton covariance s²(JᵀWJ)⁻¹ at the
-solution, with s² the fit's residual variance but never below the calibrated model's, so a
+solution, with s² the fit's residual variance but never below the variance of one reading
+about the surrogate's prediction — the calibrated repetition noise, the per-jaw model error
+the calibration measured on held-out samples (``MeasurementModel.model_rel_error``) and the
+table's interpolation error (``surrogate_rel_error``), as independent per-jaw variances —
+plus the share of the model error common to a sample's jaws (``sample_rel_error``, FEM vs
+bench: a cube that reads uniformly 20 % off), propagated to θ by the delta method. So a
 perfect fit of six numbers does not claim a perfect cavity (checked against a bootstrap in
-bench/physics_estimate.py).
+bench/physics_estimate.py and by coverage on simulated held-out cavities in
+bench/physics_coverage.py). Intervals stop at the feasible range.
 
 Degenerate fits (a dimension at the 0.5 mm minimum: no cavity of that family explains the
-data) are flagged and cannot be selected; a fit at the wall bound is flagged ``at_bound``.
+data) are flagged and cannot be selected, nor replayed in FEM by stage 3; a fit at the
+table's edge is flagged ``at_bound``.
 """
 
 from __future__ import annotations
@@ -36,13 +52,26 @@ from .surrogate import SurrogateTable
 
 Z95 = 1.959964
 UPPER = HALF_SIDE - W_MIN
+#: [measured] the G20 table against fresh FEM solves at cavities it was not built on (the
+#: reference cubes, bench/surrogate_error.py, default mesh): RMS 2.1 % of the reading
+#: depth_FEM + δ₀ (4.6 % of the FEM depth). Used when the table records no error of its own.
+SURROGATE_REL_ERROR = 0.021
+
+
+def surrogate_rel_error(table: SurrogateTable) -> float:
+    """The table's interpolation error, relative to the reading: its own record
+    (``error.rms_rel_reading``, written by the check against fresh FEM) when it has one,
+    else ``SURROGATE_REL_ERROR``."""
+    rec = table.data.get("error") if isinstance(table.data.get("error"), dict) else {}
+    v = rec.get("rms_rel_reading")
+    return float(v) if isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 else SURROGATE_REL_ERROR
 PHYSICS_FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
 
 
 @dataclass(frozen=True)
 class PhysicsSettings:
     huber_scale: float = 0.15  # relative depth error where the loss turns linear (method.md δ_e)
-    noise_floor: float = 0.025  # RSS/n floor (relative), the log(0) guard of the BIC
+    noise_floor: float = 0.025  # RSS/n floor (relative), the log(0) guard of the gaussian BIC
     families: tuple[str, ...] = PHYSICS_FAMILIES
     grid_points: int = 9  # per dimension of the coarse search that seeds the local fits
     starts: int = 2  # local fits per family, from the best distinct coarse points
@@ -55,6 +84,16 @@ class PhysicsSettings:
     use_mass: bool = False
     volume_noise: float = 0.02
     density_g_mm3: float = 1.05e-3
+    #: relative interpolation error of the table per reading (None: the table's record)
+    surrogate_error: float | None = None
+    #: family (and orientation) selection: "robust" — Machado's robust BIC, 2·Σρ(rᵢ)/σ² + q·log n
+    #: with the fit's own Huber ρ and the per-jaw σ the model states (one scale for every
+    #: family), so a jaw that no family explains weighs alike in all of them instead of
+    #: deciding the choice; "gaussian" — n·log(RSS/n) + q·log n (RSS/n floored at noise_floor²)
+    selection: str = "robust"
+    #: the best orientation needs at least this BIC probability among the six, else the
+    #: result warns that the data cannot decide it [choice: a 9:1 odds, the usual "strong"]
+    orientation_confidence: float = 0.9
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -80,12 +119,14 @@ class PhysicsFit:
     at_bound: list[str] = field(default_factory=list)
     probability: float = 0.0
     spec: "FamilySpec | None" = None  # how it was fitted (stage 3 steps θ through it)
+    sigma_rel: float = 0.0  # relative std per reading behind the intervals (≥ noise + model + table)
 
     def summary(self) -> dict:
         return {"family": self.family, "cavity": str(self.cavity), "rss": self.rss, "bic": self.bic, "q": self.q,
                 "probability": self.probability, "std": self.std,
                 "interval95": {k: list(v) for k, v in self.interval95.items()}, "extrapolated": self.extrapolated,
                 "degenerate": self.degenerate, "at_bound": self.at_bound, "residuals": self.residuals,
+                "sigma_rel": self.sigma_rel,
                 "huber_weights": self.huber_weights}
 
 
@@ -107,6 +148,10 @@ class PhysicsResult:
 
     def probabilities(self) -> dict[str, float]:
         return {k: f.probability for k, f in self.fits.items()}
+
+    def orientation_probabilities(self) -> dict[str, float]:
+        """BIC weights of the pyramid's six orientations ('+Y' …), degenerate fits excluded."""
+        return _weights({k: f.bic for k, f in self.pyramid_fits.items() if not f.degenerate})
 
 
 # -- families on the surrogate's coordinates ------------------------------------------------
@@ -172,6 +217,12 @@ class FamilySpec:
             return 4.0 / 3.0 * theta[:, 0] ** 2 * np.maximum(theta[:, 2] - theta[:, 1], 0.0)
         return np.zeros(len(theta))
 
+    def report_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Feasible range of each reported dimension (the pyramid: b, c, h)."""
+        if self.family == "pyramid":
+            return (self.lo[0], -UPPER, MIN_HALF), (self.hi[0], UPPER, 2 * UPPER)
+        return self.lo, self.hi
+
     def report(self) -> tuple[tuple[str, ...], np.ndarray]:
         """Reported dimensions (half-lengths; the pyramid: b, offset c, height h) as A·θ."""
         if self.family == "pyramid":
@@ -179,22 +230,45 @@ class FamilySpec:
         return self.params, np.eye(len(self.params))
 
 
+def support_hi(table: SurrogateTable, family: str, upper: tuple[float, ...]) -> tuple[float, ...]:
+    """Upper bounds of a family's θ inside the table's FEM support: its outermost nodes.
+
+    Beyond the top node the table's values are extrapolations with no FEM solve behind them
+    and an error nobody measured; on the G20 pyramid they invert the physics (at t_base =
+    −21.6 the jaw over the base reads 6.47 mm at the top node b = 20 and 1.08 mm at b = 23.75),
+    and a fit there matched M_pyramid's inconsistent ±Y pair with the apex on the wrong side."""
+    fam = table.families[table_family_of(family)]
+    top = [float(lv[-1]) for lv in fam["levels"]]
+    if family == "cube":
+        top = [min(top[0], top[1]), top[2]]
+    return tuple(min(u, t) for u, t in zip(upper, top))
+
+
+def table_family_of(family: str) -> str:
+    return "cuboid" if family in ("cube", "cuboid") else family
+
+
 def family_specs(families, table: SurrogateTable) -> list[FamilySpec]:
-    """Specs of the requested families that the table holds (the pyramid: six orientations)."""
+    """Specs of the requested families that the table holds (the pyramid: six orientations),
+    bounded to the table's FEM support (``support_hi``)."""
     out = []
     for fam in families:
         if fam == "none":
             out.append(FamilySpec("none", (), (), (), next(iter(table.families))))
         elif fam == "sphere" and "sphere" in table.families:
-            out.append(FamilySpec("sphere", ("r",), (MIN_HALF,), (UPPER,), "sphere"))
+            out.append(FamilySpec("sphere", ("r",), (MIN_HALF,), support_hi(table, "sphere", (UPPER,)), "sphere"))
         elif fam == "cube" and "cuboid" in table.families:
-            out.append(FamilySpec("cube", ("s", "z"), (MIN_HALF,) * 2, (UPPER,) * 2, "cuboid"))
+            out.append(FamilySpec("cube", ("s", "z"), (MIN_HALF,) * 2, support_hi(table, "cube", (UPPER,) * 2), "cuboid"))
         elif fam == "cuboid" and "cuboid" in table.families:
-            out.append(FamilySpec("cuboid", ("ax", "ay", "az"), (MIN_HALF,) * 3, (UPPER,) * 3, "cuboid"))
+            out.append(FamilySpec("cuboid", ("ax", "ay", "az"), (MIN_HALF,) * 3, support_hi(table, "cuboid", (UPPER,) * 3),
+                                  "cuboid"))
         elif fam == "pyramid" and "pyramid" in table.families:
+            hi = support_hi(table, "pyramid", (UPPER, UPPER - MIN_HALF, UPPER))
+            lo = [max(v, float(lv[0])) for v, lv in zip((MIN_HALF, -UPPER, -UPPER + MIN_HALF),
+                                                          table.families["pyramid"]["levels"])]
+            lo[0] = MIN_HALF  # b: the zero node is the solid cube, the fit's floor is MIN_HALF
             for axis, sign in PYRAMID_ORIENTATIONS:
-                out.append(FamilySpec("pyramid", ("b", "t_base", "t_apex"), (MIN_HALF, -UPPER, -UPPER + MIN_HALF),
-                                      (UPPER, UPPER - MIN_HALF, UPPER), "pyramid", axis, sign))
+                out.append(FamilySpec("pyramid", ("b", "t_base", "t_apex"), tuple(lo), hi, "pyramid", axis, sign))
     return out
 
 
@@ -216,17 +290,26 @@ class _Forward:
         self.evals = table.multi_evaluator(spec.table_family, self.unique, model.e_mpa)
         self.ndim = self.evals.ndim
 
-    def readings(self, theta: np.ndarray):
-        """θ (B, q) -> readings (B, n) in mm and extrapolation flags (B, n)."""
+    def readings(self, theta: np.ndarray, shared: dict | None = None, key=None):
+        """θ (B, q) -> readings (B, n) in mm and extrapolation flags (B, n). With ``shared``
+        and ``key``, the table's answers for this θ batch are kept in (or read from)
+        ``shared``: the six pyramid orientations search the same coarse grid of the same
+        table grasps, so it is evaluated once."""
         theta = np.atleast_2d(theta)
-        coords = np.zeros((theta.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(theta)
-        dp, dm, fl = self.evals(coords)
+        mkey = None if shared is None else (self.spec.table_family, tuple(self.unique), self.model.e_mpa, key)
+        if mkey is not None and mkey in shared:
+            dp, dm, fl = shared[mkey]
+        else:
+            coords = np.zeros((theta.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(theta)
+            dp, dm, fl = self.evals(coords)
+            if mkey is not None:
+                shared[mkey] = (dp, dm, fl)
         out = np.where(self.signs > 0, dp[:, self.column], dm[:, self.column])
         return self.model.measured_depth(out, self.forces[None, :]), fl[:, self.column]
 
-    def residuals(self, theta):
+    def residuals(self, theta, shared: dict | None = None, key=None):
         theta = np.atleast_2d(theta)
-        r, fl = self.readings(theta)
+        r, fl = self.readings(theta, shared, key)
         r = (r - self.meas) / self.meas
         if self.target_volume is not None:  # one more measurement, at the depths' noise level
             dv = (self.spec.volume(theta) - self.target_volume) / (self.volume_noise * SIDE**3)
@@ -242,15 +325,16 @@ def _huber_rho(r, delta):
     return np.where(a <= delta, 0.5 * r**2, delta * (a - 0.5 * delta))
 
 
-def _coarse_starts(fwd: _Forward, settings: PhysicsSettings) -> np.ndarray:
-    """The best distinct points of a coarse grid over the feasible box (robust cost)."""
+def _coarse_starts(fwd: _Forward, settings: PhysicsSettings, shared: dict | None = None) -> np.ndarray:
+    """The best distinct points of a coarse grid over the feasible box (robust cost); the
+    table's answers on the grid shared between specs of one table family (``shared``)."""
     spec = fwd.spec
     axes = []
     for lo, hi in zip(spec.lo, spec.hi):
         t = np.linspace(0, 1, settings.grid_points)
         axes.append(hi - (hi - lo) * (1 - t) ** 1.5 if lo > 0 else lo + (hi - lo) * t)
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
-    r, _ = fwd.residuals(grid)
+    r, _ = fwd.residuals(grid, shared, ("coarse", spec.lo, spec.hi, settings.grid_points))
     cost = _huber_rho(r, settings.huber_scale).sum(axis=1)
     order = np.argsort(cost)
     picked = []
@@ -283,7 +367,7 @@ def _fun_and_jac(fwd: _Forward, step_mm: float = 0.02):
 
 
 def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
-             settings: PhysicsSettings, target_volume: float | None = None) -> PhysicsFit:
+             settings: PhysicsSettings, target_volume: float | None = None, shared: dict | None = None) -> PhysicsFit:
     """Huber least squares of one family (orientation) through the surrogate: a coarse
     search seeds a bounded trust-region fit (scipy least_squares, loss='huber')."""
     fwd = _Forward(spec, obs, table, model, forces, target_volume, settings.volume_noise)
@@ -296,7 +380,7 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
     elif settings.solver == "scipy":
         best = None
         fun, jac_fn = _fun_and_jac(fwd)
-        for x0 in _coarse_starts(fwd, settings):
+        for x0 in _coarse_starts(fwd, settings, shared):
             sol = least_squares(fun, x0, jac=jac_fn, bounds=(spec.lo, spec.hi), loss="huber",
                                 f_scale=settings.huber_scale, x_scale=5.0)
             if best is None or sol.cost < best.cost:
@@ -305,10 +389,11 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
         r, fl = fwd.residuals(theta)
         r, fl = r[0], fl[0]
     else:
-        theta, cost, jac = _lm_batch(fwd, _coarse_starts(fwd, settings), settings.huber_scale)
+        theta, cost, jac = _lm_batch(fwd, _coarse_starts(fwd, settings, shared), settings.huber_scale)
         r, fl = fwd.residuals(theta)
         r, fl = r[0], fl[0]
-    return _finish(spec, theta, r[:n], fl, cost, jac[:n], obs, fwd, model, settings)
+    surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table)
+    return _finish(spec, theta, r[:n], fl, cost, jac[:n], obs, fwd, model, settings, surr)
 
 
 def _residuals_and_jacobians(fwd: _Forward, X: np.ndarray, step_mm: float):
@@ -337,46 +422,67 @@ def _lm_batch(fwd: _Forward, X0: np.ndarray, delta: float, iterations: int = 40,
     cost = _huber_rho(r, delta).sum(axis=1)
     lam = np.full(len(X), 1e-3)
     active = np.ones(len(X), bool)
-    q = X.shape[1]
+    eye = np.eye(X.shape[1])
     for _ in range(iterations):
-        if not active.any():
+        idx = np.flatnonzero(active)  # only the starts still moving are evaluated
+        if not idx.size:
             break
-        w = np.where(np.abs(r) <= delta, 1.0, delta / np.maximum(np.abs(r), 1e-300))
-        A = np.einsum("smi,sm,smj->sij", J, w, J)
-        g = np.einsum("smi,sm,sm->si", J, w, r)
-        D = np.einsum("sii->si", A) + 1e-9
-        step = -np.linalg.solve(A + lam[:, None, None] * (D[:, :, None] * np.eye(q)[None]), g[:, :, None])[:, :, 0]
-        trial = np.clip(X + step, lo, hi)
+        Ja, ra = J[idx], r[idx]
+        w = np.where(np.abs(ra) <= delta, 1.0, delta / np.maximum(np.abs(ra), 1e-300))
+        JtW = Ja.transpose(0, 2, 1) * w[:, None, :]
+        A = JtW @ Ja
+        g = (JtW @ ra[:, :, None])[:, :, 0]
+        # active set: a parameter on its bound whose descent direction leaves the box is held
+        # there, so the step of the others is the Gauss–Newton step of the free problem (the
+        # clipped full step is not, and crept along a bound for 40 iterations)
+        Xa = X[idx]
+        held = ((Xa <= lo + 1e-9) & (g > 0)) | ((Xa >= hi - 1e-9) & (g < 0))
+        free = (~held).astype(float)
+        A = A * free[:, :, None] * free[:, None, :] + held[:, :, None] * eye
+        g = g * free
+        D = np.diagonal(A, axis1=1, axis2=2) + 1e-9
+        step = -np.linalg.solve(A + lam[idx, None, None] * D[:, :, None] * eye, g[:, :, None])[:, :, 0]
+        trial = np.clip(Xa + step, lo, hi)
         r1, J1 = _residuals_and_jacobians(fwd, trial, step_mm)
         c1 = _huber_rho(r1, delta).sum(axis=1)
-        ok = active & (c1 < cost)
-        moved = np.max(np.abs(trial - X), axis=1)
+        ok = c1 < cost[idx]
+        moved = np.max(np.abs(trial - Xa), axis=1)
         # done: no move, a negligible decrease, a vanishing gradient or a perfect fit
-        # (1e-3 mm: a thousandth of what the depths resolve)
-        small = ((moved < 1e-3) | (ok & (cost - c1 <= 1e-7 * cost)) | (np.abs(g).max(axis=1) < 1e-9)
-                 | (np.minimum(cost, c1) < 1e-16))
-        X[ok], r[ok], J[ok], cost[ok] = trial[ok], r1[ok], J1[ok], c1[ok]
-        lam = np.where(ok, lam / 3, lam * 4)
-        active &= ~small & (lam < 1e12)
+        # (1e-3 mm: a thousandth of what the depths resolve; a gradient of 1e-7 per mm: a
+        # millimetre's move would change the cost by ~1/5000 of one jaw's noise variance — the
+        # flat directions of a vanishing cavity; a cost of 1e-10: relative residuals of ~1e-5)
+        small = ((moved < 1e-3) | (ok & (cost[idx] - c1 <= 1e-7 * cost[idx])) | (np.abs(g).max(axis=1) < 1e-7)
+                 | (np.minimum(cost[idx], c1) < 1e-10))
+        acc = idx[ok]
+        X[acc], r[acc], J[acc], cost[acc] = trial[ok], r1[ok], J1[ok], c1[ok]
+        lam[idx] = np.where(ok, lam[idx] / 3, lam[idx] * 4)
+        active[idx] = ~small & (lam[idx] < 1e12)
     k = int(np.argmin(cost))
     return X[k], float(cost[k]), J[k]
 
 
-def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings) -> PhysicsFit:
+def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error) -> PhysicsFit:
     n, q = len(r), len(spec.params)
     rss = float(np.sum(r**2))
-    bic = n * math.log(max(rss / n, settings.noise_floor**2)) + q * math.log(n)
     w = np.where(np.abs(r) <= settings.huber_scale, 1.0, settings.huber_scale / np.maximum(np.abs(r), 1e-300))
     std, ci = {}, {}
+    sigma = model.jaw_rel_sigma(surr_error)
+    if settings.selection == "robust":  # Machado (1993): the fit's ρ at one stated scale
+        bic = 2.0 * float(_huber_rho(r, settings.huber_scale).sum()) / sigma**2 + q * math.log(n)
+    elif settings.selection == "gaussian":
+        bic = n * math.log(max(rss / n, settings.noise_floor**2)) + q * math.log(n)
+    else:
+        raise ValueError(f"unknown selection {settings.selection!r}: 'robust' or 'gaussian'")
     if q:
-        s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), model.rel_sigma**2)
-        cov = s2 * np.linalg.pinv(jac.T @ (w[:, None] * jac))
+        s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), sigma**2)
+        cov = _covariance(jac, w, s2, model.sample_rel_error, len(obs))
         names, A = spec.report()
         vals, cov_r = A @ theta, A @ cov @ A.T
+        lo_r, hi_r = spec.report_bounds()
         for k, name in enumerate(names):
             sd = float(math.sqrt(max(cov_r[k, k], 0.0)))
-            std[name] = sd
-            ci[name] = (float(vals[k] - Z95 * sd), float(vals[k] + Z95 * sd))
+            std[name] = sd  # the interval stops at the feasible range: no cavity lies beyond it
+            ci[name] = (float(max(vals[k] - Z95 * sd, lo_r[k])), float(min(vals[k] + Z95 * sd, hi_r[k])))
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
     sizes = [v for nm, v in zip(spec.params, theta) if not nm.startswith("t_")]
@@ -387,7 +493,20 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings) -> Physics
         dict(zip(locs, map(float, r))), dict(zip(locs, map(float, pred))), dict(zip(locs, map(float, w))), std, ci,
         extrapolated=bool(np.any(fl)),
         degenerate=bool(q and np.any(np.asarray(sizes) <= settings.degenerate_mm)),
-        at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec)
+        at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec,
+        sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma)
+
+
+def _covariance(jac: np.ndarray, w: np.ndarray, s2: float, sample_rel: float, n_readings: int) -> np.ndarray:
+    """Covariance of θ: s²(JᵀWJ)⁻¹ from the errors independent per reading, plus the delta-
+    method share of an error common to all readings of the sample (a relative scale ε of
+    std ``sample_rel``): θ moves by k·ε with k = −(JᵀWJ)⁻¹JᵀW·g, g = 1 on the readings (0 on
+    a mass row)."""
+    A_inv = np.linalg.pinv(jac.T @ (w[:, None] * jac))
+    g = np.zeros(len(w))
+    g[:n_readings] = 1.0
+    k = A_inv @ (jac.T @ (w * g))
+    return s2 * A_inv + sample_rel**2 * np.outer(k, k)
 
 
 def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,
@@ -401,7 +520,7 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     if missing:
         raise ValueError(f"the surrogate table {table.source} has no group {', '.join(missing)}; build one with "
                          "`python -m labcore surrogate build` (README: physics-based estimation)")
-    warnings = []
+    warnings: list[str] = []
     if not model.calibrated:
         warnings.append("the measurement model is not calibrated (E = 0.25 MPa, no offset): run "
                         "`python -m labcore calibrate model DATA` on reference samples")
@@ -410,15 +529,63 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
-    fits, orientations = {}, {}
+    fits, orientations = _fit_families(specs, obs, table, model, forces, settings, target)
+    result = PhysicsResult(obs, fits, model, warnings, orientations)
+    warnings.extend(_fit_warnings(result, settings))
+    warnings.extend(_without_worst_jaw(result, specs, table, model, forces, settings, target))
+    return result
+
+
+def _fit_families(specs, obs, table, model, forces, settings, target):
+    """Every spec fitted; per family the best orientation; BIC probabilities set."""
+    fits, orientations, shared = {}, {}, {}
     for spec in specs:
-        fit = fit_spec(spec, obs, table, model, forces, settings, target)
+        fit = fit_spec(spec, obs, table, model, forces, settings, target, shared)
         if spec.family == "pyramid":
             orientations[spec.name[len("pyramid"):]] = fit
         if spec.family not in fits or _better(fit, fits[spec.family]):
             fits[spec.family] = fit
     _probabilities(fits)
-    return PhysicsResult(obs, fits, model, warnings, orientations)
+    return fits, orientations
+
+
+def _without_worst_jaw(result: PhysicsResult, specs, table, model, forces, settings, target) -> list[str]:
+    """Sensitivity of the choice to the jaw the chosen fit explains worst, when it lies beyond
+    the Huber scale: the families are refitted without it, and a changed family or pyramid
+    orientation is reported — the answer then rests on a jaw that no model explains."""
+    best, obs = result.best, result.observations
+    worst = max(best.residuals, key=lambda k: abs(best.residuals[k]), default=None)
+    if worst is None or abs(best.residuals[worst]) <= settings.huber_scale or len(obs) <= 3:
+        return []
+    keep = [k for k, o in enumerate(obs) if o.location.name != worst]
+    fits, _ = _fit_families(specs, [obs[k] for k in keep], table, model, [forces[k] for k in keep], settings, target)
+    alt = PhysicsResult([obs[k] for k in keep], fits, model).best
+    same = alt.family == best.family and (best.family != "pyramid" or alt.cavity.orientation == best.cavity.orientation)
+    if same:
+        return []
+    return [f"without {worst} the data name {alt.family} {alt.cavity} (p {alt.probability:.2f}) instead of "
+            f"{best.family}: the choice rests on a jaw that no model explains"]
+
+
+def _fit_warnings(result: PhysicsResult, settings: PhysicsSettings) -> list[str]:
+    """What the selected fit cannot vouch for: an orientation the data do not decide, jaws
+    it treats as inconsistent (beyond the Huber scale), dimensions at the table's edge."""
+    best, out = result.best, []
+    if best.family == "pyramid" and result.pyramid_fits:
+        probs = result.orientation_probabilities()
+        top = max(probs, key=probs.get) if probs else None
+        if top is not None and probs[top] < settings.orientation_confidence:
+            out.append("pyramid: the data do not decide the orientation (apex "
+                       + ", ".join(f"{k} {v:.2f}" for k, v in sorted(probs.items(), key=lambda kv: -kv[1]))
+                       + f"); {best.cavity.orientation} is only the likeliest")
+    bad = {loc: r for loc, r in best.residuals.items() if abs(r) > settings.huber_scale}
+    if bad:
+        out.append(f"{best.family}: no fit explains " + ", ".join(f"{k} ({100 * v:+.0f} %)" for k, v in bad.items())
+                   + f": down-weighted (Huber, beyond {100 * settings.huber_scale:.0f} %), the estimate rests on the other jaws")
+    if best.at_bound:
+        out.append(f"{best.family}: {', '.join(best.at_bound)} at the edge of the surrogate table's FEM support: "
+                   "the cavity may be larger than the table covers")
+    return out
 
 
 def _better(a: PhysicsFit, b: PhysicsFit) -> bool:
@@ -426,13 +593,18 @@ def _better(a: PhysicsFit, b: PhysicsFit) -> bool:
     return (a.degenerate, a.bic) < (b.degenerate, b.bic)
 
 
+def _weights(bics: dict[str, float]) -> dict[str, float]:
+    """BIC weights exp(−BIC/2), normalised."""
+    if not bics:
+        return {}
+    b0 = min(bics.values())
+    z = {k: math.exp(-0.5 * (b - b0)) for k, b in bics.items()}
+    s = sum(z.values())
+    return {k: v / s for k, v in z.items()}
+
+
 def _probabilities(fits: dict[str, PhysicsFit]) -> None:
     """BIC weights over the non-degenerate families (a degenerate fit gets 0)."""
-    ok = {k: f.bic for k, f in fits.items() if not f.degenerate}
-    if not ok:
-        return
-    b0 = min(ok.values())
-    z = {k: math.exp(-0.5 * (b - b0)) for k, b in ok.items()}
-    s = sum(z.values())
+    p = _weights({k: f.bic for k, f in fits.items() if not f.degenerate})
     for k, f in fits.items():
-        f.probability = z.get(k, 0.0) / s
+        f.probability = p.get(k, 0.0)

@@ -8,6 +8,7 @@ another FEM engine). Nothing here prints.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -122,9 +123,22 @@ def own_calibration_cavities(df, samples: dict) -> dict | None:
 
 def own_calibration(df, cavities: dict, progress=None, workers: int | None = None) -> Calibration:
     """The measurement model fitted on the table's own calibration samples (plain and + offset;
-    the sealed-air variants cost twice the FEM and are left to `calibrate model`)."""
-    return calibrate_table(df, cavities, air=False, progress=progress, workers=workers,
-                           source=f"own samples {', '.join(cavities)}")
+    the sealed-air variants cost twice the FEM and are left to `calibrate model`).
+
+    No other sample of the table has a cavity known to the estimator, so the model error
+    cannot be validated here: the errors the shipped calibration measured on its held-out
+    cubes are carried over (the FEM-vs-bench mismatch is the model's, not one bench's), and
+    the calibration's source says so."""
+    cal = calibrate_table(df, cavities, air=False, progress=progress, workers=workers,
+                          source=f"own samples {', '.join(cavities)}")
+    prior = next(iter(builtin_calibration().models.values()))
+    for g, m in cal.models.items():
+        if m.sample_rel_error == 0.0 and m.model_rel_error == 0.0:
+            cal.models[g] = dataclasses.replace(m, sample_rel_error=prior.sample_rel_error,
+                                                model_rel_error=prior.model_rel_error)
+    cal.source += (f"; model error {100 * prior.sample_rel_error:.1f} % per sample, {100 * prior.model_rel_error:.1f} "
+                   "% per jaw carried over from the shipped calibration's held-out validation")
+    return cal
 
 
 def choose_model(requested: str, measurements, calibration: Calibration | None, table_path: str | None = None,
@@ -204,21 +218,6 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
     return out
 
 
-#: pyramid orientations within this BIC of the best are reported as a tie (as the influence
-#: model's EstimationSettings.orientation_tie_bic: ΔBIC < 2, Kass & Raftery 1995)
-ORIENTATION_TIE_BIC = 2.0
-
-
-def orientation_tie(result: PhysicsResult) -> list[str]:
-    """The non-degenerate pyramid orientations within ``ORIENTATION_TIE_BIC`` of the best, best
-    first, when the chosen family is the pyramid and more than one qualifies (else [])."""
-    if result.best.family != "pyramid":
-        return []
-    fits = sorted(((o, f) for o, f in result.pyramid_fits.items() if not f.degenerate), key=lambda kv: kv[1].bic)
-    tied = [o for o, f in fits if f.bic - fits[0][1].bic <= ORIENTATION_TIE_BIC] if fits else []
-    return tied if len(tied) > 1 else []
-
-
 def dims_with_intervals(fit) -> str:
     """The fitted dimensions in full lengths, each with its 95 % interval, for a table cell."""
     full = {"r": ("r", 1), "s": ("a", 2), "z": ("z", 2), "ax": ("x", 2), "ay": ("y", 2), "az": ("z", 2),
@@ -254,7 +253,7 @@ def record(e: PhysicsEstimate) -> dict:
         "bic": best.bic, "huber_weights": best.huber_weights, "residuals": best.residuals,
         "extrapolated": best.extrapolated, "fits": {f: fit.summary() for f, fit in e.result.fits.items()},
         "pyramid_orientations": {k: v.bic for k, v in e.result.pyramid_fits.items()},
-        "orientation_tie": orientation_tie(e.result),
+        "pyramid_orientation_probabilities": e.result.orientation_probabilities(),
         "measurement_model": e.result.model.to_dict(), "notes": e.notes, "seconds": e.seconds,
         "mass_used": e.mass_used, "model_reason": e.model_reason,
     }

@@ -130,19 +130,44 @@ def test_physics_correction_recording_and_its_before_after(tmp_path):
     assert {"/plots/M_cuboid/G20/fem_misfit", "/world/M_cuboid/G20/corrected", "/plots/M_sphere/G20/probability"} <= paths
 
 
-def test_auto_applies_the_shipped_calibration_to_the_example_only(tmp_path, capsys, physics_allowed):
-    """Another table (another bench, the twin) is not read through the example's bench's E and
-    δ₀: auto keeps the influence model there unless --calibration names a file."""
+def test_auto_calibrates_a_data_table_on_its_own_reference_samples(tmp_path, capsys, monkeypatch, physics_allowed):
+    """Another table (another bench, the twin) is never read through the example's bench's E
+    and δ₀: auto calibrates the table's own bench on its M_full and M_sphere (the held-out
+    protocol); a table without them keeps the influence model unless --calibration names a
+    file. (The FEM calibration itself is tested in test_measurement_model; here it is stood
+    in for, so this test needs no FEM.)"""
+    import pandas as pd
+
+    from labcore import physics_session
     from labcore.data import example_measurements_path
 
+    calls = []
+
+    def fake_own_calibration(df, cavities, progress=None, workers=None):
+        calls.append({k: str(v) for k, v in cavities.items()})
+        cal = builtin_calibration()
+        cal.source = "own samples (stand-in)"
+        return cal
+
+    monkeypatch.setattr(physics_session, "own_calibration", fake_own_calibration)
     out = tmp_path / "r.json"
     assert main(["estimate", str(example_measurements_path()), "--out", str(out)]) == 0
     payload = json.loads(out.read_text())
+    assert calls == [{"M_full": "none", "M_sphere": "sphere:r=20"}]
+    assert payload["model_used"] == "physics" and payload["calibration"]["source"] == "own samples (stand-in)"
+
+    df = pd.read_csv(example_measurements_path())
+    no_sphere = tmp_path / "no_sphere.csv"
+    df[df["sample"] != "M_sphere"].to_csv(no_sphere, index=False)
+    assert main(["estimate", str(no_sphere), "--out", str(out)]) == 0
+    payload = json.loads(out.read_text())
     assert payload["model_used"] == "influence" and "no calibration of this bench" in payload["model_reason"]
+    assert "lacks the samples M_full, M_sphere" in capsys.readouterr().err
     cal = tmp_path / "cal.json"
     builtin_calibration().save(cal)
-    assert main(["estimate", str(example_measurements_path()), "--calibration", str(cal), "--out", str(out)]) == 0
+    assert main(["estimate", str(no_sphere), "--calibration", str(cal), "--out", str(out)]) == 0
     assert json.loads(out.read_text())["model_used"] == "physics"
+    assert len(calls) == 1  # a calibration file given: nothing calibrated
 
 
 class _FakeResponse(_TableSimulator):
@@ -184,17 +209,3 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     assert ("warning: M_cuboid/G20: the measurement model is not calibrated: this correction rests on E = 0.25 MPa"
             in err) == (not calibrated)
     assert ("UNCALIBRATED" in captured.out) == (not calibrated)
-
-
-def test_physics_reports_an_orientation_tie_and_not_a_clear_choice():
-    from types import SimpleNamespace as NS
-
-    from labcore.physics_session import orientation_tie
-
-    def result(bics, family="pyramid"):
-        fits = {o: NS(bic=b, degenerate=False) for o, b in bics.items()}
-        return NS(best=NS(family=family), pyramid_fits=fits)
-
-    assert orientation_tie(result({"+Y": -20.0, "-Y": -21.5, "+X": -10.0})) == ["-Y", "+Y"]
-    assert orientation_tie(result({"+Y": -15.6, "-Y": -38.9})) == []  # M_pyramid on the physics model: clear
-    assert orientation_tie(result({"+Y": -20.0, "-Y": -21.5}, family="cube")) == []
