@@ -1,99 +1,244 @@
 """Error of the surrogate table against fresh FEM solves at cavities it was not built on.
 
-For each check cavity (the reference cubes, which lie between the grid's nodes, and a few
-more off-grid points across the families) and each centred grasp, the FEM response curve
-is solved (cached) and read at the calibrated (E, F); the table is read at the same point.
-Printed: both jaw depths, the relative error of the table (of the FEM depth, and of the
-reading depth_FEM + δ₀ that stage 2 fits), and the table's build cost.
+Check cavities: the reference cubes (between the grid's nodes) and seeded random cavities
+per family, every coordinate at least 1 mm off the grid's levels
+(``sim.surrogate_build.random_offgrid_cavities``). Each is solved on the table's own mesh
+(per family) at the table's force rungs, so the error is the table's interpolation between
+nodes and nothing else; grasps already cached, also under an engine digest that the table's
+engine checks tie to the installed one, are read, not solved. The pyramid table is on a
+1.5× coarser mesh than the default: M_pyramid's default-mesh curve (cached by the
+calibration) gives the mesh's share of its error separately.
 
-    python bench/surrogate_error.py [--gripper G20] [--surrogate FILE] [--workers 2]
+Printed: per cavity and grasp the FEM and table depths at the calibrated (E, 7.5 N); per
+family and jaw the RMS and max error over every rung (the E range the table covers); the
+table's build cost. ``--write`` stores the per-family summary in the table file as its
+``validation`` block (read by the estimator as the surrogate's model error).
+
+    nice -n 5 python bench/surrogate_error.py [--gripper G20] [--surrogate FILE] [--workers 1] [--write]
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import json
 import sys
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
+from scipy.interpolate import PchipInterpolator
 
-from labcore.geometry import REFERENCE_CUBES, Cuboid, Pyramid, Sphere
+from labcore.geometry import REFERENCE_CUBES, Cuboid
 from labcore.locations import parse_group
 from labcore.physics_session import builtin_calibration
-from labcore.surrogate import SurrogateTable, builtin_table
+from labcore.surrogate import (DEFAULT_INTERPOLATION, SurrogateTable, builtin_table, leave_one_level_out,
+                              summarize_validation, table_family)
 from sim.baseline import Hypothesis, plan_baseline
-from sim.response import FORCE_LADDER_N, response_curves
-from sim.surrogate_build import SURROGATE_LADDER_N
+from sim.batch import TaskOutcome
+from sim.cache import canonical_json, default_cache_dir
+from sim.mesh import MeshSettings
+from sim.response import curve_from_outcome, curve_task
+from sim.surrogate_build import (equivalent_engines, random_offgrid_cavities, rung_depths, solve_or_read,
+                                 write_table)
 
 GROUPS = ["X:center", "Y:center", "Z:center"]
-#: off-grid checks beside the reference cubes (one per family; each costs 1-3 FEM curves)
-EXTRA = {"sphere r=11": Sphere(11.0), "cuboid 14x8x19": Cuboid(14.0, 8.0, 19.0),
-         "pyramid b=16": Pyramid(c=-15.0, b1=16.0, b2=16.0, h=27.0, axis=1, sign=1)}
-
+N_RANDOM = {"sphere": 4, "cuboid": 3, "pyramid": 3}
+SEED = 11
+#: off-grid cavities whose curves at the table's rungs an earlier study left in the cache (free checks)
+CACHED_EXTRA = {"cuboid 19.94/17.13/19.94": Cuboid(19.941303267447378, 17.133530164986027, 19.941303267447378)}
 
 
 def report(done: int, total: int, label: str) -> None:
     """FEM progress on stderr, one line per finished grasp."""
     print(f"  [{done}/{total}] {label}", file=sys.stderr, flush=True)
 
-def check_cavities(families, extra: bool = True) -> dict:
+
+def check_cavities(table: SurrogateTable, random: bool = True) -> dict:
+    """{name: cavity}: the reference cubes with a cavity, then the random off-grid ones."""
     out = {k: v.cavity for k, v in REFERENCE_CUBES.items() if v.cavity.family != "none"}
-    if extra:
-        out.update(EXTRA)
-    fam_of = {"cube": "cuboid"}
-    return {k: c for k, c in out.items() if fam_of.get(c.family, c.family) in families}
+    if random:
+        out.update(CACHED_EXTRA)
+        levels = {f: d["levels"] for f, d in table.families.items()}
+        fams = [f for f in N_RANDOM if f in table.families]
+        for f in fams:
+            new = random_offgrid_cavities(levels, N_RANDOM[f], SEED + fams.index(f), families=(f,))
+            out.update({k: c for k, c in new.items() if c not in out.values()})  # a draw may repeat a reference
+    return {k: c for k, c in out.items() if table_family(c.family) in table.families}
+
+
+class LegacyEntries:
+    """Read-only index of grasp-cache entries of the older entry format (``cavitylab-grasp-1``,
+    no checksums) under an engine digest the table's checks tie to the installed one: the
+    shipped tables and the reference cubes' curves were solved then. Looked up by the job's
+    content (cavity, mesh, material, solver, gripper, group, load); never moved or rewritten
+    (``GraspCache.get`` would set such an entry aside as corrupt)."""
+
+    def __init__(self, engines, root=None):
+        self.index = {}
+        root = Path(root) if root else default_cache_dir()
+        for f in root.glob("*/*.json"):
+            try:
+                d = json.loads(f.read_text())
+                job, summ = d["job"], d["summary"]
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+            if job.get("version") == "cavitylab-grasp-1" and job.get("engine") in engines:
+                self.index[self._key(job)] = summ
+
+    @staticmethod
+    def _key(payload: dict) -> str:
+        return canonical_json({k: v for k, v in payload.items() if k not in ("version", "engine")})
+
+    def __call__(self, task):
+        recs = []
+        for j in task.jobs():
+            s = self.index.get(self._key(j.key_payload()))
+            if s is None:
+                return None
+            recs.append(SimpleNamespace(**{k: s[k] for k in ("force_n", "depth_plus_mm", "depth_minus_mm",
+                                                             "squeeze_mm")}, extrapolated=bool(s.get("extrapolated"))))
+        return TaskOutcome(task, recs, None, cached=True)
+
+
+def fem_rungs(table: SurrogateTable, cavs: dict, workers: int, mesh_of=None, ladder=None):
+    """{(name, group): (plus (k,), minus (k,), flags (k,))} of fresh FEM at the table's rungs."""
+    ladder = tuple(table.ladder) if ladder is None else ladder
+    engines = equivalent_engines(table.data)
+    plan = plan_baseline([Hypothesis(k, c.family, c) for k, c in cavs.items()], [parse_group(g) for g in GROUPS])
+    fam_of = {k: c.family for k, c in cavs.items()}
+    solve_mesh = {}
+    for e in plan.entries:
+        solve_mesh[e.solve] = mesh_of(fam_of[e.hypothesis]) if mesh_of else MeshSettings.from_dict(
+            table.families[table_family(fam_of[e.hypothesis])].get("mesh", table.data["mesh"]))
+    tasks = [curve_task(c, table.gripper, g.name, solve_mesh[i], None, ladder, label=f"check {c} {g.name}")
+             for i, (c, g) in enumerate(plan.solves)]
+    res = solve_or_read(tasks, engines, workers=workers, progress=report, lookup=LegacyEntries(engines))
+    curves = [curve_from_outcome(o) for o in res.outcomes]
+    out = {}
+    for e in plan.entries:
+        dp, dm, fl = rung_depths(curves[e.solve], ladder)
+        out[(e.hypothesis, e.group)] = (dm, dp, fl) if e.swapped else (dp, dm, fl)
+    cpu = sum(o.seconds for o in res.outcomes if not o.cached)
+    return out, curves, res, cpu
+
+
+def error_rows(table: SurrogateTable, cavs: dict, fem: dict) -> list[dict]:
+    """One row per (cavity, group, jaw, rung): FEM depth, table depth, relative error."""
+    rows = []
+    for name, cav in cavs.items():
+        for g in GROUPS:
+            dp, dm, fl = fem[(name, g)]
+            for k, q in enumerate(table.ladder):
+                tp, tm, tfl = table.depths(cav, g, float(q), table.e0)
+                for jaw, f, t in (("+", dp[k], tp), ("-", dm[k], tm)):
+                    rows.append({"cavity": name, "family": cav.family, "group": g, "jaw": jaw, "force_n": float(q),
+                                 "fem_mm": float(f), "table_mm": float(t), "rel": (t - f) / f,
+                                 "flagged": bool(tfl or fl[k])})
+    return rows
+
+
+def jaw_label(cav, group: str, jaw: str) -> str:
+    """The jaws that differ: the pyramid's apex, base and across jaws, the box's axis (its two
+    jaws alike by symmetry), every jaw of a sphere or cube cavity alike."""
+    if cav.family == "pyramid" and "XYZ".index(group[0]) == cav.axis:
+        return "apex" if (jaw == "+") == (cav.sign > 0) else "base"
+    if cav.family == "pyramid":
+        return "across"
+    return f"{group[0]}±" if cav.family == "cuboid" else "all"
+
+
+def print_cases(table, cavs, fem, f_n, e_mpa) -> None:
+    q = f_n * table.e0 / e_mpa
+    print(f"\n{table.gripper} at F = {f_n} N, E = {e_mpa:.3f} MPa ({q:.2f} N of the E0 rungs)")
+    print(f"{'cavity':34} {'grasp':9} {'FEM +/−':>13} {'table +/−':>13} {'err % +/−':>14}")
+    lad = np.concatenate([[0.0], table.ladder])
+    for name, cav in cavs.items():
+        for g in GROUPS:
+            dp, dm, fl = fem[(name, g)]
+            fp, fm = (float(PchipInterpolator(lad, np.concatenate([[0.0], d]))(q)) for d in (dp, dm))
+            tp, tm, tfl = table.depths(cav, g, f_n, e_mpa)
+            mark = " (extrapolated)" if tfl or fl.any() else ""
+            print(f"{name:34} {g:9} {fp:6.3f}/{fm:6.3f} {tp:6.3f}/{tm:6.3f} {100 * (tp - fp) / fp:+6.2f}/"
+                  f"{100 * (tm - fm) / fm:+6.2f}{mark}")
+
+
+def print_summary(rows, cavs) -> None:
+    print("\nper family and jaw, every rung (|error| % of the FEM depth):")
+    print(f"{'family':10} {'jaw':7} {'n':>4} {'RMS %':>7} {'max %':>7} {'mean %':>8}")
+    keys = {}
+    for r in rows:
+        keys.setdefault((r["family"], jaw_label(cavs[r["cavity"]], r["group"], r["jaw"])), []).append(100 * r["rel"])
+    for (fam, jaw), v in sorted(keys.items()):
+        v = np.asarray(v)
+        print(f"{fam:10} {jaw:7} {len(v):4d} {np.sqrt(np.mean(v ** 2)):7.2f} {np.abs(v).max():7.2f} {v.mean():+8.2f}")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--gripper", default="G20")
-    ap.add_argument("--surrogate")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--no-extra", action="store_true", help="only the reference cubes (no new FEM solves when "
-                                                             "their curves are cached)")
+    ap.add_argument("--surrogate", help="a table file (default: the built-in table of --gripper)")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--no-random", action="store_true", help="only the reference cubes")
+    ap.add_argument("--write", action="store_true", help="store the validation block in the table file")
     args = ap.parse_args(argv)
-    table = SurrogateTable.load(args.surrogate) if args.surrogate else builtin_table(args.gripper)
+    path = Path(args.surrogate) if args.surrogate else Path(__file__).parents[1] / "labcore" / "data" / "surrogate" / f"surrogate_{args.gripper}.json"
+    table = SurrogateTable.load(path) if args.surrogate else builtin_table(args.gripper)
     cal = builtin_calibration()
     model = cal.models.get(args.gripper) or next(iter(cal.models.values()))
-    cavs = check_cavities(set(table.families), extra=not args.no_extra)
-    plan = plan_baseline([Hypothesis(k, c.family, c) for k, c in cavs.items()], [parse_group(g) for g in GROUPS])
-    # the reference cubes' curves hold the full ladder (cached by the calibration), so the check
-    # includes the interpolation along the force ladder; the extra points hold the table's rungs
-    reqs = [(c, args.gripper, g.name) for c, g in plan.solves]
-    is_ref = [any(c == r.cavity for r in REFERENCE_CUBES.values()) for c, _ in plan.solves]
-    full = response_curves([r for r, k in zip(reqs, is_ref) if k], ladder=FORCE_LADDER_N, workers=args.workers,
-                           progress=report)
-    extra = response_curves([r for r, k in zip(reqs, is_ref) if not k], ladder=SURROGATE_LADDER_N,
-                            workers=args.workers, progress=report)
-    it_full, it_extra = iter(full), iter(extra)
-    curves = [next(it_full) if k else next(it_extra) for k in is_ref]
-    entry = {(e.hypothesis, e.group): e for e in plan.entries}
-    f, e = 7.5, model.e_mpa
-    print(f"\n{args.gripper} at F = {f} N, E = {e:.3f} MPa (7.5 N read at {f * 0.25 / e:.2f} N of the E0 curves), "
-          f"δ₀ = {model.offset_mm:.3f} mm")
-    print(f"{'cavity':28} {'grasp':9} {'FEM +/−':>13} {'table +/−':>13} {'err FEM %':>10} {'err reading %':>14}")
-    errs_fem, errs_read = [], []
-    for name, cav in cavs.items():
-        for g in GROUPS:
-            en = entry[(name, g)]
-            dp, dm, fl = curves[en.solve].depths_at(f, e)
-            if en.swapped:
-                dp, dm = dm, dp
-            tp, tm, tfl = table.depths(cav, g, f, e)
-            ef = [100 * (tp - dp) / dp, 100 * (tm - dm) / dm]
-            er = [100 * (tp - dp) / (dp + model.offset_mm), 100 * (tm - dm) / (dm + model.offset_mm)]
-            errs_fem += ef
-            errs_read += er
-            mark = " (extrapolated)" if (tfl or np.any(fl)) else ""
-            print(f"{name:28} {g:9} {float(dp):6.3f}/{float(dm):6.3f} {tp:6.3f}/{tm:6.3f} "
-                  f"{max(ef, key=abs):+10.2f} {max(er, key=abs):+14.2f}{mark}")
-    ef, er = np.abs(errs_fem), np.abs(errs_read)
-    print(f"\n|error| of the FEM depth: RMS {np.sqrt(np.mean(ef**2)):.2f} %, max {ef.max():.2f} %; of the reading: "
-          f"RMS {np.sqrt(np.mean(er**2)):.2f} %, max {er.max():.2f} % (goal ≤ 2 % of depth)")
+    cavs = check_cavities(table, random=not args.no_random)
+    fem, _curves, res, cpu = fem_rungs(table, cavs, args.workers)
+    print_cases(table, cavs, fem, 7.5, model.e_mpa)
+    rows = error_rows(table, cavs, fem)
+    print_summary(rows, cavs)
+    held = [r for r in rows if not r["flagged"]]
+    for r in rows:
+        if r["flagged"]:
+            print(f"  flagged (extrapolated, left out): {r['cavity']} {r['group']} {r['jaw']} at {r['force_n']:g} N: "
+                  f"{100 * r['rel']:+.2f} %")
+    block = summarize_validation(held, {k: c.family for k, c in cavs.items()})
+    print(f"\nall families (unflagged): RMS {block['rms_pct']:.2f} %, max {block['max_pct']:.2f} % over "
+          f"{block['points']} cavities ({len(held)} jaw-rungs; goal ≤ 2 % of depth)")
+    print(f"FEM for this check: {res.solved_tasks} curves solved ({cpu:.0f} s), {res.cached_tasks} read from the cache")
+    print("\nleave one level out (each interior level predicted from the others; no FEM):")
+    for f in table.families:
+        st = loo_stats(table, f)
+        print(f"  {f:8} RMS {st['rms_pct']:.2f} %, max {st['max_pct']:.2f} % ({st['nodes_rungs']} node-rungs)")
+    mesh_share(table, args.workers)
     b = table.data.get("build", {})
     print(f"table build: {b.get('unique_grasps')} unique grasps for {b.get('grid_grasps')} grid grasps, "
           f"{b.get('cpu_seconds', float('nan')):.0f} s of solver time, {b.get('seconds', float('nan')):.0f} s wall "
           f"[{b.get('backend')}]; engine {table.engine}")
+    if args.write:
+        block.update(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                     seed=SEED, random_per_family=N_RANDOM, command="bench/surrogate_error.py --write",
+                     flagged_left_out=len(rows) - len(held), engine=table.engine,
+                     grid={f: {"levels": d["levels"], "interpolation": d.get("interpolation", DEFAULT_INTERPOLATION)}
+                           for f, d in table.families.items()},
+                     leave_one_level_out={f: loo_stats(table, f) for f in table.families})
+        data = {**table.data, "validation": block}
+        write_table(data, path)
+        print(f"wrote the validation block to {path}")
     return 0
+
+
+def loo_stats(table: SurrogateTable, family: str) -> dict:
+    e = 100 * np.abs(leave_one_level_out(table, family))
+    return {"nodes_rungs": int(e.size), "rms_pct": float(np.sqrt(np.mean(e ** 2))), "max_pct": float(e.max())}
+
+
+def mesh_share(table: SurrogateTable, workers: int) -> None:
+    """The pyramid table's coarser mesh: M_pyramid on the default mesh vs the table's mesh."""
+    if "pyramid" not in table.families:
+        return
+    cav = {"M_pyramid": REFERENCE_CUBES["M_pyramid"].cavity}
+    fine, *_ = fem_rungs(table, cav, workers, mesh_of=lambda f: MeshSettings())
+    coarse, *_ = fem_rungs(table, cav, workers)
+    print("\nM_pyramid, the table's mesh vs the default mesh (FEM vs FEM, every rung):")
+    for g in GROUPS:
+        for k, jaw in ((0, "+"), (1, "-")):
+            d = 100 * (coarse[("M_pyramid", g)][k] - fine[("M_pyramid", g)][k]) / fine[("M_pyramid", g)][k]
+            print(f"  {g} {jaw}: {', '.join(f'{x:+.2f}' for x in d)} %")
 
 
 if __name__ == "__main__":

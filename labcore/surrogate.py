@@ -33,7 +33,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
+from scipy.interpolate import CubicSpline, PchipInterpolator
 
 from .errors import InputError
 from .geometry import HALF_SIDE, W_MIN, Cavity, Pyramid
@@ -41,10 +41,14 @@ from .geometry import HALF_SIDE, W_MIN, Cavity, Pyramid
 TABLE_FORMAT = "cavitylab-surrogate"
 TABLE_VERSION = 1
 FINE_POINTS = 61  # per dimension of the resampled grid
-#: interpolate log(depth) between nodes: a thinning wall multiplies the depth, and on the
-#: reference cubes the log form halved the interpolation error (RMS 1.5 % vs 2.3 % of the
-#: reading, bench/surrogate_error.py)
-LOG_DEPTH = True
+#: how a family's depths are interpolated between nodes when its table says nothing
+#: (``interpolation`` in the family's entry): tensor-product PCHIP of log(depth) — a thinning
+#: wall multiplies the depth; monotone, no overshoot. A table may name another
+#: ``{"kind": "pchip" | "cubic", "values": "log" | "linear"}`` per family: the shipped
+#: sphere grid uses a not-a-knot cubic of the depth itself, which held-out FEM and
+#: leave-one-level-out both measured 2–10× closer (bench/surrogate_error.py, README).
+DEFAULT_INTERPOLATION = {"kind": "pchip", "values": "log"}
+INTERPOLATION_KINDS = ("pchip", "cubic")
 U_MAX = -math.log(W_MIN)  # u at the feasibility bound (wall W_MIN)
 UPPER_LINEAR = HALF_SIDE - W_MIN  # |coordinate| bound of the 'linear' parameters (positions)
 
@@ -101,6 +105,13 @@ class SurrogateTable:
             raise FileNotFoundError(f"surrogate table {p} not found") from None
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise SurrogateFileError(f"{p}: broken surrogate table ({exc})") from exc
+
+    def model_error(self, family: str) -> float | None:
+        """The table's measured RMS error for ``family`` as a fraction of the depth (its
+        ``validation`` block, fresh FEM off the grid), or None when the table has none."""
+        fams = self.data.get("validation", {}).get("families", {})
+        v = fams.get(family) or fams.get(table_family(family))
+        return None if v is None else float(v["rms_pct"]) / 100.0
 
     # -- evaluation -------------------------------------------------------------------------
     def supports(self, family: str, group: str) -> bool:
@@ -190,6 +201,27 @@ def pyramid_coords(p: Pyramid, group: str) -> tuple[np.ndarray, str, int]:
 LOCATION_AXIS = {"X": 0, "Y": 1, "Z": 2}
 
 
+def summarize_validation(rows, family_of: dict) -> dict:
+    """The ``validation`` block of a table from error rows (dicts with ``cavity``, ``rel`` =
+    (table − FEM)/FEM of one jaw at one force rung): RMS and max |error| in % of the FEM
+    depth, overall and per cavity family (keyed as the cavity's family: a cube cavity is
+    'cube' though it is read from the cuboid grid)."""
+    def stats(rs):
+        e = 100.0 * np.abs([r["rel"] for r in rs])
+        return {"points": len({r["cavity"] for r in rs}), "jaw_rungs": int(e.size),
+                "rms_pct": float(np.sqrt(np.mean(e ** 2))), "max_pct": float(e.max())}
+
+    rows = list(rows)
+    if not rows:
+        raise ValueError("no validation rows")
+    fams = {}
+    for r in rows:
+        fams.setdefault(family_of[r["cavity"]], []).append(r)
+    return {**stats(rows), "families": {f: stats(rs) for f, rs in sorted(fams.items())},
+            "metric": "|table − FEM| / FEM, both jaws of the centred grasps at every force rung, fresh FEM on "
+                      "the table's mesh at cavities off the grid (rows flagged extrapolated left out)"}
+
+
 def _fill_missing(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nodes with no FEM result (NaN) get the mean of their valid neighbours (repeatedly);
     returns the filled array and the mask of filled nodes (reported as extrapolated)."""
@@ -243,10 +275,14 @@ class GridEvaluator:
         self.du = (u_end - self.u_start) / (FINE_POINTS - 1)
         fine = [np.linspace(a, b, FINE_POINTS) for a, b in zip(self.u_start, u_end)]
         vals = np.stack([node_vals[0], node_vals[1]], axis=-1)
-        if LOG_DEPTH:
-            smooth = np.exp(_resample(np.log(np.maximum(vals, 1e-9)), u_levels, fine))
+        how = {**DEFAULT_INTERPOLATION, **fam.get("interpolation", {})}
+        if how["kind"] not in INTERPOLATION_KINDS or how["values"] not in ("log", "linear"):
+            raise SurrogateError(f"unknown interpolation {how} (kinds {', '.join(INTERPOLATION_KINDS)}; "
+                                 "values log or linear)")
+        if how["values"] == "log":
+            smooth = np.exp(_resample(np.log(np.maximum(vals, 1e-9)), u_levels, fine, how["kind"]))
         else:
-            smooth = _resample(vals, u_levels, fine)
+            smooth = np.maximum(_resample(vals, u_levels, fine, how["kind"]), 0.0)
         # a fine cell is flagged when any coarse node of its coarse cell is flagged
         flag = _resample(node_flag.astype(float), u_levels, fine, kind="nearest-up") > 0
         self.values = np.concatenate([smooth, flag[..., None].astype(float)], axis=-1)  # (..., 3)
@@ -307,10 +343,14 @@ def _flag_upto(flags: np.ndarray, ladder: np.ndarray, q: float) -> np.ndarray:
 
 
 def _resample(vals: np.ndarray, u_levels, fine, kind: str = "pchip") -> np.ndarray:
-    """Tensor-product PCHIP (or a conservative nearest-up for flags) onto the fine grid.
+    """Tensor-product PCHIP or not-a-knot cubic (or a conservative nearest-up for flags) onto
+    the fine grid.
 
     PCHIP is nonlinear in the data, so resampling axis after axis depends on the order; the
-    mean over every order keeps the result symmetric (a cube cavity reads alike on X, Y, Z)."""
+    mean over every order keeps the result symmetric (a cube cavity reads alike on X, Y, Z).
+    (The cubic spline is linear in the data: every order gives the same result.)"""
+    if kind == "cubic":
+        return _resample_order(vals, u_levels, fine, kind, range(len(u_levels)))
     if kind != "pchip":
         return _resample_order(vals, u_levels, fine, kind, range(len(u_levels)))
     orders = list(itertools.permutations(range(len(u_levels))))
@@ -323,6 +363,8 @@ def _resample_order(vals, u_levels, fine, kind, order) -> np.ndarray:
         u, uf = u_levels[ax], fine[ax]
         if kind == "pchip":
             out = PchipInterpolator(u, out, axis=ax, extrapolate=True)(uf)
+        elif kind == "cubic":  # not-a-knot (scipy: a parabola through 3 levels, a line through 2)
+            out = CubicSpline(u, out, axis=ax, bc_type="not-a-knot", extrapolate=True)(uf)
         else:
             lo = np.clip(np.searchsorted(u, uf, side="right") - 1, 0, len(u) - 1)
             hi = np.clip(lo + 1, 0, len(u) - 1)
@@ -348,6 +390,38 @@ def _multilinear(arr: np.ndarray, i: np.ndarray, t: np.ndarray) -> np.ndarray:
     w = np.where(bits[None].astype(bool), t[:, None, :], 1.0 - t[:, None, :]).prod(axis=2)  # (B, C)
     vals = arr.reshape(-1, arr.shape[-1])[flat]  # (B, C, m)
     return np.einsum("bc,bcm->bm", w, vals)
+
+
+# -- leave one level out -------------------------------------------------------------------------
+def leave_one_level_out(table: SurrogateTable, family: str, interpolation: dict | None = None) -> np.ndarray:
+    """Relative errors (predicted − stored)/stored of every node on an interior level of any
+    axis, predicted by the table's own interpolant built without that level (all groups,
+    both jaws, every rung). A pessimistic error of the grid (one level sparser than it is),
+    free of FEM: it ranks interpolation choices. ``interpolation`` overrides the family's."""
+    fam = table.families[family]
+    if interpolation is not None:
+        fam = {**fam, "interpolation": interpolation}
+    levels = [np.asarray(v, float) for v in fam["levels"]]
+    errs = []
+    for ax, lv in enumerate(levels):
+        for i in range(1, len(lv) - 1):
+            keep = [j for j in range(len(lv)) if j != i]
+            reduced = {**fam, "levels": [list(v[keep]) if k == ax else list(v) for k, v in enumerate(levels)],
+                       "groups": {g: {key: np.take(np.array(d[key], dtype=float if key != "extrapolated" else bool),
+                                                   keep, axis=ax).tolist() for key in ("plus", "minus", "extrapolated")}
+                                  for g, d in fam["groups"].items()}}
+            at = np.array(list(itertools.product(*[range(len(v)) for v in levels])))
+            at = at[at[:, ax] == i]
+            theta = np.stack([levels[k][at[:, k]] for k in range(len(levels))], axis=1)
+            for g, d in fam["groups"].items():
+                for k, q in enumerate(table.ladder):
+                    ev = GridEvaluator(reduced, g, table.ladder, float(q))
+                    dp, dm, _ = ev(theta)
+                    for pred, key in ((dp, "plus"), (dm, "minus")):
+                        stored = np.array(d[key], dtype=float)[tuple(at.T)][:, k]
+                        ok = np.isfinite(stored) & (stored > 0)
+                        errs.append((pred[ok] - stored[ok]) / stored[ok])
+    return np.concatenate(errs) if errs else np.zeros(0)
 
 
 # -- the shipped tables ---------------------------------------------------------------------------

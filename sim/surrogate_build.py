@@ -20,6 +20,7 @@ stable range (a buckling wall) are stored with their extrapolation flag from the
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -33,7 +34,7 @@ from labcore.locations import parse_group
 
 from .baseline import Hypothesis, plan_baseline
 from .batch import BatchResult, TaskOutcome, run_batch
-from .cache import CODE_VERSION, as_cache, engine_digest
+from .cache import CODE_VERSION, GraspJob, as_cache, engine_digest
 from .mesh import MeshSettings
 from .response import E0_MPA, curve_from_outcome, curve_task
 
@@ -122,7 +123,7 @@ def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None
             plus, minus, flag = np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, bool)
             for idx, _cav in nodes[fam]:
                 e = entry[(f"{fam}:{','.join(map(str, idx))}", g)]
-                dp, dm, fl = _rungs(curves[e.solve], ladder)
+                dp, dm, fl = rung_depths(curves[e.solve], ladder)
                 if e.swapped:
                     dp, dm = dm, dp
                 plus[idx], minus[idx], flag[idx] = dp, dm, fl
@@ -138,6 +139,72 @@ def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None
                       "cpu_seconds": float(sum(o.seconds for o in res.outcomes)), "failed": failed}}
 
 
+def extend_table(table: dict, family: str, add_levels: dict, workers: int | None = None, scheduler=None,
+                 progress=None, cache=True) -> dict:
+    """The table with more grid levels for ``family`` (``add_levels``: {parameter: [mm, ...]}):
+    the nodes already in the table keep their stored depths, only the new nodes are solved
+    (or read from the cache), on the family's own mesh and the table's ladder, through the
+    same symmetry plan. The table must be stamped with the installed engine (so old and new
+    nodes come from one engine); the extension is recorded under ``build.extensions``."""
+    if table.get("engine") != engine_digest():
+        raise ValueError(f"the table was built by engine {table.get('engine')}, the installed one is "
+                         f"{engine_digest()}: re-stamp it (surrogate check --fem) or rebuild it before extending")
+    fam_old = table["families"][family]
+    params = list(fam_old["params"])
+    unknown = [k for k in add_levels if k not in params]
+    if unknown:
+        raise ValueError(f"{family} has no parameter {', '.join(unknown)} (it has {', '.join(params)})")
+    old_lv = [list(map(float, v)) for v in fam_old["levels"]]
+    new_lv = [sorted(set(v) | set(map(float, add_levels.get(p, ())))) for p, v in zip(params, old_lv)]
+    ladder, groups = tuple(table["ladder_n"]), list(table["groups"])
+    settings = MeshSettings.from_dict(fam_old.get("mesh", table["mesh"]))
+    grid = list(itertools.product(*[range(len(v)) for v in new_lv]))
+    values = {idx: [new_lv[k][i] for k, i in enumerate(idx)] for idx in grid}
+    is_old = {idx: all(x in o for x, o in zip(values[idx], old_lv)) for idx in grid}
+    old_idx = {idx: tuple(o.index(x) for x, o in zip(values[idx], old_lv)) for idx in grid if is_old[idx]}
+    solid_old = tuple(0 for _ in params)  # index 0 of the first (size) parameter: the solid cube
+    fresh = [idx for idx in grid if not is_old[idx]]
+    for idx in fresh:  # a new node that is the solid cube reads the table's solid node
+        if isinstance(node_cavity(family, values[idx]), NoCavity):
+            is_old[idx], old_idx[idx] = True, solid_old
+    fresh = [idx for idx in grid if not is_old[idx]]
+    hyps = [Hypothesis(f"{family}:{','.join(map(str, idx))}", family, node_cavity(family, values[idx])) for idx in fresh]
+    plan = plan_baseline(hyps, [parse_group(g) for g in groups])
+    tasks = [curve_task(cav, table["gripper"], g.name, settings, None, ladder, label=f"extend {cav} {g.name}")
+             for cav, g in plan.solves]
+    res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress)
+    curves = [curve_from_outcome(o) for o in res.outcomes]
+    entry = {(e.hypothesis, e.group): e for e in plan.entries}
+    shape = tuple(len(v) for v in new_lv) + (len(ladder),)
+    per_group = {}
+    for g in groups:
+        old_g = fam_old["groups"][g]
+        out = {k: np.full(shape, np.nan) for k in ("plus", "minus")}
+        out["extrapolated"] = np.zeros(shape, bool)
+        for idx in grid:
+            if is_old[idx]:
+                for k in out:
+                    out[k][idx] = np.array(_at(old_g[k], old_idx[idx]), dtype=float)
+                continue
+            e = entry[(f"{family}:{','.join(map(str, idx))}", g)]
+            dp, dm, fl = rung_depths(curves[e.solve], ladder)
+            out["plus"][idx], out["minus"][idx] = (dm, dp) if e.swapped else (dp, dm)
+            out["extrapolated"][idx] = fl
+        per_group[g] = {k: v.tolist() for k, v in out.items()}
+    failed = [{"grasp": o.task.describe(), "error": o.error} for o in res.outcomes if not o.ok]
+    ext = {"family": family, "added_levels": {k: list(map(float, v)) for k, v in add_levels.items()},
+           "from_levels": old_lv, "unique_grasps": plan.n_unique, "solved": res.solved_tasks,
+           "from_cache": res.cached_tasks, "seconds": res.seconds,
+           "cpu_seconds": float(sum(o.seconds for o in res.outcomes)), "engine": engine_digest(), "failed": failed}
+    build = {**table.get("build", {})}
+    build["extensions"] = [*build.get("extensions", []), ext]
+    build["failed"] = [*build.get("failed", []), *failed]
+    fams = {**table["families"], family: {**fam_old, "levels": new_lv, "groups": per_group}}
+    out = {**table, "families": fams, "build": build}
+    out.pop("validation", None)  # measured on the old grid: re-measure (bench/surrogate_error.py --write)
+    return out
+
+
 def _from_cache(tasks, cache) -> BatchResult:
     outcomes = []
     for t in tasks:
@@ -149,7 +216,7 @@ def _from_cache(tasks, cache) -> BatchResult:
     return BatchResult(outcomes, 0.0, 0, done, "cache only", cache.stats())
 
 
-def _rungs(curve, ladder):
+def rung_depths(curve, ladder):
     """Depths at the nominal rung forces (NaN for a rung that failed)."""
     dp, dm, fl = np.full(len(ladder), np.nan), np.full(len(ladder), np.nan), np.zeros(len(ladder), bool)
     for k, f in enumerate(ladder):
@@ -231,7 +298,7 @@ def check_table(table: dict, points, workers: int | None = None, scheduler=None,
     res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress)
     out = []
     for (fam, idx, group, swapped, cav), o in zip(where, res.outcomes):
-        dp, dm, _fl = _rungs(curve_from_outcome(o), ladder)
+        dp, dm, _fl = rung_depths(curve_from_outcome(o), ladder)
         if swapped:
             dp, dm = dm, dp
         g = table["families"][fam]["groups"][group]
@@ -250,3 +317,96 @@ def _at(nested, idx):
     for i in idx:
         nested = nested[i]
     return [math.nan if v is None else v for v in nested]
+
+
+# -- fresh FEM at points off the grid (the table's validation) --------------------------------
+def equivalent_engines(table: dict) -> list[str]:
+    """The installed engine's digest, then every earlier digest that the table's passed
+    ``engine_checks`` tie to it (a refactor re-solved with every rung agreeing within the
+    check's tolerance): grasps cached under those digests are the same numbers. Empty chain
+    beyond the installed digest when the table is not stamped with it."""
+    chain = [engine_digest()]
+    if table.get("engine") != chain[0]:
+        return chain
+    checks = [c for c in table.get("engine_checks", []) if c.get("max_rel_error", math.inf) <= c.get("tolerance", 0)]
+    grew = True
+    while grew:
+        grew = False
+        for c in checks:
+            if c.get("to_engine") in chain and c.get("from_engine") not in chain:
+                chain.append(c["from_engine"])
+                grew = True
+    return chain
+
+
+@dataclasses.dataclass(frozen=True)
+class _DigestJob(GraspJob):
+    """A grasp job keyed under another (equivalent) engine digest: read-only lookups."""
+
+    engine: str = ""
+
+    def key_payload(self) -> dict:
+        return {**super().key_payload(), "engine": self.engine}
+
+
+def read_equivalent(task, engines, cache) -> TaskOutcome | None:
+    """The task's records from the cache under any of ``engines`` (rung by rung), or None."""
+    recs = []
+    for j in task.jobs():
+        rec = None
+        for e in engines:
+            rec = cache.get(j if e == engine_digest() else _DigestJob(**{f.name: getattr(j, f.name)
+                                                                           for f in dataclasses.fields(j)}, engine=e))
+            if rec is not None:
+                break
+        if rec is None:
+            return None
+        recs.append(rec)
+    return TaskOutcome(task, recs, None, cached=True)
+
+
+def solve_or_read(tasks, engines, cache=True, workers: int | None = 1, progress=None, lookup=None) -> BatchResult:
+    """``run_batch`` over the tasks that no equivalent engine's cache entry answers (nor
+    ``lookup(task)``, an optional further reader returning a ``TaskOutcome`` or None)."""
+    cache = as_cache(cache)
+    known = [read_equivalent(t, engines, cache) or (lookup(t) if lookup else None) for t in tasks]
+    todo = [t for t, k in zip(tasks, known) if k is None]
+    res = run_batch(todo, cache=cache, workers=workers, progress=progress)
+    it = iter(res.outcomes)
+    outcomes = [k if k is not None else next(it) for k in known]
+    return BatchResult(outcomes, res.seconds, res.solved_tasks, len(tasks) - res.solved_tasks, res.backend,
+                       cache.stats())
+
+
+#: [choice] ranges of the random validation cavities: inside the grid's interpolated range
+#: (top level 21 mm: past it the table extrapolates and says so), at least 1 mm off every
+#: level; drawn uniformly in the table's own coordinate (u = −log wall for a size, so every
+#: grid cell is sampled alike, not only the thick-walled ones)
+RANDOM_RANGES_MM = {"sphere": ((4.0, 20.5),), "cuboid": ((4.0, 20.5),) * 3,
+                    "pyramid": ((6.0, 19.5), (-23.0, 3.0), (8.0, 23.0))}  # b, t_base, t_apex − t_base (min 8)
+OFF_GRID_MM = 1.0
+
+
+def random_offgrid_cavities(levels: dict, n_per_family: int, seed: int = 11, families=("sphere", "cuboid", "pyramid")):
+    """{name: cavity}: ``n_per_family`` seeded random cavities per family, every grid
+    coordinate at least ``OFF_GRID_MM`` from the family's levels (points the table was not built on)."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for fam in families:
+        lv, k = levels[fam], 0
+        while k < n_per_family:
+            v = []
+            for (lo, hi), kind in zip(RANDOM_RANGES_MM[fam], COORDS[fam]):
+                if kind == "wall":  # uniform in u = −log(L/2 − a)
+                    u = rng.uniform(-math.log(25.0 - lo), -math.log(25.0 - hi))
+                    v.append(25.0 - math.exp(-u))
+                else:
+                    v.append(rng.uniform(lo, hi))
+            if fam == "pyramid":
+                v[2] = min(v[1] + v[2], 23.0)  # t_apex
+            v = [round(x, 1) for x in v]
+            if any(min(abs(x - np.asarray(l))) < OFF_GRID_MM for x, l in zip(v, lv)):
+                continue
+            out[f"{fam} {'/'.join(f'{x:g}' for x in v)}"] = node_cavity(fam, v)
+            k += 1
+    return out

@@ -3,6 +3,7 @@
     surrogate build --gripper G20 [--groups X:center,Y:center,Z:center] [--families sphere,cuboid,pyramid]
                     [--out surrogate_G20.json] [--workers N] [--scheduler ADDR]
     surrogate check [--gripper G20 | --table FILE] [--fem N [--restamp --out FILE]]
+    surrogate extend [--gripper G20 | --table FILE] --family F --add PARAM=MM[,MM…][;PARAM=…] --out FILE
 
 ``build`` solves (or reads from the grasp cache) one response curve per unique grasp of the
 grid (``sim.surrogate_build``) and writes the table; pass the file to
@@ -27,7 +28,7 @@ from rich.console import Console
 
 from sim.cache import engine_digest
 from sim.mesh import MeshSettings
-from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_table, write_table
+from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_table, extend_table, write_table
 
 from ..errors import InputError
 from ..locations import CENTER_GROUPS, parse_group
@@ -71,6 +72,16 @@ def add_parser(subparsers) -> None:
     c.add_argument("--no-cache", action="store_true", help="with --fem: solve afresh even when the grasp cache "
                                                            "holds the nodes (it is keyed by the installed engine)")
     c.set_defaults(func=run_check)
+    x = sub.add_parser("extend", help="add grid levels to a table: solve only the new nodes (the stored ones are "
+                                      "kept); the validation block is dropped until re-measured")
+    x.add_argument("--gripper", default="G20")
+    x.add_argument("--table", help="a table file (default: the built-in table of --gripper)")
+    x.add_argument("--family", required=True)
+    x.add_argument("--add", required=True, metavar="PARAM=MM,...",
+                   help="levels to add, e.g. 't_apex=15' or 'ax=5;ay=5;az=5' (the cuboid's axes alike)")
+    x.add_argument("--out", required=True, help="the extended table file")
+    x.add_argument("--workers", type=int, default=None, help="local FEM processes (default: all cores)")
+    x.set_defaults(func=run_extend)
 
 
 def run_build(args) -> int:
@@ -137,4 +148,38 @@ def run_check(args) -> int:
         data["engine"], data["engine_checks"] = current, [*data.get("engine_checks", []), check]
         write_table(data, args.out or args.table)
         out_console.print(f"wrote {args.out or args.table}: engine {table.engine} → {current}", markup=False)
+    return 0
+
+
+def parse_levels(text: str) -> dict[str, list[float]]:
+    """'ax=5;ay=5,7' → {'ax': [5.0], 'ay': [5.0, 7.0]} (bad input names the part)."""
+    out = {}
+    for part in filter(None, (p.strip() for p in text.split(";"))):
+        name, eq, vals = part.partition("=")
+        try:
+            out[name.strip()] = [float(v) for v in vals.split(",") if v.strip()]
+        except ValueError:
+            raise InputError(f"--add: {part!r} is not PARAM=MM[,MM…]") from None
+        if not eq or not out[name.strip()]:
+            raise InputError(f"--add: {part!r} is not PARAM=MM[,MM…]")
+    return out
+
+
+def run_extend(args) -> int:
+    table = SurrogateTable.load(args.table) if args.table else builtin_table(args.gripper)
+    if args.family not in table.families:
+        raise InputError(f"--family: {table.source} has no {args.family} grid (it has {', '.join(table.families)})")
+    add = parse_levels(args.add)
+    with progress_reporter(f"surrogate extend {args.family}") as progress:
+        try:
+            data = extend_table(table.data, args.family, add, workers=args.workers, progress=progress)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+    write_table(data, args.out)
+    e = data["build"]["extensions"][-1]
+    out_console.print(f"wrote {args.out}: {args.family} levels {data['families'][args.family]['levels']}; "
+                      f"{e['unique_grasps']} new unique grasps ({e['solved']} solved, {e['from_cache']} from the "
+                      f"cache), {e['cpu_seconds']:.0f} s of solver time", markup=False)
+    for f in e["failed"]:
+        say(f"warning: {f['grasp']}: {f['error']} (nodes filled from their neighbours, flagged)")
     return 0

@@ -1,0 +1,155 @@
+"""The surrogate's interpolation choices, its leave-one-level-out error, the validation block
+of the shipped table and the grid extension (issue 11, item 3), without FEM."""
+
+from __future__ import annotations
+
+import copy
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import sim.surrogate_build as sb
+from labcore.commands.surrogate import parse_levels
+from labcore.errors import InputError
+from labcore.geometry import Cuboid, Sphere
+from labcore.surrogate import SurrogateError, SurrogateTable, builtin_table, leave_one_level_out, summarize_validation
+from sim.batch import BatchResult, TaskOutcome
+from sim.cache import engine_digest
+from tests.surrogate_fakes import GROUPS, LADDER, SOLID_MM_PER_N, fake_depths, fake_table
+
+CUBIC = {"kind": "cubic", "values": "linear"}
+
+
+def smooth_sphere_table(levels, interpolation=None, bump_node=None) -> SurrogateTable:
+    """A sphere grid filled from a smooth depth law (solid depth × (1 + 3 (r/25)³/(1 − r/25)^0.5))."""
+    data = copy.deepcopy(fake_table(families=("sphere",)).data)
+    fam = data["families"]["sphere"]
+    r = np.asarray(levels, float)
+    factor = 1.0 + 3.0 * (r / 25.0) ** 3 / np.sqrt(1.0 - r / 25.0)
+    if bump_node is not None:
+        factor[bump_node] *= 1.10
+    vals = SOLID_MM_PER_N * factor[:, None] * np.asarray(LADDER)[None, :]
+    fam["levels"] = [list(r)]
+    fam["groups"] = {g: {"plus": vals.tolist(), "minus": vals.tolist(),
+                         "extrapolated": np.zeros(vals.shape, bool).tolist()} for g in GROUPS}
+    if interpolation:
+        fam["interpolation"] = interpolation
+    return SurrogateTable(data, "smooth")
+
+
+def test_cubic_interpolation_reproduces_the_nodes():
+    data = copy.deepcopy(fake_table().data)
+    data["families"]["sphere"]["interpolation"] = CUBIC
+    data["families"]["cuboid"]["interpolation"] = CUBIC
+    t = SurrogateTable(data, "fake")
+    for cav, fam, vals in [(Sphere(14.0), "sphere", [14.0]), (Cuboid(17.0, 10.0, 21.0), "cuboid", [17, 10, 21])]:
+        for g in GROUPS:
+            fp, fm = fake_depths(fam, vals, g)
+            dp, dm, fl = t.depths(cav, g, 3.0, 0.25)
+            assert dp == pytest.approx(SOLID_MM_PER_N * 3.0 * fp, rel=3e-3)
+            assert dm == pytest.approx(SOLID_MM_PER_N * 3.0 * fm, rel=3e-3)
+            assert not fl
+
+
+def test_an_unknown_interpolation_is_refused():
+    data = copy.deepcopy(fake_table().data)
+    data["families"]["sphere"]["interpolation"] = {"kind": "quintic"}
+    with pytest.raises(SurrogateError, match="unknown interpolation"):
+        SurrogateTable(data, "fake").depths(Sphere(10.0), "X:center", 3.0, 0.25)
+
+
+def test_leave_one_level_out_of_a_smooth_law_is_small_and_sees_a_bad_node():
+    levels = [0.0, 6.0, 10.0, 14.0, 17.0, 19.0, 21.0]
+    cubic = 100 * np.abs(leave_one_level_out(smooth_sphere_table(levels, CUBIC), "sphere"))
+    assert cubic.size == 5 * len(GROUPS) * 2 * len(LADDER)  # 5 interior levels, every group, jaw, rung
+    assert np.sqrt(np.mean(cubic ** 2)) < 1.0 and cubic.max() < 2.5
+    bad = 100 * np.abs(leave_one_level_out(smooth_sphere_table(levels, CUBIC, bump_node=3), "sphere"))
+    assert bad.max() > 5.0  # a node 10 % off its neighbours' law is seen
+
+
+def test_shipped_g20_table_carries_a_validation_block_of_its_own_grid():
+    t = builtin_table("G20")
+    v = t.data["validation"]
+    assert v["engine"] == t.engine
+    assert set(v["grid"]) == set(t.families)
+    for fam, d in t.families.items():  # measured on this grid, with this interpolation
+        assert v["grid"][fam]["levels"] == d["levels"]
+        assert v["grid"][fam]["interpolation"] == d.get("interpolation", {"kind": "pchip", "values": "log"})
+    assert {"sphere", "cuboid", "pyramid", "cube"} <= set(v["families"])
+    assert sum(f["points"] for f in v["families"].values()) == v["points"] >= 12
+    for fam, f in v["families"].items():
+        assert 0 < f["rms_pct"] <= f["max_pct"] <= v["max_pct"]
+        assert t.model_error(fam) == pytest.approx(f["rms_pct"] / 100)
+    assert t.model_error("ellipsoid") is None
+
+
+def test_random_validation_cavities_are_seeded_and_off_the_grid():
+    a = sb.random_offgrid_cavities(sb.LEVELS_MM, 4, seed=3)
+    assert a == sb.random_offgrid_cavities(sb.LEVELS_MM, 4, seed=3) and len(a) == 12
+    for name, cav in a.items():
+        fam, vals = name.split(" ")
+        coords = [float(x) for x in vals.split("/")]
+        for x, lv in zip(coords, sb.LEVELS_MM[fam]):
+            assert min(abs(x - np.asarray(lv))) >= sb.OFF_GRID_MM - 1e-9
+        assert cav.family == fam
+
+
+def test_equivalent_engines_follow_only_the_checks_that_passed():
+    now = engine_digest()
+    table = {"engine": now, "engine_checks": [
+        {"from_engine": "b", "to_engine": now, "max_rel_error": 0.0, "tolerance": 0.005},
+        {"from_engine": "a", "to_engine": "b", "max_rel_error": 0.001, "tolerance": 0.005},
+        {"from_engine": "z", "to_engine": now, "max_rel_error": 0.02, "tolerance": 0.005}]}
+    assert sb.equivalent_engines(table) == [now, "b", "a"]
+    assert sb.equivalent_engines({**table, "engine": "other"}) == [now]
+
+
+def test_extend_table_keeps_stored_nodes_and_solves_only_the_new_ones(monkeypatch):
+    data = copy.deepcopy(fake_table(families=("sphere",)).data)
+    data.update(engine=engine_digest(), mesh={}, validation={"stale": True})
+    data["families"]["sphere"]["params"] = ["r"]
+    solved = []
+
+    def fake_batch(tasks, **_kw):
+        outs = []
+        for t in tasks:
+            solved.append(t.cavity)
+            f, _ = fake_depths("sphere", [t.cavity.r], t.group)
+            recs = [SimpleNamespace(force_n=v, depth_plus_mm=SOLID_MM_PER_N * v * f, depth_minus_mm=SOLID_MM_PER_N * v * f,
+                                    squeeze_mm=0.0, extrapolated=False) for _k, v in t.loads]
+            outs.append(TaskOutcome(t, recs, None, seconds=1.0))
+        return BatchResult(outs, 1.0, len(tasks), 0, "fake")
+
+    monkeypatch.setattr(sb, "run_batch", fake_batch)
+    out = sb.extend_table(data, "sphere", {"r": [11.0, 16.0]})
+    assert solved == [Sphere(11.0), Sphere(16.0)]  # one centred grasp per new sphere (symmetry)
+    fam = out["families"]["sphere"]
+    assert fam["levels"] == [[0.0, 8.0, 11.0, 14.0, 16.0, 18.0, 21.0, 23.5]]
+    old = data["families"]["sphere"]["groups"]["Y:center"]["plus"]
+    new = fam["groups"]["Y:center"]["plus"]
+    assert new[0] == old[0] and new[3] == old[2] and new[7] == old[5]  # stored nodes kept as they were
+    assert new[2][1] == pytest.approx(SOLID_MM_PER_N * LADDER[1] * fake_depths("sphere", [11.0], "Y:center")[0])
+    assert "validation" not in out and out["build"]["extensions"][-1]["unique_grasps"] == 2
+    with pytest.raises(ValueError, match="no parameter"):
+        sb.extend_table(data, "sphere", {"b": [3.0]})
+    with pytest.raises(ValueError, match="re-stamp"):
+        sb.extend_table({**data, "engine": "old"}, "sphere", {"r": [11.0]})
+
+
+def test_parse_levels_names_a_bad_part():
+    assert parse_levels("ax=5;ay=5,7") == {"ax": [5.0], "ay": [5.0, 7.0]}
+    for bad in ("ax", "ax=", "ax=five"):
+        with pytest.raises(InputError, match="PARAM=MM"):
+            parse_levels(bad)
+
+
+def test_validation_summary_is_consistent():
+    rows = [{"cavity": "a", "rel": 0.01}, {"cavity": "a", "rel": -0.03}, {"cavity": "b", "rel": 0.02}]
+    v = summarize_validation(rows, {"a": "sphere", "b": "cuboid"})
+    assert v["points"] == 2 and v["max_pct"] == pytest.approx(3.0)
+    assert v["rms_pct"] == pytest.approx(100 * np.sqrt((0.01 ** 2 + 0.03 ** 2 + 0.02 ** 2) / 3))
+    assert v["families"]["sphere"]["jaw_rungs"] == 2 and json.dumps(v)
+    with pytest.raises(ValueError):
+        summarize_validation([], {})
