@@ -45,8 +45,15 @@ from sim.surrogate_build import (equivalent_engines, random_offgrid_cavities, ru
 GROUPS = ["X:center", "Y:center", "Z:center"]
 N_RANDOM = {"sphere": 4, "cuboid": 3, "pyramid": 3}
 SEED = 11
-#: off-grid cavities whose curves at the table's rungs an earlier study left in the cache (free checks)
-CACHED_EXTRA = {"cuboid 19.94/17.13/19.94": Cuboid(19.941303267447378, 17.133530164986027, 19.941303267447378)}
+#: [choice] the random cavities are drawn off the grid the shipped G20 table had when this
+#: check was first run (sim.surrogate_build.LEVELS_MM before the levels of 'surrogate
+#: extend'), so a table with more levels is measured on the same cavities as before
+DRAW_LEVELS = {"sphere": ((0.0, 8.0, 14.0, 17.0, 21.0),), "cuboid": ((0.0, 10.0, 17.0, 21.0),) * 3,
+               "pyramid": ((0.0, 12.0, 20.0), (-23.5, -10.0, 5.0, 23.5), (-23.5, -10.0, 5.0, 23.5))}
+#: off-grid cavities solved already: one an earlier study left in the cache; one the same
+#: generator drew off the extended cuboid grid (a fourth random box)
+EXTRA = {"cuboid 19.94/17.13/19.94": Cuboid(19.941303267447378, 17.133530164986027, 19.941303267447378),
+         "cuboid 19.7/15.3/14.5": Cuboid(19.7, 15.3, 14.5)}
 
 
 def report(done: int, total: int, label: str) -> None:
@@ -58,11 +65,10 @@ def check_cavities(table: SurrogateTable, random: bool = True) -> dict:
     """{name: cavity}: the reference cubes with a cavity, then the random off-grid ones."""
     out = {k: v.cavity for k, v in REFERENCE_CUBES.items() if v.cavity.family != "none"}
     if random:
-        out.update(CACHED_EXTRA)
-        levels = {f: d["levels"] for f, d in table.families.items()}
+        out.update(EXTRA)
         fams = [f for f in N_RANDOM if f in table.families]
         for f in fams:
-            new = random_offgrid_cavities(levels, N_RANDOM[f], SEED + fams.index(f), families=(f,))
+            new = random_offgrid_cavities(DRAW_LEVELS, N_RANDOM[f], SEED + fams.index(f), families=(f,))
             out.update({k: c for k, c in new.items() if c not in out.values()})  # a draw may repeat a reference
     return {k: c for k, c in out.items() if table_family(c.family) in table.families}
 
@@ -133,6 +139,7 @@ def error_rows(table: SurrogateTable, cavs: dict, fem: dict) -> list[dict]:
                 tp, tm, tfl = table.depths(cav, g, float(q), table.e0)
                 for jaw, f, t in (("+", dp[k], tp), ("-", dm[k], tm)):
                     rows.append({"cavity": name, "family": cav.family, "group": g, "jaw": jaw, "force_n": float(q),
+                                 "jaw_label": jaw_label(cav, g, jaw),
                                  "fem_mm": float(f), "table_mm": float(t), "rel": (t - f) / f,
                                  "flagged": bool(tfl or fl[k])})
     return rows
@@ -163,12 +170,12 @@ def print_cases(table, cavs, fem, f_n, e_mpa) -> None:
                   f"{100 * (tm - fm) / fm:+6.2f}{mark}")
 
 
-def print_summary(rows, cavs) -> None:
+def print_summary(rows) -> None:
     print("\nper family and jaw, every rung (|error| % of the FEM depth):")
     print(f"{'family':10} {'jaw':7} {'n':>4} {'RMS %':>7} {'max %':>7} {'mean %':>8}")
     keys = {}
     for r in rows:
-        keys.setdefault((r["family"], jaw_label(cavs[r["cavity"]], r["group"], r["jaw"])), []).append(100 * r["rel"])
+        keys.setdefault((r["family"], r["jaw_label"]), []).append(100 * r["rel"])
     for (fam, jaw), v in sorted(keys.items()):
         v = np.asarray(v)
         print(f"{fam:10} {jaw:7} {len(v):4d} {np.sqrt(np.mean(v ** 2)):7.2f} {np.abs(v).max():7.2f} {v.mean():+8.2f}")
@@ -190,7 +197,7 @@ def main(argv=None) -> int:
     fem, _curves, res, cpu = fem_rungs(table, cavs, args.workers)
     print_cases(table, cavs, fem, 7.5, model.e_mpa)
     rows = error_rows(table, cavs, fem)
-    print_summary(rows, cavs)
+    print_summary(rows)
     held = [r for r in rows if not r["flagged"]]
     for r in rows:
         if r["flagged"]:

@@ -44,9 +44,10 @@ FINE_POINTS = 61  # per dimension of the resampled grid
 #: how a family's depths are interpolated between nodes when its table says nothing
 #: (``interpolation`` in the family's entry): tensor-product PCHIP of log(depth) — a thinning
 #: wall multiplies the depth; monotone, no overshoot. A table may name another
-#: ``{"kind": "pchip" | "cubic", "values": "log" | "linear"}`` per family: the shipped
-#: sphere grid uses a not-a-knot cubic of the depth itself, which held-out FEM and
-#: leave-one-level-out both measured 2–10× closer (bench/surrogate_error.py, README).
+#: ``{"kind": "pchip" | "cubic", "values": "log" | "linear", "monotone": bool}`` per family:
+#: the shipped sphere grids use a not-a-knot cubic of the depth itself, made monotone in the
+#: size (``monotone``), which held-out FEM and leave-one-level-out both measured 3–14× closer
+#: than PCHIP of log depth (bench/surrogate_error.py, README).
 DEFAULT_INTERPOLATION = {"kind": "pchip", "values": "log"}
 INTERPOLATION_KINDS = ("pchip", "cubic")
 U_MAX = -math.log(W_MIN)  # u at the feasibility bound (wall W_MIN)
@@ -204,8 +205,9 @@ LOCATION_AXIS = {"X": 0, "Y": 1, "Z": 2}
 def summarize_validation(rows, family_of: dict) -> dict:
     """The ``validation`` block of a table from error rows (dicts with ``cavity``, ``rel`` =
     (table − FEM)/FEM of one jaw at one force rung): RMS and max |error| in % of the FEM
-    depth, overall and per cavity family (keyed as the cavity's family: a cube cavity is
-    'cube' though it is read from the cuboid grid)."""
+    depth, overall, per cavity family (keyed as the cavity's family: a cube cavity is
+    'cube' though it is read from the cuboid grid) and, for rows with a ``jaw_label``, per
+    family and jaw (the pyramid's apex, base and across jaws differ)."""
     def stats(rs):
         e = 100.0 * np.abs([r["rel"] for r in rs])
         return {"points": len({r["cavity"] for r in rs}), "jaw_rungs": int(e.size),
@@ -217,7 +219,12 @@ def summarize_validation(rows, family_of: dict) -> dict:
     fams = {}
     for r in rows:
         fams.setdefault(family_of[r["cavity"]], []).append(r)
+    jaws = {}
+    for r in rows:
+        if "jaw_label" in r:
+            jaws.setdefault(family_of[r["cavity"]], {}).setdefault(r["jaw_label"], []).append(r)
     return {**stats(rows), "families": {f: stats(rs) for f, rs in sorted(fams.items())},
+            "jaws": {f: {j: stats(rs) for j, rs in sorted(js.items())} for f, js in sorted(jaws.items())},
             "metric": "|table − FEM| / FEM, both jaws of the centred grasps at every force rung, fresh FEM on "
                       "the table's mesh at cavities off the grid (rows flagged extrapolated left out)"}
 
@@ -283,6 +290,11 @@ class GridEvaluator:
             smooth = np.exp(_resample(np.log(np.maximum(vals, 1e-9)), u_levels, fine, how["kind"]))
         else:
             smooth = np.maximum(_resample(vals, u_levels, fine, how["kind"]), 0.0)
+        if how.get("monotone"):
+            # a larger cavity contains the smaller one: the body only loses material, so no
+            # jaw's depth may fall as a size grows (a cubic may dip, e.g. just above the solid)
+            for ax in np.flatnonzero(self.wall):
+                smooth = np.maximum.accumulate(smooth, axis=ax)
         # a fine cell is flagged when any coarse node of its coarse cell is flagged
         flag = _resample(node_flag.astype(float), u_levels, fine, kind="nearest-up") > 0
         self.values = np.concatenate([smooth, flag[..., None].astype(float)], axis=-1)  # (..., 3)

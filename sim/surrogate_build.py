@@ -44,19 +44,30 @@ TABLE_VERSION = 1
 #: they share cache entries with the reference curves. 7.5 N is read at 7.5·E0/E: the rungs
 #: span E from 0.31 to 0.94 MPa without extrapolation (the bench's calibrated E is ≈ 0.5).
 SURROGATE_LADDER_N = (2.0, 3.0, 4.5, 6.0)
-#: half-length levels (mm); 0 is the solid cube. Walls: 25, 17, 11, 8, 4 mm. [choice] The
+#: half-length levels (mm); 0 is the solid cube. Walls: 25, 20, 15, 8, 6, 4 mm. [choice] The
 #: top level stops at a 4 mm wall: walls of 1.5 mm (half-length 23.5) cost several times
 #: more per solve (thin-wall meshes, buckling) and did not fit in the build budget of the
 #: shipped tables; the band from 4 mm down to the 1.25 mm bound is extrapolated (PCHIP in
 #: u = −log wall) and flagged. ``surrogate build`` takes other levels (``levels=``).
+#: The levels beyond the first build's (cuboid 5 and 19, pyramid t_base −17 and t_apex 15)
+#: were added by ``surrogate extend`` where fresh FEM off the grid showed the largest
+#: errors (a thin slab, walls near 5 mm, the pyramid's apex and base jaws; README); the
+#: shipped G25 table still has the first build's levels (its file says which it has).
 LEVELS_MM = {"sphere": ((0.0, 8.0, 14.0, 17.0, 21.0),),
-             "cuboid": ((0.0, 10.0, 17.0, 21.0),) * 3,
+             "cuboid": ((0.0, 5.0, 10.0, 17.0, 19.0, 21.0),) * 3,
              # square-based pyramid, apex toward +Y: base half-side b, then the base's and
              # the apex's y (t_b < t_a; t_a ≤ t_b is the solid cube, h = 0)
-             "pyramid": ((0.0, 12.0, 20.0), (-23.5, -10.0, 5.0, 23.5), (-23.5, -10.0, 5.0, 23.5))}
+             "pyramid": ((0.0, 12.0, 20.0), (-23.5, -17.0, -10.0, 5.0, 23.5), (-23.5, -10.0, 5.0, 15.0, 23.5))}
 PARAMS = {"sphere": ("r",), "cuboid": ("ax", "ay", "az"), "pyramid": ("b", "t_base", "t_apex")}
 #: interpolation coordinate per parameter: 'wall' (−log of the wall left) or 'linear'
 COORDS = {"sphere": ("wall",), "cuboid": ("wall",) * 3, "pyramid": ("wall", "linear", "linear")}
+#: how each family is interpolated between nodes (``labcore.surrogate``; absent: PCHIP of
+#: log depth). The sphere's depth is smooth in u: a not-a-knot cubic of the depth itself
+#: was 3–14× closer than PCHIP of log depth, both held out (fresh FEM, RMS 0.34 vs 0.94 %)
+#: and leaving one level out (0.31 vs 4.4 % on G20, 0.19 vs 4.0 % on G25); on the box and
+#: the pyramid it was worse on one of the two, so they keep PCHIP (README). ``monotone``: a
+#: cubic may dip below the solid just above r = 0 (by 0.6 %), which no cavity can do.
+INTERPOLATION = {"sphere": {"kind": "cubic", "values": "linear", "monotone": True}}
 
 
 def node_cavity(family: str, values) -> object:
@@ -130,6 +141,8 @@ def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None
             per_group[g] = {"plus": plus.tolist(), "minus": minus.tolist(), "extrapolated": flag.tolist()}
         fam_out[fam] = {"params": list(PARAMS[fam]), "levels": [list(v) for v in lv], "coords": list(COORDS[fam]),
                         "mesh": settings.to_dict(), "groups": per_group}
+        if fam in INTERPOLATION:
+            fam_out[fam]["interpolation"] = dict(INTERPOLATION[fam])
     failed = [{"grasp": o.task.describe(), "error": o.error} for o in res.outcomes if not o.ok]
     return {"format": TABLE_FORMAT, "version": TABLE_VERSION, "engine": engine_digest(), "code_version": CODE_VERSION,
             "mesh": settings.to_dict(), "gripper": gripper, "e0_mpa": E0_MPA, "ladder_n": list(ladder),

@@ -146,10 +146,30 @@ def test_parse_levels_names_a_bad_part():
 
 
 def test_validation_summary_is_consistent():
-    rows = [{"cavity": "a", "rel": 0.01}, {"cavity": "a", "rel": -0.03}, {"cavity": "b", "rel": 0.02}]
+    rows = [{"cavity": "a", "rel": 0.01, "jaw_label": "all"}, {"cavity": "a", "rel": -0.03, "jaw_label": "all"},
+            {"cavity": "b", "rel": 0.02, "jaw_label": "X±"}]
     v = summarize_validation(rows, {"a": "sphere", "b": "cuboid"})
+    assert v["jaws"]["cuboid"]["X±"]["max_pct"] == pytest.approx(2.0)
     assert v["points"] == 2 and v["max_pct"] == pytest.approx(3.0)
     assert v["rms_pct"] == pytest.approx(100 * np.sqrt((0.01 ** 2 + 0.03 ** 2 + 0.02 ** 2) / 3))
     assert v["families"]["sphere"]["jaw_rungs"] == 2 and json.dumps(v)
     with pytest.raises(ValueError):
         summarize_validation([], {})
+
+
+def test_a_grasp_cached_under_an_equivalent_engine_is_read_not_solved(tmp_path):
+    import dataclasses
+
+    from sim.cache import GraspCache, GraspRecord
+    from sim.response import curve_task
+
+    cache = GraspCache(tmp_path)
+    task = curve_task(Sphere(12.0), "G20", "X:center", ladder=(2.0, 3.0))
+    for j in task.jobs():  # stored as an older engine would have stored them
+        old = sb._DigestJob(**{f.name: getattr(j, f.name) for f in dataclasses.fields(j)}, engine="old-digest")
+        cache.put(old, GraspRecord(force_n=j.value, depth_plus_mm=0.1 * j.value, depth_minus_mm=0.1 * j.value,
+                                   squeeze_mm=0.2 * j.value, axis=0, gripper=j.gripper, group=j.group,
+                                   cavity=str(j.cavity), model="octant", elements=10, nodes=20, newton_iterations=3))
+    assert sb.read_equivalent(task, [engine_digest()], cache) is None  # not under the installed digest
+    out = sb.read_equivalent(task, [engine_digest(), "old-digest"], cache)
+    assert out is not None and out.cached and [r.depth_plus_mm for r in out.records] == pytest.approx([0.2, 0.3])
