@@ -171,7 +171,7 @@ def print_cases(table, cavs, fem, f_n, e_mpa) -> None:
 
 
 def print_summary(rows) -> None:
-    print("\nper family and jaw, every rung (|error| % of the FEM depth):")
+    print("\nper family and jaw, every unflagged rung (|error| % of the FEM depth):")
     print(f"{'family':10} {'jaw':7} {'n':>4} {'RMS %':>7} {'max %':>7} {'mean %':>8}")
     keys = {}
     for r in rows:
@@ -197,8 +197,8 @@ def main(argv=None) -> int:
     fem, _curves, res, cpu = fem_rungs(table, cavs, args.workers)
     print_cases(table, cavs, fem, 7.5, model.e_mpa)
     rows = error_rows(table, cavs, fem)
-    print_summary(rows)
     held = [r for r in rows if not r["flagged"]]
+    print_summary(held)
     for r in rows:
         if r["flagged"]:
             print(f"  flagged (extrapolated, left out): {r['cavity']} {r['group']} {r['jaw']} at {r['force_n']:g} N: "

@@ -82,6 +82,9 @@ def test_shipped_g20_table_carries_a_validation_block_of_its_own_grid():
     for fam, f in v["families"].items():
         assert 0 < f["rms_pct"] <= f["max_pct"] <= v["max_pct"]
         assert t.model_error(fam) == pytest.approx(f["rms_pct"] / 100)
+        jaws = v["jaws"][fam]
+        assert sum(j["jaw_rungs"] for j in jaws.values()) == f["jaw_rungs"]
+        assert max(j["max_pct"] for j in jaws.values()) == pytest.approx(f["max_pct"])
     assert t.model_error("ellipsoid") is None
 
 
