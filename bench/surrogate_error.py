@@ -32,15 +32,26 @@ from scipy.interpolate import PchipInterpolator
 from labcore.geometry import REFERENCE_CUBES, Cuboid
 from labcore.locations import parse_group
 from labcore.physics_session import builtin_calibration
-from labcore.surrogate import (DEFAULT_INTERPOLATION, SurrogateTable, builtin_table, leave_one_level_out,
-                              summarize_validation, table_family)
+from labcore.surrogate import (
+    DEFAULT_INTERPOLATION,
+    SurrogateTable,
+    builtin_table,
+    leave_one_level_out,
+    summarize_validation,
+    table_family,
+)
 from sim.baseline import Hypothesis, plan_baseline
 from sim.batch import TaskOutcome
 from sim.cache import canonical_json, default_cache_dir
 from sim.mesh import MeshSettings
 from sim.response import curve_from_outcome, curve_task
-from sim.surrogate_build import (equivalent_engines, random_offgrid_cavities, rung_depths, solve_or_read,
-                                 write_table)
+from sim.surrogate_build import (
+    equivalent_engines,
+    random_offgrid_cavities,
+    rung_depths,
+    solve_or_read,
+    write_table,
+)
 
 GROUPS = ["X:center", "Y:center", "Z:center"]
 N_RANDOM = {"sphere": 4, "cuboid": 3, "pyramid": 3}
@@ -189,7 +200,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-random", action="store_true", help="only the reference cubes")
     ap.add_argument("--write", action="store_true", help="store the validation block in the table file")
     args = ap.parse_args(argv)
-    path = Path(args.surrogate) if args.surrogate else Path(__file__).parents[1] / "labcore" / "data" / "surrogate" / f"surrogate_{args.gripper}.json"
+    path = (Path(args.surrogate) if args.surrogate else
+            Path(__file__).parents[1] / "labcore" / "data" / "surrogate" / f"surrogate_{args.gripper}.json")
     table = SurrogateTable.load(path) if args.surrogate else builtin_table(args.gripper)
     cal = builtin_calibration()
     model = cal.models.get(args.gripper) or next(iter(cal.models.values()))
@@ -216,17 +228,25 @@ def main(argv=None) -> int:
     print(f"table build: {b.get('unique_grasps')} unique grasps for {b.get('grid_grasps')} grid grasps, "
           f"{b.get('cpu_seconds', float('nan')):.0f} s of solver time, {b.get('seconds', float('nan')):.0f} s wall "
           f"[{b.get('backend')}]; engine {table.engine}")
+    ext = b.get("extensions", [])
+    if ext:
+        print(f"  extended ({len(ext)} times, `surrogate extend`): {sum(e['unique_grasps'] for e in ext)} new grasps, "
+              f"{sum(e['cpu_seconds'] for e in ext):.0f} s of solver time")
     if args.write:
-        block.update(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                     seed=SEED, random_per_family=N_RANDOM, command="bench/surrogate_error.py --write",
-                     flagged_left_out=len(rows) - len(held), engine=table.engine,
-                     grid={f: {"levels": d["levels"], "interpolation": d.get("interpolation", DEFAULT_INTERPOLATION)}
-                           for f, d in table.families.items()},
-                     leave_one_level_out={f: loo_stats(table, f) for f in table.families})
-        data = {**table.data, "validation": block}
-        write_table(data, path)
-        print(f"wrote the validation block to {path}")
+        write_block(table, path, block, flagged=len(rows) - len(held))
     return 0
+
+
+def write_block(table: SurrogateTable, path: Path, block: dict, flagged: int) -> None:
+    """Store ``block`` as the table's ``validation``, with what it was measured on."""
+    block = {**block, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+             "seed": SEED, "random_per_family": N_RANDOM, "command": "bench/surrogate_error.py --write",
+             "flagged_left_out": flagged, "engine": table.engine,
+             "grid": {f: {"levels": d["levels"], "interpolation": d.get("interpolation", DEFAULT_INTERPOLATION)}
+                      for f, d in table.families.items()},
+             "leave_one_level_out": {f: loo_stats(table, f) for f in table.families}}
+    write_table({**table.data, "validation": block}, path)
+    print(f"wrote the validation block to {path}")
 
 
 def loo_stats(table: SurrogateTable, family: str) -> dict:

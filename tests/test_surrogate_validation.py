@@ -14,10 +14,22 @@ import sim.surrogate_build as sb
 from labcore.commands.surrogate import parse_levels
 from labcore.errors import InputError
 from labcore.geometry import Cuboid, Sphere
-from labcore.surrogate import SurrogateError, SurrogateTable, builtin_table, leave_one_level_out, summarize_validation
+from labcore.surrogate import (
+    SurrogateError,
+    SurrogateTable,
+    builtin_table,
+    leave_one_level_out,
+    summarize_validation,
+)
 from sim.batch import BatchResult, TaskOutcome
 from sim.cache import engine_digest
-from tests.surrogate_fakes import GROUPS, LADDER, SOLID_MM_PER_N, fake_depths, fake_table
+from tests.surrogate_fakes import (
+    GROUPS,
+    LADDER,
+    SOLID_MM_PER_N,
+    fake_depths,
+    fake_table,
+)
 
 CUBIC = {"kind": "cubic", "values": "linear"}
 
