@@ -171,16 +171,8 @@ def extend_table(table: dict, family: str, add_levels: dict, workers: int | None
     new_lv = [sorted(set(v) | set(map(float, add_levels.get(p, ())))) for p, v in zip(params, old_lv)]
     ladder, groups = tuple(table["ladder_n"]), list(table["groups"])
     settings = MeshSettings.from_dict(fam_old.get("mesh", table["mesh"]))
-    grid = list(itertools.product(*[range(len(v)) for v in new_lv]))
-    values = {idx: [new_lv[k][i] for k, i in enumerate(idx)] for idx in grid}
-    is_old = {idx: all(x in o for x, o in zip(values[idx], old_lv)) for idx in grid}
-    old_idx = {idx: tuple(o.index(x) for x, o in zip(values[idx], old_lv)) for idx in grid if is_old[idx]}
-    solid_old = tuple(0 for _ in params)  # index 0 of the first (size) parameter: the solid cube
-    fresh = [idx for idx in grid if not is_old[idx]]
-    for idx in fresh:  # a new node that is the solid cube reads the table's solid node
-        if isinstance(node_cavity(family, values[idx]), NoCavity):
-            is_old[idx], old_idx[idx] = True, solid_old
-    fresh = [idx for idx in grid if not is_old[idx]]
+    grid, values, old_idx = _stored_nodes(family, old_lv, new_lv)
+    fresh = [idx for idx in grid if idx not in old_idx]
     hyps = [Hypothesis(f"{family}:{','.join(map(str, idx))}", family, node_cavity(family, values[idx])) for idx in fresh]
     plan = plan_baseline(hyps, [parse_group(g) for g in groups])
     tasks = [curve_task(cav, table["gripper"], g.name, settings, None, ladder, label=f"extend {cav} {g.name}")
@@ -195,7 +187,7 @@ def extend_table(table: dict, family: str, add_levels: dict, workers: int | None
         out = {k: np.full(shape, np.nan) for k in ("plus", "minus")}
         out["extrapolated"] = np.zeros(shape, bool)
         for idx in grid:
-            if is_old[idx]:
+            if idx in old_idx:
                 for k in out:
                     out[k][idx] = np.array(_at(old_g[k], old_idx[idx]), dtype=float)
                 continue
@@ -216,6 +208,21 @@ def extend_table(table: dict, family: str, add_levels: dict, workers: int | None
     out = {**table, "families": fams, "build": build}
     out.pop("validation", None)  # measured on the old grid: re-measure (bench/surrogate_error.py --write)
     return out
+
+
+def _stored_nodes(family: str, old_lv, new_lv):
+    """(grid indices, node values, {new index: stored index}) of an extended grid: a node
+    whose every value is an old level is stored already; so is any new node that is the solid
+    cube (it reads the table's solid node, index 0 of the size parameter)."""
+    grid = list(itertools.product(*[range(len(v)) for v in new_lv]))
+    values = {idx: [new_lv[k][i] for k, i in enumerate(idx)] for idx in grid}
+    old_idx = {}
+    for idx in grid:
+        if all(x in o for x, o in zip(values[idx], old_lv)):
+            old_idx[idx] = tuple(o.index(x) for x, o in zip(values[idx], old_lv))
+        elif isinstance(node_cavity(family, values[idx]), NoCavity):
+            old_idx[idx] = tuple(0 for _ in old_lv)
+    return grid, values, old_idx
 
 
 def _from_cache(tasks, cache) -> BatchResult:
