@@ -72,8 +72,15 @@ def report(done: int, total: int, label: str) -> None:
     print(f"  [{done}/{total}] {label}", file=sys.stderr, flush=True)
 
 
+#: a second set drawn off the table's own (extended) levels after every choice was made: the
+#: check no choice saw (names start with 'fresh')
+FRESH_SEED = 29
+N_FRESH = {"sphere": 2, "cuboid": 2, "pyramid": 2}
+
+
 def check_cavities(table: SurrogateTable, random: bool = True) -> dict:
-    """{name: cavity}: the reference cubes with a cavity, then the random off-grid ones."""
+    """{name: cavity}: the reference cubes with a cavity, then the random off-grid ones
+    (drawn off the first build's levels, then a fresh set off the table's own)."""
     out = {k: v.cavity for k, v in REFERENCE_CUBES.items() if v.cavity.family != "none"}
     if random:
         out.update(EXTRA)
@@ -81,6 +88,10 @@ def check_cavities(table: SurrogateTable, random: bool = True) -> dict:
         for f in fams:
             new = random_offgrid_cavities(DRAW_LEVELS, N_RANDOM[f], SEED + fams.index(f), families=(f,))
             out.update({k: c for k, c in new.items() if c not in out.values()})  # a draw may repeat a reference
+        levels = {f: d["levels"] for f, d in table.families.items()}
+        for f in fams:
+            new = random_offgrid_cavities(levels, N_FRESH[f], FRESH_SEED + fams.index(f), families=(f,))
+            out.update({f"fresh {k}": c for k, c in new.items() if c not in out.values()})
     return {k: c for k, c in out.items() if table_family(c.family) in table.families}
 
 
@@ -218,6 +229,18 @@ def main(argv=None) -> int:
     block = summarize_validation(held, {k: c.family for k, c in cavs.items()})
     print(f"\nall families (unflagged): RMS {block['rms_pct']:.2f} %, max {block['max_pct']:.2f} % over "
           f"{block['points']} cavities ({len(held)} jaw-rungs; goal ≤ 2 % of depth)")
+    flagged = [r for r in rows if r["flagged"]]
+    if flagged:  # where the table says it extrapolates: measured too, kept apart
+        block["flagged"] = summarize_validation(flagged, {k: c.family for k, c in cavs.items()})
+        print(f"flagged rows (left out above): RMS {block['flagged']['rms_pct']:.2f} %, max "
+              f"{block['flagged']['max_pct']:.2f} % over {len(flagged)} jaw-rungs")
+    fresh = [r for r in held if r["cavity"].startswith("fresh ")]
+    if fresh:
+        block["fresh"] = summarize_validation(fresh, {k: c.family for k, c in cavs.items()})
+        print(f"of which the fresh set (drawn off this table's levels, seed {FRESH_SEED}): RMS "
+              f"{block['fresh']['rms_pct']:.2f} %, max {block['fresh']['max_pct']:.2f} % over "
+              f"{block['fresh']['points']} cavities; per family: " + ", ".join(
+                  f"{f} {d['rms_pct']:.2f}/{d['max_pct']:.2f}" for f, d in block["fresh"]["families"].items()))
     print(f"FEM for this check: {res.solved_tasks} curves solved ({cpu:.0f} s), {res.cached_tasks} read from the cache")
     print("\nleave one level out (each interior level predicted from the others; no FEM):")
     for f in table.families:
@@ -240,7 +263,7 @@ def main(argv=None) -> int:
 def write_block(table: SurrogateTable, path: Path, block: dict, flagged: int) -> None:
     """Store ``block`` as the table's ``validation``, with what it was measured on."""
     block = {**block, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-             "seed": SEED, "random_per_family": N_RANDOM, "command": "bench/surrogate_error.py --write",
+             "seed": SEED, "random_per_family": N_RANDOM, "fresh_seed": FRESH_SEED, "fresh_per_family": N_FRESH, "command": "bench/surrogate_error.py --write",
              "flagged_left_out": flagged, "engine": table.engine,
              "grid": {f: {"levels": d["levels"], "interpolation": d.get("interpolation", DEFAULT_INTERPOLATION)}
                       for f, d in table.families.items()},

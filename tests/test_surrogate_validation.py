@@ -91,6 +91,7 @@ def test_shipped_g20_table_carries_a_validation_block_of_its_own_grid():
         assert v["grid"][fam]["interpolation"] == d.get("interpolation", {"kind": "pchip", "values": "log"})
     assert {"sphere", "cuboid", "pyramid", "cube"} <= set(v["families"])
     assert sum(f["points"] for f in v["families"].values()) == v["points"] >= 12
+    assert v["fresh"]["points"] >= 6 and v["fresh"]["max_pct"] <= v["max_pct"]  # the set drawn off this grid
     for fam, f in v["families"].items():
         assert 0 < f["rms_pct"] <= f["max_pct"] <= v["max_pct"]
         assert t.model_error(fam) == pytest.approx(f["rms_pct"] / 100)
