@@ -8,11 +8,16 @@ stress ∝ E at fixed ν), interpolated along the ladder (monotone PCHIP through
 
 Between grid nodes the depth is interpolated in the coordinate u = −log(L/2 − a), the log of
 the wall left by a half-length a: the depth grows steeply as the wall thins and is nearly
-polynomial in u. The interpolant is a tensor-product PCHIP of log(depth) (monotone, C¹, no
-overshoot; averaged over the axis orders, since PCHIP is nonlinear and the order would
-otherwise break the cube's symmetry) resampled once per (family, group, E, F) on a fine
-grid, which is then read multilinearly —
+polynomial in u. The interpolant is by default a tensor-product PCHIP of log(depth)
+(monotone, C¹, no overshoot; averaged over the axis orders, since PCHIP is nonlinear and the
+order would otherwise break the cube's symmetry); a family's entry may name another
+(``interpolation``: the shipped spheres use a monotone not-a-knot cubic). It is resampled
+once per (family, group, E, F) on a fine grid, which is then read multilinearly —
 so a stage-2 fit evaluates thousands of cavities in a few milliseconds.
+
+Error: a table's ``validation`` block holds its measured error against fresh FEM at
+cavities off the grid (``bench/surrogate_error.py --write``), overall and per family and jaw
+(RMS and max % of the FEM depth); ``SurrogateTable.model_error(family)`` reads it.
 
 Flags: a node whose force lies beyond its last rung, or whose rung the FEM had to
 extrapolate (a buckling wall), and the band between the top level and the feasibility bound
@@ -361,9 +366,7 @@ def _resample(vals: np.ndarray, u_levels, fine, kind: str = "pchip") -> np.ndarr
     PCHIP is nonlinear in the data, so resampling axis after axis depends on the order; the
     mean over every order keeps the result symmetric (a cube cavity reads alike on X, Y, Z).
     (The cubic spline is linear in the data: every order gives the same result.)"""
-    if kind == "cubic":
-        return _resample_order(vals, u_levels, fine, kind, range(len(u_levels)))
-    if kind != "pchip":
+    if kind != "pchip":  # linear in the data (cubic) or per cell (flags): one order suffices
         return _resample_order(vals, u_levels, fine, kind, range(len(u_levels)))
     orders = list(itertools.permutations(range(len(u_levels))))
     return sum(_resample_order(vals, u_levels, fine, kind, o) for o in orders) / len(orders)
