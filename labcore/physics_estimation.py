@@ -58,13 +58,22 @@ UPPER = HALF_SIDE - W_MIN
 SURROGATE_REL_ERROR = 0.021
 
 
-def surrogate_rel_error(table: SurrogateTable) -> float:
-    """The table's interpolation error, relative to the reading: its own record
-    (``error.rms_rel_reading``, written by the check against fresh FEM) when it has one,
-    else ``SURROGATE_REL_ERROR``."""
+def surrogate_rel_error(table: SurrogateTable, family: str | None = None) -> float:
+    """The table's interpolation error for ``family``, relative to the reading: the RMS its
+    ``validation`` block measured against fresh FEM off the grid (``SurrogateTable.model_error``;
+    a fraction of the FEM depth, taken as a fraction of the reading, which is larger by δ₀: a
+    slight overestimate), else its ``error.rms_rel_reading`` record, else
+    ``SURROGATE_REL_ERROR``. The solid cube is a node of every table: no interpolation error."""
+    if family == "none":
+        return 0.0
+    measured = table.model_error(family) if family is not None else None
+    if measured is not None and math.isfinite(measured) and measured >= 0:
+        return measured
     rec = table.data.get("error") if isinstance(table.data.get("error"), dict) else {}
     v = rec.get("rms_rel_reading")
     return float(v) if isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 else SURROGATE_REL_ERROR
+
+
 PHYSICS_FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
 
 
@@ -392,7 +401,7 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
         theta, cost, jac = _lm_batch(fwd, _coarse_starts(fwd, settings, shared), settings.huber_scale)
         r, fl = fwd.residuals(theta)
         r, fl = r[0], fl[0]
-    surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table)
+    surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, spec.family)
     return _finish(spec, theta, r[:n], fl, cost, jac[:n], obs, fwd, model, settings, surr)
 
 
