@@ -29,7 +29,7 @@ from labcore.estimation import EstimationSettings, Observation, estimate
 from labcore.geometry import HALF_SIDE, W_MIN, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import GRIPPERS, parse_group, parse_location
 from labcore.physics_session import builtin_calibration, fit_report
-from labcore.physics_estimation import estimate_physics
+from labcore.physics_estimation import PhysicsSettings, estimate_physics
 from labcore.surrogate import builtin_table
 from sim.baseline import Hypothesis, plan_baseline
 from sim.mesh import MeshSettings
@@ -109,8 +109,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--mesh-scale", type=float, default=0.8)
+    ap.add_argument("--selection", choices=("robust", "gaussian", "huber"), default=PhysicsSettings.selection,
+                    help="the physics model's family selection (PhysicsSettings.selection)")
+    ap.add_argument("--no-common-scale", action="store_true", help="physics: no profiled common stiffness scale")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
+    settings = PhysicsSettings(selection=args.selection, common_scale=not args.no_common_scale)
     model = builtin_calibration().model_for("G20")
     table = builtin_table("G20")
     fams = [FAMILIES[k % len(FAMILIES)] for k in range(args.n)]
@@ -123,7 +127,7 @@ def main(argv=None) -> int:
         e_k = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
         d_k = model.offset_mm + 0.05 * float(rng.standard_normal())
         obs = readings(sim, e_k, d_k, model.rel_sigma, rng)
-        phys = estimate_physics(obs, GRIPPERS["G20"], table, model).best
+        phys = estimate_physics(obs, GRIPPERS["G20"], table, model, settings).best
         infl = estimate(obs, GRIPPERS["G20"], EstimationSettings(use_mass=False)).best
         for name, est in (("physics", phys.cavity), ("influence", infl.cavity)):
             conf[name][(truth.family, est.family)] += 1

@@ -39,7 +39,7 @@ table's edge is flagged ``at_bound``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -95,11 +95,24 @@ class PhysicsSettings:
     density_g_mm3: float = 1.05e-3
     #: relative interpolation error of the table per reading (None: the table's record)
     surrogate_error: float | None = None
-    #: family (and orientation) selection: "robust" — Machado's robust BIC, 2·Σρ(rᵢ)/σ² + q·log n
-    #: with the fit's own Huber ρ and the per-jaw σ the model states (one scale for every
-    #: family), so a jaw that no family explains weighs alike in all of them instead of
-    #: deciding the choice; "gaussian" — n·log(RSS/n) + q·log n (RSS/n floored at noise_floor²)
-    selection: str = "robust"
+    #: [ours] the sample's own stiffness scale s (reading = δ₀ + s·depth_FEM): a nuisance
+    #: parameter profiled out of every family's fit (_Forward.residuals) with a prior of the
+    #: std the calibration measured on held-out samples (``model.sample_rel_error``). A cube
+    #: cast from another batch, or a bench whose FEM/bench mismatch is partly common to a
+    #: sample's jaws, reads all its jaws deeper or shallower together; without s only a cavity
+    #: family could absorb that (a solid cube read as a small sphere). Off, that error only
+    #: widens the intervals (delta method).
+    common_scale: bool = True
+    #: the pyramid family's BIC marginalised over its six orientations (_marginal_over_orientations)
+    orientation_marginal: bool = True
+    #: family (and orientation) selection: "huber" — n·log(2Σρ(rᵢ)/n) + q·log n, the BIC on the
+    #: fit's own Huber loss, self-scaled like the gaussian one (2Σρ/n floored at noise_floor²);
+    #: "robust" — Machado's robust BIC, 2·Σρ(rᵢ)/σ² + q·log n at the per-jaw σ the model
+    #: states; "gaussian" — n·log(RSS/n) + q·log n. [measured] on 50 simulated held-out
+    #: cavities (bench/estimation_study.py, FEM on a finer mesh, E and δ₀ drawn): huber 29/50
+    #: families right, gaussian 29/50, robust 22/50 (its fixed σ is smaller than the real
+    #: misfit, so the richer families win); the influence model 19/50.
+    selection: str = "huber"
     #: the best orientation needs at least this BIC probability among the six, else the
     #: result warns that the data cannot decide it [choice: a 9:1 odds, the usual "strong"]
     orientation_confidence: float = 0.9
@@ -285,8 +298,10 @@ class _Forward:
     """Readings of every observation for a batch of θ of one family (the fit's inner loop)."""
 
     def __init__(self, spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
-                 target_volume: float | None = None, volume_noise: float = 0.02):
+                 target_volume: float | None = None, volume_noise: float = 0.02, scale_prior: float | None = None):
         self.spec = spec
+        #: κ = σ_jaw / σ_s of the profiled common scale (None: no scale parameter)
+        self.scale_prior = scale_prior
         self.target_volume, self.volume_noise = target_volume, volume_noise
         views = [spec.view(o.location.group.name, o.location.sign) for o in obs]
         self.signs = np.array([v[1] for v in views])
@@ -318,8 +333,10 @@ class _Forward:
 
     def residuals(self, theta, shared: dict | None = None, key=None):
         theta = np.atleast_2d(theta)
-        r, fl = self.readings(theta, shared, key)
-        r = (r - self.meas) / self.meas
+        reading, fl = self.readings(theta, shared, key)
+        r = (reading - self.meas) / self.meas
+        if self.scale_prior is not None:
+            r = self._profile_scale(r, reading)
         if self.target_volume is not None:  # one more measurement, at the depths' noise level
             dv = (self.spec.volume(theta) - self.target_volume) / (self.volume_noise * SIDE**3)
             r = np.concatenate([r, self.model.rel_sigma * dv[:, None]], axis=1)
@@ -327,6 +344,17 @@ class _Forward:
             gap = np.maximum(0.0, MIN_HALF - (theta[:, 2] - theta[:, 1]))
             r = np.concatenate([r, 10.0 * gap[:, None]], axis=1)
         return r, fl
+
+
+    def _profile_scale(self, r: np.ndarray, reading: np.ndarray) -> np.ndarray:
+        """Residuals with the common scale s = 1 + u profiled out: the FEM part of every reading
+        times s, u minimising Σ(rᵢ + u·aᵢ)² + (κu)² (aᵢ = FEM depthᵢ / measuredᵢ; closed form,
+        the least-squares profile of one linear parameter), and κu appended as the prior's
+        residual, so a family that needs a large scale pays for it."""
+        a = (reading - self.model.measured_depth(0.0, self.forces[None, :])) / self.meas
+        k2 = self.scale_prior**2
+        u = -np.sum(a * r, axis=1, keepdims=True) / (np.sum(a * a, axis=1, keepdims=True) + k2)
+        return np.concatenate([r + u * a, self.scale_prior * u], axis=1)
 
 
 def _huber_rho(r, delta):
@@ -379,8 +407,11 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
              settings: PhysicsSettings, target_volume: float | None = None, shared: dict | None = None) -> PhysicsFit:
     """Huber least squares of one family (orientation) through the surrogate: a coarse
     search seeds a bounded trust-region fit (scipy least_squares, loss='huber')."""
-    fwd = _Forward(spec, obs, table, model, forces, target_volume, settings.volume_noise)
-    n, q = len(obs) + (target_volume is not None), len(spec.params)
+    surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, spec.family)
+    profiled = settings.common_scale and model.sample_rel_error > 0
+    kappa = model.jaw_rel_sigma(surr) / model.sample_rel_error if profiled else None
+    fwd = _Forward(spec, obs, table, model, forces, target_volume, settings.volume_noise, kappa)
+    n, q = len(obs) + profiled + (target_volume is not None), len(spec.params)
     if q == 0:
         theta = np.zeros(0)
         r, fl = fwd.residuals(np.zeros((1, 0)))
@@ -401,7 +432,6 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
         theta, cost, jac = _lm_batch(fwd, _coarse_starts(fwd, settings, shared), settings.huber_scale)
         r, fl = fwd.residuals(theta)
         r, fl = r[0], fl[0]
-    surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, spec.family)
     return _finish(spec, theta, r[:n], fl, cost, jac[:n], obs, fwd, model, settings, surr)
 
 
@@ -478,13 +508,18 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
     sigma = model.jaw_rel_sigma(surr_error)
     if settings.selection == "robust":  # Machado (1993): the fit's ρ at one stated scale
         bic = 2.0 * float(_huber_rho(r, settings.huber_scale).sum()) / sigma**2 + q * math.log(n)
+    elif settings.selection == "huber":  # self-scaled like the gaussian BIC, on the fit's robust loss
+        bic = n * math.log(max(2.0 * float(_huber_rho(r, settings.huber_scale).sum()) / n, settings.noise_floor**2)) \
+            + q * math.log(n)
     elif settings.selection == "gaussian":
         bic = n * math.log(max(rss / n, settings.noise_floor**2)) + q * math.log(n)
     else:
         raise ValueError(f"unknown selection {settings.selection!r}: 'robust' or 'gaussian'")
     if q:
         s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), sigma**2)
-        cov = _covariance(jac, w, s2, model.sample_rel_error, len(obs))
+        # a profiled common scale is in the Jacobian already (the fit's own nuisance parameter)
+        common = 0.0 if fwd.scale_prior is not None else model.sample_rel_error
+        cov = _covariance(jac, w, s2, common, len(obs))
         names, A = spec.report()
         vals, cov_r = A @ theta, A @ cov @ A.T
         lo_r, hi_r = spec.report_bounds()
@@ -554,8 +589,24 @@ def _fit_families(specs, obs, table, model, forces, settings, target):
             orientations[spec.name[len("pyramid"):]] = fit
         if spec.family not in fits or _better(fit, fits[spec.family]):
             fits[spec.family] = fit
+    if "pyramid" in fits and settings.orientation_marginal:
+        fits["pyramid"] = _marginal_over_orientations(fits["pyramid"], orientations)
     _probabilities(fits)
     return fits, orientations
+
+
+def _marginal_over_orientations(best: PhysicsFit, orientations: dict[str, PhysicsFit]) -> PhysicsFit:
+    """The pyramid family's BIC with its orientation a discrete parameter of uniform prior over
+    the six: −2·log(mean over orientations of exp(−BIC/2)). Taking the best orientation's BIC
+    alone gives the family six tries at the data for no penalty (a jaw no model explains is
+    then fitted by some orientation); the marginal charges 2·log 6 when one orientation
+    carries the evidence and nothing when all agree. The orientation fits keep their own BIC."""
+    bics = np.array([f.bic for f in orientations.values() if not f.degenerate])
+    if best.degenerate or not len(bics):
+        return best
+    b0 = float(bics.min())
+    marginal = b0 - 2.0 * math.log(float(np.mean(np.exp(-0.5 * (bics - b0)))))
+    return replace(best, bic=marginal)
 
 
 def _without_worst_jaw(result: PhysicsResult, specs, table, model, forces, settings, target) -> list[str]:

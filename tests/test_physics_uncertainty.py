@@ -122,7 +122,11 @@ def test_a_jaw_that_fits_no_model_is_reported_and_does_not_flip_the_orientation(
     # the apex jaw reads 40 % below the solid cube: no cavity of this table explains that
     obs = [Observation(o.location, 0.6 * 1.3 if o.location.name == "+Y:center" else o.depth_mm, o.baseline_mm)
            for o in obs]
-    res = estimate_physics(obs, G20, t, MODEL)
+    # Machado's robust BIC keeps the family; the default (self-scaled) criterion may call a
+    # simpler family there, with the jaw named: the orientation within the family holds either way
+    robust = estimate_physics(obs, G20, t, MODEL, PhysicsSettings(selection="robust"))
+    assert robust.best.family == "pyramid" and robust.best.cavity.orientation == "+Y"
+    res = estimate_physics(obs, G20, t, MODEL, PhysicsSettings(families=("pyramid",)))
     assert res.best.family == "pyramid" and res.best.cavity.orientation == "+Y"
     assert res.best.huber_weights["+Y:center"] < 0.5
     assert any("+Y:center" in w and "down-weighted" in w for w in res.warnings)
