@@ -517,9 +517,11 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         raise ValueError(f"unknown selection {settings.selection!r}: 'robust' or 'gaussian'")
     if q:
         s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), sigma**2)
-        # a profiled common scale is in the Jacobian already (the fit's own nuisance parameter)
-        common = 0.0 if fwd.scale_prior is not None else model.sample_rel_error
-        cov = _covariance(jac, w, s2, common, len(obs))
+        # [measured] the delta-method term for the common error is kept even when the fit
+        # profiles a common scale (whose Jacobian carries part of it): on 270 simulated
+        # held-out dimensions (bench/physics_coverage.py) the 95 % intervals covered 80 % with
+        # the profile alone and 90 % with both; on the FEM study 72 %
+        cov = _covariance(jac, w, s2, model.sample_rel_error, len(obs))
         names, A = spec.report()
         vals, cov_r = A @ theta, A @ cov @ A.T
         lo_r, hi_r = spec.report_bounds()
