@@ -203,31 +203,29 @@ def _log_sample(rec: rr.RecordingStream, e, correction=None) -> None:
         log_cavity(rec, f"world/{root}/truth", e.truth, TRUTH_COLOR, static=True)
 
 
-def record_estimates(path: str | Path, estimates) -> None:
-    """A recording of stage 2 on every ``labcore.session.SampleEstimate``."""
+def _record_each(path: str | Path, blueprint, items, estimate_of, log_one) -> None:
+    """One recording of stage 2 (or 2 and 3) on every item: the blueprint over the items'
+    samples and families, the cube, then ``log_one(rec, item)`` for each."""
     rec = open_recording(path)
     try:
-        blueprints.send(rec, blueprints.estimate_blueprint([f"{e.sample}/{e.gripper}" for e in estimates],
-                                                           list(estimates[0].result.fits) if estimates else []))
+        ests = [estimate_of(i) for i in items]
+        blueprints.send(rec, blueprint([f"{e.sample}/{e.gripper}" for e in ests],
+                                       list(ests[0].result.fits) if ests else []))
         log_cube(rec)
-        for e in estimates:
-            _log_sample(rec, e)
+        for item in items:
+            log_one(rec, item)
     finally:
         close_recording(rec)
+
+
+def record_estimates(path: str | Path, estimates) -> None:
+    """A recording of stage 2 on every ``labcore.session.SampleEstimate``."""
+    _record_each(path, blueprints.estimate_blueprint, estimates, lambda e: e, _log_sample)
 
 
 def record_corrections(path: str | Path, corrections) -> None:
     """A recording of stages 2 and 3 on every ``labcore.session.SampleCorrection``."""
-    rec = open_recording(path)
-    try:
-        blueprints.send(rec, blueprints.correct_blueprint(
-            [f"{c.estimate.sample}/{c.estimate.gripper}" for c in corrections],
-            list(corrections[0].estimate.result.fits) if corrections else []))
-        log_cube(rec)
-        for c in corrections:
-            _log_sample(rec, c.estimate, c.result)
-    finally:
-        close_recording(rec)
+    _record_each(path, blueprints.correct_blueprint, corrections, lambda c: c.estimate, lambda rec, c: _log_sample(rec, c.estimate, c.result))
 
 
 # -- the physics model (issue 11) -----------------------------------------------------------------
@@ -295,29 +293,12 @@ def _log_physics_sample(rec: rr.RecordingStream, e, correction=None) -> None:
 
 def record_physics_estimates(path: str | Path, estimates) -> None:
     """A recording of stage 2 with the physics model (``labcore.physics_session.PhysicsEstimate``)."""
-    rec = open_recording(path)
-    try:
-        blueprints.send(rec, blueprints.physics_estimate_blueprint(
-            [f"{e.sample}/{e.gripper}" for e in estimates], list(estimates[0].result.fits) if estimates else []))
-        log_cube(rec)
-        for e in estimates:
-            _log_physics_sample(rec, e)
-    finally:
-        close_recording(rec)
+    _record_each(path, blueprints.physics_estimate_blueprint, estimates, lambda e: e, _log_physics_sample)
 
 
 def record_physics_corrections(path: str | Path, corrections) -> None:
     """A recording of stages 2 and 3 with the physics model (``PhysicsSampleCorrection``)."""
-    rec = open_recording(path)
-    try:
-        blueprints.send(rec, blueprints.physics_correct_blueprint(
-            [f"{c.estimate.sample}/{c.estimate.gripper}" for c in corrections],
-            list(corrections[0].estimate.result.fits) if corrections else []))
-        log_cube(rec)
-        for c in corrections:
-            _log_physics_sample(rec, c.estimate, c.result)
-    finally:
-        close_recording(rec)
+    _record_each(path, blueprints.physics_correct_blueprint, corrections, lambda c: c.estimate, lambda rec, c: _log_physics_sample(rec, c.estimate, c.result))
 
 
 # -- one FEM grasp ------------------------------------------------------------------------------

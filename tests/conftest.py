@@ -51,3 +51,21 @@ def grasp_cache(tmp_path):
 def coarse_mesh():
     """Element sizes doubled: about a second per grasp."""
     return MeshSettings().scaled(2.0)
+
+
+# -- the twin's test modules (test_twin_probe, test_twin_model) ----------------------------------
+@pytest.fixture(scope="module")
+def scene():
+    """One SAPIEN bench scene per module."""
+    from sim.scene import BenchScene  # lazy: SAPIEN's import costs seconds; only the twin's tests need it
+
+    return BenchScene("G20")
+
+
+@pytest.fixture(scope="module")
+def calibrations(scene):
+    """The twin gripper's calibrations (gap and force), once per module."""
+    from hardware.twin import GripperTruth, build_sim_bench, calibrate_twin_gripper  # lazy: as above
+
+    bench = build_sim_bench(None, "G20", truth=GripperTruth.drawn(0), seed=7, scene=scene)
+    return calibrate_twin_gripper(bench)

@@ -6,28 +6,22 @@ M_full and M_sphere readings. Coarse mesh, private cache: a few seconds of FEM."
 import pytest
 
 from hardware.probe import ProbeRun, ProbeSettings
-from hardware.twin import (TWIN_E_MPA, TWIN_OFFSET_MM, FemCube, GripperTruth, TwinNoise, build_sim_bench,
-                           calibrate_twin_gripper)
+from hardware.twin import (
+    TWIN_E_MPA,
+    TWIN_OFFSET_MM,
+    FemCube,
+    GripperTruth,
+    TwinNoise,
+    build_sim_bench,
+)
 from labcore.data import example_samples_path, load_measurements
 from labcore.locations import parse_group
 from labcore.model_calibration import calibrate
 from labcore.reference import REFERENCE_CUBES
 from sim.mesh import MeshSettings
-from sim.scene import BenchScene
 from sim.simulator import FemSimulator
 
 COARSE = MeshSettings().scaled(2.0)
-
-
-@pytest.fixture(scope="module")
-def scene():
-    return BenchScene("G20")
-
-
-@pytest.fixture(scope="module")
-def calibrations(scene):
-    bench = build_sim_bench(None, "G20", truth=GripperTruth.drawn(0), seed=7, scene=scene)
-    return calibrate_twin_gripper(bench)
 
 
 @pytest.fixture(scope="module")

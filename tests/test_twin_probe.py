@@ -10,24 +10,19 @@ import pandas as pd
 import pytest
 
 from hardware.interfaces import CalibrationError
-from hardware.probe import PlanningError, ProbeAborted, ProbeRun, ProbeSettings, check_calibrations, plan_grasp
-from hardware.twin import (FemCube, calibrate_twin_gripper, GripperTruth, TableCube, TwinNoise, build_sim_bench)
+from hardware.probe import (
+    PlanningError,
+    ProbeAborted,
+    ProbeRun,
+    ProbeSettings,
+    check_calibrations,
+    plan_grasp,
+)
+from hardware.twin import FemCube, GripperTruth, TableCube, TwinNoise, build_sim_bench
 from labcore.data import load_measurements
 from labcore.locations import parse_group
-from sim.scene import BenchScene
 
 ANSWERS = {"X:center": (0.8, 0.8), "Y:center": (1.0, 0.6), "Z:center": (2.0, 2.0)}
-
-
-@pytest.fixture(scope="module")
-def scene():
-    return BenchScene("G20")
-
-
-@pytest.fixture(scope="module")
-def calibrations(scene):
-    bench = build_sim_bench(None, "G20", truth=GripperTruth.drawn(0), seed=7, scene=scene)
-    return calibrate_twin_gripper(bench)
 
 
 def _bench(scene, calibrations, cube=None, noise=None, seed=1, truth=None):
