@@ -8,7 +8,8 @@ The arm's points are masked out (``ArmMask``: its links, gripper and jaws in the
 from forward kinematics and the hand-eye result; ``hardware.arm_geometry`` builds it), and
 while the cube is squeezed only the faces the jaws do not touch are fitted: the touched faces
 are indented and would pull the fit. When the free faces seen span fewer than two axes (the
-hand hides the rest), the cube is fitted standing on the table plane (3 degrees of freedom).
+hand hides the rest) or pin its rotation loosely, the cube is fitted standing on the table
+plane (3 degrees of freedom), by each point's range along its ray.
 
 The vectorised RANSAC and the box signed distance with its Jacobian are written here because
 no installed library offers them for a few thousand points at camera rate (Open3D's plane
@@ -34,6 +35,10 @@ from hardware.interfaces import HardwareError, Intrinsics, RGBDFrame
 
 CUBE_SIDE_M = 0.050
 EDGE_BAND_M = 0.005
+#: A six-degree-of-freedom fit whose rotation the points pin down more loosely than this (formal
+#: standard deviation) is redone standing on the table: a third of the tracking goal (1°), where
+#: every free cube in view of the bench sits near 0.08°.
+ROTATION_SD_LIMIT_DEG = 1.0 / 3
 
 
 class TrackingLost(HardwareError):
@@ -174,6 +179,30 @@ def box_distance(points_box: np.ndarray, half_m: float) -> np.ndarray:
     """Signed distance of box-frame points to a cube of half side ``half_m`` (no gradient)."""
     q = np.abs(points_box) - half_m
     return np.sqrt(np.einsum("ij,ij->i", *(np.maximum(q, 0.0),) * 2)) + np.minimum(q.max(axis=1), 0.0)
+
+
+def ray_box_residual(points_cam: np.ndarray, T_cam_box: np.ndarray, half_m: float) -> np.ndarray:
+    """Residuals of camera-frame points to a cube at ``T_cam_box`` as a depth camera errs: each
+    pixel's ray is exact and only its range is noisy, so a point whose ray meets the cube is
+    off by its range minus the range at which the ray enters the cube (slab test); a point
+    whose ray misses the cube keeps its distance to the surface (``box_distance``). The
+    nearest-surface distance alone would treat the range noise as isotropic: at the cube's
+    outline, where rays graze a face, it lets noisy points sit beyond the face's edge or
+    behind the next face cheaply, and biases the outline, which alone fixes the cube along a
+    face seen without its neighbours."""
+    R, t = T_cam_box[:3, :3], T_cam_box[:3, 3]
+    range_m = np.linalg.norm(points_cam, axis=1)
+    direction = (points_cam / np.maximum(range_m, 1e-12)[:, None]) @ R  # rays in the box frame
+    origin = -t @ R  # the camera's centre in the box frame
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = 1.0 / direction
+        t_lo, t_hi = (-half_m - origin) * inverse, (half_m - origin) * inverse
+    t_enter = np.nan_to_num(np.minimum(t_lo, t_hi), nan=-np.inf).max(axis=1)
+    t_exit = np.nan_to_num(np.maximum(t_lo, t_hi), nan=np.inf).min(axis=1)
+    residual = box_distance((points_cam - t) @ R, half_m)
+    hit = (t_enter <= t_exit) & (t_enter > 0)
+    residual[hit] = (range_m - t_enter)[hit]
+    return residual
 
 
 def box_sdf(points_box: np.ndarray, half_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -431,7 +460,8 @@ class CubeTracker:
         except TrackingLost:  # a fit gone astray along what the points do not fix
             return self._refine_on_table(pts, T0, plane, masked)
         fitted = self._faces_fitted(_box_frame(pts[inliers], T), masked, T, plane)
-        if len({f[1] for f in fitted}) < 2:
+        if len({f[1] for f in fitted}) < 2 or _formal_sd(sol.jac, rms, 3)[0] > ROTATION_SD_LIMIT_DEG:
+            # e.g. a sliver of the top beside the gripper "fixes" the tilt: the table does it better
             return self._refine_on_table(pts, T0, plane, masked)
         return CubePose(T, rms, float(inliers.mean()), len(pts), plane, tuple(masked), fitted, "free")
 
@@ -454,22 +484,33 @@ class CubeTracker:
             T[:3, 3] = T_seat[:3, 3] + x[1] * e1 + x[2] * e2
             return T
 
-        def residuals(x):
+        def surface(x):
             return box_distance(_box_frame(pts, pose(x)), self.half_m)
 
-        sol = least_squares(residuals, np.zeros(3), loss="soft_l1", f_scale=self.f_scale_m,
-                            x_scale=np.array([0.05, 0.003, 0.003]), xtol=1e-8, ftol=1e-8, max_nfev=60)
+        def along_rays(x):  # here the outline alone fixes the cube along the face seen: no bias there
+            return ray_box_residual(pts, pose(x), self.half_m)
+
+        # the nearest-surface distance first (smooth: it finds the basin), then the range residual,
+        # flat inside a face's outline, from there
+        sol = None
+        for residuals in (surface, along_rays):
+            sol = least_squares(residuals, np.zeros(3) if sol is None else sol.x, loss="soft_l1", f_scale=self.f_scale_m,
+                                x_scale=np.array([0.05, 0.003, 0.003]), xtol=1e-8, ftol=1e-8, max_nfev=60)
         if not sol.success and sol.status <= 0:
             raise TrackingLost(f"the cube fit on the table did not converge: {sol.message}")
         T = pose(sol.x)
         inliers, rms = self._inliers(sol.fun)
         local = _box_frame(pts[inliers], T)
         fitted = self._faces_fitted(local, masked, T, plane)
-        if not any(f[1] != "xyz"[up] for f in fitted):
+        # the side points fitted, the jaws' edge strips included: the strips of a pressed face
+        # locate the cube along the squeeze, and their outline across it (the fit here needs no
+        # face's tilt, which the strips would not give)
+        side_points = int(np.sum(np.char.find(_face_labels(local), "xyz"[up]) < 0))
+        if side_points < self.min_face_points:
             labels, counts = np.unique(_face_labels(local), return_counts=True)
             detail = ", ".join(f"{f} {c}" for f, c in zip(labels, counts)) or "none"
-            raise TrackingLost(f"too little of the cube is visible to fit: no free side face has {self.min_face_points} "
-                               f"points, even with the cube standing on the table (points per face: {detail}; "
+            raise TrackingLost(f"too little of the cube is visible to fit: fewer than {self.min_face_points} points on "
+                               f"the side faces (free, or the jaws' edge strips), even with the cube standing on the table (points per face: {detail}; "
                                f"pressed by the jaws: {', '.join(masked) or 'none'})")
         return CubePose(T, rms, float(inliers.mean()), len(pts), plane, tuple(masked), fitted, "on_table")
 
@@ -492,6 +533,18 @@ class CubeTracker:
         labels, counts = np.unique(_face_labels(local), return_counts=True)
         return tuple(str(f) for f, c in zip(labels, counts)
                      if c >= self.min_face_points and f not in masked and f != bottom)
+
+
+def _formal_sd(jac: np.ndarray, rms_m: float, n_rotation: int) -> tuple[float, float]:
+    """The largest formal standard deviations (deg, m) of a fit's rotation and translation
+    unknowns (the first ``n_rotation`` columns are radians, the rest metres), from the
+    Gauss-Newton covariance rms² (JᵀJ)⁻¹ of the (robustly weighted) Jacobian at the solution."""
+    info = np.asarray(jac.T @ jac, float)
+    try:
+        sd = np.sqrt(np.abs(np.diag(np.linalg.inv(info)))) * rms_m
+    except np.linalg.LinAlgError:
+        return np.inf, np.inf
+    return float(np.degrees(sd[:n_rotation].max())), float(sd[n_rotation:].max())
 
 
 def _seated(T: np.ndarray, plane: Plane, half_m: float) -> np.ndarray:

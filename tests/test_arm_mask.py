@@ -115,7 +115,10 @@ def test_the_arm_over_a_squeezed_cube_is_masked(squeeze):
 
 def test_without_the_arm_mask_the_squeezed_fit_fails(squeeze):
     """The same frames with only the jaws masked (the tracker before it knew the arm): the
-    wrist's points above the cube are fitted as cube, and the fit is refused or wrong."""
+    wrist's points above the cube are taken as cube's, and the fit is refused, wrong, or left
+    with them unexplained (the masked fit explains all its points): at best the tracker, which
+    no longer trusts a six-degree-of-freedom fit whose tilt the points pin down loosely, saves
+    the pose by fitting the cube standing on the table, with a fifth of its points outliers."""
     truth = squeeze[0].world.T_base_cube
     tracked = _tracked(squeeze)  # the free cube found with the arm masked (its base stands on the table too)
     tracked.mask_arm = False
@@ -123,7 +126,7 @@ def test_without_the_arm_mask_the_squeezed_fit_fails(squeeze):
         mm, deg = _error(tracked(), truth)
     except TrackingLost:
         return
-    assert mm > 1.0 or deg > 1.0, (mm, deg)
+    assert mm > 1.0 or deg > 1.0 or tracked.signals["inlier_fraction"] < 0.9, (mm, deg, tracked.signals)
 
 
 def test_a_hidden_squeezed_cube_keeps_its_last_pose_and_says_so(squeeze):

@@ -5,8 +5,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from hardware import render
-from hardware.tracking import (CubeTracker, JawBox, TrackingLost, box_sdf, closest_symmetric,
-                               fit_plane_ransac, rotation_angle_deg)
+from hardware.tracking import (CubeTracker, JawBox, TrackingLost, box_distance, box_sdf, closest_symmetric,
+                               fit_plane_ransac, ray_box_residual, rotation_angle_deg)
 
 K = render.d435_color_intrinsics(848, 480)
 T_WORLD_CAM = render.look_at([0.35, -0.25, 0.35], [0.0, 0.0, 0.02])
@@ -44,6 +44,21 @@ def test_box_sdf_and_its_gradient():
         step[k] = h
         numeric = (box_sdf(p + step, 0.025)[0] - box_sdf(p - step, 0.025)[0]) / (2 * h)
         assert np.allclose(numeric, grad[:, k], atol=1e-5)
+
+
+def test_the_ray_residual_is_the_range_error():
+    """A depth camera errs along its rays: a point 2 mm beyond the front face, on a ray that
+    meets it 1 mm from the side edge, is 2 mm off; its distance to the nearest face (the side)
+    is under 1 mm. A ray that misses the cube keeps the distance to the surface."""
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 0.5]  # front face at z = 0.475, side faces at x = ±0.025
+    ray = np.array([0.024, 0.0, 0.475]) / np.linalg.norm([0.024, 0.0, 0.475])
+    behind = ray * (np.linalg.norm([0.024, 0.0, 0.475]) + 0.002)
+    missing = np.array([0.040, 0.0, 0.480])
+    r = ray_box_residual(np.stack([behind, missing]), T, 0.025)
+    assert np.isclose(r[0], 0.002, atol=1e-9)
+    assert box_distance((behind - T[:3, 3])[None], 0.025)[0] > -0.001
+    assert np.isclose(r[1], box_distance((missing - T[:3, 3])[None], 0.025)[0])
 
 
 def test_plane_ransac_ignores_clutter():
