@@ -64,7 +64,7 @@ INFLUENCE_RUNS = (("influence, with masses", True, None),
 
 
 def gripper_calibrations(scene, twin_seed: int):
-    bench = build_sim_bench(None, "G20", truth=GripperTruth.drawn(twin_seed), seed=99, scene=scene)
+    bench = build_sim_bench(None, scene.gripper, truth=GripperTruth.drawn(twin_seed), seed=99, scene=scene)
     w = bench.world
     cals = calibrate_twin_gripper(bench)
     gap, force = cals["gripper_gap"], cals["gripper_force"]
@@ -88,12 +88,12 @@ def _watch_stop_force(bench, forces: list) -> None:
 def probe_all(scene, cals, truth: GripperTruth, e_mpa: float, reps: int, seed: int, out: Path, stats: dict) -> None:
     """The five cubes on the twin into ``out``; grasp times, FEM time and stop forces into ``stats``."""
     for i, name in enumerate(CUBES):
-        cube = FemCube(REFERENCE_CUBES[name].cavity, "G20", FemSimulator(), e_mpa=e_mpa)
+        cube = FemCube(REFERENCE_CUBES[name].cavity, scene.gripper, FemSimulator(), e_mpa=e_mpa)
         t0 = time.perf_counter()
         for g in GROUPS:
             cube.answer(parse_group(g))
         stats["fem_s"] += time.perf_counter() - t0
-        bench = build_sim_bench(cube, "G20", truth=truth, noise=TwinNoise(), seed=seed + i,
+        bench = build_sim_bench(cube, scene.gripper, truth=truth, noise=TwinNoise(), seed=seed + i,
                                 gap_calibration=cals["gripper_gap"], scene=scene)
         bench.calibrations = cals
         _watch_stop_force(bench, stats["stop_forces"].setdefault(name, []))
@@ -111,11 +111,12 @@ def print_depths(df, reps: int) -> None:
 
 
 def print_model(cal, e_true: float, d0_true: float, mean_force_n: float) -> tuple[float, float]:
-    fit = cal.fits["G20"][cal.selected["G20"]]
+    gripper = next(iter(cal.models))
+    fit = cal.fits[gripper][cal.selected[gripper]]
     est, ci = fit["estimate"], fit["interval95"]
     e, d0 = est["e_mpa"], est.get("offset_mm", 0.0)
     e_ci, d_ci = ci["e_mpa"], ci.get("offset_mm", (0.0, 0.0))
-    print(f"  measurement model on {'+'.join(CALIBRATION_SAMPLES)} ({cal.selected['G20']}, RMS "
+    print(f"  measurement model on {'+'.join(CALIBRATION_SAMPLES)} ({cal.selected[gripper]}, RMS "
           f"{100 * fit['rms_rel']:.1f} %): E = {e:.3f} [{e_ci[0]:.3f}, {e_ci[1]:.3f}] MPa (twin {e_true:g}), "
           f"δ₀ = {d0:.3f} [{d_ci[0]:.3f}, {d_ci[1]:.3f}] mm (twin {d0_true:g})")
     # the stop lands off F_MAX: the twin's readings are its E at the true force, read as at 7.5 N
@@ -162,12 +163,13 @@ def main(argv=None) -> int:
     ap.add_argument("--twin-young", type=float, default=TWIN_E_MPA, help="the twin cube's hidden E (MPa)")
     ap.add_argument("--twin-offset", type=float, default=TWIN_OFFSET_MM, help="the twin's hidden δ₀ (mm)")
     ap.add_argument("--twin-seed", type=int, default=0)
+    ap.add_argument("--gripper", default="G20", help="G20 or G25 (the physics model needs its surrogate table)")
     ap.add_argument("--workdir", default=None)
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     work = Path(args.workdir or tempfile.mkdtemp(prefix="probe_twin_"))
     work.mkdir(parents=True, exist_ok=True)
-    scene = BenchScene("G20")
+    scene = BenchScene(args.gripper)
     cals = gripper_calibrations(scene, args.twin_seed)
     truth = GripperTruth.drawn(args.twin_seed).with_offset(args.twin_offset)
     samples = load_samples(example_samples_path())
@@ -183,7 +185,7 @@ def main(argv=None) -> int:
         df = load_measurements(out)
         print_depths(df, args.repetitions)
         forces = np.concatenate([v[n_before.get(k, 0):] for k, v in stats["stop_forces"].items()])
-        cal = calibrate(str(out), str(example_samples_path()), CALIBRATION_SAMPLES, grippers=["G20"], air=False,
+        cal = calibrate(str(out), str(example_samples_path()), CALIBRATION_SAMPLES, grippers=[args.gripper], air=False,
                         workers=1)
         e, d0 = print_model(cal, args.twin_young, args.twin_offset, float(forces.mean()))
         right = estimates(df, samples, cal)
