@@ -9,13 +9,17 @@ residuals r_i = (reading_i − d_i)/d_i. The FEM depths come from the surrogate 
 (``labcore.surrogate``). Unlike the influence model there is no free amplitude ψ: a 5 mm flat
 wall under a whole jaw and 5 mm only under its centre read differently, as on the bench.
 
-Selection: the robust BIC of Machado (1993), BIC_m = 2·Σρ(r_i)/σ² + q_m·log n, with ρ the
-fit's own Huber loss and σ the per-jaw scale the model states (one scale for every family):
-a jaw that no family explains (the G20 pyramid's ±Y pair) then weighs alike in all of them
-instead of deciding the choice, as it did in n·log(RSS/n) (still ``selection="gaussian"``).
-Family probabilities are BIC weights exp(−BIC/2), normalised; the pyramid's six orientations
-get theirs too, and the result warns when the likeliest has less than 0.9, when the chosen
-fit down-weights jaws, or when it sits on the edge of the table.
+Every fit also carries the sample's own stiffness scale s (reading = δ₀ + s·depth_FEM), a
+nuisance profiled out in closed form with the prior the calibration measured on held-out
+samples (``sample_rel_error``): a cube that reads deeper all over is not forced into a cavity.
+
+Selection (``PhysicsSettings.selection``): by default the BIC on the fit's own Huber loss,
+self-scaled, BIC_m = n·log(2·Σρ(r_i)/n) + q_m·log n; Machado's (1993) robust BIC at the
+model's fixed per-jaw σ (``"robust"``) and n·log(RSS/n) (``"gaussian"``) remain, measured
+against it on the 50-cavity FEM study (the settings say by how much). The pyramid's BIC is
+marginalised over its six orientations. Family probabilities are BIC weights exp(−BIC/2),
+normalised; the six orientations get theirs too, and the result warns when the likeliest has
+less than 0.9, when the chosen fit down-weights jaws, or when it sits on the edge of the table.
 
 The fits stay inside the table's FEM support (its outermost nodes, ``support_hi``): beyond
 them the table extrapolates with an error nobody measured.
@@ -100,8 +104,8 @@ class PhysicsSettings:
     #: std the calibration measured on held-out samples (``model.sample_rel_error``). A cube
     #: cast from another batch, or a bench whose FEM/bench mismatch is partly common to a
     #: sample's jaws, reads all its jaws deeper or shallower together; without s only a cavity
-    #: family could absorb that (a solid cube read as a small sphere). Off, that error only
-    #: widens the intervals (delta method).
+    #: family could absorb that (a solid cube read as a small sphere). On or off, that error
+    #: also widens the intervals (delta method, _finish).
     common_scale: bool = True
     #: the pyramid family's BIC marginalised over its six orientations (_marginal_over_orientations)
     orientation_marginal: bool = True
@@ -345,7 +349,6 @@ class _Forward:
             r = np.concatenate([r, 10.0 * gap[:, None]], axis=1)
         return r, fl
 
-
     def _profile_scale(self, r: np.ndarray, reading: np.ndarray) -> np.ndarray:
         """Residuals with the common scale s = 1 + u profiled out: the FEM part of every reading
         times s, u minimising Σ(rᵢ + u·aᵢ)² + (κu)² (aᵢ = FEM depthᵢ / measuredᵢ; closed form,
@@ -514,7 +517,7 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
     elif settings.selection == "gaussian":
         bic = n * math.log(max(rss / n, settings.noise_floor**2)) + q * math.log(n)
     else:
-        raise ValueError(f"unknown selection {settings.selection!r}: 'robust' or 'gaussian'")
+        raise ValueError(f"unknown selection {settings.selection!r}: 'huber', 'robust' or 'gaussian'")
     if q:
         s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), sigma**2)
         # [measured] the delta-method term for the common error is kept even when the fit

@@ -30,10 +30,11 @@ def add_arguments(p) -> None:
                         "table for the measured groups and a calibration, else influence; the output says "
                         "which and why); influence = the paper's ρ̂ = 1 + ψ·exp(−d/λ_b); physics = the "
                         "calibrated FEM surrogate (README: physics-based estimation)")
-    g.add_argument("--calibration", help="calibration file from `calibrate model` (--model physics default: the "
-                                         "built-in G20 calibration, fitted on M_full and M_sphere of the example; "
-                                         "--model auto uses that one for the built-in example only, and a DATA "
-                                         "table needs this option to get the physics model)")
+    g.add_argument("--calibration", help="calibration file from `calibrate model`. Default: for the built-in "
+                                         "example the shipped G20 calibration (fitted on its M_full and M_sphere); "
+                                         "for a DATA table its own bench, calibrated on its M_full and M_sphere when "
+                                         "it measured them (FEM curves, cached), else influence under --model auto "
+                                         "and the shipped calibration under --model physics")
     g.add_argument("--surrogate", help="physics: surrogate table file (default: the built-in table of the gripper)")
     g.add_argument("--uncalibrated", action="store_true",
                    help="physics: the nominal model (E = 0.25 MPa, no offset)")
