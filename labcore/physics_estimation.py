@@ -317,6 +317,7 @@ class _Forward:
         self.column = np.array([self.unique.index(k) for k in keys])  # observation -> evaluator column
         self.evals = table.multi_evaluator(spec.table_family, self.unique, model.e_mpa)
         self.ndim = self.evals.ndim
+        self.zero_reading = model.measured_depth(0.0, self.forces[None, :])  # what an FEM depth of 0 reads
 
     def readings(self, theta: np.ndarray, shared: dict | None = None, key=None):
         """θ (B, q) -> readings (B, n) in mm and extrapolation flags (B, n). With ``shared``
@@ -354,7 +355,7 @@ class _Forward:
         times s, u minimising Σ(rᵢ + u·aᵢ)² + (κu)² (aᵢ = FEM depthᵢ / measuredᵢ; closed form,
         the least-squares profile of one linear parameter), and κu appended as the prior's
         residual, so a family that needs a large scale pays for it."""
-        a = (reading - self.model.measured_depth(0.0, self.forces[None, :])) / self.meas
+        a = (reading - self.zero_reading) / self.meas
         k2 = self.scale_prior**2
         u = -np.sum(a * r, axis=1, keepdims=True) / (np.sum(a * a, axis=1, keepdims=True) + k2)
         return np.concatenate([r + u * a, self.scale_prior * u], axis=1)

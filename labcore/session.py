@@ -171,7 +171,9 @@ def estimate_samples(measurements: pd.DataFrame, samples: dict | None = None,
         if baseline_sample is not None:
             raise InputError("--baseline-sample is not used by the physics model (its measurement model replaces "
                              "the baseline ratio): drop it or use --model influence")
-        if isinstance(calibration, (str, Path)):
+        if choice.calibration is not None:  # auto read it already
+            calibration = choice.calibration
+        elif isinstance(calibration, (str, Path)):
             calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
         if physics_settings is None and settings is not None:
             physics_settings = PhysicsSettings(families=settings.families)
