@@ -157,32 +157,41 @@ def choose_model(requested: str, measurements, calibration: Calibration | None, 
     if not AUTO_PICKS_PHYSICS:
         return ModelChoice("influence", "auto: the influence model (the paper's) is the default "
                                         "(physics_session.AUTO_PICKS_PHYSICS is off)")
+    sources, problem = surrogate_coverage(measurements, table_path)
+    if problem:
+        return ModelChoice("influence", f"auto: {problem}")
     if calibration is None:
         return ModelChoice("influence", "auto: no calibration of this bench's measurement model (the shipped one "
                                         "is the built-in example's bench; give --calibration FILE from "
                                         "`calibrate model`)")
-    groups_by_gripper: dict[str, set[str]] = {}
-    for gname, loc in zip(measurements["gripper"], measurements["location"]):
-        groups_by_gripper.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)
-    sources = []
-    for gname, groups in groups_by_gripper.items():
+    for gname in sources:
         if gname not in calibration.models:
             return ModelChoice("influence", f"auto: the calibration has no {gname} model (only {', '.join(calibration.models)}; "
                                             f"`python -m labcore calibrate model DATA` on {gname} readings)")
+    fitted_on = f" fitted on {', '.join(calibration.samples)}" if calibration.samples else ""
+    return ModelChoice("physics", f"auto: a surrogate table ({'; '.join(sources.values())}) and a calibration"
+                                  f"{fitted_on} cover the data", calibration)
+
+
+def surrogate_coverage(measurements, table_path: str | None = None) -> tuple[dict[str, str], str | None]:
+    """Per gripper of the data, the surrogate table that covers its observed location groups
+    (gripper -> 'G20: <table> for <groups>'), and what is missing when one does not (else None)."""
+    groups_by_gripper: dict[str, set[str]] = {}
+    for gname, loc in zip(measurements["gripper"], measurements["location"]):
+        groups_by_gripper.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)
+    sources = {}
+    for gname, groups in groups_by_gripper.items():
         try:
             table = SurrogateTable.load(table_path) if table_path else builtin_table(gname)
         except FileNotFoundError:
-            return ModelChoice("influence", f"auto: no surrogate table for {gname} (`python -m labcore surrogate build "
-                                            f"--gripper {gname}`)")
+            return sources, f"no surrogate table for {gname} (`python -m labcore surrogate build --gripper {gname}`)"
         missing = sorted(groups - set(table.groups))
         if table.gripper != gname or missing:
             what = f"is for {table.gripper}" if table.gripper != gname else f"lacks {', '.join(missing)}"
-            return ModelChoice("influence", f"auto: the surrogate table {table.source} {what} (`python -m labcore "
-                                            f"surrogate build --gripper {gname} --groups …`)")
-        sources.append(f"{gname}: {table.source} for {', '.join(sorted(groups))}")
-    fitted_on = f" fitted on {', '.join(calibration.samples)}" if calibration.samples else ""
-    return ModelChoice("physics", f"auto: a surrogate table ({'; '.join(sources)}) and a calibration"
-                                  f"{fitted_on} cover the data", calibration)
+            return sources, (f"the surrogate table {table.source} {what} (`python -m labcore surrogate build "
+                             f"--gripper {gname} --groups …`)")
+        sources[gname] = f"{gname}: {table.source} for {', '.join(sorted(groups))}"
+    return sources, None
 
 
 def estimate_physics_samples(df, samples, calibration: Calibration | None, table_path: str | None = None,

@@ -169,6 +169,15 @@ def test_auto_calibrates_a_data_table_on_its_own_reference_samples(tmp_path, cap
     assert json.loads(out.read_text())["model_used"] == "physics"
     assert len(calls) == 1  # a calibration file given: nothing calibrated
 
+    # grasps no surrogate table covers: the physics model cannot run, so nothing is calibrated
+    edges = tmp_path / "edges.csv"
+    df.assign(location=df["location"].str.replace(":center", ":edge:+Y")
+              .where(df["location"].str[1] == "X", df["location"])).to_csv(edges, index=False)
+    capsys.readouterr()
+    main(["estimate", str(edges), "--out", str(out)])  # the influence model then asks for a baseline there
+    assert "model: influence (auto: the surrogate table" in capsys.readouterr().err.replace("\n", " ")
+    assert len(calls) == 1
+
 
 class _FakeResponse(_TableSimulator):
     """``FemResponseSimulator``'s place in ``correct --model physics``: the fake table, 10 % deeper."""

@@ -90,7 +90,10 @@ def choose_model_from_args(args, df, samples=None, influence_only: tuple[str, ..
 
 
 def own_calibration_from_args(args, df, samples):
-    """The DATA table's own bench calibrated on its reference samples, or None (said why)."""
+    """The DATA table's own bench calibrated on its reference samples, or None (said why).
+    Nothing is solved when no surrogate table covers the data: the physics model could not run."""
+    if physics_session.surrogate_coverage(df, args.surrogate)[1] is not None:
+        return None
     cavities = physics_session.own_calibration_cavities(df, samples or {})
     if cavities is None:
         say(f"note: no calibration for this table: it lacks the samples {', '.join(physics_session.OWN_CALIBRATION_SAMPLES)} "
