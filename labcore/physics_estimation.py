@@ -47,12 +47,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.special import logsumexp
 
 from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, SIDE, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
                        Pyramid, Sphere)
-from .locations import F_MAX, Gripper
+from .locations import DENSITY_G_PER_MM3, F_MAX, Gripper
 from .measurement_model import MeasurementModel
 from .surrogate import SurrogateTable
+from .weighing import cavity_volume_mm3
 
 Z95 = 1.959964
 UPPER = HALF_SIDE - W_MIN
@@ -96,7 +98,7 @@ class PhysicsSettings:
     # it counts as one more measurement of that weight.
     use_mass: bool = False
     volume_noise: float = 0.02
-    density_g_mm3: float = 1.05e-3
+    density_g_mm3: float = DENSITY_G_PER_MM3
     #: relative interpolation error of the table per reading (None: the table's record)
     surrogate_error: float | None = None
     #: [ours] the sample's own stiffness scale s (reading = δ₀ + s·depth_FEM): a nuisance
@@ -574,7 +576,7 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     if not model.calibrated:
         warnings.append("the measurement model is not calibrated (E = 0.25 MPa, no offset): run "
                         "`python -m labcore calibrate model DATA` on reference samples")
-    target = (SIDE**3 - mass_g / settings.density_g_mm3) if (settings.use_mass and mass_g is not None) else None
+    target = cavity_volume_mm3(mass_g, settings.density_g_mm3) if (settings.use_mass and mass_g is not None) else None
     specs = family_specs(settings.families, table)
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):
@@ -610,8 +612,7 @@ def _marginal_over_orientations(best: PhysicsFit, orientations: dict[str, Physic
     bics = np.array([f.bic for f in orientations.values() if not f.degenerate])
     if best.degenerate or not len(bics):
         return best
-    b0 = float(bics.min())
-    marginal = b0 - 2.0 * math.log(float(np.mean(np.exp(-0.5 * (bics - b0)))))
+    marginal = -2.0 * (float(logsumexp(-0.5 * bics)) - math.log(len(bics)))
     return replace(best, bic=marginal)
 
 
