@@ -36,6 +36,8 @@ from sim.mesh import MeshSettings
 from sim.response import response_curves
 from sim.surrogate_build import SURROGATE_LADDER_N
 
+from physics_estimate import mean_dimension_error  # the sibling bench script's metric (one definition)
+
 FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
 GROUPS = ("X:center", "Y:center", "Z:center")
 UPPER = HALF_SIDE - W_MIN
@@ -91,18 +93,6 @@ def readings(sim: dict, e_mpa: float, offset: float, sigma: float, rng) -> list[
     return obs
 
 
-def rel_errors(est, truth) -> list[float] | None:
-    if est.family != truth.family or truth.family == "none":
-        return None
-    if truth.family == "pyramid":
-        if (est.axis, est.sign) != (truth.axis, truth.sign):
-            return None
-        return [abs(2 * est.b1 - 2 * truth.b1) / (2 * truth.b1), abs(est.h - truth.h) / truth.h,
-                abs(est.c - truth.c) / max(abs(truth.c), 1.0)]
-    e, t = est.dimensions_mm(), truth.dimensions_mm()
-    return [abs(e[k] - t[k]) / t[k] for k in t]
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=50)
@@ -131,9 +121,9 @@ def main(argv=None) -> int:
         infl = estimate(obs, GRIPPERS["G20"], EstimationSettings(use_mass=False)).best
         for name, est in (("physics", phys.cavity), ("influence", infl.cavity)):
             conf[name][(truth.family, est.family)] += 1
-            r = rel_errors(est, truth)
-            if r is not None:
-                errs[name][truth.family].append(100 * float(np.mean(r)))
+            err = mean_dimension_error(est, truth) if truth.family != "none" else None
+            if err is not None:
+                errs[name][truth.family].append(err)
         if phys.family == truth.family and truth.family not in ("none", "pyramid"):
             names, vals = fit_report(phys)
             true_vals = dict(zip(truth.PARAMS, truth.params()))

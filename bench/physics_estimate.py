@@ -42,7 +42,8 @@ G20 = GRIPPERS["G20"]
 
 def mean_dimension_error(est, truth) -> float | None:
     """Mean |est − truth|/truth over the cube's dimensions (%); None when the family (or the
-    pyramid's orientation) is wrong."""
+    pyramid's orientation) is wrong. A true value under 1 mm (a pyramid's offset near the
+    centre) is divided by 1 mm instead, so a near-zero offset does not blow the mean up."""
     if est.family != truth.family:
         return None
     if truth.family == "none":
@@ -54,7 +55,7 @@ def mean_dimension_error(est, truth) -> float | None:
     else:
         e, t = est.dimensions_mm(), truth.dimensions_mm()
         pairs = [(e[k], t[k]) for k in t]
-    return float(100 * np.mean([abs(a - b) / abs(b) for a, b in pairs]))
+    return float(100 * np.mean([abs(a - b) / max(abs(b), 1.0) for a, b in pairs]))
 
 
 def observations(med, name):
