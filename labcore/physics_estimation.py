@@ -630,7 +630,7 @@ def _without_worst_jaw(result: PhysicsResult, specs, table, model, forces, setti
     same = alt.family == best.family and (best.family != "pyramid" or alt.cavity.orientation == best.cavity.orientation)
     if same:
         return []
-    return [f"without {worst} the data name {alt.family} {alt.cavity} (p {alt.probability:.2f}) instead of "
+    return [f"without {worst} the data name {alt.cavity} (p {alt.probability:.2f}) instead of "
             f"{best.family}: the choice rests on a jaw that no model explains"]
 
 
