@@ -381,10 +381,12 @@ def _(override, pause, probe_run, refresh, repetitions, session):
 @app.cell
 def _():
     run_estimation = mo.ui.run_button(label="run estimation")
-    use_mass = mo.ui.checkbox(value=True, label="use the weighed mass")
-    estimation_model = mo.ui.dropdown({"influence (the paper's method, default)": "influence",
-                                       "physics (FEM surrogate, opt-in)": "physics"},
-                                      value="influence (the paper's method, default)", label="model")
+    _mass = {"as the CLI (influence: with it; physics: depths alone)": "default",
+             "use the weighed mass": "with", "depths only": "without"}
+    use_mass = mo.ui.dropdown(_mass, value=next(iter(_mass)), label="weighed mass")
+    _models = {"auto (as the CLI: physics where it can run, else influence)": "auto",
+               "physics (calibrated FEM surrogate)": "physics", "influence (the paper's method)": "influence"}
+    estimation_model = mo.ui.dropdown(_models, value=next(iter(_models)), label="model")
     return estimation_model, run_estimation, use_mass
 
 
@@ -397,18 +399,18 @@ def _(calibration, estimation_model, live, override, probe_run, repetitions, run
                                                              "produces: `estimate.json`*")]))
     mo.stop(probe_run.alive or not wf.probing_complete(session, override.value, repetitions.value),
             mo.vstack([_head, mo.callout("probing is not complete: finish (or resume) step 3 first", kind="warn")]))
-    mass_g = wf.hidden_mass_g(session) if use_mass.value else None
     try:
-        if estimation_model.value == "physics":
-            estimation = wf.run_estimate_physics(session, mass_g, live, groups=override.value,
-                                                 sealed_air=sealed_air.value,
-                                                 twin_truth=hb.twin_measurement_model() if session.hidden else None)
-        else:
-            estimation = wf.run_estimate(session, mass_g, live, groups=override.value)
+        estimation, estimation_choice, mass_g = wf.estimate_step(
+            session, estimation_model.value, use_mass.value, live, groups=override.value, sealed_air=sealed_air.value,
+            twin_truth=hb.twin_measurement_model() if session.hidden else None)
     except wf.WorkflowError as _exc:
         mo.stop(True, mo.vstack([_head, mo.callout(str(_exc), kind="danger")]))
-    _head
-    return (estimation,)
+    _m = estimation_choice.measurement
+    mo.vstack([_head, mo.callout(mo.md(f"**Model: {estimation_choice.model}** — {estimation_choice.reason}."
+                                       + (f"\n\n**Measurement model:** {_m.source}: {_m.why}." if _m else "")
+                                       + ("" if mass_g is None else f"\n\nWith the weighed mass ({mass_g} g).")),
+                                 kind="info")])
+    return estimation, estimation_choice, mass_g
 
 
 @app.cell
@@ -421,10 +423,11 @@ def _(estimation):
         x=alt.X("family:N", sort=None), y=alt.Y("probability:Q", scale=alt.Scale(domain=[0, 1])),
         color=alt.condition("datum.chosen == '✓'", alt.value("#d95f3b"), alt.value("#8a9bb5"))).properties(
         height=200, width=300, title="family probability (BIC weights)")
-    mo.vstack([mo.md(f"**Measurement model:** {estimation.choice.source}: {estimation.choice.why}."),
-               mo.hstack([_p, mo.ui.table(_iv.round(2), selection=None, label="95 % intervals (chosen fit)")],
+    mo.vstack([mo.md("### Physics model: family probabilities and 95 % intervals"),
+               mo.hstack([_p, mo.ui.table(_fam.round(4), selection=None, label="families (probability, BIC)"),
+                          mo.ui.table(_iv.round(2), selection=None, label="95 % intervals (chosen fit)")],
                          justify="start"),
-               *[mo.callout(_n, kind="warn") for _n in estimation.notes]])
+               *[mo.callout(f"note: {_n}", kind="warn") for _n in estimation.notes]])
     return
 
 
@@ -438,33 +441,42 @@ def _(estimation, mass_g):
         height=200, width=300, title="BIC per family (lower is better)")
     _wbars = alt.Chart(_w).mark_bar().encode(x="location:N", y=alt.Y("Huber weight:Q", scale=alt.Scale(domain=[0, 1]))
                                              ).properties(height=200, width=300, title="Huber weight per location")
+    _notes = [] if isinstance(estimation, wf.PhysicsSessionEstimate) else wf.influence_notes(estimation)
     mo.vstack([mo.md(f"Estimated: **{estimation.best.family}** `{estimation.best.cavity}`"
                      + (f" (weighed mass {mass_g} g)" if mass_g is not None else "")),
                mo.hstack([_bars, _wbars], justify="start"),
-               mo.ui.table(_bic.round(3), selection=None, label="families")])
+               mo.ui.table(_bic.round(3), selection=None, label="families"),
+               *[mo.callout(f"note: {_n}", kind="warn") for _n in _notes]])
     return
 
 
 @app.cell
 def _():
     run_correction = mo.ui.run_button(label="run correction")
-    iterations = mo.ui.slider(1, 3, value=1, label="FEM-in-the-loop iterations", show_value=True)
+    iterations = mo.ui.slider(1, 4, value=1, show_value=True,
+                              label="correction steps (influence: FEM-in-the-loop passes; physics: Gauss–Newton "
+                                    "steps, up to 4 when 1)")
     return iterations, run_correction
 
 
 @app.cell
-def _(estimation, iterations, live, run_correction, session, simulator):
-    _head = mo.vstack([mo.md("## 5 · Correction (stage 3)\nEvery grasp replayed with FEM on the estimate; "
-                             "the cavity is scaled per axis by the robust mean of the force ratios."),
+def _(estimation, iterations, live, mass_g, run_correction, session, simulator):
+    _head = mo.vstack([mo.md("## 5 · Correction (stage 3)\nBy the model of the estimate, as `python -m labcore "
+                             "correct`: a **physics** estimate takes Gauss–Newton steps on θ with the FEM read "
+                             "through the measurement model; an **influence** estimate gets the paper's stage 3 "
+                             "(every grasp replayed with FEM, the cavity scaled per axis by the robust mean of the "
+                             "force ratios). Either way the fit of the data before and after is shown and the "
+                             "better one is kept."),
                        mo.hstack([iterations, run_correction], justify="start")])
     mo.stop(not run_correction.value, mo.vstack([_head, mo.md("*needs: the estimate · produces: `correction.json`, "
                                                              "`results.json`*")]))
-    with mo.status.progress_bar(total=iterations.value, title="FEM replay", subtitle="step 1") as _bar:
-        correction = wf.run_correct(session, estimation, simulator, iterations.value, live,
-                                    on_step=lambda i, n, s: _bar.update(subtitle=f"step {i}: {s.cavity_after}"))
+    with mo.status.progress_bar(total=1, title="stage 3 (FEM)", subtitle="starting") as _bar:
+        correction = wf.run_correct(session, estimation, simulator, iterations.value, live, mass_g=mass_g,
+                                    progress=lambda text: _bar.update(increment=0, subtitle=text))
         if correction.cavity.family != "none":
             _bar.update(increment=0, subtitle="the deformed cube (von Mises)")
-            wf.deformed_grasp(session, correction.cavity, correction.steps[-1].replays[0].group, simulator, live)
+            wf.deformed_grasp(session, correction.cavity, estimation.observations[0].location.group.name, simulator,
+                              live)
     results = wf.finish(session, live)
     live.close()
     _head
@@ -473,14 +485,18 @@ def _(estimation, iterations, live, run_correction, session, simulator):
 
 @app.cell
 def _(correction, estimation, results):
-    _steps = [{"step": i + 1, **{f"scale {k}": round(v, 3) for k, v in s.scales.items()},
-               "after": str(s.cavity_after)} for i, s in enumerate(correction.steps)]
     _final = results["final"]
     _rows = [{"": "stage 2 estimate", "family": estimation.best.family, "cavity": str(estimation.best.cavity)},
-             {"": "stage 3 corrected", "family": correction.cavity.family, "cavity": str(correction.cavity)}]
+             {"": f"stage 3 corrected (kept: the {correction.kept})", "family": correction.cavity.family,
+              "cavity": str(correction.cavity)}]
     if _final["truth"]:
         _rows.append({"": "hidden (revealed)", "family": _final["truth"].split(":")[0], "cavity": _final["truth"]})
-    mo.vstack([mo.ui.table(_steps, selection=None, label="scales per axis") if _steps else mo.md("*no scaling*"),
+    _label = "Gauss–Newton steps (FEM misfit)" if correction.model == "physics" else "scales per axis"
+    mo.vstack([mo.callout(mo.md(f"**Stage 3 ({correction.model}):** {correction.verdict()}"),
+                          kind="success" if correction.kept == "corrected" else "neutral"),
+               *[mo.callout(f"warning: {_w}", kind="warn") for _w in correction.warnings],
+               mo.ui.table(correction.steps.round(4), selection=None, label=_label) if len(correction.steps)
+               else mo.md("*no correction step*"),
                mo.md("### Final"), mo.ui.table(_rows, selection=None, label="final")])
     return
 

@@ -190,12 +190,15 @@ def session_blueprint(families) -> rrb.Blueprint:
         _ratio_view("session"),
         rrb.BarChartView(origin="/plots/session/force_ratio_final", contents="$origin",
                          name="correction: FEM / measured force per grasp (last step)"),
+        _series("/plots/session/fem_misfit", "correction (physics): FEM misfit per Gauss–Newton step"),
         name="steps")
     main = cube_view(["+ /world/**", "- /world/cube", "- /world/session/corrected", "- /world/session/deformed/**"],
                      name="session")
     return rrb.Blueprint(
-        rrb.Horizontal(main, rrb.Vertical(plots, rrb.TextDocumentView(origin="/plots/session/summary", name="estimate"),
-                                          row_shares=[3, 1]), column_shares=[3, 2]),
+        rrb.Horizontal(main, rrb.Vertical(plots, rrb.Tabs(
+            rrb.TextDocumentView(origin="/plots/session/summary", name="estimate"),
+            rrb.TextDocumentView(origin="/plots/session/correction", name="correction: before/after, kept")),
+            row_shares=[3, 1]), column_shares=[3, 2]),
         _time_panel("repetition"), collapse_panels=True)
 
 

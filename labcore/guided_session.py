@@ -12,10 +12,17 @@ The session layer: it never imports a driver (``hardware``); the bench side of t
   package (``labcore/data/stage1_G20.csv``, built by ``python -m labcore select --table``) or
   rebuilt with ``sim.baseline.build_baseline_table``;
 - probing: whether the log holds every reading of the chosen grasps;
-- estimation: ``labcore.estimation.estimate`` on the medians of the log (the influence model,
-  the default) or, opt-in, the physics model (``labcore.physics_session``: the FEM surrogate
-  read through a measurement model that matches the bench, ``measurement_model_for``);
-- correction: ``labcore.correction.correct`` with ``sim.simulator.FemSimulator``.
+- estimation: the model the CLI's ``estimate`` would use (``--model auto``, decided by
+  ``physics_session.choose_model`` with the calibration the session has: ``estimate_step``),
+  or the one asked for: the physics model (``labcore.physics_session``: the FEM surrogate read
+  through a measurement model that matches the bench, ``measurement_model_for``) or the
+  influence model (``labcore.estimation.estimate``, the paper's) on the medians of the log;
+- correction: ``labcore.session.correct_samples``, as the CLI's ``correct``: Gauss–Newton on
+  the calibrated FEM for a physics estimate (``sim.response.FemResponseSimulator``), the
+  paper's stage 3 (``sim.simulator.FemSimulator``) for an influence one; both report the fit
+  of the data before and after, keep the better and say so (``SessionCorrection``).
+
+Every file of the session is written atomically and fsynced (``labcore.session.write_json``).
 """
 
 from __future__ import annotations
@@ -33,7 +40,6 @@ import pandas as pd
 import rerun as rr
 
 from . import blueprints, recording
-from .correction import CorrectionResult, correct
 from .data import MeasurementLog, SampleInfo, depths_by_location, median_depths
 from .estimation import DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, estimate, \
     make_observations
@@ -42,12 +48,16 @@ from .locations import GROUPS, GRIPPERS, Gripper, parse_group
 from .measurement_model import Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .physics_estimation import PhysicsFit, PhysicsResult, PhysicsSettings
-from .physics_session import BUILTIN_CALIBRATION, MODELS, builtin_calibration, estimate_physics_samples, \
-    fit_report, record
+from .physics_session import BUILTIN_CALIBRATION, DEFAULT_MODEL, MODELS, PhysicsEstimate, \
+    builtin_calibration, choose_model, dims_with_intervals, estimate_physics_samples, fit_report, record
+from .physics_session import correction_record as physics_correction_record
 from .selection import SelectionResult, select_minimal_set
+from .session import SampleEstimate, correct_samples, orientation_tie_note, uncalibrated_influence_warning, write_json
+from .session import correction_record as influence_correction_record
 from sim.baseline import build_baseline_table
 from sim.fem import Material
 from sim.mesh import MeshSettings
+from sim.response import FemResponseSimulator
 from sim.simulator import FemSimulator
 
 SAMPLE = "hidden"  # the sample name of the cube under test in the measurement log
@@ -83,12 +93,11 @@ class Session:
         return self.folder / name
 
     def save_json(self, name: str, payload: dict) -> Path:
-        """Write ``name`` atomically (a crash never leaves half a file)."""
+        """Write ``name`` durably and atomically (fsynced, renamed over the old one: a crash
+        leaves the old file or the new one, never half of one); non-finite numbers as null,
+        anything else not JSON as its text."""
         p = self.path(name)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_suffix(p.suffix + ".tmp")
-        tmp.write_text(json.dumps(payload, indent=2, allow_nan=True, default=str))
-        tmp.replace(p)
+        write_json(p, json.loads(json.dumps(payload, allow_nan=True, default=str)))
         return p
 
     def load_json(self, name: str) -> dict | None:
@@ -271,15 +280,17 @@ def observations(session: Session, groups=None):
 
 
 def run_estimate(session: Session, mass_g: float | None, rec=None, settings: EstimationSettings | None = None,
-                 groups=None) -> EstimationResult:
-    """Stage 2 on the log's medians; ``estimate.json`` and, when the truth is known, the metrics."""
+                 groups=None, model_reason: str = "--model influence was asked for") -> EstimationResult:
+    """Stage 2 by the influence model on the log's medians; ``estimate.json`` (with the model
+    and why it was used) and, when the truth is known, the metrics."""
     obs = observations(session, groups)
     res = estimate(obs, session.gripper, settings or EstimationSettings(), mass_g)
     best = res.best
-    payload = {"family": best.family, "cavity": str(best.cavity), "dimensions_mm": best.cavity.dimensions_mm(),
+    payload = {"model": "influence", "model_reason": model_reason,
+               "family": best.family, "cavity": str(best.cavity), "dimensions_mm": best.cavity.dimensions_mm(),
                "bic_by_family": res.bic_by_family(), "fits": {f: fit.summary() for f, fit in res.fits.items()},
                "huber_weights": best.huber_weights, "ratios": {o.location.name: o.ratio for o in obs},
-               "mass_g": mass_g, "orientation_tie": res.orientation_tie}
+               "mass_g": mass_g, "orientation_tie": res.orientation_tie, "notes": influence_notes(res)}
     if session.hidden is not None:
         payload["truth"] = str(session.hidden)
         payload["metrics"] = compare(best.cavity, session.hidden)
@@ -290,8 +301,19 @@ def run_estimate(session: Session, mass_g: float | None, rec=None, settings: Est
     return res
 
 
-# the physics model (opt-in, as in the CLI) ------------------------------------------------------
-ESTIMATION_MODELS = MODELS  # ('influence', 'physics'): the influence model is the default
+def influence_notes(res: EstimationResult) -> list[str]:
+    """What the influence model's estimate cannot vouch for: a pyramid orientation the depths
+    do not decide (the CLI's warning)."""
+    note = orientation_tie_note(res)
+    return [note] if note else []
+
+
+# which model (as the CLI's --model auto) -----------------------------------------------------------
+ESTIMATION_MODELS = MODELS  # ('auto', 'influence', 'physics')
+DEFAULT_ESTIMATION_MODEL = DEFAULT_MODEL  # 'auto', as the CLI
+#: the weighed mass, by default as the CLI uses it: the influence model takes it (``--no-mass``
+#: to drop it), the physics model names families from depths alone (``--with-mass`` to add it)
+MASS_USES = ("default", "with", "without")
 #: a measurement-model calibration (``python -m labcore calibrate model``) put in the session's
 #: calibration folder; on the real bench it takes precedence over the shipped one
 MODEL_CALIBRATION = "calibration/measurement_model.json"
@@ -308,12 +330,26 @@ class ModelChoice:
 
 def measurement_model_for(session: Session, sealed_air: bool = False,
                           twin_truth: MeasurementModel | None = None) -> ModelChoice:
+    """The measurement model of the session (``session_calibration``), else the calibration
+    shipped with the package (what ``--model physics`` falls back to)."""
+    own = session_calibration(session, sealed_air, twin_truth)
+    if own is not None:
+        return own
+    return ModelChoice(builtin_calibration(), f"labcore/data/{BUILTIN_CALIBRATION} (shipped)",
+                       f"no {MODEL_CALIBRATION} in the session: the calibration shipped with cavitylab (the paper's "
+                       "bench, fitted on M_full and M_sphere); calibrate this bench with `python -m labcore "
+                       "calibrate model` for better numbers")
+
+
+def session_calibration(session: Session, sealed_air: bool = False,
+                        twin_truth: MeasurementModel | None = None) -> ModelChoice | None:
     """The measurement model that matches the session's bench. On the simulated twin it is the
     twin's hidden truth ``twin_truth`` (its cube's E, its fingers' δ₀; the front end that built
     the twin gives it), labelled as such: the session's calibration step squeezes M_full alone,
     one depth, which cannot separate E from δ₀, so nothing on the twin calibrates it. The real
-    bench gets the session's ``calibration/measurement_model.json`` when there is one,
-    otherwise the calibration shipped with the package."""
+    bench gets the session's ``calibration/measurement_model.json`` when there is one, and
+    None otherwise (the calibration shipped with the package is another bench's: ``--model
+    auto`` then keeps the influence model, as the CLI on a table without a calibration)."""
     g = session.gripper.name
     if session.hidden is not None:
         if twin_truth is None:
@@ -334,10 +370,7 @@ def measurement_model_for(session: Session, sealed_air: bool = False,
         except ValueError as exc:
             raise WorkflowError(f"{MODEL_CALIBRATION}: {exc}") from None
         return ModelChoice(cal, MODEL_CALIBRATION, "the session's own calibration of this bench")
-    return ModelChoice(builtin_calibration(), f"labcore/data/{BUILTIN_CALIBRATION} (shipped)",
-                       f"no {MODEL_CALIBRATION} in the session: the calibration shipped with cavitylab (the paper's "
-                       "bench, fitted on M_full and M_sphere); calibrate this bench with `python -m labcore "
-                       "calibrate model` for better numbers")
+    return None
 
 
 @dataclass
@@ -349,6 +382,7 @@ class PhysicsSessionEstimate:
     observations: list
     choice: ModelChoice
     notes: list[str]
+    estimate: PhysicsEstimate | None = None  # the workflow's record of it (stage 3 takes it)
 
     @property
     def best(self) -> PhysicsFit:
@@ -371,11 +405,14 @@ def _hidden_readings(session: Session, groups=None) -> pd.DataFrame:
 
 
 def run_estimate_physics(session: Session, mass_g: float | None, rec=None, groups=None,
-                         sealed_air: bool = False, twin_truth: MeasurementModel | None = None) -> PhysicsSessionEstimate:
+                         sealed_air: bool = False, twin_truth: MeasurementModel | None = None,
+                         model_reason: str = "--model physics was asked for",
+                         choice: ModelChoice | None = None) -> PhysicsSessionEstimate:
     """Stage 2 by the physics model on the log's medians (the weighed mass, when given, is one
-    more residual, as ``--with-mass``); ``estimate.json`` holds its record (family probabilities,
-    95 % intervals, the measurement model and where it came from)."""
-    choice = measurement_model_for(session, sealed_air, twin_truth)
+    more residual, as ``--with-mass``), through the measurement model ``choice`` (default:
+    ``measurement_model_for``); ``estimate.json`` holds its record (family probabilities,
+    95 % intervals, the measurement model and where it came from, why this model was used)."""
+    choice = choice or measurement_model_for(session, sealed_air, twin_truth)
     obs = observations(session, groups)
     info = {SAMPLE: SampleInfo(SAMPLE, mass_g, session.hidden)}
     try:
@@ -383,16 +420,97 @@ def run_estimate_physics(session: Session, mass_g: float | None, rec=None, group
                                         settings=PhysicsSettings(use_mass=mass_g is not None))
     except ValueError as exc:  # e.g. a grasp the surrogate table has no group for
         raise WorkflowError(f"the physics model cannot estimate these grasps: {exc}") from None
+    e.model_reason = model_reason
     # on the twin the model is deliberately not fitted: the 'not calibrated' warning is replaced by the reason
     notes = [n for n in e.notes if not (session.hidden is not None and "not calibrated" in n)]
     payload = {**record(e), "notes": notes, "measurement_model_source": choice.source,
                "measurement_model_why": choice.why, "ratios": {o.location.name: o.ratio for o in obs}, "mass_g": mass_g}
     session.save_json("estimate.json", payload)
-    out = PhysicsSessionEstimate(e.result, obs, choice, notes)
+    out = PhysicsSessionEstimate(e.result, obs, choice, notes, e)
     if rec is not None:
         recording.log_measurements(rec, "session", obs, session.gripper)
         _log_physics(rec, out)
     return out
+
+
+@dataclass(frozen=True)
+class EstimationChoice:
+    """The stage-2 model of the session's estimation ('influence' or 'physics') and why: the
+    CLI's decision and reason (``physics_session.choose_model``), with the measurement model
+    the physics model reads the FEM through (None for the influence model)."""
+
+    model: str
+    reason: str
+    measurement: ModelChoice | None = None
+
+    def statement(self) -> str:
+        """One line for the operator: which model, why, and through which measurement model."""
+        text = f"Model: {self.model} ({self.reason})."
+        if self.measurement is not None:
+            text += f" Measurement model: {self.measurement.source}: {self.measurement.why}."
+        return text
+
+
+#: what only the influence model's FEM honours: ``--model auto`` then keeps it (the CLI's
+#: ``correct --sealed-air`` does the same)
+SEALED_AIR_OPTION = "--sealed-air (air sealed in the cavity, which the surrogate does not model)"
+
+
+def choose_estimation_model(session: Session, requested: str = DEFAULT_ESTIMATION_MODEL, groups=None,
+                            sealed_air: bool = False, twin_truth: MeasurementModel | None = None) -> EstimationChoice:
+    """``--model`` resolved for the session's readings as the CLI resolves it: 'auto' is the
+    physics model when a surrogate table covers the probed grasps and the session has a
+    calibration of its bench (``session_calibration``: on the twin its hidden truth, labelled
+    as such; on the real bench ``calibration/measurement_model.json``), the influence model
+    otherwise, and ``reason`` says which and why. 'physics' asked for falls back to the
+    shipped calibration (``measurement_model_for``), as ``--model physics`` does."""
+    if requested not in ESTIMATION_MODELS:
+        raise WorkflowError(f"unknown estimation model {requested!r} (known: {', '.join(ESTIMATION_MODELS)})")
+    readings = _hidden_readings(session, groups)
+    if requested == "influence":
+        return EstimationChoice("influence", choose_model("influence", readings, None).reason)
+    if requested == "physics":
+        return EstimationChoice("physics", choose_model("physics", readings, None).reason,
+                                measurement_model_for(session, sealed_air, twin_truth))
+    own = session_calibration(session, sealed_air, twin_truth)
+    choice = choose_model("auto", readings, own.calibration if own is not None else None,
+                          influence_only=(SEALED_AIR_OPTION,) if sealed_air else ())
+    if choice.model == "influence":
+        if own is None and not sealed_air and "calibration" in choice.reason:
+            return EstimationChoice("influence", f"{choice.reason}; in the app: put it at {MODEL_CALIBRATION} "
+                                                 "of the session, or choose the physics model (the shipped calibration)")
+        return EstimationChoice("influence", choice.reason)
+    return EstimationChoice("physics", f"{choice.reason}; that calibration is {own.source}", own)
+
+
+def mass_for(session: Session, model: str, use: str = "default") -> float | None:
+    """The weighed mass the estimate uses (None: not used, or not known): ``MASS_USES``."""
+    if use not in MASS_USES:
+        raise WorkflowError(f"unknown use of the mass {use!r} (known: {', '.join(MASS_USES)})")
+    wanted = use == "with" or (use == "default" and model == "influence")
+    return hidden_mass_g(session) if wanted else None
+
+
+def estimate_step(session: Session, requested: str = DEFAULT_ESTIMATION_MODEL, mass_use: str = "default", rec=None,
+                  groups=None, sealed_air: bool = False, twin_truth: MeasurementModel | None = None):
+    """Stage 2 as the CLI's ``estimate`` runs it: the model resolved (``choose_estimation_model``),
+    the mass used as that model uses it by default (``mass_for``), the estimate written to
+    ``estimate.json`` with the model and the reason, and the choice said in the recording.
+    Returns (estimate, choice, mass_g): an ``EstimationResult`` (influence) or a
+    ``PhysicsSessionEstimate``."""
+    choice = choose_estimation_model(session, requested, groups, sealed_air, twin_truth)
+    mass_g = mass_for(session, choice.model, mass_use)
+    if rec is not None:
+        recording.log_text(rec, f"stage 2: {choice.statement()}")
+    if choice.model == "physics":
+        est = run_estimate_physics(session, mass_g, rec, groups, sealed_air, twin_truth, choice.reason,
+                                   choice.measurement)
+    else:
+        est = run_estimate(session, mass_g, rec, groups=groups, model_reason=choice.reason)
+        if rec is not None:
+            for note in influence_notes(est):
+                recording.log_text(rec, f"session: {note}", level="WARN")
+    return est, choice, mass_g
 
 
 def _log_physics(rec, est: PhysicsSessionEstimate) -> None:
@@ -402,14 +520,20 @@ def _log_physics(rec, est: PhysicsSessionEstimate) -> None:
     families = [f for f in FAMILY_ORDER if f in fits]
     rec.log("plots/session/bic", rr.BarChart([fits[f].bic for f in families]), static=True)
     rec.log("plots/session/bic/families", rr.TextDocument(", ".join(families)), static=True)
+    probs = est.result.probabilities()
+    rec.log("plots/session/probability", rr.BarChart([probs.get(f, 0.0) for f in families]), static=True)
     recording.log_cavity(rec, "world/session/estimate", est.best.cavity, static=True)
     rows = "\n".join(f"| {r['family']} | {r['probability']:.3f} | {r['BIC']:.2f} | `{r['cavity']}` |"
                      for r in physics_family_table(est).to_dict("records"))
     rec.log("plots/session/summary", rr.TextDocument(
         f"**physics: {est.best.family}** `{est.best.cavity}` ({est.choice.source})\n\n"
-        f"| family | probability | BIC | fit |\n|---|---|---|---|\n{rows}", media_type=rr.MediaType.MARKDOWN),
+        f"why this model: {est.estimate.model_reason if est.estimate else ''}\n\n"
+        f"| family | probability | BIC | fit |\n|---|---|---|---|\n{rows}\n\n"
+        f"95 % intervals: {dims_with_intervals(est.best)}", media_type=rr.MediaType.MARKDOWN),
         static=True)
     recording.log_text(rec, f"session (physics): {est.best.family} {est.best.cavity} (BIC {est.best.bic:.2f})")
+    for note in est.notes:
+        recording.log_text(rec, f"session: {note}", level="WARN")
 
 
 _DIMENSION_NAMES = {"r": "radius r", "s": "half side a/2", "z": "half height z/2", "ax": "half x", "ay": "half y",
@@ -446,34 +570,154 @@ def bic_table(res: EstimationResult) -> pd.DataFrame:
 
 
 # -- step 5: correction ---------------------------------------------------------------------------------
-def run_correct(session: Session, res: EstimationResult, simulator: FemSimulator, iterations: int = 1, rec=None,
-                on_step=None) -> CorrectionResult:
-    """Stage 3 (FEM replay and per-axis scales); ``correction.json`` holds every step."""
-    obs = res.observations
-    steps_done = []
+@dataclass
+class SessionCorrection:
+    """Stage 3 on the session's estimate, by the model it was made with, as the CLI's ``correct``
+    runs it: what the correction arrived at, the fit of the data before and after (``fit_measure``
+    says what the numbers are), the result kept (the better fit) and the warnings (an
+    uncalibrated model, a failed replay)."""
 
-    def progress(step, more):
-        steps_done.append(step)
-        if on_step is not None:
-            on_step(len(steps_done), iterations, step)
+    model: str  # 'influence' | 'physics'
+    estimate: Cavity  # stage 2
+    corrected: Cavity | None  # the correction's own result (None: nothing to correct, or it failed)
+    cavity: Cavity  # the kept result
+    kept: str  # 'corrected' | 'estimate'
+    fit_before: float | None
+    fit_after: float | None
+    fit_measure: str
+    warnings: list[str]
+    steps: pd.DataFrame  # one row per step, for the operator
+    record: dict  # the CLI's results record of it (labcore.session / physics_session)
+    error: str | None = None
+    fit_detail: str = ""  # more on the fit (the physics model: the RMS relative misfit before → after)
 
-    out = correct(res.best.cavity, obs, session.gripper, simulator, iterations=iterations, progress=progress)
-    payload = {"estimate": str(res.best.cavity), "corrected": str(out.cavity), "family": out.cavity.family,
-               "dimensions_mm": out.cavity.dimensions_mm(),
-               "steps": [{"cavity_before": str(s.cavity_before), "cavity_after": str(s.cavity_after), "scales": s.scales,
-                          "force_ratios": {r.group: r.ratio for r in s.replays}} for s in out.steps],
-               "fem": simulator.stats()}
+    def verdict(self) -> str:
+        """One sentence: the fit before and after, and what was kept."""
+        if self.error:
+            return f"the correction failed ({self.error}): kept the estimate {self.estimate}"
+        if self.fit_after is None:
+            return f"nothing to correct ({self.estimate}): kept the estimate"
+        return (f"fit of the data on the FEM ({self.fit_measure}) {self.fit_before:.4g} before, {self.fit_after:.4g} "
+                f"after{self.fit_detail}: kept the {self.kept} ({self.cavity})")
+
+
+def fem_response_simulator(simulator: FemSimulator, progress=None) -> FemResponseSimulator:
+    """The physics correction's FEM (response curves read at the calibrated E) on the mesh of
+    the session's ``simulator``; cached on disk."""
+    return FemResponseSimulator(simulator.settings, cache=True, workers=simulator.workers, progress=progress)
+
+
+def run_correct(session: Session, estimation, simulator: FemSimulator, iterations: int = 1, rec=None,
+                progress=None, mass_g: float | None = None) -> SessionCorrection:
+    """Stage 3 on ``estimation`` (``estimate_step``'s) with ``labcore.session.correct_samples``:
+    Gauss–Newton on the calibrated FEM for a physics estimate (up to 4 steps, or ``iterations``
+    when more than 1), the paper's FEM replay and per-axis scales for an influence one
+    (``iterations`` steps). Either way the better fit of before/after is kept and said, and an
+    uncalibrated model is warned about. ``correction.json`` holds it; ``progress(text)`` follows it."""
+    say = progress or (lambda text: None)
+    if isinstance(estimation, PhysicsSessionEstimate):
+        out = _correct_physics(session, estimation, simulator, iterations, say)
+    else:
+        out = _correct_influence(session, estimation, simulator, iterations, say, mass_g)
+    payload = {"model": out.model, "estimate": str(out.estimate), "corrected": str(out.corrected or out.estimate),
+               "cavity": str(out.cavity), "family": out.cavity.family, "dimensions_mm": out.cavity.dimensions_mm(),
+               "kept": out.kept, "fit_before": out.fit_before, "fit_after": out.fit_after,
+               "fit_measure": out.fit_measure, "fit_detail": out.fit_detail, "verdict": out.verdict(), "warnings": out.warnings, "error": out.error,
+               "steps": out.steps.to_dict("records"), "record": out.record}
     if session.hidden is not None:
         payload["truth"] = str(session.hidden)
         payload["metrics"] = compare(out.cavity, session.hidden)
+        payload["metrics_stage2"] = compare(out.estimate, session.hidden)
     session.save_json("correction.json", payload)
     if rec is not None:
-        recording.log_correction(rec, "session", out)
-        if out.steps:  # the last step, static: seen whichever timeline the viewer shows
-            last = out.steps[-1]
-            rec.log("plots/session/force_ratio_final", rr.BarChart([r.ratio for r in last.replays]), static=True)
-        recording.log_cavity(rec, "world/session/corrected_final", out.cavity, recording.CORRECTED_COLOR, static=True)
+        _log_correction(rec, out)
     return out
+
+
+def _correct_physics(session: Session, est: PhysicsSessionEstimate, simulator: FemSimulator, iterations: int,
+                     say) -> SessionCorrection:
+    sim = fem_response_simulator(simulator, progress=lambda i, n, label: say(f"FEM response curves {i}/{n}: {label}"))
+    say(f"Gauss–Newton on the FEM from {est.best.cavity}")
+    (c,) = correct_samples([est.estimate], sim, iterations=iterations, model="physics")
+    corr = c.result
+    warnings = [w for w in corr.warnings if "not calibrated" not in w]
+    if not est.estimate.result.model.calibrated:  # the library's text assumes the nominal model
+        m = est.estimate.result.model
+        warnings.insert(0, f"the measurement model is not calibrated: this correction reads the FEM through "
+                           f"{est.choice.source} (E = {m.e_mpa:g} MPa, δ₀ = {m.offset_mm:g} mm), not a fit to "
+                           "this bench's readings (`python -m labcore calibrate model DATA` on reference samples)")
+    rows = [{"step": 0, "cavity": str(corr.estimate), "FEM misfit (RMS %)": 100 * corr.rms_before,
+             "robust cost": corr.cost_before, "accepted": "stage 2"}]
+    rows += [{"step": k + 1, "cavity": st.cavity, "FEM misfit (RMS %)": 100 * st.rms_rel, "robust cost": st.cost,
+              "accepted": "yes" if st.accepted else "no"} for k, st in enumerate(corr.steps)]
+    rec = physics_correction_record(c)
+    rec["correction"]["warnings"] = warnings
+    rec["fem"] = {"mesh_settings": simulator.settings.to_dict(), "curves_solved": sim.curves_solved}
+    corrected = fit_cavity = corr.cavity if corr.kept == "corrected" else None
+    if corrected is None and corr.steps:  # the best step tried, for the operator (not kept)
+        fit_cavity = parse_cavity(min(corr.steps, key=lambda st: st.cost).cavity)
+    return SessionCorrection("physics", est.best.cavity, fit_cavity, corr.cavity, corr.kept, corr.cost_before,
+                             corr.cost_after, "robust Huber cost of the relative depth residuals", warnings,
+                             pd.DataFrame(rows), rec,
+                             fit_detail=f" (RMS {100 * corr.rms_before:.1f} % → {100 * corr.rms_after:.1f} %)")
+
+
+def _correct_influence(session: Session, res: EstimationResult, simulator: FemSimulator, iterations: int, say,
+                       mass_g: float | None) -> SessionCorrection:
+    saved = session.load_json("estimate.json") or {}
+    e = SampleEstimate(SAMPLE, session.gripper.name, res, mass_g, session.hidden, saved.get("model_reason", ""))
+
+    def on_step(event) -> None:
+        if event.kind == "step":
+            say("step: scales " + ", ".join(f"{k}={v:.3f}" for k, v in event.step.scales.items())
+                + f" → {event.step.cavity_after}")
+
+    say(f"FEM replay of {res.best.cavity}")
+    (c,) = correct_samples([e], simulator, iterations=iterations, on_step=on_step, keep_better=True)
+    warnings = [uncalibrated_influence_warning(simulator.material)]
+    if c.error:
+        warnings.append(f"the correction failed: {c.error}; the estimate is kept")
+    steps = c.result.steps if c.result is not None else []
+    rows = [{"step": k + 1, **{f"scale {a}": v for a, v in st.scales.items()}, "cavity after": str(st.cavity_after),
+             "force ratios": ", ".join(f"{r.group}: {r.ratio:.3f}" for r in st.replays)} for k, st in enumerate(steps)]
+    rec = influence_correction_record(c)
+    rec["fem"] = {"mesh_settings": simulator.settings.to_dict(), "material": simulator.material.to_dict(),
+                  **simulator.stats()}
+    fit = c.fit
+    return SessionCorrection("influence", res.best.cavity, c.result.cavity if c.result and steps else None, c.cavity,
+                             fit.kept if fit else "estimate", fit.before if fit else None, fit.after if fit else None,
+                             "RMS over the grasps of ln F_FEM/F_ref", warnings, pd.DataFrame(rows), rec, c.error)
+
+
+def _log_correction(rec, out: SessionCorrection) -> None:
+    """The correction's steps (force ratios, or the FEM misfit per Gauss–Newton step), the kept
+    cavity, and the before/after verdict with the warnings as text."""
+    if out.model == "physics":
+        rec.log("plots/session/fem_misfit", rr.SeriesPoints(marker_sizes=6.0), static=True)
+        for _, row in out.steps.iterrows():
+            rec.set_time("correction_step", sequence=int(row["step"]))
+            rec.log("plots/session/fem_misfit", rr.Scalars(row["FEM misfit (RMS %)"] / 100))
+        rec.reset_time()
+    elif out.record["correction"].get("force_ratios"):  # the last step's, static: seen on any timeline
+        rec.log("plots/session/force_ratio_final",
+                rr.BarChart(list(out.record["correction"]["force_ratios"].values())), static=True)
+    if out.corrected is not None:
+        recording.log_cavity(rec, "world/session/corrected", out.corrected, recording.CORRECTED_COLOR, static=True)
+    recording.log_cavity(rec, "world/session/corrected_final", out.cavity, recording.CORRECTED_COLOR, static=True)
+    recording.log_text(rec, f"session: stage 3 ({out.model}): {out.verdict()}")
+    for w in out.warnings:
+        recording.log_text(rec, f"session: {w}", level="WARN")
+    rec.log("plots/session/correction", rr.TextDocument(correction_markdown(out), media_type=rr.MediaType.MARKDOWN),
+            static=True)
+
+
+def correction_markdown(out: SessionCorrection) -> str:
+    """The correction's outcome as the operator reads it (the app and the recording)."""
+    lines = [f"**Stage 3 ({out.model}):** {out.verdict()}."]
+    if out.kept == "estimate" and out.corrected is not None:
+        lines.append(f"The correction's own result `{out.corrected}` fitted the data worse and is not kept.")
+    lines += [f"⚠ {w}" for w in out.warnings]
+    return "\n\n".join(lines)
 
 
 def deformed_grasp(session: Session, cavity: Cavity, group: str, simulator: FemSimulator, rec=None):
@@ -490,7 +734,8 @@ def finish(session: Session, rec=None) -> dict:
     est = session.load_json("estimate.json") or {}
     cor = session.load_json("correction.json") or {}
     out = {"session": session.info, "estimate": est, "correction": cor,
-           "final": {"family": cor.get("family", est.get("family")), "cavity": cor.get("corrected", est.get("cavity")),
+           "final": {"family": cor.get("family", est.get("family")),
+                     "cavity": cor.get("cavity", cor.get("corrected", est.get("cavity"))), "kept": cor.get("kept"),
                      "truth": session.info.get("hidden")}}
     session.save_json("results.json", out)
     if rec is not None and session.hidden is not None:

@@ -389,6 +389,25 @@ def _fit_check(res: CorrectionResult, obs, gripper: Gripper, simulator: Simulato
     return FitCheck(before, after, "estimate" if keep_better and after > before else "corrected")
 
 
+def orientation_tie_note(res: EstimationResult) -> str | None:
+    """The influence model's pyramid whose orientations tie in BIC: each with its BIC, and
+    which one is shown (None when there is no tie)."""
+    if not (res.orientation_tie and res.best.family == "pyramid"):
+        return None
+    bics = ", ".join(f"{o} (BIC {res.pyramid_fits[o].bic:.2f})" for o in res.orientation_tie)
+    return (f"the pyramid's orientation is not determined: {bics} lie within ΔBIC "
+            f"{EstimationSettings.orientation_tie_bic:g} (the centred depths cannot tell them apart); the table "
+            f"shows the lowest BIC, apex {res.best.cavity.orientation} (README: stage 2)")
+
+
+def uncalibrated_influence_warning(material: Material) -> str:
+    """The influence model's stage 3 replays the grasps on the nominal FEM (no measurement
+    model): what its result rests on (issue 11), for every front end to show."""
+    return (f"this correction rests on an uncalibrated model: the FEM at E = {material.E:g} MPa"
+            f"{' with sealed air' if material.sealed_air else ''} and no measurement offset δ₀ (the influence "
+            "model's stage 3); `--model physics` corrects on the calibrated measurement model")
+
+
 # -- result records: the one JSON schema ----------------------------------------------------------
 def result_record(sample: str, gripper: str, cavity: Cavity, fit, extra: dict | None = None) -> dict:
     """One entry of the results JSON (the form shared by ``estimate`` and ``correct``)."""

@@ -37,7 +37,7 @@ def session_defs(root: Path, hidden: str = HIDDEN, bench: str = "simulated") -> 
     # the stage-1 table shipped with the package (the browser test builds one with FEM instead)
     return {**clicked, **settings, "gripper_source": Value("twin"), "gap_file": Value(""), "force_file": Value(""),
             "hand_eye_file": Value(""), "table_source": Value("shipped"), "kinds": Value(["center", "off", "edge"]),
-            "pause": Value(0), "use_mass": Value(True), "estimation_model": Value("influence"), "iterations": Value(1),
+            "pause": Value(0), "use_mass": Value("default"), "estimation_model": Value("auto"), "iterations": Value(1),
             "probe_wait": True}
 
 

@@ -95,9 +95,7 @@ def run(args) -> int:
 def say_uncalibrated_influence(material) -> None:
     """The influence model's stage 3 replays the grasps on the nominal FEM (no measurement
     model): say that its result rests on an uncalibrated model (issue 11)."""
-    say(f"warning: this correction rests on an uncalibrated model: the FEM at E = {material.E:g} MPa"
-        f"{' with sealed air' if material.sealed_air else ''} and no measurement offset δ₀ (the influence "
-        "model's stage 3); `--model physics` corrects on the calibrated measurement model")
+    say(f"warning: {session.uncalibrated_influence_warning(material)}")
 
 
 def _print_corrections(records) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from .. import recording, session
-from ..estimation import EstimationSettings
 from . import physics
 from .console import EXIT_OK, print_results, progress_reporter, say
 from .options import add_estimation_arguments, settings_from_args
@@ -19,12 +18,9 @@ def add_parser(subparsers) -> None:
 def say_orientation_ties(estimates) -> None:
     """A pyramid whose orientations tie in BIC: each with its BIC, and which one is shown."""
     for e in estimates:
-        res = e.result
-        if res.orientation_tie and res.best.family == "pyramid":
-            bics = ", ".join(f"{o} (BIC {res.pyramid_fits[o].bic:.2f})" for o in res.orientation_tie)
-            say(f"warning: {e.sample}/{e.gripper}: the pyramid's orientation is not determined: {bics} lie within "
-                f"ΔBIC {EstimationSettings.orientation_tie_bic:g} (the centred depths cannot tell them apart); "
-                f"the table shows the lowest BIC, apex {res.best.cavity.orientation} (README: stage 2)")
+        note = session.orientation_tie_note(e.result)
+        if note:
+            say(f"warning: {e.sample}/{e.gripper}: {note}")
 
 
 def inputs_from_args(args, influence_only: tuple[str, ...] = ()):
