@@ -1,11 +1,15 @@
 """The apps run headless (``app.run()`` with UI elements overridden by fast settings), end to end
 on the simulated twin: the gripper and hand-eye calibrations run on the twin, the probe routine
-(``hardware.probe``) squeezes the FEM cube, the shipped stage-1 table, the coarsest FEM mesh for
-probing and correction, two repetitions. About a minute cold."""
+(``hardware.probe``) squeezes the FEM cube, the shipped stage-1 table, the model the CLI's
+``--model auto`` picks (physics, through the twin's hidden measurement model) and its
+Gauss–Newton correction, the influence model's stage 3 redone on the same readings, the
+coarsest FEM mesh for probing and correction, two repetitions. About two minutes cold."""
 
 from __future__ import annotations
 
+import html
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -41,13 +45,30 @@ def session_defs(root: Path, hidden: str = HIDDEN, bench: str = "simulated") -> 
             "probe_wait": True}
 
 
+def _plain(markup: str) -> str:
+    """The text of HTML, with that of the elements marimo renders from an attribute (callouts:
+    ``data-html``, JSON-encoded) in place."""
+    inner = [_plain(json.loads(html.unescape(m.group(1)))) for m in re.finditer(r"data-html='([^']*)'", markup)]
+    return " ".join([html.unescape(re.sub(r"<[^>]+>", " ", markup)), *inner])
+
+
+def shown(outputs) -> str:
+    """What the app's cells show, as plain text (tags dropped, entities and spaces undone)."""
+    return " ".join(" ".join(_plain(o.text) for o in outputs if hasattr(o, "text")).split())
+
+
+def as_shown(markdown: str) -> str:
+    """``markdown`` as ``shown`` reads it once rendered (code spans lose their backticks)."""
+    return " ".join(markdown.replace("`", " ").split())
+
+
 @pytest.fixture(scope="module")
 def session_run(tmp_path_factory):
     from apps.session import app
 
     root = tmp_path_factory.mktemp("recordings")
-    _, defs = app.run(defs=session_defs(root))
-    return root, defs
+    outputs, defs = app.run(defs=session_defs(root))
+    return root, defs, shown(outputs)
 
 
 def test_shipped_stage1_table_selects_the_centre_grasps():
@@ -59,7 +80,7 @@ def test_shipped_stage1_table_selects_the_centre_grasps():
 
 
 def test_session_app_runs_all_five_steps(session_run):
-    root, defs = session_run
+    root, defs, _ = session_run
     session = defs["session"]
     assert session.folder.parent == root
     for name in ("session.json", "calibration/gripper_gap_G20.json", "calibration/gripper_force_G20.json",
@@ -88,12 +109,13 @@ def test_session_app_runs_all_five_steps(session_run):
 
 
 def test_session_recording_has_every_step(session_run):
-    _, defs = session_run
+    _, defs, _ = session_run
     rrd = defs["session"].path("session-1.rrd")
     paths = set(RrdReader(str(rrd)).store().schema().entity_paths())
     assert {"/world/cube/outline", "/world/selection/jaws", "/world/probe/jaws", "/world/session/estimate",
             "/world/session/corrected_final", "/world/session/deformed/deformed", "/world/session/truth",
-            "/plots/session/bic", "/plots/selection/margin"} <= paths
+            "/plots/session/bic", "/plots/selection/margin", "/plots/session/probability",
+            "/plots/session/fem_misfit", "/plots/session/correction", "/plots/session/summary"} <= paths
     assert any(p.startswith("/plots/probe/depth_mm/") for p in paths)
     # the probe routine's bench, live in the session stream: the arm moving, the jaws, the cube
     assert {"/bench/world/arm/chain", "/bench/world/arm/gripper_left/pad", "/bench/world/tracked_cube",
@@ -110,7 +132,7 @@ def _probe(defs, repetitions, **kwargs):
 
 
 def test_probing_resumes_from_the_log(session_run):
-    _, defs = session_run
+    _, defs, _ = session_run
     groups = defs["override"].value
     session, run = _probe(defs, 2)
     q0 = run.bench.world.q.copy()
@@ -122,7 +144,7 @@ def test_probing_resumes_from_the_log(session_run):
 
 
 def test_stop_stops_the_arm_and_ends_the_run(session_run):
-    _, defs = session_run
+    _, defs, _ = session_run
     session, run = _probe(defs, 50, paused=True)
     q0 = run.bench.world.q.copy()
     run.start()
@@ -136,7 +158,7 @@ def test_stop_stops_the_arm_and_ends_the_run(session_run):
 
 
 def test_disabled_arm_motion_refuses_every_command(session_run):
-    _, defs = session_run
+    _, defs, _ = session_run
     hb.set_motion_enabled(False)
     session, run = _probe(defs, 3, allow_motion=hb.motion_enabled)
     q0, gap0 = run.bench.world.q.copy(), run.bench.world.gap_mm
@@ -157,7 +179,7 @@ def test_disabled_arm_motion_refuses_every_command(session_run):
 def test_review_app_shows_the_session(session_run):
     from apps.review import app
 
-    root, defs = session_run
+    root, defs, _ = session_run
     _, rdefs = app.run(defs={"root": Value(str(root))})
     assert list(rdefs["summaries"]["session"]) == [defs["session"].id]
     assert bool(rdefs["summaries"]["family correct"].iloc[0]) is True
@@ -167,45 +189,116 @@ def test_review_app_shows_the_session(session_run):
     assert wf.ratio_rows(rdefs["chosen"]) and wf.bic_rows(rdefs["chosen"]) and wf.error_rows(rdefs["chosen"])
 
 
-def test_physics_estimation_on_the_twin(session_run):
-    """The session resumed from its folder, the estimation redone with the physics model: the
-    twin's hidden measurement model (its E and δ₀, labelled as truth), probabilities that sum to 1, intervals
-    around the estimate. Runs after the review test: it rewrites estimate.json."""
-    from apps.session import app
-
-    root, defs = session_run
-    session = defs["session"]
-    redo = {name: Value(False) for name in ("run_gripper", "run_hand_eye", "run_calibration", "run_selection",
-                                            "run_correction")}
-    _, pdefs = app.run(defs={**session_defs(root), **redo, "resume_id": Value(session.id),
-                             "estimation_model": Value("physics")})
-    est = pdefs["estimation"]
-    assert isinstance(est, wf.PhysicsSessionEstimate)
+def test_auto_picks_physics_on_the_twin_and_says_why(session_run):
+    """The app's default is the CLI's --model auto: on the twin the physics model, through the
+    twin's hidden measurement model (its E and δ₀, labelled as truth, not a calibration); the
+    model, the reason and the measurement model are shown, saved and recorded; family
+    probabilities that sum to 1, 95 % intervals around the estimate."""
+    _, defs, text = session_run
+    session, choice, est = defs["session"], defs["estimation_choice"], defs["estimation"]
+    assert choice.model == "physics" and isinstance(est, wf.PhysicsSessionEstimate)
+    assert choice.reason.startswith("auto: a surrogate table") and "the twin's truth" in choice.reason
+    assert as_shown(f"Model: physics — {choice.reason}.") in text  # shown to the operator
+    assert as_shown(f"Measurement model: {choice.measurement.source}: {choice.measurement.why}.") in text
+    assert "truth, not a calibration" in choice.measurement.why
     model = est.choice.calibration.model_for("G20")
     truth = hb.twin_measurement_model()
     assert (model.e_mpa, model.offset_mm) == (truth.e_mpa, truth.offset_mm) == (0.6, 1.0)
-    assert "truth, not a calibration" in est.choice.why
+    assert defs["mass_g"] is None  # as the CLI: the physics model names families from depths alone
     probabilities = wf.physics_family_table(est)["probability"]
     assert probabilities.sum() == pytest.approx(1.0) and (probabilities >= 0).all()
+    assert "Physics model: family probabilities and 95 % intervals" in text
+    assert all(" ".join(f"note: {n}".split()) in text for n in est.notes)  # jaws down-weighted, orientation undecided, table edge
     intervals = wf.physics_intervals(est)
     assert len(intervals) >= 1
     assert (intervals["95 % low (mm)"] <= intervals["estimate (mm)"]).all()
     assert (intervals["estimate (mm)"] <= intervals["95 % high (mm)"]).all()
     assert (intervals["95 % high (mm)"] > intervals["95 % low (mm)"]).all()
     saved = json.loads(session.path("estimate.json").read_text())
-    assert saved["model"] == "physics" and saved["measurement_model"]["offset_mm"] == truth.offset_mm
+    assert saved["model"] == "physics" and saved["model_reason"] == choice.reason
+    assert saved["measurement_model"]["offset_mm"] == truth.offset_mm and not saved["mass_used"]
     assert saved["family"] == est.best.family and sum(saved["family_probabilities"].values()) == pytest.approx(1.0)
-    # the real bench: the shipped calibration unless the session has its own
+
+
+def test_physics_correction_keeps_the_better_fit_and_says_so(session_run):
+    """Stage 3 on the physics estimate is the CLI's: Gauss–Newton on the FEM (at the twin's E, plus
+    its δ₀), the fit of the data before and after shown, the better kept, and a warning that the
+    measurement model is not calibrated."""
+    _, defs, text = session_run
+    session, corr, est = defs["session"], defs["correction"], defs["estimation"]
+    assert corr.model == "physics" and corr.estimate == est.best.cavity
+    assert corr.fit_after <= corr.fit_before
+    assert corr.kept == ("corrected" if corr.fit_after < corr.fit_before else "estimate")
+    assert corr.cavity == (corr.corrected if corr.kept == "corrected" else corr.estimate)
+    assert corr.kept == "corrected"  # on this twin the FEM fits the readings better after the steps
+    assert any("not calibrated" in w and "twin's truth" in w and "E = 0.6 MPa" in w for w in corr.warnings)
+    assert not any("E = 0.25 MPa" in w for w in corr.warnings)  # the library's nominal-model text, not true here
+    assert as_shown(f"Stage 3 (physics): {corr.verdict()}") in text and "kept the corrected" in text
+    assert all(" ".join(f"warning: {w}".split()) in text for w in corr.warnings)
+    saved = json.loads(session.path("correction.json").read_text())
+    assert saved["model"] == "physics" and saved["kept"] == corr.kept and saved["cavity"] == str(corr.cavity)
+    assert saved["fit_before"] == pytest.approx(corr.fit_before) and saved["fit_after"] == pytest.approx(corr.fit_after)
+    assert saved["record"]["correction"]["kept"] == corr.kept and saved["warnings"] == corr.warnings
+    results = json.loads(session.path("results.json").read_text())
+    assert results["final"]["cavity"] == str(corr.cavity) and results["final"]["kept"] == corr.kept
+    assert saved["metrics"]["rmse_mm"] <= saved["metrics_stage2"]["rmse_mm"]  # closer to the hidden cavity
+
+
+def test_influence_estimation_and_correction_on_the_twin(session_run):
+    """The session resumed from its folder, estimation and correction redone with the influence
+    model: the reason says it was asked for, the paper's stage 3 replays with FEM, and its fit of
+    the data before and after is compared as well, the better kept and said, the uncalibrated
+    FEM warned about. Runs after the review test: it rewrites estimate.json."""
+    from apps.session import app
+
+    root, defs, _ = session_run
+    session = defs["session"]
+    redo = {name: Value(False) for name in ("run_gripper", "run_hand_eye", "run_calibration", "run_selection")}
+    outputs, idefs = app.run(defs={**session_defs(root), **redo, "resume_id": Value(session.id),
+                                   "estimation_model": Value("influence")})
+    text = shown(outputs)
+    choice, corr = idefs["estimation_choice"], idefs["correction"]
+    assert choice.model == "influence" and choice.reason == "--model influence was asked for"
+    assert not isinstance(idefs["estimation"], wf.PhysicsSessionEstimate)
+    assert idefs["mass_g"] is not None  # as the CLI: the influence model takes the weighed mass
+    assert as_shown(f"Model: influence — {choice.reason}.") in text
+    assert corr.model == "influence" and corr.fit_before is not None and corr.fit_after is not None
+    assert corr.kept == ("estimate" if corr.fit_after > corr.fit_before else "corrected")
+    assert corr.cavity == (corr.estimate if corr.kept == "estimate" else corr.corrected)
+    assert any("uncalibrated model" in w and "E = 0.25 MPa" in w for w in corr.warnings)
+    assert as_shown(f"Stage 3 (influence): {corr.verdict()}") in text and f"kept the {corr.kept}" in text
+    saved = json.loads(session.path("correction.json").read_text())
+    assert saved["model"] == "influence" and saved["kept"] == corr.kept and saved["cavity"] == str(corr.cavity)
+    assert saved["record"]["correction"]["fit_before"] == pytest.approx(corr.fit_before)
+    assert json.loads(session.path("estimate.json").read_text())["model"] == "influence"
+
+
+def test_auto_on_the_real_bench_needs_its_calibration(session_run):
+    """On the real bench --model auto keeps the influence model until the session has its own
+    calibration (the shipped one is another bench's), as the CLI on a table without one; the
+    physics model asked for falls back to the shipped calibration, as --model physics does."""
+    _, defs, _ = session_run
+    session = defs["session"]
     real = wf.Session(session.folder, session.gripper, None, {})
-    assert wf.measurement_model_for(real).source.endswith("(shipped)")
+    groups = defs["override"].value
+    auto = wf.choose_estimation_model(real, "auto", groups)
+    assert auto.model == "influence" and "no calibration" in auto.reason and wf.MODEL_CALIBRATION in auto.reason
+    assert wf.choose_estimation_model(real, "auto", groups, sealed_air=True).reason.startswith(
+        "auto: --sealed-air")
+    asked = wf.choose_estimation_model(real, "physics", groups)
+    assert asked.model == "physics" and asked.measurement.source.endswith("(shipped)")
     own = wf.builtin_calibration()
     own.models["G20"] = wf.MeasurementModel(e_mpa=0.5, offset_mm=0.5, calibrated=True)
     own.save(session.path(wf.MODEL_CALIBRATION))
-    choice = wf.measurement_model_for(real)
-    assert choice.source == wf.MODEL_CALIBRATION and choice.calibration.model_for("G20").offset_mm == 0.5
+    auto = wf.choose_estimation_model(real, "auto", groups)
+    assert auto.model == "physics" and auto.measurement.source == wf.MODEL_CALIBRATION
+    assert auto.measurement.calibration.model_for("G20").offset_mm == 0.5 and wf.MODEL_CALIBRATION in auto.reason
     session.path(wf.MODEL_CALIBRATION).write_text("{not json")
     with pytest.raises(wf.WorkflowError, match="measurement_model.json"):
         wf.measurement_model_for(real)
+    session.path(wf.MODEL_CALIBRATION).unlink()
+    with pytest.raises(wf.WorkflowError, match="unknown estimation model"):
+        wf.choose_estimation_model(real, "psychic", groups)
 
 
 def test_real_bench_says_what_is_missing(tmp_path):
