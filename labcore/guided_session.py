@@ -653,10 +653,10 @@ def _correct_physics(session: Session, est: PhysicsSessionEstimate, simulator: F
     rec = physics_correction_record(c)
     rec["correction"]["warnings"] = warnings
     rec["fem"] = {"mesh_settings": simulator.settings.to_dict(), "curves_solved": sim.curves_solved}
-    corrected = fit_cavity = corr.cavity if corr.kept == "corrected" else None
-    if corrected is None and corr.steps:  # the best step tried, for the operator (not kept)
-        fit_cavity = parse_cavity(min(corr.steps, key=lambda st: st.cost).cavity)
-    return SessionCorrection("physics", est.best.cavity, fit_cavity, corr.cavity, corr.kept, corr.cost_before,
+    # what the steps arrived at: the kept result, or the best step tried when none lowered the misfit
+    reached = corr.cavity if corr.kept == "corrected" else (
+        parse_cavity(min(corr.steps, key=lambda st: st.cost).cavity) if corr.steps else None)
+    return SessionCorrection("physics", est.best.cavity, reached, corr.cavity, corr.kept, corr.cost_before,
                              corr.cost_after, "robust Huber cost of the relative depth residuals", warnings,
                              pd.DataFrame(rows), rec,
                              fit_detail=f" (RMS {100 * corr.rms_before:.1f} % → {100 * corr.rms_after:.1f} %)")

@@ -3,7 +3,9 @@
 - the session app (``marimo run``): click through all five steps on the simulated twin with a
   hidden M_cuboid (the gripper and hand-eye calibrations on the twin, the baseline and the probing
   by the probe routine; coarsest FEM mesh, centre and off-centre grasps, two repetitions), check that
-  the final table shows the hidden cavity's family, a screenshot per step;
+  the estimation says it used the physics model (the default, --model auto) and why, through the
+  twin's hidden measurement model, that the correction shows its fit before/after and what it
+  kept, and that the final table shows the hidden cavity's family, a screenshot per step;
 - the review app on the same folder, with the session's recording in the embedded viewer;
 - one recording of each kind in the Rerun web viewer (``rerun --web-viewer`` on 127.0.0.1).
 
@@ -91,11 +93,20 @@ def browser_session(home, recordings):
 
         _click(page, "run estimation")
         page.get_by_text("Estimated:").first.wait_for(timeout=STEP_TIMEOUT_MS)
+        # the default model is the CLI's auto, and the operator is told which one ran and why
+        assert page.get_by_text("Model: physics").first.is_visible()
+        assert page.get_by_text("auto: a surrogate table").first.is_visible()
+        assert page.get_by_text("Measurement model: the twin's truth (not calibrated)").first.is_visible()
+        assert page.get_by_role("heading", name="Physics model: family probabilities and 95 % intervals").first.is_visible()
         _shoot_step(page, "4 · Estimation", "session-4-estimation")
 
         _click(page, "run correction")
         final = page.get_by_text("hidden (revealed)").first
         final.wait_for(timeout=STEP_TIMEOUT_MS)
+        verdict = page.get_by_text("Stage 3 (physics):").first
+        assert verdict.is_visible()
+        assert re.search(r"before, .* after .*: kept the (corrected|estimate)", verdict.locator("..").inner_text())
+        assert page.get_by_text("warning: the measurement model is not calibrated").first.is_visible()
         _shoot_step(page, "5 · Correction", "session-5-correction")
         _shoot_step(page, "Final", "session-6-final")
         # the final table: stage 2, stage 3 and the hidden cavity, all of the hidden family
@@ -114,6 +125,11 @@ def browser_session(home, recordings):
 def test_session_app_five_steps_in_browser(browser_session):
     results = json.loads((browser_session / "results.json").read_text())
     assert results["final"]["family"] == parse_cavity(HIDDEN).family
+    # the physics model by default (no silent fall-back to influence), its correction kept the better fit
+    estimate, correction = results["estimate"], results["correction"]
+    assert estimate["model"] == "physics" and estimate["model_reason"].startswith("auto: a surrogate table")
+    assert correction["model"] == "physics" and results["final"]["cavity"] == correction["cavity"]
+    assert correction["kept"] == ("corrected" if correction["fit_after"] < correction["fit_before"] else "estimate")
     for name in ("session-1.rrd", "probe-1.rrd", "calibration/hand_eye.json", "calibration/gripper_force_G20.json",
                  "measurements.csv.raw.jsonl"):
         assert (browser_session / name).exists(), name
