@@ -427,6 +427,9 @@ def _(estimation):
                mo.hstack([_p, mo.ui.table(_fam.round(4), selection=None, label="families (probability, BIC)"),
                           mo.ui.table(_iv.round(2), selection=None, label="95 % intervals (chosen fit)")],
                          justify="start"),
+               *([mo.ui.table(wf.physics_orientation_table(estimation).round(4), selection=None,
+                              label="pyramid: apex orientation (probability among the six)")]
+                 if estimation.best.family == "pyramid" else []),
                *[mo.callout(f"note: {_n}", kind="warn") for _n in estimation.notes]])
     return
 

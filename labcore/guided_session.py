@@ -562,6 +562,16 @@ def physics_intervals(est: PhysicsSessionEstimate) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["dimension", "estimate (mm)", "95 % low (mm)", "95 % high (mm)", "std (mm)"])
 
 
+def physics_orientation_table(est: PhysicsSessionEstimate) -> pd.DataFrame:
+    """The pyramid's six apex orientations: probability (BIC weights among them), BIC and fit;
+    likeliest first (empty when no pyramid was fitted)."""
+    probs = est.result.orientation_probabilities()
+    rows = [{"apex": k, "probability": probs.get(k, 0.0), "BIC": fit.bic, "cavity": str(fit.cavity),
+             "degenerate": "yes" if fit.degenerate else ""} for k, fit in est.result.pyramid_fits.items()]
+    columns = ["apex", "probability", "BIC", "cavity", "degenerate"]
+    return pd.DataFrame(rows, columns=columns).sort_values("probability", ascending=False).reset_index(drop=True)
+
+
 def bic_table(res: EstimationResult) -> pd.DataFrame:
     best = res.best.family
     rows = [{"family": f, "BIC": fit.bic, "ΔBIC": fit.bic - res.best.bic, "cavity": str(fit.cavity),

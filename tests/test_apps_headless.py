@@ -214,6 +214,9 @@ def test_auto_picks_physics_on_the_twin_and_says_why(session_run):
     assert (intervals["95 % low (mm)"] <= intervals["estimate (mm)"]).all()
     assert (intervals["estimate (mm)"] <= intervals["95 % high (mm)"]).all()
     assert (intervals["95 % high (mm)"] > intervals["95 % low (mm)"]).all()
+    apex = wf.physics_orientation_table(est)  # shown when the chosen family is the pyramid
+    assert len(apex) == 6 and apex["probability"].sum() == pytest.approx(1.0)
+    assert list(apex["probability"]) == sorted(apex["probability"], reverse=True)
     saved = json.loads(session.path("estimate.json").read_text())
     assert saved["model"] == "physics" and saved["model_reason"] == choice.reason
     assert saved["measurement_model"]["offset_mm"] == truth.offset_mm and not saved["mass_used"]
