@@ -650,12 +650,7 @@ def _correct_physics(session: Session, est: PhysicsSessionEstimate, simulator: F
     say(f"Gauss–Newton on the FEM from {est.best.cavity}")
     (c,) = correct_samples([est.estimate], sim, iterations=iterations, model="physics")
     corr = c.result
-    warnings = [w for w in corr.warnings if "not calibrated" not in w]
-    if not est.estimate.result.model.calibrated:  # the library's text assumes the nominal model
-        m = est.estimate.result.model
-        warnings.insert(0, f"the measurement model is not calibrated: this correction reads the FEM through "
-                           f"{est.choice.source} (E = {m.e_mpa:g} MPa, δ₀ = {m.offset_mm:g} mm), not a fit to "
-                           "this bench's readings (`python -m labcore calibrate model DATA` on reference samples)")
+    warnings = physics_correction_warnings(est, corr.warnings)
     rows = [{"step": 0, "cavity": str(corr.estimate), "FEM misfit (RMS %)": 100 * corr.rms_before,
              "robust cost": corr.cost_before, "accepted": "stage 2"}]
     rows += [{"step": k + 1, "cavity": st.cavity, "FEM misfit (RMS %)": 100 * st.rms_rel, "robust cost": st.cost,
@@ -670,6 +665,23 @@ def _correct_physics(session: Session, est: PhysicsSessionEstimate, simulator: F
                              corr.cost_after, "robust Huber cost of the relative depth residuals", warnings,
                              pd.DataFrame(rows), rec,
                              fit_detail=f" (RMS {100 * corr.rms_before:.1f} % → {100 * corr.rms_after:.1f} %)")
+
+
+def physics_correction_warnings(est: PhysicsSessionEstimate, library_warnings: list[str]) -> list[str]:
+    """What a physics correction rests on, said plainly: a measurement model not fitted to this
+    bench (the twin's hidden truth: the library's warning assumes the nominal model, so it is
+    replaced by one naming the model used), or another bench's (the shipped calibration), then
+    the correction's own warnings."""
+    m = est.estimate.result.model
+    out = [w for w in library_warnings if m.calibrated or "not calibrated" not in w]
+    if not m.calibrated:
+        out.insert(0, f"the measurement model is not calibrated: this correction reads the FEM through "
+                      f"{est.choice.source} (E = {m.e_mpa:g} MPa, δ₀ = {m.offset_mm:g} mm), not a fit to "
+                      "this bench's readings (`python -m labcore calibrate model DATA` on reference samples)")
+    elif est.choice.source.endswith("(shipped)"):
+        out.insert(0, f"this correction rests on {est.choice.source}, the paper's bench calibrated, not this one: "
+                      f"calibrate this bench (`python -m labcore calibrate model DATA`) into {MODEL_CALIBRATION}")
+    return out
 
 
 def _correct_influence(session: Session, res: EstimationResult, simulator: FemSimulator, iterations: int, say,

@@ -290,6 +290,10 @@ def test_auto_on_the_real_bench_needs_its_calibration(session_run):
         "auto: --sealed-air")
     asked = wf.choose_estimation_model(real, "physics", groups)
     assert asked.model == "physics" and asked.measurement.source.endswith("(shipped)")
+    # a physics correction on the shipped calibration says it is another bench's (no FEM here: the warnings alone)
+    shipped = wf.estimate_step(real, "physics", "default", groups=groups)[0]
+    (warning,) = wf.physics_correction_warnings(shipped, [])
+    assert "(shipped), the paper's bench calibrated, not this one" in warning and wf.MODEL_CALIBRATION in warning
     own = wf.builtin_calibration()
     own.models["G20"] = wf.MeasurementModel(e_mpa=0.5, offset_mm=0.5, calibrated=True)
     own.save(session.path(wf.MODEL_CALIBRATION))
