@@ -33,7 +33,9 @@ plus the share of the model error common to a sample's jaws (``sample_rel_error`
 bench: a cube that reads uniformly 20 % off), propagated to θ by the delta method. So a
 perfect fit of six numbers does not claim a perfect cavity (checked against a bootstrap in
 bench/physics_estimate.py and by coverage on simulated held-out cavities in
-bench/physics_coverage.py). Intervals stop at the feasible range.
+bench/physics_coverage.py). Intervals stop at the feasible range; one that reaches the
+table's top node runs on to the feasible bound (no FEM there excludes a larger cavity), and a
+dimension the data do not see gets an infinite standard deviation and its whole range.
 
 Degenerate fits (a dimension at the 0.5 mm minimum: no cavity of that family explains the
 data) are flagged and cannot be selected, nor replayed in FEM by stage 3; a fit at the
@@ -151,11 +153,16 @@ class PhysicsFit:
 
     def summary(self) -> dict:
         return {"family": self.family, "cavity": str(self.cavity), "rss": self.rss, "bic": self.bic, "q": self.q,
-                "probability": self.probability, "std": self.std,
+                "probability": self.probability, "std": json_std(self.std),
                 "interval95": {k: list(v) for k, v in self.interval95.items()}, "extrapolated": self.extrapolated,
                 "degenerate": self.degenerate, "at_bound": self.at_bound, "residuals": self.residuals,
                 "sigma_rel": self.sigma_rel,
                 "huber_weights": self.huber_weights}
+
+
+def json_std(std: dict[str, float]) -> dict[str, float | None]:
+    """Standard deviations for JSON: an unidentified dimension's (infinite) is null."""
+    return {k: (v if math.isfinite(v) else None) for k, v in std.items()}
 
 
 @dataclass
@@ -246,10 +253,17 @@ class FamilySpec:
         return np.zeros(len(theta))
 
     def report_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """Feasible range of each reported dimension (the pyramid: b, c, h)."""
+        """Range of each reported dimension the fit searches (the pyramid: b, c, h): the
+        feasible range, its upper ends cut at the table's FEM support (``support_hi``)."""
         if self.family == "pyramid":
             return (self.lo[0], -UPPER, MIN_HALF), (self.hi[0], UPPER, 2 * UPPER)
         return self.lo, self.hi
+
+    def feasible_report_hi(self) -> tuple[float, ...]:
+        """Upper end of each reported dimension's feasible range (a 1.25 mm wall left)."""
+        if self.family == "pyramid":
+            return UPPER, UPPER, 2 * UPPER
+        return (UPPER,) * len(self.params)
 
     def report(self) -> tuple[tuple[str, ...], np.ndarray]:
         """Reported dimensions (half-lengths; the pyramid: b, offset c, height h) as A·θ."""
@@ -529,12 +543,19 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         # the profile alone and 90 % with both; on the FEM study 72 %
         cov = _covariance(jac, w, s2, model.sample_rel_error, len(obs))
         names, A = spec.report()
-        vals, cov_r = A @ theta, A @ cov @ A.T
+        vals = A @ theta
+        var_r = _report_variances(A, cov)
         lo_r, hi_r = spec.report_bounds()
+        feasible_hi = spec.feasible_report_hi()
         for k, name in enumerate(names):
-            sd = float(math.sqrt(max(cov_r[k, k], 0.0)))
+            sd = float(math.sqrt(max(var_r[k], 0.0)))
             std[name] = sd  # the interval stops at the feasible range: no cavity lies beyond it
-            ci[name] = (float(max(vals[k] - Z95 * sd, lo_r[k])), float(min(vals[k] + Z95 * sd, hi_r[k])))
+            hi = vals[k] + Z95 * sd
+            # an interval reaching the table's support edge runs on to the feasible bound:
+            # beyond the top node there is no FEM to exclude larger sizes (the fit cannot
+            # go there, the truth can; 7 of 8 misses on the FEM study were such sizes)
+            hi = hi if hi < hi_r[k] - 1e-6 else feasible_hi[k]
+            ci[name] = (float(max(vals[k] - Z95 * sd, lo_r[k])), float(hi))
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
     sizes = [v for nm, v in zip(spec.params, theta) if not nm.startswith("t_")]
@@ -549,16 +570,37 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma)
 
 
+def _report_variances(A: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Variances of the reported dimensions A·θ; infinite where one rests on a θ the data
+    do not see (``_covariance``)."""
+    blind = ~np.isfinite(np.diag(cov))
+    finite = np.where(np.isfinite(cov), cov, 0.0)
+    var = np.einsum("ij,jk,ik->i", A, finite, A)
+    return np.where((np.abs(A[:, blind]) > 0).any(axis=1), np.inf, var)
+
+
 def _covariance(jac: np.ndarray, w: np.ndarray, s2: float, sample_rel: float, n_readings: int) -> np.ndarray:
     """Covariance of θ: s²(JᵀWJ)⁻¹ from the errors independent per reading, plus the delta-
     method share of an error common to all readings of the sample (a relative scale ε of
     std ``sample_rel``): θ moves by k·ε with k = −(JᵀWJ)⁻¹JᵀW·g, g = 1 on the readings (0 on
-    a mass row)."""
-    A_inv = np.linalg.pinv(jac.T @ (w[:, None] * jac))
+    a mass row).
+
+    A direction of θ whose standard deviation would exceed the feasible range (the data
+    hardly see it: a size at its zero bound, where the depth does not change, or three pairs
+    that cannot separate a box's three sizes) is unidentified: a pseudo-inverse would give
+    it zero variance, so every parameter that moves along it gets an infinite one."""
+    A = jac.T @ (w[:, None] * jac)
+    lam, V = np.linalg.eigh(A)
+    seen = lam > s2 / (2.0 * UPPER) ** 2
+    A_inv = (V[:, seen] / lam[seen]) @ V[:, seen].T
     g = np.zeros(len(w))
     g[:n_readings] = 1.0
     k = A_inv @ (jac.T @ (w * g))
-    return s2 * A_inv + sample_rel**2 * np.outer(k, k)
+    cov = s2 * A_inv + sample_rel**2 * np.outer(k, k)
+    blind = np.sum(V[:, ~seen] ** 2, axis=1) > 0.01
+    cov[blind, :], cov[:, blind] = np.nan, np.nan
+    cov[blind, blind] = np.inf
+    return cov
 
 
 def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,

@@ -26,7 +26,7 @@ from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_cali
 from .metrics import compare
 from .model_calibration import calibrate_table
 from .physics_correction import PhysicsCorrection, correct_physics
-from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics
+from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics, json_std
 from .reference import REFERENCE_CUBES
 from .surrogate import SurrogateTable, builtin_table
 
@@ -257,7 +257,7 @@ def record(e: PhysicsEstimate) -> dict:
         "sample": e.sample, "gripper": e.gripper, "model": "physics", "family": best.family,
         "cavity": str(best.cavity), "dimensions_mm": best.cavity.dimensions_mm(),
         "params": dict(zip(names, map(float, vals))),
-        "interval95": {k: list(v) for k, v in best.interval95.items()}, "std": best.std,
+        "interval95": {k: list(v) for k, v in best.interval95.items()}, "std": json_std(best.std),
         "family_probabilities": e.result.probabilities(), "bic_by_family": e.result.bic_by_family(),
         "bic": best.bic, "huber_weights": best.huber_weights, "residuals": best.residuals,
         "extrapolated": best.extrapolated, "fits": {f: fit.summary() for f, fit in e.result.fits.items()},

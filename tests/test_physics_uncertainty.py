@@ -4,12 +4,13 @@ measures on held-out samples, and intervals that carry it (on the synthetic tabl
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 
 from labcore.estimation import Observation
-from labcore.geometry import Cuboid, Pyramid, Sphere
+from labcore.geometry import HALF_SIDE, W_MIN, Cuboid, Pyramid, Sphere
 from labcore.locations import GRIPPERS, parse_location
 from labcore.measurement_model import CalibrationJaw, MeasurementModel, validate
 from labcore.physics_estimation import (SURROGATE_REL_ERROR, PhysicsSettings, estimate_physics, family_specs,
@@ -94,6 +95,30 @@ def test_intervals_cover_the_truth_on_simulated_held_out_cuboids():
             hit += lo <= v <= hi
             tot += 1
     assert hit / tot >= 0.9  # 95 % nominal (36/36 here; without the model-error terms 30/36)
+
+
+def test_an_interval_that_reaches_the_tables_edge_runs_on_to_the_feasible_bound():
+    t = fake_table()
+    top = t.families["sphere"]["levels"][0][-1]  # the FEM support ends at 23.5 mm, the feasible range at 23.75
+    model = dataclasses.replace(MODEL, sample_rel_error=0.05)
+    obs = _readings(t, Sphere(top), scale=1.04)  # reads deeper than the largest sphere the table knows
+    fit = estimate_physics(obs, G20, t, model, PhysicsSettings(families=("sphere",))).fits["sphere"]
+    assert fit.theta[0] == pytest.approx(top) and fit.at_bound == ["r"]
+    lo, hi = fit.interval95["r"]
+    # no FEM beyond the top node excludes a larger sphere: the interval stops at the 1.25 mm wall
+    assert lo < top < HALF_SIDE - W_MIN == pytest.approx(hi)
+
+
+def test_a_size_the_data_do_not_see_gets_no_interval_narrower_than_its_range():
+    t = fake_table()
+    res = estimate_physics(_readings(t, Sphere(0.0001)), G20, t, MODEL)  # the solid cube
+    sphere = res.fits["sphere"]
+    assert sphere.degenerate  # the depths do not change with r at its zero bound
+    assert sphere.std["r"] == np.inf
+    lo, hi = sphere.interval95["r"]
+    assert lo == pytest.approx(family_specs(("sphere",), t)[0].lo[0]) and hi == pytest.approx(HALF_SIDE - W_MIN)
+    assert sphere.summary()["std"]["r"] is None  # JSON has no infinity
+    json.dumps(sphere.summary(), allow_nan=False)
 
 
 def test_the_table_error_comes_from_the_table_when_it_records_one():
