@@ -51,12 +51,12 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.special import logsumexp
 
-from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, SIDE, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
+from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
                        Pyramid, Sphere)
 from .locations import DENSITY_G_PER_MM3, F_MAX, Gripper
 from .measurement_model import MeasurementModel
 from .surrogate import SurrogateTable
-from .weighing import cavity_volume_mm3
+from .weighing import cavity_volume_mm3, volume_sigma
 
 Z95 = 1.959964
 UPPER = HALF_SIDE - W_MIN
@@ -95,11 +95,12 @@ class PhysicsSettings:
     degenerate_mm: float = MIN_HALF + 0.25  # a half-length this small: the family is degenerate
     solver: str = "batched"  # our batched LM on all starts at once; "scipy": least_squares per start
     # [ours] optional mass residual (off by default: the families must come from depths alone).
-    # 2 % of L³: the density of cast Dragon Skin 10 is known to about ±2 % (1.05 g/cm³), which
-    # dominates the ±1 g of the scale; the residual is scaled to the calibrated depth noise so
-    # it counts as one more measurement of that weight.
+    # volume_noise None: the volume's uncertainty from its physical sources, the density (±2 %)
+    # and the scale (labcore.weighing, as the influence model's: 1.0–2.0 % of L³ on the
+    # example); a number: that fixed fraction of L³. The residual is scaled to the calibrated
+    # depth noise so it counts as one more measurement of that weight.
     use_mass: bool = False
-    volume_noise: float = 0.02
+    volume_noise: float | None = None
     density_g_mm3: float = DENSITY_G_PER_MM3
     #: relative interpolation error of the table per reading (None: the table's record)
     surrogate_error: float | None = None
@@ -318,11 +319,11 @@ class _Forward:
     """Readings of every observation for a batch of θ of one family (the fit's inner loop)."""
 
     def __init__(self, spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
-                 target_volume: float | None = None, volume_noise: float = 0.02, scale_prior: float | None = None):
+                 target: tuple[float, float] | None = None, scale_prior: float | None = None):
         self.spec = spec
         #: κ = σ_jaw / σ_s of the profiled common scale (None: no scale parameter)
         self.scale_prior = scale_prior
-        self.target_volume, self.volume_noise = target_volume, volume_noise
+        self.target = target  # (volume the mass implies, its σ), mm³; None: no mass residual
         views = [spec.view(o.location.group.name, o.location.sign) for o in obs]
         self.signs = np.array([v[1] for v in views])
         self.forces = np.asarray(forces, float)
@@ -358,8 +359,8 @@ class _Forward:
         r = (reading - self.meas) / self.meas
         if self.scale_prior is not None:
             r = self._profile_scale(r, reading)
-        if self.target_volume is not None:  # one more measurement, at the depths' noise level
-            dv = (self.spec.volume(theta) - self.target_volume) / (self.volume_noise * SIDE**3)
+        if self.target is not None:  # one more measurement, at the depths' noise level
+            dv = (self.spec.volume(theta) - self.target[0]) / self.target[1]
             r = np.concatenate([r, self.model.rel_sigma * dv[:, None]], axis=1)
         if self.spec.family == "pyramid":  # the apex must lie beyond the base: h ≥ MIN_HALF
             gap = np.maximum(0.0, MIN_HALF - (theta[:, 2] - theta[:, 1]))
@@ -424,14 +425,14 @@ def _fun_and_jac(fwd: _Forward, step_mm: float = 0.02):
 
 
 def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
-             settings: PhysicsSettings, target_volume: float | None = None, shared: dict | None = None) -> PhysicsFit:
+             settings: PhysicsSettings, target: tuple[float, float] | None = None, shared: dict | None = None) -> PhysicsFit:
     """Huber least squares of one family (orientation) through the surrogate: a coarse
     search seeds a bounded trust-region fit (scipy least_squares, loss='huber')."""
     surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, spec.family)
     profiled = settings.common_scale and model.sample_rel_error > 0
     kappa = model.jaw_rel_sigma(surr) / model.sample_rel_error if profiled else None
-    fwd = _Forward(spec, obs, table, model, forces, target_volume, settings.volume_noise, kappa)
-    n, q = len(obs) + profiled + (target_volume is not None), len(spec.params)
+    fwd = _Forward(spec, obs, table, model, forces, target, kappa)
+    n, q = len(obs) + profiled + (target is not None), len(spec.params)
     if q == 0:
         theta = np.zeros(0)
         r, fl = fwd.residuals(np.zeros((1, 0)))
@@ -618,7 +619,10 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     if not model.calibrated:
         warnings.append("the measurement model is not calibrated (E = 0.25 MPa, no offset): run "
                         "`python -m labcore calibrate model DATA` on reference samples")
-    target = cavity_volume_mm3(mass_g, settings.density_g_mm3) if (settings.use_mass and mass_g is not None) else None
+    target = None
+    if settings.use_mass and mass_g is not None:
+        volume = cavity_volume_mm3(mass_g, settings.density_g_mm3)
+        target = (volume, volume_sigma(volume, settings.volume_noise, settings.density_g_mm3))
     specs = family_specs(settings.families, table)
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):

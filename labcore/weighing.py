@@ -40,3 +40,15 @@ def volume_sigma_mm3(mass_g: float, density_g_mm3: float = DENSITY_G_PER_MM3, de
     scale's uncertainties (independent, added in quadrature)."""
     material_mm3 = mass_g / density_g_mm3
     return math.hypot(density_rtol * material_mm3, resolution_g / math.sqrt(12.0) / density_g_mm3)
+
+
+def volume_sigma(target_volume_mm3: float | None, volume_noise: float | None,
+                 density_g_mm3: float = DENSITY_G_PER_MM3) -> float:
+    """σ of a mass-derived cavity volume as both stage-2 models use it: from the density and
+    the scale (``volume_sigma_mm3`` of the mass that volume implies), or the fixed fraction
+    ``volume_noise`` of L³ when a caller sets one; NaN without a volume (no mass residual)."""
+    if volume_noise is not None:
+        return volume_noise * SIDE**3
+    if target_volume_mm3 is None:
+        return math.nan
+    return volume_sigma_mm3(density_g_mm3 * (SIDE**3 - target_volume_mm3), density_g_mm3)

@@ -10,9 +10,9 @@ import math
 
 import numpy as np
 
-from ..cavities import FAMILIES, SIDE, BatchedDistance, Cavity, NoCavity
+from .. import weighing
+from ..cavities import FAMILIES, BatchedDistance, Cavity, NoCavity
 from ..locations import Gripper
-from ..weighing import volume_sigma_mm3
 from .settings import Observation
 
 
@@ -221,13 +221,9 @@ class _FitProblem:
 
 
 def volume_sigma(target_volume: float | None, settings) -> float:
-    """σ of the mass-derived volume: from the density and the scale (``labcore.weighing``), or
-    the fixed fraction ``settings.volume_noise`` of L³ when one is set."""
-    if settings.volume_noise is not None:
-        return settings.volume_noise * SIDE**3
-    if target_volume is None:
-        return math.nan  # no mass residual
-    return volume_sigma_mm3(settings.density_g_mm3 * (SIDE**3 - target_volume), settings.density_g_mm3)
+    """σ of the mass-derived volume (``labcore.weighing.volume_sigma``: the density and the
+    scale, or the fixed fraction ``settings.volume_noise`` of L³ when one is set)."""
+    return weighing.volume_sigma(target_volume, settings.volume_noise, settings.density_g_mm3)
 
 
 def _huber_weights(r: np.ndarray, delta: float) -> np.ndarray:
