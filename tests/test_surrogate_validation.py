@@ -81,8 +81,9 @@ def test_leave_one_level_out_of_a_smooth_law_is_small_and_sees_a_bad_node():
     assert bad.max() > 5.0  # a node 10 % off its neighbours' law is seen
 
 
-def test_shipped_g20_table_carries_a_validation_block_of_its_own_grid():
-    t = builtin_table("G20")
+@pytest.mark.parametrize("gripper", ["G20", "G25"])
+def test_shipped_table_carries_a_validation_block_of_its_own_grid(gripper):
+    t = builtin_table(gripper)
     v = t.data["validation"]
     assert v["engine"] == t.engine
     assert set(v["grid"]) == set(t.families)
