@@ -9,13 +9,13 @@ interpolation error and the repetition noise (``rel_sigma``). Stage 2 then fits 
 pyramid: its true orientation) and the script counts how often each reported dimension's
 95 % interval holds the truth; also the family named by BIC. Run twice: with the model and
 table error terms in the intervals (the estimator as shipped) and without them (repetition
-noise only: what the intervals were before), on the same draws. Last, the two family-selection criteria (robust and gaussian BIC) on
+noise only: what the intervals were before), on the same draws. Last, the three family-selection criteria (huber, robust and gaussian BIC) on
 clean readings and with one inconsistent jaw per case.
 
 What this cannot check: model errors of another shape than these (a jaw-specific FEM bias,
 the pyramid's ±Y pair) or the FEM's own bias; the FEM study (bench/estimation_study.py) does.
 
-    python bench/physics_coverage.py [--n 30] [--seed 1] [--selection robust|gaussian]
+    python bench/physics_coverage.py [--n 30] [--seed 1] [--selection huber|robust|gaussian]
 """
 
 from __future__ import annotations
@@ -81,7 +81,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=30, help="cavities per family")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--selection", choices=("robust", "gaussian"), default="robust", help="family selection criterion")
+    ap.add_argument("--selection", choices=("huber", "robust", "gaussian"), default=PhysicsSettings.selection,
+                    help="family selection criterion (default: the estimator's)")
     args = ap.parse_args(argv)
     table, model = builtin_table("G20"), builtin_calibration().model_for("G20")
     surr = surrogate_rel_error(table)
@@ -124,7 +125,7 @@ def main(argv=None) -> int:
 
 
 def selection_check(table, model, surr, n, rng) -> None:
-    """Families (and pyramid orientations) right under both selection criteria, on clean
+    """Families (and pyramid orientations) right under each selection criterion, on clean
     readings (per-jaw noise only) and with one jaw per case made inconsistent (× 0.6–0.75 or
     × 1.35–1.6, a pair like the G20 pyramid's ±Y that no model fits)."""
     top = {f: table.families[f]["levels"][0][-1] for f in table.families}
@@ -141,7 +142,7 @@ def selection_check(table, model, surr, n, rng) -> None:
                     f = float(rng.uniform(0.6, 0.75) if rng.random() < 0.5 else rng.uniform(1.35, 1.6))
                     obs[k] = Observation(obs[k].location, obs[k].depth_mm * f, obs[k].baseline_mm)
                 cases.append((fam, cav, obs))
-        for sel in ("robust", "gaussian"):
+        for sel in ("huber", "robust", "gaussian"):
             right = {f: 0 for f in FAMILIES}
             named = oriented = 0
             for fam, cav, obs in cases:
