@@ -541,7 +541,7 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         # [measured] the delta-method term for the common error is kept even when the fit
         # profiles a common scale (whose Jacobian carries part of it): on 270 simulated
         # held-out dimensions (bench/physics_coverage.py) the 95 % intervals covered 80 % with
-        # the profile alone and 90 % with both; on the FEM study 72 %
+        # the profile alone and 90 % with both (92 % with the edges below); FEM study 28/29
         cov = _covariance(jac, w, s2, model.sample_rel_error, len(obs))
         names, A = spec.report()
         vals = A @ theta
