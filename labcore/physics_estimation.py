@@ -33,7 +33,9 @@ plus the share of the model error common to a sample's jaws (``sample_rel_error`
 bench: a cube that reads uniformly 20 % off), propagated to θ by the delta method. So a
 perfect fit of six numbers does not claim a perfect cavity (checked against a bootstrap in
 bench/physics_estimate.py and by coverage on simulated held-out cavities in
-bench/physics_coverage.py). Intervals stop at the feasible range.
+bench/physics_coverage.py). Intervals stop at the feasible range; one that reaches the
+table's top node runs on to the feasible bound (no FEM there excludes a larger cavity), and a
+dimension the data do not see gets an infinite standard deviation and its whole range.
 
 Degenerate fits (a dimension at the 0.5 mm minimum: no cavity of that family explains the
 data) are flagged and cannot be selected, nor replayed in FEM by stage 3; a fit at the
@@ -49,12 +51,12 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.special import logsumexp
 
-from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, SIDE, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
+from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
                        Pyramid, Sphere)
 from .locations import DENSITY_G_PER_MM3, F_MAX, Gripper
 from .measurement_model import MeasurementModel
 from .surrogate import SurrogateTable
-from .weighing import cavity_volume_mm3
+from .weighing import cavity_volume_mm3, volume_sigma
 
 Z95 = 1.959964
 UPPER = HALF_SIDE - W_MIN
@@ -93,11 +95,12 @@ class PhysicsSettings:
     degenerate_mm: float = MIN_HALF + 0.25  # a half-length this small: the family is degenerate
     solver: str = "batched"  # our batched LM on all starts at once; "scipy": least_squares per start
     # [ours] optional mass residual (off by default: the families must come from depths alone).
-    # 2 % of L³: the density of cast Dragon Skin 10 is known to about ±2 % (1.05 g/cm³), which
-    # dominates the ±1 g of the scale; the residual is scaled to the calibrated depth noise so
-    # it counts as one more measurement of that weight.
+    # volume_noise None: the volume's uncertainty from its physical sources, the density (±2 %)
+    # and the scale (labcore.weighing, as the influence model's: 1.0–2.0 % of L³ on the
+    # example); a number: that fixed fraction of L³. The residual is scaled to the calibrated
+    # depth noise so it counts as one more measurement of that weight.
     use_mass: bool = False
-    volume_noise: float = 0.02
+    volume_noise: float | None = None
     density_g_mm3: float = DENSITY_G_PER_MM3
     #: relative interpolation error of the table per reading (None: the table's record)
     surrogate_error: float | None = None
@@ -151,11 +154,16 @@ class PhysicsFit:
 
     def summary(self) -> dict:
         return {"family": self.family, "cavity": str(self.cavity), "rss": self.rss, "bic": self.bic, "q": self.q,
-                "probability": self.probability, "std": self.std,
+                "probability": self.probability, "std": json_std(self.std),
                 "interval95": {k: list(v) for k, v in self.interval95.items()}, "extrapolated": self.extrapolated,
                 "degenerate": self.degenerate, "at_bound": self.at_bound, "residuals": self.residuals,
                 "sigma_rel": self.sigma_rel,
                 "huber_weights": self.huber_weights}
+
+
+def json_std(std: dict[str, float]) -> dict[str, float | None]:
+    """Standard deviations for JSON: an unidentified dimension's (infinite) is null."""
+    return {k: (v if math.isfinite(v) else None) for k, v in std.items()}
 
 
 @dataclass
@@ -246,10 +254,17 @@ class FamilySpec:
         return np.zeros(len(theta))
 
     def report_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """Feasible range of each reported dimension (the pyramid: b, c, h)."""
+        """Range of each reported dimension the fit searches (the pyramid: b, c, h): the
+        feasible range, its upper ends cut at the table's FEM support (``support_hi``)."""
         if self.family == "pyramid":
             return (self.lo[0], -UPPER, MIN_HALF), (self.hi[0], UPPER, 2 * UPPER)
         return self.lo, self.hi
+
+    def feasible_report_hi(self) -> tuple[float, ...]:
+        """Upper end of each reported dimension's feasible range (a 1.25 mm wall left)."""
+        if self.family == "pyramid":
+            return UPPER, UPPER, 2 * UPPER
+        return (UPPER,) * len(self.params)
 
     def report(self) -> tuple[tuple[str, ...], np.ndarray]:
         """Reported dimensions (half-lengths; the pyramid: b, offset c, height h) as A·θ."""
@@ -304,11 +319,11 @@ class _Forward:
     """Readings of every observation for a batch of θ of one family (the fit's inner loop)."""
 
     def __init__(self, spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
-                 target_volume: float | None = None, volume_noise: float = 0.02, scale_prior: float | None = None):
+                 target: tuple[float, float] | None = None, scale_prior: float | None = None):
         self.spec = spec
         #: κ = σ_jaw / σ_s of the profiled common scale (None: no scale parameter)
         self.scale_prior = scale_prior
-        self.target_volume, self.volume_noise = target_volume, volume_noise
+        self.target = target  # (volume the mass implies, its σ), mm³; None: no mass residual
         views = [spec.view(o.location.group.name, o.location.sign) for o in obs]
         self.signs = np.array([v[1] for v in views])
         self.forces = np.asarray(forces, float)
@@ -344,8 +359,8 @@ class _Forward:
         r = (reading - self.meas) / self.meas
         if self.scale_prior is not None:
             r = self._profile_scale(r, reading)
-        if self.target_volume is not None:  # one more measurement, at the depths' noise level
-            dv = (self.spec.volume(theta) - self.target_volume) / (self.volume_noise * SIDE**3)
+        if self.target is not None:  # one more measurement, at the depths' noise level
+            dv = (self.spec.volume(theta) - self.target[0]) / self.target[1]
             r = np.concatenate([r, self.model.rel_sigma * dv[:, None]], axis=1)
         if self.spec.family == "pyramid":  # the apex must lie beyond the base: h ≥ MIN_HALF
             gap = np.maximum(0.0, MIN_HALF - (theta[:, 2] - theta[:, 1]))
@@ -410,14 +425,14 @@ def _fun_and_jac(fwd: _Forward, step_mm: float = 0.02):
 
 
 def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
-             settings: PhysicsSettings, target_volume: float | None = None, shared: dict | None = None) -> PhysicsFit:
+             settings: PhysicsSettings, target: tuple[float, float] | None = None, shared: dict | None = None) -> PhysicsFit:
     """Huber least squares of one family (orientation) through the surrogate: a coarse
     search seeds a bounded trust-region fit (scipy least_squares, loss='huber')."""
     surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, spec.family)
     profiled = settings.common_scale and model.sample_rel_error > 0
     kappa = model.jaw_rel_sigma(surr) / model.sample_rel_error if profiled else None
-    fwd = _Forward(spec, obs, table, model, forces, target_volume, settings.volume_noise, kappa)
-    n, q = len(obs) + profiled + (target_volume is not None), len(spec.params)
+    fwd = _Forward(spec, obs, table, model, forces, target, kappa)
+    n, q = len(obs) + profiled + (target is not None), len(spec.params)
     if q == 0:
         theta = np.zeros(0)
         r, fl = fwd.residuals(np.zeros((1, 0)))
@@ -526,15 +541,22 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         # [measured] the delta-method term for the common error is kept even when the fit
         # profiles a common scale (whose Jacobian carries part of it): on 270 simulated
         # held-out dimensions (bench/physics_coverage.py) the 95 % intervals covered 80 % with
-        # the profile alone and 90 % with both; on the FEM study 72 %
+        # the profile alone and 90 % with both (92 % with the edges below); FEM study 28/29
         cov = _covariance(jac, w, s2, model.sample_rel_error, len(obs))
         names, A = spec.report()
-        vals, cov_r = A @ theta, A @ cov @ A.T
+        vals = A @ theta
+        var_r = _report_variances(A, cov)
         lo_r, hi_r = spec.report_bounds()
+        feasible_hi = spec.feasible_report_hi()
         for k, name in enumerate(names):
-            sd = float(math.sqrt(max(cov_r[k, k], 0.0)))
+            sd = float(math.sqrt(max(var_r[k], 0.0)))
             std[name] = sd  # the interval stops at the feasible range: no cavity lies beyond it
-            ci[name] = (float(max(vals[k] - Z95 * sd, lo_r[k])), float(min(vals[k] + Z95 * sd, hi_r[k])))
+            hi = vals[k] + Z95 * sd
+            # an interval reaching the table's support edge runs on to the feasible bound:
+            # beyond the top node there is no FEM to exclude larger sizes (the fit cannot
+            # go there, the truth can; 7 of 8 misses on the FEM study were such sizes)
+            hi = hi if hi < hi_r[k] - 1e-6 else feasible_hi[k]
+            ci[name] = (float(max(vals[k] - Z95 * sd, lo_r[k])), float(hi))
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
     sizes = [v for nm, v in zip(spec.params, theta) if not nm.startswith("t_")]
@@ -549,16 +571,37 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma)
 
 
+def _report_variances(A: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Variances of the reported dimensions A·θ; infinite where one rests on a θ the data
+    do not see (``_covariance``)."""
+    blind = ~np.isfinite(np.diag(cov))
+    finite = np.where(np.isfinite(cov), cov, 0.0)
+    var = np.einsum("ij,jk,ik->i", A, finite, A)
+    return np.where((np.abs(A[:, blind]) > 0).any(axis=1), np.inf, var)
+
+
 def _covariance(jac: np.ndarray, w: np.ndarray, s2: float, sample_rel: float, n_readings: int) -> np.ndarray:
     """Covariance of θ: s²(JᵀWJ)⁻¹ from the errors independent per reading, plus the delta-
     method share of an error common to all readings of the sample (a relative scale ε of
     std ``sample_rel``): θ moves by k·ε with k = −(JᵀWJ)⁻¹JᵀW·g, g = 1 on the readings (0 on
-    a mass row)."""
-    A_inv = np.linalg.pinv(jac.T @ (w[:, None] * jac))
+    a mass row).
+
+    A direction of θ whose standard deviation would exceed the feasible range (the data
+    hardly see it: a size at its zero bound, where the depth does not change, or three pairs
+    that cannot separate a box's three sizes) is unidentified: a pseudo-inverse would give
+    it zero variance, so every parameter that moves along it gets an infinite one."""
+    A = jac.T @ (w[:, None] * jac)
+    lam, V = np.linalg.eigh(A)
+    seen = lam > s2 / (2.0 * UPPER) ** 2
+    A_inv = (V[:, seen] / lam[seen]) @ V[:, seen].T
     g = np.zeros(len(w))
     g[:n_readings] = 1.0
     k = A_inv @ (jac.T @ (w * g))
-    return s2 * A_inv + sample_rel**2 * np.outer(k, k)
+    cov = s2 * A_inv + sample_rel**2 * np.outer(k, k)
+    blind = np.sum(V[:, ~seen] ** 2, axis=1) > 0.01
+    cov[blind, :], cov[:, blind] = np.nan, np.nan
+    cov[blind, blind] = np.inf
+    return cov
 
 
 def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,
@@ -576,7 +619,10 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     if not model.calibrated:
         warnings.append("the measurement model is not calibrated (E = 0.25 MPa, no offset): run "
                         "`python -m labcore calibrate model DATA` on reference samples")
-    target = cavity_volume_mm3(mass_g, settings.density_g_mm3) if (settings.use_mass and mass_g is not None) else None
+    target = None
+    if settings.use_mass and mass_g is not None:
+        volume = cavity_volume_mm3(mass_g, settings.density_g_mm3)
+        target = (volume, volume_sigma(volume, settings.volume_noise, settings.density_g_mm3))
     specs = family_specs(settings.families, table)
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):
