@@ -14,12 +14,17 @@ family and jaw the RMS and max error over every rung (the E range the table cove
 table's build cost. ``--write`` stores the per-family summary in the table file as its
 ``validation`` block (read by the estimator as the surrogate's model error).
 
+``--compare`` measures other interpolants (``CANDIDATES``) on the same cached FEM curves and
+leaving one level out, solving nothing (run without it first).
+
     nice -n 5 python bench/surrogate_error.py [--gripper G20] [--surrogate FILE] [--workers 1] [--write]
+    python bench/surrogate_error.py --compare [--family cuboid]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import sys
@@ -41,13 +46,14 @@ from labcore.surrogate import (
     table_family,
 )
 from sim.baseline import Hypothesis, plan_baseline
-from sim.batch import TaskOutcome
-from sim.cache import canonical_json, default_cache_dir
+from sim.batch import BatchResult, TaskOutcome
+from sim.cache import GraspCache, canonical_json, default_cache_dir
 from sim.mesh import MeshSettings
 from sim.response import curve_from_outcome, curve_task
 from sim.surrogate_build import (
     equivalent_engines,
     random_offgrid_cavities,
+    read_equivalent,
     rung_depths,
     solve_or_read,
     write_table,
@@ -72,15 +78,20 @@ def report(done: int, total: int, label: str) -> None:
     print(f"  [{done}/{total}] {label}", file=sys.stderr, flush=True)
 
 
-#: a second set drawn off the table's own (extended) levels after every choice was made: the
-#: check no choice saw (names start with 'fresh')
-FRESH_SEED = 29
-N_FRESH = {"sphere": 2, "cuboid": 2, "pyramid": 2}
+#: a second set drawn off the table's own (extended) levels after the levels were chosen
+#: (names start with 'set29'); the box's interpolation was then chosen on it too
+SECOND_SEED = 29
+N_SECOND = {"sphere": 2, "cuboid": 2, "pyramid": 2}
+#: the set drawn after every choice was made, the interpolants' included: the check no
+#: choice saw (names start with 'fresh'; reported on its own as the table's ``fresh`` block)
+FRESH_SEED = 41
+N_FRESH = {"sphere": 2, "cuboid": 3, "pyramid": 2}
 
 
 def check_cavities(table: SurrogateTable, random: bool = True) -> dict:
     """{name: cavity}: the reference cubes with a cavity, then the random off-grid ones
-    (drawn off the first build's levels, then a fresh set off the table's own)."""
+    (drawn off the first build's levels, then two sets off the table's own: seed 29, and the
+    fresh set no choice saw)."""
     out = {k: v.cavity for k, v in REFERENCE_CUBES.items() if v.cavity.family != "none"}
     if random:
         out.update(EXTRA)
@@ -89,9 +100,10 @@ def check_cavities(table: SurrogateTable, random: bool = True) -> dict:
             new = random_offgrid_cavities(DRAW_LEVELS, N_RANDOM[f], SEED + fams.index(f), families=(f,))
             out.update({k: c for k, c in new.items() if c not in out.values()})  # a draw may repeat a reference
         levels = {f: d["levels"] for f, d in table.families.items()}
-        for f in fams:
-            new = random_offgrid_cavities(levels, N_FRESH[f], FRESH_SEED + fams.index(f), families=(f,))
-            out.update({f"fresh {k}": c for k, c in new.items() if c not in out.values()})
+        for prefix, seed, n in (("set29", SECOND_SEED, N_SECOND), ("fresh", FRESH_SEED, N_FRESH)):
+            for f in fams:
+                new = random_offgrid_cavities(levels, n[f], seed + fams.index(f), families=(f,))
+                out.update({f"{prefix} {k}": c for k, c in new.items() if c not in out.values()})
     return {k: c for k, c in out.items() if table_family(c.family) in table.families}
 
 
@@ -129,8 +141,9 @@ class LegacyEntries:
         return TaskOutcome(task, recs, None, cached=True)
 
 
-def fem_rungs(table: SurrogateTable, cavs: dict, workers: int, mesh_of=None, ladder=None):
-    """{(name, group): (plus (k,), minus (k,), flags (k,))} of fresh FEM at the table's rungs."""
+def fem_rungs(table: SurrogateTable, cavs: dict, workers: int, mesh_of=None, ladder=None, solve: bool = True):
+    """{(name, group): (plus (k,), minus (k,), flags (k,))} of fresh FEM at the table's rungs
+    (``solve=False``: from the cache only; a rung not there reads NaN, like a failed one)."""
     ladder = tuple(table.ladder) if ladder is None else ladder
     engines = equivalent_engines(table.data)
     plan = plan_baseline([Hypothesis(k, c.family, c) for k, c in cavs.items()], [parse_group(g) for g in GROUPS])
@@ -141,7 +154,13 @@ def fem_rungs(table: SurrogateTable, cavs: dict, workers: int, mesh_of=None, lad
             table.families[table_family(fam_of[e.hypothesis])].get("mesh", table.data["mesh"]))
     tasks = [curve_task(c, table.gripper, g.name, solve_mesh[i], None, ladder, label=f"check {c} {g.name}")
              for i, (c, g) in enumerate(plan.solves)]
-    res = solve_or_read(tasks, engines, workers=workers, progress=report, lookup=LegacyEntries(engines))
+    lookup = LegacyEntries(engines)
+    if solve:
+        res = solve_or_read(tasks, engines, workers=workers, progress=report, lookup=lookup)
+    else:
+        cache = GraspCache()
+        res = BatchResult([read_only(t, engines, cache, lookup) for t in tasks], 0.0, 0, len(tasks), "cache",
+                          cache.stats())
     curves = [curve_from_outcome(o) for o in res.outcomes]
     out = {}
     for e in plan.entries:
@@ -151,6 +170,17 @@ def fem_rungs(table: SurrogateTable, cavs: dict, workers: int, mesh_of=None, lad
     return out, curves, res, cpu
 
 
+def read_only(task, engines, cache, lookup) -> TaskOutcome:
+    """The task's records from the cache rung by rung (None where a rung is not there: a
+    failed solve is not cached, so a rerun would solve it again)."""
+    recs = []
+    for load in task.loads:
+        sub = dataclasses.replace(task, loads=(load,))
+        got = read_equivalent(sub, engines, cache) or lookup(sub)
+        recs.append(got.records[0] if got else None)
+    return TaskOutcome(task, recs, None if all(recs) else "not in the grasp cache", cached=True)
+
+
 def error_rows(table: SurrogateTable, cavs: dict, fem: dict) -> list[dict]:
     """One row per (cavity, group, jaw, rung): FEM depth, table depth, relative error."""
     rows = []
@@ -158,6 +188,8 @@ def error_rows(table: SurrogateTable, cavs: dict, fem: dict) -> list[dict]:
         for g in GROUPS:
             dp, dm, fl = fem[(name, g)]
             for k, q in enumerate(table.ladder):
+                if not (np.isfinite(dp[k]) and np.isfinite(dm[k])):
+                    continue  # a rung the FEM did not solve (listed by ``failed_rungs``)
                 tp, tm, tfl = table.depths(cav, g, float(q), table.e0)
                 for jaw, f, t in (("+", dp[k], tp), ("-", dm[k], tm)):
                     rows.append({"cavity": name, "family": cav.family, "group": g, "jaw": jaw, "force_n": float(q),
@@ -185,6 +217,10 @@ def print_cases(table, cavs, fem, f_n, e_mpa) -> None:
     for name, cav in cavs.items():
         for g in GROUPS:
             dp, dm, fl = fem[(name, g)]
+            if not np.isfinite(np.concatenate([dp, dm])).all():
+                bad = [f"{f:g}" for f, d in zip(table.ladder, dp + dm) if not np.isfinite(d)]
+                print(f"{name:34} {g:9} no FEM depth at {', '.join(bad)} N (failed: left out)")
+                continue
             fp, fm = (float(PchipInterpolator(lad, np.concatenate([[0.0], d]))(q)) for d in (dp, dm))
             tp, tm, tfl = table.depths(cav, g, f_n, e_mpa)
             mark = " (extrapolated)" if tfl or fl.any() else ""
@@ -210,6 +246,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--no-random", action="store_true", help="only the reference cubes")
     ap.add_argument("--write", action="store_true", help="store the validation block in the table file")
+    ap.add_argument("--compare", action="store_true", help="measure the CANDIDATES interpolants (cache only)")
+    ap.add_argument("--cache-only", action="store_true", help="solve nothing: rungs not in the cache are left out")
+    ap.add_argument("--family", action="append", help="with --compare: only these table families")
     args = ap.parse_args(argv)
     path = (Path(args.surrogate) if args.surrogate else
             Path(__file__).parents[1] / "labcore" / "data" / "surrogate" / f"surrogate_{args.gripper}.json")
@@ -217,7 +256,9 @@ def main(argv=None) -> int:
     cal = builtin_calibration()
     model = cal.models.get(args.gripper) or next(iter(cal.models.values()))
     cavs = check_cavities(table, random=not args.no_random)
-    fem, _curves, res, cpu = fem_rungs(table, cavs, args.workers)
+    if args.compare:
+        return compare(table, cavs, fem_rungs(table, cavs, args.workers, solve=False)[0], args.family)
+    fem, _curves, res, cpu = fem_rungs(table, cavs, args.workers, solve=not args.cache_only)
     print_cases(table, cavs, fem, 7.5, model.e_mpa)
     rows = error_rows(table, cavs, fem)
     held = [r for r in rows if not r["flagged"]]
@@ -263,13 +304,61 @@ def main(argv=None) -> int:
 def write_block(table: SurrogateTable, path: Path, block: dict, flagged: int) -> None:
     """Store ``block`` as the table's ``validation``, with what it was measured on."""
     block = {**block, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-             "seed": SEED, "random_per_family": N_RANDOM, "fresh_seed": FRESH_SEED, "fresh_per_family": N_FRESH, "command": "bench/surrogate_error.py --write",
+             "seed": SEED, "random_per_family": N_RANDOM, "second_seed": SECOND_SEED, "second_per_family": N_SECOND,
+             "fresh_seed": FRESH_SEED, "fresh_per_family": N_FRESH, "command": "bench/surrogate_error.py --write",
              "flagged_left_out": flagged, "engine": table.engine,
              "grid": {f: {"levels": d["levels"], "interpolation": d.get("interpolation", DEFAULT_INTERPOLATION)}
                       for f, d in table.families.items()},
              "leave_one_level_out": {f: loo_stats(table, f) for f in table.families}}
     write_table({**table.data, "validation": block}, path)
     print(f"wrote the validation block to {path}")
+
+
+#: interpolants measured against the table's own (``--compare``): PCHIP/cubic of the depth or
+#: its log, in other coordinates per axis (labcore.surrogate AXIS_MAPS: the box's half-length
+#: across the grasp instead of −log of its wall; the pyramid's base and apex positions as −log
+#: of the wall they leave) and scattered-data fits through every node (thin-plate or cubic
+#: radial basis functions with a linear polynomial, scipy's RBFInterpolator)
+CANDIDATES = {
+    "cuboid": [{"kind": "pchip", "values": "log"}, {"kind": "pchip", "values": "linear"},
+               {"kind": "cubic", "values": "log"}, {"kind": "pchip", "values": "excess_cbrt"},
+               {"kind": "pchip", "values": "log", "axes": ["size"] * 3},
+               {"kind": "cubic", "values": "log", "axes": ["size"] * 3},
+               {"kind": "pchip", "values": "log", "along": "grid", "across": "size"},
+               {"kind": "cubic", "values": "log", "along": "grid", "across": "size"},
+               {"kind": "rbf", "values": "log", "kernel": "thin_plate_spline", "degree": 1},
+               {"kind": "rbf", "values": "log", "kernel": "cubic", "degree": 1}],
+    "pyramid": [{"kind": "pchip", "values": "log"}, {"kind": "pchip", "values": "linear"},
+                {"kind": "pchip", "values": "log", "axes": ["grid", "wall_below", "wall_above"]},
+                {"kind": "pchip", "values": "log", "axes": ["grid", "wall_below", "grid"]},
+                {"kind": "pchip", "values": "log", "axes": ["size", "grid", "grid"]},
+                {"kind": "rbf", "values": "log", "kernel": "thin_plate_spline", "degree": 1},
+                {"kind": "rbf", "values": "log", "kernel": "thin_plate_spline", "degree": 1,
+                 "axes": ["grid", "wall_below", "wall_above"]}],
+}
+
+
+def compare(table: SurrogateTable, cavs: dict, fem: dict, families=None) -> int:
+    """Per candidate interpolant of each family: held-out RMS/max % per jaw on the cached FEM
+    and leave-one-level-out RMS/max % (rows the table flags left out, as above)."""
+    for fam, cands in CANDIDATES.items():
+        if fam not in table.families or (families and fam not in families):
+            continue
+        sub = {k: c for k, c in cavs.items() if table_family(c.family) == fam}
+        print(f"\n{fam}: held out on {len(sub)} cavities (RMS/max % per jaw), leave one level out (RMS/max %)")
+        own = table.families[fam].get("interpolation", DEFAULT_INTERPOLATION)
+        for how in [own] + [c for c in cands if c != own]:
+            data = {**table.data, "families": {**table.families, fam: {**table.families[fam], "interpolation": how}}}
+            trial = SurrogateTable(data, table.source)
+            jaws = {}
+            for r in error_rows(trial, sub, fem):
+                if not r["flagged"]:
+                    jaws.setdefault(f"{r['family']} {r['jaw_label']}", []).append(100 * r["rel"])
+            lolo = loo_stats(trial, fam)
+            print(f"  {json.dumps(how)}{' (the table’s own)' if how is own else ''}\n    " + ", ".join(
+                f"{j} {np.sqrt(np.mean(np.square(v))):.2f}/{np.abs(v).max():.1f}" for j, v in sorted(jaws.items()))
+                + f"; LOLO {lolo['rms_pct']:.2f}/{lolo['max_pct']:.1f}", flush=True)
+    return 0
 
 
 def loo_stats(table: SurrogateTable, family: str) -> dict:

@@ -38,7 +38,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import CubicSpline, PchipInterpolator
+from scipy.interpolate import CubicSpline, PchipInterpolator, RBFInterpolator
 
 from .errors import InputError
 from .geometry import HALF_SIDE, W_MIN, Cavity, Pyramid
@@ -54,7 +54,7 @@ FINE_POINTS = 61  # per dimension of the resampled grid
 #: size (``monotone``), which held-out FEM and leave-one-level-out both measured 3–14× closer
 #: than PCHIP of log depth (bench/surrogate_error.py, README).
 DEFAULT_INTERPOLATION = {"kind": "pchip", "values": "log"}
-INTERPOLATION_KINDS = ("pchip", "cubic")
+INTERPOLATION_KINDS = ("pchip", "cubic", "rbf")
 U_MAX = -math.log(W_MIN)  # u at the feasibility bound (wall W_MIN)
 UPPER_LINEAR = HALF_SIDE - W_MIN  # |coordinate| bound of the 'linear' parameters (positions)
 
@@ -287,19 +287,8 @@ class GridEvaluator:
         self.du = (u_end - self.u_start) / (FINE_POINTS - 1)
         fine = [np.linspace(a, b, FINE_POINTS) for a, b in zip(self.u_start, u_end)]
         vals = np.stack([node_vals[0], node_vals[1]], axis=-1)
-        how = {**DEFAULT_INTERPOLATION, **fam.get("interpolation", {})}
-        if how["kind"] not in INTERPOLATION_KINDS or how["values"] not in ("log", "linear"):
-            raise SurrogateError(f"unknown interpolation {how} (kinds {', '.join(INTERPOLATION_KINDS)}; "
-                                 "values log or linear)")
-        if how["values"] == "log":
-            smooth = np.exp(_resample(np.log(np.maximum(vals, 1e-9)), u_levels, fine, how["kind"]))
-        else:
-            smooth = np.maximum(_resample(vals, u_levels, fine, how["kind"]), 0.0)
-        if how.get("monotone"):
-            # a larger cavity contains the smaller one: the body only loses material, so no
-            # jaw's depth may fall as a size grows (a cubic may dip, e.g. just above the solid)
-            for ax in np.flatnonzero(self.wall):
-                smooth = np.maximum.accumulate(smooth, axis=ax)
+        smooth = _interpolate(vals, u_levels, fine, {**DEFAULT_INTERPOLATION, **fam.get("interpolation", {})},
+                              group, self.wall)
         # a fine cell is flagged when any coarse node of its coarse cell is flagged
         flag = _resample(node_flag.astype(float), u_levels, fine, kind="nearest-up") > 0
         self.values = np.concatenate([smooth, flag[..., None].astype(float)], axis=-1)  # (..., 3)
@@ -385,6 +374,72 @@ def _resample_order(vals, u_levels, fine, kind, order) -> np.ndarray:
             hi = np.clip(lo + 1, 0, len(u) - 1)
             out = np.maximum(np.take(out, lo, axis=ax), np.take(out, hi, axis=ax))
     return out
+
+
+#: the coordinate an axis is interpolated in, from its grid coordinate (u = −log wall for a
+#: size, the value itself for a position), each increasing with it: 'grid' keeps it;
+#: 'wall_below' / 'wall_above' make a position t the +log / −log of the wall between the
+#: plane at t and the cube's −/+ face (the pyramid's base plane and apex; its table's apex
+#: points to +Y); 'size' makes u the half-length itself
+AXIS_MAPS = {"grid": lambda x: x,
+             "size": lambda u: HALF_SIDE - np.exp(-np.asarray(u, float)),
+             "wall_below": lambda t: np.log(HALF_SIDE + np.asarray(t, float)),
+             "wall_above": lambda t: -np.log(HALF_SIDE - np.asarray(t, float))}
+#: what is interpolated, as (from depths d with the solid cube's d0, back to depths): 'log' —
+#: a thinning wall multiplies the depth; 'linear'; 'excess_cbrt' — the cube root of the depth
+#: over the solid's (a thin plate's deflection ∝ span^k / wall³, so its cube root is ∝ 1/wall)
+VALUE_MAPS = {"log": (lambda d, d0: np.log(np.maximum(d, 1e-9)), lambda y, d0: np.exp(y)),
+              "linear": (lambda d, d0: d, lambda y, d0: np.maximum(y, 0.0)),
+              "excess_cbrt": (lambda d, d0: np.cbrt(d - d0), lambda y, d0: np.maximum(d0 + y ** 3, 1e-9))}
+
+
+def _interpolate(vals: np.ndarray, u_levels, fine, how: dict, group: str, wall: np.ndarray) -> np.ndarray:
+    """The node depths ``vals`` (n₁ × … × n_p × 2) interpolated onto the fine grid (given in
+    the grid's coordinates) as ``how`` says: its axis maps, value map and kind."""
+    names = _axes(how, group, wall)
+    if (how["kind"] not in INTERPOLATION_KINDS or how["values"] not in VALUE_MAPS
+            or any(a not in AXIS_MAPS for a in names) or len(names) != len(u_levels)):
+        raise SurrogateError(f"unknown interpolation {how} (kinds {', '.join(INTERPOLATION_KINDS)}; values "
+                             f"{', '.join(VALUE_MAPS)}; axes, one per parameter: {', '.join(AXIS_MAPS)})")
+    x_levels = [AXIS_MAPS[a](u) for a, u in zip(names, u_levels)]
+    x_fine = [AXIS_MAPS[a](u) for a, u in zip(names, fine)]
+    to_values, from_values = VALUE_MAPS[how["values"]]
+    d0 = vals[(0,) * len(u_levels)]  # the solid cube: every family's first node
+    y = to_values(vals, d0)
+    if how["kind"] == "rbf":
+        smooth = from_values(_resample_rbf(y, x_levels, x_fine, how), d0)
+    else:
+        smooth = from_values(_resample(y, x_levels, x_fine, how["kind"]), d0)
+    if how.get("monotone"):
+        # a larger cavity contains the smaller one: the body only loses material, so no
+        # jaw's depth may fall as a size grows (a cubic may dip, e.g. just above the solid)
+        for ax in np.flatnonzero(wall):
+            smooth = np.maximum.accumulate(smooth, axis=ax)
+    return smooth
+
+
+def _axes(how: dict, group: str, wall: np.ndarray) -> list[str]:
+    """The axis maps of an interpolation for one group: ``axes`` (one per parameter), or, on
+    a grid of the half-lengths along X, Y, Z, ``along`` for the grasp's axis and ``across``
+    for the other two (the wall under the jaws and the span across them act differently)."""
+    if "along" in how:
+        if len(wall) != 3 or not wall.all():
+            raise SurrogateError(f"interpolation {how}: 'along'/'across' need a grid of three half-lengths")
+        ax = LOCATION_AXIS[group[0]]
+        return [how["along"] if k == ax else how["across"] for k in range(3)]
+    return list(how.get("axes", ["grid"] * len(wall)))
+
+
+def _resample_rbf(vals: np.ndarray, x_levels, x_fine, how: dict) -> np.ndarray:
+    """A radial-basis-function fit through every node (scipy's RBFInterpolator: ``kernel``,
+    polynomial ``degree``, per-axis ``scale``), evaluated on the fine grid."""
+    p = len(x_levels)
+    scale = np.asarray(how.get("scale", np.ones(p)), float)
+    nodes = np.stack(np.meshgrid(*x_levels, indexing="ij"), axis=-1).reshape(-1, p)
+    at = np.stack(np.meshgrid(*x_fine, indexing="ij"), axis=-1).reshape(-1, p)
+    rbf = RBFInterpolator(nodes * scale, vals.reshape(len(nodes), -1), kernel=how.get("kernel", "thin_plate_spline"),
+                          degree=how.get("degree", 1), smoothing=how.get("smoothing", 0.0))
+    return rbf(at * scale).reshape(tuple(len(f) for f in x_fine) + vals.shape[p:])
 
 
 @functools.lru_cache(maxsize=8)

@@ -65,11 +65,58 @@ def test_cubic_interpolation_reproduces_the_nodes():
             assert not fl
 
 
+ALONG_ACROSS = {"kind": "pchip", "values": "log", "along": "grid", "across": "size"}
+OTHER_INTERPOLANTS = {
+    "sphere": [CUBIC, {"kind": "rbf", "values": "log"}, {"kind": "pchip", "values": "excess_cbrt"}],
+    "cuboid": [ALONG_ACROSS, {"kind": "pchip", "values": "linear", "axes": ["size"] * 3},
+               {"kind": "rbf", "values": "log", "kernel": "cubic", "degree": 1, "scale": [1.0, 2.0, 1.0]}],
+    "pyramid": [{"kind": "pchip", "values": "log", "axes": ["grid", "wall_below", "wall_above"]},
+                {"kind": "rbf", "values": "log", "axes": ["size", "wall_below", "grid"]}],
+}
+
+
+@pytest.mark.parametrize("family,how", [(f, h) for f, hs in OTHER_INTERPOLANTS.items() for h in hs])
+def test_every_interpolant_reproduces_the_nodes(family, how):
+    """Whatever the coordinates, values and kind, the table reads its own nodes (up to the
+    fine grid's multilinear read between its points)."""
+    data = copy.deepcopy(fake_table().data)
+    data["families"][family]["interpolation"] = how
+    t = SurrogateTable(data, "fake")
+    fam = data["families"][family]
+    node = {"sphere": (2,), "cuboid": (2, 1, 2), "pyramid": (1, 1, 2)}[family]
+    theta = np.array([[fam["levels"][k][i] for k, i in enumerate(node)]])
+    for g in GROUPS:
+        dp, dm, _ = t.evaluator(family, g, 0.25, 3.0)(theta)
+        stored = [np.array(fam["groups"][g][key])[node][1] for key in ("plus", "minus")]  # the 3 N rung
+        assert [dp[0], dm[0]] == pytest.approx(stored, rel=1e-2)
+
+
+def test_the_along_across_coordinates_keep_a_cube_cavity_alike_on_every_axis():
+    data = copy.deepcopy(fake_table().data)
+    data["families"]["cuboid"]["interpolation"] = ALONG_ACROSS
+    t = SurrogateTable(data, "fake")
+    reads = [t.depths(Cuboid(13.0, 13.0, 13.0), g, 4.0, 0.3) for g in GROUPS]
+    assert [r[0] for r in reads] == pytest.approx([reads[0][0]] * 3, rel=1e-12)
+    # along the grasp the wall's u, across it the half-length: the X jaw of a box with a thin
+    # X wall reads the Y/Z spans in mm, so swapping Y and Z changes nothing on X
+    a, b = (t.depths(Cuboid(20.0, y, z), "X:center", 4.0, 0.3)[0] for y, z in ((6.0, 15.0), (15.0, 6.0)))
+    assert a == pytest.approx(b, rel=1e-12)
+
+
+def test_along_across_needs_a_grid_of_three_half_lengths():
+    data = copy.deepcopy(fake_table().data)
+    data["families"]["sphere"]["interpolation"] = ALONG_ACROSS
+    with pytest.raises(SurrogateError, match="three half-lengths"):
+        SurrogateTable(data, "fake").depths(Sphere(10.0), "X:center", 3.0, 0.25)
+
+
 def test_an_unknown_interpolation_is_refused():
     data = copy.deepcopy(fake_table().data)
-    data["families"]["sphere"]["interpolation"] = {"kind": "quintic"}
-    with pytest.raises(SurrogateError, match="unknown interpolation"):
-        SurrogateTable(data, "fake").depths(Sphere(10.0), "X:center", 3.0, 0.25)
+    for how in ({"kind": "quintic"}, {"kind": "pchip", "values": "sqrt"}, {"kind": "pchip", "axes": ["wall"]},
+                {"kind": "pchip", "axes": ["grid", "grid"]}):
+        data["families"]["sphere"]["interpolation"] = how
+        with pytest.raises(SurrogateError, match="unknown interpolation"):
+            SurrogateTable(data, "fake").depths(Sphere(10.0), "X:center", 3.0, 0.25)
 
 
 def test_leave_one_level_out_of_a_smooth_law_is_small_and_sees_a_bad_node():
