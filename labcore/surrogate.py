@@ -11,9 +11,10 @@ the wall left by a half-length a: the depth grows steeply as the wall thins and 
 polynomial in u. The interpolant is by default a tensor-product PCHIP of log(depth)
 (monotone, C¹, no overshoot; averaged over the axis orders, since PCHIP is nonlinear and the
 order would otherwise break the cube's symmetry); a family's entry may name another
-(``interpolation``: the shipped spheres use a monotone not-a-knot cubic). It is resampled
-once per (family, group, E, F) on a fine grid, which is then read multilinearly —
-so a stage-2 fit evaluates thousands of cavities in a few milliseconds.
+(``interpolation``: kind, values and per-axis coordinates; the shipped spheres use a
+monotone not-a-knot cubic, G20's box u along the grasp and the half-length across it). It
+is resampled once per (family, group, E, F) on a fine grid, which is then read
+multilinearly — so a stage-2 fit evaluates thousands of cavities in a few milliseconds.
 
 Error: a table's ``validation`` block holds its measured error against fresh FEM at
 cavities off the grid (``bench/surrogate_error.py --write``), overall and per family and jaw
@@ -52,7 +53,10 @@ FINE_POINTS = 61  # per dimension of the resampled grid
 #: ``{"kind": "pchip" | "cubic", "values": "log" | "linear", "monotone": bool}`` per family:
 #: the shipped sphere grids use a not-a-knot cubic of the depth itself, made monotone in the
 #: size (``monotone``), which held-out FEM and leave-one-level-out both measured 3–14× closer
-#: than PCHIP of log depth (bench/surrogate_error.py, README).
+#: than PCHIP of log depth (bench/surrogate_error.py, README). Optional keys: ``axes`` (one
+#: ``AXIS_MAPS`` name per parameter) or ``along``/``across`` (a box's grasp axis / the other
+#: two: G20's box reads u along and the half-length across, better held out on every jaw and
+#: leaving one level out); ``kernel``/``degree``/``scale``/``smoothing`` for 'rbf'.
 DEFAULT_INTERPOLATION = {"kind": "pchip", "values": "log"}
 INTERPOLATION_KINDS = ("pchip", "cubic", "rbf")
 U_MAX = -math.log(W_MIN)  # u at the feasibility bound (wall W_MIN)
@@ -350,7 +354,7 @@ def _flag_upto(flags: np.ndarray, ladder: np.ndarray, q: float) -> np.ndarray:
 
 def _resample(vals: np.ndarray, u_levels, fine, kind: str = "pchip") -> np.ndarray:
     """Tensor-product PCHIP or not-a-knot cubic (or a conservative nearest-up for flags) onto
-    the fine grid.
+    the fine grid (levels and fine points in the interpolation's coordinates).
 
     PCHIP is nonlinear in the data, so resampling axis after axis depends on the order; the
     mean over every order keeps the result symmetric (a cube cavity reads alike on X, Y, Z).
