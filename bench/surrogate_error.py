@@ -15,9 +15,12 @@ table's build cost. ``--write`` stores the per-family summary in the table file 
 ``validation`` block (read by the estimator as the surrogate's model error).
 
 ``--compare`` measures other interpolants (``CANDIDATES``) on the same cached FEM curves and
-leaving one level out, solving nothing (run without it first).
+leaving one level out, solving nothing (run without it first). A rung the FEM failed on is
+not cached, so a plain run solves it again: ``--cache-only`` solves nothing and leaves out
+(and prints) what the cache does not hold.
 
     nice -n 5 python bench/surrogate_error.py [--gripper G20] [--surrogate FILE] [--workers 1] [--write]
+    python bench/surrogate_error.py --cache-only [--write]
     python bench/surrogate_error.py --compare [--family cuboid]
 """
 
@@ -189,7 +192,7 @@ def error_rows(table: SurrogateTable, cavs: dict, fem: dict) -> list[dict]:
             dp, dm, fl = fem[(name, g)]
             for k, q in enumerate(table.ladder):
                 if not (np.isfinite(dp[k]) and np.isfinite(dm[k])):
-                    continue  # a rung the FEM did not solve (listed by ``failed_rungs``)
+                    continue  # a rung the FEM did not solve (print_cases and main say which)
                 tp, tm, tfl = table.depths(cav, g, float(q), table.e0)
                 for jaw, f, t in (("+", dp[k], tp), ("-", dm[k], tm)):
                     rows.append({"cavity": name, "family": cav.family, "group": g, "jaw": jaw, "force_n": float(q),
@@ -283,6 +286,10 @@ def main(argv=None) -> int:
               f"{block['fresh']['points']} cavities; per family: " + ", ".join(
                   f"{f} {d['rms_pct']:.2f}/{d['max_pct']:.2f}" for f, d in block["fresh"]["families"].items()))
     print(f"FEM for this check: {res.solved_tasks} curves solved ({cpu:.0f} s), {res.cached_tasks} read from the cache")
+    missing = [f"{o.task.describe()} at {f:g} N" for o in res.outcomes
+               for (_, f), r in zip(o.task.loads, o.records) if r is None]
+    if missing:
+        print(f"  no FEM depth (failed, or not in the cache with --cache-only), left out: {'; '.join(missing)}")
     print("\nleave one level out (each interior level predicted from the others; no FEM):")
     for f in table.families:
         st = loo_stats(table, f)
