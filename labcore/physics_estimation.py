@@ -59,6 +59,7 @@ from .surrogate import SurrogateTable
 from .weighing import cavity_volume_mm3, volume_sigma
 
 Z95 = 1.959964
+CHI2_1_95 = Z95**2  # the 95 % point of χ² with one degree of freedom
 UPPER = HALF_SIDE - W_MIN
 #: [measured] the G20 table against fresh FEM solves at cavities it was not built on (the
 #: reference cubes, bench/surrogate_error.py, default mesh): RMS 2.1 % of the reading
@@ -151,13 +152,15 @@ class PhysicsFit:
     probability: float = 0.0
     spec: "FamilySpec | None" = None  # how it was fitted (stage 3 steps θ through it)
     sigma_rel: float = 0.0  # relative std per reading behind the intervals (≥ noise + model + table)
+    #: other cavities of this family (orientation) that fit the data as well (_other_minima)
+    alternatives: list[str] = field(default_factory=list)
 
     def summary(self) -> dict:
         return {"family": self.family, "cavity": str(self.cavity), "rss": self.rss, "bic": self.bic, "q": self.q,
                 "probability": self.probability, "std": json_std(self.std),
                 "interval95": {k: list(v) for k, v in self.interval95.items()}, "extrapolated": self.extrapolated,
                 "degenerate": self.degenerate, "at_bound": self.at_bound, "residuals": self.residuals,
-                "sigma_rel": self.sigma_rel,
+                "sigma_rel": self.sigma_rel, "alternatives": self.alternatives,
                 "huber_weights": self.huber_weights}
 
 
@@ -434,26 +437,42 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
     fwd = _Forward(spec, obs, table, model, forces, target, kappa)
     n, q = len(obs) + profiled + (target is not None), len(spec.params)
     if q == 0:
-        theta = np.zeros(0)
         r, fl = fwd.residuals(np.zeros((1, 0)))
-        r, fl = r[0], fl[0]
-        cost, jac = float(_huber_rho(r, settings.huber_scale).sum()), np.zeros((len(r), 0))
-    elif settings.solver == "scipy":
-        best = None
+        cost = float(_huber_rho(r[0], settings.huber_scale).sum())
+        return _finish(spec, np.zeros(0), r[0][:n], fl[0], cost, np.zeros((n, 0)), obs, fwd, model, settings, surr)
+    if settings.solver == "scipy":
         fun, jac_fn = _fun_and_jac(fwd)
-        for x0 in _coarse_starts(fwd, settings, shared):
-            sol = least_squares(fun, x0, jac=jac_fn, bounds=(spec.lo, spec.hi), loss="huber",
-                                f_scale=settings.huber_scale, x_scale=5.0)
-            if best is None or sol.cost < best.cost:
-                best = sol
-        theta, cost, jac = best.x, float(best.cost), best.jac
-        r, fl = fwd.residuals(theta)
-        r, fl = r[0], fl[0]
+        sols = sorted((least_squares(fun, x0, jac=jac_fn, bounds=(spec.lo, spec.hi), loss="huber",
+                                     f_scale=settings.huber_scale, x_scale=5.0)
+                       for x0 in _coarse_starts(fwd, settings, shared)), key=lambda sol: sol.cost)
+        thetas, costs, jacs = (np.array([sol.x for sol in sols]), np.array([sol.cost for sol in sols]),
+                               [sol.jac for sol in sols])
     else:
-        theta, cost, jac = _lm_batch(fwd, _coarse_starts(fwd, settings, shared), settings.huber_scale)
-        r, fl = fwd.residuals(theta)
-        r, fl = r[0], fl[0]
-    return _finish(spec, theta, r[:n], fl, cost, jac[:n], obs, fwd, model, settings, surr)
+        thetas, costs, jacs = _lm_batch(fwd, _coarse_starts(fwd, settings, shared), settings.huber_scale)
+    r, fl = fwd.residuals(thetas[0])
+    alternatives = _other_minima(thetas, costs, model.jaw_rel_sigma(surr))
+    return _finish(spec, thetas[0], r[0][:n], fl[0], float(costs[0]), jacs[0][:n], obs, fwd, model, settings, surr,
+                   alternatives)
+
+
+#: [choice] two fits count as distinct minima when some size differs by more than this (the
+#: coarse search's own distinctness, _coarse_starts)
+DISTINCT_MM = 3.0
+
+
+def _other_minima(thetas: np.ndarray, costs: np.ndarray, sigma_rel: float) -> list[np.ndarray]:
+    """Local fits (from the other starts, best first in ``thetas``) that end far from the best
+    one yet explain the data as well within the 95 % profile level: 2·Δ(robust cost)/σ² ≤
+    χ²₁(0.95) = 3.84, σ the stated per-jaw noise. Six centred depths often admit two such
+    cavities (a flat wide cube cavity and a narrow tall one); a local interval about one of
+    them cannot cover the other, so the intervals are widened to span both (_finish)."""
+    out = []
+    for th, c in zip(thetas[1:], costs[1:]):
+        near_best = 2.0 * (c - costs[0]) / sigma_rel**2 <= CHI2_1_95
+        distinct = all(np.max(np.abs(th - t)) > DISTINCT_MM for t in [thetas[0], *out])
+        if near_best and distinct:
+            out.append(th)
+    return out
 
 
 def _residuals_and_jacobians(fwd: _Forward, X: np.ndarray, step_mm: float):
@@ -471,7 +490,8 @@ def _residuals_and_jacobians(fwd: _Forward, X: np.ndarray, step_mm: float):
 
 def _lm_batch(fwd: _Forward, X0: np.ndarray, delta: float, iterations: int = 40, step_mm: float = 0.02):
     """Levenberg–Marquardt on the Huber cost for all starts at once (IRLS weights
-    min(1, δ/|r|)), projected onto the box bounds; returns the best start's (θ, cost, J).
+    min(1, δ/|r|)), projected onto the box bounds; returns every start's (θ, cost, J), the
+    best one first.
 
     Written out rather than calling least_squares per start: the surrogate answers a batch
     of points for the price of one, and least_squares' per-call overhead dominated (10 specs
@@ -517,11 +537,11 @@ def _lm_batch(fwd: _Forward, X0: np.ndarray, delta: float, iterations: int = 40,
         X[acc], r[acc], J[acc], cost[acc] = trial[ok], r1[ok], J1[ok], c1[ok]
         lam[idx] = np.where(ok, lam[idx] / 3, lam[idx] * 4)
         active[idx] = ~small & (lam[idx] < 1e12)
-    k = int(np.argmin(cost))
-    return X[k], float(cost[k]), J[k]
+    order = np.argsort(cost, kind="stable")
+    return X[order], cost[order], J[order]
 
 
-def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error) -> PhysicsFit:
+def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error, alternatives=()) -> PhysicsFit:
     n, q = len(r), len(spec.params)
     rss = float(np.sum(r**2))
     w = np.where(np.abs(r) <= settings.huber_scale, 1.0, settings.huber_scale / np.maximum(np.abs(r), 1e-300))
@@ -556,7 +576,11 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
             # beyond the top node there is no FEM to exclude larger sizes (the fit cannot
             # go there, the truth can; 7 of 8 misses on the FEM study were such sizes)
             hi = hi if hi < hi_r[k] - 1e-6 else feasible_hi[k]
-            ci[name] = (float(max(vals[k] - Z95 * sd, lo_r[k])), float(hi))
+            lo = max(vals[k] - Z95 * sd, lo_r[k])
+            for alt in alternatives:  # another minimum as good: the interval spans it too
+                v = float((A @ alt)[k])
+                lo, hi = min(lo, v), (max(hi, v) if v < hi_r[k] - 1e-6 else feasible_hi[k])
+            ci[name] = (float(lo), float(hi))
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
     sizes = [v for nm, v in zip(spec.params, theta) if not nm.startswith("t_")]
@@ -568,7 +592,8 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         extrapolated=bool(np.any(fl)),
         degenerate=bool(q and np.any(np.asarray(sizes) <= settings.degenerate_mm)),
         at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec,
-        sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma)
+        sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma,
+        alternatives=[str(spec.cavity(t)) for t in alternatives])
 
 
 def _report_variances(A: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -695,6 +720,9 @@ def _fit_warnings(result: PhysicsResult, settings: PhysicsSettings) -> list[str]
     if bad:
         out.append(f"{best.family}: no fit explains " + ", ".join(f"{k} ({100 * v:+.0f} %)" for k, v in bad.items())
                    + f": down-weighted (Huber, beyond {100 * settings.huber_scale:.0f} %), the estimate rests on the other jaws")
+    if best.alternatives:
+        out.append(f"{best.family}: the data fit {', '.join(best.alternatives)} as well as {best.cavity} (within the "
+                   "95 % level): the intervals span both")
     if best.at_bound:
         out.append(f"{best.family}: {', '.join(best.at_bound)} at the edge of the surrogate table's FEM support: "
                    "the cavity may be larger than the table covers")

@@ -207,3 +207,14 @@ def test_a_family_that_rests_on_one_inconsistent_jaw_is_reported():
     assert without and "name sphere" in without[0]
     clean = estimate_physics(_readings(t, Sphere(17.0)), G20, t, MODEL)
     assert clean.best.family == "sphere" and not any(w.startswith("without") for w in clean.warnings)
+
+
+def test_a_second_minimum_as_good_as_the_best_is_kept_and_widens_the_intervals():
+    from labcore.physics_estimation import _other_minima
+
+    # the FEM study's flat wide cube cavity (s 22.1, z 4.3) read as a narrow tall one: both fit
+    thetas = np.array([[12.9, 21.0], [21.0, 4.7], [13.5, 20.5]])
+    costs = np.array([0.00845, 0.00961, 0.00850])
+    alts = _other_minima(thetas, costs, sigma_rel=0.03)  # 2·Δcost/σ² = 2.6 ≤ 3.84
+    assert len(alts) == 1 and alts[0] == pytest.approx([21.0, 4.7])  # the third is the best one again
+    assert _other_minima(thetas, costs, sigma_rel=0.01) == []  # 23 > 3.84: the data tell them apart
