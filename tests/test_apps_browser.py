@@ -53,10 +53,19 @@ def _shoot_step(page, heading: str, name: str) -> None:
     bs.screenshot(page, name)
 
 
-def _click(page, label: str) -> None:
-    button = page.get_by_role("button", name=label).first
-    button.scroll_into_view_if_needed()
-    button.click()
+def _click(page, label: str, attempts: int = 4) -> None:
+    """Click the button ``label``, as a user would: marimo may re-render it between finding
+    and clicking (the previous step's outputs arriving), and a detached button is found again."""
+    for attempt in range(attempts):
+        button = page.get_by_role("button", name=label).first
+        try:
+            button.scroll_into_view_if_needed()
+            button.click()
+            return
+        except Exception as exc:  # playwright's Error (imported lazily by browser_support)
+            if "not attached to the DOM" not in str(exc) or attempt == attempts - 1:
+                raise
+            page.wait_for_timeout(1000)
 
 
 @pytest.fixture(scope="module")
