@@ -103,9 +103,14 @@ def run_build(args) -> int:
     out_console.print(f"wrote {out}: {b['unique_grasps']} unique grasps for {b['grid_grasps']} grid grasps "
                       f"({b['solved']} solved, {b['from_cache']} from the cache) in {b['seconds']:.0f} s "
                       f"[{b['backend']}]", markup=False)
-    for f in b["failed"]:
-        say(f"warning: {f['grasp']}: {f['error']} (nodes filled from their neighbours, flagged)")
+    warn_failed(b["failed"])
     return 0
+
+
+def warn_failed(failed: list[dict]) -> None:
+    """A warning per grasp the FEM could not solve (build or extend): the table fills it."""
+    for f in failed:
+        say(f"warning: {f['grasp']}: {f['error']} (nodes filled from their neighbours, flagged)")
 
 
 def run_check(args) -> int:
@@ -180,6 +185,5 @@ def run_extend(args) -> int:
     out_console.print(f"wrote {args.out}: {args.family} levels {data['families'][args.family]['levels']}; "
                       f"{e['unique_grasps']} new unique grasps ({e['solved']} solved, {e['from_cache']} from the "
                       f"cache), {e['cpu_seconds']:.0f} s of solver time", markup=False)
-    for f in e["failed"]:
-        say(f"warning: {f['grasp']}: {f['error']} (nodes filled from their neighbours, flagged)")
+    warn_failed(e["failed"])
     return 0
