@@ -37,9 +37,9 @@ DEFAULT_MODEL = "auto"
 #: [decision] THE ONE LINE THAT DECIDES ``--model auto``: True = the physics model wherever it
 #: can run (a surrogate table of the gripper for every observed location group and a
 #: calibration of that gripper), False = always the influence model (the paper's method).
-#: Evidence so far: on the built-in example, depths only, physics names 5/5 families against
-#: influence's 4/5; on 20 held-out simulated cavities (bench/estimation_study.py, n = 20)
-#: physics named 10/20 against influence's 12/20. The n = 50 study decides (README).
+#: [measured] on 50 held-out simulated cavities (bench/estimation_study.py --n 50, FEM on a
+#: finer mesh, E, δ₀ and noise drawn) physics names 29/50 families right, influence 19/50; on
+#: the built-in example, depths only, physics 4/5 (M_pyramid's ±Y pair fits no model; README).
 AUTO_PICKS_PHYSICS = True
 BUILTIN_CALIBRATION = "calibration_G20.json"
 #: ``calibration=BUILTIN``: the calibration shipped with the package

@@ -12,9 +12,9 @@ polynomial in u. The interpolant is by default a tensor-product PCHIP of log(dep
 (monotone, C¹, no overshoot; averaged over the axis orders, since PCHIP is nonlinear and the
 order would otherwise break the cube's symmetry); a family's entry may name another
 (``interpolation``: kind, values and per-axis coordinates; the shipped spheres use a
-monotone not-a-knot cubic, G20's box u along the grasp and the half-length across it). It
-is resampled once per (family, group, E, F) on a fine grid, which is then read
-multilinearly — so a stage-2 fit evaluates thousands of cavities in a few milliseconds.
+monotone not-a-knot cubic, the boxes and pyramids the default). It is resampled once per
+(family, group, E, F) on a fine grid, which is then read multilinearly — so a stage-2 fit
+evaluates thousands of cavities in a few milliseconds.
 
 Error: a table's ``validation`` block holds its measured error against fresh FEM at
 cavities off the grid (``bench/surrogate_error.py --write``), overall and per family and jaw
@@ -55,8 +55,9 @@ FINE_POINTS = 61  # per dimension of the resampled grid
 #: size (``monotone``), which held-out FEM and leave-one-level-out both measured 3–14× closer
 #: than PCHIP of log depth (bench/surrogate_error.py, README). Optional keys: ``axes`` (one
 #: ``AXIS_MAPS`` name per parameter) or ``along``/``across`` (a box's grasp axis / the other
-#: two: G20's box reads u along and the half-length across, better held out on every jaw and
-#: leaving one level out); ``kernel``/``degree``/``scale``/``smoothing`` for 'rbf'.
+#: two: u along and the half-length across was better on both measures on G20's box grid
+#: before its 14 mm level, the default as good after it); ``kernel``/``degree``/``scale``/
+#: ``smoothing`` for 'rbf'.
 DEFAULT_INTERPOLATION = {"kind": "pchip", "values": "log"}
 INTERPOLATION_KINDS = ("pchip", "cubic", "rbf")
 U_MAX = -math.log(W_MIN)  # u at the feasibility bound (wall W_MIN)

@@ -66,10 +66,10 @@ COORDS = {"sphere": ("wall",), "cuboid": ("wall",) * 3, "pyramid": ("wall", "lin
 #: was 3–14× closer than PCHIP of log depth, both held out (fresh FEM, RMS 0.34 vs 0.94 %)
 #: and leaving one level out (0.31 vs 4.4 % on G20, 0.19 vs 4.0 % on G25); on the box and
 #: the pyramid it was worse on one of the two, so they keep PCHIP (README). ``monotone``: a
-#: cubic may dip below the solid just above r = 0 (by 0.6 %), which no cavity can do. The
-#: shipped G20 table's box names u along the grasp and the half-length across it (better on
-#: both measures there); on G25's coarser box grid leaving one level out preferred the
-#: default (13.1 vs 14.1 %), so a build keeps the default (README).
+#: cubic may dip below the solid just above r = 0 (by 0.6 %), which no cavity can do. A box
+#: read in u along the grasp and the half-length across it was better on both measures on
+#: G20's grid before its 14 mm level; with that level the default is as close or closer, so
+#: the shipped tables and a build keep the default (README).
 INTERPOLATION = {"sphere": {"kind": "cubic", "values": "linear", "monotone": True}}
 
 
