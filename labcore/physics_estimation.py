@@ -60,6 +60,9 @@ from .weighing import cavity_volume_mm3, volume_sigma
 
 Z95 = 1.959964
 CHI2_1_95 = Z95**2  # the 95 % point of χ² with one degree of freedom
+#: [choice] two points of θ count as distinct when some size differs by more than this: the
+#: coarse search's starts (_coarse_starts) and the minima the fit reports (_other_minima)
+DISTINCT_MM = 3.0
 UPPER = HALF_SIDE - W_MIN
 #: [measured] the G20 table against fresh FEM solves at cavities it was not built on (the
 #: reference cubes, bench/surrogate_error.py, default mesh): RMS 2.1 % of the reading
@@ -400,7 +403,7 @@ def _coarse_starts(fwd: _Forward, settings: PhysicsSettings, shared: dict | None
     order = np.argsort(cost)
     picked = []
     for i in order:
-        if all(np.max(np.abs(grid[i] - grid[j])) > 3.0 for j in picked):
+        if all(np.max(np.abs(grid[i] - grid[j])) > DISTINCT_MM for j in picked):
             picked.append(i)
         if len(picked) >= settings.starts:
             break
@@ -453,11 +456,6 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
     alternatives = _other_minima(thetas, costs, model.jaw_rel_sigma(surr))
     return _finish(spec, thetas[0], r[0][:n], fl[0], float(costs[0]), jacs[0][:n], obs, fwd, model, settings, surr,
                    alternatives)
-
-
-#: [choice] two fits count as distinct minima when some size differs by more than this (the
-#: coarse search's own distinctness, _coarse_starts)
-DISTINCT_MM = 3.0
 
 
 def _other_minima(thetas: np.ndarray, costs: np.ndarray, sigma_rel: float) -> list[np.ndarray]:
