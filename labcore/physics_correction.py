@@ -31,7 +31,8 @@ class ResponseSimulator(Protocol):
     """FEM readings of a cavity's grasps (``sim.response.FemResponseSimulator``)."""
 
     def depths(self, cavity, gripper: str, groups: list[str], force_n: float, e_mpa: float) -> dict:
-        """group -> (depth₊, depth₋, extrapolated) in mm, FEM side (no offset)."""
+        """group -> (depth₊, depth₋, extrapolated) in mm, FEM side (no offset); raises
+        ValueError for a grasp the FEM could not solve."""
         ...
 
 
@@ -91,14 +92,14 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
         "(run `python -m labcore calibrate model DATA`)"]
     delta = settings.huber_scale
     if fit.degenerate:  # caught in stage 2: a vanishing dimension has no FEM replay (walls meet)
-        r = np.array(list(fit.residuals.values()), float)
-        out = PhysicsCorrection(fit.family, fit.cavity, fit.cavity, "estimate", fit.robust_cost, fit.robust_cost,
-                                _rms(r), _rms(r), warnings=warnings)
-        out.warnings.append(f"the stage-2 {fit.family} fit is degenerate ({fit.cavity}): not replayed in FEM; "
-                            "the estimate is kept")
-        return out
+        return _estimate_kept(fit, warnings, f"the stage-2 {fit.family} fit is degenerate ({fit.cavity}): "
+                                             "not replayed in FEM; the estimate is kept")
     theta = np.asarray(fit.theta, float)
-    r0, cav0 = _fem_residuals(fit, theta, obs, gripper, model, simulator, force_n)
+    try:
+        r0, cav0 = _fem_residuals(fit, theta, obs, gripper, model, simulator, force_n)
+    except ValueError as e:  # the simulator's word for a grasp it could not solve
+        return _estimate_kept(fit, warnings, f"the FEM could not replay the stage-2 estimate {fit.cavity} ({e}): "
+                                             "the estimate is kept")
     cost0 = float(_huber_rho(r0, delta).sum())
     out = PhysicsCorrection(fit.family, fit.cavity, cav0, "estimate", cost0, cost0, _rms(r0), _rms(r0),
                             warnings=warnings)
@@ -119,7 +120,11 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
         g = J.T @ (w * best_r)
         step = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
         trial = np.clip(best_theta + step, lo, hi)
-        r1, cav1 = _fem_residuals(fit, trial, obs, gripper, model, simulator, force_n)
+        r1, cav1, refused = _trial_residuals(fit, trial, obs, gripper, model, simulator, force_n, settings)
+        if refused:  # a step the FEM cannot replay is refused and damped, not fatal
+            out.warnings.append(f"a Gauss–Newton step to {fit.spec.cavity(trial)} was refused: {refused}")
+            lam *= 10
+            continue
         cost1 = float(_huber_rho(r1, delta).sum())
         accepted = cost1 < best_cost
         out.steps.append(CorrectionStepRecord([float(v) for v in trial], str(cav1), cost1, _rms(r1), accepted, lam))
@@ -136,6 +141,25 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
     elif out.steps:
         out.warnings.append("no Gauss–Newton step lowered the FEM misfit: the stage-2 estimate is kept")
     return out
+
+
+def _estimate_kept(fit: PhysicsFit, warnings: list[str], why: str) -> PhysicsCorrection:
+    """No correction: the stage-2 estimate with its surrogate fit as before and after."""
+    r = np.array(list(fit.residuals.values()), float)
+    return PhysicsCorrection(fit.family, fit.cavity, fit.cavity, "estimate", fit.robust_cost, fit.robust_cost,
+                             _rms(r), _rms(r), warnings=[*warnings, why])
+
+
+def _trial_residuals(fit: PhysicsFit, theta, obs, gripper, model, simulator, force_n, settings: PhysicsSettings):
+    """(FEM residuals, cavity, "") of a trial θ, or (None, None, why it has none): a size at
+    the degenerate bound (its walls would meet, as stage 2 flags) or a grasp the FEM could
+    not solve (the simulator raises ValueError, e.g. fewer than two solved rungs)."""
+    if min(fit.spec.sizes(theta)) <= settings.degenerate_mm:
+        return None, None, f"a size ≤ {settings.degenerate_mm:g} mm is degenerate (no FEM replay)"
+    try:
+        return *_fem_residuals(fit, theta, obs, gripper, model, simulator, force_n), ""
+    except ValueError as e:
+        return None, None, f"the FEM could not replay it ({e})"
 
 
 def _rms(r) -> float:

@@ -247,6 +247,13 @@ class FamilySpec:
             return Pyramid(c=self.sign * tb, b1=b, b2=b, h=max(ta - tb, MIN_HALF), axis=self.axis, sign=self.sign)
         return NoCavity()
 
+    def sizes(self, theta) -> list[float]:
+        """The half-lengths θ sets (the pyramid: b and its height), each of which must stay
+        above ``PhysicsSettings.degenerate_mm`` for the cavity to have an FEM replay."""
+        t = [float(v) for v in theta]
+        sizes = [v for nm, v in zip(self.params, t) if not nm.startswith("t_")]
+        return sizes + [t[2] - t[1]] if self.family == "pyramid" else sizes
+
     def volume(self, theta: np.ndarray) -> np.ndarray:
         """Cavity volume (mm³) of a batch of θ (B, q)."""
         if self.family == "sphere":
@@ -581,14 +588,11 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
             ci[name] = (float(lo), float(hi))
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
-    sizes = [v for nm, v in zip(spec.params, theta) if not nm.startswith("t_")]
-    if spec.family == "pyramid":
-        sizes.append(theta[2] - theta[1])
     return PhysicsFit(
         spec.family, spec.cavity(theta), np.asarray(theta, float), rss, cost, bic, n, q,
         dict(zip(locs, map(float, r))), dict(zip(locs, map(float, pred))), dict(zip(locs, map(float, w))), std, ci,
         extrapolated=bool(np.any(fl)),
-        degenerate=bool(q and np.any(np.asarray(sizes) <= settings.degenerate_mm)),
+        degenerate=bool(q and min(spec.sizes(theta)) <= settings.degenerate_mm),
         at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec,
         sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma,
         alternatives=[str(spec.cavity(t)) for t in alternatives])

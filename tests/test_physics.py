@@ -388,3 +388,60 @@ def test_a_broken_calibration_or_surrogate_file_is_bad_input(tmp_path, capsys, o
     broken.write_text("{not json")
     assert main(["estimate", "--model", "physics", option, str(broken)]) == 2
     assert str(broken) in capsys.readouterr().err.replace("\n", "")
+
+
+class _FailingSimulator(_TableSimulator):
+    """The 'FEM' cannot solve any cavity but the first one it is asked for (as a mesh whose
+    walls meet, or a grasp with fewer than two solved rungs)."""
+
+    def depths(self, cavity, gripper, groups, force_n, e_mpa):
+        if self.calls >= 1:
+            self.calls += 1
+            raise ValueError(f"{cavity} {gripper}: fewer than two solved rungs")
+        return super().depths(cavity, gripper, groups, force_n, e_mpa)
+
+
+def test_physics_correction_refuses_a_step_the_fem_cannot_replay():
+    from labcore.physics_correction import correct_physics
+
+    t = fake_table()
+    obs = _observations(t, Cuboid(20.0, 15.0, 20.0))
+    fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
+    sim = _FailingSimulator(t, gain=0.85)  # the estimate reads 15 % off, so Gauss–Newton steps
+    res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim, max_iterations=3)
+    assert sim.calls == 4 and not res.steps  # the replay, then three refused steps
+    assert res.kept == "estimate" and res.cavity == fit.cavity and res.cost_after == res.cost_before
+    refused = [w for w in res.warnings if "was refused" in w]
+    assert len(refused) == 3 and all("fewer than two solved rungs" in w for w in refused)
+
+
+def test_physics_correction_keeps_an_estimate_the_fem_cannot_replay():
+    from labcore.physics_correction import correct_physics
+
+    t = fake_table()
+    obs = _observations(t, Sphere(17.0))
+    fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["sphere"]
+    sim = _FailingSimulator(t)
+    sim.calls = 1  # fails from the first call on
+    res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim)
+    assert res.kept == "estimate" and res.cavity == fit.cavity and not res.steps
+    assert res.cost_before == res.cost_after == fit.robust_cost
+    assert any("could not replay the stage-2 estimate" in w for w in res.warnings)
+
+
+def test_physics_correction_refuses_a_degenerate_step_without_the_fem():
+    from labcore.physics_correction import correct_physics
+
+    t = fake_table()
+    truth = Cuboid(20.0, 15.0, 20.0)
+    obs = _observations(t, truth)
+    fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
+    from labcore.physics_correction import _trial_residuals
+
+    # a trial at the lower bound (walls that would meet) is refused before the FEM is asked
+    theta = np.array(fit.spec.lo, float)
+    r, cav, why = _trial_residuals(fit, theta, obs, GRIPPERS["G20"], MODEL, _TableSimulator(t), 7.5, PhysicsSettings())
+    assert r is None and cav is None and "degenerate" in why
+    r, cav, why = _trial_residuals(fit, np.asarray(truth.params(), float), obs, GRIPPERS["G20"], MODEL,
+                                   _TableSimulator(t), 7.5, PhysicsSettings())
+    assert why == "" and np.max(np.abs(r)) < 0.02 and cav == truth
