@@ -23,14 +23,12 @@ import sys
 import time
 
 from labcore.data import load_measurements, load_samples, median_depths
-from labcore.locations import F_MAX, GRIPPERS
+from labcore.locations import GRIPPERS
 from labcore.physics_correction import correct_physics
 from labcore.physics_estimation import estimate_physics
 from labcore.physics_session import builtin_calibration
 from labcore.surrogate import builtin_table
-from physics_estimate import PAPER_CORRECTED_PCT, mean_dimension_error, observations
-from sim.mesh import MeshSettings
-from sim.response import E0_MPA, FemResponseSimulator
+from physics_estimate import PAPER_CORRECTED_PCT, correction_simulator, mean_dimension_error, observations
 
 G20 = GRIPPERS["G20"]
 
@@ -50,10 +48,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     cal, table = builtin_calibration(), builtin_table("G20")
     model = cal.model_for("G20")
-    rung = round(F_MAX * E0_MPA / model.e_mpa, 6)
-    # two rungs (a curve needs two): the one read and two thirds of it, solved on the way up
-    sim = FemResponseSimulator(MeshSettings(), ladder=(round(0.67 * rung, 3), rung), workers=args.workers,
-                               progress=report)
+    sim, rung = correction_simulator(model, args.workers, report)
     med, samples = median_depths(load_measurements()), load_samples()
     print(f"G20 example, depths only; model E = {model.e_mpa:.3f} MPa, δ₀ = {model.offset_mm:.3f} mm (calibrated on "
           f"{', '.join(cal.samples)}); FEM default mesh, rung {rung:g} N at E0; load "

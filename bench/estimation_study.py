@@ -12,9 +12,16 @@ Each simulated bench is estimated by the physics model (calibrated E, δ₀: the
 does not know the draws) and by the influence model without masses. Printed: confusion
 matrices, mean dimension errors per family, and the coverage of the 95 % intervals.
 
-    python bench/estimation_study.py [--n 50] [--seed 0] [--workers 2] [--mesh-scale 0.8]
+    python bench/estimation_study.py [--n 50] [--seed 0] [--workers 2] [--mesh-scale 0.8] [--correct]
 
-Cost: one response curve per unique grasp (2–3 per cavity) on the finer mesh, cached.
+``--correct`` runs stage 3 (``labcore.physics_correction``: Gauss–Newton on θ with FEM
+residuals on the default mesh, the better fit kept) on every physics estimate of the right
+family and prints its dimension errors beside stage 2's: stage 3 validated on cavities with
+the truth known, read through another mesh than its own.
+
+Cost: one response curve per unique grasp (2–3 per cavity) on the finer mesh, cached; with
+``--correct``, 1–3 default-mesh grasps per Gauss–Newton step (about 15 minutes for n = 50 on
+2 cores, the first time).
 """
 
 from __future__ import annotations
@@ -36,7 +43,8 @@ from sim.mesh import MeshSettings
 from sim.response import response_curves
 from sim.surrogate_build import SURROGATE_LADDER_N
 
-from physics_estimate import mean_dimension_error  # the sibling bench script's metric (one definition)
+from labcore.physics_correction import correct_physics
+from physics_estimate import correction_simulator, mean_dimension_error  # the sibling bench script's (one definition)
 
 FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
 GROUPS = ("X:center", "Y:center", "Z:center")
@@ -102,6 +110,8 @@ def main(argv=None) -> int:
     ap.add_argument("--selection", choices=("robust", "gaussian", "huber"), default=PhysicsSettings.selection,
                     help="the physics model's family selection (PhysicsSettings.selection)")
     ap.add_argument("--no-common-scale", action="store_true", help="physics: no profiled common stiffness scale")
+    ap.add_argument("--correct", action="store_true",
+                    help="stage 3 on the physics estimates of the right family (FEM, default mesh)")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     settings = PhysicsSettings(selection=args.selection, common_scale=not args.no_common_scale)
@@ -112,18 +122,24 @@ def main(argv=None) -> int:
     sims = simulate(truths, MeshSettings().scaled(args.mesh_scale), args.workers)
     conf = {m: Counter() for m in ("physics", "influence")}
     errs = {m: {f: [] for f in FAMILIES} for m in conf}
-    covered, total = 0, 0
+    covered, total, to_correct, orient, orient_p = 0, 0, [], [], []
     for truth, sim in zip(truths, sims):
         e_k = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
         d_k = model.offset_mm + 0.05 * float(rng.standard_normal())
         obs = readings(sim, e_k, d_k, model.rel_sigma, rng)
-        phys = estimate_physics(obs, GRIPPERS["G20"], table, model, settings).best
+        res = estimate_physics(obs, GRIPPERS["G20"], table, model, settings)
+        phys = res.best
+        if truth.family == "pyramid" and phys.family == "pyramid":
+            orient.append((phys.cavity.axis, phys.cavity.sign) == (truth.axis, truth.sign))
+            orient_p.append(res.orientation_probabilities().get(f"{'+-'[truth.sign < 0]}{'XYZ'[truth.axis]}", 0.0))
         infl = estimate(obs, GRIPPERS["G20"], EstimationSettings(use_mass=False)).best
         for name, est in (("physics", phys.cavity), ("influence", infl.cavity)):
             conf[name][(truth.family, est.family)] += 1
             err = mean_dimension_error(est, truth) if truth.family != "none" else None
             if err is not None:
                 errs[name][truth.family].append(err)
+        if phys.family == truth.family and phys.q:
+            to_correct.append((truth, phys, obs))
         if phys.family == truth.family and truth.family not in ("none", "pyramid"):
             names, vals = fit_report(phys)
             true_vals = dict(zip(truth.PARAMS, truth.params()))
@@ -140,10 +156,39 @@ def main(argv=None) -> int:
         right = sum(conf[name][(f, f)] for f in FAMILIES)
         print(f"families right: {right}/{args.n}; mean dimension error per family (family right): "
               + ", ".join(f"{f} {np.mean(v):.1f} % (n={len(v)})" for f, v in errs[name].items() if v))
+    if orient:
+        print(f"\nphysics, pyramids named: orientation right {sum(orient)}/{len(orient)}; the probability it gave the "
+              f"true orientation: {', '.join(f'{p:.2f}' for p in orient_p)} (a pyramid's dimension error counts only "
+              "with its orientation right)")
     if total:
         print(f"\nphysics 95 % interval coverage (sphere/cube/cuboid half-lengths): {covered}/{total} "
               f"= {100 * covered / total:.0f} %")
+    if args.correct:
+        print_corrections(to_correct, table, model, args.workers)
     return 0
+
+
+def print_corrections(cases, table, model, workers: int) -> None:
+    """Stage 3 on each (truth, physics fit, readings): the mean dimension error before and
+    after per family, how often the correction was kept, and its steps refused."""
+    sim, _ = correction_simulator(model, workers, report)
+    rows = {}
+    for truth, fit, obs in cases:
+        corr = correct_physics(fit, obs, GRIPPERS["G20"], table, model, sim)
+        before, after = mean_dimension_error(fit.cavity, truth), mean_dimension_error(corr.cavity, truth)
+        refused = sum("was refused" in w for w in corr.warnings)
+        print(f"  {str(truth)[:60]:60} {fit.family}: {before if before is None else round(before, 2)} → "
+              f"{after if after is None else round(after, 2)} % ({corr.kept}, FEM rms {100 * corr.rms_before:.1f} → "
+              f"{100 * corr.rms_after:.1f} %, {len(corr.steps)} steps, {refused} refused)", flush=True)
+        if before is not None:
+            rows.setdefault(truth.family, []).append((before, after, corr.kept == "corrected"))
+    print("\nstage 3 (physics correction, FEM default mesh) on the estimates of the right family: "
+          "mean dimension error stage 2 → corrected, per family (kept corrected / n)")
+    for fam, v in rows.items():
+        b, a, k = (np.array(x) for x in zip(*v))
+        print(f"  {fam:8} {b.mean():6.1f} → {a.mean():6.1f} %  (median {np.median(b):.1f} → {np.median(a):.1f}; "
+              f"better {int((a < b - 1e-9).sum())}, worse {int((a > b + 1e-9).sum())}; kept {int(k.sum())}/{len(v)})")
+    print(f"FEM curves read {sim.curves_solved} (cached or solved)")
 
 
 if __name__ == "__main__":

@@ -58,6 +58,19 @@ def mean_dimension_error(est, truth) -> float | None:
     return float(100 * np.mean([abs(a - b) / max(abs(b), 1.0) for a, b in pairs]))
 
 
+def correction_simulator(model, workers: int = 1, progress=None):
+    """The FEM that stage 3 reads (default mesh): per grasp the rung at the calibrated
+    equivalent force F·E0/E, the only force the correction reads, and two thirds of it
+    (a curve needs two rungs), solved on the way up and cached."""
+    from labcore.locations import F_MAX
+    from sim.mesh import MeshSettings
+    from sim.response import E0_MPA, FemResponseSimulator
+
+    rung = round(F_MAX * E0_MPA / model.e_mpa, 6)
+    return FemResponseSimulator(MeshSettings(), ladder=(round(0.67 * rung, 3), rung), workers=workers,
+                                progress=progress), rung
+
+
 def observations(med, name):
     depths = depths_by_location(med, name, "G20")
     return [Observation(loc, d, analytic_baseline([loc], G20)[loc]) for loc, d in sorted(depths.items())]
