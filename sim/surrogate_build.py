@@ -51,8 +51,9 @@ SURROGATE_LADDER_N = (2.0, 3.0, 4.5, 6.0)
 #: u = −log wall) and flagged. ``surrogate build`` takes other levels (``levels=``).
 #: The levels beyond the first build's (cuboid 5 and 19, pyramid t_base −17 and t_apex 15)
 #: were added by ``surrogate extend`` where fresh FEM off the grid showed the largest
-#: errors (a thin slab, walls near 5 mm, the pyramid's apex and base jaws; README); the
-#: shipped G25 table still has the first build's levels (its file says which it has).
+#: errors (a thin slab, walls near 5 mm, the pyramid's apex and base jaws; README). The
+#: shipped tables have more, added by later ``surrogate extend`` runs (each file's
+#: ``levels`` and ``build.extensions`` say which).
 LEVELS_MM = {"sphere": ((0.0, 8.0, 14.0, 17.0, 21.0),),
              "cuboid": ((0.0, 5.0, 10.0, 17.0, 19.0, 21.0),) * 3,
              # square-based pyramid, apex toward +Y: base half-side b, then the base's and
