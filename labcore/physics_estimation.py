@@ -747,7 +747,13 @@ def _weights(bics: dict[str, float]) -> dict[str, float]:
 
 
 def _probabilities(fits: dict[str, PhysicsFit]) -> None:
-    """BIC weights over the non-degenerate families (a degenerate fit gets 0)."""
-    p = _weights({k: f.bic for k, f in fits.items() if not f.degenerate})
+    """BIC weights over every family, degenerate fits included. A degenerate fit (a size at
+    its bound: the family's smallest cavities fit the data as well as any) is never named,
+    but it is the family's evidence: giving it 0 claimed that no cavity of that family too
+    small to see is there. On 150 simulated held-out benches (`bench/physics_coverage.py`,
+    its probability check) the namings at p ≥ 0.9 were 41 % right (32 of them) with
+    degenerate fits at 0, and 100 % (2) with them weighed; log score of the true family
+    −2.83 → −1.68, Brier 0.88 → 0.81; the families named are unchanged (README)."""
+    p = _weights({k: f.bic for k, f in fits.items()})
     for k, f in fits.items():
         f.probability = p.get(k, 0.0)

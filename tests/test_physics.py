@@ -177,7 +177,11 @@ def test_physics_estimate_flags_degenerate_fits_and_uncalibrated_models():
     res = estimate_physics(_observations(t, NoCavity(), nominal), GRIPPERS["G20"], t, nominal)
     assert res.best.family == "none"
     assert any("not calibrated" in w for w in res.warnings)
-    assert all(f.probability == 0.0 for f in res.fits.values() if f.degenerate)
+    degenerate = [f for f in res.fits.values() if f.degenerate]
+    assert degenerate and not res.best.degenerate  # a degenerate fit is never named ...
+    # ... but it keeps its BIC weight: the family's smallest sizes fit the solid cube too
+    assert all(0.0 < f.probability < res.best.probability for f in degenerate)
+    assert sum(res.probabilities().values()) == pytest.approx(1.0)
 
 
 def test_physics_estimate_refuses_a_table_of_another_gripper_or_group():

@@ -177,7 +177,7 @@ def test_a_degenerate_fit_is_caught_in_stage_2():
     res = estimate_physics(obs, G20, t, MODEL)
     assert res.best.family == "none"
     pyr = res.fits["pyramid"]
-    assert pyr.degenerate and pyr.probability == 0.0
+    assert pyr.degenerate and 0.0 < pyr.probability < res.best.probability
 
 
 def test_the_correction_does_not_replay_a_degenerate_fit():

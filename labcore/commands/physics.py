@@ -46,11 +46,14 @@ def print_estimates(estimates) -> None:
     t = Table(title="Stage 2 (physics: calibrated FEM surrogate) — estimated cavities")
     for c in ("sample", "gripper", "family (p)", "dimensions, mm [95 %]", "other families", "truth"):
         t.add_column(c)
+    starred = False
     for e in estimates:
         best = e.result.best
         probs = e.result.probabilities()
-        others = ", ".join(f"{k} {v:.2f}" for k, v in sorted(probs.items(), key=lambda kv: -kv[1])
-                           if k != best.family and v >= 0.005)
+        fits = e.result.fits
+        others = ", ".join(f"{k} {v:.2f}" + ("*" if fits[k].degenerate else "")
+                           for k, v in sorted(probs.items(), key=lambda kv: -kv[1]) if k != best.family and v >= 0.005)
+        starred = starred or "*" in others
         truth = str(e.truth) if e.truth is not None else ""
         if e.truth is not None:
             truth += " ✓" if e.truth.family == best.family else " ✗"
@@ -58,6 +61,9 @@ def print_estimates(estimates) -> None:
         t.add_row(e.sample, e.gripper, f"{best.family} ({probs.get(best.family, 0):.2f})",
                   physics_session.dims_with_intervals(best) + flag, others or "–", truth)
     out_console.print(t)
+    if starred:  # a degenerate fit is never named, but its family keeps its BIC weight
+        say("* only the family's smallest sizes fit (a degenerate fit): such a cavity, too small to size, "
+            "cannot be excluded")
     for note in dict.fromkeys(n for e in estimates for n in e.notes):
         say(f"note: {note}")
 
