@@ -44,7 +44,7 @@ from sim.response import response_curves
 from sim.surrogate_build import SURROGATE_LADDER_N
 
 from labcore.physics_correction import correct_physics
-from physics_estimate import correction_simulator, mean_dimension_error  # the sibling bench script's (one definition)
+from physics_estimate import correction_simulator, mean_dimension_error, print_reliability  # the sibling's (one definition)
 
 FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
 GROUPS = ("X:center", "Y:center", "Z:center")
@@ -122,13 +122,14 @@ def main(argv=None) -> int:
     sims = simulate(truths, MeshSettings().scaled(args.mesh_scale), args.workers)
     conf = {m: Counter() for m in ("physics", "influence")}
     errs = {m: {f: [] for f in FAMILIES} for m in conf}
-    covered, total, to_correct, orient, orient_p = 0, 0, [], [], []
+    covered, total, to_correct, orient, orient_p, named = 0, 0, [], [], [], []
     for truth, sim in zip(truths, sims):
         e_k = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
         d_k = model.offset_mm + 0.05 * float(rng.standard_normal())
         obs = readings(sim, e_k, d_k, model.rel_sigma, rng)
         res = estimate_physics(obs, GRIPPERS["G20"], table, model, settings)
         phys = res.best
+        named.append((phys.family == truth.family, phys.probability, res.probabilities(), truth.family))
         if truth.family == "pyramid" and phys.family == "pyramid":
             orient.append((phys.cavity.axis, phys.cavity.sign) == (truth.axis, truth.sign))
             orient_p.append(res.orientation_probabilities().get(f"{'+-'[truth.sign < 0]}{'XYZ'[truth.axis]}", 0.0))
@@ -156,6 +157,8 @@ def main(argv=None) -> int:
         right = sum(conf[name][(f, f)] for f in FAMILIES)
         print(f"families right: {right}/{args.n}; mean dimension error per family (family right): "
               + ", ".join(f"{f} {np.mean(v):.1f} % (n={len(v)})" for f, v in errs[name].items() if v))
+    print("\nphysics, ", end="")
+    print_reliability(named, FAMILIES)
     if orient:
         print(f"\nphysics, pyramids named: orientation right {sum(orient)}/{len(orient)}; the probability it gave the "
               f"true orientation: {', '.join(f'{p:.2f}' for p in orient_p)} (a pyramid's dimension error counts only "

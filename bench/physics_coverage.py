@@ -9,8 +9,9 @@ interpolation error and the repetition noise (``rel_sigma``). Stage 2 then fits 
 pyramid: its true orientation) and the script counts how often each reported dimension's
 95 % interval holds the truth; also the family named by BIC. Run twice: with the model and
 table error terms in the intervals (the estimator as shipped) and without them (repetition
-noise only: what the intervals were before), on the same draws. Last, the three family-selection criteria (huber, robust and gaussian BIC) on
-clean readings and with one inconsistent jaw per case.
+noise only: what the intervals were before), on the same draws. Then the three family-selection criteria (huber, robust and gaussian BIC) on
+clean readings and with one inconsistent jaw per case. Last, the family probabilities
+against how often the family they name is right (the solid cube among the benches).
 
 What this cannot check: model errors of another shape than these (a jaw-specific FEM bias,
 the pyramid's ±Y pair) or the FEM's own bias; the FEM study (bench/estimation_study.py) does.
@@ -29,11 +30,12 @@ import time
 import numpy as np
 
 from labcore.estimation import Observation
-from labcore.geometry import CubeCavity, Cuboid, Pyramid, Sphere
+from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import F_MAX, GRIPPERS, parse_location
 from labcore.physics_estimation import PhysicsSettings, estimate_physics, surrogate_rel_error
 from labcore.physics_session import builtin_calibration, fit_report
 from labcore.surrogate import builtin_table
+from physics_estimate import print_reliability  # the sibling bench script's (one definition)
 
 G20 = GRIPPERS["G20"]
 FAMILIES = ("sphere", "cube", "cuboid", "pyramid")
@@ -120,6 +122,7 @@ def main(argv=None) -> int:
         h, n = sum(hit.values()), sum(tot.values())
         print(f"  all      coverage {h}/{n} = {100 * h / n:.1f} %")
     selection_check(table, model, surr, args.n, np.random.default_rng(args.seed + 1))
+    probability_check(table, model, surr, args.n, np.random.default_rng(args.seed + 2))
     print(f"\n{time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -154,6 +157,22 @@ def selection_check(table, model, surr, n, rng) -> None:
             print(f"  {'one inconsistent jaw' if outlier else 'clean':20} {sel:8} "
                   + ", ".join(f"{f} {v}/{n}" for f, v in right.items())
                   + f"; total {sum(right.values())}/{len(cases)}; orientation {oriented}/{named}")
+
+
+def probability_check(table, model, surr, n, rng) -> None:
+    """Whether the family probabilities can be taken at their word: ``n`` benches per family,
+    the solid cube among them, readings with every error term above (a sample's common
+    model error included), the named family's probability against how often it was right."""
+    top = {f: table.families[f]["levels"][0][-1] for f in table.families}
+    sigma = model.jaw_rel_sigma(surr)
+    rows = []
+    for fam in ("none",) + FAMILIES:
+        for _ in range(n):
+            cav = NoCavity() if fam == "none" else draw(fam, top, rng)
+            res = estimate_physics(readings(cav, table, model, sigma, model.sample_rel_error, rng), G20, table, model)
+            rows.append((res.best.family == fam, res.best.probability, res.probabilities(), fam))
+    print("\nfamily probabilities (BIC weights, degenerate fits weighed):")
+    print_reliability(rows, ("none",) + FAMILIES)
 
 
 if __name__ == "__main__":

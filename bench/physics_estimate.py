@@ -58,6 +58,25 @@ def mean_dimension_error(est, truth) -> float | None:
     return float(100 * np.mean([abs(a - b) / max(abs(b), 1.0) for a, b in pairs]))
 
 
+def print_reliability(rows, families) -> None:
+    """How far the named family's probability can be taken at its word: ``rows`` of
+    (named right, p of the named family, {family: p}, true family). Per band of p, how
+    often the named family was right; the log score of the true family (mean log p; 0 is a
+    sure right answer) and the multi-class Brier score (0 is perfect, 2 the worst)."""
+    ok = np.array([r[0] for r in rows], bool)
+    p_named = np.array([r[1] for r in rows])
+    p_true = np.array([r[2].get(r[3], 0.0) for r in rows])
+    brier = np.mean([sum((r[2].get(f, 0.0) - (f == r[3])) ** 2 for f in families) for r in rows])
+    print(f"named family's probability vs right ({len(rows)} benches; log score "
+          f"{np.mean(np.log(np.maximum(p_true, 1e-6))):.3f}, Brier {brier:.3f}, "
+          f"right {int(ok.sum())}, expected from p {p_named.sum():.1f}):")
+    for lo, hi in ((0.0, 0.5), (0.5, 0.7), (0.7, 0.9), (0.9, 1.01)):
+        m = (p_named >= lo) & (p_named < hi)
+        if m.any():
+            print(f"  p {lo:.1f}–{min(hi, 1.0):.1f}: {int(m.sum()):3d} named, {100 * ok[m].mean():3.0f} % right "
+                  f"(mean p {p_named[m].mean():.2f})")
+
+
 def correction_simulator(model, workers: int = 1, progress=None):
     """The FEM that stage 3 reads (default mesh): per grasp the rung at the calibrated
     equivalent force F·E0/E, the only force the correction reads, and two thirds of it
