@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     sims = simulate(truths, MeshSettings().scaled(args.mesh_scale), args.workers)
     conf = {m: Counter() for m in ("physics", "influence")}
     errs = {m: {f: [] for f in FAMILIES} for m in conf}
-    covered, total, to_correct, orient, orient_p, named = 0, 0, [], [], [], []
+    covered, total, to_correct, orient, orient_p, named, missed = 0, 0, [], [], [], [], []
     for truth, sim in zip(truths, sims):
         e_k = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
         d_k = model.offset_mm + 0.05 * float(rng.standard_normal())
@@ -130,6 +130,8 @@ def main(argv=None) -> int:
         res = estimate_physics(obs, GRIPPERS["G20"], table, model, settings)
         phys = res.best
         named.append((phys.family == truth.family, phys.probability, res.probabilities(), truth.family))
+        if phys.family == "none" and truth.family != "none":
+            missed.append((truth, res.sphere_limit_mm))
         if truth.family == "pyramid" and phys.family == "pyramid":
             orient.append((phys.cavity.axis, phys.cavity.sign) == (truth.axis, truth.sign))
             orient_p.append(res.orientation_probabilities().get(f"{'+-'[truth.sign < 0]}{'XYZ'[truth.axis]}", 0.0))
@@ -159,6 +161,12 @@ def main(argv=None) -> int:
               + ", ".join(f"{f} {np.mean(v):.1f} % (n={len(v)})" for f, v in errs[name].items() if v))
     print("\nphysics, ", end="")
     print_reliability(named, FAMILIES)
+    if missed:
+        print("physics, cavities read as none, their volume against the sphere the estimate said it cannot exclude:")
+        for truth, limit in missed:
+            sphere = "no limit (the smallest sphere is ruled out)" if limit is None else \
+                f"r ≤ {limit:.1f} mm, {4 / 3 * np.pi * limit ** 3:7.0f} mm³"
+            print(f"  {str(truth)[:70]:70} {truth.volume():7.0f} mm³  vs  {sphere}")
     if orient:
         print(f"\nphysics, pyramids named: orientation right {sum(orient)}/{len(orient)}; the probability it gave the "
               f"true orientation: {', '.join(f'{p:.2f}' for p in orient_p)} (a pyramid's dimension error counts only "

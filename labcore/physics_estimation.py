@@ -179,6 +179,8 @@ class PhysicsResult:
     model: MeasurementModel
     warnings: list[str] = field(default_factory=list)
     pyramid_fits: dict[str, PhysicsFit] = field(default_factory=dict)  # per orientation, '+Y' …
+    #: with 'none' named: the largest sphere the data do not exclude (sphere_detection_limit)
+    sphere_limit_mm: float | None = None
 
     @property
     def best(self) -> PhysicsFit:
@@ -437,15 +439,46 @@ def _fun_and_jac(fwd: _Forward, step_mm: float = 0.02):
     return (lambda x: both(x)[0]), (lambda x: both(x)[1])
 
 
-def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
-             settings: PhysicsSettings, target: tuple[float, float] | None = None, shared: dict | None = None) -> PhysicsFit:
-    """Huber least squares of one family (orientation) through the surrogate: a coarse
-    search seeds a bounded trust-region fit (scipy least_squares, loss='huber')."""
+def _forward_for(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
+                 settings: PhysicsSettings, target: tuple[float, float] | None = None):
+    """The fit's forward model of one spec, the table's error for its family and the number
+    of residuals that count (jaws, plus the common scale's prior and the mass when used)."""
     surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, spec.family)
     profiled = settings.common_scale and model.sample_rel_error > 0
     kappa = model.jaw_rel_sigma(surr) / model.sample_rel_error if profiled else None
     fwd = _Forward(spec, obs, table, model, forces, target, kappa)
-    n, q = len(obs) + profiled + (target is not None), len(spec.params)
+    return fwd, surr, len(obs) + profiled + (target is not None)
+
+
+def sphere_detection_limit(obs, table: SurrogateTable, model: MeasurementModel, forces, settings: PhysicsSettings,
+                           target: tuple[float, float] | None = None, points: int = 400) -> float | None:
+    """The largest sphere radius (mm) the data do not tell from the smallest: counted up from
+    the smallest sphere, every radius whose readings fit within the 95 % profile level of
+    the best sphere (2·Δ(robust cost)/σ² ≤ χ²₁(0.95), σ the stated per-jaw noise, as for
+    the second minima). When no cavity is named, a spherical cavity up to this size is not
+    excluded: what the grasps can see. None when the table has no sphere family, or when
+    the data rule out the smallest sphere (they want a cavity)."""
+    specs = family_specs(("sphere",), table)
+    if not specs:
+        return None
+    spec = specs[0]
+    fwd, surr, n = _forward_for(spec, obs, table, model, forces, settings, target)
+    radii = np.linspace(spec.lo[0], spec.hi[0], points)
+    r, _ = fwd.residuals(radii[:, None])
+    cost = _huber_rho(r[:, :n], settings.huber_scale).sum(axis=1)
+    inside = 2.0 * (cost - cost.min()) / model.jaw_rel_sigma(surr) ** 2 <= CHI2_1_95
+    if not inside[0]:
+        return None
+    last = len(radii) - 1 if inside.all() else int(np.argmin(inside)) - 1
+    return float(radii[last])
+
+
+def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
+             settings: PhysicsSettings, target: tuple[float, float] | None = None, shared: dict | None = None) -> PhysicsFit:
+    """Huber least squares of one family (orientation) through the surrogate: a coarse
+    search seeds a bounded trust-region fit (scipy least_squares, loss='huber')."""
+    fwd, surr, n = _forward_for(spec, obs, table, model, forces, settings, target)
+    q = len(spec.params)
     if q == 0:
         r, fl = fwd.residuals(np.zeros((1, 0)))
         cost = float(_huber_rho(r[0], settings.huber_scale).sum())
@@ -656,6 +689,11 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
     fits, orientations = _fit_families(specs, obs, table, model, forces, settings, target)
     result = PhysicsResult(obs, fits, model, warnings, orientations)
+    if result.best.family == "none":  # what 'none' means here: a cavity this small would not show
+        result.sphere_limit_mm = sphere_detection_limit(obs, table, model, forces, settings, target)
+        if result.sphere_limit_mm is not None:
+            warnings.append(f"none: a spherical cavity up to r = {result.sphere_limit_mm:.1f} mm reads like the "
+                            "solid cube within the noise (95 %): these grasps do not exclude one that small")
     warnings.extend(_fit_warnings(result, settings))
     warnings.extend(_without_worst_jaw(result, specs, table, model, forces, settings, target))
     return result

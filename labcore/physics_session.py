@@ -265,6 +265,7 @@ def record(e: PhysicsEstimate) -> dict:
         "pyramid_orientation_probabilities": e.result.orientation_probabilities(),
         "measurement_model": e.result.model.to_dict(), "notes": e.notes, "seconds": e.seconds,
         "mass_used": e.mass_used, "model_reason": e.model_reason,
+        "sphere_detection_limit_mm": e.result.sphere_limit_mm,
     }
     if e.truth is not None:
         rec["truth"] = str(e.truth)

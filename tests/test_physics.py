@@ -225,6 +225,8 @@ def test_estimate_model_physics_cli_writes_probabilities_and_intervals(tmp_path,
         assert sum(r["family_probabilities"].values()) == pytest.approx(1.0)
         assert r["measurement_model"]["calibrated"] and r["model"] == "physics"
         assert set(r["interval95"]) == set(r["std"])
+        limit = r["sphere_detection_limit_mm"]  # the sphere 'none' does not exclude, only with 'none'
+        assert limit is None if r["family"] != "none" else limit is None or limit > 0.5
     err = " ".join(capsys.readouterr().err.split())
     assert "FEM engine fake" in err and "surrogate build" in err  # the fake table's engine is not installed
 

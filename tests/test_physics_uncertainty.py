@@ -218,3 +218,21 @@ def test_a_second_minimum_as_good_as_the_best_is_kept_and_widens_the_intervals()
     alts = _other_minima(thetas, costs, sigma_rel=0.03)  # 2·Δcost/σ² = 2.6 ≤ 3.84
     assert len(alts) == 1 and alts[0] == pytest.approx([21.0, 4.7])  # the third is the best one again
     assert _other_minima(thetas, costs, sigma_rel=0.01) == []  # 23 > 3.84: the data tell them apart
+
+
+def test_none_reports_the_largest_sphere_its_grasps_cannot_see():
+    from labcore.physics_estimation import sphere_detection_limit
+
+    t = fake_table()
+    solid = _readings(t, Sphere(0.0001))
+    res = estimate_physics(solid, G20, t, MODEL)
+    limit = res.sphere_limit_mm
+    assert res.best.family == "none" and limit is not None and 1.0 < limit < 20.0
+    assert any(f"r = {limit:.1f} mm" in w for w in res.warnings)
+    # a sphere just inside the limit still reads as none; one well beyond it is named
+    assert estimate_physics(_readings(t, Sphere(0.8 * limit)), G20, t, MODEL).best.family == "none"
+    beyond = estimate_physics(_readings(t, Sphere(min(1.5 * limit, 20.0))), G20, t, MODEL)
+    assert beyond.best.family != "none" and beyond.sphere_limit_mm is None
+    # noisier readings hide larger spheres
+    noisy = dataclasses.replace(MODEL, rel_sigma=2 * MODEL.rel_sigma)
+    assert sphere_detection_limit(solid, t, noisy, [7.5] * len(solid), PhysicsSettings()) > limit
