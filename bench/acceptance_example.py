@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         rows.append((name, best.family == info.cavity.family, err3, paper))
         print(f"{name:10} {best.family + f' ({best.probability:.2f})':16} {fmt(err2):>9} {fmt(err3):>11} "
               f"{'' if paper is None else f'{paper:g}':>8}  {corr.kept:9} "
-              f"{100 * corr.rms_before:8.1f} → {100 * corr.rms_after:5.1f} %  {corr.cavity}", flush=True)
+              f"{corr.misfit_text():>22}  {corr.cavity}", flush=True)
         for w in res.warnings + corr.warnings:
             print(f"{'':12}! {w}")
     right = sum(ok for _, ok, _, _ in rows)

@@ -134,14 +134,14 @@ def main(argv=None) -> int:
             missed.append((truth, res.sphere_limit_mm))
         if truth.family == "pyramid" and phys.family == "pyramid":
             orient.append((phys.cavity.axis, phys.cavity.sign) == (truth.axis, truth.sign))
-            orient_p.append(res.orientation_probabilities().get(f"{'+-'[truth.sign < 0]}{'XYZ'[truth.axis]}", 0.0))
+            orient_p.append(res.orientation_probabilities().get(truth.orientation, 0.0))
         infl = estimate(obs, GRIPPERS["G20"], EstimationSettings(use_mass=False)).best
         for name, est in (("physics", phys.cavity), ("influence", infl.cavity)):
             conf[name][(truth.family, est.family)] += 1
             err = mean_dimension_error(est, truth) if truth.family != "none" else None
             if err is not None:
                 errs[name][truth.family].append(err)
-        if phys.family == truth.family and phys.q:
+        if phys.q and mean_dimension_error(phys.cavity, truth) is not None:  # right family (and orientation)
             to_correct.append((truth, phys, obs))
         if phys.family == truth.family and truth.family not in ("none", "pyramid"):
             names, vals = fit_report(phys)
@@ -189,8 +189,8 @@ def print_corrections(cases, table, model, workers: int) -> None:
         before, after = mean_dimension_error(fit.cavity, truth), mean_dimension_error(corr.cavity, truth)
         refused = sum("was refused" in w for w in corr.warnings)
         print(f"  {str(truth)[:60]:60} {fit.family}: {before if before is None else round(before, 2)} → "
-              f"{after if after is None else round(after, 2)} % ({corr.kept}, FEM rms {100 * corr.rms_before:.1f} → "
-              f"{100 * corr.rms_after:.1f} %, {len(corr.steps)} steps, {refused} refused)", flush=True)
+              f"{after if after is None else round(after, 2)} % ({corr.kept}, FEM misfit {corr.misfit_text()}, "
+              f"{len(corr.steps)} steps, {refused} refused)", flush=True)
         if before is not None:
             rows.setdefault(truth.family, []).append((before, after, corr.kept == "corrected"))
     print("\nstage 3 (physics correction, FEM default mesh) on the estimates of the right family: "

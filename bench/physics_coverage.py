@@ -41,6 +41,11 @@ G20 = GRIPPERS["G20"]
 FAMILIES = ("sphere", "cube", "cuboid", "pyramid")
 
 
+def table_tops(table) -> dict:
+    """Each table family's top node (mm) of its first parameter: what ``draw`` stays under."""
+    return {f: table.families[f]["levels"][0][-1] for f in table.families}
+
+
 def draw(family: str, top: dict, rng):
     """A cavity with half-lengths in [4 mm, the table's top node − 0.5 mm]."""
     def u(fam):
@@ -89,7 +94,7 @@ def main(argv=None) -> int:
     table, model = builtin_table("G20"), builtin_calibration().model_for("G20")
     surr = surrogate_rel_error(table)
     sigma = model.jaw_rel_sigma(surr)
-    top = {f: max(lv[0][-1] for lv in [table.families[f]["levels"]]) for f in table.families}
+    top = table_tops(table)
     print(f"G20 table, calibrated model: common to a sample {100 * model.sample_rel_error:.1f} %; per jaw: "
           f"repetition {100 * model.rel_sigma:.1f} %, model {100 * model.model_rel_error:.1f} %, table "
           f"{100 * surr:.1f} % -> {100 * sigma:.1f} %; "
@@ -131,7 +136,7 @@ def selection_check(table, model, surr, n, rng) -> None:
     """Families (and pyramid orientations) right under each selection criterion, on clean
     readings (per-jaw noise only) and with one jaw per case made inconsistent (× 0.6–0.75 or
     × 1.35–1.6, a pair like the G20 pyramid's ±Y that no model fits)."""
-    top = {f: table.families[f]["levels"][0][-1] for f in table.families}
+    top = table_tops(table)
     sigma = model.jaw_rel_sigma(surr)
     print("\nselection criteria, families right (pyramid orientation right of pyramids named):")
     for outlier in (False, True):
@@ -163,7 +168,7 @@ def probability_check(table, model, surr, n, rng) -> None:
     """Whether the family probabilities can be taken at their word: ``n`` benches per family,
     the solid cube among them, readings with every error term above (a sample's common
     model error included), the named family's probability against how often it was right."""
-    top = {f: table.families[f]["levels"][0][-1] for f in table.families}
+    top = table_tops(table)
     sigma = model.jaw_rel_sigma(surr)
     rows = []
     for fam in ("none",) + FAMILIES:

@@ -63,6 +63,9 @@ def print_reliability(rows, families) -> None:
     (named right, p of the named family, {family: p}, true family). Per band of p, how
     often the named family was right; the log score of the true family (mean log p; 0 is a
     sure right answer) and the multi-class Brier score (0 is perfect, 2 the worst)."""
+    if not rows:
+        print("named family's probability vs right: no benches")
+        return
     ok = np.array([r[0] for r in rows], bool)
     p_named = np.array([r[1] for r in rows])
     p_true = np.array([r[2].get(r[3], 0.0) for r in rows])

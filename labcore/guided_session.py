@@ -523,8 +523,11 @@ def _log_physics(rec, est: PhysicsSessionEstimate) -> None:
     probs = est.result.probabilities()
     rec.log("plots/session/probability", rr.BarChart([probs.get(f, 0.0) for f in families]), static=True)
     recording.log_cavity(rec, "world/session/estimate", est.best.cavity, static=True)
-    rows = "\n".join(f"| {r['family']} | {r['probability']:.3f} | {r['BIC']:.2f} | `{r['cavity']}` |"
-                     for r in physics_family_table(est).to_dict("records"))
+    table = physics_family_table(est).to_dict("records")
+    rows = "\n".join(f"| {r['family']}{' *' if r['degenerate'] else ''} | {r['probability']:.3f} | {r['BIC']:.2f} | "
+                     f"`{r['cavity']}` |" for r in table)
+    if any(r["degenerate"] for r in table):
+        rows += "\n\n" + recording.DEGENERATE_NOTE.strip()
     rec.log("plots/session/summary", rr.TextDocument(
         f"**physics: {est.best.family}** `{est.best.cavity}` ({est.choice.source})\n\n"
         f"why this model: {est.estimate.model_reason if est.estimate else ''}\n\n"

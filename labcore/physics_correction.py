@@ -59,12 +59,21 @@ class PhysicsCorrection:
     steps: list[CorrectionStepRecord] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     converged: bool = False
+    #: False when the estimate had no FEM replay (degenerate, or a grasp the FEM could not
+    #: solve): the costs and RMS before and after are then the surrogate fit's
+    replayed: bool = True
+
+    def misfit_text(self) -> str:
+        """The fit of the data before → after, saying when it is not the FEM's."""
+        if not self.replayed:
+            return f"no FEM replay (surrogate {100 * self.rms_before:.1f} %)"
+        return f"{100 * self.rms_before:.1f} % → {100 * self.rms_after:.1f} %"
 
     def summary(self) -> dict:
         return {"family": self.family, "estimate": str(self.estimate), "cavity": str(self.cavity), "kept": self.kept,
                 "fit_before": {"robust_cost": self.cost_before, "rms_rel": self.rms_before},
                 "fit_after": {"robust_cost": self.cost_after, "rms_rel": self.rms_after},
-                "converged": self.converged, "warnings": self.warnings,
+                "converged": self.converged, "replayed": self.replayed, "warnings": self.warnings,
                 "steps": [s.__dict__ for s in self.steps]}
 
 
@@ -144,10 +153,10 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
 
 
 def _estimate_kept(fit: PhysicsFit, warnings: list[str], why: str) -> PhysicsCorrection:
-    """No correction: the stage-2 estimate with its surrogate fit as before and after."""
+    """No correction: the stage-2 estimate, its surrogate fit as before and after (not an FEM one)."""
     r = np.array(list(fit.residuals.values()), float)
     return PhysicsCorrection(fit.family, fit.cavity, fit.cavity, "estimate", fit.robust_cost, fit.robust_cost,
-                             _rms(r), _rms(r), warnings=[*warnings, why])
+                             _rms(r), _rms(r), warnings=[*warnings, why], replayed=False)
 
 
 def _trial_residuals(fit: PhysicsFit, theta, obs, gripper, model, simulator, force_n, settings: PhysicsSettings):

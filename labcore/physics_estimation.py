@@ -689,14 +689,24 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
     fits, orientations = _fit_families(specs, obs, table, model, forces, settings, target)
     result = PhysicsResult(obs, fits, model, warnings, orientations)
-    if result.best.family == "none":  # what 'none' means here: a cavity this small would not show
-        result.sphere_limit_mm = sphere_detection_limit(obs, table, model, forces, settings, target)
-        if result.sphere_limit_mm is not None:
-            warnings.append(f"none: a spherical cavity up to r = {result.sphere_limit_mm:.1f} mm reads like the "
-                            "solid cube within the noise (95 %): these grasps do not exclude one that small")
+    if result.best.family == "none" and any(sp.family == "sphere" for sp in specs):
+        warnings.append(_none_note(result, obs, table, model, forces, settings, target))
     warnings.extend(_fit_warnings(result, settings))
     warnings.extend(_without_worst_jaw(result, specs, table, model, forces, settings, target))
     return result
+
+
+def _none_note(result: PhysicsResult, obs, table, model, forces, settings, target) -> str:
+    """What a 'none' answer means: the largest sphere these grasps do not exclude (kept in
+    ``result.sphere_limit_mm``), or, when even the smallest sphere is ruled out at the stated
+    noise, that 'none' was named by the self-scaled BIC although the readings want a cavity
+    that no family fits well."""
+    result.sphere_limit_mm = sphere_detection_limit(obs, table, model, forces, settings, target)
+    if result.sphere_limit_mm is None:
+        return ("none: named by the BIC, yet the readings rule out the solid cube at the stated noise: they want "
+                "a cavity that no family fits well (see the jaws named)")
+    return (f"none: a spherical cavity up to r = {result.sphere_limit_mm:.1f} mm fits these readings within the "
+            "95 % level of the best sphere: these grasps do not exclude one that small")
 
 
 def _fit_families(specs, obs, table, model, forces, settings, target):
@@ -788,10 +798,15 @@ def _probabilities(fits: dict[str, PhysicsFit]) -> None:
     """BIC weights over every family, degenerate fits included. A degenerate fit (a size at
     its bound: the family's smallest cavities fit the data as well as any) is never named,
     but it is the family's evidence: giving it 0 claimed that no cavity of that family too
-    small to see is there. On 150 simulated held-out benches (`bench/physics_coverage.py`,
-    its probability check) the namings at p ≥ 0.9 were 41 % right (32 of them) with
-    degenerate fits at 0, and 100 % (2) with them weighed; log score of the true family
-    −2.83 → −1.68, Brier 0.88 → 0.81; the families named are unchanged (README)."""
+    small to see is there. Its cost is the solid cube's, so its weight relative to 'none'
+    is the BIC's n^(−q/2): on the six centred jaws (n = 7 with the scale's prior) 'none'
+    never exceeds p 0.61, however clean the readings; what they exclude is said by
+    ``sphere_detection_limit`` instead. (The pyramid family's weight, when every orientation
+    is degenerate, is the best orientation's BIC: those fits are alike, near the solid cube.)
+    Held out, on 150 simulated benches (`bench/physics_coverage.py`, its probability check)
+    the named families' probabilities summed to 95.7 with degenerate fits at 0 and 84.6 with
+    them weighed, for 60 right (log score of the true family −2.83 → −1.68, Brier 0.88 →
+    0.81); on the FEM study 32.8 → 30.5 for 29 right; the families named are unchanged."""
     p = _weights({k: f.bic for k, f in fits.items()})
     for k, f in fits.items():
         f.probability = p.get(k, 0.0)

@@ -248,10 +248,14 @@ def log_physics_estimation(rec: rr.RecordingStream, root: str, result, reason: s
                                                      media_type=rr.MediaType.MARKDOWN), static=True)
 
 
+#: beside a family table whose rows mark degenerate fits with *
+DEGENERATE_NOTE = "\\* only the family's smallest sizes fit (a degenerate fit, never named)\n\n"
+
+
 def _physics_summary(root: str, result, reason: str) -> str:
     best, probs, m = result.best, result.probabilities(), result.model
     intervals = ", ".join(f"{k} [{lo:.1f}, {hi:.1f}]" for k, (lo, hi) in best.interval95.items()) or "–"
-    fams = "\n".join(f"| {f} | {probs.get(f, 0.0):.3f} | {fit.bic:.2f} | `{fit.cavity}` |"
+    fams = "\n".join(f"| {f}{' *' if fit.degenerate else ''} | {probs.get(f, 0.0):.3f} | {fit.bic:.2f} | `{fit.cavity}` |"
                       for f, fit in sorted(result.fits.items(), key=lambda kv: kv[1].bic))
     jaws = "\n".join(f"| {o.location.name} | {o.depth_mm:.3f} | {best.predicted_mm.get(o.location.name, float('nan')):.3f} |"
                       for o in result.observations)
@@ -260,6 +264,7 @@ def _physics_summary(root: str, result, reason: str) -> str:
             f"measurement model: E = {m.e_mpa:.3f} MPa, δ₀ = {m.offset_mm:.3f} mm"
             f"{'' if m.calibrated else ' (not calibrated)'}\n\n"
             f"| family | p | BIC | fit |\n|---|---|---|---|\n{fams}\n\n"
+            f"{DEGENERATE_NOTE if any(f.degenerate for f in result.fits.values()) else ''}"
             f"| jaw | measured (mm) | fitted (mm) |\n|---|---|---|\n{jaws}")
 
 

@@ -214,7 +214,8 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     assert c["kept"] in ("estimate", "corrected") and c["fit_after"]["robust_cost"] <= c["fit_before"]["robust_cost"]
     assert r["cavity"] == (c["cavity"] if c["kept"] == "corrected" else c["estimate"])
     err = " ".join(captured.err.split())
-    assert f"before, {100 * c['fit_after']['rms_rel']:.1f} % after: kept the {c['kept']}" in err
+    assert (f"{100 * c['fit_before']['rms_rel']:.1f} % → {100 * c['fit_after']['rms_rel']:.1f} %: "
+            f"kept the {c['kept']}") in err
     assert ("warning: M_cuboid/G20: the measurement model is not calibrated: this correction rests on E = 0.25 MPa"
             in err) == (not calibrated)
     assert ("UNCALIBRATED" in captured.out) == (not calibrated)

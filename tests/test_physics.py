@@ -226,7 +226,10 @@ def test_estimate_model_physics_cli_writes_probabilities_and_intervals(tmp_path,
         assert r["measurement_model"]["calibrated"] and r["model"] == "physics"
         assert set(r["interval95"]) == set(r["std"])
         limit = r["sphere_detection_limit_mm"]  # the sphere 'none' does not exclude, only with 'none'
-        assert limit is None if r["family"] != "none" else limit is None or limit > 0.5
+        if r["family"] != "none":
+            assert limit is None
+        elif r["sample"] == "M_full":  # the solid cube: some sphere is always too small to see
+            assert isinstance(limit, float) and 0.5 < limit < 23.75
     err = " ".join(capsys.readouterr().err.split())
     assert "FEM engine fake" in err and "surrogate build" in err  # the fake table's engine is not installed
 
@@ -431,7 +434,8 @@ def test_physics_correction_keeps_an_estimate_the_fem_cannot_replay():
     sim.calls = 1  # fails from the first call on
     res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim)
     assert res.kept == "estimate" and res.cavity == fit.cavity and not res.steps
-    assert res.cost_before == res.cost_after == fit.robust_cost
+    assert res.cost_before == res.cost_after == fit.robust_cost and not res.replayed
+    assert "no FEM replay" in res.misfit_text()
     assert any("could not replay the stage-2 estimate" in w for w in res.warnings)
 
 
@@ -446,8 +450,30 @@ def test_physics_correction_refuses_a_degenerate_step_without_the_fem():
 
     # a trial at the lower bound (walls that would meet) is refused before the FEM is asked
     theta = np.array(fit.spec.lo, float)
-    r, cav, why = _trial_residuals(fit, theta, obs, GRIPPERS["G20"], MODEL, _TableSimulator(t), 7.5, PhysicsSettings())
-    assert r is None and cav is None and "degenerate" in why
+    sim = _TableSimulator(t)
+    r, cav, why = _trial_residuals(fit, theta, obs, GRIPPERS["G20"], MODEL, sim, 7.5, PhysicsSettings())
+    assert r is None and cav is None and "degenerate" in why and sim.calls == 0
     r, cav, why = _trial_residuals(fit, np.asarray(truth.params(), float), obs, GRIPPERS["G20"], MODEL,
                                    _TableSimulator(t), 7.5, PhysicsSettings())
     assert why == "" and np.max(np.abs(r)) < 0.02 and cav == truth
+
+
+def test_physics_correction_goes_on_after_a_refused_step():
+    from labcore.physics_correction import correct_physics
+
+    class FailsOnce(_TableSimulator):  # the first trial step has no FEM result, the rest do
+        def depths(self, cavity, gripper, groups, force_n, e_mpa):
+            if self.calls == 1:
+                self.calls += 1
+                raise ValueError(f"{cavity}: fewer than two solved rungs")
+            return super().depths(cavity, gripper, groups, force_n, e_mpa)
+
+    t = fake_table()
+    truth = Cuboid(20.0, 15.0, 20.0)
+    sim = FailsOnce(t, gain=0.85)
+    obs = _observations(t, truth)
+    fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
+    res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim, max_iterations=6)
+    assert sum("was refused" in w for w in res.warnings) == 1
+    assert res.kept == "corrected" and res.cost_after < res.cost_before and res.replayed
+    assert any(s.accepted for s in res.steps) and res.steps[0].damping > 1e-2  # damped after the refusal

@@ -128,7 +128,8 @@ def test_estimate_with_the_physics_model_is_pinned(tmp_path, variant, flags):
     for p in pinned:
         g = got[p["sample"]]
         assert g["family"] == p["family"] and g["cavity"].split(",apex")[1:] == p["cavity"].split(",apex")[1:]
-        for key in ("params", "bic_by_family", "family_probabilities", "pyramid_orientations"):
+        for key in ("params", "bic_by_family", "family_probabilities", "pyramid_orientations",
+                    "sphere_detection_limit_mm"):
             assert _close(g[key], p[key], rel=1e-4, abs_=1e-6), (p["sample"], key, g[key], p[key])
 
 

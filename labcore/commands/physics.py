@@ -64,8 +64,17 @@ def print_estimates(estimates) -> None:
     if starred:  # a degenerate fit is never named, but its family keeps its BIC weight
         say("* only the family's smallest sizes fit (a degenerate fit): such a cavity, too small to size, "
             "cannot be excluded")
-    for note in dict.fromkeys(n for e in estimates for n in e.notes):
+    say_notes(estimates)
+
+
+def say_notes(estimates) -> None:
+    """Each note once: plain when every sample has it, else after the sample it concerns."""
+    common = set.intersection(*(set(e.notes) for e in estimates)) if estimates else set()
+    for note in dict.fromkeys(n for e in estimates for n in e.notes if n in common):
         say(f"note: {note}")
+    for e in estimates:
+        for note in dict.fromkeys(n for n in e.notes if n not in common):
+            say(f"note: {e.sample}: {note}")
 
 
 def calibration_from_args(args):
@@ -169,10 +178,10 @@ def run_correct(args, settings: MeshSettings, cache, df, samples, choice) -> int
         t.add_column(c)
     for c in corrections:
         e, corr = c.estimate, c.result
-        t.add_row(e.sample, str(e.result.best.cavity), str(corr.cavity), corr.kept,
-                  f"{100 * corr.rms_before:.1f} % → {100 * corr.rms_after:.1f} %", str(e.truth or ""))
-        say(f"{e.sample}/{e.gripper}: fit of the data on the FEM (RMS relative) {100 * corr.rms_before:.1f} % before, "
-            f"{100 * corr.rms_after:.1f} % after: kept the {corr.kept}")
+        t.add_row(e.sample, str(e.result.best.cavity), str(corr.cavity), corr.kept, corr.misfit_text(),
+                  str(e.truth or ""))
+        say(f"{e.sample}/{e.gripper}: fit of the data on the FEM (RMS relative) {corr.misfit_text()}: "
+            f"kept the {corr.kept}")
         for w in corr.warnings:
             say(f"{'warning' if not e.result.model.calibrated else 'note'}: {e.sample}/{e.gripper}: {w}")
     out_console.print(t)

@@ -11,7 +11,8 @@ from pathlib import Path
 
 from labcore.cli import main
 
-KEYS = ("sample", "family", "cavity", "params", "bic_by_family", "family_probabilities", "pyramid_orientations")
+KEYS = ("sample", "family", "cavity", "params", "bic_by_family", "family_probabilities", "pyramid_orientations",
+        "sphere_detection_limit_mm")
 VARIANTS = {"depths_only": [], "with_mass": ["--with-mass"]}
 
 
