@@ -452,12 +452,12 @@ def _forward_for(spec: FamilySpec, obs, table: SurrogateTable, model: Measuremen
 
 def sphere_detection_limit(obs, table: SurrogateTable, model: MeasurementModel, forces, settings: PhysicsSettings,
                            target: tuple[float, float] | None = None, points: int = 400) -> float | None:
-    """The largest sphere radius (mm) the data do not tell from the smallest: counted up from
-    the smallest sphere, every radius whose readings fit within the 95 % profile level of
-    the best sphere (2·Δ(robust cost)/σ² ≤ χ²₁(0.95), σ the stated per-jaw noise, as for
-    the second minima). When no cavity is named, a spherical cavity up to this size is not
-    excluded: what the grasps can see. None when the table has no sphere family, or when
-    the data rule out the smallest sphere (they want a cavity)."""
+    """The largest sphere radius (mm) the data do not exclude: counted up from the smallest
+    sphere, every radius whose readings fit within the 95 % profile level of the best
+    sphere (2·Δ(robust cost)/σ² ≤ χ²₁(0.95), σ the stated per-jaw noise, as for the second
+    minima). When no cavity is named, a spherical cavity up to this size is not excluded:
+    what the grasps can see. None when the table has no sphere family, or when the data
+    rule out the smallest sphere (they want a cavity)."""
     specs = family_specs(("sphere",), table)
     if not specs:
         return None
