@@ -163,7 +163,7 @@ def _trial_residuals(fit: PhysicsFit, theta, obs, gripper, model, simulator, for
     """(FEM residuals, cavity, "") of a trial θ, or (None, None, why it has none): a size at
     the degenerate bound (its walls would meet, as stage 2 flags) or a grasp the FEM could
     not solve (the simulator raises ValueError, e.g. fewer than two solved rungs)."""
-    if min(fit.spec.sizes(theta)) <= settings.degenerate_mm:
+    if fit.spec.degenerate(theta, settings.degenerate_mm):
         return None, None, f"a size ≤ {settings.degenerate_mm:g} mm is degenerate (no FEM replay)"
     try:
         return *_fem_residuals(fit, theta, obs, gripper, model, simulator, force_n), ""

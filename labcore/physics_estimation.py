@@ -256,6 +256,11 @@ class FamilySpec:
         sizes = [v for nm, v in zip(self.params, t) if not nm.startswith("t_")]
         return sizes + [t[2] - t[1]] if self.family == "pyramid" else sizes
 
+    def degenerate(self, theta, limit_mm: float) -> bool:
+        """A size of θ at or under ``limit_mm``: the cavity vanishes (no FEM replay)."""
+        sizes = self.sizes(theta)
+        return bool(sizes) and min(sizes) <= limit_mm
+
     def volume(self, theta: np.ndarray) -> np.ndarray:
         """Cavity volume (mm³) of a batch of θ (B, q)."""
         if self.family == "sphere":
@@ -466,7 +471,7 @@ def sphere_detection_limit(obs, table: SurrogateTable, model: MeasurementModel, 
     radii = np.linspace(spec.lo[0], spec.hi[0], points)
     r, _ = fwd.residuals(radii[:, None])
     cost = _huber_rho(r[:, :n], settings.huber_scale).sum(axis=1)
-    inside = 2.0 * (cost - cost.min()) / model.jaw_rel_sigma(surr) ** 2 <= CHI2_1_95
+    inside = _as_good(cost, cost.min(), model.jaw_rel_sigma(surr))
     if not inside[0]:
         return None
     last = len(radii) - 1 if inside.all() else int(np.argmin(inside)) - 1
@@ -498,6 +503,12 @@ def fit_spec(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementMod
                    alternatives)
 
 
+def _as_good(cost, best_cost: float, sigma_rel: float):
+    """Whether a robust cost explains the data as well as the best one, within the 95 %
+    profile level: 2·Δcost/σ² ≤ χ²₁(0.95), σ the stated per-jaw noise."""
+    return 2.0 * (np.asarray(cost) - best_cost) / sigma_rel**2 <= CHI2_1_95
+
+
 def _other_minima(thetas: np.ndarray, costs: np.ndarray, sigma_rel: float) -> list[np.ndarray]:
     """Local fits (from the other starts, best first in ``thetas``) that end far from the best
     one yet explain the data as well within the 95 % profile level: 2·Δ(robust cost)/σ² ≤
@@ -506,7 +517,7 @@ def _other_minima(thetas: np.ndarray, costs: np.ndarray, sigma_rel: float) -> li
     them cannot cover the other, so the intervals are widened to span both (_finish)."""
     out = []
     for th, c in zip(thetas[1:], costs[1:]):
-        near_best = 2.0 * (c - costs[0]) / sigma_rel**2 <= CHI2_1_95
+        near_best = _as_good(c, costs[0], sigma_rel)
         distinct = all(np.max(np.abs(th - t)) > DISTINCT_MM for t in [thetas[0], *out])
         if near_best and distinct:
             out.append(th)
@@ -625,7 +636,7 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         spec.family, spec.cavity(theta), np.asarray(theta, float), rss, cost, bic, n, q,
         dict(zip(locs, map(float, r))), dict(zip(locs, map(float, pred))), dict(zip(locs, map(float, w))), std, ci,
         extrapolated=bool(np.any(fl)),
-        degenerate=bool(q and min(spec.sizes(theta)) <= settings.degenerate_mm),
+        degenerate=spec.degenerate(theta, settings.degenerate_mm),
         at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec,
         sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma,
         alternatives=[str(spec.cavity(t)) for t in alternatives])
