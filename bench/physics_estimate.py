@@ -30,11 +30,13 @@ import numpy as np
 
 from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
 from labcore.estimation import EstimationSettings, Observation, analytic_baseline, estimate
-from labcore.locations import GRIPPERS
+from labcore.locations import F_MAX, GRIPPERS
 from labcore.measurement_model import load_calibration
 from labcore.physics_session import builtin_calibration, fit_report
 from labcore.physics_estimation import PhysicsSettings, estimate_physics
 from labcore.surrogate import SurrogateTable, builtin_table
+from sim.mesh import MeshSettings
+from sim.response import E0_MPA, FemResponseSimulator
 
 PAPER_CORRECTED_PCT = {"M_sphere": 9.6, "M_cuboid": 10.1, "M_cube": 0.25, "M_pyramid": 26.6}
 G20 = GRIPPERS["G20"]
@@ -84,10 +86,6 @@ def correction_simulator(model, workers: int = 1, progress=None):
     """The FEM that stage 3 reads (default mesh): per grasp the rung at the calibrated
     equivalent force F·E0/E, the only force the correction reads, and two thirds of it
     (a curve needs two rungs), solved on the way up and cached."""
-    from labcore.locations import F_MAX
-    from sim.mesh import MeshSettings
-    from sim.response import E0_MPA, FemResponseSimulator
-
     rung = round(F_MAX * E0_MPA / model.e_mpa, 6)
     return FemResponseSimulator(MeshSettings(), ladder=(round(0.67 * rung, 3), rung), workers=workers,
                                 progress=progress), rung

@@ -523,15 +523,10 @@ def _log_physics(rec, est: PhysicsSessionEstimate) -> None:
     probs = est.result.probabilities()
     rec.log("plots/session/probability", rr.BarChart([probs.get(f, 0.0) for f in families]), static=True)
     recording.log_cavity(rec, "world/session/estimate", est.best.cavity, static=True)
-    table = physics_family_table(est).to_dict("records")
-    rows = "\n".join(f"| {r['family']}{' *' if r['degenerate'] else ''} | {r['probability']:.3f} | {r['BIC']:.2f} | "
-                     f"`{r['cavity']}` |" for r in table)
-    if any(r["degenerate"] for r in table):
-        rows += "\n\n" + recording.DEGENERATE_NOTE.strip()
     rec.log("plots/session/summary", rr.TextDocument(
         f"**physics: {est.best.family}** `{est.best.cavity}` ({est.choice.source})\n\n"
         f"why this model: {est.estimate.model_reason if est.estimate else ''}\n\n"
-        f"| family | probability | BIC | fit |\n|---|---|---|---|\n{rows}\n\n"
+        f"{recording.physics_family_markdown(est.result)}\n\n"
         f"95 % intervals: {dims_with_intervals(est.best)}", media_type=rr.MediaType.MARKDOWN),
         static=True)
     recording.log_text(rec, f"session (physics): {est.best.family} {est.best.cavity} (BIC {est.best.bic:.2f})")

@@ -248,23 +248,28 @@ def log_physics_estimation(rec: rr.RecordingStream, root: str, result, reason: s
                                                      media_type=rr.MediaType.MARKDOWN), static=True)
 
 
-#: beside a family table whose rows mark degenerate fits with *
-DEGENERATE_NOTE = "\\* only the family's smallest sizes fit (a degenerate fit, never named)\n\n"
+def physics_family_markdown(result) -> str:
+    """The families of a physics result as a markdown table, lowest BIC first: probability,
+    BIC and fit; a degenerate fit (never named, its family keeps its BIC weight) marked *."""
+    probs = result.probabilities()
+    fits = sorted(result.fits.items(), key=lambda kv: kv[1].bic)
+    rows = "\n".join(f"| {f}{' *' if fit.degenerate else ''} | {probs.get(f, 0.0):.3f} | {fit.bic:.2f} | `{fit.cavity}` |"
+                     for f, fit in fits)
+    note = ("\n\n\\* only the family's smallest sizes fit (a degenerate fit, never named)"
+            if any(fit.degenerate for _, fit in fits) else "")
+    return f"| family | p | BIC | fit |\n|---|---|---|---|\n{rows}{note}"
 
 
 def _physics_summary(root: str, result, reason: str) -> str:
-    best, probs, m = result.best, result.probabilities(), result.model
+    best, m = result.best, result.model
     intervals = ", ".join(f"{k} [{lo:.1f}, {hi:.1f}]" for k, (lo, hi) in best.interval95.items()) or "–"
-    fams = "\n".join(f"| {f}{' *' if fit.degenerate else ''} | {probs.get(f, 0.0):.3f} | {fit.bic:.2f} | `{fit.cavity}` |"
-                      for f, fit in sorted(result.fits.items(), key=lambda kv: kv[1].bic))
     jaws = "\n".join(f"| {o.location.name} | {o.depth_mm:.3f} | {best.predicted_mm.get(o.location.name, float('nan')):.3f} |"
                       for o in result.observations)
     return (f"**{root}: {best.family}** `{best.cavity}` (physics model{': ' + reason if reason else ''})\n\n"
             f"95 % intervals (half-lengths, mm): {intervals}\n\n"
             f"measurement model: E = {m.e_mpa:.3f} MPa, δ₀ = {m.offset_mm:.3f} mm"
             f"{'' if m.calibrated else ' (not calibrated)'}\n\n"
-            f"| family | p | BIC | fit |\n|---|---|---|---|\n{fams}\n\n"
-            f"{DEGENERATE_NOTE if any(f.degenerate for f in result.fits.values()) else ''}"
+            f"{physics_family_markdown(result)}\n\n"
             f"| jaw | measured (mm) | fitted (mm) |\n|---|---|---|\n{jaws}")
 
 

@@ -51,9 +51,9 @@ def print_estimates(estimates) -> None:
         best = e.result.best
         probs = e.result.probabilities()
         fits = e.result.fits
-        others = ", ".join(f"{k} {v:.2f}" + ("*" if fits[k].degenerate else "")
-                           for k, v in sorted(probs.items(), key=lambda kv: -kv[1]) if k != best.family and v >= 0.005)
-        starred = starred or "*" in others
+        listed = [k for k, v in sorted(probs.items(), key=lambda kv: -kv[1]) if k != best.family and v >= 0.005]
+        others = ", ".join(f"{k} {probs[k]:.2f}" + ("*" if fits[k].degenerate else "") for k in listed)
+        starred = starred or any(fits[k].degenerate for k in listed)
         truth = str(e.truth) if e.truth is not None else ""
         if e.truth is not None:
             truth += " ✓" if e.truth.family == best.family else " ✗"
