@@ -448,9 +448,15 @@ def _resample_rbf(vals: np.ndarray, x_levels, x_fine, how: dict) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def _corners(p: int) -> np.ndarray:
-    """(2^p, p) 0/1 offsets of a cell's corners."""
-    return np.array([[(c >> k) & 1 for k in range(p)] for c in range(1 << p)], dtype=int)
+@functools.lru_cache(maxsize=None)
+def _cell_layout(shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For a grid of ``shape``: its flat-index strides, the (2^p, p) 0/1 offsets of a cell's
+    corners and those offsets as a mask (cached: the fit reads the same grids thousands of
+    times, and building them cost a fifth of each read)."""
+    p = len(shape)
+    strides = np.cumprod((1,) + shape[::-1][:-1])[::-1]
+    bits = np.array([[(c >> k) & 1 for k in range(p)] for c in range(1 << p)], dtype=int)
+    return strides, bits, bits.astype(bool)[None]
 
 
 def _multilinear(arr: np.ndarray, i: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -458,11 +464,9 @@ def _multilinear(arr: np.ndarray, i: np.ndarray, t: np.ndarray) -> np.ndarray:
     one gather of all 2^p corners through flat indices (the fit calls it thousands of times
     on a handful of points, where per-corner numpy calls cost more than the arithmetic)."""
     B, p = i.shape
-    shape = arr.shape[:p]
-    strides = np.cumprod((1,) + shape[::-1][:-1])[::-1]
-    bits = _corners(p)  # (C, p)
+    strides, bits, mask = _cell_layout(arr.shape[:p])  # bits (C, p)
     flat = (i[:, None, :] + bits[None]) @ strides  # (B, C)
-    w = np.where(bits[None].astype(bool), t[:, None, :], 1.0 - t[:, None, :]).prod(axis=2)  # (B, C)
+    w = np.where(mask, t[:, None, :], 1.0 - t[:, None, :]).prod(axis=2)  # (B, C)
     vals = arr.reshape(-1, arr.shape[-1])[flat]  # (B, C, m)
     return np.einsum("bc,bcm->bm", w, vals)
 

@@ -16,7 +16,7 @@ from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import GRIPPERS, parse_location
 from labcore.measurement_model import (Calibration, CalibrationJaw, MeasurementModel, fit_all, fit_variant,
                                        load_calibration, select_variant)
-from labcore.physics_estimation import PhysicsSettings, estimate_physics
+from labcore.physics_estimation import PhysicsSettings, estimate_physics, family_specs, fit_specs
 from labcore.surrogate import SurrogateError, SurrogateTable
 from sim.response import AirResponse, ResponseCurve
 from tests.surrogate_fakes import GROUPS, LADDER, SOLID_MM_PER_N, fake_depths, fake_table
@@ -305,6 +305,25 @@ def test_batched_solver_reaches_least_squares_cost():
     b = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(solver="scipy"))
     for fam in a.fits:
         assert a.fits[fam].robust_cost <= b.fits[fam].robust_cost * (1 + 1e-3) + 1e-9
+
+
+def test_orientations_fitted_in_one_batch_are_the_fits_of_each_alone():
+    # the six pyramid orientations share one batched fit (one surrogate read per iteration):
+    # each must come out as if fitted on its own, its starts and LM steps uncoupled
+    t = fake_table()
+    obs = _observations(t, Pyramid(c=-8.0, b1=14.0, b2=14.0, h=20.0, axis=2, sign=-1), noise=0.03,
+                        rng=np.random.default_rng(3))
+    settings = PhysicsSettings()
+    specs = family_specs(("pyramid",), t)
+    forces = [7.5] * len(obs)
+    together = fit_specs(specs, obs, t, MODEL, forces, settings)
+    for spec, fit in zip(specs, together):
+        alone, = fit_specs([spec], obs, t, MODEL, forces, settings)
+        assert fit.cavity.orientation == alone.cavity.orientation == spec.cavity(fit.theta).orientation
+        np.testing.assert_allclose(fit.theta, alone.theta, atol=1e-9)
+        assert fit.robust_cost == pytest.approx(alone.robust_cost, rel=1e-9, abs=1e-12)
+        assert fit.residuals == pytest.approx(alone.residuals, abs=1e-9)
+    assert len({round(f.robust_cost, 6) for f in together}) > 2  # the orientations' fits differ
 
 
 def test_mass_residual_is_optional_and_separates_a_sphere_from_a_cube():
