@@ -447,12 +447,11 @@ def _resample_rbf(vals: np.ndarray, x_levels, x_fine, how: dict) -> np.ndarray:
     return rbf(at * scale).reshape(tuple(len(f) for f in x_fine) + vals.shape[p:])
 
 
-@functools.lru_cache(maxsize=8)
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=64)
 def _cell_layout(shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For a grid of ``shape``: its flat-index strides, the (2^p, p) 0/1 offsets of a cell's
-    corners and those offsets as a mask (cached: the fit reads the same grids thousands of
-    times, and building them cost a fifth of each read)."""
+    corners and those offsets as a mask (cached, not to be modified: the fit reads the same
+    few grids thousands of times)."""
     p = len(shape)
     strides = np.cumprod((1,) + shape[::-1][:-1])[::-1]
     bits = np.array([[(c >> k) & 1 for k in range(p)] for c in range(1 << p)], dtype=int)
