@@ -278,11 +278,15 @@ def fit_all(jaws: list[CalibrationJaw], variants=None, huber_scale: float = HUBE
     return {v: fit_variant(jaws, v, huber_scale) for v in names}
 
 
-def select_variant(fits: dict[str, CalibrationFit]) -> CalibrationFit:
+def select_variant(fits: dict[str, CalibrationFit], without_air: bool = False) -> CalibrationFit:
     """The variant with the lowest BIC: sealed air and δ₀ are on when the data pay for them.
     On a tie (e.g. two calibration cubes that +offset and +both both fit exactly) the simpler
-    model wins: fewer parameters, then no sealed air."""
-    return min(fits.values(), key=lambda f: (round(f.bic, 6), len(f.free), f.model.sealed_air))
+    model wins: fewer parameters, then no sealed air. ``without_air``: among the variants
+    without sealed air only (what the surrogate and stage-1 tables model)."""
+    pool = [f for f in fits.values() if not (without_air and f.model.sealed_air)]
+    if not pool:
+        raise ValueError("no calibration variant without sealed air was fitted")
+    return min(pool, key=lambda f: (round(f.bic, 6), len(f.free), f.model.sealed_air))
 
 
 # -- the calibration file -------------------------------------------------------------------
@@ -297,6 +301,9 @@ class Calibration:
     engine: str = ""  # FEM engine digest the responses came from
     mesh: dict = field(default_factory=dict)
     source: str = ""
+    #: gripper -> (variant, model): the best variant without sealed air, kept when the one
+    #: selected seals air, for the forward models that have no air (``model_without_air``)
+    air_free: dict[str, tuple[str, MeasurementModel]] = field(default_factory=dict)
 
     def model_for(self, gripper: str) -> MeasurementModel:
         if gripper not in self.models:
@@ -304,10 +311,28 @@ class Calibration:
                            f"run `python -m labcore calibrate model DATA` on readings taken with {gripper}")
         return self.models[gripper]
 
+    def model_without_air(self, gripper: str) -> tuple[MeasurementModel, str | None]:
+        """The gripper's model for a forward model without sealed air (the surrogate table,
+        the stage-1 table): the selected one, or, when that seals air, the best variant
+        without it, with a note that says so. Read through the selected sealed-air model,
+        an air-free table would be read with an E and δ₀ fitted to other FEM depths."""
+        model = self.model_for(gripper)
+        if not model.sealed_air:
+            return model, None
+        if gripper not in self.air_free:
+            raise InputError(f"the calibration's {gripper} model ({self.selected.get(gripper, 'selected')}) seals air "
+                             "in the cavity, which the surrogate and stage-1 tables do not model, and the file holds "
+                             "no variant without air: recalibrate with `python -m labcore calibrate model DATA --no-air`")
+        variant, alt = self.air_free[gripper]
+        return alt, (f"{gripper}: the calibration selected {self.selected.get(gripper, 'a variant')} (air sealed in the "
+                     f"cavity), which the surrogate table does not model; this uses its best variant without air, "
+                     f"{variant}: E = {alt.e_mpa:.3f} MPa, δ₀ = {alt.offset_mm:.3f} mm")
+
     def to_dict(self) -> dict:
         return {"format": CALIBRATION_FORMAT, "version": CALIBRATION_VERSION, "engine": self.engine,
                 "mesh": self.mesh, "source": self.source, "samples": self.samples,
                 "models": {g: m.to_dict() for g, m in self.models.items()}, "selected": self.selected,
+                "air_free": {g: {"variant": v, "model": m.to_dict()} for g, (v, m) in self.air_free.items()},
                 "fits": self.fits}
 
     @classmethod
@@ -319,10 +344,12 @@ class Calibration:
                              f"{CALIBRATION_VERSION}; recalibrate with `python -m labcore calibrate model`")
         try:
             models = {g: MeasurementModel.from_dict(m) for g, m in d["models"].items()}
+            air_free = {g: (str(a["variant"]), MeasurementModel.from_dict(a["model"]))
+                        for g, a in d.get("air_free", {}).items()}
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{where}: bad 'models' entry: {exc}") from exc
+            raise ValueError(f"{where}: bad 'models' or 'air_free' entry: {exc}") from exc
         return cls(models, d.get("fits", {}), d.get("selected", {}), list(d.get("samples", [])),
-                   d.get("engine", ""), d.get("mesh", {}), d.get("source", ""))
+                   d.get("engine", ""), d.get("mesh", {}), d.get("source", ""), air_free)
 
     def save(self, path: str | os.PathLike) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=1, allow_nan=False))

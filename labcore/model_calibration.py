@@ -107,16 +107,29 @@ def calibrate_table(df, cavities: dict, grippers=None, air=True, settings=None, 
         jaws = calibration_jaws(medians, cavities, g, settings, air, workers, progress, cache)
         fits = fit_all(jaws, variants)
         best = select_variant(fits)
-        cal.models[g] = best.model
         cal.selected[g] = best.variant
         cal.fits[g] = {k: f.summary() for k, f in fits.items()}
         cal.fits[g]["failed_rungs"] = failed_rungs(jaws)
-        held = [s for s in dict.fromkeys(medians.loc[medians["gripper"] == g, "sample"]) if s in (held_out or {})]
-        if held:
-            ho = calibration_jaws(medians, {s: held_out[s] for s in held}, g, settings, best.model.sealed_air, workers,
-                                  progress, cache)
-            v = validate(ho, best.model)
-            cal.models[g] = replace(best.model, sample_rel_error=v["sample_rel_error"],
-                                    model_rel_error=v["model_rel_error"])
+        held = {s: held_out[s] for s in dict.fromkeys(medians.loc[medians["gripper"] == g, "sample"])
+                if s in (held_out or {})}
+        cal.models[g], v = _validated(best.model, medians, held, g, settings, workers, progress, cache)
+        if v is not None:
             cal.fits[g]["validation"] = v
+        if best.model.sealed_air and any(not f.model.sealed_air for f in fits.values()):
+            # the surrogate and stage-1 tables model no air: they need the best variant without it
+            alt = select_variant(fits, without_air=True)
+            model, v = _validated(alt.model, medians, held, g, settings, workers, progress, cache)
+            cal.air_free[g] = (alt.variant, model)
+            if v is not None:
+                cal.fits[g]["air_free_validation"] = v
     return cal
+
+
+def _validated(model, medians, held: dict, gripper: str, settings, workers, progress, cache):
+    """``model`` with the model errors measured on the held-out samples ``held`` (sample ->
+    true cavity), and that validation; the model as it is and None when none is held out."""
+    if not held:
+        return model, None
+    jaws = calibration_jaws(medians, held, gripper, settings, model.sealed_air, workers, progress, cache)
+    v = validate(jaws, model)
+    return replace(model, sample_rel_error=v["sample_rel_error"], model_rel_error=v["model_rel_error"]), v

@@ -21,7 +21,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
@@ -246,12 +246,14 @@ class SelectionRun:
     selection: SelectionResult
     baseline: BaselineResult
     measurement_model: object | None = None  # the calibrated model the table is on (None: nominal FEM)
+    notes: list[str] = field(default_factory=list)  # on the model (a calibration's variant without air)
 
     def to_dict(self) -> dict:
         payload = self.selection.to_dict()
         payload["baseline"] = self.baseline.summary()
         payload["baseline"]["solves"] = self.baseline.solves
         payload["measurement_model"] = self.measurement_model.to_dict() if self.measurement_model else None
+        payload["notes"] = self.notes
         return payload
 
 
@@ -273,7 +275,7 @@ def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cac
         if isinstance(calibration, (str, Path)):
             calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
         try:
-            model = calibration.model_for(g.name)
+            model, air_note = calibration.model_without_air(g.name)
         except KeyError as exc:
             raise InputError(str(exc).strip("'\"")) from None
         base = calibrated_baseline_table(g, model, mesh_settings, families=families, groups=groups, cache=cache,
@@ -284,7 +286,8 @@ def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cac
                                     progress=progress, max_squeeze_mm=max_squeeze_mm,
                                     hypotheses=baseline_hypotheses(families), groups=groups)
     sel = select_minimal_set(base.table, g, identifiability=identifiability, h_flat_mm=base.h_flat_mm, top=top)
-    return SelectionRun(sel, base, model if calibration is not None else None)
+    return SelectionRun(sel, base, model if calibration is not None else None,
+                        [air_note] if calibration is not None and air_note else [])
 
 
 # -- stage 3 -----------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ calibration fit and its intervals, the family fits and the file formats."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -100,6 +101,59 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
     p.write_text("{")
     with pytest.raises(ValueError, match="JSON"):
         load_calibration(p)
+
+
+def _air_jaws(e_true=0.55, offset=0.9, samples=("S0", "S1", "S2", "S3", "S4")):
+    """Jaws read through their sealed-air responses (a fake one: air stiffens the larger
+    cavities more, which no single E can mimic), so the data select a variant with air."""
+    out = []
+    for k, name in enumerate(samples):
+        slope = (0.2, 0.35, 0.5, 0.8, 1.2)[k]
+        plain, air = _curve(slope), _curve(slope * (1 - 0.5 * slope))
+        for sign in (1, -1):
+            d = air.depths_at(7.5, e_true)[0 if sign > 0 else 1] + offset
+            out.append(CalibrationJaw(name, "G20", f"{'+' if sign > 0 else '-'}X:center", 7.5, float(d), plain, sign,
+                                      air))
+    return out
+
+
+def test_a_calibration_that_seals_air_keeps_its_best_variant_without_air(monkeypatch, tmp_path):
+    import pandas as pd
+
+    import labcore.model_calibration as mc
+    from labcore.physics_session import model_for
+
+    jaws = _air_jaws()
+    fits = fit_all(jaws)
+    assert select_variant(fits).variant == "+both"  # the data pay for the air
+    assert select_variant(fits, without_air=True).variant == "+offset"
+
+    # calibrate_table on these jaws (no FEM): the air variant selected, the best one without
+    # air kept beside it and validated on the held-out sample as the selected one is
+    def fake_jaws(medians, cavities, gripper, settings=None, air=True, *rest):
+        return [j if air else dataclasses.replace(j, air_response=None) for j in jaws if j.sample in cavities]
+
+    monkeypatch.setattr(mc, "calibration_jaws", fake_jaws)
+    df = pd.DataFrame({"sample": [j.sample for j in jaws], "gripper": "G20", "location": [j.location for j in jaws],
+                       "depth_mm": [j.depth_mm for j in jaws], "force_n": 7.5})
+    cal = mc.calibrate_table(df, {s: NoCavity() for s in ("S0", "S1", "S2", "S4")}, held_out={"S3": NoCavity()})
+    assert cal.selected["G20"] == "+both" and cal.models["G20"].sealed_air
+    variant, alt = cal.air_free["G20"]
+    assert variant == "+offset" and not alt.sealed_air and alt.offset_mm > 0
+    assert "air_free_validation" in cal.fits["G20"] and alt.sample_rel_error > cal.models["G20"].sample_rel_error
+
+    # what reads an air-free table gets that variant, said; the file keeps it
+    model, notes = model_for(cal, "G20")
+    assert model == alt and "+both" in notes[0] and "without air" in notes[0] and "+offset" in notes[0]
+    cal.save(tmp_path / "cal.json")
+    back = load_calibration(tmp_path / "cal.json")
+    assert back.model_without_air("G20")[0] == alt and back.model_for("G20") == cal.models["G20"]
+    # an older file with a sealed-air model and no variant without air: a clear refusal
+    back.air_free.clear()
+    with pytest.raises(ValueError, match="--no-air"):
+        model_for(back, "G20")
+    plain = Calibration({"G20": alt})
+    assert plain.model_without_air("G20") == (alt, None)
 
 
 # -- the surrogate table -----------------------------------------------------------------------

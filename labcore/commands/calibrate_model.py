@@ -91,5 +91,9 @@ def run(args) -> int:
     for g, fits in cal.fits.items():
         for line in fits.get("failed_rungs", []):
             say(f"warning: {g}: FEM rung failed and left out: {line}")
+    for g, (variant, m) in cal.air_free.items():
+        say(f"note: {g}: the selected {cal.selected[g]} seals air, which the surrogate and stage-1 tables do not "
+            f"model: they use the best variant without air, {variant} (E = {m.e_mpa:.3f} MPa, δ₀ = {m.offset_mm:.3f} mm), "
+            "kept in the file beside it")
     say(f"wrote {out}")
     return EXIT_OK

@@ -76,6 +76,8 @@ def run(args) -> int:
     except RuntimeError as exc:
         say(f"error: {exc}")
         return EXIT_FAILURE
+    for note in stage1.notes:
+        say(f"note: {note}")
     payload = stage1.to_dict()
     if args.table:
         Path(args.table).parent.mkdir(parents=True, exist_ok=True)
