@@ -10,14 +10,17 @@ import dataclasses
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 
+import labcore.model_calibration as mc
 from labcore.estimation import Observation
 from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import GRIPPERS, parse_location
 from labcore.measurement_model import (Calibration, CalibrationJaw, MeasurementModel, fit_all, fit_variant,
                                        load_calibration, select_variant)
 from labcore.physics_estimation import PhysicsSettings, estimate_physics, family_specs, fit_specs
+from labcore.physics_session import model_for
 from labcore.surrogate import SurrogateError, SurrogateTable
 from sim.response import AirResponse, ResponseCurve
 from tests.surrogate_fakes import GROUPS, LADDER, SOLID_MM_PER_N, fake_depths, fake_table
@@ -118,11 +121,6 @@ def _air_jaws(e_true=0.55, offset=0.9, samples=("S0", "S1", "S2", "S3", "S4")):
 
 
 def test_a_calibration_that_seals_air_keeps_its_best_variant_without_air(monkeypatch, tmp_path):
-    import pandas as pd
-
-    import labcore.model_calibration as mc
-    from labcore.physics_session import model_for
-
     jaws = _air_jaws()
     fits = fit_all(jaws)
     assert select_variant(fits).variant == "+both"  # the data pay for the air
