@@ -11,6 +11,7 @@ Each family declares its keys and reads and writes its own parameters (``SYNTAX_
 
 from __future__ import annotations
 
+import re
 from dataclasses import fields
 
 from .cavities import FAMILIES, Cavity, CavitySyntaxError
@@ -55,6 +56,16 @@ def format_cavity(cavity: Cavity) -> str:
     if not isinstance(cavity, Cavity):
         raise TypeError(f"not a cavity: {cavity!r}")
     return str(cavity)
+
+
+_DECIMAL = re.compile(r"-?\d+(?:\.\d+)?e[-+]?\d+|-?\d+\.\d+")  # 12.345, 4e-05, 1.5e-07
+
+
+def cavity_label(cavity: Cavity | str, digits: int = 1) -> str:
+    """A cavity in the cavity syntax with its lengths rounded to ``digits`` decimals, for a
+    sentence a person reads (``format_cavity`` keeps every digit, for files). Rounded on the
+    text: the cavity classes' own formatting is part of the FEM engine's digest."""
+    return _DECIMAL.sub(lambda m: f"{float(m.group()):.{digits}f}", str(cavity))
 
 
 def cavity_from_dict(d: dict) -> Cavity:

@@ -21,6 +21,7 @@ from typing import Protocol
 
 import numpy as np
 
+from .cavity_syntax import cavity_label
 from .locations import F_MAX, Gripper
 from .measurement_model import MeasurementModel
 from .physics_estimation import PhysicsFit, PhysicsSettings, _Forward, _fun_and_jac, _huber_rho
@@ -101,13 +102,15 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
         "(run `python -m labcore calibrate model DATA`)"]
     delta = settings.huber_scale
     if fit.degenerate:  # caught in stage 2: a vanishing dimension has no FEM replay (walls meet)
-        return _estimate_kept(fit, warnings, f"the stage-2 {fit.family} fit is degenerate ({fit.cavity}): "
+        return _estimate_kept(fit, warnings, f"the stage-2 {fit.family} fit is degenerate "
+                                             f"({cavity_label(fit.cavity, 2)}): "
                                              "not replayed in FEM; the estimate is kept")
     theta = np.asarray(fit.theta, float)
     try:
         r0, cav0 = _fem_residuals(fit, theta, obs, gripper, model, simulator, force_n)
     except ValueError as e:  # the simulator's word for a grasp it could not solve
-        return _estimate_kept(fit, warnings, f"the FEM could not replay the stage-2 estimate {fit.cavity} ({e}): "
+        return _estimate_kept(fit, warnings, f"the FEM could not replay the stage-2 estimate "
+                                             f"{cavity_label(fit.cavity)} ({e}): "
                                              "the estimate is kept")
     cost0 = float(_huber_rho(r0, delta).sum())
     out = PhysicsCorrection(fit.family, fit.cavity, cav0, "estimate", cost0, cost0, _rms(r0), _rms(r0),
@@ -131,7 +134,8 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
         trial = np.clip(best_theta + step, lo, hi)
         r1, cav1, refused = _trial_residuals(fit, trial, obs, gripper, model, simulator, force_n, settings)
         if refused:  # a step the FEM cannot replay is refused and damped, not fatal
-            out.warnings.append(f"a Gauss–Newton step to {fit.spec.cavity(trial)} was refused: {refused}")
+            step_to = cavity_label(fit.spec.cavity(trial), 2)
+            out.warnings.append(f"a Gauss–Newton step to {step_to} was refused: {refused}")
             lam *= 10
             continue
         cost1 = float(_huber_rho(r1, delta).sum())

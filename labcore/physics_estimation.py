@@ -51,6 +51,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.special import logsumexp
 
+from .cavity_syntax import cavity_label
 from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
                        Pyramid, Sphere)
 from .locations import DENSITY_G_PER_MM3, F_MAX, Gripper
@@ -811,7 +812,7 @@ def _without_worst_jaw(result: PhysicsResult, specs, table, model, forces, setti
     same = alt.family == best.family and (best.family != "pyramid" or alt.cavity.orientation == best.cavity.orientation)
     if same:
         return []
-    return [f"without {worst} the data name {alt.cavity} (p {alt.probability:.2f}) instead of "
+    return [f"without {worst} the data name {cavity_label(alt.cavity)} (p {alt.probability:.2f}) instead of "
             f"{best.family}: the choice rests on a jaw that no model explains"]
 
 
@@ -831,7 +832,8 @@ def _fit_warnings(result: PhysicsResult, settings: PhysicsSettings) -> list[str]
         out.append(f"{best.family}: no fit explains " + ", ".join(f"{k} ({100 * v:+.0f} %)" for k, v in bad.items())
                    + f": down-weighted (Huber, beyond {100 * settings.huber_scale:.0f} %), the estimate rests on the other jaws")
     if best.alternatives:
-        out.append(f"{best.family}: the data fit {', '.join(best.alternatives)} as well as {best.cavity} (within the "
+        out.append(f"{best.family}: the data fit {', '.join(map(cavity_label, best.alternatives))} as well as "
+                   f"{cavity_label(best.cavity)} (within the "
                    "95 % level): the intervals span both")
     if best.at_bound:
         out.append(f"{best.family}: {', '.join(best.at_bound)} at the edge of the surrogate table's FEM support: "

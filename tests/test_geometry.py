@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
+from labcore.cavity_syntax import cavity_label
 from labcore.geometry import (
     PYRAMID_ORIENTATIONS, REFERENCE_CUBES, SIDE, CavitySyntaxError, CubeCavity, Cuboid, Ellipsoid, NoCavity,
     Pyramid, Sphere, cavity_from_dict, cavity_to_dict, format_cavity, iou, parse_cavity, solid_mesh,
@@ -110,6 +111,14 @@ def test_surface_distance():
 ])
 def test_syntax_round_trip(text):
     assert format_cavity(parse_cavity(text)) == text
+
+
+def test_cavity_label_rounds_the_lengths_for_a_reader():
+    assert cavity_label(Sphere(17.14998080975159)) == "sphere:r=17.1"
+    p = Pyramid(c=-13.681002886054902, b1=15.3180, b2=15.3180, h=37.1810028860424, axis=1, sign=1)
+    assert cavity_label(p) == "pyramid:base=30.6,h=37.2,offset=-13.7,apex=+Y"
+    assert cavity_label(CubeCavity(2e-05, 6.0), 2) == "cube:a=0.00,z=12"  # exponents too; integers stay
+    assert parse_cavity(cavity_label(p)) == Pyramid(-13.7, 15.3, 15.3, 37.2, 1, 1)  # still the syntax
 
 
 def test_reference_names_and_half_lengths():
