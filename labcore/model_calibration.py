@@ -21,6 +21,7 @@ from .data import load_measurements, load_samples, median_depths
 from .errors import InputError
 from .locations import parse_group, parse_location
 from .measurement_model import Calibration, CalibrationJaw, fit_all, select_variant, validate
+from .reference import REFERENCE_CUBES
 
 #: [choice] E of the sealed-air curves: the air's share is interpolated in log E between them
 AIR_E_MPA = (0.3, 0.7)
@@ -71,6 +72,20 @@ def failed_rungs(jaws) -> list[str]:
     return sorted(out)
 
 
+def known_cavities(names, samples: dict) -> dict:
+    """sample -> true cavity for those of ``names`` whose cavity is known: from the sample
+    table (``samples``, name -> SampleInfo), else the reference cube of that name
+    (``labcore.reference``: the five cubes every bench of the paper measured)."""
+    out = {}
+    for name in names:
+        info = samples.get(name)
+        if info is not None and info.cavity is not None:
+            out[name] = info.cavity
+        elif name in REFERENCE_CUBES:
+            out[name] = REFERENCE_CUBES[name].cavity
+    return out
+
+
 def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, workers=None, progress=None,
               cache=True, variants=None, validate_held_out=True) -> Calibration:
     """The calibration of every gripper of ``data`` (or ``grippers``) on the samples ``on``
@@ -80,12 +95,17 @@ def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, wo
     ``model_rel_error``, which widens every estimate's intervals."""
     df = load_measurements(data)
     samples = load_samples(samples_path) if (samples_path or data is None) else {}
-    known = {s: i.cavity for s, i in samples.items() if i.cavity is not None}
-    names = on or [s for s in dict.fromkeys(df["sample"]) if s in known]
+    known = known_cavities(dict.fromkeys(df["sample"]), samples)
+    names = on or list(known)
+    missing = [s for s in names if s not in set(df["sample"])]
+    if missing:
+        raise InputError(f"--on: {', '.join(missing)} not in the measurements (they have "
+                         f"{', '.join(dict.fromkeys(df['sample']))})")
     unknown = [s for s in names if s not in known]
     if unknown:
-        raise InputError(f"--on: {', '.join(unknown)} has no known cavity in the sample table "
-                         "(the calibration needs the true cavity of each sample)")
+        raise InputError(f"--on: {', '.join(unknown)} has no known cavity: neither the sample table nor the "
+                         "reference cubes (labcore.reference) give it (the calibration needs the true cavity of "
+                         "each sample; give --samples with a 'cavity' column)")
     if not names:
         raise InputError("no sample of the data has a known cavity: give a sample table with a 'cavity' column")
     held_out = {s: known[s] for s in dict.fromkeys(df["sample"]) if s in known and s not in names}

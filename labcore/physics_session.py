@@ -24,10 +24,9 @@ from .estimation import Observation
 from .locations import GRIPPERS, LOCATIONS_BY_NAME
 from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
 from .metrics import compare
-from .model_calibration import calibrate_table
+from .model_calibration import calibrate_table, known_cavities
 from .physics_correction import PhysicsCorrection, correct_physics
 from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics, json_std
-from .reference import REFERENCE_CUBES
 from .surrogate import SurrogateTable, builtin_table
 
 
@@ -112,16 +111,8 @@ def own_calibration_cavities(df, samples: dict) -> dict | None:
     and their cavities are known (from the sample table, else the reference cubes of
     ``labcore.reference`` by name); None otherwise."""
     present = set(df["sample"])
-    out = {}
-    for name in OWN_CALIBRATION_SAMPLES:
-        info = samples.get(name)
-        cavity = info.cavity if info is not None and info.cavity is not None else None
-        if cavity is None and name in REFERENCE_CUBES:
-            cavity = REFERENCE_CUBES[name].cavity
-        if name not in present or cavity is None:
-            return None
-        out[name] = cavity
-    return out
+    out = known_cavities([s for s in OWN_CALIBRATION_SAMPLES if s in present], samples)
+    return out if len(out) == len(OWN_CALIBRATION_SAMPLES) else None
 
 
 def own_calibration(df, cavities: dict, progress=None, workers: int | None = None) -> Calibration:

@@ -154,6 +154,31 @@ def test_a_calibration_that_seals_air_keeps_its_best_variant_without_air(monkeyp
     assert plain.model_without_air("G20") == (alt, None)
 
 
+def test_calibrate_on_a_table_knows_the_reference_cubes_by_name(monkeypatch, tmp_path):
+    # another bench's table of the five reference cubes, no sample table: their cavities are
+    # the reference ones (as --model auto's own calibration takes them), not "unknown"
+    seen = []
+
+    def fake_jaws(medians, cavities, gripper, *rest):
+        seen.append(dict(cavities))
+        return [dataclasses.replace(j, sample=name) for name, j in zip(cavities, _jaws()[::2])]
+
+    monkeypatch.setattr(mc, "calibration_jaws", fake_jaws)
+    rows = [(name, "G25", f"{s}X:center", 1, 1.2, 7.5) for name in ("M_full", "M_sphere", "M_cube", "odd")
+            for s in "+-"]
+    path = tmp_path / "g25.csv"
+    pd.DataFrame(rows, columns=["sample", "gripper", "location", "repetition", "depth_mm", "force_n"]).to_csv(
+        path, index=False)
+    cal = mc.calibrate(path, None, ["M_full", "M_sphere"], air=False)
+    assert seen[0] == {"M_full": NoCavity(), "M_sphere": Sphere(20.0)}
+    assert seen[1] == {"M_cube": CubeCavity(20.0, 20.0)}  # held out: the known cube validates, "odd" cannot
+    assert cal.samples == ["M_full", "M_sphere"] and "validation" in cal.fits["G25"]
+    with pytest.raises(ValueError, match="odd has no known cavity"):
+        mc.calibrate(path, None, ["M_full", "odd"], air=False)
+    with pytest.raises(ValueError, match="M_cuboid not in the measurements"):
+        mc.calibrate(path, None, ["M_full", "M_cuboid"], air=False)
+
+
 # -- the surrogate table -----------------------------------------------------------------------
 def test_table_reproduces_its_nodes_and_scales_with_e():
     t = fake_table()
