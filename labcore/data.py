@@ -323,7 +323,7 @@ def check_force_at_f_max(df: pd.DataFrame, rtol: float = FORCE_RTOL) -> None:
     up to five of the rows (CSV lines or Parquet rows of the loaded table)."""
     f_max = df["gripper"].map(_F_MAX).to_numpy(dtype=float, na_value=np.nan)
     force = df["force_n"].to_numpy(dtype=float)
-    bad = ~(np.abs(force - f_max) <= rtol * f_max)
+    bad = ~(np.abs(force - f_max) <= rtol * f_max * (1 + 1e-9))  # 7.425 N is within 1 % of 7.5 N, in floats too
     if not bad.any():
         return
     info = df.attrs.get("rows", {})

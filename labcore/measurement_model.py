@@ -338,16 +338,16 @@ class Calibration:
     @classmethod
     def from_dict(cls, d: dict, where: str = "calibration") -> "Calibration":
         if d.get("format") != CALIBRATION_FORMAT:
-            raise ValueError(f"{where}: not a cavitylab calibration file (format {d.get('format')!r})")
+            raise InputError(f"{where}: not a cavitylab calibration file (format {d.get('format')!r})")
         if d.get("version") != CALIBRATION_VERSION:
-            raise ValueError(f"{where}: calibration version {d.get('version')!r}, this cavitylab reads "
+            raise InputError(f"{where}: calibration version {d.get('version')!r}, this cavitylab reads "
                              f"{CALIBRATION_VERSION}; recalibrate with `python -m labcore calibrate model`")
         try:
             models = {g: MeasurementModel.from_dict(m) for g, m in d["models"].items()}
             air_free = {g: (str(a["variant"]), MeasurementModel.from_dict(a["model"]))
                         for g, a in d.get("air_free", {}).items()}
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{where}: bad 'models' or 'air_free' entry: {exc}") from exc
+            raise InputError(f"{where}: bad 'models' or 'air_free' entry: {exc}") from exc
         return cls(models, d.get("fits", {}), d.get("selected", {}), list(d.get("samples", [])),
                    d.get("engine", ""), d.get("mesh", {}), d.get("source", ""), air_free)
 
@@ -363,4 +363,6 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
         raise FileNotFoundError(f"calibration file {p} not found") from None
     except json.JSONDecodeError as exc:
         raise InputError(f"{p}: not valid JSON ({exc})") from exc
+    if not isinstance(d, dict):
+        raise InputError(f"{p}: not a cavitylab calibration file (a JSON {type(d).__name__}, not an object)")
     return Calibration.from_dict(d, str(p))

@@ -108,6 +108,10 @@ def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, wo
                          "each sample; give --samples with a 'cavity' column)")
     if not names:
         raise InputError("no sample of the data has a known cavity: give a sample table with a 'cavity' column")
+    absent = [g for g in (grippers or []) if g not in set(df["gripper"])]
+    if absent:
+        raise InputError(f"--gripper: no readings with {', '.join(absent)} (the measurements have "
+                         f"{', '.join(dict.fromkeys(df['gripper']))})")
     held_out = {s: known[s] for s in dict.fromkeys(df["sample"]) if s in known and s not in names}
     return calibrate_table(df, {s: known[s] for s in names}, grippers, air, settings, workers, progress, cache,
                            variants, source=str(data or "built-in example"),

@@ -535,6 +535,16 @@ def _strict(obj):
     return obj
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+#: the mode a plain open() would give a new file under this process's umask
+_FILE_MODE = 0o666 & ~_umask()
+
+
 def write_json(path: str | Path | None, payload: dict) -> None:
     """Write ``payload`` as strict JSON (NaN as null), durably and atomically: a temporary file
     beside it, fsynced, renamed over the target, the folder fsynced. A crash leaves the old
@@ -546,6 +556,7 @@ def write_json(path: str | Path | None, payload: dict) -> None:
     text = json.dumps(_strict(payload), indent=2, allow_nan=False, default=_json_default)
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, _FILE_MODE)  # mkstemp makes it 0600: a result file reads like any other
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()

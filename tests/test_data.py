@@ -221,6 +221,8 @@ def test_readings_not_at_f_max_are_refused_naming_the_rows(tmp_path):
     assert "line 2 (3 N, G20 F_MAX 7.5 N)" in msg and "line 5 (7.4 N" in msg and "line 3" not in msg
     ok = load_measurements(write(tmp_path, "S,G20,+X:center,1,2.0,7.55\nS,G20,-X:center,1,2.0,\n"))
     check_force_at_f_max(ok)  # within 1 %
+    edges = load_measurements(write(tmp_path, "S,G20,+X:center,1,2.0,7.425\nS,G20,-X:center,1,2.0,7.575\n"))
+    check_force_at_f_max(edges)  # exactly 1 % off, in floats too
     check_force_at_f_max(load_measurements())  # the example: all at F_MAX
     with pytest.raises(DataError, match="row 1 \\(3 N"):
         check_force_at_f_max(load_measurements(_parquet(tmp_path, force_n=[3.0, 3.0])))

@@ -18,7 +18,7 @@ from ..errors import InputError
 from ..measurement_model import VARIANTS, Calibration
 from ..model_calibration import calibrate
 from .console import EXIT_OK, progress_reporter, say
-from .options import fem_config
+from .options import fem_config, gripper_arg
 
 #: the options only the model kind takes, with their defaults (the bench kinds refuse them)
 MODEL_ONLY = {"data": None, "samples": None, "on": None, "no_air": False, "out": None, "workers": None,
@@ -74,7 +74,7 @@ def print_calibration(cal: Calibration, console) -> None:
 
 def run(args) -> int:
     on = [s.strip() for s in args.on.split(",") if s.strip()] if args.on else None
-    grippers = [g.strip() for g in args.gripper.split(",") if g.strip()] if args.gripper else None
+    grippers = [gripper_arg(g.strip()).name for g in args.gripper.split(",") if g.strip()] if args.gripper else None
     if args.out_dir != "calibrations":
         raise InputError("calibrate model: --out-dir is for the bench kinds; give the file with --out")
     if args.bench or args.gap_only or args.force_only:
