@@ -219,3 +219,16 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     assert ("warning: M_cuboid/G20: the measurement model is not calibrated: this correction rests on E = 0.25 MPa"
             in err) == (not calibrated)
     assert ("UNCALIBRATED" in captured.out) == (not calibrated)
+
+
+def test_model_physics_on_another_gripper_without_a_calibration_is_refused(tmp_path, capsys):
+    # a G25 table without M_sphere cannot calibrate its own bench, and the shipped calibration
+    # is G20's: explicit physics names the way out instead of reading G20's δ₀ for G25
+    rows = [f"{s},G25,{sign}{a}:center,1,{d},7.5" for s, d in (("M_full", 1.05), ("M_pyramid", 1.4))
+            for a in "XYZ" for sign in "+-"]
+    data = tmp_path / "g25.csv"
+    data.write_text("sample,gripper,location,repetition,depth_mm,force_n\n" + "\n".join(rows) + "\n")
+    assert main(["estimate", str(data), "--model", "physics"]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "no calibration of the G25 bench" in err and "--calibration FILE" in err and "--uncalibrated" in err
+    assert main(["estimate", str(data), "--model", "physics", "--uncalibrated"]) == 0  # the nominal model, asked for

@@ -14,6 +14,7 @@ from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
 from .. import physics_session, recording, session
+from ..errors import InputError
 from ..physics_estimation import PhysicsSettings
 from .console import EXIT_OK, progress_reporter, say
 from .options import families_arg, settings_from_args
@@ -34,7 +35,8 @@ def add_arguments(p) -> None:
                                          "example the shipped G20 calibration (fitted on its M_full and M_sphere); "
                                          "for a DATA table its own bench, calibrated on its M_full and M_sphere when "
                                          "it measured them (FEM curves, cached), else influence under --model auto "
-                                         "and the shipped calibration under --model physics")
+                                         "and, under --model physics, the shipped calibration for G20 readings "
+                                         "(refused for another gripper)")
     g.add_argument("--surrogate", help="physics: surrogate table file (default: the built-in table of the gripper)")
     g.add_argument("--uncalibrated", action="store_true",
                    help="physics: the nominal model (E = 0.25 MPa, no offset)")
@@ -96,12 +98,31 @@ def choose_model_from_args(args, df, samples=None, influence_only: tuple[str, ..
         calibration = calibration_from_args(args) if own_bench else own_calibration_from_args(args, df, samples)
     elif args.model == "physics" and args.data is not None and args.calibration is None and not args.uncalibrated:
         calibration = own_calibration_from_args(args, df, samples)
+        if calibration is None and physics_session.surrogate_coverage(df, args.surrogate)[1] is None:
+            calibration = shipped_calibration_for(df)
     choice = session.resolve_model(args.model, df, settings, args.baseline_sample, calibration, args.surrogate,
                                    influence_only)
     if choice.model == "physics" and calibration is not None and choice.calibration is None:
         choice = dataclasses.replace(choice, calibration=calibration)
     say(f"model: {choice.model} ({choice.reason})")
     return choice
+
+
+def shipped_calibration_for(df):
+    """``--model physics`` on a DATA table that cannot calibrate its own bench: the shipped
+    calibration, said, when it has a model of every gripper of the table; refused otherwise
+    (another gripper's δ₀ is another bench's)."""
+    shipped = physics_session.builtin_calibration()
+    lacking = [g for g in dict.fromkeys(df["gripper"]) if g not in shipped.models]
+    if lacking:
+        raise InputError(f"--model physics: no calibration of the {', '.join(lacking)} bench: this table cannot "
+                         "calibrate it (see the note above), and the shipped calibration is the example's "
+                         f"{', '.join(shipped.models)} bench; give --calibration FILE (`python -m labcore calibrate "
+                         "model DATA --on …` on samples of known cavity) or --uncalibrated (E = 0.25 MPa, no offset)")
+    say(f"note: --model physics: the shipped calibration (labcore/data/{physics_session.BUILTIN_CALIBRATION}, the "
+        "example's bench) for this table; "
+        "give --calibration FILE if it was measured on another bench")
+    return shipped
 
 
 def own_calibration_from_args(args, df, samples):
