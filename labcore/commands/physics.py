@@ -140,9 +140,12 @@ def own_calibration_from_args(args, df, samples):
         cal = physics_session.own_calibration(df, cavities, progress=progress, workers=getattr(args, "workers", None))
     for g, m in cal.models.items():
         say(f"calibrated {g} on this table's {', '.join(cavities)} ({cal.selected[g]}): E = {m.e_mpa:.3f} MPa, "
-            f"δ₀ = {m.offset_mm:.3f} mm; those samples are in-sample, the others held out "
-            "(reuse it: `python -m labcore calibrate model DATA --on "
-            f"{','.join(cavities)} --no-air --out cal.json`, then --calibration cal.json)")
+            f"δ₀ = {m.offset_mm:.3f} mm; those samples are in-sample, the others held out. Its model error "
+            f"({100 * m.sample_rel_error:.1f} % per sample, {100 * m.model_rel_error:.1f} % per jaw) is the shipped "
+            "calibration's, measured on that bench's held-out cubes, since nothing here is validated. "
+            f"`python -m labcore calibrate model DATA --on {','.join(cavities)} --no-air --out cal.json` fits the "
+            "same E and δ₀ and measures that error on this table's other samples of known cavity instead "
+            "(then --calibration cal.json)")
     return cal
 
 
