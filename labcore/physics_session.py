@@ -221,16 +221,26 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
     return out
 
 
+#: a reported parameter (``fit_report``: half-lengths; the pyramid's b, c, h) -> its name as a
+#: full length in ``Cavity.dimensions_mm`` and the factor to it
+FULL_LENGTH = {"r": ("r", 1), "s": ("a", 2), "z": ("z", 2), "ax": ("x", 2), "ay": ("y", 2), "az": ("z", 2),
+               "b": ("base", 2), "c": ("offset", 1), "h": ("h", 1)}
+
+
+def full_dimensions(fit) -> dict[str, tuple[float, float, float]]:
+    """name -> (value, 95 % low, 95 % high) of the fitted dimensions in full lengths (mm),
+    named as ``Cavity.dimensions_mm`` names them: what the tables print."""
+    out = {}
+    for k, v in zip(*fit_report(fit)):
+        name, m = FULL_LENGTH.get(k, (k, 1))
+        lo, hi = fit.interval95.get(k, (math.nan, math.nan))
+        out[name] = (m * float(v), m * lo, m * hi)
+    return out
+
+
 def dims_with_intervals(fit) -> str:
     """The fitted dimensions in full lengths, each with its 95 % interval, for a table cell."""
-    full = {"r": ("r", 1), "s": ("a", 2), "z": ("z", 2), "ax": ("x", 2), "ay": ("y", 2), "az": ("z", 2),
-            "b": ("base", 2), "c": ("offset", 1), "h": ("h", 1)}
-    vals = dict(zip(*fit_report(fit)))
-    parts = []
-    for k, v in vals.items():
-        name, m = full.get(k, (k, 1))
-        lo, hi = fit.interval95.get(k, (math.nan, math.nan))
-        parts.append(f"{name}={m * v:.1f} [{m * lo:.1f}, {m * hi:.1f}]")
+    parts = [f"{name}={v:.1f} [{lo:.1f}, {hi:.1f}]" for name, (v, lo, hi) in full_dimensions(fit).items()]
     if fit.family == "pyramid":
         parts.append(f"apex={fit.cavity.orientation}")
     return ", ".join(parts) or "–"
@@ -252,6 +262,7 @@ def record(e: PhysicsEstimate) -> dict:
         "cavity": str(best.cavity), "dimensions_mm": best.cavity.dimensions_mm(),
         "params": dict(zip(names, map(float, vals))),
         "interval95": {k: list(v) for k, v in best.interval95.items()}, "std": json_std(best.std),
+        "interval95_mm": {k: [lo, hi] for k, (_v, lo, hi) in full_dimensions(best).items()},
         "family_probabilities": e.result.probabilities(), "bic_by_family": e.result.bic_by_family(),
         "bic": best.bic, "huber_weights": best.huber_weights, "residuals": best.residuals,
         "extrapolated": best.extrapolated, "fits": {f: fit.summary() for f, fit in e.result.fits.items()},
@@ -303,8 +314,14 @@ def correct_physics_samples(estimates: list[PhysicsEstimate], simulator: FemResp
     return out
 
 
+#: what a stage-2 record says of its fit alone: a correction record keeps them under "stage2"
+#: (the correction has no intervals of its own), beside the corrected cavity and dimensions
+STAGE2_ONLY = ("cavity", "dimensions_mm", "params", "interval95", "interval95_mm", "std")
+
+
 def correction_record(c: PhysicsSampleCorrection) -> dict:
     rec = record(c.estimate)
+    rec["stage2"] = {k: rec.pop(k) for k in STAGE2_ONLY}
     rec["correction"] = c.result.summary()
     rec["cavity"], rec["dimensions_mm"] = str(c.cavity), c.cavity.dimensions_mm()
     if c.estimate.truth is not None:

@@ -213,6 +213,9 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     c = r["correction"]
     assert c["kept"] in ("estimate", "corrected") and c["fit_after"]["robust_cost"] <= c["fit_before"]["robust_cost"]
     assert r["cavity"] == (c["cavity"] if c["kept"] == "corrected" else c["estimate"])
+    # stage 2's own dimensions and intervals apart from the result's, not beside them
+    assert r["stage2"]["cavity"] == c["estimate"] and "interval95" not in r and "params" not in r
+    assert set(r["stage2"]["interval95_mm"]) <= set(r["stage2"]["dimensions_mm"])
     err = " ".join(captured.err.split())
     assert (f"{100 * c['fit_before']['rms_rel']:.1f} % → {100 * c['fit_after']['rms_rel']:.1f} %: "
             f"kept the {c['kept']}") in err

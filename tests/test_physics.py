@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 
 import labcore.model_calibration as mc
+from labcore.cli import main
 from labcore.estimation import Observation
 from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import GRIPPERS, parse_location
@@ -290,8 +291,6 @@ def test_surrogate_table_file_errors(tmp_path):
 
 # -- the commands -------------------------------------------------------------------------------
 def test_estimate_model_physics_cli_writes_probabilities_and_intervals(tmp_path, capsys):
-    from labcore.cli import main
-
     table = tmp_path / "table.json"
     table.write_text(json.dumps(fake_table().data))
     out = tmp_path / "r.json"
@@ -302,6 +301,11 @@ def test_estimate_model_physics_cli_writes_probabilities_and_intervals(tmp_path,
         assert sum(r["family_probabilities"].values()) == pytest.approx(1.0)
         assert r["measurement_model"]["calibrated"] and r["model"] == "physics"
         assert set(r["interval95"]) == set(r["std"])
+        # full lengths as printed, named as dimensions_mm: each interval holds its dimension
+        assert set(r["interval95_mm"]) == set(r["dimensions_mm"]) - {"apex"}
+        for k, (lo, hi) in r["interval95_mm"].items():
+            v = r["dimensions_mm"][k][0] if k == "base" else r["dimensions_mm"][k]
+            assert lo - 1e-6 <= v <= hi + 1e-6, (r["sample"], k, lo, v, hi)
         limit = r["sphere_detection_limit_mm"]  # the sphere 'none' does not exclude, only with 'none'
         if r["family"] != "none":
             assert limit is None
@@ -312,8 +316,6 @@ def test_estimate_model_physics_cli_writes_probabilities_and_intervals(tmp_path,
 
 
 def test_calibrate_refuses_samples_without_a_known_cavity(tmp_path):
-    from labcore.cli import main
-
     assert main(["calibrate", "model", "--on", "M_full,NOPE", "--out", str(tmp_path / "c.json")]) == 2
 
 
@@ -463,7 +465,6 @@ def test_calibrate_is_one_command_and_its_bench_kinds_refuse_model_options(capsy
 
 
 def test_surrogate_check_picks_cavity_nodes_and_refuses_a_restamp_without_fresh_solves(tmp_path):
-    from labcore.cli import main
     from sim.surrogate_build import check_points, node_cavity
 
     data = fake_table().data
@@ -479,16 +480,12 @@ def test_surrogate_check_picks_cavity_nodes_and_refuses_a_restamp_without_fresh_
 
 
 def test_physics_refuses_a_family_it_has_no_surrogate_for(capsys):
-    from labcore.cli import main
-
     assert main(["estimate", "--model", "physics", "--families", "none,sphere,ellipsoid"]) == 2
     assert "no surrogate for ellipsoid" in " ".join(capsys.readouterr().err.split())
 
 
 @pytest.mark.parametrize("option", ["--calibration", "--surrogate"])
 def test_a_broken_calibration_or_surrogate_file_is_bad_input(tmp_path, capsys, option):
-    from labcore.cli import main
-
     broken = tmp_path / "broken.json"
     broken.write_text("{not json")
     assert main(["estimate", "--model", "physics", option, str(broken)]) == 2
