@@ -63,6 +63,7 @@ class PhysicsCorrection:
     #: False when the estimate had no FEM replay (degenerate, or a grasp the FEM could not
     #: solve): the costs and RMS before and after are then the surrogate fit's
     replayed: bool = True
+    reason: str = ""  # why the kept result is kept, in a clause
 
     def misfit_text(self) -> str:
         """The fit of the data before → after, saying when it is not the FEM's."""
@@ -74,7 +75,8 @@ class PhysicsCorrection:
         return {"family": self.family, "estimate": str(self.estimate), "cavity": str(self.cavity), "kept": self.kept,
                 "fit_before": {"robust_cost": self.cost_before, "rms_rel": self.rms_before},
                 "fit_after": {"robust_cost": self.cost_after, "rms_rel": self.rms_after},
-                "converged": self.converged, "replayed": self.replayed, "warnings": self.warnings,
+                "converged": self.converged, "replayed": self.replayed, "reason": self.reason,
+                "warnings": self.warnings,
                 "steps": [s.__dict__ for s in self.steps]}
 
 
@@ -116,7 +118,7 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
     out = PhysicsCorrection(fit.family, fit.cavity, cav0, "estimate", cost0, cost0, _rms(r0), _rms(r0),
                             warnings=warnings)
     if fit.q == 0:
-        out.converged = True
+        out.converged, out.reason = True, "no cavity: nothing to correct"
         return out
     fwd = _Forward(fit.spec, obs, table, model, [force_n] * len(obs))
     _, jac_fn = _fun_and_jac(fwd)
@@ -151,8 +153,15 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
     out.cost_after, out.rms_after = best_cost, _rms(best_r)
     if best_cost < cost0:
         out.cavity, out.kept = fit.spec.cavity(best_theta), "corrected"
+        out.reason = f"it lowers the FEM misfit from {100 * out.rms_before:.1f} % to {100 * out.rms_after:.1f} %"
     elif out.steps:
         out.warnings.append("no Gauss–Newton step lowered the FEM misfit: the stage-2 estimate is kept")
+        out.reason = "no Gauss–Newton step lowered the FEM misfit"
+    elif out.converged:
+        out.reason = (f"its FEM misfit ({100 * out.rms_before:.1f} %) is already within the stated jaw noise "
+                      f"({100 * model.jaw_rel_sigma():.1f} %): no step taken")
+    else:
+        out.reason = "every Gauss–Newton step was refused (see the warnings)"
     return out
 
 
@@ -160,7 +169,8 @@ def _estimate_kept(fit: PhysicsFit, warnings: list[str], why: str) -> PhysicsCor
     """No correction: the stage-2 estimate, its surrogate fit as before and after (not an FEM one)."""
     r = np.array(list(fit.residuals.values()), float)
     return PhysicsCorrection(fit.family, fit.cavity, fit.cavity, "estimate", fit.robust_cost, fit.robust_cost,
-                             _rms(r), _rms(r), warnings=[*warnings, why], replayed=False)
+                             _rms(r), _rms(r), warnings=[*warnings, why], replayed=False,
+                             reason="the estimate has no FEM replay (see the warnings)")
 
 
 def _trial_residuals(fit: PhysicsFit, theta, obs, gripper, model, simulator, force_n, settings: PhysicsSettings):

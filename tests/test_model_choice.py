@@ -218,7 +218,7 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     assert set(r["stage2"]["interval95_mm"]) <= set(r["stage2"]["dimensions_mm"])
     err = " ".join(captured.err.split())
     assert (f"{100 * c['fit_before']['rms_rel']:.1f} % → {100 * c['fit_after']['rms_rel']:.1f} %: "
-            f"kept the {c['kept']}") in err
+            f"kept the {c['kept']} ({c['reason']})") in err and c["reason"]
     assert ("warning: M_cuboid/G20: the measurement model is not calibrated: this correction rests on E = 0.25 MPa"
             in err) == (not calibrated)
     assert ("UNCALIBRATED" in captured.out) == (not calibrated)

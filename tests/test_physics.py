@@ -349,7 +349,12 @@ def test_physics_correction_removes_a_surrogate_error_and_reports_before_after()
     fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
     res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim, max_iterations=6)
     assert res.kept == "corrected" and res.cost_after < res.cost_before
-    assert res.rms_after <= MODEL.rel_sigma
+    assert res.rms_after <= MODEL.rel_sigma and res.reason.startswith("it lowers the FEM misfit from")
+    # the corrected cavity already reads within the noise: replayed again, no step is taken, and it says so
+    fit2 = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
+    fit2 = dataclasses.replace(fit2, theta=np.array(res.cavity.params()), cavity=res.cavity)
+    again = correct_physics(fit2, obs, GRIPPERS["G20"], t, MODEL, sim)
+    assert again.kept == "estimate" and not again.steps and "already within the stated jaw noise" in again.reason
     err_before = np.abs(fit.theta - truth.params()).max()
     err_after = np.abs(np.array(res.cavity.params()) - truth.params()).max()
     assert err_after < err_before
@@ -374,6 +379,7 @@ def test_physics_correction_never_makes_the_fit_worse():
     res = correct_physics(fit, obs, GRIPPERS["G20"], t, MeasurementModel(0.5, 0.9, calibrated=False), Hostile(t))
     assert res.kept == "estimate" and res.cavity == fit.cavity and res.cost_after == res.cost_before
     assert any("not calibrated" in w for w in res.warnings) and any("kept" in w for w in res.warnings)
+    assert res.reason == "no Gauss–Newton step lowered the FEM misfit"
 
 
 def test_batched_solver_reaches_least_squares_cost():

@@ -14,6 +14,7 @@ from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
 from .. import physics_session, recording, session
+from ..cavity_syntax import cavity_label
 from ..errors import InputError
 from ..physics_estimation import PhysicsSettings
 from .console import EXIT_OK, progress_reporter, say
@@ -161,7 +162,9 @@ def estimate_from_args(args, df, samples, choice):
         e.model_reason = choice.reason
     unused = [e.sample for e in estimates if not e.mass_used]
     if unused:
-        why = "--with-mass not given: families from depths alone" if not args.with_mass else "no mass for them"
+        why = ("--with-mass not given: families from depths alone" if not args.with_mass
+               else "no sample table: give --samples with a mass_g column" if not samples
+               else "no mass for them in the sample table")
         say(f"note: masses not used for {len(set(unused))} of {len({e.sample for e in estimates})} sample(s) "
             f"({', '.join(dict.fromkeys(unused))}): {why}")
     return estimates
@@ -189,23 +192,24 @@ def run_correct(args, settings: MeshSettings, cache, df, samples, choice) -> int
     """Stage 2 through the surrogate, then Gauss–Newton on θ with FEM residuals; the fits of
     the data before and after are printed and in the JSON."""
     estimates = estimate_from_args(args, df, samples, choice)
+    say_notes(estimates)  # stage 2's (a detection limit, jaws no model explains) hold for what is corrected
     with progress_reporter("stage 3 (physics) FEM curves") as progress:
         sim = FemResponseSimulator(settings, cache=cache, workers=args.workers, scheduler=args.scheduler,
                                    progress=progress)
         corrections = session.correct_samples(
             estimates, sim, iterations=args.iterations, model="physics", surrogate=args.surrogate,
             on_step=lambda ev: say(f"correcting {ev.estimate.sample}/{ev.estimate.gripper}: "
-                                   f"{ev.estimate.result.best.cavity}"))
+                                   f"{cavity_label(ev.estimate.result.best.cavity)}"))
     calibrated = all(c.estimate.result.model.calibrated for c in corrections)
     t = Table(title=f"Stage 3 (physics): Gauss–Newton on the {'calibrated' if calibrated else 'UNCALIBRATED'} FEM")
     for c in ("sample", "estimate", "corrected", "kept", "FEM misfit before → after (RMS rel.)", "truth"):
-        t.add_column(c)
+        t.add_column(c, overflow="fold")  # a cavity is read whole, not cut at the terminal's width
     for c in corrections:
         e, corr = c.estimate, c.result
-        t.add_row(e.sample, str(e.result.best.cavity), str(corr.cavity), corr.kept, corr.misfit_text(),
-                  str(e.truth or ""))
+        t.add_row(e.sample, cavity_label(e.result.best.cavity), cavity_label(corr.cavity), corr.kept,
+                  corr.misfit_text(), str(e.truth or ""))
         say(f"{e.sample}/{e.gripper}: fit of the data on the FEM (RMS relative) {corr.misfit_text()}: "
-            f"kept the {corr.kept}")
+            f"kept the {corr.kept} ({corr.reason})")
         for w in corr.warnings:
             say(f"{'warning' if not e.result.model.calibrated else 'note'}: {e.sample}/{e.gripper}: {w}")
     out_console.print(t)
