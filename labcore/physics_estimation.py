@@ -736,6 +736,9 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
         volume = cavity_volume_mm3(mass_g, settings.density_g_mm3)
         target = (volume, volume_sigma(volume, settings.volume_noise, settings.density_g_mm3))
     specs = family_specs(settings.families, table)
+    if "none" not in settings.families:
+        warnings.append("none is not among the families fitted: a family is named even where the solid cube "
+                        "reads as well (its probability can then be below a degenerate family's)")
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")

@@ -15,6 +15,7 @@ import pytest
 
 import labcore.model_calibration as mc
 from labcore.cli import main
+from labcore.commands.calibrate_model import validation_text
 from labcore.estimation import Observation
 from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import GRIPPERS, parse_location
@@ -174,6 +175,8 @@ def test_calibrate_on_a_table_knows_the_reference_cubes_by_name(monkeypatch, tmp
     assert seen[0] == {"M_full": NoCavity(), "M_sphere": Sphere(20.0)}
     assert seen[1] == {"M_cube": CubeCavity(20.0, 20.0)}  # held out: the known cube validates, "odd" cannot
     assert cal.samples == ["M_full", "M_sphere"] and "validation" in cal.fits["G25"]
+    text = validation_text(cal.fits["G25"]["validation"], "+offset")
+    assert text.startswith("held out (+offset): M_cube: RMS ") and "model error" in text
     with pytest.raises(ValueError, match="odd has no known cavity"):
         mc.calibrate(path, None, ["M_full", "odd"], air=False)
     with pytest.raises(ValueError, match="M_cuboid not in the measurements"):
@@ -380,6 +383,14 @@ def test_physics_correction_never_makes_the_fit_worse():
     assert res.kept == "estimate" and res.cavity == fit.cavity and res.cost_after == res.cost_before
     assert any("not calibrated" in w for w in res.warnings) and any("kept" in w for w in res.warnings)
     assert res.reason == "no Gauss–Newton step lowered the FEM misfit"
+
+
+def test_leaving_none_out_of_the_families_is_said():
+    t = fake_table()
+    obs = _observations(t, NoCavity())
+    assert not any("none is not among" in w for w in estimate_physics(obs, GRIPPERS["G20"], t, MODEL).warnings)
+    res = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(families=("sphere", "cuboid")))
+    assert res.best.family != "none" and any("none is not among the families" in w for w in res.warnings)
 
 
 def test_batched_solver_reaches_least_squares_cost():

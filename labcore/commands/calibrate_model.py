@@ -70,6 +70,17 @@ def print_calibration(cal: Calibration, console) -> None:
             r.add_row(row["sample"], row["location"], f"{row['measured_mm']:.3f}", f"{row['predicted_mm']:.3f}",
                       f"{100 * row['rel_error']:+.1f} %", f"{row['huber_weight']:.2f}")
         console.print(r)
+        for key, which in (("validation", cal.selected[g]), ("air_free_validation", "the variant without air")):
+            if key in fits:
+                console.print(validation_text(fits[key], which))
+
+
+def validation_text(v: dict, which: str) -> str:
+    """One paragraph on a held-out validation (``measurement_model.validate``)."""
+    per = ", ".join(f"{s} {100 * m:+.1f} %" for s, m in v["sample_median_rel"].items())
+    return (f"held out ({which}): {', '.join(v['samples'])}: RMS {100 * v['rms_rel']:.1f} % over {v['n']} jaws; "
+            f"each sample's median error {per}; model error {100 * v['sample_rel_error']:.1f} % per sample, "
+            f"{100 * v['model_rel_error']:.1f} % per jaw (kept in the file: they widen every estimate's intervals)")
 
 
 def run(args) -> int:
