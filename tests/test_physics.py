@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 
 import labcore.model_calibration as mc
+from labcore import session
 from labcore.cli import main
 from labcore.commands.calibrate_model import validation_text
 from labcore.estimation import Observation
@@ -154,6 +155,25 @@ def test_a_calibration_that_seals_air_keeps_its_best_variant_without_air(monkeyp
         model_for(back, "G20")
     plain = Calibration({"G20": alt})
     assert plain.model_without_air("G20") == (alt, None)
+
+
+def test_stage_one_on_a_sealed_air_calibration_reads_its_variant_without_air(monkeypatch):
+    sealed, plain = MeasurementModel(0.6, 1.0, sealed_air=True, calibrated=True), MeasurementModel(0.55, 0.9,
+                                                                                                   calibrated=True)
+    cal = Calibration({"G20": sealed}, selected={"G20": "+both"}, air_free={"G20": ("+offset", plain)})
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_table(g, model, *a, **k):  # the FEM-built stage-1 table: only which model it was asked for
+        seen.append(model)
+        raise Stop
+
+    monkeypatch.setattr(session, "calibrated_baseline_table", fake_table)
+    with pytest.raises(Stop):
+        session.select_set("G20", calibration=cal)
+    assert seen == [plain]
 
 
 def test_calibrate_on_a_table_knows_the_reference_cubes_by_name(monkeypatch, tmp_path):
