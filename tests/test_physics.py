@@ -26,7 +26,7 @@ from labcore.physics_estimation import PhysicsSettings, estimate_physics, family
 from labcore.physics_session import model_for
 from labcore.surrogate import SurrogateError, SurrogateTable
 from sim.response import AirResponse, ResponseCurve
-from tests.surrogate_fakes import GROUPS, LADDER, SOLID_MM_PER_N, fake_depths, fake_table
+from tests.surrogate_fakes import GROUPS, SOLID_MM_PER_N, fake_depths, fake_table
 
 
 def _curve(slope_mm_per_n, e=0.25, air=False, curvature=0.02):
@@ -458,7 +458,6 @@ def test_mass_residual_is_optional_and_separates_a_sphere_from_a_cube():
 # -- the session layer and the one calibrate command ---------------------------------------------
 def test_session_takes_the_model_choice_for_estimate_and_correct(tmp_path):
     """Scripts and the apps get the physics model through labcore.session, as the CLI does."""
-    from labcore import session
     from labcore.errors import InputError
     from labcore.physics_session import PhysicsEstimate, PhysicsSampleCorrection
 
@@ -570,7 +569,6 @@ def test_physics_correction_keeps_an_estimate_the_fem_cannot_replay():
 
 
 def test_physics_correction_refuses_a_degenerate_step_without_the_fem():
-    from labcore.physics_correction import correct_physics
 
     t = fake_table()
     truth = Cuboid(20.0, 15.0, 20.0)
