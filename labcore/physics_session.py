@@ -119,10 +119,12 @@ def own_calibration(df, cavities: dict, progress=None, workers: int | None = Non
     """The measurement model fitted on the table's own calibration samples (plain and + offset;
     the sealed-air variants cost twice the FEM and are left to `calibrate model`).
 
-    No other sample of the table has a cavity known to the estimator, so the model error
-    cannot be validated here: the errors the shipped calibration measured on its held-out
-    cubes are carried over (the FEM-vs-bench mismatch is the model's, not one bench's), and
-    the calibration's source says so."""
+    The model error is not validated here: the table's other samples are the ones this run
+    estimates, and their truths (known by name for the reference cubes) must not set the error
+    their own estimates use. The errors the shipped calibration measured on its held-out cubes
+    are carried over (the FEM-vs-bench mismatch is the model's, not one bench's), and the
+    calibration's source says so; `calibrate model` validates on the other known samples when
+    asked to."""
     cal = calibrate_table(df, cavities, air=False, progress=progress, workers=workers,
                           source=f"own samples {', '.join(cavities)}")
     prior = next(iter(builtin_calibration().models.values()))
