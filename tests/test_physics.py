@@ -17,6 +17,7 @@ import labcore.model_calibration as mc
 from labcore import session
 from labcore.cli import main
 from labcore.commands.calibrate_model import validation_text
+from labcore.errors import InputError
 from labcore.estimation import Observation
 from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import GRIPPERS, parse_location
@@ -107,6 +108,18 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
     p.write_text("{")
     with pytest.raises(ValueError, match="JSON"):
         load_calibration(p)
+    # files that are not calibrations are bad input (exit 2), not a crash or exit 1
+    for text in ('{"results": []}', "[1, 2]"):
+        p.write_text(text)
+        with pytest.raises(InputError, match="not a cavitylab calibration file"):
+            load_calibration(p)
+        assert main(["estimate", "--calibration", str(p)]) == 2
+
+
+def test_calibrate_model_gripper_option_is_checked_against_the_data(tmp_path):
+    out = str(tmp_path / "c.json")
+    assert main(["calibrate", "model", "--gripper", "G25", "--out", out]) == 2  # the example is G20's
+    assert main(["calibrate", "model", "--gripper", "G30", "--out", out]) == 2  # no such gripper
 
 
 def _air_jaws(e_true=0.55, offset=0.9, samples=("S0", "S1", "S2", "S3", "S4")):
@@ -458,7 +471,6 @@ def test_mass_residual_is_optional_and_separates_a_sphere_from_a_cube():
 # -- the session layer and the one calibrate command ---------------------------------------------
 def test_session_takes_the_model_choice_for_estimate_and_correct(tmp_path):
     """Scripts and the apps get the physics model through labcore.session, as the CLI does."""
-    from labcore.errors import InputError
     from labcore.physics_session import PhysicsEstimate, PhysicsSampleCorrection
 
     table = tmp_path / "table.json"

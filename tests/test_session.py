@@ -2,6 +2,7 @@
 the probe routine call."""
 
 import json
+import os
 
 import pytest
 from rerun.chunk import RrdReader
@@ -133,6 +134,9 @@ def test_the_records_are_the_cli_schema_and_the_recordings_hold_the_run(estimate
     write_json(tmp_path / "out/run.json", payload)
     assert json.loads((tmp_path / "out/run.json").read_text())["results"][1]["cavity"] == rec["cavity"]
     assert not list((tmp_path / "out").glob("*.tmp"))  # written atomically
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "out/run.json").stat().st_mode & 0o777 == 0o666 & ~umask  # as open() makes it, not 0600
 
     record_corrections(tmp_path / "c.rrd", corrections)
     record_estimates(tmp_path / "e.rrd", estimates)
