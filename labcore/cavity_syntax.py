@@ -65,7 +65,11 @@ def cavity_label(cavity: Cavity | str, digits: int = 1) -> str:
     """A cavity in the cavity syntax with its lengths rounded to ``digits`` decimals, for a
     sentence a person reads (``format_cavity`` keeps every digit, for files). Rounded on the
     text: the cavity classes' own formatting is part of the FEM engine's digest."""
-    return _DECIMAL.sub(lambda m: f"{float(m.group()):.{digits}f}", str(cavity))
+    def rounded(m) -> str:
+        text = f"{float(m.group()):.{digits}f}"
+        return text.lstrip("-") if float(text) == 0.0 else text  # -0.04 reads 0.0, not -0.0
+
+    return _DECIMAL.sub(rounded, str(cavity))
 
 
 def cavity_from_dict(d: dict) -> Cavity:

@@ -41,6 +41,7 @@ import rerun as rr
 
 from . import blueprints, recording
 from .data import MeasurementLog, SampleInfo, depths_by_location, median_depths
+from .errors import InputError
 from .estimation import DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, estimate, \
     make_observations
 from .geometry import REFERENCE_CUBES, SIDE, Cavity, parse_cavity
@@ -418,6 +419,8 @@ def run_estimate_physics(session: Session, mass_g: float | None, rec=None, group
     try:
         (e,) = estimate_physics_samples(_hidden_readings(session, groups), info, choice.calibration,
                                         settings=PhysicsSettings(use_mass=mass_g is not None))
+    except InputError as exc:  # the calibration cannot serve (a sealed-air model with no variant without air)
+        raise WorkflowError(f"the physics model cannot run on this calibration: {exc}") from None
     except ValueError as exc:  # e.g. a grasp the surrogate table has no group for
         raise WorkflowError(f"the physics model cannot estimate these grasps: {exc}") from None
     e.model_reason = model_reason

@@ -325,7 +325,8 @@ class Calibration:
                              "no variant without air: recalibrate with `python -m labcore calibrate model DATA --no-air`")
         variant, alt = self.air_free[gripper]
         return alt, (f"{gripper}: the calibration selected {self.selected.get(gripper, 'a variant')} (air sealed in the "
-                     f"cavity), which the surrogate table does not model; this uses its best variant without air, "
+                     f"cavity), which the surrogate and stage-1 tables do not model; this uses its best variant "
+                     "without air, "
                      f"{variant}: E = {alt.e_mpa:.3f} MPa, δ₀ = {alt.offset_mm:.3f} mm")
 
     def to_dict(self) -> dict:
@@ -346,7 +347,7 @@ class Calibration:
             models = {g: MeasurementModel.from_dict(m) for g, m in d["models"].items()}
             air_free = {g: (str(a["variant"]), MeasurementModel.from_dict(a["model"]))
                         for g, a in d.get("air_free", {}).items()}
-        except (KeyError, TypeError, ValueError) as exc:
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:  # AttributeError: not an object
             raise InputError(f"{where}: bad 'models' or 'air_free' entry: {exc}") from exc
         return cls(models, d.get("fits", {}), d.get("selected", {}), list(d.get("samples", [])),
                    d.get("engine", ""), d.get("mesh", {}), d.get("source", ""), air_free)

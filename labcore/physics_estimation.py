@@ -498,6 +498,8 @@ def fit_specs(specs, obs, table: SurrogateTable, model: MeasurementModel, forces
     bounded Levenberg–Marquardt fit of all their starts at once (``_lm_batch``; or scipy
     least_squares per start, loss='huber')."""
     specs = tuple(specs)
+    if len({(sp.family, sp.table_family, sp.lo, sp.hi) for sp in specs}) != 1:
+        raise ValueError("fit_specs: one batch needs specs of one family, table family and bounds")
     fwd, surr, n = _forward_for(specs[0], obs, table, model, forces, settings, target, specs)
     if not specs[0].params:
         r, fl = fwd.residuals(np.zeros((1, 0)))

@@ -119,6 +119,7 @@ def test_cavity_label_rounds_the_lengths_for_a_reader():
     assert cavity_label(p) == "pyramid:base=30.6,h=37.2,offset=-13.7,apex=+Y"
     assert cavity_label(CubeCavity(2e-05, 6.0), 2) == "cube:a=0.00,z=12"  # exponents too; integers stay
     assert parse_cavity(cavity_label(p)) == Pyramid(-13.7, 15.3, 15.3, 37.2, 1, 1)  # still the syntax
+    assert cavity_label(Pyramid(c=-0.04, b1=10.0, b2=10.0, h=20.0)) == "pyramid:base=20,h=20,offset=0.0,apex=+Y"
 
 
 def test_reference_names_and_half_lengths():

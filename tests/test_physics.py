@@ -24,6 +24,8 @@ from labcore.locations import GRIPPERS, parse_location
 from labcore.measurement_model import (Calibration, CalibrationJaw, MeasurementModel, fit_all, fit_variant,
                                        load_calibration, select_variant)
 from labcore.physics_estimation import PhysicsSettings, estimate_physics, family_specs, fit_specs
+from labcore import physics_session
+from labcore.commands import physics as physics_cmd
 from labcore.physics_session import model_for
 from labcore.surrogate import SurrogateError, SurrogateTable
 from sim.response import AirResponse, ResponseCurve
@@ -114,6 +116,10 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
         with pytest.raises(InputError, match="not a cavitylab calibration file"):
             load_calibration(p)
         assert main(["estimate", "--calibration", str(p)]) == 2
+    for key, bad in (("air_free", None), ("air_free", [1]), ("models", [])):  # entries that are not objects
+        p.write_text(json.dumps({**cal.to_dict(), key: bad}))
+        with pytest.raises(InputError, match="bad 'models' or 'air_free' entry"):
+            load_calibration(p)
 
 
 def test_calibrate_model_gripper_option_is_checked_against_the_data(tmp_path):
@@ -159,6 +165,9 @@ def test_a_calibration_that_seals_air_keeps_its_best_variant_without_air(monkeyp
     # what reads an air-free table gets that variant, said; the file keeps it
     model, notes = model_for(cal, "G20")
     assert model == alt and "+both" in notes[0] and "without air" in notes[0] and "+offset" in notes[0]
+    # the results file names the model stage 2 read, not the sealed-air one it did not
+    choice = physics_session.ModelChoice("physics", "asked", cal)
+    assert physics_cmd.payload("estimate", [], choice)["calibration"]["models"]["G20"] == alt.to_dict()
     cal.save(tmp_path / "cal.json")
     back = load_calibration(tmp_path / "cal.json")
     assert back.model_without_air("G20")[0] == alt and back.model_for("G20") == cal.models["G20"]

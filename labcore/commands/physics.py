@@ -144,7 +144,8 @@ def own_calibration_from_args(args, df, samples):
             f"δ₀ = {m.offset_mm:.3f} mm; those samples are in-sample, the others held out. Its model error "
             f"({100 * m.sample_rel_error:.1f} % per sample, {100 * m.model_rel_error:.1f} % per jaw) is the shipped "
             "calibration's, measured on that bench's held-out cubes, since nothing here is validated. "
-            f"`python -m labcore calibrate model DATA --on {','.join(cavities)} --no-air --out cal.json` fits the "
+            f"`python -m labcore calibrate model DATA{' --samples ' + args.samples if args.samples else ''} --on "
+            f"{','.join(cavities)} --no-air --out cal.json` fits the "
             "same E and δ₀ and measures that error on this table's other samples of known cavity instead "
             "(then --calibration cal.json)")
     return cal
@@ -173,8 +174,9 @@ def estimate_from_args(args, df, samples, choice):
 def payload(command: str, records: list[dict], choice, **extra) -> dict:
     """The results file of the physics model's ``estimate`` and ``correct``."""
     cal = choice.calibration
-    used = None if cal is None else {"source": cal.source, "samples": cal.samples,
-                                     "models": {g: m.to_dict() for g, m in cal.models.items()}}
+    # the models stage 2 read: a sealed-air selection's variant without air (model_without_air)
+    used = None if cal is None else {"source": cal.source, "samples": cal.samples, "selected": cal.selected,
+                                     "models": {g: cal.model_without_air(g)[0].to_dict() for g in cal.models}}
     return {"command": command, "model": "physics", "model_used": choice.model, "model_reason": choice.reason,
             **({"calibration": used} if used is not None else {}), **extra, "results": records}
 
