@@ -95,12 +95,12 @@ def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, wo
     ``model_rel_error``, which widens every estimate's intervals."""
     df = load_measurements(data)
     samples = load_samples(samples_path) if (samples_path or data is None) else {}
-    known = known_cavities(dict.fromkeys(df["sample"]), samples)
+    measured, benches = list(dict.fromkeys(df["sample"])), list(dict.fromkeys(df["gripper"]))
+    known = known_cavities(measured, samples)
     names = on or list(known)
-    missing = [s for s in names if s not in set(df["sample"])]
+    missing = [s for s in names if s not in measured]
     if missing:
-        raise InputError(f"--on: {', '.join(missing)} not in the measurements (they have "
-                         f"{', '.join(dict.fromkeys(df['sample']))})")
+        raise InputError(f"--on: {', '.join(missing)} not in the measurements (they have {', '.join(measured)})")
     unknown = [s for s in names if s not in known]
     if unknown:
         raise InputError(f"--on: {', '.join(unknown)} has no known cavity: neither the sample table nor the "
@@ -108,11 +108,10 @@ def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, wo
                          "each sample; give --samples with a 'cavity' column)")
     if not names:
         raise InputError("no sample of the data has a known cavity: give a sample table with a 'cavity' column")
-    absent = [g for g in (grippers or []) if g not in set(df["gripper"])]
+    absent = [g for g in (grippers or []) if g not in benches]
     if absent:
-        raise InputError(f"--gripper: no readings with {', '.join(absent)} (the measurements have "
-                         f"{', '.join(dict.fromkeys(df['gripper']))})")
-    held_out = {s: known[s] for s in dict.fromkeys(df["sample"]) if s in known and s not in names}
+        raise InputError(f"--gripper: no readings with {', '.join(absent)} (the measurements have {', '.join(benches)})")
+    held_out = {s: known[s] for s in measured if s in known and s not in names}
     return calibrate_table(df, {s: known[s] for s in names}, grippers, air, settings, workers, progress, cache,
                            variants, source=str(data or "built-in example"),
                            held_out=held_out if validate_held_out else None)

@@ -218,6 +218,11 @@ class FamilySpec:
     sign: int = 1
 
     @property
+    def batch(self) -> tuple:
+        """What specs fitted in one batch share (``fit_specs``): family, table family, bounds."""
+        return self.family, self.table_family, self.lo, self.hi
+
+    @property
     def name(self) -> str:
         return self.family if self.family != "pyramid" else f"pyramid{'+' if self.sign > 0 else '-'}{'XYZ'[self.axis]}"
 
@@ -498,7 +503,7 @@ def fit_specs(specs, obs, table: SurrogateTable, model: MeasurementModel, forces
     bounded Levenberg–Marquardt fit of all their starts at once (``_lm_batch``; or scipy
     least_squares per start, loss='huber')."""
     specs = tuple(specs)
-    if len({(sp.family, sp.table_family, sp.lo, sp.hi) for sp in specs}) != 1:
+    if len({sp.batch for sp in specs}) != 1:
         raise ValueError("fit_specs: one batch needs specs of one family, table family and bounds")
     fwd, surr, n = _forward_for(specs[0], obs, table, model, forces, settings, target, specs)
     if not specs[0].params:
@@ -775,7 +780,7 @@ def _fit_families(specs, obs, table, model, forces, settings, target, shared: di
     shared = {} if shared is None else shared
     groups: dict[tuple, list[FamilySpec]] = {}  # specs one batched fit serves (the pyramid's six)
     for spec in specs:
-        groups.setdefault((spec.family, spec.table_family, spec.lo, spec.hi), []).append(spec)
+        groups.setdefault(spec.batch, []).append(spec)
     for group in groups.values():
         for spec, fit in zip(group, fit_specs(group, obs, table, model, forces, settings, target, shared)):
             if spec.family == "pyramid":

@@ -70,14 +70,12 @@ def model_for(cal: Calibration | None, gripper: str) -> tuple[MeasurementModel, 
     """The measurement model for ``gripper`` and notes on any fallback."""
     if cal is None:
         return NOMINAL, [f"{gripper}: no calibration: nominal model (E = 0.25 MPa, no offset)"]
-    own = gripper in cal.models
-    model, air_note = cal.model_without_air(gripper if own else next(iter(cal.models)))
-    notes = [] if air_note is None else [air_note]
-    if own:
-        return model, notes
-    other = next(iter(cal.models))
-    return model, [f"{gripper}: the calibration has no {gripper} model; using {other}'s (E is the material's, "
-                   f"δ₀ the bench's): run `python -m labcore calibrate model DATA` on {gripper} readings", *notes]
+    used = gripper if gripper in cal.models else next(iter(cal.models))
+    model, air_note = cal.model_without_air(used)
+    notes = [] if used == gripper else [
+        f"{gripper}: the calibration has no {gripper} model; using {used}'s (E is the material's, δ₀ the bench's): "
+        f"run `python -m labcore calibrate model DATA` on {gripper} readings"]
+    return model, notes + ([air_note] if air_note else [])
 
 
 def table_for(gripper: str, path: str | None) -> tuple[SurrogateTable, list[str]]:

@@ -269,6 +269,7 @@ def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cac
     the fitted E and δ₀, from force–squeeze curves); None: the nominal FEM (E of ``material``,
     no offset). ``groups`` limits the candidate grasps (default all 27)."""
     g = as_gripper(gripper)
+    notes: list[str] = []
     if calibration is not None:
         if material is not None and (material.sealed_air or material.E != Material().E):
             raise InputError("--E and --sealed-air do not apply with a calibration: its E, offset and air are used")
@@ -278,6 +279,7 @@ def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cac
             model, air_note = calibration.model_without_air(g.name)
         except KeyError as exc:
             raise InputError(str(exc).strip("'\"")) from None
+        notes = [air_note] if air_note else []
         base = calibrated_baseline_table(g, model, mesh_settings, families=families, groups=groups, cache=cache,
                                          scheduler=scheduler, workers=workers, progress=progress,
                                          max_squeeze_mm=max_squeeze_mm)
@@ -286,8 +288,7 @@ def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cac
                                     progress=progress, max_squeeze_mm=max_squeeze_mm,
                                     hypotheses=baseline_hypotheses(families), groups=groups)
     sel = select_minimal_set(base.table, g, identifiability=identifiability, h_flat_mm=base.h_flat_mm, top=top)
-    return SelectionRun(sel, base, model if calibration is not None else None,
-                        [air_note] if calibration is not None and air_note else [])
+    return SelectionRun(sel, base, model if calibration is not None else None, notes)
 
 
 # -- stage 3 -----------------------------------------------------------------------------------
