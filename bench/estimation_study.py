@@ -187,10 +187,9 @@ def print_corrections(cases, table, model, workers: int) -> None:
     for truth, fit, obs in cases:
         corr = correct_physics(fit, obs, GRIPPERS["G20"], table, model, sim)
         before, after = mean_dimension_error(fit.cavity, truth), mean_dimension_error(corr.cavity, truth)
-        refused = sum("was refused" in w for w in corr.warnings)
         print(f"  {str(truth)[:60]:60} {fit.family}: {before if before is None else round(before, 2)} → "
               f"{after if after is None else round(after, 2)} % ({corr.kept}, FEM misfit {corr.misfit_text()}, "
-              f"{len(corr.steps)} steps, {refused} refused)", flush=True)
+              f"{len(corr.steps)} steps, {corr.refused} refused)", flush=True)
         if before is not None:
             rows.setdefault(truth.family, []).append((before, after, corr.kept == "corrected"))
     print("\nstage 3 (physics correction, FEM default mesh) on the estimates of the right family: "

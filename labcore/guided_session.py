@@ -50,7 +50,7 @@ from .measurement_model import Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .physics_estimation import PhysicsFit, PhysicsResult, PhysicsSettings
 from .physics_session import BUILTIN_CALIBRATION, DEFAULT_MODEL, MODELS, PhysicsEstimate, \
-    builtin_calibration, choose_model, dims_with_intervals, estimate_physics_samples, fit_report, record
+    builtin_calibration, choose_model, dims_with_intervals, estimate_physics_samples, full_dimensions, full_stds, record
 from .physics_session import correction_record as physics_correction_record
 from .selection import SelectionResult, select_minimal_set
 from .session import SampleEstimate, correct_samples, orientation_tie_note, uncalibrated_influence_warning, write_json
@@ -537,8 +537,7 @@ def _log_physics(rec, est: PhysicsSessionEstimate) -> None:
         recording.log_text(rec, f"session: {note}", level="WARN")
 
 
-_DIMENSION_NAMES = {"r": "radius r", "s": "half side a/2", "z": "half height z/2", "ax": "half x", "ay": "half y",
-                    "az": "half z", "b": "half base", "c": "offset", "h": "height h"}
+_DIMENSION_NAMES = {"r": "radius r", "a": "side a", "base": "base side", "offset": "base offset", "h": "height h"}
 
 
 def physics_family_table(est: PhysicsSessionEstimate) -> pd.DataFrame:
@@ -551,15 +550,11 @@ def physics_family_table(est: PhysicsSessionEstimate) -> pd.DataFrame:
 
 
 def physics_intervals(est: PhysicsSessionEstimate) -> pd.DataFrame:
-    """The chosen fit's dimensions (mm) with their 95 % intervals (half-lengths as fitted; the
-    pyramid's base, offset and height)."""
-    fit = est.best
-    names, values = fit_report(fit)
-    rows = []
-    for k, v in zip(names, values):
-        lo, hi = fit.interval95.get(k, (np.nan, np.nan))
-        rows.append({"dimension": _DIMENSION_NAMES.get(k, k), "estimate (mm)": float(v), "95 % low (mm)": float(lo),
-                     "95 % high (mm)": float(hi), "std (mm)": float(fit.std.get(k, np.nan))})
+    """The chosen fit's dimensions with their 95 % intervals, in full lengths (mm) as the CLI's
+    tables and the JSON's ``interval95_mm`` give them (the pyramid's base, offset and height)."""
+    rows = [{"dimension": _DIMENSION_NAMES.get(name, name), "estimate (mm)": v, "95 % low (mm)": lo,
+             "95 % high (mm)": hi, "std (mm)": sd}
+            for (name, (v, lo, hi)), sd in zip(full_dimensions(est.best).items(), full_stds(est.best))]
     return pd.DataFrame(rows, columns=["dimension", "estimate (mm)", "95 % low (mm)", "95 % high (mm)", "std (mm)"])
 
 

@@ -64,6 +64,7 @@ class PhysicsCorrection:
     #: solve): the costs and RMS before and after are then the surrogate fit's
     replayed: bool = True
     reason: str = ""  # why the kept result is kept, in a clause
+    refused: int = 0  # Gauss–Newton steps refused before the FEM (degenerate) or by it (see warnings)
 
     def misfit_text(self) -> str:
         """The fit of the data before → after, saying when it is not the FEM's."""
@@ -76,7 +77,7 @@ class PhysicsCorrection:
                 "fit_before": {"robust_cost": self.cost_before, "rms_rel": self.rms_before},
                 "fit_after": {"robust_cost": self.cost_after, "rms_rel": self.rms_after},
                 "converged": self.converged, "replayed": self.replayed, "reason": self.reason,
-                "warnings": self.warnings,
+                "refused_steps": self.refused, "warnings": self.warnings,
                 "steps": [s.__dict__ for s in self.steps]}
 
 
@@ -134,10 +135,11 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
         g = J.T @ (w * best_r)
         step = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
         trial = np.clip(best_theta + step, lo, hi)
-        r1, cav1, refused = _trial_residuals(fit, trial, obs, gripper, model, simulator, force_n, settings)
-        if refused:  # a step the FEM cannot replay is refused and damped, not fatal
+        r1, cav1, why_refused = _trial_residuals(fit, trial, obs, gripper, model, simulator, force_n, settings)
+        if why_refused:  # a step the FEM cannot replay is refused and damped, not fatal
             step_to = cavity_label(fit.spec.cavity(trial), 2)
-            out.warnings.append(f"a Gauss–Newton step to {step_to} was refused: {refused}")
+            out.warnings.append(f"a Gauss–Newton step to {step_to} was refused: {why_refused}")
+            out.refused += 1
             lam *= 10
             continue
         cost1 = float(_huber_rho(r1, delta).sum())

@@ -238,6 +238,11 @@ def full_dimensions(fit) -> dict[str, tuple[float, float, float]]:
     return out
 
 
+def full_stds(fit) -> list[float]:
+    """The std (mm) of each of ``full_dimensions``' lengths, in its order (NaN: not estimated)."""
+    return [FULL_LENGTH.get(k, (k, 1))[1] * float(fit.std.get(k, math.nan)) for k in fit_report(fit)[0]]
+
+
 def dims_with_intervals(fit) -> str:
     """The fitted dimensions in full lengths, each with its 95 % interval, for a table cell."""
     parts = [f"{name}={v:.1f} [{lo:.1f}, {hi:.1f}]" for name, (v, lo, hi) in full_dimensions(fit).items()]

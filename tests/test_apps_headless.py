@@ -14,6 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
@@ -214,6 +215,8 @@ def test_auto_picks_physics_on_the_twin_and_says_why(session_run):
     assert (intervals["95 % low (mm)"] <= intervals["estimate (mm)"]).all()
     assert (intervals["estimate (mm)"] <= intervals["95 % high (mm)"]).all()
     assert (intervals["95 % high (mm)"] > intervals["95 % low (mm)"]).all()
+    saved_iv = json.loads(session.path("estimate.json").read_text())["interval95_mm"]  # full lengths, as the CLI
+    np.testing.assert_allclose(intervals[["95 % low (mm)", "95 % high (mm)"]].to_numpy(), list(saved_iv.values()))
     apex = wf.physics_orientation_table(est)  # shown when the chosen family is the pyramid
     assert len(apex) == 6 and apex["probability"].sum() == pytest.approx(1.0)
     assert list(apex["probability"]) == sorted(apex["probability"], reverse=True)

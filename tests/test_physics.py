@@ -571,7 +571,8 @@ def test_physics_correction_refuses_a_step_the_fem_cannot_replay():
     assert sim.calls == 4 and not res.steps  # the replay, then three refused steps
     assert res.kept == "estimate" and res.cavity == fit.cavity and res.cost_after == res.cost_before
     refused = [w for w in res.warnings if "was refused" in w]
-    assert len(refused) == 3 and all("fewer than two solved rungs" in w for w in refused)
+    assert len(refused) == 3 == res.refused and all("fewer than two solved rungs" in w for w in refused)
+    assert res.summary()["refused_steps"] == 3
 
 
 def test_physics_correction_keeps_an_estimate_the_fem_cannot_replay():
@@ -623,6 +624,6 @@ def test_physics_correction_goes_on_after_a_refused_step():
     obs = _observations(t, truth)
     fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
     res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim, max_iterations=6)
-    assert sum("was refused" in w for w in res.warnings) == 1
+    assert sum("was refused" in w for w in res.warnings) == 1 == res.refused
     assert res.kept == "corrected" and res.cost_after < res.cost_before and res.replayed
     assert any(s.accepted for s in res.steps) and res.steps[0].damping > 1e-2  # damped after the refusal
