@@ -439,6 +439,19 @@ def median_depths(df: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
+def uneven_repetitions(medians: pd.DataFrame) -> list[str]:
+    """One line per (sample, gripper) whose jaws were read a different number of times: the
+    estimators weigh every jaw's median alike, yet a median of fewer readings is noisier."""
+    out = []
+    for (sample, gripper), g in medians.groupby(["sample", "gripper"], sort=False):
+        n = g["repetitions"]
+        if n.nunique() > 1:
+            few = ", ".join(f"{loc} ×{k}" for loc, k in zip(g["location"], n) if k < n.max())
+            out.append(f"{sample}/{gripper}: jaws read unevenly ({n.max()} readings at most; {few}): "
+                       "every jaw's median is weighed alike, the noisier ones too")
+    return out
+
+
 def depths_by_location(medians: pd.DataFrame, sample: str, gripper: str) -> dict[Location, float]:
     sel = medians[(medians["sample"] == sample) & (medians["gripper"] == gripper)]
     return {LOCATIONS_BY_NAME[loc]: float(d) for loc, d in zip(sel["location"], sel["depth_mm"])}

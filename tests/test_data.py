@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from labcore.data import (
     COLUMNS, FORCE_RTOL, DataError, MeasurementLog, SampleInfo, TornRowWarning, check_force_at_f_max,
-    depths_by_location, load_measurements, load_samples, median_depths,
+    depths_by_location, load_measurements, load_samples, median_depths, uneven_repetitions,
 )
 
 HEADER = ",".join(COLUMNS)
@@ -39,6 +39,19 @@ def test_medians_over_repetitions(tmp_path):
     body = "".join(f"S,G20,{loc},{k},{d},\n" for k, d in enumerate([1.0, 5.0, 2.0], 1) for loc in ("+X:center", "-X:center"))
     med = median_depths(load_measurements(write(tmp_path, body)))
     assert list(med["depth_mm"]) == [2.0, 2.0] and list(med["repetitions"]) == [3, 3]
+
+
+def test_uneven_repetitions_are_named(tmp_path, capsys):
+    from labcore.cli import main
+
+    body = "".join(f"S,G20,{loc},{k},{d},\n" for k, d in enumerate([1.3, 1.4, 1.35], 1) for loc in ("+X:center", "-X:center"))
+    path = write(tmp_path, body)
+    assert uneven_repetitions(median_depths(load_measurements(path))) == []
+    path = write(tmp_path, body.rsplit("S,G20,-X", 1)[0] + "T,G20,+X:center,1,1.3,\nT,G20,-X:center,1,1.3,\n")
+    (line,) = uneven_repetitions(median_depths(load_measurements(path)))
+    assert line.startswith("S/G20: jaws read unevenly (3 readings at most; -X:center ×2)")
+    assert main(["estimate", str(path), "--model", "influence"]) == 0
+    assert "note: S/G20: jaws read unevenly" in " ".join(capsys.readouterr().err.split())
 
 
 def test_parquet_is_read(tmp_path):

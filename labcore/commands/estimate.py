@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from .. import recording, session
+from ..data import median_depths, uneven_repetitions
 from . import physics
 from .console import EXIT_OK, print_results, progress_reporter, say
 from .options import add_estimation_arguments, settings_from_args
@@ -29,6 +30,8 @@ def inputs_from_args(args, influence_only: tuple[str, ...] = ()):
     session.check_output_path(args.out, "--out")
     session.check_output_path(args.record, "--record")
     df, samples = session.load_inputs(args.data, args.samples)
+    for line in uneven_repetitions(median_depths(df)):
+        say(f"note: {line}")
     return df, samples, physics.choose_model_from_args(args, df, samples, influence_only)
 
 
