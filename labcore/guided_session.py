@@ -601,6 +601,8 @@ class SessionCorrection:
         """One sentence: the fit before and after, and what was kept."""
         if self.error:
             return f"the correction failed ({self.error}): kept the estimate {self.estimate}"
+        if self.fit_after is None and self.fit_before is not None:
+            return f"the corrected cavity has no FEM replay (see the warnings): kept the {self.kept} ({self.cavity})"
         if self.fit_after is None:
             return f"nothing to correct ({self.estimate}): kept the estimate"
         return (f"fit of the data on the FEM ({self.fit_measure}) {self.fit_before:.4g} before, {self.fit_after:.4g} "
@@ -695,6 +697,8 @@ def _correct_influence(session: Session, res: EstimationResult, simulator: FemSi
     warnings = [uncalibrated_influence_warning(simulator.material)]
     if c.error:
         warnings.append(f"the correction failed: {c.error}; the estimate is kept")
+    if c.fit is not None and c.fit.note:
+        warnings.append(c.fit.note)
     steps = c.result.steps if c.result is not None else []
     rows = [{"step": k + 1, **{f"scale {a}": v for a, v in st.scales.items()}, "cavity after": str(st.cavity_after),
              "force ratios": ", ".join(f"{r.group}: {r.ratio:.3f}" for r in st.replays)} for k, st in enumerate(steps)]

@@ -34,6 +34,7 @@ from .calibrated_baseline import calibrated_baseline_table
 from .correction import (BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct,
                          replay, replay_loads)
 from .data import check_force_at_f_max, depths_by_location, load_measurements, load_samples, median_depths
+from .cavity_syntax import cavity_label
 from .errors import InputError
 from .estimation import EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate, make_observations
 from .cavities import PAPER_FAMILIES
@@ -69,8 +70,9 @@ class FitCheck:
     was kept ('corrected' or 'estimate')."""
 
     before: float
-    after: float
+    after: float | None  # None: the FEM could not replay the corrected cavity (``note`` says why)
     kept: str
+    note: str = ""
 
 
 @dataclass
@@ -387,9 +389,16 @@ def _fit_check(res: CorrectionResult, obs, gripper: Gripper, simulator: Simulato
     of the corrected cavity); the corrected cavity is kept unless it fits worse and
     ``keep_better`` (False: the paper's, which always keeps it)."""
     before = _log_rms(res.steps[0].replays)
-    if batching:
-        simulator.prefetch(replay_requests(res.cavity, obs, gripper))
-    after = _log_rms(replay(res.cavity, obs, gripper, simulator).values())
+    try:
+        if batching:
+            simulator.prefetch(replay_requests(res.cavity, obs, gripper))
+        after = _log_rms(replay(res.cavity, obs, gripper, simulator).values())
+    except (RuntimeError, ValueError) as exc:  # sim.ConvergenceError is a RuntimeError
+        # the step went where the FEM has no answer (walls that meet): its fit is unknown, so
+        # it cannot be shown to fit better; the paper's rule keeps it all the same
+        kept = "estimate" if keep_better else "corrected"
+        return FitCheck(before, None, kept, f"the FEM could not replay the corrected cavity {cavity_label(res.cavity)} "
+                                            f"({exc}): its fit is unknown; kept the {kept}")
     return FitCheck(before, after, "estimate" if keep_better and after > before else "corrected")
 
 
@@ -474,6 +483,7 @@ def correction_record(c: SampleCorrection) -> dict:
         # the fit of the data on the simulator (RMS of ln F_sim/F_ref over the grasps), and the result kept
         "fit_before": c.fit.before if c.fit else None, "fit_after": c.fit.after if c.fit else None,
         "kept": c.fit.kept if c.fit else "estimate",  # no fit: nothing to correct, or the correction failed
+        "fit_note": c.fit.note if c.fit else "",
     }
     if res is not None and res.steps:
         last = res.steps[-1]

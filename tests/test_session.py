@@ -7,6 +7,7 @@ import os
 import pytest
 from rerun.chunk import RrdReader
 
+from labcore.cavity_syntax import cavity_label
 from labcore.correction import InfluenceSimulator
 from labcore.errors import InputError
 from labcore.estimation import EstimationSettings
@@ -119,6 +120,33 @@ def test_a_correction_that_fits_the_data_worse_is_not_kept(estimates):
         assert correction_record(k)["correction"]["kept"] == k.fit.kept
         assert str(k.cavity) == correction_record(k)["cavity"]
     assert any(k.fit and k.fit.kept == "estimate" for k in kept)  # M_sphere on the stand-in
+
+
+class FailsAfterTheStep(InfluenceSimulator):
+    """The stand-in, except that the FEM has no answer for any cavity but the stage-2 estimates
+    (walls that meet, as a step of the G20 pyramid's to h = 5.4 mm did)."""
+
+    def __init__(self, solvable):
+        super().__init__()
+        object.__setattr__(self, "solvable", {str(c) for c in solvable})
+
+    def force_at_squeeze(self, cavity, gripper, group, squeeze_mm):
+        if not isinstance(cavity, NoCavity) and str(cavity) not in self.solvable:
+            raise RuntimeError("ConvergenceError: the cavity walls interpenetrate")
+        return super().force_at_squeeze(cavity, gripper, group, squeeze_mm)
+
+
+@pytest.mark.parametrize("keep_better, kept", [(True, "estimate"), (False, "corrected")])
+def test_a_corrected_cavity_the_fem_cannot_replay_is_a_warning_not_a_failure(estimates, keep_better, kept):
+    sim = FailsAfterTheStep([e.result.best.cavity for e in estimates])
+    for c in correct_samples(estimates, sim, keep_better=keep_better):
+        if c.estimate.result.best.family == "none":
+            continue
+        assert c.error is None and c.fit.after is None and c.fit.kept == kept
+        assert c.cavity == (c.estimate.result.best.cavity if kept == "estimate" else c.result.cavity)
+        assert c.fit.note.startswith(f"the FEM could not replay the corrected cavity {cavity_label(c.result.cavity)}")
+        record = correction_record(c)["correction"]
+        assert record["fit_after"] is None and record["kept"] == kept and record["fit_note"] == c.fit.note
 
 
 def test_the_records_are_the_cli_schema_and_the_recordings_hold_the_run(estimates, tmp_path):
