@@ -11,7 +11,10 @@ Printed: per cube and axis, the RMS relative error of its two jaws for every var
 held-out beside in-sample; the overall held-out RMS on the jaws other than the pyramid's ±Y
 pair (goal ≤ 15 %), and that pair on its own. Nothing is tuned per cube.
 
-    python bench/sim_to_real.py [--no-air] [--workers N] [--mesh-scale 1] [--json out.json]
+    python bench/sim_to_real.py [--no-air] [--workers N] [--mesh-scale 1] [--jaws] [--json out.json]
+
+``--jaws``: also every jaw's reading beside what each variant, calibrated held-out, predicts
+for the cube's true cavity (mm), and the solid cube's reading under that variant.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-air", action="store_true", help="skip the sealed-air variants")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--mesh-scale", type=float, default=1.0)
+    ap.add_argument("--jaws", action="store_true", help="print every jaw's reading beside the held-out predictions")
     ap.add_argument("--json", help="write all numbers here")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
@@ -96,6 +100,8 @@ def main(argv=None) -> int:
                 cells.append(f"{100 * ho:6.1f}/{100 * ins:5.1f}%" if math.isfinite(ins) else f"{100 * ho:6.1f}%      ")
             star = "*" if c in CALIBRATE_ON else " "
             print(f"{c + star:10} {a:4} " + " ".join(f"{x:>15}" for x in cells))
+    if args.jaws:
+        _print_jaws(jaws, errors)
     summary = _summary(jaws, errors)
     print("\nRMS over jaws:                       " + " ".join(f"{v:>15}" for v in errors))
     for label, rows in summary.items():
@@ -125,6 +131,15 @@ def _summary(jaws, errors) -> dict:
     return {label: {v: (rms(errors[v]["held-out"][idx]),
                         rms(errors[v]["in-sample"][idx]) if "in-sample" in errors[v] else math.nan)
                     for v in errors} for label, idx in sets.items()}
+
+
+def _print_jaws(jaws, errors) -> None:
+    """Per jaw: the reading and each variant's held-out prediction for the true cavity (mm)."""
+    print("\nper jaw, mm: the reading | each variant's held-out prediction for the cube's true cavity")
+    print(f"{'cube':10} {'jaw':10} {'reading':>8} " + " ".join(f"{v:>8}" for v in errors))
+    for k, j in enumerate(jaws):
+        preds = " ".join(f"{j.depth_mm * (1 + errors[v]['held-out'][k]):8.3f}" for v in errors)
+        print(f"{j.sample:10} {j.location:10} {j.depth_mm:8.3f} {preds}")
 
 
 def _fmt(x) -> str:
