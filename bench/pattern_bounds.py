@@ -1,21 +1,25 @@
-"""Which jaw patterns can a cavity produce at all? The bounds of two pattern measures over random
-cavities of every family, read through the shipped surrogate table on the calibrated
-measurement model, beside the example's measured cubes (issue 11, item 8).
+"""Which jaw patterns can a cavity produce at all? The extremes of two pattern measures over
+every family's whole table range, read through the shipped surrogate table on the calibrated
+measurement model, beside a table's measured samples (issue 11, item 8).
 
 - asymmetry: the largest |d₊ − d₋| / mean(d₊, d₋) of a pair. The centred sphere, cube and
   cuboid are mirror-symmetric in every pair (0); only the pyramid reads its two jaws apart.
 - low jaw: the lowest of the six readings over their median. A cavity only softens the cube,
   so a jaw reads far below the others only where its pair crosses much more solid than theirs.
 
-No fit is made: this says whether *any* cavity of the families reads like a sample, which no
-choice of estimator can change. Both measures are ratios within a sample, so a casting's own
-modulus (a common scale of its readings) does not move them.
+Both are ratios within one sample, found by differential evolution over the family's bounds
+(scipy; one pyramid orientation stands for all six, the measures being the same under the
+cube's rotations). No fit is made: this says whether *any* cavity of the families reads like
+a sample, which no choice of estimator can change. The ratios depend on the measurement model
+only through the share of the offset δ₀ in a reading, so they are also given with the FEM part
+scaled by a casting's own modulus (the calibration's per-sample spread, ±2σ) and with δ₀ = 0.
 
 ``--air``: the surrogate has no sealed air, so the FEM itself reads six apex-+Y pyramids (the
-true one among them) with the cavity sealed, at the calibration's E and δ₀ (12 grasps, about
-5 minutes on 2 cores the first time, cached after).
+true one among them) with the cavity sealed, at the E and δ₀ of the calibration's sealed-air
+variant (12 grasps, about 5 minutes on 2 cores the first time, cached after).
 
-    python bench/pattern_bounds.py [DATA] [--n 1000] [--gripper G20] [--seed 0] [--air]
+    python bench/pattern_bounds.py [DATA] [--gripper G20] [--calibration FILE] [--seed 0]
+                                   [--air] [--workers N]
 
 DATA: a measurement table (default: the built-in G20 example); its samples of ``--gripper``
 with the three centred pairs are printed.
@@ -24,18 +28,25 @@ with the three centred pairs are printed.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 import numpy as np
+from scipy.optimize import differential_evolution
 
 from labcore.data import depths_by_location, load_measurements, median_depths
 from labcore.geometry import parse_cavity
-from labcore.measurement_model import load_calibration
+from labcore.locations import parse_group
+from labcore.measurement_model import MeasurementModel, load_calibration
 from labcore.physics_estimation import family_specs
 from labcore.physics_session import builtin_calibration
 from labcore.surrogate import builtin_table
+from sim.baseline import Hypothesis, plan_baseline
+from sim.fem import Material
+from sim.response import response_curves
 
 FAMILIES = ["sphere", "cube", "cuboid", "pyramid"]
+AXES = "XYZ"
 #: apex +Y, base toward -Y as the example's M_pyramid (the first): bases nearer and farther
 #: from the -Y face, larger and smaller
 AIR_PYRAMIDS = ["pyramid:base=40,h=40,offset=-20,apex=+Y", "pyramid:base=40,h=30,offset=-15,apex=+Y",
@@ -50,33 +61,31 @@ def measures(pairs: list[tuple[float, float]]) -> tuple[float, float]:
     return float(asym), float(vals.min() / np.median(vals))
 
 
-def family_bounds(table, model, n: int, rng) -> dict[str, list[tuple[float, float]]]:
-    """family -> the (asymmetry, low jaw) of n random cavities over its table range."""
-    out: dict[str, list[tuple[float, float]]] = {}
-    for spec in family_specs(FAMILIES, table):
-        lo, hi = np.asarray(spec.lo), np.asarray(spec.hi)
-        for theta in lo + rng.random((n, len(lo))) * (hi - lo):
-            cav = spec.cavity(theta)
-            pairs = [tuple(float(model.measured_depth(d, 7.5)) for d in table.depths(cav, g, 7.5, model.e_mpa)[:2])
-                     for g in table.groups]
-            out.setdefault(spec.family, []).append(measures(pairs))
-    return out
+def readings(table, model: MeasurementModel, cavity, fem_scale: float = 1.0) -> list[tuple[float, float]]:
+    """The three centred pairs' readings at F_MAX: δ₀ + (FEM depth × ``fem_scale``)."""
+    return [tuple(float(model.measured_depth(fem_scale * d, 7.5))
+                  for d in table.depths(cavity, f"{a}:center", 7.5, model.e_mpa)[:2]) for a in AXES]
 
 
-def sealed_air_rows(model, gripper: str) -> list[tuple[str, float, float]]:
+def extremes(table, model, spec, fem_scale: float, seed: int) -> tuple[float, float]:
+    """(largest asymmetry, lowest low jaw) of ``spec``'s cavities over its bounds."""
+    bounds = list(zip(spec.lo, spec.hi))
+    m = lambda theta: measures(readings(table, model, spec.cavity(theta), fem_scale))  # noqa: E731
+    kw = dict(seed=seed, tol=1e-7, maxiter=300)
+    asym = -differential_evolution(lambda t: -m(t)[0], bounds, **kw).fun
+    low = differential_evolution(lambda t: m(t)[1], bounds, **kw).fun
+    return float(asym), float(low)
+
+
+def sealed_air_rows(model: MeasurementModel, gripper: str, workers: int | None) -> list[tuple[str, float, float]]:
     """(cavity, asymmetry, low jaw) of ``AIR_PYRAMIDS`` read by the FEM with sealed air (the
     cube's symmetries shared between grasps, as everywhere: ``plan_baseline``)."""
-    from labcore.locations import parse_group
-    from sim.baseline import Hypothesis, plan_baseline
-    from sim.fem import Material
-    from sim.response import response_curves
-
     rows = []
     for text in AIR_PYRAMIDS:
         cav = parse_cavity(text)
-        plan = plan_baseline([Hypothesis("c", cav.family, cav)], [parse_group(f"{a}:center") for a in "XYZ"])
+        plan = plan_baseline([Hypothesis("c", cav.family, cav)], [parse_group(f"{a}:center") for a in AXES])
         curves = response_curves([(c, gripper, g.name) for c, g in plan.solves], None,
-                                 Material(E=model.e_mpa, sealed_air=True), (5.0, 7.5), workers=2)
+                                 Material(E=model.e_mpa, sealed_air=True), (5.0, 7.5), workers=workers)
         pairs = []
         for e in plan.entries:
             dp, dm, _ = curves[e.solve].depths_at(7.5)
@@ -85,14 +94,35 @@ def sealed_air_rows(model, gripper: str) -> list[tuple[str, float, float]]:
     return rows
 
 
+def sealed_variant(calibration, gripper: str) -> tuple[str, MeasurementModel] | None:
+    """The calibration's best-BIC variant with sealed air for ``gripper`` (None: none fitted)."""
+    fits = {k: v for k, v in calibration.fits.get(gripper, {}).items()
+            if isinstance(v, dict) and v.get("model", {}).get("sealed_air")}
+    if not fits:
+        return None
+    name = min(fits, key=lambda k: fits[k]["bic"])
+    return name, MeasurementModel.from_dict(fits[name]["model"])
+
+
+def print_samples(data, gripper: str) -> None:
+    medians = median_depths(load_measurements(data))
+    medians = medians[medians["gripper"] == gripper]
+    print(f"\n{data or 'the example'}: samples read with {gripper} at the three centred pairs (medians)")
+    for sample in dict.fromkeys(medians["sample"]):
+        d = {loc.name: v for loc, v in depths_by_location(medians, sample, gripper).items()}
+        if all(f"{s}{a}:center" in d for a in AXES for s in "+-"):
+            asym, low = measures([(d[f"+{a}:center"], d[f"-{a}:center"]) for a in AXES])
+            print(f"{sample:10} asymmetry {asym:.3f}  low jaw {low:.3f}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("data", nargs="?", help="measurement table (default: the built-in G20 example)")
-    ap.add_argument("--n", type=int, default=1000, help="random cavities per family (the pyramid: per orientation)")
     ap.add_argument("--gripper", default="G20")
-    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--calibration", help="calibration file (`calibrate model`); default: the shipped G20 one")
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--air", action="store_true", help="also six pyramids with the cavity sealed, by the FEM")
+    ap.add_argument("--workers", type=int, default=None, help="FEM processes for --air (default: one per core)")
     args = ap.parse_args(argv)
     calibration = load_calibration(args.calibration) if args.calibration else builtin_calibration()
     try:
@@ -100,26 +130,31 @@ def main(argv=None) -> int:
     except KeyError as exc:
         ap.error(str(exc).strip("'\""))
     table = builtin_table(args.gripper)
-    print(f"{args.gripper}: E = {model.e_mpa:.3f} MPa, δ₀ = {model.offset_mm:.3f} mm ({args.calibration or 'shipped calibration'}); "
-          f"{args.n} random cavities per family through {table.source}")
-    bounds = family_bounds(table, model, args.n, np.random.default_rng(args.seed))
-    print(f"\n{'family':8} {'asymmetry max':>14} {'low jaw min':>12} {'low jaw min where asymmetry > 0.2':>34}")
-    for fam, rows in bounds.items():
-        a, low = np.array(rows).T
-        skew = low[a > 0.2]
-        print(f"{fam:8} {a.max():14.3f} {low.min():12.3f} {(f'{skew.min():.3f}' if skew.size else '–'):>34}")
+    spread = model.sample_rel_error
+    scales = {"calibrated": (model, 1.0), f"FEM ×{1 + 2 * spread:.2f}": (model, 1 + 2 * spread),
+              f"FEM ×{1 - 2 * spread:.2f}": (model, 1 - 2 * spread),
+              "δ₀ = 0": (dataclasses.replace(model, offset_mm=0.0), 1.0)}
+    print(f"{args.gripper}: E = {model.e_mpa:.3f} MPa, δ₀ = {model.offset_mm:.3f} mm, per-sample spread "
+          f"{100 * spread:.1f} % ({args.calibration or 'shipped calibration'}); {table.source}")
+    print("\nlargest asymmetry / lowest low jaw over each family's table range (differential evolution)")
+    print(f"{'family':8} " + " ".join(f"{k:>16}" for k in scales))
+    specs = {}
+    for spec in family_specs(FAMILIES, table):
+        specs.setdefault(spec.family, spec)  # one pyramid orientation stands for all six
+    for fam, spec in specs.items():
+        cells = [extremes(table, m, spec, s, args.seed) for m, s in scales.values()]
+        print(f"{fam:8} " + " ".join(f"{a:7.3f} / {low:5.3f} " for a, low in cells))
     if args.air:
-        print("\nsealed air (FEM, at the same E and δ₀)")
-        for text, asym, low in sealed_air_rows(model, args.gripper):
-            print(f"{text:45} asymmetry {asym:.3f}  low jaw {low:.3f}")
-    medians = median_depths(load_measurements(args.data))
-    medians = medians[medians["gripper"] == args.gripper]
-    print(f"\n{args.data or 'the example'}: samples read with {args.gripper} at the three centred pairs (medians)")
-    for sample in dict.fromkeys(medians["sample"]):
-        d = {loc.name: v for loc, v in depths_by_location(medians, sample, args.gripper).items()}
-        if all(f"{s}{a}:center" in d for a in "XYZ" for s in "+-"):
-            asym, low = measures([(d[f"+{a}:center"], d[f"-{a}:center"]) for a in "XYZ"])
-            print(f"{sample:10} asymmetry {asym:.3f}  low jaw {low:.3f}")
+        found = sealed_variant(calibration, args.gripper)
+        if found is None:
+            print("\nsealed air: the calibration fitted no variant with sealed air")
+        else:
+            name, air_model = found
+            print(f"\nsealed air (FEM; the calibration's {name}: E = {air_model.e_mpa:.3f} MPa, "
+                  f"δ₀ = {air_model.offset_mm:.3f} mm)")
+            for text, asym, low in sealed_air_rows(air_model, args.gripper, args.workers):
+                print(f"{text:45} asymmetry {asym:.3f}  low jaw {low:.3f}")
+    print_samples(args.data, args.gripper)
     return 0
 
 

@@ -14,7 +14,7 @@ pair (goal ≤ 15 %), and that pair on its own. Nothing is tuned per cube.
     python bench/sim_to_real.py [--no-air] [--workers N] [--mesh-scale 1] [--jaws] [--json out.json]
 
 ``--jaws``: also every jaw's reading beside what each variant, calibrated held-out, predicts
-for the cube's true cavity (mm), and the solid cube's reading under that variant.
+for the cube's true cavity (mm); the M_full rows are the solid cube's.
 """
 
 from __future__ import annotations

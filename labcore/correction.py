@@ -189,7 +189,8 @@ def correct(cavity: Cavity, obs: list[Observation], gripper: Gripper, simulator:
             settings: CorrectionSettings | None = None, iterations: int = 1, tol: float = 0.01,
             progress=None) -> CorrectionResult:
     """Stage 3. ``iterations=1`` is the paper's single pass; more iterate FEM-in-the-loop
-    (method.md §7) until every |log ratio| is below ``tol``.
+    (method.md §7) until every |log ratio| is below ``tol``, or until a step's cavity is one
+    the simulator cannot replay (that cavity is the result; its replay fails again later).
 
     ``progress(step, more)`` is called after each step; ``more`` says whether another step
     follows (a caller may then start that step's grasps early)."""
@@ -198,7 +199,12 @@ def correct(cavity: Cavity, obs: list[Observation], gripper: Gripper, simulator:
     result = CorrectionResult(cavity)
     n = max(1, iterations)
     for i in range(n):
-        step = correction_step(result.cavity, obs, gripper, simulator, settings)
+        try:
+            step = correction_step(result.cavity, obs, gripper, simulator, settings)
+        except (RuntimeError, ValueError):  # sim.ConvergenceError is a RuntimeError
+            if not result.steps:
+                raise  # the estimate itself has no replay: nothing to correct from
+            break  # the last step's cavity has no replay: the caller's fit check says so
         result.steps.append(step)
         result.cavity = step.cavity_after
         converged = all(abs(math.log(r.ratio)) < tol for r in step.replays)

@@ -537,7 +537,8 @@ def _log_physics(rec, est: PhysicsSessionEstimate) -> None:
         recording.log_text(rec, f"session: {note}", level="WARN")
 
 
-_DIMENSION_NAMES = {"r": "radius r", "a": "side a", "base": "base side", "offset": "base offset", "h": "height h"}
+_DIMENSION_NAMES = {"r": "radius r", "a": "side a", "x": "side x", "y": "side y", "z": "side z", "base": "base side",
+                    "offset": "base offset", "h": "height h"}
 
 
 def physics_family_table(est: PhysicsSessionEstimate) -> pd.DataFrame:
@@ -736,7 +737,7 @@ def _log_correction(rec, out: SessionCorrection) -> None:
 def correction_markdown(out: SessionCorrection) -> str:
     """The correction's outcome as the operator reads it (the app and the recording)."""
     lines = [f"**Stage 3 ({out.model}):** {out.verdict()}."]
-    if out.kept == "estimate" and out.corrected is not None:
+    if out.kept == "estimate" and out.corrected is not None and out.fit_after is not None:
         lines.append(f"The correction's own result `{out.corrected}` fitted the data worse and is not kept.")
     lines += [f"⚠ {w}" for w in out.warnings]
     return "\n\n".join(lines)

@@ -223,9 +223,23 @@ def record_estimates(path: str | Path, estimates) -> None:
     _record_each(path, blueprints.estimate_blueprint, estimates, lambda e: e, _log_sample)
 
 
+def _log_sample_correction(rec: rr.RecordingStream, c) -> None:
+    """A ``SampleCorrection``: stage 2, the steps, then the result kept and why."""
+    _log_sample(rec, c.estimate, c.result)
+    root = f"{c.estimate.sample}/{c.estimate.gripper}"
+    if c.error:
+        log_text(rec, f"{root}: the correction failed ({c.error}): kept the estimate", level="WARN")
+    elif c.fit is not None:
+        after = "unknown" if c.fit.after is None else f"{c.fit.after:.3f}"
+        log_text(rec, f"{root}: fit (RMS of ln F_FEM/F_ref) {c.fit.before:.3f} → {after}: kept the {c.fit.kept}, "
+                      f"{c.cavity}")
+        if c.fit.note:
+            log_text(rec, f"{root}: {c.fit.note}", level="WARN")
+
+
 def record_corrections(path: str | Path, corrections) -> None:
     """A recording of stages 2 and 3 on every ``labcore.session.SampleCorrection``."""
-    _record_each(path, blueprints.correct_blueprint, corrections, lambda c: c.estimate, lambda rec, c: _log_sample(rec, c.estimate, c.result))
+    _record_each(path, blueprints.correct_blueprint, corrections, lambda c: c.estimate, _log_sample_correction)
 
 
 # -- the physics model (issue 11) -----------------------------------------------------------------

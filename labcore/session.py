@@ -392,13 +392,15 @@ def _fit_check(res: CorrectionResult, obs, gripper: Gripper, simulator: Simulato
     try:
         if batching:
             simulator.prefetch(replay_requests(res.cavity, obs, gripper))
-        after = _log_rms(replay(res.cavity, obs, gripper, simulator).values())
+        replays = replay(res.cavity, obs, gripper, simulator)
     except (RuntimeError, ValueError) as exc:  # sim.ConvergenceError is a RuntimeError
         # the step went where the FEM has no answer (walls that meet): its fit is unknown, so
         # it cannot be shown to fit better; the paper's rule keeps it all the same
-        kept = "estimate" if keep_better else "corrected"
-        return FitCheck(before, None, kept, f"the FEM could not replay the corrected cavity {cavity_label(res.cavity)} "
-                                            f"({exc}): its fit is unknown; kept the {kept}")
+        kept = "estimate" if keep_better else "corrected, unverified (--always-correct)"
+        return FitCheck(before, None, "estimate" if keep_better else "corrected",
+                        f"the FEM could not replay the corrected cavity {cavity_label(res.cavity)} ({exc}): "
+                        f"its fit is unknown; kept the {kept}")
+    after = _log_rms(replays.values())
     return FitCheck(before, after, "estimate" if keep_better and after > before else "corrected")
 
 

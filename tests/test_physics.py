@@ -627,3 +627,28 @@ def test_physics_correction_goes_on_after_a_refused_step():
     assert sum("was refused" in w for w in res.warnings) == 1 == res.refused
     assert res.kept == "corrected" and res.cost_after < res.cost_before and res.replayed
     assert any(s.accepted for s in res.steps) and res.steps[0].damping > 1e-2  # damped after the refusal
+
+
+@pytest.mark.parametrize("truth", [Sphere(15.0), CubeCavity(15.0, 12.0), Cuboid(17.0, 10.0, 21.0),
+                                   Pyramid(c=-10.0, b1=18.0, b2=18.0, h=20.0, axis=1, sign=1)])
+def test_full_lengths_name_and_scale_every_family_as_its_cavity(truth):
+    """What the CLI tables, the JSON's interval95_mm and the session app's interval table read:
+    each fitted dimension as ``Cavity.dimensions_mm`` names it, its interval and std scaled alike."""
+    from labcore.guided_session import physics_intervals
+
+    t = fake_table()
+    obs = _observations(t, truth, noise=0.02, rng=np.random.default_rng(3))
+    fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits[truth.family]
+    full = physics_session.full_dimensions(fit)
+    dims = fit.cavity.dimensions_mm()
+    assert set(full) == set(dims) - {"apex"}
+    for name, (v, lo, hi) in full.items():
+        assert v == pytest.approx(dims[name][0] if name == "base" else dims[name])
+        assert lo <= v <= hi
+    half_to_full = {"r": 1, "s": 2, "z": 2, "ax": 2, "ay": 2, "az": 2, "b": 2, "c": 1, "h": 1}
+    names = physics_session.fit_report(fit)[0]
+    assert physics_session.full_stds(fit) == pytest.approx([half_to_full[k] * fit.std[k] for k in names])
+    table = physics_intervals(type("Estimate", (), {"best": fit})())
+    assert list(table["estimate (mm)"]) == pytest.approx([v for v, _, _ in full.values()])
+    assert list(table["std (mm)"]) == pytest.approx(physics_session.full_stds(fit))
+    assert not table["dimension"].isin(list(half_to_full)).any()  # every row named in words

@@ -4,14 +4,18 @@ the probe routine call."""
 import json
 import os
 
+import pandas as pd
 import pytest
 from rerun.chunk import RrdReader
 
+import labcore.commands.correct as correct_cmd
 from labcore.cavity_syntax import cavity_label
+from labcore.cli import main
 from labcore.correction import InfluenceSimulator
 from labcore.errors import InputError
 from labcore.estimation import EstimationSettings
-from labcore.geometry import NoCavity
+from labcore.geometry import NoCavity, Sphere
+from labcore.guided_session import SessionCorrection, correction_markdown
 from labcore.recording import record_corrections, record_estimates
 from labcore.session import (CorrectionEvent, correct_payload, correct_samples, correction_record, estimate_payload,
                              estimate_samples, select_set, write_json)
@@ -136,17 +140,44 @@ class FailsAfterTheStep(InfluenceSimulator):
         return super().force_at_squeeze(cavity, gripper, group, squeeze_mm)
 
 
+def rrd_texts(path) -> list[tuple[str, str]]:
+    """(level, text) of every TextLog in a recording."""
+    out = []
+    for chunk in RrdReader(str(path)).store().stream():
+        batch = chunk.to_record_batch()
+        if "TextLog:text" in batch.schema.names:
+            levels = batch.column("TextLog:level").to_pylist()
+            out += [(lv[0], tx[0]) for lv, tx in zip(levels, batch.column("TextLog:text").to_pylist())]
+    return out
+
+
+@pytest.mark.parametrize("iterations", [1, 2])  # the last step's replay fails in the fit check, or in the next step
 @pytest.mark.parametrize("keep_better, kept", [(True, "estimate"), (False, "corrected")])
-def test_a_corrected_cavity_the_fem_cannot_replay_is_a_warning_not_a_failure(estimates, keep_better, kept):
+def test_a_corrected_cavity_the_fem_cannot_replay_is_a_warning_not_a_failure(estimates, keep_better, kept, iterations,
+                                                                              tmp_path):
     sim = FailsAfterTheStep([e.result.best.cavity for e in estimates])
-    for c in correct_samples(estimates, sim, keep_better=keep_better):
+    corrections = correct_samples(estimates, sim, keep_better=keep_better, iterations=iterations)
+    for c in corrections:
         if c.estimate.result.best.family == "none":
             continue
+        assert len(c.result.steps) == 1  # the second step could not replay the first one's cavity
         assert c.error is None and c.fit.after is None and c.fit.kept == kept
         assert c.cavity == (c.estimate.result.best.cavity if kept == "estimate" else c.result.cavity)
         assert c.fit.note.startswith(f"the FEM could not replay the corrected cavity {cavity_label(c.result.cavity)}")
+        assert c.fit.note.endswith("kept the estimate" if keep_better else "kept the corrected, unverified (--always-correct)")
         record = correction_record(c)["correction"]
         assert record["fit_after"] is None and record["kept"] == kept and record["fit_note"] == c.fit.note
+    record_corrections(tmp_path / "c.rrd", corrections)
+    warned = [t for level, t in rrd_texts(tmp_path / "c.rrd") if level == "WARN"]
+    assert any(t.startswith("M_sphere/G20: the FEM could not replay the corrected cavity") for t in warned)
+
+
+def test_a_correction_the_fem_cannot_start_still_fails(estimates):
+    """The estimate itself has no replay: nothing was corrected, and the sample says why."""
+    for c in correct_samples(estimates, FailsAfterTheStep([]), iterations=2):
+        if c.estimate.result.best.family != "none":
+            assert c.result is None and c.error == "RuntimeError: ConvergenceError: the cavity walls interpenetrate"
+            assert c.cavity == c.estimate.result.best.cavity
 
 
 def test_the_records_are_the_cli_schema_and_the_recordings_hold_the_run(estimates, tmp_path):
@@ -187,3 +218,38 @@ def test_select_set_with_a_fake_batch(monkeypatch):
     assert set(run.baseline.table["family"]) == {"none", "sphere", "cube", "cuboid", "pyramid"}
     wider = select_set("G20", cache=False, families=("none", "sphere", "ellipsoid"))
     assert set(wider.baseline.table["family"]) == {"none", "sphere", "ellipsoid"}
+
+
+def test_the_operator_reads_an_unreplayed_correction_as_such():
+    """The app's and the recording's words for a corrected cavity without an FEM replay: not
+    'fitted the data worse' (its fit is unknown), and the warning that says why."""
+    note = "the FEM could not replay the corrected cavity sphere:r=9.5 (walls meet): its fit is unknown; kept the estimate"
+    out = SessionCorrection("influence", Sphere(19.0), Sphere(4.75), Sphere(19.0), "estimate", 0.8, None,
+                            "RMS over the grasps of ln F_FEM/F_ref", [note], pd.DataFrame(), {})
+    assert out.verdict() == "the corrected cavity has no FEM replay (see the warnings): kept the estimate (sphere:r=19)"
+    text = correction_markdown(out)
+    assert "fitted the data worse" not in text and f"⚠ {note}" in text
+    worse = SessionCorrection("influence", Sphere(19.0), Sphere(4.75), Sphere(19.0), "estimate", 0.8, 0.9,
+                              "RMS over the grasps of ln F_FEM/F_ref", [], pd.DataFrame(), {})
+    assert "fitted the data worse and is not kept" in correction_markdown(worse)
+
+
+def test_correct_exits_0_when_a_corrected_cavity_has_no_replay(example, monkeypatch, tmp_path, capsys):
+    """The CLI on the example (influence model, no masses), its FEM replaced by the stand-in
+    that cannot solve any cavity but the stage-2 estimates: warnings, the estimates kept, exit 0."""
+    ests = estimate_samples(*example, EstimationSettings(use_mass=False), model="influence")
+
+    class Fem(FailsAfterTheStep):
+        def __init__(self, *args, **kwargs):
+            super().__init__([e.result.best.cavity for e in ests])
+
+        def stats(self):
+            return {}
+
+    monkeypatch.setattr(correct_cmd, "FemSimulator", Fem)
+    out = tmp_path / "c.json"
+    assert main(["correct", "--model", "influence", "--no-mass", "--out", str(out)]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert "warning: M_sphere/G20: the FEM could not replay the corrected cavity" in err
+    records = {r["sample"]: r["correction"] for r in json.loads(out.read_text())["results"]}
+    assert records["M_sphere"]["fit_after"] is None and records["M_sphere"]["kept"] == "estimate"

@@ -100,6 +100,14 @@ def say_uncalibrated_influence(material) -> None:
     say(f"warning: {session.uncalibrated_influence_warning(material)}")
 
 
+def _fit_cell(c: dict) -> str:
+    """'before → after, kept' of a correction record ('–' for a fit that is unknown)."""
+    if c.get("fit_before") is None:
+        return c.get("kept", "–")
+    after = "–" if c.get("fit_after") is None else f"{c['fit_after']:.3f}"
+    return f"{c['fit_before']:.3f} → {after}, {c['kept']}"
+
+
 def _print_corrections(records) -> None:
     t = Table(title="correction details (last step)")
     for c in ("sample", "steps", "stage 2 estimate", "scales X/Y/Z", "force ratios", "pinned", "fit before → after, kept"):
@@ -112,6 +120,5 @@ def _print_corrections(records) -> None:
                   " / ".join(f"{sc[a]:.3f}" if a in sc else "–" for a in "XYZ"),
                   ", ".join(f"{g}: {v:.3f}" for g, v in ratios.items()) or ("–" if not c["error"] else c["error"][:40]),
                   ",".join(c.get("pinned_axes", [])) or "–",
-                  f"{c['fit_before']:.3f} → {c['fit_after']:.3f}, {c['kept']}" if c.get("fit_after") is not None
-                  else c.get("kept", "–"))
+                  _fit_cell(c))
     Console().print(t)
