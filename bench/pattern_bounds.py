@@ -7,9 +7,9 @@ measurement model, beside a table's measured samples (issue 11, item 8).
 - low jaw: the lowest of the six readings over their median. A cavity only softens the cube,
   so a jaw reads far below the others only where its pair crosses much more solid than theirs.
 
-Both are ratios within one sample, found by differential evolution over the family's bounds
-(scipy; one pyramid orientation stands for all six, the measures being the same under the
-cube's rotations). No fit is made: this says whether *any* cavity of the families reads like
+Both are ratios within one sample; their extremes over the family's bounds are searched by a
+Sobol sample and differential evolution (scipy; one pyramid orientation stands for all six, the
+measures being the same under the cube's rotations). No fit is made: this says whether *any* cavity of the families reads like
 a sample, which no choice of estimator can change. The ratios depend on the measurement model
 only through the share of the offset δ₀ in a reading, so they are also given with the FEM part
 scaled by a casting's own modulus (the calibration's per-sample spread, ±2σ) and with δ₀ = 0.
@@ -33,6 +33,7 @@ import sys
 
 import numpy as np
 from scipy.optimize import differential_evolution
+from scipy.stats import qmc
 
 from labcore.data import depths_by_location, load_measurements, median_depths
 from labcore.geometry import parse_cavity
@@ -68,13 +69,20 @@ def readings(table, model: MeasurementModel, cavity, fem_scale: float = 1.0) -> 
 
 
 def extremes(table, model, spec, fem_scale: float, seed: int) -> tuple[float, float]:
-    """(largest asymmetry, lowest low jaw) of ``spec``'s cavities over its bounds."""
-    bounds = list(zip(spec.lo, spec.hi))
+    """(largest asymmetry, lowest low jaw) of ``spec``'s cavities over its bounds: a Sobol
+    sample of 2048 cavities, then differential evolution started from the sample's best 40
+    (DE alone, from its own start, missed the cube family's flat plates on the G25 table)."""
+    lo, hi = np.asarray(spec.lo, float), np.asarray(spec.hi, float)
     m = lambda theta: measures(readings(table, model, spec.cavity(theta), fem_scale))  # noqa: E731
-    kw = dict(seed=seed, tol=1e-7, maxiter=300)
-    asym = -differential_evolution(lambda t: -m(t)[0], bounds, **kw).fun
-    low = differential_evolution(lambda t: m(t)[1], bounds, **kw).fun
-    return float(asym), float(low)
+    pts = lo + qmc.Sobol(len(lo), seed=seed).random(2048) * (hi - lo)
+    values = np.array([m(p) for p in pts])
+    out = []
+    for k, sign in ((0, -1.0), (1, 1.0)):  # maximise the asymmetry, minimise the low jaw
+        f = lambda t, k=k, sign=sign: sign * m(t)[k]  # noqa: E731
+        start = pts[np.argsort(sign * values[:, k])[:40]]
+        res = differential_evolution(f, list(zip(lo, hi)), init=start, seed=seed, tol=1e-7, maxiter=300)
+        out.append(sign * min(res.fun, float(np.min(sign * values[:, k]))))
+    return out[0], out[1]
 
 
 def sealed_air_rows(model: MeasurementModel, gripper: str, workers: int | None) -> list[tuple[str, float, float]]:
@@ -131,12 +139,14 @@ def main(argv=None) -> int:
         ap.error(str(exc).strip("'\""))
     table = builtin_table(args.gripper)
     spread = model.sample_rel_error
-    scales = {"calibrated": (model, 1.0), f"FEM ×{1 + 2 * spread:.2f}": (model, 1 + 2 * spread),
-              f"FEM ×{1 - 2 * spread:.2f}": (model, 1 - 2 * spread),
-              "δ₀ = 0": (dataclasses.replace(model, offset_mm=0.0), 1.0)}
+    scales = {"calibrated": (model, 1.0)}
+    if spread > 0:  # the calibration measured a per-sample spread: a casting's own modulus
+        scales.update({f"FEM ×{1 + 2 * spread:.2f}": (model, 1 + 2 * spread),
+                       f"FEM ×{1 - 2 * spread:.2f}": (model, 1 - 2 * spread)})
+    scales["δ₀ = 0"] = (dataclasses.replace(model, offset_mm=0.0), 1.0)
     print(f"{args.gripper}: E = {model.e_mpa:.3f} MPa, δ₀ = {model.offset_mm:.3f} mm, per-sample spread "
           f"{100 * spread:.1f} % ({args.calibration or 'shipped calibration'}); {table.source}")
-    print("\nlargest asymmetry / lowest low jaw over each family's table range (differential evolution)")
+    print("\nlargest asymmetry / lowest low jaw over each family's table range (Sobol sample + differential evolution)")
     print(f"{'family':8} " + " ".join(f"{k:>16}" for k in scales))
     specs = {}
     for spec in family_specs(FAMILIES, table):
