@@ -73,12 +73,12 @@ def extremes(table, model, spec, fem_scale: float, seed: int) -> tuple[float, fl
     sample of 2048 cavities, then differential evolution started from the sample's best 40
     (DE alone, from its own start, missed the cube family's flat plates on the G25 table)."""
     lo, hi = np.asarray(spec.lo, float), np.asarray(spec.hi, float)
-    m = lambda theta: measures(readings(table, model, spec.cavity(theta), fem_scale))  # noqa: E731
+    m = lambda theta: measures(readings(table, model, spec.cavity(theta), fem_scale))
     pts = lo + qmc.Sobol(len(lo), seed=seed).random(2048) * (hi - lo)
     values = np.array([m(p) for p in pts])
     out = []
     for k, sign in ((0, -1.0), (1, 1.0)):  # maximise the asymmetry, minimise the low jaw
-        f = lambda t, k=k, sign=sign: sign * m(t)[k]  # noqa: E731
+        f = lambda t, k=k, sign=sign: sign * m(t)[k]
         start = pts[np.argsort(sign * values[:, k])[:40]]
         res = differential_evolution(f, list(zip(lo, hi)), init=start, seed=seed, tol=1e-7, maxiter=300)
         out.append(sign * min(res.fun, float(np.min(sign * values[:, k]))))
