@@ -50,7 +50,7 @@ from .measurement_model import Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .physics_estimation import PhysicsFit, PhysicsResult, PhysicsSettings
 from .physics_session import BUILTIN_CALIBRATION, DEFAULT_MODEL, MODELS, PhysicsEstimate, \
-    builtin_calibration, choose_model, dims_with_intervals, estimate_physics_samples, full_dimensions, full_stds, record
+    builtin_calibration, choose_model, dims_with_intervals, estimate_physics_samples, full_dimensions, record
 from .physics_session import correction_record as physics_correction_record
 from .selection import SelectionResult, select_minimal_set
 from .session import SampleEstimate, correct_samples, orientation_tie_note, uncalibrated_influence_warning, write_json
@@ -555,7 +555,7 @@ def physics_intervals(est: PhysicsSessionEstimate) -> pd.DataFrame:
     tables and the JSON's ``interval95_mm`` give them (the pyramid's base, offset and height)."""
     rows = [{"dimension": _DIMENSION_NAMES.get(name, name), "estimate (mm)": v, "95 % low (mm)": lo,
              "95 % high (mm)": hi, "std (mm)": sd}
-            for (name, (v, lo, hi)), sd in zip(full_dimensions(est.best).items(), full_stds(est.best))]
+            for name, (v, lo, hi, sd) in full_dimensions(est.best).items()]
     return pd.DataFrame(rows, columns=["dimension", "estimate (mm)", "95 % low (mm)", "95 % high (mm)", "std (mm)"])
 
 

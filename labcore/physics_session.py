@@ -227,25 +227,20 @@ FULL_LENGTH = {"r": ("r", 1), "s": ("a", 2), "z": ("z", 2), "ax": ("x", 2), "ay"
                "b": ("base", 2), "c": ("offset", 1), "h": ("h", 1)}
 
 
-def full_dimensions(fit) -> dict[str, tuple[float, float, float]]:
-    """name -> (value, 95 % low, 95 % high) of the fitted dimensions in full lengths (mm),
-    named as ``Cavity.dimensions_mm`` names them: what the tables print."""
+def full_dimensions(fit) -> dict[str, tuple[float, float, float, float]]:
+    """name -> (value, 95 % low, 95 % high, std) of the fitted dimensions in full lengths (mm),
+    named as ``Cavity.dimensions_mm`` names them: what the tables print (std NaN: not estimated)."""
     out = {}
     for k, v in zip(*fit_report(fit)):
         name, m = FULL_LENGTH.get(k, (k, 1))
         lo, hi = fit.interval95.get(k, (math.nan, math.nan))
-        out[name] = (m * float(v), m * lo, m * hi)
+        out[name] = (m * float(v), m * lo, m * hi, m * float(fit.std.get(k, math.nan)))
     return out
-
-
-def full_stds(fit) -> list[float]:
-    """The std (mm) of each of ``full_dimensions``' lengths, in its order (NaN: not estimated)."""
-    return [FULL_LENGTH.get(k, (k, 1))[1] * float(fit.std.get(k, math.nan)) for k in fit_report(fit)[0]]
 
 
 def dims_with_intervals(fit) -> str:
     """The fitted dimensions in full lengths, each with its 95 % interval, for a table cell."""
-    parts = [f"{name}={v:.1f} [{lo:.1f}, {hi:.1f}]" for name, (v, lo, hi) in full_dimensions(fit).items()]
+    parts = [f"{name}={v:.1f} [{lo:.1f}, {hi:.1f}]" for name, (v, lo, hi, _sd) in full_dimensions(fit).items()]
     if fit.family == "pyramid":
         parts.append(f"apex={fit.cavity.orientation}")
     return ", ".join(parts) or "–"
@@ -267,7 +262,7 @@ def record(e: PhysicsEstimate) -> dict:
         "cavity": str(best.cavity), "dimensions_mm": best.cavity.dimensions_mm(),
         "params": dict(zip(names, map(float, vals))),
         "interval95": {k: list(v) for k, v in best.interval95.items()}, "std": json_std(best.std),
-        "interval95_mm": {k: [lo, hi] for k, (_v, lo, hi) in full_dimensions(best).items()},
+        "interval95_mm": {k: [lo, hi] for k, (_v, lo, hi, _sd) in full_dimensions(best).items()},
         "family_probabilities": e.result.probabilities(), "bic_by_family": e.result.bic_by_family(),
         "bic": best.bic, "huber_weights": best.huber_weights, "residuals": best.residuals,
         "extrapolated": best.extrapolated, "fits": {f: fit.summary() for f, fit in e.result.fits.items()},

@@ -642,13 +642,14 @@ def test_full_lengths_name_and_scale_every_family_as_its_cavity(truth):
     full = physics_session.full_dimensions(fit)
     dims = fit.cavity.dimensions_mm()
     assert set(full) == set(dims) - {"apex"}
-    for name, (v, lo, hi) in full.items():
+    for name, (v, lo, hi, _sd) in full.items():
         assert v == pytest.approx(dims[name][0] if name == "base" else dims[name])
         assert lo <= v <= hi
     half_to_full = {"r": 1, "s": 2, "z": 2, "ax": 2, "ay": 2, "az": 2, "b": 2, "c": 1, "h": 1}
     names = physics_session.fit_report(fit)[0]
-    assert physics_session.full_stds(fit) == pytest.approx([half_to_full[k] * fit.std[k] for k in names])
+    stds = [sd for *_, sd in full.values()]
+    assert stds == pytest.approx([half_to_full[k] * fit.std[k] for k in names])
     table = physics_intervals(type("Estimate", (), {"best": fit})())
-    assert list(table["estimate (mm)"]) == pytest.approx([v for v, _, _ in full.values()])
-    assert list(table["std (mm)"]) == pytest.approx(physics_session.full_stds(fit))
+    assert list(table["estimate (mm)"]) == pytest.approx([v for v, *_ in full.values()])
+    assert list(table["std (mm)"]) == pytest.approx(stds)
     assert not table["dimension"].isin(list(half_to_full)).any()  # every row named in words
