@@ -229,12 +229,9 @@ def _log_sample_correction(rec: rr.RecordingStream, c) -> None:
     root = f"{c.estimate.sample}/{c.estimate.gripper}"
     if c.error:
         log_text(rec, f"{root}: the correction failed ({c.error}): kept the estimate", level="WARN")
-    elif c.fit is not None:
-        after = "unknown" if c.fit.after is None else f"{c.fit.after:.3f}"
-        log_text(rec, f"{root}: fit (RMS of ln F_FEM/F_ref) {c.fit.before:.3f} → {after}: kept the {c.fit.kept}, "
-                      f"{c.cavity}")
-        if c.fit.note:
-            log_text(rec, f"{root}: {c.fit.note}", level="WARN")
+    elif (outcome := c.outcome()) is not None:
+        level, text = outcome
+        log_text(rec, f"{root}: {text} ({c.cavity})", level=level)
 
 
 def record_corrections(path: str | Path, corrections) -> None:

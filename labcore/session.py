@@ -93,6 +93,17 @@ class SampleCorrection:
             return self.estimate.result.best.cavity
         return self.result.cavity
 
+    def outcome(self) -> tuple[str, str] | None:
+        """(level 'INFO' | 'WARN', sentence) on the fit before and after and what was kept, for
+        the CLI and the recording; None when there was no fit (nothing to correct, or a failure:
+        ``error``)."""
+        if self.fit is None:
+            return None
+        if self.fit.after is None:
+            return "WARN", self.fit.note
+        return "INFO", (f"fit of the data on the FEM (RMS of ln F_FEM/F_ref) {self.fit.before:.3f} before, "
+                        f"{self.fit.after:.3f} after: kept the {self.fit.kept}")
+
 
 @dataclass(frozen=True)
 class CorrectionEvent:

@@ -79,11 +79,9 @@ def run(args) -> int:
     print_results(payload["results"], "Stage 3 — corrected cavities (FEM)")
     _print_corrections(payload["results"])
     for c in corrections:
-        if c.fit is not None and c.fit.after is None:
-            say(f"warning: {c.estimate.sample}/{c.estimate.gripper}: {c.fit.note}")
-        elif c.fit is not None:
-            say(f"{c.estimate.sample}/{c.estimate.gripper}: fit of the data on the FEM (RMS of ln F_FEM/F_ref) "
-                f"{c.fit.before:.3f} before, {c.fit.after:.3f} after: kept the {c.fit.kept}")
+        if (outcome := c.outcome()) is not None:
+            level, text = outcome
+            say(f"{'warning: ' if level == 'WARN' else ''}{c.estimate.sample}/{c.estimate.gripper}: {text}")
     session.write_json(args.out, payload)
     if args.record:
         recording.record_corrections(args.record, corrections)
