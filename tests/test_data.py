@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from labcore.cli import main
 from labcore.data import (
     COLUMNS, FORCE_RTOL, DataError, MeasurementLog, SampleInfo, TornRowWarning, check_force_at_f_max,
     depths_by_location, load_measurements, load_samples, median_depths, uneven_repetitions,
@@ -42,8 +43,6 @@ def test_medians_over_repetitions(tmp_path):
 
 
 def test_uneven_repetitions_are_named(tmp_path, capsys):
-    from labcore.cli import main
-
     body = "".join(f"S,G20,{loc},{k},{d},\n" for k, d in enumerate([1.3, 1.4, 1.35], 1) for loc in ("+X:center", "-X:center"))
     path = write(tmp_path, body)
     assert uneven_repetitions(median_depths(load_measurements(path))) == []
