@@ -13,6 +13,7 @@ The table ``probe`` writes is read by ``estimate`` and ``correct`` as it is.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import importlib
 import json
@@ -26,12 +27,13 @@ import numpy as np
 from labcore.commands.console import EXIT_FAILURE, EXIT_OK, err_console, progress_reporter
 from labcore.geometry import parse_cavity
 from labcore.locations import GRIPPERS, LocationError, parse_group, parse_location
+from labcore.session import check_output_path
 from sim.fem import ConvergenceError
 from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
 from sim.mesh import MeshingError, MeshSettings
 from sim.simulator import FemSimulator
 
-from . import handeye
+from . import handeye, probe_log
 from .bench_config import ConfigError, load_bench_config
 from .cube_pose import TrackedCube
 from .gripper_calibration import (DEFAULT_MAX_AGE_DAYS, FORCE_CURRENTS_MA, GAP_POSITIONS, calibrate_force, calibrate_gap,
@@ -39,7 +41,7 @@ from .gripper_calibration import (DEFAULT_MAX_AGE_DAYS, FORCE_CURRENTS_MA, GAP_P
 from .interfaces import CalibrationError, DeviceMissing, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings
 from .probe_record import ProbeRecorder
-from .real_bench import open_real_arm_and_camera, open_real_bench, open_real_gripper
+from .real_bench import load_calibrations, open_real_arm_and_camera, open_real_bench, open_real_gripper
 from .twin import (TWIN_E_MPA, TWIN_OFFSET_MM, FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench,
                    sim_caliper, sim_load_cell)
 
@@ -111,7 +113,8 @@ def _bar_progress(total_hint: int, description: str):
 
 
 # -- probe --------------------------------------------------------------------------------------
-def _sim_bench_for_probe(args, gripper: str):
+def _sim_inputs(args, gripper: str):
+    """(cavity, calibrations, E, δ₀) of ``probe --sim``, checked; nothing built or solved yet."""
     try:
         cavity = parse_cavity(args.sim)
     except ValueError as exc:
@@ -120,9 +123,7 @@ def _sim_bench_for_probe(args, gripper: str):
         raise UsageError(f"--sim {args.sim}: the cavity does not fit in the 50 mm cube (walls under 0.5 mm)")
     if not (math.isfinite(args.mesh_scale) and 0.25 <= args.mesh_scale <= 8):
         raise UsageError(f"--mesh-scale must be between 0.25 and 8, got {args.mesh_scale}")
-    fem = FemSimulator(settings=MeshSettings().scaled(args.mesh_scale), cache=args.cache_dir or True)
     e_mpa, offset_mm = _twin_model(args)
-    cube = FemCube(cavity, gripper, fem, with_fields=bool(args.record), e_mpa=e_mpa)
     files = _calibration_files(args.calibrations, gripper)
     cals = {k: load_calibration(p, k, gripper=gripper, max_age_days=args.max_calibration_age) for k, p in files.items()}
     for kind, cal in cals.items():
@@ -130,11 +131,17 @@ def _sim_bench_for_probe(args, gripper: str):
             raise CalibrationError(f"{files[kind]} was made on {cal.source} gripper (twin seed "
                                    f"{cal.extra.get('twin_seed')}), not on this twin (seed {args.twin_seed}): "
                                    f"run `python -m labcore calibrate gripper --twin-seed {args.twin_seed}`")
+    return cavity, cals, e_mpa, offset_mm
+
+
+def _sim_bench_for_probe(args, gripper: str, cavity, cals, e_mpa: float, offset_mm: float):
+    fem = FemSimulator(settings=MeshSettings().scaled(args.mesh_scale), cache=args.cache_dir or True)
+    cube = FemCube(cavity, gripper, fem, with_fields=bool(args.record), e_mpa=e_mpa)
     truth = GripperTruth.drawn(args.twin_seed).with_offset(offset_mm, GRIPPERS[gripper].f_max_n)
     bench = build_sim_bench(cube, gripper, truth=truth, noise=_noise(args), seed=args.seed,
                             gap_calibration=cals["gripper_gap"])
     bench.calibrations = cals
-    return bench, cube, cavity
+    return bench, cube
 
 
 def _sim_tracking(bench, how: str):
@@ -170,20 +177,42 @@ def _prefetch_fem(cube, groups) -> None:
         close()
 
 
+def _probe_identity(args, gripper: str, groups, sample: str, cals: dict, cavity=None, twin: tuple | None = None):
+    """What makes a probe run the same run (``hardware.probe_log``): a resumed log must match it."""
+    common = dict(sample=sample, gripper=gripper, calibrations=probe_log.calibration_identity(cals),
+                  locations=[g.name for g in groups], repetitions=args.repetitions)
+    if args.bench:
+        return probe_log.identity(source="bench", bench_config={"sha256": probe_log.file_hash(Path(args.bench))},
+                                  **common)
+    e_mpa, offset_mm = twin
+    return probe_log.identity(source="sim", cavity=str(cavity), twin={
+        "twin_seed": args.twin_seed, "seed": args.seed, "young_mpa": e_mpa, "offset_mm": offset_mm,
+        "mesh_scale": args.mesh_scale, "noise": dataclasses.asdict(_noise(args)), "tracking": args.tracking}, **common)
+
+
 def cmd_probe(args) -> int:
     gripper = _gripper(args.gripper)
     groups = _groups(args.locations)
     if args.repetitions < 1:
         raise UsageError(f"--repetitions must be ≥ 1, got {args.repetitions}")
     settings = ProbeSettings(repetitions=args.repetitions, max_calibration_age_days=args.max_calibration_age)
+    check_output_path(args.record, "--record")
+    # every output is checked before the bench is opened or the FEM runs (probe_log: never
+    # write into a file that is not a log of this same run)
     if args.bench:
-
-        bench, track, reorient, sample = open_real_bench(load_bench_config(args.bench), args)
+        cfg = load_bench_config(args.bench)
+        sample = args.sample or "sample"
+        this = _probe_identity(args, cfg.gripper, groups, sample, load_calibrations(cfg))
+        state = probe_log.check_out(args.out, this)
+        bench, track, reorient, sample = open_real_bench(cfg, args)
         cube = None
     else:
-        bench, cube, cavity = _sim_bench_for_probe(args, gripper)
-        track, reorient = _sim_tracking(bench, args.tracking)
+        cavity, cals, e_mpa, offset_mm = _sim_inputs(args, gripper)
         sample = args.sample or args.sim
+        this = _probe_identity(args, gripper, groups, sample, cals, cavity, (e_mpa, offset_mm))
+        state = probe_log.check_out(args.out, this)
+        bench, cube = _sim_bench_for_probe(args, gripper, cavity, cals, e_mpa, offset_mm)
+        track, reorient = _sim_tracking(bench, args.tracking)
         _prefetch_fem(cube, groups)
     recorder = None
     if args.record:
@@ -196,8 +225,9 @@ def cmd_probe(args) -> int:
         if cube is not None:
             bench.world.listeners.append(recorder.world_listener)
     cb, close = _bar_progress(len(groups) * args.repetitions, "probe")
-    run = ProbeRun(bench, track, reorient, sample, Path(args.out), settings, progress=cb, recorder=recorder)
     try:
+        probe_log.start(args.out, this, state)  # the run's identity, before the table's first byte
+        run = ProbeRun(bench, track, reorient, sample, Path(args.out), settings, progress=cb, recorder=recorder)
         records = run.run(groups)
     except ProbeAborted as exc:
         err_console.print(f"error: {exc}", markup=False, highlight=False)
@@ -222,13 +252,16 @@ def _real_link_poses(bench):
 
 
 def _print_probe_summary(run: ProbeRun, groups) -> None:
+    """Per jaw, over this run's sample and gripper only (never pooled with other rows)."""
     df = run.log.readings()
+    df = df[(df["sample"] == run.sample) & (df["gripper"] == run.bench.gripper_name)]
     for g in groups:
         for sign in "+-":
             d = df[df["location"] == sign + g.name]["depth_mm"].astype(float)
             if len(d):
-                err_console.print(f"{sign}{g.name}: median {d.median():.3f} mm, std {d.std(ddof=1) if len(d) > 1 else 0:.3f} "
-                                  f"mm over {len(d)}", markup=False, highlight=False)
+                err_console.print(f"{run.sample}/{run.bench.gripper_name} {sign}{g.name}: median {d.median():.3f} mm, "
+                                  f"std {d.std(ddof=1) if len(d) > 1 else 0:.3f} mm over {len(d)}",
+                                  markup=False, highlight=False)
     if run.grasp_seconds:
         err_console.print(f"{len(run.grasp_seconds)} grasps, {statistics.mean(run.grasp_seconds):.3f} s per grasp "
                           f"(wall time, FEM cached); table: {run.log_path}", markup=False, highlight=False)

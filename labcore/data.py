@@ -514,6 +514,7 @@ class MeasurementLog:
         self.recovered: Path | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.exists():
+            self._check_header()  # before any repair: a file that is not a log is never touched
             self._repair_torn_tail()
         if not self.path.exists() or self.path.stat().st_size == 0:
             self._write_header()
@@ -528,6 +529,16 @@ class MeasurementLog:
         _fsync_dir(self.path.parent)
 
     def _check_header(self) -> None:
+        """Refuse a file whose first line is not the log's header (reading only). A file
+        without a complete line passes only when it is the header cut short (a crash while
+        the log was created), which the torn-tail repair then rewrites."""
+        with open(self.path, "rb") as f:
+            head = f.read(4096)
+        if b"\n" not in head:
+            if not (",".join(COLUMNS) + "\r\n").encode().startswith(head):
+                raise DataError(f"{self.path}: not a measurement log (its only line, {head[:60]!r}, is not the "
+                                f"header {','.join(COLUMNS)}); the file was left as it is")
+            return
         with open(self.path, newline="", encoding="utf-8", errors="replace") as f:
             header = next(csv.reader(f), [])
         if header != COLUMNS:

@@ -533,15 +533,21 @@ def correct_payload(corrections: list[SampleCorrection], settings: EstimationSet
 
 def check_output_path(path: str | Path | None, option: str) -> None:
     """Refuse an output path that cannot be written, before any computing: a folder, a parent
-    that is a file, a folder without write permission (InputError naming the option)."""
+    that is a file or does not exist (a typo must not create folders), a folder without write
+    permission (InputError naming the option)."""
     if path is None:
         return
     p = Path(path)
     if p.is_dir():
         raise InputError(f"{option} {p}: is a folder; give a file name")
     parent = p.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
+    if not parent.exists():
+        above = parent
+        while not above.exists() and above != above.parent:
+            above = above.parent
+        if above.is_dir():
+            raise InputError(f"{option} {p}: the folder {parent} does not exist (make it first, or check the path)")
+        parent = above
     if not parent.is_dir():
         raise InputError(f"{option} {p}: {parent} is not a folder")
     if not os.access(parent, os.W_OK | os.X_OK):
