@@ -1,5 +1,7 @@
 """The bad inputs and cache corruptions of issue 8, run at library level: one line per case
-with what happens now (refused with the message, a cache miss, or accepted).
+with what happens now (refused with the message, a cache miss, or accepted); then issue 22's
+probe logs and output paths, each with what it did before (a SIGTERM case runs a few seconds
+of FEM in a subprocess).
 
     python bench/reliability_cases.py
 
@@ -144,6 +146,150 @@ def cache_cases(tmp: Path) -> list[tuple[str, str, object]]:
     ]]
 
 
+# -- issue 22, items 5 and 6: probe --out, output paths, interrupts, the calibration recorded ----------
+#: what each case did before the fix (cavitylab at 86c04d8, run by hand on the CLI)
+BEFORE_22 = {
+    "#22.5 --out onto a one-line file, no newline": "moved to .torn, a new log in its place, exit 0",
+    "#22.5 --out onto a CSV with another header": "truncated to its last complete row, then refused",
+    "#22.5 --out onto a copy of the example table": "the twin's run merged in (M_sphere rep 1 its own), summary pooled",
+    "#22.5 --out into a missing folder": "folder created, exit 0",
+    "#22.5 resume: same run, torn last row": "resumed (kept)",
+    "#22.5 resume: another --repetitions": "resumed into the other run's log",
+    "#22.6 calibrate model --out under a file": "94 s of FEM, then NotADirectoryError, exit 1",
+    "#22.6 SIGTERM to calibrate model": "exit -15, its 2 FEM workers left running",
+    "#22.6 --record of a command that fails": "a partial .rrd left behind",
+    "#22.6 estimate --model physics --calibration": "no calibration block in the results JSON",
+}
+
+
+def _status(fn) -> str:
+    """'refused: …' (InputError, DataError, exit 2) or 'accepted: …'; the file checks are in the case."""
+    from labcore.errors import InputError
+
+    try:
+        result = fn()
+    except (InputError, DataError) as exc:
+        return f"refused: {' '.join(str(exc).split())[:100]}"
+    except Exception as exc:
+        return f"TRACEBACK {type(exc).__name__}: {exc}"[:120]
+    if isinstance(result, str) and result.startswith(("refused", "accepted")):  # a CLI case says which
+        return result[:120]
+    return f"accepted: {result}"[:120]
+
+
+def probe_out_cases(tmp: Path) -> list[tuple[str, str, object]]:
+    """``probe --out``'s check (``hardware.probe_log``) on the files of the issue; each case also
+    says whether the file is byte for byte unchanged."""
+    from hardware import probe_log
+    from labcore.data import example_measurements_path
+
+    run = probe_log.identity(source="sim", cavity="none", sample="M_sphere", gripper="G20", calibrations={},
+                             locations=["X:center"], repetitions=2)
+
+    def onto(name: str, content: bytes, this=run):
+        def case():
+            p = tmp / name
+            p.write_bytes(content)
+            try:
+                return probe_log.check_out(p, this)
+            finally:
+                assert p.read_bytes() == content and not list(tmp.glob(name + ".*")), f"{name} was modified"
+        return case
+
+    def resume(change: dict):
+        def case():
+            p = tmp / f"own{len(change)}.csv"
+            probe_log.start(p, run, probe_log.check_out(p, run))
+            log = MeasurementLog(p)
+            log.append("M_sphere", "G20", "+X:center", 1, 2.0)
+            log.append("M_sphere", "G20", "-X:center", 1, 2.1)
+            p.write_bytes(p.read_bytes()[:-6])  # a crash mid-row
+            state = probe_log.check_out(p, {**run, **change})
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return f"{state}, {len(MeasurementLog(p).readings())} complete row kept"
+        return case
+
+    return [
+        ("#22.5 --out onto a one-line file, no newline", "refused", onto("one.txt", b"hello world")),
+        ("#22.5 --out onto a CSV with another header", "refused", onto("other.csv", b"a,b,c\n1,2,3\n4,5")),
+        ("#22.5 --out onto a copy of the example table", "refused",
+         onto("copy.csv", example_measurements_path().read_bytes())),
+        ("#22.5 --out into a missing folder", "refused", lambda: probe_log.check_out(tmp / "no" / "run.csv", run)),
+        ("#22.5 resume: same run, torn last row", "accepted", resume({})),
+        ("#22.5 resume: another --repetitions", "refused", resume({"repetitions": 3})),
+    ]
+
+
+def command_output_cases(tmp: Path) -> list[tuple[str, str, object]]:
+    """Output paths checked before the work, SIGTERM, recordings, the calibration in the results."""
+    import contextlib
+    import io
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    from labcore import recording
+    from labcore.cli import main
+    from labcore.data import example_measurements_path
+
+    def cli(*argv):
+        err = io.StringIO()
+        t0 = time.perf_counter()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            rc = main(list(argv))
+        return rc, time.perf_counter() - t0, " ".join(err.getvalue().split())
+
+    def calibrate_under_a_file():
+        (tmp / "afile").write_text("x")
+        rc, s, err = cli("calibrate", "model", "--mesh-scale", "2", "--no-air", "--out", str(tmp / "afile" / "c.json"))
+        return f"{'refused' if rc == 2 else 'accepted'}: exit {rc} after {s:.1f} s: {err.removeprefix('error: ')}"
+
+    def sigterm():
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+        cmd = [sys.executable, "-m", "labcore", "calibrate", "model", "--mesh-scale", "2", "--no-air", "--workers", "2",
+               "--no-cache", "--out", str(tmp / "sig.json")]
+        p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        kids, t0 = [], time.monotonic()
+        while len(kids) < 2 and time.monotonic() - t0 < 120:
+            kids = [k for k in psutil.Process(p.pid).children(recursive=True) if "spawn_main" in " ".join(k.cmdline())]
+            time.sleep(0.2)
+        p.send_signal(signal.SIGTERM)
+        rc = p.wait(timeout=60)
+        gone, alive = psutil.wait_procs(kids, timeout=10)
+        for k in alive:
+            k.kill()
+        return (f"exit {rc}, {len(alive)} of {len(kids)} FEM workers left running, "
+                f"outputs {[f.name for f in tmp.glob('*sig.json*')]}")
+
+    def failing_record():
+        path = tmp / "r.rrd"
+        with contextlib.suppress(RuntimeError), recording.recording_file(path) as rec:
+            recording.log_cube(rec)
+            raise RuntimeError("the command failed")
+        return f"files left: {[f.name for f in tmp.glob('*r.rrd*')]}"
+
+    def calibration_recorded():
+        cal = tmp / "cal.json"  # the shipped calibration, as a user's file
+        cal.write_bytes(example_measurements_path().with_name("calibration_G20.json").read_bytes())
+        rc, _, err = cli("estimate", "--model", "physics", "--calibration", str(cal), "--out", str(tmp / "e.json"))
+        block = json.loads((tmp / "e.json").read_text()).get("calibration") if rc == 0 else None
+        return f"exit {rc}, calibration " + (f"{Path(block['file']).name} sha256 {block['sha256'][:12]}…"
+                                             if block else "MISSING")
+
+    return [
+        ("#22.6 calibrate model --out under a file", "refused", calibrate_under_a_file),
+        ("#22.6 SIGTERM to calibrate model", "accepted: exit 143, 0 of 2", sigterm),
+        ("#22.6 --record of a command that fails", "accepted: files left: []", failing_record),
+        ("#22.6 estimate --model physics --calibration", "accepted: exit 0, calibration cal.json",
+         calibration_recorded),
+    ]
+
+
 def main() -> None:
     logging.basicConfig(level=logging.ERROR)  # the cache's "corrupt" warnings are the expected outcome here
     with tempfile.TemporaryDirectory() as d:
@@ -154,6 +300,13 @@ def main() -> None:
             got = outcome(fn)
             ok = "ok" if got.startswith(expected) else "MISMATCH"
             print(f"{name:{width}s}  expect {expected:8s}  {ok:8s}  {got}")
+    print("\nissue 22 (probe --out, outputs, interrupts): before → now")
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        for name, expected, fn in probe_out_cases(tmp) + command_output_cases(tmp):
+            got = _status(fn)
+            ok = "ok" if got.startswith(expected) else "MISMATCH"
+            print(f"{name}\n    before: {BEFORE_22[name]}\n    now ({ok}): {got}")
 
 
 if __name__ == "__main__":

@@ -18,12 +18,14 @@ import datetime as dt
 import importlib
 import json
 import math
+import os
 import statistics
 import time
 from pathlib import Path
 
 import numpy as np
 
+from labcore import atomic
 from labcore.commands.console import EXIT_FAILURE, EXIT_OK, err_console, progress_reporter
 from labcore.geometry import parse_cavity
 from labcore.locations import GRIPPERS, LocationError, parse_group, parse_location
@@ -273,7 +275,20 @@ def _twin_for_calibration(args, gripper: str):
     return bench
 
 
+def _check_out_dir(out_dir: str) -> None:
+    """``--out-dir`` before any work: a folder (made if missing, but only inside one that exists) we can write in."""
+    d = Path(out_dir)
+    if d.exists() and not d.is_dir():
+        raise UsageError(f"--out-dir {d}: is a file, not a folder")
+    where = d if d.exists() else d.parent
+    if not where.is_dir():
+        raise UsageError(f"--out-dir {d}: the folder {where} does not exist (make it first, or check the path)")
+    if not os.access(where, os.W_OK | os.X_OK):
+        raise UsageError(f"--out-dir {d}: cannot write in {where}")
+
+
 def cmd_calibrate(args) -> int:
+    _check_out_dir(args.out_dir)
     if args.what == "gripper":
         return _calibrate_gripper(args)
     if args.what == "camera":
@@ -372,8 +387,7 @@ def _calibrate_camera(args) -> int:
                           "coeffs": list(k.coeffs)},
            "depth_scale_m": depth_scale, "valid_depth_fraction": valid, "T_base_cam_nominal": T_base_cam}
     path = Path(args.out_dir) / "camera.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1))
+    atomic.write_text(path, json.dumps(out, indent=1))  # temp file and rename
     print(f"camera: {k.width}x{k.height}, fx {k.fx:.1f} px, {100 * valid:.0f} % valid depth -> {path}")
     return EXIT_OK
 

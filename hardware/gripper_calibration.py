@@ -51,6 +51,8 @@ import numpy as np
 from scipy.interpolate import BSpline
 from scipy.optimize import brentq, lsq_linear
 
+from labcore import atomic
+
 from .interfaces import CalibrationError, GripperReading, StopCondition
 from .stop_detector import RULE as STOP_RULE
 
@@ -187,10 +189,7 @@ class Calibration:
     def write(self, path: str | os.PathLike) -> Path:
         """Write atomically (temp file + rename), so a crash never leaves half a calibration."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=1))
-        os.replace(tmp, path)
+        atomic.write_text(path, json.dumps(self.to_dict(), indent=1))
         return path
 
     # the two calibrations' uses ------------------------------------------------------

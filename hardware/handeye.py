@@ -28,6 +28,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from labcore import atomic
+
 from hardware.interfaces import Arm, Camera, CalibrationError, Intrinsics
 from hardware.render import SceneObject, textured_plane
 
@@ -473,10 +475,7 @@ def write_calibration(path: str | Path, result: HandEyeResult, samples: Sequence
                       "conditioning": result.conditioning},
     }
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    tmp.replace(path)
+    atomic.write_text(path, json.dumps(doc, indent=1))  # temp file, fsync, rename
     return path
 
 

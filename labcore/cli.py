@@ -4,7 +4,7 @@
     squeeze / select / correct                                 FEM-backed
 
 Exit codes: 0 success, 2 bad input (message on stderr, naming the file, row and column or
-the argument), 1 a failure while computing.
+the argument), 1 a failure while computing, 130/143 interrupted by SIGINT/SIGTERM.
 
 The commands live in ``labcore.commands``, one module per command group, each with an
 ``add_parser(subparsers)``; ``COMMAND_MODULES`` lists them in help order.
@@ -13,6 +13,9 @@ The commands live in ``labcore.commands``, one module per command group, each wi
 from __future__ import annotations
 
 import argparse
+import signal
+import threading
+from contextlib import contextmanager
 
 from hardware import commands as bench  # the CLI is a front end: it may drive the bench
 
@@ -35,6 +38,9 @@ __all__ = ["COMMAND_MODULES", "EXIT_BAD_INPUT", "EXIT_FAILURE", "EXIT_OK", "Inpu
 
 COMMAND_MODULES = [estimate, squeeze, select, correct, surrogate, bench]
 
+#: an interrupted command exits with 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM), as a shell reports it
+EXIT_INTERRUPTED = 128
+
 #: Errors that mean the input is wrong (exit 2); their messages name what is wrong.
 BAD_INPUT = (InputError, DataError, CavitySyntaxError, LocationError, SelectionError, FileNotFoundError)
 
@@ -48,16 +54,45 @@ def build_parser(extra=()) -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what ``timeout`` and ``kill`` send), raised in the main thread like Ctrl-C's
+    KeyboardInterrupt, so that the same clean-up runs: FEM worker processes stopped
+    (``sim.batch``), the arm stopped (``hardware.probe``), temporary files removed
+    (``labcore.atomic``). Python's default for SIGTERM ends the process on the spot instead."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+@contextmanager
+def _sigterm_as_interrupt():
+    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or EXIT_OK)
+        with _sigterm_as_interrupt():
+            return int(args.func(args) or EXIT_OK)
     except BAD_INPUT as exc:
         say(f"error: {exc}")
         return EXIT_BAD_INPUT
     except (ValueError, RuntimeError, ArithmeticError, OSError) as exc:  # a failure while computing
         say(f"error: {type(exc).__name__}: {exc}")
         return EXIT_FAILURE
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: workers stopped, no partial output written
+        signum = signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT
+        say(f"error: interrupted ({signal.Signals(signum).name}); the workers were stopped and no partial output "
+            "was written")
+        return EXIT_INTERRUPTED + signum
 
 
 def estimate_all(df, samples, settings, baseline_sample=None, use_progress: bool = True):

@@ -29,6 +29,7 @@ from typing import Protocol
 import numpy as np
 from scipy.optimize import least_squares
 
+from . import atomic
 from .errors import InputError
 
 CALIBRATION_FORMAT = "cavitylab-calibration"
@@ -353,7 +354,7 @@ class Calibration:
                    d.get("engine", ""), d.get("mesh", {}), d.get("source", ""), air_free)
 
     def save(self, path: str | os.PathLike) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1, allow_nan=False))
+        atomic.write_text(path, json.dumps(self.to_dict(), indent=1, allow_nan=False))  # temp file and rename
 
 
 def load_calibration(path: str | os.PathLike) -> Calibration:

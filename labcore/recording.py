@@ -19,12 +19,14 @@ whichever timeline the viewer is on.
 from __future__ import annotations
 
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
-from . import blueprints
+from . import atomic, blueprints
 from .geometry import HALF_SIDE, SIDE, Cavity, NoCavity, solid_mesh
 from .locations import GRIPPERS, Gripper, LocationGroup, parse_group
 
@@ -52,6 +54,21 @@ def close_recording(rec: rr.RecordingStream) -> None:
     """Flush and write the footer, so readers can index the file."""
     rec.flush(timeout_sec=30.0)
     rec.disconnect()
+
+
+@contextmanager
+def recording_file(path: str | Path, recording_id: str | None = None) -> Iterator[rr.RecordingStream]:
+    """A one-shot recording (a command's ``--record``): the stream writes a temporary file
+    beside ``path``, renamed over it once the block has logged everything and the footer is
+    written (``labcore.atomic``); an error or an interrupt leaves no partial ``.rrd``. Live
+    recordings (a session's, a probe run's) use ``open_recording``: they keep what was logged."""
+    with atomic.replacing(path) as tmp:
+        rec = rr.RecordingStream(APP_ID, recording_id=recording_id or str(uuid.uuid4()))
+        rec.save(str(tmp))
+        try:
+            yield rec
+        finally:
+            close_recording(rec)
 
 
 def _mesh3d(vertices, faces, color, normals=None) -> rr.Mesh3D:
@@ -206,16 +223,13 @@ def _log_sample(rec: rr.RecordingStream, e, correction=None) -> None:
 def _record_each(path: str | Path, blueprint, items, estimate_of, log_one) -> None:
     """One recording of stage 2 (or 2 and 3) on every item: the blueprint over the items'
     samples and families, the cube, then ``log_one(rec, item)`` for each."""
-    rec = open_recording(path)
-    try:
+    with recording_file(path) as rec:
         ests = [estimate_of(i) for i in items]
         blueprints.send(rec, blueprint([f"{e.sample}/{e.gripper}" for e in ests],
                                        list(ests[0].result.fits) if ests else []))
         log_cube(rec)
         for item in items:
             log_one(rec, item)
-    finally:
-        close_recording(rec)
 
 
 def record_estimates(path: str | Path, estimates) -> None:
@@ -391,12 +405,9 @@ def _log_jaws(rec: rr.RecordingStream, root: str, grasp, gripper: Gripper, group
 
 def record_grasp(path: str | Path, grasp, cavity: Cavity, gripper: Gripper, group: LocationGroup) -> None:
     """A recording of one solved grasp (``grasp``: a ``sim.GraspRecord`` with its fields)."""
-    rec = open_recording(path)
-    try:
+    with recording_file(path) as rec:
         blueprints.send(rec, blueprints.squeeze_blueprint())
         log_grasp(rec, grasp, cavity, gripper, group)
-    finally:
-        close_recording(rec)
 
 
 def log_grasp(rec: rr.RecordingStream, grasp, cavity: Cavity, gripper: Gripper, group: LocationGroup,
@@ -422,10 +433,7 @@ def log_grasp(rec: rr.RecordingStream, grasp, cavity: Cavity, gripper: Gripper, 
 
 def record_selection(path: str | Path, selection, gripper: Gripper) -> None:
     """A recording of stage 1: the chosen grasps on the cube, the margins, the ranked sets."""
-    rec = open_recording(path)
-    try:
+    with recording_file(path) as rec:
         blueprints.send(rec, blueprints.select_blueprint())
         log_cube(rec)
         log_selection(rec, selection, gripper)
-    finally:
-        close_recording(rec)

@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ from sim.baseline import MAX_SQUEEZE_MM, BaselineResult, baseline_hypotheses, bu
 from sim.batch import Progress
 from sim.fem import Material
 
+from . import atomic
 from .calibrated_baseline import calibrated_baseline_table
 from .correction import (BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct,
                          replay, replay_loads)
@@ -565,44 +565,12 @@ def _strict(obj):
     return obj
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-#: the mode a plain open() would give a new file under this process's umask
-_FILE_MODE = 0o666 & ~_umask()
-
-
 def write_json(path: str | Path | None, payload: dict) -> None:
-    """Write ``payload`` as strict JSON (NaN as null), durably and atomically: a temporary file
-    beside it, fsynced, renamed over the target, the folder fsynced. A crash leaves the old
-    file or the new one, never half of one, and no temporary file."""
+    """Write ``payload`` as strict JSON (NaN as null), durably and atomically
+    (``labcore.atomic``): a crash leaves the old file or the new one, never half of one."""
     if path is None:
         return
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(_strict(payload), indent=2, allow_nan=False, default=_json_default)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, _FILE_MODE)  # mkstemp makes it 0600: a result file reads like any other
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:
-        dfd = os.open(p.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:  # not possible everywhere (Windows): the rename is still atomic
-        pass
+    atomic.write_text(path, json.dumps(_strict(payload), indent=2, allow_nan=False, default=_json_default))
 
 
 def _json_default(obj):

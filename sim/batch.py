@@ -361,10 +361,27 @@ def _run_local(order, n: int, finish, rtol) -> None:
                                     "`if __name__ == '__main__':` guard: workers are spawned processes)")
                         out = TaskOutcome(sub, [None] * len(sub.loads), msg)
                     finish(i, sub, known, out)
-        except BaseException:
-            ex.shutdown(wait=False, cancel_futures=True)
+        except BaseException:  # an error, Ctrl-C or SIGTERM (labcore.cli): no worker may outlive the batch
+            _stop_workers(ex)
             raise
         ex.shutdown(wait=True)
+
+
+def _stop_workers(ex: ProcessPoolExecutor, grace_s: float = 5.0) -> None:
+    """Cancel what has not started and end the worker processes now. ``shutdown(wait=False)``
+    alone lets a running FEM solve go on (minutes) after its caller has gone; Python 3.14's
+    ``terminate_workers`` does this, 3.11's executor has only its private ``_processes`` map."""
+    processes = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        if p.is_alive():
+            p.terminate()
+    deadline = time.monotonic() + grace_s
+    for p in processes:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
 
 
 def _run_dask(order, scheduler, finish, rtol) -> str:

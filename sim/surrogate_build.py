@@ -25,10 +25,10 @@ import itertools
 import json
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
+from labcore import atomic
 from labcore.geometry import Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import parse_group
 
@@ -281,7 +281,7 @@ def write_table(table: dict, path) -> None:
             return {k: clean(v) for k, v in x.items()}
         return x
 
-    Path(path).write_text(json.dumps(clean(table), separators=(",", ":")))
+    atomic.write_text(path, json.dumps(clean(table), separators=(",", ":")))  # temp file and rename
 
 
 # -- re-checking a table against the installed engine ----------------------------------------

@@ -17,6 +17,7 @@ from rich.table import Table
 from ..errors import InputError
 from ..measurement_model import VARIANTS, Calibration
 from ..model_calibration import calibrate
+from ..session import check_output_path
 from .console import EXIT_OK, progress_reporter, say
 from .options import fem_config, gripper_arg
 
@@ -94,6 +95,7 @@ def run(args) -> int:
     args.young, args.sealed_air, args.cache_dir = None, False, None  # fem_config's other options
     settings, _material, cache = fem_config(args)
     out = args.out or "calibration.json"
+    check_output_path(out, "--out")  # before the FEM work
     with progress_reporter("calibrate model") as progress:
         cal = calibrate(args.data, args.samples, on, grippers, air=not args.no_air, settings=settings,
                         workers=args.workers, progress=progress, cache=cache)

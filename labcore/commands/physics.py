@@ -13,7 +13,7 @@ from rich.table import Table
 from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
-from .. import physics_session, recording, session
+from .. import atomic, physics_session, recording, session
 from ..cavity_syntax import cavity_label
 from ..errors import InputError
 from ..physics_estimation import PhysicsSettings
@@ -103,8 +103,9 @@ def choose_model_from_args(args, df, samples=None, influence_only: tuple[str, ..
             calibration = shipped_calibration_for(df)
     choice = session.resolve_model(args.model, df, settings, args.baseline_sample, calibration, args.surrogate,
                                    influence_only)
-    if choice.model == "physics" and calibration is not None and choice.calibration is None:
-        choice = dataclasses.replace(choice, calibration=calibration)
+    if choice.model == "physics" and choice.calibration is None:  # the one stage 2 uses, recorded in the results file
+        choice = dataclasses.replace(choice, calibration=calibration if calibration is not None
+                                     else calibration_from_args(args))
     say(f"model: {choice.model} ({choice.reason})")
     return choice
 
@@ -171,20 +172,36 @@ def estimate_from_args(args, df, samples, choice):
     return estimates
 
 
-def payload(command: str, records: list[dict], choice, **extra) -> dict:
-    """The results file of the physics model's ``estimate`` and ``correct``."""
+def calibration_file(args, choice) -> str | None:
+    """Where the calibration of ``choice`` came from: --calibration FILE, the shipped file, or
+    None (fitted in this run on the table's own samples, or --uncalibrated)."""
+    if choice.calibration is None:
+        return None
+    if args.calibration:
+        return args.calibration
+    if choice.calibration.to_dict() == physics_session.builtin_calibration().to_dict():
+        return f"labcore/data/{physics_session.BUILTIN_CALIBRATION}"
+    return None
+
+
+def payload(command: str, records: list[dict], choice, calibration_file: str | None = None, **extra) -> dict:
+    """The results file of the physics model's ``estimate`` and ``correct``; ``calibration``
+    is always there (null: --uncalibrated, the nominal model) with the file and its content hash."""
     cal = choice.calibration
     # the models stage 2 read: a sealed-air selection's variant without air (model_without_air)
-    used = None if cal is None else {"source": cal.source, "samples": cal.samples, "selected": cal.selected,
+    used = None if cal is None else {"source": cal.source, "file": calibration_file,
+                                     "sha256": atomic.content_sha256(cal.to_dict()),
+                                     "samples": cal.samples, "selected": cal.selected,
                                      "models": {g: cal.model_without_air(g)[0].to_dict() for g in cal.models}}
     return {"command": command, "model": "physics", "model_used": choice.model, "model_reason": choice.reason,
-            **({"calibration": used} if used is not None else {}), **extra, "results": records}
+            "calibration": used, **extra, "results": records}
 
 
 def run_estimate(args, df, samples, choice) -> int:
     estimates = estimate_from_args(args, df, samples, choice)
     print_estimates(estimates)
-    session.write_json(args.out, payload("estimate", [physics_session.record(e) for e in estimates], choice))
+    session.write_json(args.out, payload("estimate", [physics_session.record(e) for e in estimates], choice,
+                                         calibration_file(args, choice)))
     if args.record:
         recording.record_physics_estimates(args.record, estimates)
     return EXIT_OK
@@ -216,7 +233,8 @@ def run_correct(args, settings: MeshSettings, cache, df, samples, choice) -> int
             say(f"{'warning' if not e.result.model.calibrated else 'note'}: {e.sample}/{e.gripper}: {w}")
     out_console.print(t)
     session.write_json(args.out, payload("correct", [physics_session.correction_record(c) for c in corrections],
-                                         choice, fem={"mesh_settings": settings.to_dict()}))
+                                         choice, calibration_file(args, choice),
+                                         fem={"mesh_settings": settings.to_dict()}))
     if args.record:
         recording.record_physics_corrections(args.record, corrections)
     return EXIT_OK

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
 from sim.baseline import MAX_SQUEEZE_MM
 
-from .. import recording, session
+from .. import atomic, recording, session
 from ..errors import InputError
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
 from .options import (add_families_argument, add_fem_arguments, families_arg, fem_config, gripper_arg, group_arg,
@@ -80,8 +79,8 @@ def run(args) -> int:
         say(f"note: {note}")
     payload = stage1.to_dict()
     if args.table:
-        Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-        stage1.baseline.table.to_csv(args.table, index=False)
+        with atomic.replacing(args.table) as tmp:  # temp file and rename: never half a table
+            stage1.baseline.table.to_csv(tmp, index=False)
     session.write_json(args.out, payload)
     if args.record:
         recording.record_selection(args.record, stage1.selection, gripper)

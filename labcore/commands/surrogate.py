@@ -32,6 +32,7 @@ from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_tabl
 
 from ..errors import InputError
 from ..locations import CENTER_GROUPS, parse_group
+from ..session import check_output_path
 from ..surrogate import SurrogateTable, builtin_table
 from .console import progress_reporter, say
 
@@ -93,6 +94,7 @@ def run_build(args) -> int:
     if "pyramid" in families and any(not g.endswith(":center") for g in groups):
         raise InputError("the pyramid grid is laid out for the centred grasps only: drop pyramid from --families "
                          "for other groups")
+    check_output_path(args.out or f"surrogate_{args.gripper}.json", "--out")  # before the FEM work
     with progress_reporter(f"surrogate {args.gripper}") as progress:
         table = build_table(args.gripper, groups, tuple(families), settings=MeshSettings().scaled(args.mesh_scale),
                             workers=args.workers, scheduler=args.scheduler, progress=progress,
@@ -121,6 +123,8 @@ def run_check(args) -> int:
         raise InputError("--restamp: give --out FILE (or --table FILE to rewrite that file)")
     if not (0 < args.tolerance < 1):
         raise InputError(f"--tolerance must be between 0 and 1, got {args.tolerance}")
+    if args.restamp:
+        check_output_path(args.out or args.table, "--out")  # before the FEM work
     current = engine_digest()
     msg = table.engine_mismatch(current)
     if not args.fem:
@@ -175,6 +179,7 @@ def run_extend(args) -> int:
     if args.family not in table.families:
         raise InputError(f"--family: {table.source} has no {args.family} grid (it has {', '.join(table.families)})")
     add = parse_levels(args.add)
+    check_output_path(args.out, "--out")  # before the FEM work
     with progress_reporter(f"surrogate extend {args.family}") as progress:
         try:
             data = extend_table(table.data, args.family, add, workers=args.workers, progress=progress)
