@@ -203,14 +203,14 @@ def cmd_probe(args) -> int:
     # write into a file that is not a log of this same run)
     if args.bench:
         cfg = load_bench_config(args.bench)
-        sample = args.sample or "sample"
+        sample = (args.sample or "sample").strip()
         this = _probe_identity(args, cfg.gripper, groups, sample, load_calibrations(cfg))
         state = probe_log.check_out(args.out, this)
-        bench, track, reorient, sample = open_real_bench(cfg, args)
+        bench, track, reorient, _ = open_real_bench(cfg, args)  # its sample name is args.sample too
         cube = None
     else:
         cavity, cals, e_mpa, offset_mm = _sim_inputs(args, gripper)
-        sample = args.sample or args.sim
+        sample = (args.sample or args.sim).strip()  # as the log will hold it (validate_readings strips)
         this = _probe_identity(args, gripper, groups, sample, cals, cavity, (e_mpa, offset_mm))
         state = probe_log.check_out(args.out, this)
         bench, cube = _sim_bench_for_probe(args, gripper, cavity, cals, e_mpa, offset_mm)

@@ -22,9 +22,12 @@ import json
 import os
 from pathlib import Path
 
+from labcore import atomic
 from labcore.data import COLUMNS
 from labcore.errors import InputError
 from labcore.session import check_output_path, write_json
+
+from .probe import raw_path_for
 
 SCHEMA = "cavitylab.probe_run"
 VERSION = 1
@@ -37,8 +40,7 @@ class ProbeOutError(InputError):
     """``--out`` names a file that this run may not write (exit 2)."""
 
 
-def raw_path(out: Path) -> Path:
-    return out.with_name(out.name + ".raw.jsonl")
+raw_path = raw_path_for  # the raw signals beside the table (hardware.probe)
 
 
 def run_path(out: Path) -> Path:
@@ -46,8 +48,8 @@ def run_path(out: Path) -> Path:
 
 
 def content_hash(obj) -> str:
-    """The first 16 hex digits of the sha256 of an object's canonical JSON (sorted keys): equal content, equal hash."""
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    """The first 16 hex digits of the sha256 of an object's canonical JSON: equal content, equal hash."""
+    return atomic.content_sha256(obj)[:16]
 
 
 def file_hash(path: Path) -> str:
