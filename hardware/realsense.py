@@ -21,12 +21,30 @@ from hardware.interfaces import DeviceMissing, HardwareError, Intrinsics, RGBDFr
 WIDTH, HEIGHT, FPS = 848, 480, 30
 
 
-def _rs():
+#: The system libraries the SDK's wheel links against but does not ship, with the Debian
+#: package that provides each (what a user is told to install when one is missing).
+SYSTEM_LIBRARIES = {"libusb-1.0.so.0": "libusb-1.0-0"}
+
+
+def sdk_missing_reason(exc: ImportError) -> str:
+    """What the user must install, from the ImportError of ``import pyrealsense2``: the package
+    itself, or a system library the installed wheel cannot load."""
+    text = str(exc)
+    for library, package in SYSTEM_LIBRARIES.items():
+        if library in text:
+            return (f"the Intel RealSense SDK (pyrealsense2) is installed but cannot load the system library "
+                    f"{library}: install it (Debian/Ubuntu: apt-get install {package})")
+    if "cannot open shared object file" in text:
+        return f"the Intel RealSense SDK (pyrealsense2) is installed but cannot load a system library: {text}"
+    return ("the RealSense camera needs the Intel RealSense SDK's Python package: "
+            "pip install pyrealsense2 (wheels for x86-64 and arm64 Linux, Windows, macOS)")
+
+
+def load_sdk():
     try:
         import pyrealsense2 as rs  # lazy: only a real or software camera needs the SDK
-    except ImportError as exc:
-        raise DeviceMissing("the RealSense camera needs the Intel RealSense SDK's Python package: "
-                            "pip install pyrealsense2 (wheels for x86-64 and arm64 Linux, Windows, macOS)") from exc
+    except ImportError as exc:  # the package, or a library its wheel links (libusb), is missing
+        raise DeviceMissing(sdk_missing_reason(exc)) from exc
     return rs
 
 
@@ -69,7 +87,7 @@ class RealSenseCamera(_AlignedCamera):
     colour at ``width`` × ``height``; ``serial`` picks one of several cameras."""
 
     def __init__(self, width: int = WIDTH, height: int = HEIGHT, fps: int = FPS, serial: str | None = None):
-        rs = _rs()
+        rs = load_sdk()
         serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
         if not serials:
             raise DeviceMissing("no RealSense device connected: plug the D435i into a USB 3 port "
@@ -101,7 +119,7 @@ class SoftwareD435(_AlignedCamera):
 
     def __init__(self, depth_intrinsics: Intrinsics, color_intrinsics: Intrinsics,
                  T_color_depth: np.ndarray = np.eye(4), depth_unit_m: float = 0.001, fps: int = FPS):
-        rs = _rs()
+        rs = load_sdk()
         self._device = rs.software_device()
         self._depth_sensor = self._device.add_sensor("Depth")
         self._color_sensor = self._device.add_sensor("Color")

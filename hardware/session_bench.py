@@ -30,10 +30,11 @@ from . import handeye, twin
 from .bench_commands import hand_eye, twin_for_hand_eye
 from .bench_config import ConfigError, load_bench_config
 from .gripper_calibration import load_calibration
-from .interfaces import CalibrationError, HardwareError
+from .interfaces import CalibrationError, DeviceMissing, HardwareError
 from .probe import ProbeAborted, ProbeRun, ProbeSettings
 from .probe_record import ProbeRecorder
 from .real_bench import open_real_bench
+from .realsense import load_sdk as realsense_sdk
 from .twin import FemCube, GripperTruth, TwinNoise, build_sim_bench
 from labcore import guided_session as wf
 from labcore import recording
@@ -226,9 +227,10 @@ def real_bench_problems(config_path: str) -> list[str]:
 
 
 def _camera_problems(serial: str) -> list[str]:
-    if importlib.util.find_spec("pyrealsense2") is None:
-        return ["the camera driver package pyrealsense2 is not installed"]
-    import pyrealsense2 as rs  # lazy: the SDK loads USB backends on import
+    try:
+        rs = realsense_sdk()  # lazy: the SDK loads USB backends on import
+    except DeviceMissing as exc:  # the package, or the libusb its wheel links, is missing
+        return [str(exc)]
 
     found = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
     if not found:

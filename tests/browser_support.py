@@ -33,7 +33,7 @@ GL_ARGS = ["--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftsh
 
 def skip_without_chromium() -> None:
     if not Path(CHROMIUM).exists():
-        pytest.skip(f"chromium not found at {CHROMIUM} (install it: apt-get install -y chromium; .ci/run does)")
+        pytest.skip(f"chromium not found at {CHROMIUM} (the Debian package chromium: scripts/system-packages.sh installs it as root)")
     try:
         import playwright.sync_api  # noqa: F401
     except ImportError:

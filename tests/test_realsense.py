@@ -8,9 +8,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from hardware.interfaces import DeviceMissing, Intrinsics
+from hardware.realsense import RealSenseCamera, SoftwareD435, sdk_missing_reason
 
-rs = pytest.importorskip("pyrealsense2")
-from hardware.realsense import RealSenseCamera, SoftwareD435  # noqa: E402
+try:  # importorskip would error at collection when the wheel is there but libusb is not
+    import pyrealsense2 as rs
+    SDK_MISSING = ""
+except ImportError as exc:
+    rs, SDK_MISSING = None, sdk_missing_reason(exc)
+needs_sdk = pytest.mark.skipif(rs is None, reason=f"skipped: {SDK_MISSING}")
 
 W, H = 848, 480
 DEPTH_K = Intrinsics(W, H, 425.0, 425.0, 423.5, 239.5)  # the wider depth imager
@@ -61,6 +66,7 @@ def camera():
     cam.close()
 
 
+@needs_sdk
 def test_aligned_depth_matches_the_projection_through_the_extrinsics(camera):
     depth = scene_depth_raw()
     color = np.zeros((H, W, 3), np.uint8)
@@ -88,11 +94,13 @@ def test_aligned_depth_matches_the_projection_through_the_extrinsics(camera):
     assert len(block_cols) > 160  # 120 depth pixels seen by the longer colour lens: not copied through
 
 
+@needs_sdk
 def test_push_checks_the_image_sizes(camera):
     with pytest.raises(ValueError, match="push wants depth"):
         camera.push(np.zeros((10, 10), np.uint16), np.zeros((H, W, 3), np.uint8), 0.0)
 
 
+@needs_sdk
 def test_no_device_is_a_clear_error():
     if len(rs.context().query_devices()) > 0:
         pytest.skip("a RealSense is connected")
@@ -106,6 +114,23 @@ def test_no_sdk_is_a_clear_error(monkeypatch):
         RealSenseCamera()
 
 
+class _WheelWithoutLibusb:
+    """A finder that fails ``import pyrealsense2`` as the wheel does on a machine without libusb."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "pyrealsense2":
+            raise ImportError("libusb-1.0.so.0: cannot open shared object file: No such file or directory")
+        return None
+
+
+def test_a_missing_libusb_names_the_system_package(monkeypatch):
+    monkeypatch.delitem(sys.modules, "pyrealsense2", raising=False)
+    monkeypatch.setattr(sys, "meta_path", [_WheelWithoutLibusb(), *sys.meta_path])
+    with pytest.raises(DeviceMissing, match=r"libusb-1\.0\.so\.0.*apt-get install libusb-1\.0-0"):
+        RealSenseCamera()
+
+
+@needs_sdk
 @pytest.mark.parametrize("model", ["inverse_brown_conrady", "brown_conrady"])
 def test_deprojection_follows_the_sdk_for_both_distortion_models(model):
     k = Intrinsics(W, H, 612.0, 611.0, 428.0, 245.0, (0.12, -0.25, 0.001, -0.0015, 0.1), model)
