@@ -57,6 +57,7 @@ from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity,
 from .locations import DENSITY_G_PER_MM3, F_MAX, Gripper
 from .measurement_model import MeasurementModel
 from .surrogate import SurrogateTable
+from .ties import bic_key, orientation_rank
 from .weighing import cavity_volume_mm3, volume_sigma
 
 Z95 = 1.959964
@@ -186,7 +187,8 @@ class PhysicsResult:
     @property
     def best(self) -> PhysicsFit:
         ok = [f for f in self.fits.values() if not f.degenerate] or list(self.fits.values())
-        return min(ok, key=lambda f: (f.bic, PHYSICS_FAMILIES.index(f.family) if f.family in PHYSICS_FAMILIES else 9))
+        order = list(PHYSICS_FAMILIES)  # ties go to the simpler, earlier family (labcore.ties)
+        return min(ok, key=lambda f: bic_key(f.bic, order.index(f.family) if f.family in order else len(order)))
 
     def bic_by_family(self) -> dict[str, float]:
         return {k: f.bic for k, f in self.fits.items()}
@@ -852,8 +854,12 @@ def _fit_warnings(result: PhysicsResult, settings: PhysicsSettings) -> list[str]
 
 
 def _better(a: PhysicsFit, b: PhysicsFit) -> bool:
-    """Orientation choice: a non-degenerate fit beats a degenerate one, then the lower BIC."""
-    return (a.degenerate, a.bic) < (b.degenerate, b.bic)
+    """Orientation choice: a non-degenerate fit beats a degenerate one, then the lower BIC, then
+    the orientation's place in the stated order (labcore.ties)."""
+    def key(f: PhysicsFit):
+        return f.degenerate, *bic_key(f.bic, orientation_rank(getattr(f.cavity, "orientation", "")))
+
+    return key(a) < key(b)
 
 
 def _weights(bics: dict[str, float]) -> dict[str, float]:

@@ -56,7 +56,7 @@ GAMMA = 3.0
 BEAM_WIDTH = 500
 MAX_EXHAUSTIVE = 20_000
 TOP = 10
-_CHUNK = 20_000  # sets scored per matrix product, bounds memory at n_pairs · _CHUNK floats
+_CHUNK = 4_000  # sets scored at once, bounds memory at n_pairs · _CHUNK floats
 _TIE_BITS = 40  # margins are compared on a 40-bit mantissa (~1e-12 relative) for tie-breaking
 
 
@@ -300,10 +300,22 @@ def _set_margins(masks: np.ndarray, D: np.ndarray, bits: np.ndarray, sigma: floa
     out = np.empty(masks.size)
     for start in range(0, masks.size, _CHUNK):
         inc = _incidence(masks[start : start + _CHUNK], bits)
-        worst = (inc @ D.T).min(axis=1)  # smallest squared pair distance per set
+        worst = _squared_distances(inc, D).min(axis=1)  # smallest squared pair distance per set
         n_loc = 2 * inc.sum(axis=1)  # two jaws per group
         out[start : start + _CHUNK] = np.sqrt(np.maximum(worst, 0.0)) / (np.sqrt(n_loc) * sigma)
     return out
+
+
+def _squared_distances(inc: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Σ_g inc[s, g] · D[p, g], added group by group in GROUPS order. Not ``inc @ D.T``: a BLAS
+    product sums in an order that depends on the matrix shape and the CPU, so the same set
+    scored in the beam and in the exhaustive search (or on two machines) could differ in the
+    last bit, and tied sets swap places. Element-wise IEEE additions in a fixed order give
+    every set the same bits wherever it is scored."""
+    acc = np.zeros((inc.shape[0], D.shape[0]))
+    for g in range(D.shape[1]):
+        acc += inc[:, g, None] * D[None, :, g]
+    return acc
 
 
 def _tie_key(m: np.ndarray) -> np.ndarray:

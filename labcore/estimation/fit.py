@@ -9,6 +9,7 @@ from scipy.optimize import least_squares
 
 from ..cavities import Cavity, NoCavity
 from ..locations import Gripper
+from ..ties import bic_key, orientation_rank
 from .problem import _bic, _bounds, _huber_weights, _FitProblem, _starts, _templates
 from .settings import EstimationResult, EstimationSettings, FamilyFit, Observation, mass_volume
 from .solver import _TIE_RTOL, _solve_huber_batch
@@ -170,7 +171,7 @@ def estimate(obs: list[Observation], gripper: Gripper, settings: EstimationSetti
             pyramid_fits = {v.cavity.orientation: v for v in variants}
             fits[family], tie = _orientation(variants, obs, settings)
         else:
-            fits[family] = min(variants, key=lambda f: f.bic)
+            fits[family] = min(variants, key=lambda f: bic_key(f.bic))
     return EstimationResult(obs, fits, pyramid_fits, target, orientation_tie=tie if "pyramid" in fits else [])
 
 
@@ -180,9 +181,13 @@ def _orientation(variants: list[FamilyFit], obs: list[Observation], settings: Es
     ``settings.orientation_rule`` asks for the softer-jaw rule."""
     if settings.orientation_rule:
         return _break_orientation_tie(variants, obs, settings.orientation_tie_bic)
-    ranked = sorted(variants, key=lambda f: f.bic)
+    ranked = sorted(variants, key=_orientation_key)  # labcore.ties: the stated rule on equal BICs
     tied = [v.cavity.orientation for v in ranked if v.bic - ranked[0].bic <= settings.orientation_tie_bic]
     return ranked[0], tied if len(tied) > 1 else []
+
+
+def _orientation_key(fit: FamilyFit) -> tuple[float, int]:
+    return bic_key(fit.bic, orientation_rank(fit.cavity.orientation))
 
 
 def _break_orientation_tie(variants: list[FamilyFit], obs: list[Observation], margin: float):
@@ -196,7 +201,7 @@ def _break_orientation_tie(variants: list[FamilyFit], obs: list[Observation], ma
     the apex points to the face with the smaller ratio along the pyramid's axis. Ties that
     rule cannot settle keep the BIC order. The tie is reported, never hidden.
     """
-    best = min(variants, key=lambda f: f.bic)
+    best = min(variants, key=_orientation_key)
     tied = [v for v in variants if v.bic - best.bic <= margin]
     if len(tied) == 1:
         return best, []
@@ -209,5 +214,5 @@ def _break_orientation_tie(variants: list[FamilyFit], obs: list[Observation], ma
         apex, base = rho.get((p.axis, p.sign), [np.nan]), rho.get((p.axis, -p.sign), [np.nan])
         return float(np.mean(apex) - np.mean(base))  # < 0: apex toward the stiffer face
 
-    ranked = sorted(tied, key=lambda f: (np.nan_to_num(apex_side_softness(f), nan=0.0), f.bic))
+    ranked = sorted(tied, key=lambda f: (np.nan_to_num(apex_side_softness(f), nan=0.0), *_orientation_key(f)))
     return ranked[0], [v.cavity.orientation for v in tied]

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from ..cavities import FAMILIES, PAPER_FAMILIES, W_MIN, Cavity
 from ..locations import DENSITY_G_PER_MM3, E_DEFAULT, NU_DEFAULT, Gripper, Location
+from ..ties import bic_key
 from ..weighing import cavity_volume_mm3
 
 
@@ -110,8 +111,8 @@ class EstimationResult:
 
     @property
     def best(self) -> FamilyFit:
-        order = list(FAMILIES)  # ties go to the simpler, earlier family
-        return min(self.fits.values(), key=lambda f: (f.bic, order.index(f.family)))
+        order = list(FAMILIES)  # ties go to the simpler, earlier family (labcore.ties)
+        return min(self.fits.values(), key=lambda f: bic_key(f.bic, order.index(f.family)))
 
     def bic_by_family(self) -> dict[str, float]:
         return {k: f.bic for k, f in self.fits.items()}
