@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from labcore.commands import calibrate_model
+from labcore.commands import COMMANDS, calibrate_model
 from labcore.commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, err_console
 
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS
@@ -27,7 +27,7 @@ def _add_twin_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("probe", help="squeeze the cube at the locations, N times each, on the twin or the bench",
+    p = sub.add_parser("probe", help=COMMANDS["probe"].help,
                        description="The probe routine (hardware.probe) on the simulated twin or the real bench.")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--sim", metavar="CAVITY", help="the twin, hiding this cavity (cavity syntax or M_sphere …)")
@@ -59,8 +59,7 @@ def add_parser(sub) -> None:
                         "and the jaw faces, mm (default 1.0)")
     p.set_defaults(func=run)
 
-    c = sub.add_parser("calibrate", help="calibrate the gripper (gap, force), the hand-eye pose, the camera, "
-                                         "or the physics model's measurement model",
+    c = sub.add_parser("calibrate", help=COMMANDS["calibrate"].help,
                        description="Calibrations: gripper, hand-eye and camera on the simulated twin unless --bench "
                                    "is given; model: the measurement model of `estimate --model physics`, fitted on "
                                    "measured reference samples (FEM).")

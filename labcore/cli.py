@@ -6,60 +6,75 @@
 Exit codes: 0 success, 2 bad input (message on stderr, naming the file, row and column or
 the argument), 1 a failure while computing.
 
-The commands live in ``labcore.commands``, one module per command group, each with an
-``add_parser(subparsers)``; ``COMMAND_MODULES`` lists them in help order.
+The commands are listed in ``labcore.commands.COMMANDS``, each with the module that registers
+it (``add_parser(subparsers)``). Only the module of the command that runs is imported: the
+others get a one-line stub for the help. So ``python -m labcore --help`` imports no numpy,
+pandas, scipy or FEM (``tests/test_cli_startup.py`` guards that), and ``squeeze`` never pays
+for the estimation's imports.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import sys
 
-from hardware import commands as bench  # the CLI is a front end: it may drive the bench
+from .commands import COMMANDS
 
-from . import session
-from .commands import correct, estimate, select, squeeze, surrogate
-from .commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, err_console, print_results, say
-from .commands.options import add_estimation_arguments, settings_from_args
-from .data import DataError
-from .errors import InputError
-from .geometry import CavitySyntaxError
-from .locations import LocationError
-from .selection import SelectionError
-# the workflow that lived here before the session layer, still importable from labcore.cli
-# for code written against it; new code: labcore.session
-from .session import SampleEstimate, baseline_for, estimate_record, load_inputs, result_record, write_json
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
-__all__ = ["COMMAND_MODULES", "EXIT_BAD_INPUT", "EXIT_FAILURE", "EXIT_OK", "InputError", "build_parser", "main",
-           "err_console", "SampleEstimate", "add_estimation_arguments", "baseline_for", "estimate_all",
-           "estimate_record", "load_inputs", "print_results", "result_record", "settings_from_args", "write_json"]
-
-COMMAND_MODULES = [estimate, squeeze, select, correct, surrogate, bench]
-
-#: Errors that mean the input is wrong (exit 2); their messages name what is wrong.
-BAD_INPUT = (InputError, DataError, CavitySyntaxError, LocationError, SelectionError, FileNotFoundError)
+__all__ = ["COMMANDS", "EXIT_BAD_INPUT", "EXIT_FAILURE", "EXIT_OK", "build_parser", "main"]
 
 
-def build_parser(extra=()) -> argparse.ArgumentParser:
-    """The argument parser with every command of ``COMMAND_MODULES`` and ``extra`` modules."""
+def _chosen(argv: list[str]) -> str | None:
+    """The command named on the command line (the first word that is not an option)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(extra=(), only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser: every command of ``COMMANDS`` (its module imported), or with
+    ``only`` just that command's module and one-line stubs for the rest; ``extra`` modules
+    add their commands too."""
     parser = argparse.ArgumentParser(prog="python -m labcore", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for module in [*COMMAND_MODULES, *extra]:
+    modules = dict.fromkeys(c.module for name, c in COMMANDS.items() if only is None or name == only)
+    for module in [*(importlib.import_module(m) for m in modules), *extra]:
         module.add_parser(sub)
+    for name, command in COMMANDS.items():
+        if name not in sub.choices:
+            sub.add_parser(name, help=command.help, add_help=False)
     return parser
 
 
+def _bad_input_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean the input is wrong (exit 2); their messages name what is wrong. Imported
+    once a command has run, so the help pays for none of their modules."""
+    from .data import DataError  # lazy: pandas; the help must not pay for it
+    from .errors import InputError  # lazy: as its neighbours
+    from .geometry import CavitySyntaxError  # lazy: numpy
+    from .locations import LocationError  # lazy: numpy
+    from .selection import SelectionError  # lazy: pandas, scipy
+
+    return InputError, DataError, CavitySyntaxError, LocationError, SelectionError, FileNotFoundError
+
+
+def _say(text: str) -> None:
+    from .commands.console import say  # lazy: rich, only when there is something to say
+
+    say(text)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    name = _chosen(argv)
+    args = build_parser(only=name if name in COMMANDS else "").parse_args(argv)
     try:
         return int(args.func(args) or EXIT_OK)
-    except BAD_INPUT as exc:
-        say(f"error: {exc}")
-        return EXIT_BAD_INPUT
-    except (ValueError, RuntimeError, ArithmeticError, OSError) as exc:  # a failure while computing
-        say(f"error: {type(exc).__name__}: {exc}")
-        return EXIT_FAILURE
-
-
-def estimate_all(df, samples, settings, baseline_sample=None, use_progress: bool = True):
-    """The old name of ``labcore.session.estimate_samples`` (no progress display)."""
-    return session.estimate_samples(df, samples, settings, baseline_sample, model="influence")
+    except Exception as exc:  # sorted into bad input and failures below; anything else propagates
+        if isinstance(exc, _bad_input_errors()):
+            _say(f"error: {exc}")
+            return EXIT_BAD_INPUT
+        if isinstance(exc, (ValueError, RuntimeError, ArithmeticError, OSError)):  # a failure while computing
+            _say(f"error: {type(exc).__name__}: {exc}")
+            return EXIT_FAILURE
+        raise

@@ -10,10 +10,12 @@ syntax use full lengths (``labcore.cavity_syntax``). Each family is one class in
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import manifold3d
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:  # both load on first use: trimesh alone costs ~1 s to import
+    import trimesh
 
 from .cavities import (AXES, FAMILIES, HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, SIDE, W_MIN, Cavity,
                        CavitySyntaxError, CubeCavity, Cuboid, Ellipsoid, NoCavity, Pyramid, Sphere, finite_float,
@@ -31,6 +33,8 @@ __all__ = [
 
 # -- meshes and set operations ----------------------------------------------------------
 def _to_manifold(mesh: trimesh.Trimesh):
+    import manifold3d
+
     m = manifold3d.Manifold(
         manifold3d.Mesh(
             vert_properties=np.ascontiguousarray(mesh.vertices, dtype=np.float32),
@@ -43,12 +47,16 @@ def _to_manifold(mesh: trimesh.Trimesh):
 
 
 def _from_manifold(m) -> trimesh.Trimesh:
+    import trimesh
+
     out = m.to_mesh()
     return trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts), process=True)
 
 
 def solid_mesh(cavity: Cavity) -> trimesh.Trimesh:
     """The silicone cube minus the cavity (CSG with manifold3d), a watertight mesh."""
+    import manifold3d
+
     cube = manifold3d.Manifold.cube([SIDE] * 3, center=True)
     if isinstance(cavity, NoCavity):
         return _from_manifold(cube)
@@ -80,6 +88,8 @@ def surface_distance(a: Cavity, b: Cavity, samples: int = 4000, seed: int = 0) -
     """
     if isinstance(a, NoCavity) or isinstance(b, NoCavity):
         return 0.0 if type(a) is type(b) else math.inf
+    import trimesh
+
     pa, _ = trimesh.sample.sample_surface(a.surface_mesh(), samples, seed=seed)
     pb, _ = trimesh.sample.sample_surface(b.surface_mesh(), samples, seed=seed + 1)
     return float(0.5 * (np.abs(b.sdf(pa)).mean() + np.abs(a.sdf(pb)).mean()))

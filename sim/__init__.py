@@ -23,34 +23,30 @@ Typical use::
     FemSimulator().depth_at_force(cavity, "G20", "X:center", 7.5)   # cached
 """
 
-from .baseline import MAX_SQUEEZE_MM, BaselineResult, build_baseline_table
-from .batch import BatchResult, GraspTask, Progress, TaskOutcome, run_batch
-from .cache import GraspCache, GraspRecord
-from .fem import ConvergenceError, Material, SolverSettings, Unstable
-from .grasp import GraspModel, GraspResult, squeeze, squeeze_to_force
-from .mesh import MeshingError, MeshSettings
-from .simulator import FemSimulator
+import importlib
 
-__all__ = [
-    "MAX_SQUEEZE_MM",
-    "BaselineResult",
-    "BatchResult",
-    "FemSimulator",
-    "GraspCache",
-    "GraspRecord",
-    "GraspTask",
-    "Progress",
-    "TaskOutcome",
-    "Unstable",
-    "build_baseline_table",
-    "run_batch",
-    "ConvergenceError",
-    "GraspModel",
-    "GraspResult",
-    "Material",
-    "MeshSettings",
-    "MeshingError",
-    "SolverSettings",
-    "squeeze",
-    "squeeze_to_force",
-]
+# The names load on first use (PEP 562): gmsh, felupe and the solvers cost over a second to
+# import, which a command that only reads the grasp cache (or the CLI's help) must not pay.
+_EXPORTS = {
+    ".baseline": ("MAX_SQUEEZE_MM", "BaselineResult", "build_baseline_table"),
+    ".batch": ("BatchResult", "GraspTask", "Progress", "TaskOutcome", "run_batch"),
+    ".cache": ("GraspCache", "GraspRecord"),
+    ".fem": ("ConvergenceError", "Material", "SolverSettings", "Unstable"),
+    ".grasp": ("GraspModel", "GraspResult", "squeeze", "squeeze_to_force"),
+    ".mesh": ("MeshingError", "MeshSettings"),
+    ".simulator": ("FemSimulator",),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    if name not in _MODULE_OF:
+        raise AttributeError(f"module 'sim' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_MODULE_OF[name], __name__), name)
+    globals()[name] = value  # the next look-up is a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_MODULE_OF})

@@ -21,10 +21,12 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:  # meshes are built on demand: trimesh costs ~1 s to import
+    import trimesh
 
 SIDE = 50.0
 HALF_SIDE = SIDE / 2

@@ -6,10 +6,12 @@ from __future__ import annotations
 import math
 from abc import abstractmethod
 from dataclasses import dataclass, replace
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:
+    import trimesh
 
 from .base import (ThreeHalfLengths, CENTER_KEYS, MIN_HALF, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit,
                    center_parts, fmt, permute_half_lengths, permute_point, rounded, syntax_center, syntax_positive,
@@ -60,6 +62,8 @@ class _Box(Cavity):
         return float(np.prod(2 * self.half_lengths))
 
     def surface_mesh(self) -> trimesh.Trimesh:
+        import trimesh  # lazy: ~1 s to import, and only meshes need it
+
         m = trimesh.creation.box(extents=2 * self.half_lengths)
         m.apply_translation(self.center)
         return m

@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:
+    import trimesh
 
 from .base import (ThreeHalfLengths, CENTER_KEYS, MIN_HALF, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit,
                    center_parts, fmt, permute_half_lengths, permute_point, rounded, syntax_center, syntax_positive,
@@ -129,6 +131,8 @@ class Ellipsoid(ThreeHalfLengths, Cavity):
         return 4.0 / 3.0 * math.pi * self.ax * self.ay * self.az
 
     def surface_mesh(self, subdivisions: int = 4) -> trimesh.Trimesh:
+        import trimesh  # lazy: ~1 s to import, and only meshes need it
+
         m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
         m.apply_scale(self.half_lengths)
         m.apply_translation(self.center)

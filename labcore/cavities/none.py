@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:
+    import trimesh
 
 from .base import W_MIN, BatchedDistance, Cavity, CavitySyntaxError, as_points
 
@@ -39,6 +41,8 @@ class NoCavity(Cavity):
         return 0.0
 
     def surface_mesh(self) -> trimesh.Trimesh:
+        import trimesh  # lazy: ~1 s to import, and only meshes need it
+
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=int))
 
     def bounds(self) -> np.ndarray:

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, replace
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:
+    import trimesh
 
 from .base import (AXES, FIT_LIMIT, FIT_MIN, HALF_SIDE, MIN_HALF, SIDE, W_MIN, AxisClamp, BatchedDistance, Cavity,
                    CavitySyntaxError, as_points, fmt, other_axes, rounded, syntax_number, syntax_positive,
@@ -152,6 +154,8 @@ class Pyramid(Cavity):
         return 4.0 * self.b1 * self.b2 * self.h / 3.0
 
     def surface_mesh(self) -> trimesh.Trimesh:
+        import trimesh  # lazy: ~1 s to import, and only meshes need it
+
         return trimesh.Trimesh(self.vertices(), self._faces(), process=True)
 
     def bounds(self) -> np.ndarray:

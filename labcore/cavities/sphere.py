@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:
+    import trimesh
 
 from .base import (CENTER_KEYS, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit, center_parts, fmt,
                    permute_point, rounded, syntax_center, syntax_positive, wall_constraints, MIN_HALF)
@@ -49,6 +51,8 @@ class Sphere(Cavity):
         return 4.0 / 3.0 * math.pi * self.r**3
 
     def surface_mesh(self, subdivisions: int = 4) -> trimesh.Trimesh:
+        import trimesh  # lazy: ~1 s to import, and only meshes need it
+
         m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=self.r)
         m.apply_translation(self.center)
         return m

@@ -11,6 +11,7 @@ from sim.simulator import FemSimulator
 
 from .. import recording, session
 from ..errors import InputError
+from . import COMMANDS
 from . import physics
 from .console import EXIT_FAILURE, EXIT_OK, print_results, progress_reporter, say
 from .estimate import estimate_from_args, inputs_from_args
@@ -22,7 +23,7 @@ MAX_ITERATIONS = 20
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("correct", help="stages 2 + 3: estimate, then correct with FEM in the loop")
+    p = subparsers.add_parser("correct", help=COMMANDS["correct"].help)
     add_estimation_arguments(p)
     p.add_argument("--iterations", type=int, default=1,
                    help=f"correction steps, 1 to {MAX_ITERATIONS} (1 = the paper's single pass)")

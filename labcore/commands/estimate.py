@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from .. import recording, session
 from ..data import median_depths, uneven_repetitions
+from . import COMMANDS
 from . import physics
 from .console import EXIT_OK, print_results, progress_reporter, say
 from .options import add_estimation_arguments, settings_from_args
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("estimate", help="stage 2: cavity family and size from measured depths")
+    p = subparsers.add_parser("estimate", help=COMMANDS["estimate"].help)
     add_estimation_arguments(p)
     physics.add_arguments(p)
     p.set_defaults(func=run)

@@ -13,13 +13,14 @@ from sim.baseline import MAX_SQUEEZE_MM
 
 from .. import recording, session
 from ..errors import InputError
+from . import COMMANDS
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
 from .options import (add_families_argument, add_fem_arguments, families_arg, fem_config, gripper_arg, group_arg,
                       missing_fem_modules)
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("select", help="stage 1: the minimal informative set of grasps (FEM baseline table)")
+    p = subparsers.add_parser("select", help=COMMANDS["select"].help)
     p.add_argument("--gripper", default="G20", help="G20 or G25 (default G20)")
     p.add_argument("--json", action="store_true", help="print the selection as JSON")
     p.add_argument("--no-identifiability", action="store_true",

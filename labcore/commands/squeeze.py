@@ -15,6 +15,7 @@ from sim.simulator import FemSimulator
 from .. import recording, session
 from ..errors import InputError
 from ..geometry import HALF_SIDE, parse_cavity
+from . import COMMANDS
 from .console import EXIT_FAILURE, EXIT_OK, err_console, say
 from .options import add_fem_arguments, fem_config, gripper_arg, group_arg, missing_fem_modules
 
@@ -23,7 +24,7 @@ from .options import add_fem_arguments, fem_config, gripper_arg, group_arg, miss
 MAX_FORCE_N = 50.0
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("squeeze", help="one FEM grasp: force at a depth or depths at a force",
+    p = subparsers.add_parser("squeeze", help=COMMANDS["squeeze"].help,
                               description="One parallel-jaw grasp of the cube in FEM.")
     p.add_argument("cavity", help="cavity in the cavity syntax (e.g. sphere:r=20) or a reference cube (M_sphere)")
     p.add_argument("--gripper", default="G20", help="G20 or G25 (default G20)")

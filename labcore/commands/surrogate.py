@@ -33,6 +33,7 @@ from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_tabl
 from ..errors import InputError
 from ..locations import CENTER_GROUPS, parse_group
 from ..surrogate import SurrogateTable, builtin_table
+from . import COMMANDS
 from .console import progress_reporter, say
 
 out_console = Console()
@@ -43,7 +44,7 @@ CHECK_TOLERANCE = 0.005
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("surrogate", help="build or check the FEM surrogate table of the physics model")
+    p = subparsers.add_parser("surrogate", help=COMMANDS["surrogate"].help)
     sub = p.add_subparsers(dest="what", required=True)
     b = sub.add_parser("build", help="build a surrogate table (FEM response curves on a grid, cached)")
     b.add_argument("--gripper", required=True, help="G20 or G25")
