@@ -11,7 +11,7 @@ What a script uses, by layer (each imports only the ones before it):
   load them: ``from labcore.session import estimate_samples``.
 """
 
-import importlib
+from .lazy import lazy_exports
 
 # The names below load on first use (PEP 562), not at ``import labcore``: the stages pull in
 # scipy, pandas and trimesh (over a second), which the CLI's help and a script that needs
@@ -28,21 +28,6 @@ _EXPORTS = {
     ".metrics": ("compare",),
     ".selection": ("select_minimal_set",),
 }
-_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
-
-
-def __getattr__(name: str):
-    if name not in _MODULE_OF:
-        raise AttributeError(f"module 'labcore' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_MODULE_OF[name], __name__), name)
-    globals()[name] = value  # the next look-up is a plain attribute
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_MODULE_OF})
-
+__all__, __getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)
 
 __version__ = "0.1.0"
-
-__all__ = sorted(_MODULE_OF)

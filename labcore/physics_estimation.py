@@ -48,7 +48,6 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.special import logsumexp
 
 from .cavity_syntax import cavity_label
@@ -534,6 +533,8 @@ def fit_specs(specs, obs, table: SurrogateTable, model: MeasurementModel, forces
 def _scipy_fits(fwd: _Forward, X0: np.ndarray, which: np.ndarray, delta: float):
     """least_squares (loss='huber') from every start, for comparison with ``_lm_batch``: the
     same (θ, cost, J) rows, in the starts' order."""
+    from scipy.optimize import least_squares  # lazy: 0.5 s of imports the default batched path never uses
+
     sols = []
     for x0, k in zip(X0, which):
         fun, jac_fn = _fun_and_jac(fwd, which=int(k))

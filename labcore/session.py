@@ -15,10 +15,7 @@ its error (``SampleCorrection.error``).
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,12 +27,12 @@ from sim.baseline import MAX_SQUEEZE_MM, BaselineResult, baseline_hypotheses, bu
 from sim.batch import Progress
 from sim.fem import Material
 
-from .calibrated_baseline import calibrated_baseline_table
 from .correction import (BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct,
                          replay, replay_loads)
 from .data import check_force_at_f_max, depths_by_location, load_measurements, load_samples, median_depths
 from .cavity_syntax import cavity_label
 from .errors import InputError
+from .outputs import check_output_path, write_json  # noqa: F401  (the commands' names for them)
 from .estimation import EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate, make_observations
 from .cavities import PAPER_FAMILIES
 from .geometry import Cavity, NoCavity
@@ -293,6 +290,8 @@ def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cac
         except KeyError as exc:
             raise InputError(str(exc).strip("'\"")) from None
         notes = [air_note] if air_note else []
+        from .calibrated_baseline import calibrated_baseline_table  # lazy: scipy.optimize, FEM curves
+
         base = calibrated_baseline_table(g, model, mesh_settings, families=families, groups=groups, cache=cache,
                                          scheduler=scheduler, workers=workers, progress=progress,
                                          max_squeeze_mm=max_squeeze_mm)
@@ -529,78 +528,3 @@ def correct_payload(corrections: list[SampleCorrection], settings: EstimationSet
     return {"command": "correct", **model_fields([c.estimate for c in corrections]), "settings": settings.to_dict(),
             "iterations": iterations, "fem": fem, "seconds": seconds,
             "results": [correction_record(c) for c in corrections]}
-
-
-def check_output_path(path: str | Path | None, option: str) -> None:
-    """Refuse an output path that cannot be written, before any computing: a folder, a parent
-    that is a file, a folder without write permission (InputError naming the option)."""
-    if path is None:
-        return
-    p = Path(path)
-    if p.is_dir():
-        raise InputError(f"{option} {p}: is a folder; give a file name")
-    parent = p.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise InputError(f"{option} {p}: {parent} is not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{option} {p}: cannot write in {parent}")
-
-
-def _strict(obj):
-    """JSON-ready with non-finite floats as null (strict JSON: NaN is not JSON)."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _strict(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_strict(v) for v in obj]
-    return obj
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-#: the mode a plain open() would give a new file under this process's umask
-_FILE_MODE = 0o666 & ~_umask()
-
-
-def write_json(path: str | Path | None, payload: dict) -> None:
-    """Write ``payload`` as strict JSON (NaN as null), durably and atomically: a temporary file
-    beside it, fsynced, renamed over the target, the folder fsynced. A crash leaves the old
-    file or the new one, never half of one, and no temporary file."""
-    if path is None:
-        return
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(_strict(payload), indent=2, allow_nan=False, default=_json_default)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, _FILE_MODE)  # mkstemp makes it 0600: a result file reads like any other
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:
-        dfd = os.open(p.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:  # not possible everywhere (Windows): the rename is still atomic
-        pass
-
-
-def _json_default(obj):
-    """numpy scalars and arrays (which the payloads may carry) as plain JSON values."""
-    if hasattr(obj, "tolist"):
-        return _strict(obj.tolist())
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")

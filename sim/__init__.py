@@ -23,7 +23,7 @@ Typical use::
     FemSimulator().depth_at_force(cavity, "G20", "X:center", 7.5)   # cached
 """
 
-import importlib
+from labcore.lazy import lazy_exports
 
 # The names load on first use (PEP 562): gmsh, felupe and the solvers cost over a second to
 # import, which a command that only reads the grasp cache (or the CLI's help) must not pay.
@@ -36,17 +36,4 @@ _EXPORTS = {
     ".mesh": ("MeshingError", "MeshSettings"),
     ".simulator": ("FemSimulator",),
 }
-_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
-__all__ = sorted(_MODULE_OF)
-
-
-def __getattr__(name: str):
-    if name not in _MODULE_OF:
-        raise AttributeError(f"module 'sim' has no attribute {name!r}")
-    value = getattr(importlib.import_module(_MODULE_OF[name], __name__), name)
-    globals()[name] = value  # the next look-up is a plain attribute
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_MODULE_OF})
+__all__, __getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -28,7 +28,7 @@ PROJECT = ("labcore", "sim", "hardware", "apps")
 
 LAYERS: list[tuple[str, list[str]]] = [
     ("core", ["labcore.geometry", "labcore.cavities", "labcore.cavities.*", "labcore.cavity_syntax", "labcore.reference",
-              "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors", "labcore.weighing", "labcore.ties"]),
+              "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors", "labcore.weighing", "labcore.ties", "labcore.lazy", "labcore.outputs"]),
     ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction",
                 "labcore.measurement_model", "labcore.surrogate", "labcore.physics_estimation",
                 "labcore.physics_correction"]),

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 import labcore.model_calibration as mc
-from labcore import session
+from labcore import calibrated_baseline, session
 from labcore.cli import main
 from labcore.commands.calibrate_model import validation_text
 from labcore.errors import InputError
@@ -192,7 +192,7 @@ def test_stage_one_on_a_sealed_air_calibration_reads_its_variant_without_air(mon
         seen.append(model)
         raise Stop
 
-    monkeypatch.setattr(session, "calibrated_baseline_table", fake_table)
+    monkeypatch.setattr(calibrated_baseline, "calibrated_baseline_table", fake_table)  # session imports it on use
     with pytest.raises(Stop):
         session.select_set("G20", calibration=cal)
     assert seen == [plain]

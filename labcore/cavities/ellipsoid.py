@@ -21,7 +21,7 @@ fixed parameters u (x = a ⊙ u), ∂x/∂a_k = (x_k / a_k) e_k, so ∂d/∂a_k 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -29,9 +29,7 @@ import numpy as np
 if TYPE_CHECKING:
     import trimesh
 
-from .base import (ThreeHalfLengths, CENTER_KEYS, MIN_HALF, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit,
-                   center_parts, fmt, permute_half_lengths, permute_point, rounded, syntax_center, syntax_positive,
-                   wall_constraints)
+from .base import (ThreeHalfLengths, MIN_HALF, W_MIN, BatchedDistance, Cavity, as_points, permute_half_lengths, permute_point, rounded, wall_constraints)
 
 _NEWTON_STEPS = 60
 _BISECTION_STEPS = 110  # halves the bracket below float resolution of t

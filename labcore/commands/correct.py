@@ -9,7 +9,7 @@ from rich.table import Table
 
 from sim.simulator import FemSimulator
 
-from .. import recording, session
+from .. import session
 from ..errors import InputError
 from . import COMMANDS
 from . import physics
@@ -85,6 +85,8 @@ def run(args) -> int:
             say(f"{'warning: ' if level == 'WARN' else ''}{c.estimate.sample}/{c.estimate.gripper}: {text}")
     session.write_json(args.out, payload)
     if args.record:
+        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+
         recording.record_corrections(args.record, corrections)
     failed = [f"{c.estimate.sample}/{c.estimate.gripper}" for c in corrections if c.error]
     if failed:

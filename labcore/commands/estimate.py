@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .. import recording, session
+from .. import session
 from ..data import median_depths, uneven_repetitions
 from . import COMMANDS
 from . import physics
@@ -60,5 +60,7 @@ def run(args) -> int:
     say_orientation_ties(estimates)
     session.write_json(args.out, payload)
     if args.record:
+        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+
         recording.record_estimates(args.record, estimates)
     return EXIT_OK

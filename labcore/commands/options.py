@@ -5,15 +5,17 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import math
-
-from sim.cache import GraspCache
-from sim.fem import Material
-from sim.mesh import MeshSettings
+from typing import TYPE_CHECKING
 
 from ..cavities import FAMILIES, PAPER_FAMILIES
 from ..errors import InputError
 from ..estimation import EstimationSettings
-from ..locations import Gripper, LocationError, LocationGroup, as_gripper, as_group
+from ..locations import E_DEFAULT, Gripper, LocationError, LocationGroup, as_gripper, as_group
+
+if TYPE_CHECKING:
+    from sim.cache import GraspCache
+    from sim.fem import Material
+    from sim.mesh import MeshSettings
 
 FEM_MODULES = ("gmsh", "felupe")
 #: bounds on what a user can ask for (cost grows as the square of the footprint: 200 took
@@ -61,7 +63,7 @@ def add_fem_arguments(p: argparse.ArgumentParser, parallel: bool = False) -> Non
     g.add_argument("--mesh-scale", type=float, default=1.0,
                    help="multiply every element size (default 1; 2 is coarse and fast)")
     g.add_argument("--E", dest="young", type=float, default=None,
-                   help=f"Young's modulus in MPa (default {Material.E:g})")
+                   help=f"Young's modulus in MPa (default {E_DEFAULT:g}, the FEM's nominal)")
     g.add_argument("--sealed-air", action="store_true", help="ideal gas sealed in the cavity (p·V = p0·V0)")
     g.add_argument("--no-cache", action="store_true", help="do not read or write the grasp cache")
     g.add_argument("--cache-dir", help="grasp cache folder (default $CAVITYLAB_CACHE or ~/.cache/cavitylab/grasps)")
@@ -78,6 +80,10 @@ def missing_fem_modules() -> list[str]:
 
 def fem_config(args) -> tuple[MeshSettings, Material, GraspCache]:
     """(MeshSettings, Material, GraspCache) from the shared options; InputError on bad values."""
+    from sim.cache import GraspCache  # lazy: the FEM's imports, for the commands that solve
+    from sim.fem import Material  # lazy: as above
+    from sim.mesh import MeshSettings  # lazy: as above
+
     scale = args.mesh_scale
     if not (math.isfinite(scale) and 0.25 <= scale <= 8):
         raise InputError(f"--mesh-scale must be between 0.25 and 8, got {scale}")

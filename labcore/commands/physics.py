@@ -13,7 +13,7 @@ from rich.table import Table
 from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
-from .. import physics_session, recording, session
+from .. import physics_session, session
 from ..cavity_syntax import cavity_label
 from ..errors import InputError
 from ..physics_estimation import PhysicsSettings
@@ -186,6 +186,8 @@ def run_estimate(args, df, samples, choice) -> int:
     print_estimates(estimates)
     session.write_json(args.out, payload("estimate", [physics_session.record(e) for e in estimates], choice))
     if args.record:
+        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+
         recording.record_physics_estimates(args.record, estimates)
     return EXIT_OK
 
@@ -218,5 +220,7 @@ def run_correct(args, settings: MeshSettings, cache, df, samples, choice) -> int
     session.write_json(args.out, payload("correct", [physics_session.correction_record(c) for c in corrections],
                                          choice, fem={"mesh_settings": settings.to_dict()}))
     if args.record:
+        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+
         recording.record_physics_corrections(args.record, corrections)
     return EXIT_OK

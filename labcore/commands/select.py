@@ -11,7 +11,7 @@ from rich.table import Table
 
 from sim.baseline import MAX_SQUEEZE_MM
 
-from .. import recording, session
+from .. import session
 from ..errors import InputError
 from . import COMMANDS
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
@@ -85,6 +85,8 @@ def run(args) -> int:
         stage1.baseline.table.to_csv(args.table, index=False)
     session.write_json(args.out, payload)
     if args.record:
+        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+
         recording.record_selection(args.record, stage1.selection, gripper)
     if args.json:
         print(json.dumps(payload, indent=2, allow_nan=True))

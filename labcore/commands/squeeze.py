@@ -12,7 +12,7 @@ from rich.table import Table
 from sim.fem import ConvergenceError
 from sim.simulator import FemSimulator
 
-from .. import recording, session
+from ..outputs import check_output_path
 from ..errors import InputError
 from ..geometry import HALF_SIDE, parse_cavity
 from . import COMMANDS
@@ -82,7 +82,7 @@ def run(args) -> int:
     gripper, group = gripper_arg(args.gripper), group_arg(args.location)
     kind, value = _load(args)
     settings, material, cache = fem_config(args)
-    session.check_output_path(args.record, "--record")  # before the solve
+    check_output_path(args.record, "--record")  # before the solve
     if missing := missing_fem_modules():
         say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
         return EXIT_FAILURE
@@ -98,6 +98,8 @@ def run(args) -> int:
     if rec.extrapolated:
         say(f"warning: {rec.note}")
     if args.record:
+        from .. import recording  # lazy: rerun (~0.5 s), only for --record
+
         recording.record_grasp(args.record, rec, cavity, gripper, group)
         out["record"] = args.record
     if args.json:

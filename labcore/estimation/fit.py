@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from ..cavities import Cavity, NoCavity
 from ..locations import Gripper
@@ -111,6 +110,8 @@ def _fit_batched(families: list[list[_FitProblem]], obs, settings) -> list[list[
 
 def _fit_scipy(problem: _FitProblem, obs, settings) -> FamilyFit:
     """The reference path: scipy's least_squares (TRF, loss="huber") from each start in turn."""
+    from scipy.optimize import least_squares  # lazy: 0.5 s of imports the default batched path never uses
+
     template = problem.template
     lo, hi = _bounds(template)
     best = None
