@@ -8,7 +8,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -35,18 +34,14 @@ def cache(tmp_path):
     return GraspCache(tmp_path / "cache")
 
 
-def test_cache_hit_is_identical_and_faster(cache):
+def test_cache_hit_is_identical_and_solves_nothing(cache):
+    """What the cache saves is timed by bench/cli_overhead.py (squeeze from the cache and not)."""
     sim = FemSimulator(COARSE, cache=cache)
-    t0 = time.perf_counter()
     f1 = sim.force_at_squeeze(Sphere(20.0), G20, "X:center", 2.6)
-    cold = time.perf_counter() - t0
     assert sim.solves == 1 and 3.0 < f1 < 5.0
     again = FemSimulator(COARSE, cache=GraspCache(cache.root))  # a fresh process would see the same
-    t0 = time.perf_counter()
     f2 = again.force_at_squeeze(Sphere(20.0), "G20", "X:center", 2.6)
-    warm = time.perf_counter() - t0
     assert f2 == f1 and again.solves == 0 and again.hits == 1
-    assert warm < cold / 5
     # a different load is a different entry
     dp, dm = again.depth_at_force(Sphere(20.0), G20, "X:center", 7.5)
     assert again.solves == 1 and dp == pytest.approx(dm, rel=1e-9) and dp > 1.3
