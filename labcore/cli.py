@@ -2,6 +2,7 @@
 
     estimate [DATA] [--out results.json] [--record run.rrd]   stage 2 on measurements
     squeeze / select / correct                                 FEM-backed
+    app session|review                                         start a marimo app (apps.launcher)
 
 Exit codes: 0 success, 2 bad input (message on stderr, naming the file, row and column or
 the argument), 1 a failure while computing.
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 
+from apps import launcher as app  # and start the apps (marimo is imported only when it runs)
 from hardware import commands as bench  # the CLI is a front end: it may drive the bench
 
 from . import session
@@ -33,7 +35,7 @@ __all__ = ["COMMAND_MODULES", "EXIT_BAD_INPUT", "EXIT_FAILURE", "EXIT_OK", "Inpu
            "err_console", "SampleEstimate", "add_estimation_arguments", "baseline_for", "estimate_all",
            "estimate_record", "load_inputs", "print_results", "result_record", "settings_from_args", "write_json"]
 
-COMMAND_MODULES = [estimate, squeeze, select, correct, surrogate, bench]
+COMMAND_MODULES = [estimate, squeeze, select, correct, surrogate, bench, app]
 
 #: Errors that mean the input is wrong (exit 2); their messages name what is wrong.
 BAD_INPUT = (InputError, DataError, CavitySyntaxError, LocationError, SelectionError, FileNotFoundError)

@@ -1,11 +1,14 @@
 """Real-browser support for the app tests: Debian's chromium driven by Playwright (no browser
-download: ``executable_path``), a marimo app server and a Rerun web-viewer server on 127.0.0.1.
+download: ``executable_path``), a marimo app server (the documented launcher, ``python -m labcore
+app``, with a token) and a Rerun web-viewer server on 127.0.0.1.
 
 Every server is started by these helpers and stopped by its process id."""
 
 from __future__ import annotations
 
 import os
+import re
+import secrets
 import shutil
 import signal
 import socket
@@ -15,6 +18,7 @@ import tempfile
 import time
 import urllib.request
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -76,22 +80,70 @@ def _env(home: Path) -> dict:
     return env
 
 
+@dataclass
+class AppServer:
+    """A running ``python -m labcore app NAME``: its port, its access token, its output so far."""
+
+    port: int
+    token: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    @property
+    def url(self) -> str:
+        """The URL to open: with the token, as the launcher prints it (marimo then sets a cookie)."""
+        return f"http://127.0.0.1:{self.port}/?access_token={self.token}"
+
+    def output(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+
 @contextmanager
-def marimo_server(app_path: Path, home: Path, cwd: Path, args: list[str] | None = None):
-    """``marimo run APP --headless --host 127.0.0.1 --port <free>`` (no token: tests only);
-    yields the URL."""
+def app_server(name: str, home: Path, cwd: Path, args: list[str] | None = None, token: str | None = "file"):
+    """The documented launcher, ``python -m labcore app NAME --headless --port <free>``, started in
+    its own process group and stopped by its id. ``token="file"``: a random token given through
+    ``--token-password-file``; ``None``: the launcher's own random token, read back from the URL it
+    prints; ``""``: ``--no-token``. Yields an ``AppServer`` once ``/health`` answers."""
     port = free_port()
-    cmd = [sys.executable, "-m", "marimo", "run", str(app_path), "--headless", "--host", "127.0.0.1",
-           "--port", str(port), "--no-token"] + (["--"] + args if args else [])
-    log = open(home / f"marimo-{app_path.stem}.log", "w")
+    cmd = [sys.executable, "-m", "labcore", "app", name, "--headless", "--port", str(port)]
+    if token == "file":
+        token = secrets.token_urlsafe(16)
+        token_file = home / f"token-{name}-{port}"
+        token_file.write_text(token + "\n")
+        token_file.chmod(0o600)
+        cmd += ["--token-password-file", str(token_file)]
+    elif token == "":
+        cmd.append("--no-token")
+    cmd += ["--", *args] if args else []
+    log_path = home / f"marimo-{name}-{port}.log"
+    log = open(log_path, "w")
     proc = subprocess.Popen(cmd, cwd=cwd, env=_env(home), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        url = f"http://127.0.0.1:{port}/"
-        wait_http(url, 90, proc)
-        yield url
+        wait_http(f"http://127.0.0.1:{port}/health", 90, proc)
+        if token is None:  # the launcher's own: in the URL it printed
+            token = _printed_token(log_path, port)
+        yield AppServer(port, token, proc, log_path)
     finally:
         stop_process(proc)
         log.close()
+
+
+def _printed_token(log_path: Path, port: int, timeout_s: float = 30.0) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = re.search(rf"http://localhost:{port}\S*[?&]access_token=([^\s&]+)", log_path.read_text(errors="replace"))
+        if m:
+            return m.group(1)
+        time.sleep(0.3)
+    raise TimeoutError(f"no access_token in the launcher's URL within {timeout_s:.0f} s: {log_path.read_text()!r}")
+
+
+@contextmanager
+def marimo_server(app_path: Path, home: Path, cwd: Path, args: list[str] | None = None):
+    """The app ``app_path`` (apps/session.py or apps/review.py) through the documented launcher with a
+    token; yields the URL to open (token included)."""
+    with app_server(app_path.stem, home, cwd, args) as server:
+        yield server.url
 
 
 @contextmanager
