@@ -1,5 +1,6 @@
 """The bad inputs and cache corruptions of issue 8, run at library level: one line per case
-with what happens now (refused with the message, a cache miss, or accepted).
+with what happens now (refused with the message, a cache miss, or accepted); and issue 22's
+other web page driving the session app, before (plain ``marimo run``) and after (the launcher).
 
     python bench/reliability_cases.py
 
@@ -38,7 +39,7 @@ def outcome(fn) -> str:
         return f"refused: {str(exc).split(': ', 1)[1][:110]}"
     except Exception as exc:  # a traceback for the user: what the issue reports
         return f"TRACEBACK {type(exc).__name__}: {exc}"[:120]
-    if isinstance(result, str) and result.startswith(("MISS", "HIT")):  # a cache lookup
+    if isinstance(result, str) and result.startswith(("MISS", "HIT", "accepted", "refused")):  # says itself
         return result
     return f"accepted: {result}"[:120]
 
@@ -144,11 +145,138 @@ def cache_cases(tmp: Path) -> list[tuple[str, str, object]]:
     ]]
 
 
+# -- issue 22 item 7: another web page driving the session app ----------------------------------
+def app_cases(tmp: Path) -> list[tuple[str, str, object]]:
+    """The session app started as the README said before (``marimo run apps/session.py``, here
+    ``--headless`` on a free port; no token) and as it says now (``python -m labcore app session``),
+    probed as a DNS-rebound page (Host and Origin ``evil.example``) and as a foreign page on the
+    right Host would: the HTTP status each answers, 101 meaning the kernel started."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    before = [sys.executable, "-m", "marimo", "run", str(root / "apps" / "session.py"), "--headless"]
+    after = [sys.executable, "-m", "labcore", "app", "session", "--headless"]
+
+    probed: dict[str, dict] = {}  # one server per command for its three probes
+
+    def probe(cmd, what):
+        def run():
+            key = " ".join(cmd)
+            if key not in probed:
+                with _served(cmd, root, tmp) as port:
+                    probed[key] = {w: w(port) for w in (rebound_ws, rebound_get, foreign_origin_ws)}
+            status, detail = probed[key][what]
+            return f"{'accepted' if status in (101, 200) else 'refused'}: HTTP {status} {detail}"
+        return run
+
+    def rebound_ws(port):
+        return _ws_status(port, f"evil.example:{port}", f"http://evil.example:{port}")
+
+    def rebound_get(port):
+        return _get_status(port, f"evil.example:{port}"), ""
+
+    def foreign_origin_ws(port):
+        return _ws_status(port, f"127.0.0.1:{port}", "http://evil.example")
+
+    os.environ.setdefault("RERUN_NOTEBOOK_ASSET", "inline")  # the app's widget offline
+    rows = []
+    for name, what in (("ws, Host+Origin evil.example", rebound_ws), ("GET /, Host evil.example", rebound_get),
+                       ("ws, Origin evil.example", foreign_origin_ws)):
+        rows.append((f"#22.7 before (marimo run): {name}", "accepted", probe(before, what)))
+        rows.append((f"#22.7 after (labcore app): {name}", "refused", probe(after, what)))
+    return rows
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _served:
+    """``cmd --port <free>`` in its own process group until /health answers (90 s at most); stopped
+    by its id on exit."""
+
+    def __init__(self, cmd, cwd, tmp):
+        self.cmd, self.cwd, self.tmp = cmd, cwd, tmp
+
+    def __enter__(self) -> int:
+        import os
+        import subprocess
+        import sys
+        import time
+        import urllib.request
+
+        self.port = _free_port()
+        self.log = open(self.tmp / f"server-{self.port}.log", "w")
+        self.proc = subprocess.Popen([*self.cmd, "--port", str(self.port)], cwd=self.cwd, stdout=self.log,
+                                     stderr=subprocess.STDOUT, start_new_session=True, env=dict(os.environ))
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{self.port}/health", timeout=2).close()
+                return self.port
+            except OSError:
+                time.sleep(0.3)
+        self.__exit__()
+        lines = (self.tmp / f"server-{self.port}.log").read_text(errors="replace").strip().splitlines() or [""]
+        sys.stderr.write("\n".join(lines[-30:]) + "\n")
+        raise RuntimeError(f"{self.cmd[2:5]} did not answer (exit {self.proc.returncode}): {lines[-1]}")
+
+    def __exit__(self, *exc) -> None:
+        import os
+        import signal
+        import subprocess
+
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        self.log.close()
+
+
+def _get_status(port: int, host: str) -> int:
+    import http.client
+
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    try:
+        conn.request("GET", "/", headers={"Host": host})
+        return conn.getresponse().status
+    finally:
+        conn.close()
+
+
+def _ws_status(port: int, host: str, origin: str) -> tuple[int, str]:
+    """The handshake a page would send (TCP to 127.0.0.1, ``host`` in the request): 101 and the
+    kernel's first message, or the refusal's status."""
+    import socket
+    import uuid
+
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+    try:
+        with connect(f"ws://{host}/ws?session_id=s_{uuid.uuid4().hex[:8]}", sock=sock, origin=origin, open_timeout=30) as ws:
+            return 101, f"(kernel: {json.loads(ws.recv(timeout=90))['op']})"
+    except InvalidStatus as exc:
+        return exc.response.status_code, f"({exc.response.body.decode(errors='replace').strip()})"
+    finally:
+        sock.close()
+
+
 def main() -> None:
     logging.basicConfig(level=logging.ERROR)  # the cache's "corrupt" warnings are the expected outcome here
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        rows = table_cases(tmp) + log_cases(tmp) + cache_cases(tmp)
+        rows = table_cases(tmp) + log_cases(tmp) + cache_cases(tmp) + app_cases(tmp)
         width = max(len(name) for name, _, _ in rows)
         for name, expected, fn in rows:
             got = outcome(fn)

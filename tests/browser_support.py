@@ -119,7 +119,11 @@ def app_server(name: str, home: Path, cwd: Path, args: list[str] | None = None, 
     log = open(log_path, "w")
     proc = subprocess.Popen(cmd, cwd=cwd, env=_env(home), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
-        wait_http(f"http://127.0.0.1:{port}/health", 90, proc)
+        try:
+            wait_http(f"http://127.0.0.1:{port}/health", 90, proc)
+        except (RuntimeError, TimeoutError) as exc:  # say why: the end of the launcher's output
+            log.flush()
+            raise RuntimeError(f"{exc}; its output ends: {log_path.read_text(errors='replace')[-2000:]}") from None
         if token is None:  # the launcher's own: in the URL it printed
             token = _printed_token(log_path, port)
         yield AppServer(port, token, proc, log_path)
