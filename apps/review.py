@@ -25,7 +25,7 @@ def _():
 
     The sessions under a recordings folder, their results side by side, and any of their
     `.rrd` recordings in the embedded Rerun viewer. Start it on another folder with
-    `marimo run apps/review.py -- --root FOLDER`.
+    `python -m labcore app review -- --root FOLDER`.
     """)
     return
 
@@ -40,7 +40,7 @@ def _():
 @app.cell
 def _(root):
     summaries = pd.DataFrame([wf.session_summary(p) for p in wf.list_sessions(root.value)])
-    mo.stop(summaries.empty, mo.callout(f"no sessions under {root.value!r} yet: run `marimo run apps/session.py`",
+    mo.stop(summaries.empty, mo.callout(f"no sessions under {root.value!r} yet: run `python -m labcore app session`",
                                         kind="warn"))
     sessions = mo.ui.table(summaries, selection="multi", initial_selection=list(range(min(len(summaries), 4))),
                            label="sessions (select to compare)")

@@ -38,7 +38,7 @@ def _():
 
 @app.cell
 def _():
-    # defaults from the command line: marimo run apps/session.py -- --hidden M_cube --mesh-scale 4
+    # defaults from the command line: python -m labcore app session -- --hidden M_cube --mesh-scale 4
     args = mo.cli_args()
     return (args,)
 

@@ -152,7 +152,6 @@ def app_cases(tmp: Path) -> list[tuple[str, str, object]]:
     probed as a DNS-rebound page (Host and Origin ``evil.example``) and as a foreign page on the
     right Host would: the HTTP status each answers, 101 meaning the kernel started."""
     import os
-    import subprocess
     import sys
 
     root = Path(__file__).resolve().parents[1]
@@ -263,8 +262,10 @@ def _ws_status(port: int, host: str, origin: str) -> tuple[int, str]:
     from websockets.sync.client import connect
 
     sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+    sock.settimeout(None)  # as websockets leaves its own sockets: open_timeout and recv(timeout) bound the waits
     try:
-        with connect(f"ws://{host}/ws?session_id=s_{uuid.uuid4().hex[:8]}", sock=sock, origin=origin, open_timeout=30) as ws:
+        url = f"ws://{host}/ws?session_id=s_{uuid.uuid4().hex[:8]}"  # a new session (the same id reconnects)
+        with connect(url, sock=sock, origin=origin, open_timeout=30) as ws:
             return 101, f"(kernel: {json.loads(ws.recv(timeout=90))['op']})"
     except InvalidStatus as exc:
         return exc.response.status_code, f"({exc.response.body.decode(errors='replace').strip()})"

@@ -2,7 +2,7 @@
 
     estimate [DATA] [--out results.json] [--record run.rrd]   stage 2 on measurements
     squeeze / select / correct                                 FEM-backed
-    app session|review                                         start a marimo app (apps.launcher)
+    app session|review                                         start a marimo app of apps/ (labcore.commands.app)
 
 Exit codes: 0 success, 2 bad input (message on stderr, naming the file, row and column or
 the argument), 1 a failure while computing.
@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import argparse
 
-from apps import launcher as app  # and start the apps (marimo is imported only when it runs)
 from hardware import commands as bench  # the CLI is a front end: it may drive the bench
 
 from . import session
-from .commands import correct, estimate, select, squeeze, surrogate
+from .commands import app, correct, estimate, select, squeeze, surrogate
 from .commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, err_console, print_results, say
 from .commands.options import add_estimation_arguments, settings_from_args
 from .data import DataError

@@ -12,14 +12,15 @@ import json
 import socket
 import subprocess
 import sys
+import time
 import uuid
 
 import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from apps import launcher
 from labcore.cli import build_parser
+from labcore.commands import app as launcher
 from tests import browser_support as bs
 
 EVIL = "evil.example"
@@ -57,6 +58,7 @@ def open_session_ws(port: int, host: str | None = None, origin: str | None = Non
     host = host or f"127.0.0.1:{port}"
     query = f"session_id=s_{uuid.uuid4().hex[:8]}" + (f"&access_token={token}" if token else "")
     sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+    sock.settimeout(None)  # as websockets leaves its own sockets: open_timeout and recv(timeout) bound the waits
     try:
         with connect(f"ws://{host}/ws?{query}", sock=sock, origin=origin, open_timeout=30,
                      additional_headers=headers, close_timeout=2) as ws:
@@ -129,12 +131,29 @@ def test_loopback_with_the_token_serves_the_page_and_the_kernel(server):
     assert status == 101 and json.loads(first)["op"] == "kernel-ready"
 
 
-def test_token_file_and_no_token(home):
-    """--token-password-file's token is the one asked for; --no-token says what it gives up, and the
+def kernel_says(port: int, token: str, text: str, timeout_s: float = 90.0) -> bool:
+    """Whether the app's kernel, run through a new websocket session, sends ``text`` in a message."""
+    sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+    sock.settimeout(None)
+    deadline = time.monotonic() + timeout_s
+    with connect(f"ws://127.0.0.1:{port}/ws?session_id=s_{uuid.uuid4().hex[:8]}&access_token={token}", sock=sock,
+                 open_timeout=30, close_timeout=2) as ws:
+        while time.monotonic() < deadline:
+            try:
+                if text in ws.recv(timeout=max(0.1, deadline - time.monotonic())):
+                    return True
+            except TimeoutError:
+                return False
+    return False
+
+
+def test_token_file_app_arguments_and_no_token(home):
+    """--token-password-file's token is the one asked for; the app's own arguments after -- reach
+    it (``mo.cli_args()``, here the review's --root); --no-token says what it gives up, and the
     Host and Origin checks stay."""
-    with bs.app_server("review", home, cwd=home, token="file") as s:
-        assert open_session_ws(s.port, token=s.token)[0] == 101
+    with bs.app_server("review", home, cwd=home, token="file", args=["--root", str(home / "my-recordings")]) as s:
         assert open_session_ws(s.port, token="wrong")[0] == 403
+        assert kernel_says(s.port, s.token, str(home / "my-recordings"))
     with bs.app_server("review", home, cwd=home, token="") as s:
         assert "warning: --no-token" in s.output()
         assert http_get(s.port, "/")[0] == 200
@@ -151,7 +170,17 @@ def test_bad_launcher_input_exits_2_before_starting(tmp_path):
                           (["--port", "70000"], "a port is 1 to 65535")):
         out = subprocess.run([sys.executable, "-m", "labcore", "app", "session", "--headless", *args],
                              capture_output=True, text=True, timeout=60, cwd=bs.ROOT)
+        out.stderr = " ".join(out.stderr.split())  # rich wraps lines at the terminal's width
         assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_no_start_without_the_checks():
+    """marimo's registry silently drops names its denylist excludes: the launcher then refuses to start."""
+    env = {**bs._env(bs.ROOT), "MARIMO_SERVER_ASGI_MIDDLEWARE_DENYLIST": "cavitylab-1-trusted-host"}
+    out = subprocess.run([sys.executable, "-m", "labcore", "app", "session", "--headless", "--port", str(bs.free_port())],
+                         capture_output=True, text=True, timeout=60, cwd=bs.ROOT, env=env)
+    assert out.returncode == 1 and "cavitylab-1-trusted-host were not installed" in " ".join(out.stderr.split())
+    assert "Running session.py" not in out.stdout
 
 
 def test_marimo_command_line():
@@ -170,7 +199,6 @@ def test_marimo_command_line():
 
 
 def test_the_cli_imports_no_web_server():
-    out = subprocess.run([sys.executable, "-c", "import sys, labcore.cli; "
-                          "print(sorted(m for m in ('marimo', 'uvicorn', 'starlette') if m in sys.modules))"],
-                         capture_output=True, text=True, timeout=120, cwd=bs.ROOT)
+    code = "import sys, labcore.cli; print(sorted(m for m in ('marimo', 'uvicorn', 'starlette') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=bs.ROOT)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -1,8 +1,9 @@
 """The apps and the recordings in a real browser: Debian's chromium driven by Playwright.
 
-- the session app (``marimo run``): click through all five steps on the simulated twin with a
-  hidden M_cuboid (the gripper and hand-eye calibrations on the twin, the baseline and the probing
-  by the probe routine; coarsest FEM mesh, centre and off-centre grasps, two repetitions), check that
+- the session app (``python -m labcore app session``, the documented launcher, with a token): click
+  through all five steps on the simulated twin with a hidden M_cuboid (the gripper and hand-eye
+  calibrations on the twin, the baseline and the probing by the probe routine; coarsest FEM mesh,
+  centre and off-centre grasps, two repetitions), check that
   the estimation says it used the physics model (the default, --model auto) and why, through the
   twin's hidden measurement model, that the correction shows its fit before/after and what it
   kept, and that the final table shows the hidden cavity's family, a screenshot per step;

@@ -11,9 +11,9 @@ marimo 0.25 checks the ``Host`` of its host API only (``marimo._server.host``, e
 ``--allow-origins`` only sets CORS headers (it never refuses a websocket). The checks go in
 through marimo's own hook for extra server middleware (``MIDDLEWARE_REGISTRY``, the
 ``marimo.server.asgi.middleware`` entry-point group), registered in this process before marimo's
-``run`` command builds its server, so everything else ``marimo run`` does is kept (the app's own
-arguments after ``--`` (``mo.cli_args()``), the URL with its token, opening the browser); plain
-``marimo.create_asgi_app()`` would drop the app's arguments. marimo, starlette and uvicorn are
+``run`` command builds its server, so everything else ``marimo run`` does is kept: the app's own
+arguments after ``--`` (``mo.cli_args()``), the URL with its token, opening the browser. Plain
+``marimo.create_asgi_app()`` would drop the app's arguments (it gives its sessions none). marimo, starlette and uvicorn are
 imported only when the command runs: the CLI's start-up stays light.
 """
 
@@ -21,17 +21,19 @@ from __future__ import annotations
 
 import argparse
 import secrets
-import sys
 from pathlib import Path
 
+from .console import EXIT_BAD_INPUT, EXIT_FAILURE, say
+
 APPS = {"session": "session.py", "review": "review.py"}
+#: the apps' folder: the ``apps`` package beside this ``labcore`` (a source tree or an install);
+#: not imported, marimo loads the notebook from its file
+APPS_DIR = Path(__file__).resolve().parents[2] / "apps"
 #: The address the apps listen on; anything wider is reached through an SSH tunnel (README).
 BIND = "127.0.0.1"
 #: The ``Host`` names (without port) that reach a server bound to ``BIND``: marimo prints its URL
 #: with ``localhost``.
 LOOPBACK_NAMES = ("127.0.0.1", "localhost")
-#: exit status of bad input, as the rest of the CLI (labcore.commands.console.EXIT_BAD_INPUT)
-EXIT_BAD_INPUT = 2
 
 
 def add_parser(sub) -> None:
@@ -60,7 +62,7 @@ def add_parser(sub) -> None:
 
 def marimo_run_args(args: argparse.Namespace) -> list[str]:
     """The ``marimo run`` command line the launcher runs (without the checks it adds)."""
-    cmd = ["run", str(Path(__file__).with_name(APPS[args.name])), "--host", BIND, "--no-sandbox"]
+    cmd = ["run", str(APPS_DIR / APPS[args.name]), "--host", BIND, "--no-sandbox"]
     if args.port is not None:
         cmd += ["--port", str(args.port)]
     if args.headless:
@@ -96,12 +98,16 @@ def input_problem(args: argparse.Namespace) -> str | None:
 def run(args: argparse.Namespace) -> int:
     problem = input_problem(args)
     if problem:
-        print(f"error: {problem}", file=sys.stderr)
+        say(f"error: {problem}")
         return EXIT_BAD_INPUT
     if args.no_token:
-        print("warning: --no-token: every program of every user of this machine can drive the app "
-              "(the Host and Origin checks still refuse other web pages)", file=sys.stderr)
-    install_loopback_guard(LOOPBACK_NAMES)
+        say("warning: --no-token: every program of every user of this machine can drive the app "
+            "(the Host and Origin checks still refuse other web pages)")
+    missing = install_loopback_guard(LOOPBACK_NAMES)
+    if missing:  # marimo's registry drops names its MARIMO_SERVER_ASGI_MIDDLEWARE_ALLOW/DENYLIST exclude
+        say(f"error: the Host/Origin checks {', '.join(missing)} were not installed: "
+            "MARIMO_SERVER_ASGI_MIDDLEWARE_ALLOWLIST or _DENYLIST excludes them; not starting without them")
+        return EXIT_FAILURE
     from marimo._cli.cli import main as marimo_cli
 
     try:
@@ -111,16 +117,19 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def install_loopback_guard(hosts: tuple[str, ...]) -> None:
+def install_loopback_guard(hosts: tuple[str, ...]) -> list[str]:
     """Register the Host and Origin checks in marimo's server-middleware registry (names sort in
-    the order they wrap: the Host check first)."""
+    the order they wrap: the Host check first); returns the names the registry did not take."""
     from marimo._server.registry import MIDDLEWARE_REGISTRY
     from starlette.middleware import Middleware
     from starlette.middleware.trustedhost import TrustedHostMiddleware
 
-    MIDDLEWARE_REGISTRY.register("cavitylab-1-trusted-host",
-                                 Middleware(TrustedHostMiddleware, allowed_hosts=list(hosts), www_redirect=False))
-    MIDDLEWARE_REGISTRY.register("cavitylab-2-same-origin", Middleware(SameOriginMiddleware, hosts=hosts))
+    guard = {"cavitylab-1-trusted-host": Middleware(TrustedHostMiddleware, allowed_hosts=list(hosts),
+                                                    www_redirect=False),
+             "cavitylab-2-same-origin": Middleware(SameOriginMiddleware, hosts=hosts)}
+    for name, middleware in guard.items():
+        MIDDLEWARE_REGISTRY.register(name, middleware)
+    return [name for name in guard if name not in MIDDLEWARE_REGISTRY.names()]
 
 
 class SameOriginMiddleware:
