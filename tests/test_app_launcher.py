@@ -174,9 +174,9 @@ def test_bad_launcher_input_exits_2_before_starting(tmp_path):
         assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr, out.stderr
 
 
-def test_no_start_without_the_checks():
+def test_no_start_without_the_checks(tmp_path):
     """marimo's registry silently drops names its denylist excludes: the launcher then refuses to start."""
-    env = {**bs._env(bs.ROOT), "MARIMO_SERVER_ASGI_MIDDLEWARE_DENYLIST": "cavitylab-1-trusted-host"}
+    env = {**bs._env(tmp_path), "MARIMO_SERVER_ASGI_MIDDLEWARE_DENYLIST": "cavitylab-1-trusted-host"}
     out = subprocess.run([sys.executable, "-m", "labcore", "app", "session", "--headless", "--port", str(bs.free_port())],
                          capture_output=True, text=True, timeout=60, cwd=bs.ROOT, env=env)
     assert out.returncode == 1 and "cavitylab-1-trusted-host were not installed" in " ".join(out.stderr.split())
