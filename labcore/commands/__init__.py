@@ -29,4 +29,6 @@ COMMANDS: dict[str, Command] = {
                      "squeeze the cube at the locations, N times each, on the twin or the bench"),
     "calibrate": Command("hardware.commands", "calibrate the gripper (gap, force), the hand-eye pose, the camera, "
                                               "or the physics model's measurement model"),
+    "app": Command("labcore.commands.app",
+                   "start a marimo app (session or review) on 127.0.0.1 with an access token"),
 }
