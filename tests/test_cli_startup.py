@@ -16,10 +16,10 @@ HEAVY = ("numpy", "scipy", "pandas", "pyarrow", "trimesh", "manifold3d", "rerun"
 
 
 def _loaded(code: str) -> set[str]:
-    probe = f"import sys\n{code}\nprint('\\n'.join(sorted(sys.modules)))"
+    probe = f"import sys\n{code}\nprint('--modules--', *sorted(sys.modules))"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    return set(out.stdout.split())
+    return set(out.stdout.split("--modules--")[-1].split())  # after the help text the code printed
 
 
 def _heavy(modules: set[str]) -> list[str]:
