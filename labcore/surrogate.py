@@ -41,8 +41,8 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import CubicSpline, PchipInterpolator, RBFInterpolator
 
-from .errors import InputError
 from .geometry import HALF_SIDE, W_MIN, Cavity, Pyramid
+from .surrogate_file import HASH_KEY, SurrogateError, SurrogateFileError, verify
 
 TABLE_FORMAT = "cavitylab-surrogate"
 TABLE_VERSION = 1
@@ -64,14 +64,6 @@ U_MAX = -math.log(W_MIN)  # u at the feasibility bound (wall W_MIN)
 UPPER_LINEAR = HALF_SIDE - W_MIN  # |coordinate| bound of the 'linear' parameters (positions)
 
 
-class SurrogateError(ValueError):
-    """The table cannot answer: unknown family, group, or a broken file."""
-
-
-class SurrogateFileError(SurrogateError, InputError):
-    """The table file itself is not one cavitylab reads: bad input (exit 2), naming the file."""
-
-
 def wall_u(a):
     """u = −log(L/2 − a): the interpolation coordinate of a half-length a (mm)."""
     return -np.log(HALF_SIDE - np.asarray(a, float))
@@ -80,11 +72,17 @@ def wall_u(a):
 class SurrogateTable:
     """One gripper's table; ``depths(cavity, group, force, E)`` and batched ``evaluator``s."""
 
-    def __init__(self, data: dict, source: str = "table"):
-        if data.get("format") != TABLE_FORMAT:
+    def __init__(self, data: dict, source: str = "table", hashes: str = "ignore"):
+        """``hashes``: how the content hash is held (``surrogate_file.verify``): 'require' for
+        a file (``load``, ``builtin_table``), 'if-present' for ``surrogate check``, 'ignore'
+        for a table built in memory. The sanity checks hold for every table."""
+        if not isinstance(data, dict) or data.get("format") != TABLE_FORMAT:
             raise SurrogateFileError(f"{source}: not a cavitylab surrogate table")
         if data.get("version") != TABLE_VERSION:
             raise SurrogateFileError(f"{source}: table version {data.get('version')}, this cavitylab reads {TABLE_VERSION}")
+        self.content_hash, self.hashed = verify(data, source, hashes)
+        for fam in data["families"].values():
+            _check_interpolation(fam, source)
         self.data, self.source = data, source
         self.gripper = data["gripper"]
         self.e0 = float(data["e0_mpa"])
@@ -107,15 +105,22 @@ class SurrogateTable:
                 f"`python -m labcore surrogate build --gripper {self.gripper} --groups {','.join(self.groups)}` "
                 "(uses the grasp cache; see README)")
 
+    def provenance(self) -> dict:
+        """What a results file records of the table an answer came from."""
+        return {"source": self.source, "gripper": self.gripper, HASH_KEY: self.content_hash,
+                "hash_verified": self.hashed, "engine": self.engine}
+
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "SurrogateTable":
+    def load(cls, path: str | os.PathLike, hashes: str = "require") -> "SurrogateTable":
         p = Path(path)
         try:
-            return cls(json.loads(p.read_text()), str(p))
+            return cls(json.loads(p.read_text()), str(p), hashes)
         except FileNotFoundError:
             raise FileNotFoundError(f"surrogate table {p} not found") from None
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise SurrogateFileError(f"{p}: broken surrogate table ({exc})") from exc
+        except (UnicodeDecodeError, IsADirectoryError) as exc:
+            raise SurrogateFileError(f"{p}: not a surrogate table file ({exc})") from None
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
+            raise SurrogateFileError(f"{p}: broken surrogate table ({type(exc).__name__}: {exc})") from exc
 
     def model_error(self, family: str) -> float | None:
         """The table's measured RMS error for ``family`` as a fraction of the depth (its
@@ -435,6 +440,25 @@ def _axes(how: dict, group: str, wall: np.ndarray) -> list[str]:
     return list(how.get("axes", ["grid"] * len(wall)))
 
 
+def _check_interpolation(fam: dict, source: str) -> None:
+    """A family's ``interpolation`` names what ``_interpolate`` knows (checked on load, so a
+    file that names another is refused before any fit, as bad input)."""
+    how = fam.get("interpolation", {})
+    wall = np.array([c == "wall" for c in fam.get("coords", ["wall"] * len(fam["levels"]))])
+    if not isinstance(how, dict):
+        raise SurrogateFileError(f"{source}: unknown interpolation {how!r} (an object)")
+    how = {**DEFAULT_INTERPOLATION, **how}
+    if "along" in how and (len(wall) != 3 or not wall.all()):
+        raise SurrogateFileError(f"{source}: interpolation {how}: 'along'/'across' need a grid of three half-lengths")
+    names = [how.get("along"), how.get("across")] if "along" in how else _axes(how, "X:center", wall)
+    if (not isinstance(how["kind"], str) or not isinstance(how["values"], str)
+            or how["kind"] not in INTERPOLATION_KINDS or how["values"] not in VALUE_MAPS
+            or any(not isinstance(a, str) or a not in AXIS_MAPS for a in names)
+            or ("along" not in how and len(names) != len(wall))):
+        raise SurrogateFileError(f"{source}: unknown interpolation {how} (kinds {', '.join(INTERPOLATION_KINDS)}; "
+                                 f"values {', '.join(VALUE_MAPS)}; axes, one per parameter: {', '.join(AXIS_MAPS)})")
+
+
 def _resample_rbf(vals: np.ndarray, x_levels, x_fine, how: dict) -> np.ndarray:
     """A radial-basis-function fit through every node (scipy's RBFInterpolator: ``kernel``,
     polynomial ``degree``, per-axis ``scale``), evaluated on the fine grid."""
@@ -511,4 +535,4 @@ def builtin_table(gripper: str) -> SurrogateTable:
     if not ref.is_file():
         raise FileNotFoundError(f"no built-in surrogate table for gripper {gripper}; build one with "
                                 f"`python -m labcore surrogate build --gripper {gripper} --out {name}`")
-    return SurrogateTable(json.loads(ref.read_text()), f"labcore/data/surrogate/{name}")
+    return SurrogateTable(json.loads(ref.read_text()), f"labcore/data/surrogate/{name}", hashes="require")

@@ -10,6 +10,7 @@ import numpy as np
 
 from labcore.geometry import NoCavity
 from labcore.surrogate import TABLE_FORMAT, TABLE_VERSION, SurrogateTable
+from labcore.surrogate_file import stamp
 
 LADDER = (2.0, 3.0, 4.5, 6.0)
 LEVELS = {"sphere": ((0.0, 8.0, 14.0, 18.0, 21.0, 23.5),),
@@ -69,7 +70,8 @@ def fake_table(gripper="G20", families=("sphere", "cuboid", "pyramid")) -> Surro
         fam_out[fam] = {"params": [], "levels": [list(v) for v in lv], "coords": COORDS[fam], "groups": per_group}
     data = {"format": TABLE_FORMAT, "version": TABLE_VERSION, "engine": "fake", "gripper": gripper, "e0_mpa": 0.25,
             "ladder_n": list(LADDER), "groups": list(GROUPS), "families": fam_out, "build": {}}
-    return SurrogateTable(data, "fake")
+    # stamped as `surrogate build` writes it, so that a test may write it to a file and pass it
+    return SurrogateTable(stamp(data), "fake")
 
 
 __all__ = ["fake_table", "fake_depths", "NoCavity"]

@@ -30,7 +30,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("core", ["labcore.geometry", "labcore.cavities", "labcore.cavities.*", "labcore.cavity_syntax", "labcore.reference",
               "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors", "labcore.weighing"]),
     ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction",
-                "labcore.measurement_model", "labcore.surrogate", "labcore.physics_estimation",
+                "labcore.measurement_model", "labcore.surrogate", "labcore.surrogate_file", "labcore.physics_estimation",
                 "labcore.physics_correction"]),
     ("sim", ["sim", "sim.*"]),
     ("session", ["labcore.session", "labcore.recording", "labcore.blueprints", "labcore.guided_session",
