@@ -12,8 +12,14 @@ from __future__ import annotations
 
 import json
 import logging
+import math
+import os
+import re
+import subprocess
+import sys
 import tempfile
 import warnings
+from importlib import resources
 from pathlib import Path
 
 import pandas as pd
@@ -144,6 +150,98 @@ def cache_cases(tmp: Path) -> list[tuple[str, str, object]]:
     ]]
 
 
+# -- issue 22, item 4: tampered surrogate tables ---------------------------------------------------
+#: what the code before the content hash (commit 86c04d8) did with each tampered copy of the
+#: shipped G20 table: exit code and the first line of stderr (``estimate``: also M_sphere's
+#: answer), printed by this block run against that commit
+SURROGATE_BEFORE = {
+    "unchanged copy": ("estimate exit 0, M_sphere sphere:r=20.0", "check exit 0"),
+    "sphere depths x1.3": ("estimate exit 0, M_sphere sphere:r=18.3", "check exit 0"),
+    # one run of four ended in a traceback (exit 1) instead
+    "a negative depth": ("estimate exit 0, M_sphere cube:a=31.4,z=31.4", "check exit 0"),
+    "a NaN depth": ("estimate exit 0, M_sphere sphere:r=20.0", "check exit 0"),
+    "a reversed ladder": ("estimate exit 0, M_sphere cube:a=31.4,z=31.4", "check exit 0"),
+    "a depth as a string": ("estimate exit 0, M_sphere sphere:r=20.0", "check exit 0"),
+    "grid levels out of order": ("estimate exit 1: error: ValueError: `x` must be strictly increasing sequence.",
+                                 "check exit 0"),
+    "a rung dropped at one node": ("estimate exit 1: error: ValueError: setting an array element with a sequence. "
+                                   "The requested array has an inhomogeneous shape after 3 dimensions. …",
+                                   "check exit 0"),
+    "no content hash": ("estimate exit 0, M_sphere sphere:r=20.0 (there was no hash)", "check exit 0"),
+}
+
+
+def surrogate_tampering() -> dict:
+    """name -> how to tamper a copy of the shipped G20 table (a function of its JSON)."""
+    def sphere(d):
+        return d["families"]["sphere"]["groups"]
+
+    def scale(d):
+        for g in sphere(d).values():
+            for k in ("plus", "minus"):
+                g[k] = [[1.3 * v for v in node] for node in g[k]]
+
+    def set_node(group, node, rung, value):
+        def run(d):
+            sphere(d)[group]["plus"][node][rung] = value
+        return run
+
+    def reverse(d):
+        sphere(d)["Y:center"]["plus"][3].reverse()
+
+    def swap_levels(d):
+        lv = d["families"]["sphere"]["levels"][0]
+        lv[1], lv[2] = lv[2], lv[1]
+
+    def drop_rung(d):
+        d["families"]["cuboid"]["groups"]["Z:center"]["minus"][2][3][1].pop()
+
+    return {"unchanged copy": lambda d: None, "sphere depths x1.3": scale,
+            "a negative depth": set_node("X:center", 2, 1, -0.3), "a NaN depth": set_node("X:center", 2, 1, math.nan),
+            "a reversed ladder": reverse, "a depth as a string": set_node("Z:center", 3, 0, "0.6"),
+            "grid levels out of order": swap_levels, "a rung dropped at one node": drop_rung,
+            "no content hash": lambda d: d.pop("content_sha256", None)}
+
+
+def _cli(*args) -> tuple[int, str]:
+    """(exit code, the first line of stderr that is an error or warning, else its first line)
+    of ``python -m labcore ARGS`` in a fresh process (wide, so a message is one line)."""
+    p = subprocess.run([sys.executable, "-m", "labcore", *args], capture_output=True, text=True, timeout=600,
+                       check=False, env={**os.environ, "COLUMNS": "1000"})
+    lines = p.stderr.strip().splitlines() or [""]
+    return p.returncode, next((x for x in lines if x.startswith(("error", "Traceback", "warning"))), lines[0])[:240]
+
+
+def surrogate_cases(tmp: Path) -> list[tuple[str, str, str]]:
+    """(case, estimate --surrogate FILE, surrogate check --table FILE) on each tampered copy."""
+    shipped = resources.files("labcore").joinpath("data", "surrogate", "surrogate_G20.json").read_text()
+    rows = []
+    for name, tamper in surrogate_tampering().items():
+        d = json.loads(shipped)
+        tamper(d)
+        f = tmp / f"surrogate {name}.json"
+        f.write_text(json.dumps(d))  # a NaN as the NaN token, as json.dump writes it
+        out = tmp / "est.json"
+        code, line = _cli("estimate", "--model", "physics", "--surrogate", str(f), "--out", str(out))
+        if code == 0:
+            best = {r["sample"]: r["cavity"] for r in json.loads(out.read_text())["results"]}
+            est = "estimate exit 0, M_sphere " + re.sub(r"\d+\.\d+", lambda m: f"{float(m.group()):.1f}", best["M_sphere"])
+        else:
+            est = f"estimate exit {code}: {line}"
+        code, line = _cli("surrogate", "check", "--table", str(f))
+        rows.append((name, est, f"check exit {code}" + (f": {line}" if code else "")))
+    return rows
+
+
+def print_surrogate_cases() -> None:
+    with tempfile.TemporaryDirectory() as d:
+        for name, est, check in surrogate_cases(Path(d)):
+            before = SURROGATE_BEFORE.get(name, ("?", "?"))
+            want = "exit 0" if name == "unchanged copy" else "exit 2"
+            ok = "ok" if want in est and check.startswith(f"check {want}") else "MISMATCH"
+            print(f"surrogate: {name} [{ok}]\n  before: {before[0]}; {before[1]}\n  after:  {est}\n          {check}")
+
+
 def main() -> None:
     logging.basicConfig(level=logging.ERROR)  # the cache's "corrupt" warnings are the expected outcome here
     with tempfile.TemporaryDirectory() as d:
@@ -154,6 +252,7 @@ def main() -> None:
             got = outcome(fn)
             ok = "ok" if got.startswith(expected) else "MISMATCH"
             print(f"{name:{width}s}  expect {expected:8s}  {ok:8s}  {got}")
+    print_surrogate_cases()
 
 
 if __name__ == "__main__":

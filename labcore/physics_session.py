@@ -55,6 +55,7 @@ class PhysicsEstimate:
     notes: list[str]
     mass_used: bool = False  # the weighed mass entered the fit (PhysicsSettings.use_mass and a known mass)
     model_reason: str = ""  # why the physics model was used (``choose_model``)
+    surrogate: dict | None = None  # the table the answer came from (``SurrogateTable.provenance``: file, hash)
     model = "physics"
 
 
@@ -215,7 +216,8 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
                                mass_g=info.mass_g if info else None)
         out.append(PhysicsEstimate(sample, gname, res, info.cavity if info else None, time.perf_counter() - t0,
                                    notes + tnotes + res.warnings,
-                                   mass_used=bool(settings.use_mass and info and info.mass_g is not None)))
+                                   mass_used=bool(settings.use_mass and info and info.mass_g is not None),
+                                   surrogate=table.provenance()))
         if progress is not None:
             progress(done + 1, len(keys), f"{sample}/{gname}")
     return out
@@ -270,7 +272,7 @@ def record(e: PhysicsEstimate) -> dict:
         "pyramid_orientation_probabilities": e.result.orientation_probabilities(),
         "measurement_model": e.result.model.to_dict(), "notes": e.notes, "seconds": e.seconds,
         "mass_used": e.mass_used, "model_reason": e.model_reason,
-        "sphere_detection_limit_mm": e.result.sphere_limit_mm,
+        "sphere_detection_limit_mm": e.result.sphere_limit_mm, "surrogate": e.surrogate,
     }
     if e.truth is not None:
         rec["truth"] = str(e.truth)

@@ -80,9 +80,7 @@ class SurrogateTable:
             raise SurrogateFileError(f"{source}: not a cavitylab surrogate table")
         if data.get("version") != TABLE_VERSION:
             raise SurrogateFileError(f"{source}: table version {data.get('version')}, this cavitylab reads {TABLE_VERSION}")
-        self.content_hash, self.hashed = verify(data, source, hashes)
-        for fam in data["families"].values():
-            _check_interpolation(fam, source)
+        self.content_hash, self.hashed = verify(data, source, hashes, also=_check_interpolations)
         self.data, self.source = data, source
         self.gripper = data["gripper"]
         self.e0 = float(data["e0_mpa"])
@@ -440,6 +438,11 @@ def _axes(how: dict, group: str, wall: np.ndarray) -> list[str]:
     return list(how.get("axes", ["grid"] * len(wall)))
 
 
+def _check_interpolations(data: dict, source: str) -> None:
+    for fam in data["families"].values():
+        _check_interpolation(fam, source)
+
+
 def _check_interpolation(fam: dict, source: str) -> None:
     """A family's ``interpolation`` names what ``_interpolate`` knows (checked on load, so a
     file that names another is refused before any fit, as bad input)."""
@@ -450,7 +453,9 @@ def _check_interpolation(fam: dict, source: str) -> None:
     how = {**DEFAULT_INTERPOLATION, **how}
     if "along" in how and (len(wall) != 3 or not wall.all()):
         raise SurrogateFileError(f"{source}: interpolation {how}: 'along'/'across' need a grid of three half-lengths")
-    names = [how.get("along"), how.get("across")] if "along" in how else _axes(how, "X:center", wall)
+    names = [how.get("along"), how.get("across")] if "along" in how else how.get("axes", ["grid"] * len(wall))
+    if not isinstance(names, list):
+        raise SurrogateFileError(f"{source}: unknown interpolation {how} (axes: a list, one per parameter)")
     if (not isinstance(how["kind"], str) or not isinstance(how["values"], str)
             or how["kind"] not in INTERPOLATION_KINDS or how["values"] not in VALUE_MAPS
             or any(not isinstance(a, str) or a not in AXIS_MAPS for a in names)

@@ -39,6 +39,7 @@ import hashlib
 import itertools
 import json
 import math
+import shlex
 
 import numpy as np
 
@@ -63,7 +64,7 @@ class SurrogateFileError(SurrogateError, InputError):
 
 
 def restamp_command(source: str) -> str:
-    return f"python -m labcore surrogate check --table {source} --fem N --restamp"
+    return f"python -m labcore surrogate check --table {shlex.quote(source)} --fem N --restamp"
 
 
 # -- structure -----------------------------------------------------------------------------------
@@ -85,7 +86,7 @@ def _increasing(source: str, name: str, v, lo: float = -math.inf, hi: float = ma
     """A non-empty list of finite numbers, strictly increasing, within [lo, hi)."""
     if not isinstance(v, list) or not v or not all(_number(x) and math.isfinite(x) for x in v):
         _fail(source, f"{name} is {v!r}, not a list of finite numbers")
-    for a, b in zip(v, v[1:]):
+    for a, b in itertools.pairwise(v):
         if not b > a:
             _fail(source, f"{name} {v} is not strictly increasing ({b:g} after {a:g})")
     if v[0] < lo or v[-1] >= hi:
@@ -196,20 +197,15 @@ def check_values(data: dict, arrays: dict, source: str) -> None:
     for (fam, g, key), a in arrays.items():
         if key not in DEPTH_KEYS:
             continue
-        missing = arrays[fam, g, key + ":missing"]
         where = f"{fam} {g} {key} jaw"
-
-        def bad(mask, why):
-            idx = tuple(int(i) for i in np.argwhere(mask)[0])
-            _fail(source, f"{where}, {node_name(data, fam, idx[:-1])} at {ladder[idx[-1]]:g} N: depth "
-                          f"{a[idx]!r} mm {why}")
-
-        present = ~missing
+        present = ~arrays[fam, g, key + ":missing"]
         for mask, why in ((present & ~np.isfinite(a), "is not a finite number"),
                           (present & np.isfinite(a) & (a <= 0), "is not positive"),
                           (present & (a >= MAX_DEPTH_MM), f"is beyond the cube's half-side ({MAX_DEPTH_MM:g} mm)")):
             if mask.any():
-                bad(mask, why)
+                idx = tuple(int(i) for i in np.argwhere(mask)[0])
+                _fail(source, f"{where}, {node_name(data, fam, idx[:-1])} at {ladder[idx[-1]]:g} N: depth "
+                              f"{float(a[idx])!r} mm {why}")
         # along each node's ladder, every present rung deeper than the last present one below it
         last = np.full(a.shape[:-1], -np.inf)
         for k in range(a.shape[-1]):
@@ -218,16 +214,16 @@ def check_values(data: dict, arrays: dict, source: str) -> None:
             if down.any():
                 idx = tuple(int(i) for i in np.argwhere(down)[0])
                 prev = max(j for j in range(k) if present[idx + (j,)])
-                _fail(source, f"{where}, {node_name(data, fam, idx)}: depth {a[idx + (k,)]!r} mm at {ladder[k]:g} N "
-                              f"is not deeper than {a[idx + (prev,)]!r} mm at {ladder[prev]:g} N (a depth grows "
+                _fail(source, f"{where}, {node_name(data, fam, idx)}: depth {float(a[idx + (k,)])!r} mm at {ladder[k]:g} N "
+                              f"is not deeper than {float(a[idx + (prev,)])!r} mm at {ladder[prev]:g} N (a depth grows "
                               "with the force)")
             last = np.where(here, a[..., k], last)
         solved = present.reshape(-1, a.shape[-1]).any(axis=0)
         if not solved.all():
             k = int(np.flatnonzero(~solved)[0])
             _fail(source, f"{where}: no node has a depth at {ladder[k]:g} N (nothing to fill the missing ones from)")
-    val = data.get("validation")
-    if val is not None:
+    if "validation" in data:
+        val = data["validation"]
         fams = val.get("families", {}) if isinstance(val, dict) else None
         if not isinstance(fams, dict) or not all(isinstance(v, dict) for v in fams.values()):
             _fail(source, "validation: not an object of per-family errors")
@@ -277,13 +273,17 @@ def stamp(data: dict) -> dict:
     return {**data, HASH_KEY: content_hash(data)}
 
 
-def verify(data: dict, source: str, hashes: str = "require") -> tuple[str, bool]:
+def verify(data: dict, source: str, hashes: str = "require", also=None) -> tuple[str, bool]:
     """(content hash, whether the table carried it) after the structure and sanity checks.
     ``hashes``: 'require' (a file: the hash must be there and match), 'if-present' (a hash
     that is there must match: ``surrogate check``, which stamps the others), 'ignore' (a
-    table built in memory: its builder's, computed only)."""
+    table built in memory: its builder's, computed only). ``also(data, source)``: a further
+    check of the reader's (its interpolations), run before the hash, so a table that is wrong
+    is told what is wrong rather than only that it changed."""
     arrays = parse_arrays(data, source)
     check_values(data, arrays, source)
+    if also is not None:
+        also(data, source)
     got = content_hash(data, arrays)
     stored = data.get(HASH_KEY)
     if hashes == "ignore":

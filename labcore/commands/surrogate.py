@@ -11,6 +11,14 @@ grid (``sim.surrogate_build``) and writes the table; pass the file to
 ``labcore/data/surrogate/``; a table built by another FEM engine still loads, with a
 warning naming this command.
 
+Every table carries a content hash over its values (``labcore.surrogate_file``), which
+``build``, ``extend`` and ``check --restamp`` write; a file whose hash is missing or does not
+match, or whose depths fail the sanity checks (finite, positive, increasing in force, grid
+axes increasing, shapes), is refused wherever it is read (exit 2, naming what is wrong).
+``check`` says so for one table and whether it was built by the installed engine; with
+``--fem N`` it also re-solves N grid nodes; ``--restamp`` stamps a table that has no hash
+yet (one from before the hashes) once those solves agree with it.
+
 ``check --fem N`` re-solves N grid nodes of the table with the installed engine (the table's
 own mesh settings, ladder and symmetry plan) and compares every rung. When the engine's
 sources changed without changing its numbers (a refactor), every rung agrees within
@@ -23,6 +31,7 @@ from __future__ import annotations
 
 import datetime
 import math
+from pathlib import Path
 
 from rich.console import Console
 
@@ -32,7 +41,7 @@ from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_tabl
 
 from ..errors import InputError
 from ..locations import CENTER_GROUPS, parse_group
-from ..surrogate import SurrogateTable, builtin_table
+from ..surrogate import SurrogateFileError, SurrogateTable, builtin_table
 from .console import progress_reporter, say
 
 out_console = Console()
@@ -57,8 +66,8 @@ def add_parser(subparsers) -> None:
     b.add_argument("--cache-only", action="store_true", help="solve nothing: assemble what the grasp cache holds "
                                                              "(missing nodes are filled from neighbours and flagged)")
     b.set_defaults(func=run_build)
-    c = sub.add_parser("check", help="compare a table's FEM engine digest with the installed engine; re-solve "
-                                     "grid nodes to re-stamp it")
+    c = sub.add_parser("check", help="verify a table's content hash and sanity, compare its FEM engine digest with "
+                                     "the installed engine; re-solve grid nodes to re-stamp it")
     c.add_argument("--gripper", default="G20")
     c.add_argument("--table", help="a table file (default: the built-in table of --gripper)")
     c.add_argument("--fem", type=int, default=0, metavar="N",
@@ -66,7 +75,8 @@ def add_parser(subparsers) -> None:
     c.add_argument("--tolerance", type=float, default=CHECK_TOLERANCE,
                    help=f"largest relative depth difference that passes (default {CHECK_TOLERANCE:g})")
     c.add_argument("--restamp", action="store_true", help="with --fem: when every node passes, write the table "
-                                                          "with the installed engine's digest and the check")
+                                                          "with the installed engine's digest, the check and its "
+                                                          "content hash (stamps a table from before the hashes)")
     c.add_argument("--out", help="with --restamp: the table file to write (default: --table)")
     c.add_argument("--workers", type=int, default=None, help="local FEM processes (default: all cores)")
     c.add_argument("--no-cache", action="store_true", help="with --fem: solve afresh even when the grasp cache "
@@ -93,17 +103,30 @@ def run_build(args) -> int:
     if "pyramid" in families and any(not g.endswith(":center") for g in groups):
         raise InputError("the pyramid grid is laid out for the centred grasps only: drop pyramid from --families "
                          "for other groups")
+    out = args.out or f"surrogate_{args.gripper}.json"
+    check_out(out)
     with progress_reporter(f"surrogate {args.gripper}") as progress:
         table = build_table(args.gripper, groups, tuple(families), settings=MeshSettings().scaled(args.mesh_scale),
                             workers=args.workers, scheduler=args.scheduler, progress=progress,
                             cache_only=args.cache_only)
-    out = args.out or f"surrogate_{args.gripper}.json"
     write_table(table, out)
     b = table["build"]
     out_console.print(f"wrote {out}: {b['unique_grasps']} unique grasps for {b['grid_grasps']} grid grasps "
                       f"({b['solved']} solved, {b['from_cache']} from the cache) in {b['seconds']:.0f} s "
                       f"[{b['backend']}]", markup=False)
     warn_failed(b["failed"])
+    return read_back(out)
+
+
+def read_back(out: str) -> int:
+    """Exit code of a build or extension: 1 when the table written fails the checks on read
+    (kept on disk, the FEM work is not lost, but nothing will read it until it is fixed)."""
+    try:
+        table = SurrogateTable.load(out)
+    except SurrogateFileError as exc:
+        say(f"warning: the table written fails the checks on read, so nothing will use it: {exc}")
+        return 1
+    out_console.print(f"{out}: content hash {table.content_hash}", markup=False)
     return 0
 
 
@@ -114,16 +137,25 @@ def warn_failed(failed: list[dict]) -> None:
 
 
 def run_check(args) -> int:
-    table = SurrogateTable.load(args.table) if args.table else builtin_table(args.gripper)
     if args.restamp and not args.fem:
         raise InputError("--restamp needs --fem N: a table is re-stamped only after fresh solves agree with it")
     if args.restamp and not (args.out or args.table):
         raise InputError("--restamp: give --out FILE (or --table FILE to rewrite that file)")
     if not (0 < args.tolerance < 1):
         raise InputError(f"--tolerance must be between 0 and 1, got {args.tolerance}")
+    if args.fem < 0:
+        raise InputError(f"--fem must be a number of nodes ≥ 0, got {args.fem}")
+    if args.restamp:
+        check_out(args.out or args.table)
+    # a table without a content hash is read only to be stamped (after the FEM agrees with it)
+    table = (SurrogateTable.load(args.table, hashes="if-present" if args.restamp else "require") if args.table
+             else builtin_table(args.gripper))
+    say_sane(table)
     current = engine_digest()
     msg = table.engine_mismatch(current)
     if not args.fem:
+        out_console.print("0 nodes re-solved with the FEM (`--fem N` re-solves N of them, about a minute each)",
+                          markup=False)
         if msg:
             say(f"warning: {msg}")
             return 1
@@ -139,7 +171,8 @@ def run_check(args) -> int:
                           f"{100 * p['max_rel_error']:.3f} % ({how})" + (f" — {p['error']}" if p["error"] else ""),
                           markup=False)
     passed = bool(math.isfinite(worst) and worst <= args.tolerance)
-    out_console.print(f"{'passed' if passed else 'FAILED'}: largest difference {100 * worst:.3f} % "
+    out_console.print(f"{len(points)} nodes re-solved with the FEM ({sum(p['from_cache'] for p in points)} read from "
+                      f"the cache); {'passed' if passed else 'FAILED'}: largest difference {100 * worst:.3f} % "
                       f"(tolerance {100 * args.tolerance:g} %)", markup=False)
     if not passed:
         say(f"the installed engine does not reproduce {table.source}: rebuild it (`surrogate build`)")
@@ -149,11 +182,36 @@ def run_check(args) -> int:
         check = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                  "from_engine": table.engine, "to_engine": current, "tolerance": args.tolerance,
                  "max_rel_error": worst, "command": f"surrogate check --fem {args.fem}"
-                 + (" --no-cache" if args.no_cache else ""), "points": points}
+                 + (" --no-cache" if args.no_cache else ""), "points": points,
+                 "content_sha256_before": table.content_hash if table.hashed else None}
         data["engine"], data["engine_checks"] = current, [*data.get("engine_checks", []), check]
-        write_table(data, args.out or args.table)
-        out_console.print(f"wrote {args.out or args.table}: engine {table.engine} → {current}", markup=False)
+        out = args.out or args.table
+        write_table(data, out)
+        stamped = SurrogateTable.load(out)  # what was written reads back, hash and all
+        out_console.print(f"wrote {out}: engine {table.engine} → {current}, content hash "
+                          f"{stamped.content_hash[:16]}…" + ("" if table.hashed else " (stamped: it had none)"),
+                          markup=False)
     return 0
+
+
+def say_sane(table: SurrogateTable) -> None:
+    """What the checks on read found (they refuse a table that fails them)."""
+    nodes = sum(math.prod(len(lv) for lv in f["levels"]) for f in table.families.values())
+    hashed = (f"content hash {table.content_hash[:16]}… matches" if table.hashed else
+              "no content hash (stamped below if the FEM agrees with it)")
+    out_console.print(f"{table.source}: {hashed}; depths finite, positive and increasing in force at all {nodes} "
+                      f"nodes × {len(table.groups)} groups × 2 jaws × {len(table.ladder)} rungs; grid axes increasing",
+                      markup=False)
+
+
+def check_out(path) -> None:
+    """An output table's folder must exist before any FEM work (the file is written by
+    temporary file and rename when the work is done)."""
+    parent = Path(path).resolve().parent
+    if not parent.is_dir():
+        raise InputError(f"--out {path}: the folder {parent} does not exist")
+    if Path(path).is_dir():
+        raise InputError(f"--out {path}: is a folder, not a table file")
 
 
 def parse_levels(text: str) -> dict[str, list[float]]:
@@ -175,6 +233,7 @@ def run_extend(args) -> int:
     if args.family not in table.families:
         raise InputError(f"--family: {table.source} has no {args.family} grid (it has {', '.join(table.families)})")
     add = parse_levels(args.add)
+    check_out(args.out)
     with progress_reporter(f"surrogate extend {args.family}") as progress:
         try:
             data = extend_table(table.data, args.family, add, workers=args.workers, progress=progress)
@@ -186,4 +245,4 @@ def run_extend(args) -> int:
                       f"{e['unique_grasps']} new unique grasps ({e['solved']} solved, {e['from_cache']} from the "
                       f"cache), {e['cpu_seconds']:.0f} s of solver time", markup=False)
     warn_failed(e["failed"])
-    return 0
+    return read_back(args.out)
