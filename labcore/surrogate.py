@@ -24,6 +24,11 @@ Flags: a node whose force lies beyond its last rung, or whose rung the FEM had t
 extrapolate (a buckling wall), and the band between the top level and the feasibility bound
 (1.25 mm wall) are marked ``extrapolated`` in every evaluation that touches them.
 
+Integrity (issue 22): a table file must carry ``content_sha256``, the hash of its values,
+and pass the sanity checks (finite, positive depths increasing in force, increasing grid
+axes, consistent shapes) before it answers anything; ``labcore.surrogate_file`` defines both
+and raises ``SurrogateFileError`` (bad input) naming the file and what is wrong.
+
 Pure numpy/scipy: the FEM engine's digest is given by the caller (``engine_mismatch``), so
 this stage never imports ``sim``.
 """
@@ -117,7 +122,7 @@ class SurrogateTable:
             raise FileNotFoundError(f"surrogate table {p} not found") from None
         except (UnicodeDecodeError, IsADirectoryError) as exc:
             raise SurrogateFileError(f"{p}: not a surrogate table file ({exc})") from None
-        except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise SurrogateFileError(f"{p}: broken surrogate table ({type(exc).__name__}: {exc})") from exc
 
     def model_error(self, family: str) -> float | None:
