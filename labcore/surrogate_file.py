@@ -255,7 +255,8 @@ def content_hash(data: dict, arrays: dict | None = None) -> str:
     from ``parse_arrays`` (parsed here when not given)."""
     arrays = parse_arrays(data, "table") if arrays is None else arrays
     rest = {k: v for k, v in data.items() if k != HASH_KEY}
-    rest["families"] = {f: {**d, "groups": {g: {k: v for k, v in gd.items() if k not in ARRAY_KEYS}
+    groups = set(data["groups"])  # the arrays read (and hashed as bytes below); anything else as JSON
+    rest["families"] = {f: {**d, "groups": {g: {k: v for k, v in gd.items() if g not in groups or k not in ARRAY_KEYS}
                                              for g, gd in d["groups"].items()}}
                         for f, d in data["families"].items()}
     h = hashlib.sha256(HASH_SCHEME)
