@@ -5,12 +5,15 @@ the physics stage can be tested without FEM. Not physics: monotone and smooth, t
 from __future__ import annotations
 
 import itertools
+from types import SimpleNamespace
 
 import numpy as np
 
+import sim.surrogate_build as sb
 from labcore.geometry import NoCavity
 from labcore.surrogate import TABLE_FORMAT, TABLE_VERSION, SurrogateTable
 from labcore.surrogate_file import stamp
+from sim.batch import BatchResult, TaskOutcome
 
 LADDER = (2.0, 3.0, 4.5, 6.0)
 LEVELS = {"sphere": ((0.0, 8.0, 14.0, 18.0, 21.0, 23.5),),
@@ -75,3 +78,23 @@ def fake_table(gripper="G20", families=("sphere", "cuboid", "pyramid")) -> Surro
 
 
 __all__ = ["fake_table", "fake_depths", "NoCavity"]
+
+
+def fake_fem(monkeypatch, factor: float = 1.0):
+    """The FEM of ``sim.surrogate_build`` (check, extend) replaced by the fake table's law (× ``factor``)
+    for spheres; returns the list of the cavities it was asked to solve."""
+    solved = []
+
+    def fake_batch(tasks, **_kw):
+        outs = []
+        for t in tasks:
+            solved.append(t.cavity)
+            f, _ = fake_depths("sphere", [t.cavity.r], t.group)
+            recs = [SimpleNamespace(force_n=v, depth_plus_mm=factor * SOLID_MM_PER_N * v * f,
+                                    depth_minus_mm=factor * SOLID_MM_PER_N * v * f, squeeze_mm=0.0, extrapolated=False)
+                    for _k, v in t.loads]
+            outs.append(TaskOutcome(t, recs, None, seconds=1.0))
+        return BatchResult(outs, 1.0, len(tasks), 0, "fake")
+
+    monkeypatch.setattr(sb, "run_batch", fake_batch)
+    return solved

@@ -9,7 +9,6 @@ import copy
 import json
 import math
 from importlib import resources
-from types import SimpleNamespace
 
 import pytest
 from hypothesis import HealthCheck, event, given, settings
@@ -21,8 +20,7 @@ from labcore.errors import InputError
 from labcore.geometry import Sphere
 from labcore.surrogate import SurrogateTable, builtin_table
 from labcore.surrogate_file import HASH_KEY, SurrogateFileError, content_hash, stamp
-from sim.batch import BatchResult, TaskOutcome
-from tests.surrogate_fakes import SOLID_MM_PER_N, fake_depths, fake_table
+from tests.surrogate_fakes import fake_fem, fake_table
 
 SHIPPED_HASHES = {"G20": "2b0a2a0c92476e7af3d58deabe28930cee5485ca9dfdc84c58eff76778f79e69",
                   "G25": "a5adfbc42a3ce1894cef7fd15d203e59d1c270cd87c0841beeef3ea5c003013f"}
@@ -171,25 +169,6 @@ def test_the_results_json_names_the_table_and_its_hash(tmp_path):
 
 
 # -- surrogate check --fem, --restamp (the fake FEM) ---------------------------------------------
-def fake_fem(monkeypatch, factor: float = 1.0):
-    """The FEM of ``sb.check_table`` replaced by the fake table's law (× ``factor``)."""
-    solved = []
-
-    def fake_batch(tasks, **_kw):
-        outs = []
-        for t in tasks:
-            solved.append(t.cavity)
-            f, _ = fake_depths("sphere", [t.cavity.r], t.group)
-            recs = [SimpleNamespace(force_n=v, depth_plus_mm=factor * SOLID_MM_PER_N * v * f,
-                                    depth_minus_mm=factor * SOLID_MM_PER_N * v * f, squeeze_mm=0.0, extrapolated=False)
-                    for _k, v in t.loads]
-            outs.append(TaskOutcome(t, recs, None, seconds=1.0))
-        return BatchResult(outs, 1.0, len(tasks), 0, "fake")
-
-    monkeypatch.setattr(sb, "run_batch", fake_batch)
-    return solved
-
-
 def _unhashed_fake(tmp_path):
     data = copy.deepcopy(fake_table(families=("sphere",)).data)
     data.pop(HASH_KEY)

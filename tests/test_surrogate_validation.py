@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import copy
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -21,13 +20,13 @@ from labcore.surrogate import (
     leave_one_level_out,
     summarize_validation,
 )
-from sim.batch import BatchResult, TaskOutcome
 from sim.cache import engine_digest
 from tests.surrogate_fakes import (
     GROUPS,
     LADDER,
     SOLID_MM_PER_N,
     fake_depths,
+    fake_fem,
     fake_table,
 )
 
@@ -174,19 +173,7 @@ def test_extend_table_keeps_stored_nodes_and_solves_only_the_new_ones(monkeypatc
     data = copy.deepcopy(fake_table(families=("sphere",)).data)
     data.update(engine=engine_digest(), mesh={}, validation={"stale": True})
     data["families"]["sphere"]["params"] = ["r"]
-    solved = []
-
-    def fake_batch(tasks, **_kw):
-        outs = []
-        for t in tasks:
-            solved.append(t.cavity)
-            f, _ = fake_depths("sphere", [t.cavity.r], t.group)
-            recs = [SimpleNamespace(force_n=v, depth_plus_mm=SOLID_MM_PER_N * v * f, depth_minus_mm=SOLID_MM_PER_N * v * f,
-                                    squeeze_mm=0.0, extrapolated=False) for _k, v in t.loads]
-            outs.append(TaskOutcome(t, recs, None, seconds=1.0))
-        return BatchResult(outs, 1.0, len(tasks), 0, "fake")
-
-    monkeypatch.setattr(sb, "run_batch", fake_batch)
+    solved = fake_fem(monkeypatch)
     out = sb.extend_table(data, "sphere", {"r": [11.0, 16.0]})
     assert solved == [Sphere(11.0), Sphere(16.0)]  # one centred grasp per new sphere (symmetry)
     fam = out["families"]["sphere"]
