@@ -1,7 +1,8 @@
 """The bad inputs and cache corruptions of issue 8, run at library level: one line per case
-with what happens now (refused with the message, a cache miss, or accepted); then issue 22's
-probe logs and output paths, each with what it did before (a SIGTERM case runs a few seconds
-of FEM in a subprocess).
+with what happens now (refused with the message, a cache miss, or accepted); and issue 22's
+other web page driving the session app, before (plain ``marimo run``) and after (the launcher).
+Then issue 22's probe logs and output paths, each with what it did before (a SIGTERM case runs
+a few seconds of FEM in a subprocess).
 
     python bench/reliability_cases.py
 
@@ -14,8 +15,14 @@ from __future__ import annotations
 
 import json
 import logging
+import math
+import os
+import re
+import subprocess
+import sys
 import tempfile
 import warnings
+from importlib import resources
 from pathlib import Path
 
 import pandas as pd
@@ -40,7 +47,7 @@ def outcome(fn) -> str:
         return f"refused: {str(exc).split(': ', 1)[1][:110]}"
     except Exception as exc:  # a traceback for the user: what the issue reports
         return f"TRACEBACK {type(exc).__name__}: {exc}"[:120]
-    if isinstance(result, str) and result.startswith(("MISS", "HIT")):  # a cache lookup
+    if isinstance(result, str) and result.startswith(("MISS", "HIT", "accepted", "refused")):  # says itself
         return result
     return f"accepted: {result}"[:120]
 
@@ -225,10 +232,7 @@ def command_output_cases(tmp: Path) -> list[tuple[str, str, object]]:
     """Output paths checked before the work, SIGTERM, recordings, the calibration in the results."""
     import contextlib
     import io
-    import os
     import signal
-    import subprocess
-    import sys
     import time
 
     import psutil
@@ -290,16 +294,237 @@ def command_output_cases(tmp: Path) -> list[tuple[str, str, object]]:
     ]
 
 
+# -- issue 22 item 7: another web page driving the session app ----------------------------------
+def app_cases(tmp: Path) -> list[tuple[str, str, object]]:
+    """The session app started as the README said before (``marimo run apps/session.py``, here
+    ``--headless`` on a free port; no token) and as it says now (``python -m labcore app session``),
+    probed as a DNS-rebound page (Host and Origin ``evil.example``) and as a foreign page on the
+    right Host would: the HTTP status each answers, 101 meaning the kernel started."""
+    import os
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    before = [sys.executable, "-m", "marimo", "run", str(root / "apps" / "session.py"), "--headless"]
+    after = [sys.executable, "-m", "labcore", "app", "session", "--headless"]
+
+    probed: dict[str, dict] = {}  # one server per command for its three probes
+
+    def probe(cmd, what):
+        def run():
+            key = " ".join(cmd)
+            if key not in probed:
+                with _served(cmd, root, tmp) as port:
+                    probed[key] = {w: w(port) for w in (rebound_ws, rebound_get, foreign_origin_ws)}
+            status, detail = probed[key][what]
+            return f"{'accepted' if status in (101, 200) else 'refused'}: HTTP {status} {detail}"
+        return run
+
+    def rebound_ws(port):
+        return _ws_status(port, f"evil.example:{port}", f"http://evil.example:{port}")
+
+    def rebound_get(port):
+        return _get_status(port, f"evil.example:{port}"), ""
+
+    def foreign_origin_ws(port):
+        return _ws_status(port, f"127.0.0.1:{port}", "http://evil.example")
+
+    os.environ.setdefault("RERUN_NOTEBOOK_ASSET", "inline")  # the app's widget offline
+    rows = []
+    for name, what in (("ws, Host+Origin evil.example", rebound_ws), ("GET /, Host evil.example", rebound_get),
+                       ("ws, Origin evil.example", foreign_origin_ws)):
+        rows.append((f"#22.7 before (marimo run): {name}", "accepted", probe(before, what)))
+        rows.append((f"#22.7 after (labcore app): {name}", "refused", probe(after, what)))
+    return rows
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _served:
+    """``cmd --port <free>`` in its own process group until /health answers (90 s at most); stopped
+    by its id on exit."""
+
+    def __init__(self, cmd, cwd, tmp):
+        self.cmd, self.cwd, self.tmp = cmd, cwd, tmp
+
+    def __enter__(self) -> int:
+        import os
+        import subprocess
+        import sys
+        import time
+        import urllib.request
+
+        self.port = _free_port()
+        self.log = open(self.tmp / f"server-{self.port}.log", "w")
+        self.proc = subprocess.Popen([*self.cmd, "--port", str(self.port)], cwd=self.cwd, stdout=self.log,
+                                     stderr=subprocess.STDOUT, start_new_session=True, env=dict(os.environ))
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{self.port}/health", timeout=2).close()
+                return self.port
+            except OSError:
+                time.sleep(0.3)
+        self.__exit__()
+        lines = (self.tmp / f"server-{self.port}.log").read_text(errors="replace").strip().splitlines() or [""]
+        sys.stderr.write("\n".join(lines[-30:]) + "\n")
+        raise RuntimeError(f"{self.cmd[2:5]} did not answer (exit {self.proc.returncode}): {lines[-1]}")
+
+    def __exit__(self, *exc) -> None:
+        import os
+        import signal
+        import subprocess
+
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        self.log.close()
+
+
+def _get_status(port: int, host: str) -> int:
+    import http.client
+
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    try:
+        conn.request("GET", "/", headers={"Host": host})
+        return conn.getresponse().status
+    finally:
+        conn.close()
+
+
+def _ws_status(port: int, host: str, origin: str) -> tuple[int, str]:
+    """The handshake a page would send (TCP to 127.0.0.1, ``host`` in the request): 101 and the
+    kernel's first message, or the refusal's status."""
+    import socket
+    import uuid
+
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+    sock.settimeout(None)  # as websockets leaves its own sockets: open_timeout and recv(timeout) bound the waits
+    try:
+        url = f"ws://{host}/ws?session_id=s_{uuid.uuid4().hex[:8]}"  # a new session (the same id reconnects)
+        with connect(url, sock=sock, origin=origin, open_timeout=30) as ws:
+            return 101, f"(kernel: {json.loads(ws.recv(timeout=90))['op']})"
+    except InvalidStatus as exc:
+        return exc.response.status_code, f"({exc.response.body.decode(errors='replace').strip()})"
+    finally:
+        sock.close()
+
+
+# -- issue 22, item 4: tampered surrogate tables ---------------------------------------------------
+#: what the code before the content hash (commit 86c04d8) did with each tampered copy of the
+#: shipped G20 table: exit code and the first line of stderr (``estimate``: also M_sphere's
+#: answer), printed by this block run against that commit
+SURROGATE_BEFORE = {
+    "unchanged copy": ("estimate exit 0, M_sphere sphere:r=20.0", "check exit 0"),
+    "sphere depths x1.3": ("estimate exit 0, M_sphere sphere:r=18.3", "check exit 0"),
+    # one run of four ended in a traceback (exit 1) instead
+    "a negative depth": ("estimate exit 0, M_sphere cube:a=31.4,z=31.4", "check exit 0"),
+    "a NaN depth": ("estimate exit 0, M_sphere sphere:r=20.0", "check exit 0"),
+    "a reversed ladder": ("estimate exit 0, M_sphere cube:a=31.4,z=31.4", "check exit 0"),
+    "a depth as a string": ("estimate exit 0, M_sphere sphere:r=20.0", "check exit 0"),
+    "grid levels out of order": ("estimate exit 1: error: ValueError: `x` must be strictly increasing sequence.",
+                                 "check exit 0"),
+    "a rung dropped at one node": ("estimate exit 1: error: ValueError: setting an array element with a sequence. "
+                                   "The requested array has an inhomogeneous shape after 3 dimensions. …",
+                                   "check exit 0"),
+    "no content hash": ("estimate exit 0, M_sphere sphere:r=20.0 (there was no hash)", "check exit 0"),
+}
+
+
+def surrogate_tampering() -> dict:
+    """name -> how to tamper a copy of the shipped G20 table (a function of its JSON)."""
+    def sphere(d):
+        return d["families"]["sphere"]["groups"]
+
+    def scale(d):
+        for g in sphere(d).values():
+            for k in ("plus", "minus"):
+                g[k] = [[1.3 * v for v in node] for node in g[k]]
+
+    def set_node(group, node, rung, value):
+        def run(d):
+            sphere(d)[group]["plus"][node][rung] = value
+        return run
+
+    def reverse(d):
+        sphere(d)["Y:center"]["plus"][3].reverse()
+
+    def swap_levels(d):
+        lv = d["families"]["sphere"]["levels"][0]
+        lv[1], lv[2] = lv[2], lv[1]
+
+    def drop_rung(d):
+        d["families"]["cuboid"]["groups"]["Z:center"]["minus"][2][3][1].pop()
+
+    return {"unchanged copy": lambda d: None, "sphere depths x1.3": scale,
+            "a negative depth": set_node("X:center", 2, 1, -0.3), "a NaN depth": set_node("X:center", 2, 1, math.nan),
+            "a reversed ladder": reverse, "a depth as a string": set_node("Z:center", 3, 0, "0.6"),
+            "grid levels out of order": swap_levels, "a rung dropped at one node": drop_rung,
+            "no content hash": lambda d: d.pop("content_sha256", None)}
+
+
+def _cli(*args) -> tuple[int, str]:
+    """(exit code, the first line of stderr that is an error or warning, else its first line)
+    of ``python -m labcore ARGS`` in a fresh process (wide, so a message is one line)."""
+    p = subprocess.run([sys.executable, "-m", "labcore", *args], capture_output=True, text=True, timeout=600,
+                       check=False, env={**os.environ, "COLUMNS": "1000"})
+    lines = p.stderr.strip().splitlines() or [""]
+    return p.returncode, next((x for x in lines if x.startswith(("error", "Traceback", "warning"))), lines[0])[:240]
+
+
+def surrogate_cases(tmp: Path) -> list[tuple[str, str, str]]:
+    """(case, estimate --surrogate FILE, surrogate check --table FILE) on each tampered copy."""
+    shipped = resources.files("labcore").joinpath("data", "surrogate", "surrogate_G20.json").read_text()
+    rows = []
+    for name, tamper in surrogate_tampering().items():
+        d = json.loads(shipped)
+        tamper(d)
+        f = tmp / f"surrogate {name}.json"
+        f.write_text(json.dumps(d))  # a NaN as the NaN token, as json.dump writes it
+        out = tmp / "est.json"
+        code, line = _cli("estimate", "--model", "physics", "--surrogate", str(f), "--out", str(out))
+        if code == 0:
+            best = {r["sample"]: r["cavity"] for r in json.loads(out.read_text())["results"]}
+            est = "estimate exit 0, M_sphere " + re.sub(r"\d+\.\d+", lambda m: f"{float(m.group()):.1f}", best["M_sphere"])
+        else:
+            est = f"estimate exit {code}: {line}"
+        code, line = _cli("surrogate", "check", "--table", str(f))
+        rows.append((name, est, f"check exit {code}" + (f": {line}" if code else "")))
+    return rows
+
+
+def print_surrogate_cases() -> None:
+    with tempfile.TemporaryDirectory() as d:
+        for name, est, check in surrogate_cases(Path(d)):
+            before = SURROGATE_BEFORE.get(name, ("?", "?"))
+            want = "exit 0" if name == "unchanged copy" else "exit 2"
+            ok = "ok" if want in est and check.startswith(f"check {want}") else "MISMATCH"
+            print(f"surrogate: {name} [{ok}]\n  before: {before[0]}; {before[1]}\n  after:  {est}\n          {check}")
+
+
 def main() -> None:
     logging.basicConfig(level=logging.ERROR)  # the cache's "corrupt" warnings are the expected outcome here
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        rows = table_cases(tmp) + log_cases(tmp) + cache_cases(tmp)
+        rows = table_cases(tmp) + log_cases(tmp) + cache_cases(tmp) + app_cases(tmp)
         width = max(len(name) for name, _, _ in rows)
         for name, expected, fn in rows:
             got = outcome(fn)
             ok = "ok" if got.startswith(expected) else "MISMATCH"
             print(f"{name:{width}s}  expect {expected:8s}  {ok:8s}  {got}")
+    print_surrogate_cases()
     print("\nissue 22 (probe --out, outputs, interrupts): before → now")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)

@@ -29,7 +29,7 @@ from labcore import atomic
 from labcore.commands.console import EXIT_FAILURE, EXIT_OK, err_console, progress_reporter
 from labcore.geometry import parse_cavity
 from labcore.locations import GRIPPERS, LocationError, parse_group, parse_location
-from labcore.session import check_output_path
+from labcore.outputs import check_output_path
 from sim.fem import ConvergenceError
 from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
 from sim.mesh import MeshingError, MeshSettings

@@ -25,7 +25,7 @@ from pathlib import Path
 from labcore import atomic
 from labcore.data import COLUMNS
 from labcore.errors import InputError
-from labcore.session import check_output_path, write_json
+from labcore.outputs import check_output_path, write_json
 
 from .probe import raw_path_for
 

@@ -21,15 +21,15 @@ fixed parameters u (x = a ⊙ u), ∂x/∂a_k = (x_k / a_k) e_k, so ∂d/∂a_k 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
-from typing import ClassVar
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-import trimesh
 
-from .base import (ThreeHalfLengths, CENTER_KEYS, MIN_HALF, W_MIN, AxisClamp, BatchedDistance, Cavity, as_points, axis_limit,
-                   center_parts, fmt, permute_half_lengths, permute_point, rounded, syntax_center, syntax_positive,
-                   wall_constraints)
+if TYPE_CHECKING:
+    import trimesh
+
+from .base import (ThreeHalfLengths, MIN_HALF, W_MIN, BatchedDistance, Cavity, as_points, permute_half_lengths, permute_point, rounded, wall_constraints)
 
 _NEWTON_STEPS = 60
 _BISECTION_STEPS = 110  # halves the bracket below float resolution of t
@@ -129,6 +129,8 @@ class Ellipsoid(ThreeHalfLengths, Cavity):
         return 4.0 / 3.0 * math.pi * self.ax * self.ay * self.az
 
     def surface_mesh(self, subdivisions: int = 4) -> trimesh.Trimesh:
+        import trimesh  # lazy: ~1 s to import, and only meshes need it
+
         m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
         m.apply_scale(self.half_lengths)
         m.apply_translation(self.center)

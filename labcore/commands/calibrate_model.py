@@ -17,7 +17,7 @@ from rich.table import Table
 from ..errors import InputError
 from ..measurement_model import VARIANTS, Calibration
 from ..model_calibration import calibrate
-from ..session import check_output_path
+from ..outputs import check_output_path
 from .console import EXIT_OK, progress_reporter, say
 from .options import fem_config, gripper_arg
 

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-from .. import recording, session
+from .. import session
 from ..data import median_depths, uneven_repetitions
+from . import COMMANDS
 from . import physics
 from .console import EXIT_OK, print_results, progress_reporter, say
 from .options import add_estimation_arguments, settings_from_args
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("estimate", help="stage 2: cavity family and size from measured depths")
+    p = subparsers.add_parser("estimate", help=COMMANDS["estimate"].help)
     add_estimation_arguments(p)
     physics.add_arguments(p)
     p.set_defaults(func=run)
@@ -59,5 +60,7 @@ def run(args) -> int:
     say_orientation_ties(estimates)
     session.write_json(args.out, payload)
     if args.record:
+        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+
         recording.record_estimates(args.record, estimates)
     return EXIT_OK

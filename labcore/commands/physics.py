@@ -13,7 +13,7 @@ from rich.table import Table
 from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
-from .. import atomic, physics_session, recording, session
+from .. import atomic, physics_session, session
 from ..cavity_syntax import cavity_label
 from ..errors import InputError
 from ..physics_estimation import PhysicsSettings
@@ -203,6 +203,8 @@ def run_estimate(args, df, samples, choice) -> int:
     session.write_json(args.out, payload("estimate", [physics_session.record(e) for e in estimates], choice,
                                          calibration_file(args, choice)))
     if args.record:
+        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+
         recording.record_physics_estimates(args.record, estimates)
     return EXIT_OK
 
@@ -236,5 +238,7 @@ def run_correct(args, settings: MeshSettings, cache, df, samples, choice) -> int
                                          choice, calibration_file(args, choice),
                                          fem={"mesh_settings": settings.to_dict()}))
     if args.record:
+        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+
         recording.record_physics_corrections(args.record, corrections)
     return EXIT_OK

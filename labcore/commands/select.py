@@ -10,15 +10,16 @@ from rich.table import Table
 
 from sim.baseline import MAX_SQUEEZE_MM
 
-from .. import atomic, recording, session
+from .. import atomic, session
 from ..errors import InputError
+from . import COMMANDS
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
 from .options import (add_families_argument, add_fem_arguments, families_arg, fem_config, gripper_arg, group_arg,
                       missing_fem_modules)
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("select", help="stage 1: the minimal informative set of grasps (FEM baseline table)")
+    p = subparsers.add_parser("select", help=COMMANDS["select"].help)
     p.add_argument("--gripper", default="G20", help="G20 or G25 (default G20)")
     p.add_argument("--json", action="store_true", help="print the selection as JSON")
     p.add_argument("--no-identifiability", action="store_true",
@@ -83,6 +84,8 @@ def run(args) -> int:
             stage1.baseline.table.to_csv(tmp, index=False)
     session.write_json(args.out, payload)
     if args.record:
+        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+
         recording.record_selection(args.record, stage1.selection, gripper)
     if args.json:
         print(json.dumps(payload, indent=2, allow_nan=True))

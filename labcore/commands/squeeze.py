@@ -12,9 +12,10 @@ from rich.table import Table
 from sim.fem import ConvergenceError
 from sim.simulator import FemSimulator
 
-from .. import recording, session
+from ..outputs import check_output_path
 from ..errors import InputError
 from ..geometry import HALF_SIDE, parse_cavity
+from . import COMMANDS
 from .console import EXIT_FAILURE, EXIT_OK, err_console, say
 from .options import add_fem_arguments, fem_config, gripper_arg, group_arg, missing_fem_modules
 
@@ -23,7 +24,7 @@ from .options import add_fem_arguments, fem_config, gripper_arg, group_arg, miss
 MAX_FORCE_N = 50.0
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("squeeze", help="one FEM grasp: force at a depth or depths at a force",
+    p = subparsers.add_parser("squeeze", help=COMMANDS["squeeze"].help,
                               description="One parallel-jaw grasp of the cube in FEM.")
     p.add_argument("cavity", help="cavity in the cavity syntax (e.g. sphere:r=20) or a reference cube (M_sphere)")
     p.add_argument("--gripper", default="G20", help="G20 or G25 (default G20)")
@@ -81,7 +82,7 @@ def run(args) -> int:
     gripper, group = gripper_arg(args.gripper), group_arg(args.location)
     kind, value = _load(args)
     settings, material, cache = fem_config(args)
-    session.check_output_path(args.record, "--record")  # before the solve
+    check_output_path(args.record, "--record")  # before the solve
     if missing := missing_fem_modules():
         say(f"error: the FEM engine needs {', '.join(missing)}, which is not installed")
         return EXIT_FAILURE
@@ -97,6 +98,8 @@ def run(args) -> int:
     if rec.extrapolated:
         say(f"warning: {rec.note}")
     if args.record:
+        from .. import recording  # lazy: rerun (~0.5 s), only for --record
+
         recording.record_grasp(args.record, rec, cavity, gripper, group)
         out["record"] = args.record
     if args.json:
