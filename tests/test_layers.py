@@ -1,6 +1,6 @@
 """Layers import downward only (issue 7 §1), checked on the source with ``ast``:
 
-    core     geometry, cavities, locations, data, metrics, errors, weighing   (no sim, rich, argparse, rerun)
+    core     geometry, cavities, locations, data, metrics, errors, weighing, atomic   (no sim, rich, argparse, rerun)
     stages   selection, estimation, correction (the Simulator protocol); the physics model's
              measurement model, surrogate table, estimator and correction
     sim      the FEM engine, cache and batch runner: core only         (never prints: no rich)
@@ -28,7 +28,8 @@ PROJECT = ("labcore", "sim", "hardware", "apps")
 
 LAYERS: list[tuple[str, list[str]]] = [
     ("core", ["labcore.geometry", "labcore.cavities", "labcore.cavities.*", "labcore.cavity_syntax", "labcore.reference",
-              "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors", "labcore.weighing", "labcore.ties", "labcore.lazy", "labcore.outputs"]),
+              "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors", "labcore.weighing", "labcore.ties", "labcore.lazy", "labcore.outputs",
+              "labcore.atomic"]),
     ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction",
                 "labcore.measurement_model", "labcore.surrogate", "labcore.surrogate_file",
                 "labcore.physics_estimation",
