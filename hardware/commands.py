@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 
 from labcore.commands import COMMANDS, calibrate_model
-from labcore.commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, err_console
+from labcore.commands.console import EXIT_BAD_INPUT, EXIT_FAILURE, say
 
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS
 
@@ -86,7 +86,7 @@ def run(args) -> int:
     if args.command == "calibrate":
         misuse = calibrate_model.bench_kind_misuse(args)
         if misuse:
-            err_console.print(f"error: {misuse}", markup=False, highlight=False)
+            say(f"error: {misuse}")
             return EXIT_BAD_INPUT
         args.gripper = args.gripper or "G20"
     from . import bench_commands as impl  # lazy: start-up cost of the twin and FEM for every other command
@@ -94,8 +94,8 @@ def run(args) -> int:
     try:
         return impl.cmd_probe(args) if args.command == "probe" else impl.cmd_calibrate(args)
     except (impl.UsageError, impl.ConfigError) as exc:
-        err_console.print(f"error: {exc}", markup=False, highlight=False)
+        say(f"error: {exc}")
         return EXIT_BAD_INPUT
     except (impl.CalibrationError, impl.DeviceMissing, impl.HardwareError) as exc:
-        err_console.print(f"error: {exc}", markup=False, highlight=False)
+        say(f"error: {exc}")
         return EXIT_FAILURE

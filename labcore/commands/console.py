@@ -16,8 +16,10 @@ err_console = Console(stderr=True)
 
 
 def say(text: str) -> None:
-    """A plain line on stderr (no rich markup: cavity strings hold brackets and colons)."""
-    err_console.print(text, markup=False, highlight=False)
+    """A plain line on stderr (no rich markup: cavity strings hold brackets and colons), never
+    folded at the console's width: a message in a log or a pipe stays one line that grep finds
+    (rich would fold it at 80 columns wherever a path happens to end)."""
+    err_console.print(text, markup=False, highlight=False, soft_wrap=True)
 
 
 @contextmanager
