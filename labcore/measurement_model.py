@@ -29,6 +29,7 @@ from typing import Protocol
 import numpy as np
 from scipy.optimize import least_squares
 
+from .calibration_file import E_RANGE, check_calibration
 from .errors import InputError
 
 CALIBRATION_FORMAT = "cavitylab-calibration"
@@ -38,7 +39,7 @@ HUBER_SCALE = 0.15  # relative depth error where the loss turns linear (method.m
 #: of ten readings (≈ 0.08 mm / √10 on 1.3 mm, method.md §9). Without it a model that fits
 #: two samples exactly (two parameters, two distinct depths) would claim zero-width intervals.
 NOISE_FLOOR = 0.025
-E_BOUNDS_MPA = (0.02, 5.0)
+E_BOUNDS_MPA = (E_RANGE.lo, E_RANGE.hi)  # the fit's search range: the file's physical range
 Z95 = 1.959964
 
 
@@ -338,22 +339,29 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "calibration") -> "Calibration":
-        if d.get("format") != CALIBRATION_FORMAT:
-            raise InputError(f"{where}: not a cavitylab calibration file (format {d.get('format')!r})")
-        if d.get("version") != CALIBRATION_VERSION:
-            raise InputError(f"{where}: calibration version {d.get('version')!r}, this cavitylab reads "
-                             f"{CALIBRATION_VERSION}; recalibrate with `python -m labcore calibrate model`")
-        try:
-            models = {g: MeasurementModel.from_dict(m) for g, m in d["models"].items()}
-            air_free = {g: (str(a["variant"]), MeasurementModel.from_dict(a["model"]))
-                        for g, a in d.get("air_free", {}).items()}
-        except (AttributeError, KeyError, TypeError, ValueError) as exc:  # AttributeError: not an object
-            raise InputError(f"{where}: bad 'models' or 'air_free' entry: {exc}") from exc
+        """The calibration of the file's object ``d``, every value checked first
+        (``labcore.calibration_file``): bad input names the key and its range."""
+        check_calibration(d, where, CALIBRATION_FORMAT, CALIBRATION_VERSION, VARIANTS)
+        models = {g: MeasurementModel.from_dict(m) for g, m in d["models"].items()}
+        air_free = {g: (str(a["variant"]), MeasurementModel.from_dict(a["model"]))
+                    for g, a in d.get("air_free", {}).items()}
         return cls(models, d.get("fits", {}), d.get("selected", {}), list(d.get("samples", [])),
                    d.get("engine", ""), d.get("mesh", {}), d.get("source", ""), air_free)
 
     def save(self, path: str | os.PathLike) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1, allow_nan=False))
+        """Durably and atomically (a temporary file renamed over ``path``): an interrupted
+        write leaves the old file or the new one."""
+        p = Path(path)
+        text = json.dumps(self.to_dict(), indent=1, allow_nan=False)
+        tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+        try:
+            with open(tmp, "w") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, p)
+        finally:
+            tmp.unlink(missing_ok=True)
 
 
 def load_calibration(path: str | os.PathLike) -> Calibration:
@@ -362,8 +370,10 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
         d = json.loads(p.read_text())
     except FileNotFoundError:
         raise FileNotFoundError(f"calibration file {p} not found") from None
+    except IsADirectoryError:
+        raise InputError(f"--calibration {p}: is a folder, not a calibration file") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{p}: not a cavitylab calibration file (not UTF-8 text: {exc.reason})") from None
     except json.JSONDecodeError as exc:
         raise InputError(f"{p}: not valid JSON ({exc})") from exc
-    if not isinstance(d, dict):
-        raise InputError(f"{p}: not a cavitylab calibration file (a JSON {type(d).__name__}, not an object)")
     return Calibration.from_dict(d, str(p))

@@ -118,7 +118,7 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
         assert main(["estimate", "--calibration", str(p)]) == 2
     for key, bad in (("air_free", None), ("air_free", [1]), ("models", [])):  # entries that are not objects
         p.write_text(json.dumps({**cal.to_dict(), key: bad}))
-        with pytest.raises(InputError, match="bad 'models' or 'air_free' entry"):
+        with pytest.raises(InputError, match=f"{key} is .*: must be a (non-empty )?(JSON )?object"):
             load_calibration(p)
 
 
