@@ -305,6 +305,9 @@ class Calibration:
     #: gripper -> (variant, model): the best variant without sealed air, kept when the one
     #: selected seals air, for the forward models that have no air (``model_without_air``)
     air_free: dict[str, tuple[str, MeasurementModel]] = field(default_factory=dict)
+    #: what the run that fitted it must say (cavities taken from sample names); not in the file,
+    #: whose ``source`` keeps the same sentence
+    notes: list[str] = field(default_factory=list, compare=False)
 
     def model_for(self, gripper: str) -> MeasurementModel:
         if gripper not in self.models:

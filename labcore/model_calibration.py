@@ -9,6 +9,8 @@ and writes the calibration file that ``estimate --model physics`` reads.
 from __future__ import annotations
 
 import math
+
+import numpy as np
 from dataclasses import replace
 
 from sim.baseline import Hypothesis, plan_baseline
@@ -20,7 +22,10 @@ from sim.response import FORCE_LADDER_N, AirResponse, response_curves
 from .data import load_measurements, load_samples, median_depths
 from .errors import InputError
 from .locations import parse_group, parse_location
-from .measurement_model import Calibration, CalibrationJaw, fit_all, select_variant, validate
+from .calibration_file import model_problems
+from .cavity_syntax import cavity_label
+from .measurement_model import (E_BOUNDS_MPA, HUBER_SCALE, NOISE_FLOOR, Z95, Calibration, CalibrationFit,
+                                CalibrationJaw, fit_all, select_variant, validate)
 from .reference import REFERENCE_CUBES
 
 #: [choice] E of the sealed-air curves: the air's share is interpolated in log E between them
@@ -76,14 +81,32 @@ def known_cavities(names, samples: dict) -> dict:
     """sample -> true cavity for those of ``names`` whose cavity is known: from the sample
     table (``samples``, name -> SampleInfo), else the reference cube of that name
     (``labcore.reference``: the five cubes every bench of the paper measured)."""
+    return {name: cav for name, (cav, _origin) in cavity_sources(names, samples).items()}
+
+
+def cavity_sources(names, samples: dict) -> dict:
+    """sample -> (true cavity, where it came from: 'sample table' or 'name') for those of
+    ``names`` whose cavity is known. The sample table wins; a name is only a guess (a table's
+    M_sphere may hold another cube), so the output says which were taken from names."""
     out = {}
     for name in names:
         info = samples.get(name)
         if info is not None and info.cavity is not None:
-            out[name] = info.cavity
+            out[name] = (info.cavity, "sample table")
         elif name in REFERENCE_CUBES:
-            out[name] = REFERENCE_CUBES[name].cavity
+            out[name] = (REFERENCE_CUBES[name].cavity, "name")
     return out
+
+
+def from_names_note(sources: dict) -> str | None:
+    """The sentence the output carries when some references' cavities come from their names."""
+    named = [s for s, (_c, origin) in sources.items() if origin == "name"]
+    if not named:
+        return None
+    what = ", ".join(f"{s} = {cavity_label(sources[s][0])}" for s in named)
+    return (f"the cavities of {', '.join(named)} are taken from their names (the reference cubes of "
+            f"labcore.reference: {what}), not from a sample table: give --samples TABLE with a 'cavity' column "
+            "if these samples are other cubes")
 
 
 def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, workers=None, progress=None,
@@ -96,7 +119,8 @@ def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, wo
     df = load_measurements(data)
     samples = load_samples(samples_path) if (samples_path or data is None) else {}
     measured, benches = list(dict.fromkeys(df["sample"])), list(dict.fromkeys(df["gripper"]))
-    known = known_cavities(measured, samples)
+    sources = cavity_sources(measured, samples)
+    known = {name: cav for name, (cav, _origin) in sources.items()}
     names = on or list(known)
     missing = [s for s in names if s not in measured]
     if missing:
@@ -112,24 +136,37 @@ def calibrate(data, samples_path, on, grippers=None, air=True, settings=None, wo
     if absent:
         raise InputError(f"--gripper: no readings with {', '.join(absent)} (the measurements have {', '.join(benches)})")
     held_out = {s: known[s] for s in measured if s in known and s not in names}
-    return calibrate_table(df, {s: known[s] for s in names}, grippers, air, settings, workers, progress, cache,
-                           variants, source=str(data or "built-in example"),
-                           held_out=held_out if validate_held_out else None)
+    note = from_names_note({s: sources[s] for s in names})
+    cal = calibrate_table(df, {s: known[s] for s in names}, grippers, air, settings, workers, progress, cache,
+                           variants, source=str(data or "built-in example") + (f"; {note}" if note else ""),
+                           held_out=held_out if validate_held_out else None,
+                           origins={s: sources[s][1] for s in names})
+    cal.notes += [note] if note else []
+    return cal
 
 
 def calibrate_table(df, cavities: dict, grippers=None, air=True, settings=None, workers=None, progress=None,
-                    cache=True, variants=None, source: str = "measurements", held_out: dict | None = None) -> Calibration:
+                    cache=True, variants=None, source: str = "measurements", held_out: dict | None = None,
+                    origins: dict | None = None, stated_sample_error: float = 0.0) -> Calibration:
     """The calibration of every gripper of the measurement table ``df`` (or ``grippers``) on
     the samples of ``cavities`` (sample -> true cavity); the samples of ``held_out`` (sample ->
-    true cavity, not fitted) validate it (``measurement_model.validate``)."""
+    true cavity, not fitted) validate it (``measurement_model.validate``). A fit that cannot
+    be trusted is refused (``InputError``, ``refusal``), before any held-out FEM work:
+    ``origins`` (sample -> 'sample table' | 'name') and ``stated_sample_error`` (the per-sample
+    model error the calibration will state, when known before validation) go into that check."""
     medians = median_depths(df)
     grippers = grippers or list(dict.fromkeys(medians["gripper"]))
     settings = settings or MeshSettings()
+    for g in grippers:
+        check_identifiable(medians[medians["gripper"] == g], cavities, g)
     cal = Calibration({}, samples=list(cavities), engine=engine_digest(), mesh=settings.to_dict(), source=source)
     for g in grippers:
         jaws = calibration_jaws(medians, cavities, g, settings, air, workers, progress, cache)
         fits = fit_all(jaws, variants)
         best = select_variant(fits)
+        problem = refusal(best, cavities, origins or {}, stated_sample_error)
+        if problem:
+            raise InputError(f"calibration of {g} refused: {problem}")
         cal.selected[g] = best.variant
         cal.fits[g] = {k: f.summary() for k, f in fits.items()}
         cal.fits[g]["failed_rungs"] = failed_rungs(jaws)
@@ -141,6 +178,9 @@ def calibrate_table(df, cavities: dict, grippers=None, air=True, settings=None, 
         if best.model.sealed_air and any(not f.model.sealed_air for f in fits.values()):
             # the surrogate and stage-1 tables model no air: they need the best variant without it
             alt = select_variant(fits, without_air=True)
+            problem = refusal(alt, cavities, origins or {}, stated_sample_error)
+            if problem:
+                raise InputError(f"calibration of {g} refused (its variant without air, {alt.variant}): {problem}")
             model, v = _validated(alt.model, medians, held, g, settings, workers, progress, cache)
             cal.air_free[g] = (alt.variant, model)
             if v is not None:
@@ -156,3 +196,99 @@ def _validated(model, medians, held: dict, gripper: str, settings, workers, prog
     jaws = calibration_jaws(medians, held, gripper, settings, model.sealed_air, workers, progress, cache)
     v = validate(jaws, model)
     return replace(model, sample_rel_error=v["sample_rel_error"], model_rel_error=v["model_rel_error"]), v
+
+
+# -- fits that cannot be trusted ---------------------------------------------------------------
+#: [choice] E counts as ended at a bound of its range within 1 % of it (in log E, the fitted
+#: coordinate): the optimiser stopped there, not at a minimum
+AT_BOUND_LOG = 0.01
+
+
+def check_identifiable(medians, cavities: dict, gripper: str) -> None:
+    """One reference at one force cannot fix E and δ₀: its jaws read one FEM response, and a
+    stiffer E with a larger δ₀ reads the same depth (the fit then runs to a bound or off to
+    overflow). Refused before any FEM work."""
+    sel = medians[medians["sample"].isin(list(cavities))]
+    forces = {round(float(f), 6) for f in sel["force_n"].fillna(7.5)}
+    refs = list(dict.fromkeys(sel["sample"]))
+    if len(refs) == 1 and len(forces) <= 1:
+        raise InputError(f"calibration of {gripper}: one reference ({refs[0]}) at one force cannot fix both E and "
+                         "δ₀ (a stiffer E with a larger δ₀ reads the same depths): calibrate on two references of "
+                         "different cavities (e.g. --on M_full,M_sphere), or with readings at several forces")
+
+
+def refusal(fit: CalibrationFit, cavities: dict, origins: dict, stated_sample_error: float = 0.0) -> str | None:
+    """Why the fitted variant cannot be used, or None: E ended at a bound of its range, a
+    fitted value lies outside the physical ranges of a calibration file
+    (``calibration_file``), or a reference's jaws miss the fit by more than the stated model
+    error. The message names the references, what each reads and what it reads like."""
+    problems = []
+    e = fit.model.e_mpa
+    for bound, side in ((E_BOUNDS_MPA[0], "lower"), (E_BOUNDS_MPA[1], "upper")):
+        if abs(math.log(e / bound)) < AT_BOUND_LOG:
+            problems.append(f"E ends at the {side} bound of its range ({bound:g} MPa)")
+    problems += [p.removeprefix("fitted.") for p in model_problems(
+        {k: v for k, v in fit.model.to_dict().items() if k not in ("rel_sigma",)} | {"rel_sigma": 0.1}, "fitted")
+        if "e_mpa" not in p]
+    misses = sample_misses(fit, stated_sample_error)
+    problems += [f"{s} reads {100 * abs(m):.0f} % {'shallower' if m > 0 else 'deeper'} than the fit predicts "
+                 f"(beyond {100 * limit:.0f} %, the stated model error)" for s, (m, limit) in misses.items()]
+    if not problems:
+        return None
+    return (f"{fit.variant}: {'; '.join(problems)} (E = {e:.3f} MPa, δ₀ = {fit.model.offset_mm:.3f} mm). "
+            f"{references_text(fit, cavities, origins)} Check the references' cavities (--samples TABLE with a "
+            "'cavity' column) or calibrate on others (--on)")
+
+
+def _sample_medians(fit: CalibrationFit) -> dict[str, tuple[float, float, float]]:
+    """sample -> (median reading, median prediction, median relative residual) of ``fit``."""
+    out = {}
+    for s in dict.fromkeys(r["sample"] for r in fit.residuals):
+        rows = [r for r in fit.residuals if r["sample"] == s]
+        out[s] = tuple(float(np.median([r[k] for r in rows])) for k in ("measured_mm", "predicted_mm", "rel_error"))
+    return out
+
+
+def sample_misses(fit: CalibrationFit, stated_sample_error: float = 0.0) -> dict[str, tuple[float, float]]:
+    """Reference samples whose median relative residual exceeds the model error the
+    calibration states: sample -> (that residual, the limit). The limit is the 95 % level of a
+    sample's error, Z95·√(stated per-sample error² + σ_jaw²/n), never below the Huber scale
+    (method.md's δ_e, where the calibration's own loss calls a reading inconsistent)."""
+    out = {}
+    for s, (_meas, _pred, med) in _sample_medians(fit).items():
+        n = sum(r["sample"] == s for r in fit.residuals)
+        limit = max(HUBER_SCALE, Z95 * math.sqrt(stated_sample_error**2 + fit.model.rel_sigma**2 / n))
+        if abs(med) > limit:
+            out[s] = (med, limit)
+    return out
+
+
+def references_text(fit: CalibrationFit, cavities: dict, origins: dict) -> str:
+    """What each reference reads against the fit, and which read alike though their cavities
+    differ (within the noise of two median readings, √2·Z95·NOISE_FLOOR: the data cannot tell
+    them apart, so one of the stated cavities is likely wrong)."""
+    med = _sample_medians(fit)
+
+    def named(s):
+        how = "from its name" if origins.get(s) == "name" else "from the sample table" if origins.get(s) else "given"
+        return f"{s} ({cavity_label(cavities[s])}, {how})" if s in cavities else s
+
+    parts = [f"{named(s)} reads {m:.2f} mm, the fit {p:.2f} mm" for s, (m, p, _r) in med.items()]
+    alike = []
+    names = list(med)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if (a in cavities and b in cavities and str(cavities[a]) != str(cavities[b])
+                    and abs(med[a][0] - med[b][0]) <= math.sqrt(2) * Z95 * NOISE_FLOOR * max(med[a][0], med[b][0])):
+                later = b if origins.get(b) == "name" or origins.get(a) != "name" else a
+                other = a if later == b else b
+                alike.append(f"{later} reads like {other} ({cavity_label(cavities[other])}): the data cannot tell "
+                             "them apart")
+            for solid, hollow in ((a, b), (b, a)):  # a solid cube is stiffer than any hollow one
+                if (solid in cavities and hollow in cavities and cavities[solid].family == "none"
+                        and cavities[hollow].family != "none"
+                        and med[solid][0] > med[hollow][0] * (1 + math.sqrt(2) * Z95 * NOISE_FLOOR)):
+                    alike.append(f"{solid} (none) reads deeper than {hollow} ({cavity_label(cavities[hollow])}), "
+                                 "which no solid cube does beside a hollow one")
+    return "The references (median of their jaws): " + "; ".join(parts) + "." + (
+        f" {'; '.join(alike)}." if alike else "")

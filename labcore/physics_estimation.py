@@ -49,7 +49,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.special import logsumexp
+from scipy.special import logsumexp, ndtri
 
 from .cavity_syntax import cavity_label
 from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity, CubeCavity, Cuboid, NoCavity,
@@ -57,6 +57,7 @@ from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity,
 from .locations import DENSITY_G_PER_MM3, F_MAX, Gripper
 from .measurement_model import MeasurementModel
 from .surrogate import SurrogateTable
+from .unexplained import UNEXPLAINED, Unexplained
 from .weighing import cavity_volume_mm3, volume_sigma
 
 Z95 = 1.959964
@@ -130,6 +131,10 @@ class PhysicsSettings:
     #: the best orientation needs at least this BIC probability among the six, else the
     #: result warns that the data cannot decide it [choice: a 9:1 odds, the usual "strong"]
     orientation_confidence: float = 0.9
+    #: [choice] the false-alarm probability of the reachable-range test (``reachable_range_test``),
+    #: one-sided: it overrides the BIC's family, so it fires only where the calibrated noise
+    #: makes the readings all but impossible (z = 3.09)
+    range_level: float = 0.001
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -182,6 +187,13 @@ class PhysicsResult:
     pyramid_fits: dict[str, PhysicsFit] = field(default_factory=dict)  # per orientation, '+Y' …
     #: with 'none' named: the largest sphere the data do not exclude (sphere_detection_limit)
     sphere_limit_mm: float | None = None
+    #: set when the readings fail a test of the model (``labcore.unexplained``): no family named
+    unexplained: Unexplained | None = None
+
+    @property
+    def family(self) -> str:
+        """What the result names: the best family, or 'unexplained' (the best is then the closest)."""
+        return UNEXPLAINED if self.unexplained is not None else self.best.family
 
     @property
     def best(self) -> PhysicsFit:
@@ -752,11 +764,76 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     shared: dict = {}  # the coarse grids' table answers, for the fit and the refit without a jaw
     fits, orientations = _fit_families(specs, obs, table, model, forces, settings, target, shared)
     result = PhysicsResult(obs, fits, model, warnings, orientations)
+    result.unexplained = reachable_range_test(result, specs, table, model, forces, settings, shared)
+    if result.unexplained is not None:
+        warnings.append(result.unexplained.note)
     if result.best.family == "none" and any(sp.family == "sphere" for sp in specs):
         warnings.append(_none_note(result, obs, table, model, forces, settings, target))
     warnings.extend(_fit_warnings(result, settings))
     warnings.extend(_without_worst_jaw(result, specs, table, model, forces, settings, target, shared))
     return result
+
+
+def reachable_range_test(result: PhysicsResult, specs, table, model, forces, settings,
+                         shared: dict | None = None) -> Unexplained | None:
+    """The readings against what the calibrated model can produce, at ``settings.range_level``
+    (``reachable_range_z``): an ``Unexplained`` when they lie beyond it, else None."""
+    obs, best = result.observations, result.best
+    z_a = float(-ndtri(settings.range_level))
+    for kind, (z, s_star, reach) in reachable_range_z(obs, specs, table, model, forces, settings).items():
+        if (z >= -z_a) if kind == "stiffer" else (z <= z_a):
+            continue
+        meas = [o.depth_mm for o in obs]
+        jaws = {o.location.name: float(m / b - 1.0) for o, m, b in zip(obs, meas, reach)}
+        what = ("shallower than the solid cube reads" if kind == "stiffer"
+                else "deeper than any cavity of the surrogate table reads")
+        jaw_text = ", ".join(f"{k} {m:.3f} vs {b:.3f} mm" for k, m, b in zip(jaws, meas, reach))
+        note = (f"unexplained: the readings are {what} on this calibrated bench (E = {model.e_mpa:.3f} MPa, δ₀ = "
+                f"{model.offset_mm:.3f} mm), beyond its noise: their FEM part is {s_star:.2f}× the bound's where the "
+                f"calibrated per-sample error allows 1 ± {z_a * model.sample_rel_error:.2f} (z = {z:+.1f}, level "
+                f"{settings.range_level:g}); reading vs bound per jaw: {jaw_text}. "
+                + ("No cavity makes a cube stiffer: check the readings and the calibration. "
+                   if kind == "stiffer" else "A cavity larger than the table covers, or a wrong calibration. ")
+                + f"Not named: the closest family, {cavity_label(best.cavity)} (p {best.probability:.2f})")
+        return Unexplained(kind, best.family, best.probability, settings.range_level, float(z), jaws, note)
+    return None
+
+
+def reachable_range_z(obs, specs, table, model, forces, settings) -> dict[str, tuple[float, float, np.ndarray]]:
+    """kind ('stiffer', 'softer') -> (z, s*, the bound's readings per jaw, mm).
+
+    Every reading is δ₀ + c·F + s·depth_FEM(θ), with s the sample's common stiffness scale
+    the fits profile (std ``model.sample_rel_error`` about 1, on the FEM part, as
+    ``_Forward._profile_scale`` has it). The solid cube reads the least on every jaw (a cavity
+    only softens a cube), the table's deepest nodes the most: per jaw, the FEM part b_i of
+    that bound. The scale that best carries the bound to the readings,
+    s* = Σw·b·(d − δ₀ − cF)/Σw·b² (w = 1/(σ_jaw·d)², σ_jaw the stated per-jaw noise), is
+    tested against 1 with z = (s* − 1)/√(σ_s² + 1/Σw·b²): far below the solid bound the cube
+    reads stiffer than any cube can, far above the deepest softer than any cavity the table
+    holds. The per-jaw maximum over every cavity is more than any one cavity reads, so the
+    soft side errs towards not firing. A bound that reads no FEM depth is left out."""
+    meas = np.array([o.depth_mm for o in obs])
+    none = [sp for sp in specs if sp.family == "none"] or family_specs(("none",), table)
+    fwd, _surr, _n = _forward_for(none[0], obs, table, model, forces, settings)
+    zero = fwd.zero_reading[0]
+    solid = fwd.readings(np.zeros((1, 0)))[0][0] - zero
+    deepest = np.zeros(len(obs))
+    for spec in specs:
+        if not spec.params:
+            continue
+        f, _s, _n = _forward_for(spec, obs, table, model, forces, settings)
+        axes = [np.linspace(lo, hi, settings.grid_points) for lo, hi in zip(spec.lo, spec.hi)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+        deepest = np.maximum(deepest, np.max(f.readings(grid)[0] - f.zero_reading, axis=0))
+    w = 1.0 / (model.jaw_rel_sigma() * meas) ** 2
+    out = {}
+    for kind, bound in (("stiffer", solid), ("softer", deepest)):
+        if not np.all(bound > 0):
+            continue
+        info = float(np.sum(w * bound**2))
+        s_star = float(np.sum(w * bound * (meas - zero))) / info
+        out[kind] = ((s_star - 1.0) / math.sqrt(model.sample_rel_error**2 + 1.0 / info), s_star, zero + bound)
+    return out
 
 
 def _none_note(result: PhysicsResult, obs, table, model, forces, settings, target) -> str:

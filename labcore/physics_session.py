@@ -24,7 +24,7 @@ from .estimation import Observation
 from .locations import GRIPPERS, LOCATIONS_BY_NAME
 from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
 from .metrics import compare
-from .model_calibration import calibrate_table, known_cavities
+from .model_calibration import calibrate_table, cavity_sources, from_names_note, known_cavities
 from .physics_correction import PhysicsCorrection, correct_physics
 from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics, json_std
 from .surrogate import SurrogateTable, builtin_table
@@ -113,7 +113,8 @@ def own_calibration_cavities(df, samples: dict) -> dict | None:
     return out if len(out) == len(OWN_CALIBRATION_SAMPLES) else None
 
 
-def own_calibration(df, cavities: dict, progress=None, workers: int | None = None) -> Calibration:
+def own_calibration(df, cavities: dict, progress=None, workers: int | None = None,
+                    samples: dict | None = None) -> Calibration:
     """The measurement model fitted on the table's own calibration samples (plain and + offset;
     the sealed-air variants cost twice the FEM and are left to `calibrate model`).
 
@@ -123,9 +124,14 @@ def own_calibration(df, cavities: dict, progress=None, workers: int | None = Non
     are carried over (the FEM-vs-bench mismatch is the model's, not one bench's), and the
     calibration's source says so; `calibrate model` validates on the other known samples when
     asked to."""
-    cal = calibrate_table(df, cavities, air=False, progress=progress, workers=workers,
-                          source=f"own samples {', '.join(cavities)}")
     prior = next(iter(builtin_calibration().models.values()))
+    sources = cavity_sources(list(cavities), samples or {})  # which cavities are taken from names
+    note = from_names_note(sources)
+    cal = calibrate_table(df, cavities, air=False, progress=progress, workers=workers,
+                          source=f"own samples {', '.join(cavities)}" + (f"; {note}" if note else ""),
+                          origins={s: origin for s, (_c, origin) in sources.items()},
+                          stated_sample_error=prior.sample_rel_error)
+    cal.notes += [note] if note else []
     for g, m in cal.models.items():
         if m.sample_rel_error == 0.0 and m.model_rel_error == 0.0:
             cal.models[g] = dataclasses.replace(m, sample_rel_error=prior.sample_rel_error,
@@ -258,7 +264,10 @@ def record(e: PhysicsEstimate) -> dict:
     best = e.result.best
     names, vals = fit_report(best)
     rec = {
-        "sample": e.sample, "gripper": e.gripper, "model": "physics", "family": best.family,
+        "sample": e.sample, "gripper": e.gripper, "model": "physics", "family": e.result.family,
+        # the family the BIC names; beside 'unexplained', the closest one (labcore.unexplained)
+        "closest_family": best.family, "closest_probability": best.probability,
+        "unexplained": e.result.unexplained.summary() if e.result.unexplained is not None else None,
         "cavity": str(best.cavity), "dimensions_mm": best.cavity.dimensions_mm(),
         "params": dict(zip(names, map(float, vals))),
         "interval95": {k: list(v) for k, v in best.interval95.items()}, "std": json_std(best.std),

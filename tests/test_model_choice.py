@@ -143,7 +143,7 @@ def test_auto_calibrates_a_data_table_on_its_own_reference_samples(tmp_path, cap
 
     calls = []
 
-    def fake_own_calibration(df, cavities, progress=None, workers=None):
+    def fake_own_calibration(df, cavities, progress=None, workers=None, samples=None):
         calls.append({k: str(v) for k, v in cavities.items()})
         cal = builtin_calibration()
         cal.source = "own samples (stand-in)"

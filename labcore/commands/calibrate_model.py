@@ -18,7 +18,7 @@ from ..errors import InputError
 from ..measurement_model import VARIANTS, Calibration
 from ..model_calibration import calibrate
 from .console import EXIT_OK, progress_reporter, say
-from .options import fem_config, gripper_arg
+from .options import fem_config, gripper_arg, name_list
 
 #: the options only the model kind takes, with their defaults (the bench kinds refuse them)
 MODEL_ONLY = {"data": None, "samples": None, "on": None, "no_air": False, "out": None, "workers": None,
@@ -84,8 +84,8 @@ def validation_text(v: dict, which: str) -> str:
 
 
 def run(args) -> int:
-    on = [s.strip() for s in args.on.split(",") if s.strip()] if args.on else None
-    grippers = [gripper_arg(g.strip()).name for g in args.gripper.split(",") if g.strip()] if args.gripper else None
+    on = name_list(args.on, "--on") if args.on is not None else None
+    grippers = [gripper_arg(g).name for g in name_list(args.gripper, "--gripper")] if args.gripper is not None else None
     if args.out_dir != "calibrations":
         raise InputError("calibrate model: --out-dir is for the bench kinds; give the file with --out")
     if args.bench or args.gap_only or args.force_only:
@@ -99,6 +99,8 @@ def run(args) -> int:
                         workers=args.workers, progress=progress, cache=cache)
     cal.save(out)
     print_calibration(cal, Console())
+    for note in cal.notes:
+        say(f"note: {note}")
     for g, fits in cal.fits.items():
         for line in fits.get("failed_rungs", []):
             say(f"warning: {g}: FEM rung failed and left out: {line}")

@@ -41,8 +41,20 @@ def add_families_argument(p: argparse.ArgumentParser) -> None:
                         f"{','.join(PAPER_FAMILIES)}; known: {','.join(FAMILIES)})")
 
 
-def families_arg(text: str) -> tuple[str, ...]:
-    names = tuple(dict.fromkeys(n.strip().lower() for n in text.split(",") if n.strip()))
+def name_list(text: str, option: str) -> list[str]:
+    """A comma-separated option (``--on M_full,M_sphere``) as its names, stripped. An empty
+    list or an empty item (``--on ,``, ``--on a,,b``, ``--gripper ""``) is bad input: read
+    leniently it would mean "every sample" or drop a name the user meant."""
+    items = [t.strip() for t in text.split(",")]
+    if not any(items):
+        raise InputError(f"{option} {text!r}: no name given (a comma-separated list, e.g. {option} a,b)")
+    if not all(items):
+        raise InputError(f"{option} {text!r}: an empty name in the list (a comma-separated list, e.g. {option} a,b)")
+    return items
+
+
+def families_arg(text: str, option: str = "--families") -> tuple[str, ...]:
+    names = tuple(dict.fromkeys(n.lower() for n in name_list(text, option)))
     unknown = [n for n in names if n not in FAMILIES]
     if unknown or not names:
         raise InputError(f"--families: unknown family {', '.join(map(repr, unknown)) or '(none given)'} "

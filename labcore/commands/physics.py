@@ -59,10 +59,14 @@ def print_estimates(estimates) -> None:
         starred = starred or any(fits[k].degenerate for k in listed)
         truth = str(e.truth) if e.truth is not None else ""
         if e.truth is not None:
-            truth += " ✓" if e.truth.family == best.family else " ✗"
+            truth += " ✓" if e.truth.family == e.result.family else " ✗"
         flag = " (extrapolated)" if best.extrapolated else ""
-        t.add_row(e.sample, e.gripper, f"{best.family} ({probs.get(best.family, 0):.2f})",
-                  physics_session.dims_with_intervals(best) + flag, others or "–", truth)
+        if e.result.unexplained is not None:  # no family named: the closest one beside it, no sizes
+            family, dims = f"unexplained (closest {best.family} {probs.get(best.family, 0):.2f})", "–"
+        else:
+            family = f"{best.family} ({probs.get(best.family, 0):.2f})"
+            dims = physics_session.dims_with_intervals(best) + flag
+        t.add_row(e.sample, e.gripper, family, dims, others or "–", truth)
     out_console.print(t)
     if starred:  # a degenerate fit is never named, but its family keeps its BIC weight
         say("* only the family's smallest sizes fit (a degenerate fit): such a cavity, too small to size, "
@@ -138,7 +142,10 @@ def own_calibration_from_args(args, df, samples):
             "(`python -m labcore calibrate model DATA --on …`)")
         return None
     with progress_reporter("calibrate the measurement model (FEM curves)") as progress:
-        cal = physics_session.own_calibration(df, cavities, progress=progress, workers=getattr(args, "workers", None))
+        cal = physics_session.own_calibration(df, cavities, progress=progress, workers=getattr(args, "workers", None),
+                                              samples=samples or {})
+    for note in cal.notes:
+        say(f"note: {note}")
     for g, m in cal.models.items():
         say(f"calibrated {g} on this table's {', '.join(cavities)} ({cal.selected[g]}): E = {m.e_mpa:.3f} MPa, "
             f"δ₀ = {m.offset_mm:.3f} mm; those samples are in-sample, the others held out. Its model error "

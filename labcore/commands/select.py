@@ -15,7 +15,7 @@ from .. import recording, session
 from ..errors import InputError
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
 from .options import (add_families_argument, add_fem_arguments, families_arg, fem_config, gripper_arg, group_arg,
-                      missing_fem_modules)
+                      missing_fem_modules, name_list)
 
 
 def add_parser(subparsers) -> None:
@@ -60,7 +60,7 @@ def run(args) -> int:
         calibration = session.BUILTIN if args.calibration == "builtin" else args.calibration
         if args.young is not None or args.sealed_air:
             raise InputError("--E and --sealed-air do not apply with --calibration: its E, offset and air are used")
-    groups = [group_arg(x.strip()) for x in args.groups.split(",") if x.strip()] if args.groups else None
+    groups = [group_arg(x) for x in name_list(args.groups, "--groups")] if args.groups is not None else None
     if calibration:
         say(f"stage 1 on the calibrated measurement model ({args.calibration})")
     else:

@@ -34,6 +34,7 @@ from ..errors import InputError
 from ..locations import CENTER_GROUPS, parse_group
 from ..surrogate import SurrogateTable, builtin_table
 from .console import progress_reporter, say
+from .options import name_list
 
 out_console = Console()
 CENTRED = ",".join(g.name for g in CENTER_GROUPS)
@@ -85,8 +86,8 @@ def add_parser(subparsers) -> None:
 
 
 def run_build(args) -> int:
-    groups = [parse_group(g.strip()).name for g in args.groups.split(",") if g.strip()]
-    families = [f.strip() for f in args.families.split(",") if f.strip()]
+    groups = [parse_group(g).name for g in name_list(args.groups, "--groups")]
+    families = name_list(args.families, "--families")
     unknown = [f for f in families if f not in LEVELS_MM]
     if unknown:
         raise InputError(f"--families: no surrogate grid for {', '.join(unknown)} (have {', '.join(LEVELS_MM)})")
