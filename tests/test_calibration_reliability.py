@@ -133,3 +133,135 @@ def test_fuzzed_calibration_files_load_in_range_or_fail_clearly(tmp_path_factory
         assert 0 < m.rel_sigma <= 0.5 and 0 <= m.sample_rel_error <= 0.5 and 0 <= m.model_rel_error <= 0.5
         assert isinstance(m.sealed_air, bool) and isinstance(m.calibrated, bool)
     assert all(isinstance(s, str) for s in cal.samples)
+
+
+# -- calibration fits that cannot be trusted (item 2), without FEM -----------------------------
+def _fake_calibration_jaws(calls):
+    """``calibration_jaws`` on hand-made response curves: the solid cube's softer than none,
+    a sphere's softer still; each measured jaw of the chosen samples read through its curve."""
+    import labcore.model_calibration as mc
+    from labcore.locations import parse_location
+    from tests.test_physics import _curve
+
+    def fake(medians, cavities, gripper, *rest, **kw):
+        calls.append(dict(cavities))
+        sel = medians[(medians["gripper"] == gripper) & medians["sample"].isin(list(cavities))]
+        return [mc.CalibrationJaw(r.sample, gripper, r.location, 7.5, float(r.depth_mm),
+                                  _curve(0.12 if cavities[r.sample].family == "none" else 0.3),
+                                  parse_location(r.location).sign) for r in sel.itertuples()]
+    return fake
+
+
+@pytest.fixture
+def two_refs(tmp_path, monkeypatch):
+    """The example's M_full and M_sphere readings in a table of their own; FEM faked."""
+    import pandas as pd
+
+    import labcore.model_calibration as mc
+    from labcore.data import example_measurements_path
+    calls = []
+    monkeypatch.setattr(mc, "calibration_jaws", _fake_calibration_jaws(calls))
+    df = pd.read_csv(example_measurements_path())
+    two = df[df["sample"].isin(["M_full", "M_sphere"])]
+    two.to_csv(tmp_path / "two.csv", index=False)
+    swapped = pd.concat([df[df["sample"] != "M_sphere"], two[two["sample"] == "M_full"].assign(sample="M_sphere")])
+    swapped.to_csv(tmp_path / "swapped.csv", index=False)
+    (tmp_path / "wrong.csv").write_text("sample,mass_g,cavity\nM_full,130,sphere:r=20\nM_sphere,100,none\n")
+    return tmp_path, calls
+
+
+def _err(capsys):
+    return " ".join(capsys.readouterr().err.split())
+
+
+def test_a_good_two_reference_calibration_says_its_cavities_come_from_names(two_refs, capsys):
+    tmp, _calls = two_refs
+    out = tmp / "cal.json"
+    assert main(["calibrate", "model", str(tmp / "two.csv"), "--no-air", "--out", str(out)]) == 0
+    err = _err(capsys)
+    assert "the cavities of M_full, M_sphere are taken from their names" in err
+    cal = load_calibration(out)
+    assert "taken from their names" in cal.source and 0.02 < cal.models["G20"].e_mpa < 5
+
+
+def test_a_reference_of_the_wrong_cavity_is_refused_naming_it(two_refs, capsys):
+    tmp, _calls = two_refs
+    out = tmp / "cal.json"
+    argv = ["calibrate", "model", str(tmp / "two.csv"), "--samples", str(tmp / "wrong.csv"), "--no-air",
+            "--out", str(out)]
+    assert main(argv) == 2
+    err = _err(capsys)
+    assert err.startswith("error: calibration of G20 refused: +offset: E ends at the") and "bound" in err
+    assert "M_sphere (none, from the sample table) reads 2.00 mm" in err
+    assert "M_sphere (none) reads deeper than M_full (sphere:r=20)" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_the_own_calibration_of_a_table_whose_sphere_reads_solid_is_refused(two_refs, capsys):
+    tmp, _calls = two_refs
+    assert main(["estimate", str(tmp / "swapped.csv"), "--model", "auto"]) == 2
+    err = _err(capsys)
+    assert "calibration of G20 refused: +offset: E ends at the upper bound of its range (5 MPa)" in err
+    assert "M_sphere (sphere:r=20, from its name)" in err and "M_sphere reads like M_full (none)" in err
+
+
+def test_one_reference_at_one_force_is_refused_before_any_fem(two_refs, capsys):
+    tmp, calls = two_refs
+    for on in ("M_full", "M_sphere"):
+        assert main(["calibrate", "model", str(tmp / "two.csv"), "--on", on, "--no-air",
+                     "--out", str(tmp / "c.json")]) == 2
+        err = _err(capsys)
+        assert f"one reference ({on}) at one force cannot fix both E and δ₀" in err and "--on M_full,M_sphere" in err
+    assert calls == []  # refused before the FEM curves
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["calibrate", "model", "--on", ",", "--no-air"], "--on ',': no name given"),
+    (["calibrate", "model", "--on", "", "--no-air"], "--on '': no name given"),
+    (["calibrate", "model", "--on", "M_full,,M_sphere"], "--on 'M_full,,M_sphere': an empty name"),
+    (["calibrate", "model", "--gripper", ","], "--gripper ',': no name given"),
+    (["estimate", "--families", ","], "--families ',': no name given"),
+    (["estimate", "--families", "sphere,,cube"], "an empty name in the list"),
+    (["select", "--groups", ","], "--groups ',': no name given"),
+    (["surrogate", "build", "--gripper", "G20", "--groups", ",", "--out", "x.json"], "--groups ',': no name given"),
+    (["surrogate", "build", "--gripper", "G20", "--families", " , ", "--out", "x.json"], "--families ' , ': no name"),
+])
+def test_empty_or_malformed_lists_are_bad_input(argv, fragment, capsys, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert fragment in _err(capsys)
+    assert not list(tmp_path.iterdir())
+
+
+# -- readings beyond what the calibrated model can produce (item 3) ----------------------------
+def _flat(tmp_path, depth):
+    rows = ["sample,gripper,location,repetition,depth_mm,force_n"] + [
+        f"S,G20,{s}{a}:center,1,{depth}," for a in "XYZ" for s in "+-"]
+    p = tmp_path / f"flat_{depth}.csv"
+    p.write_text("\n".join(rows) + "\n")
+    return p
+
+
+@pytest.mark.parametrize("depth, kind, fragment", [
+    (0.5, "stiffer", "shallower than the solid cube reads"),
+    (0.8, "stiffer", "shallower than the solid cube reads"),
+    (0.001, "stiffer", "shallower than the solid cube reads"),
+    (20.0, "softer", "deeper than any cavity of the surrogate table reads"),
+])
+def test_readings_beyond_the_models_reach_read_unexplained(tmp_path, capsys, depth, kind, fragment):
+    out = tmp_path / "r.json"
+    assert main(["estimate", str(_flat(tmp_path, depth)), "--model", "physics", "--out", str(out)]) == 0
+    err = _err(capsys)
+    assert f"unexplained: the readings are {fragment}" in err and "Not named: the closest family" in err
+    rec = json.loads(out.read_text())["results"][0]
+    assert rec["family"] == "unexplained" and rec["closest_family"] != "unexplained"
+    u = rec["unexplained"]
+    assert u["kind"] == kind and u["level"] == 0.001 and set(u["jaws"]) == {f"{s}{a}:center" for a in "XYZ" for s in "+-"}
+    assert (u["z"] < -3.09) if kind == "stiffer" else (u["z"] > 3.09)
+
+
+def test_readings_a_solid_cube_can_give_are_not_unexplained(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    assert main(["estimate", str(_flat(tmp_path, 1.28)), "--model", "physics", "--out", str(out)]) == 0
+    rec = json.loads(out.read_text())["results"][0]
+    assert rec["family"] == rec["closest_family"] and rec["unexplained"] is None

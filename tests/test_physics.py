@@ -352,7 +352,7 @@ def test_estimate_model_physics_cli_writes_probabilities_and_intervals(tmp_path,
             v = r["dimensions_mm"][k][0] if k == "base" else r["dimensions_mm"][k]
             assert lo - 1e-6 <= v <= hi + 1e-6, (r["sample"], k, lo, v, hi)
         limit = r["sphere_detection_limit_mm"]  # the sphere 'none' does not exclude, only with 'none'
-        if r["family"] != "none":
+        if r["closest_family"] != "none":  # the family the BIC names ('unexplained' beside it or not)
             assert limit is None
         elif r["sample"] == "M_full":  # the solid cube: some sphere is always too small to see
             assert isinstance(limit, float) and 0.5 < limit < 23.75
