@@ -236,13 +236,30 @@ def _intervals(sol, r, w, free):
     for k, name in enumerate(free):
         sd = float(math.sqrt(cov[k, k])) if cov[k, k] >= 0 else math.nan
         x = float(sol.x[k])
-        if name == "log_e":
+        if name == "log_e":  # an unidentified log E (sd huge or NaN) gives an unbounded interval, not an overflow
             est["e_mpa"] = math.exp(x)
             std["e_mpa"] = math.exp(x) * sd
-            ci["e_mpa"] = (math.exp(x - Z95 * sd), math.exp(x + Z95 * sd))
+            ci["e_mpa"] = (_exp(x - Z95 * sd), _exp(x + Z95 * sd))
         else:
             est[name], std[name], ci[name] = x, sd, (x - Z95 * sd, x + Z95 * sd)
     return est, std, ci
+
+
+def _exp(v: float) -> float:
+    """exp without OverflowError: inf beyond the float range (NaN stays NaN)."""
+    return math.inf if v > 700 else math.exp(v)
+
+
+def _json_finite(v):
+    """``v`` with every NaN and infinity as null: the file is strict JSON (an unidentified
+    fit's interval is infinite), not a crash at the end of the FEM work."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _json_finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_finite(x) for x in v]
+    return v
 
 
 def validate(jaws: list[CalibrationJaw], model: MeasurementModel) -> dict:
@@ -338,7 +355,7 @@ class Calibration:
                 "mesh": self.mesh, "source": self.source, "samples": self.samples,
                 "models": {g: m.to_dict() for g, m in self.models.items()}, "selected": self.selected,
                 "air_free": {g: {"variant": v, "model": m.to_dict()} for g, (v, m) in self.air_free.items()},
-                "fits": self.fits}
+                "fits": _json_finite(self.fits)}
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "calibration") -> "Calibration":
