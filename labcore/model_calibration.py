@@ -9,9 +9,9 @@ and writes the calibration file that ``estimate --model physics`` reads.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
-from dataclasses import replace
 
 from sim.baseline import Hypothesis, plan_baseline
 from sim.cache import engine_digest
@@ -19,11 +19,11 @@ from sim.fem import Material
 from sim.mesh import MeshSettings
 from sim.response import FORCE_LADDER_N, AirResponse, response_curves
 
+from .calibration_file import MODEL_KEYS, value_problem
+from .cavity_syntax import cavity_label
 from .data import load_measurements, load_samples, median_depths
 from .errors import InputError
 from .locations import parse_group, parse_location
-from .calibration_file import model_problems
-from .cavity_syntax import cavity_label
 from .measurement_model import (E_BOUNDS_MPA, HUBER_SCALE, NOISE_FLOOR, Z95, Calibration, CalibrationFit,
                                 CalibrationJaw, fit_all, select_variant, validate)
 from .reference import REFERENCE_CUBES
@@ -227,9 +227,9 @@ def refusal(fit: CalibrationFit, cavities: dict, origins: dict, stated_sample_er
     for bound, side in ((E_BOUNDS_MPA[0], "lower"), (E_BOUNDS_MPA[1], "upper")):
         if abs(math.log(e / bound)) < AT_BOUND_LOG:
             problems.append(f"E ends at the {side} bound of its range ({bound:g} MPa)")
-    problems += [p.removeprefix("fitted.") for p in model_problems(
-        {k: v for k, v in fit.model.to_dict().items() if k not in ("rel_sigma",)} | {"rel_sigma": 0.1}, "fitted")
-        if "e_mpa" not in p]
+    for key in ("offset_mm", "compliance_mm_per_n"):  # the fit leaves them unbounded; a file may not
+        p = value_problem(key, getattr(fit.model, key), MODEL_KEYS[key])
+        problems += [p] if p else []
     misses = sample_misses(fit, stated_sample_error)
     problems += [f"{s} reads {100 * abs(m):.0f} % {'shallower' if m > 0 else 'deeper'} than the fit predicts "
                  f"(beyond {100 * limit:.0f} %, the stated model error)" for s, (m, limit) in misses.items()]

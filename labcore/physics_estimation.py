@@ -764,7 +764,8 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     shared: dict = {}  # the coarse grids' table answers, for the fit and the refit without a jaw
     fits, orientations = _fit_families(specs, obs, table, model, forces, settings, target, shared)
     result = PhysicsResult(obs, fits, model, warnings, orientations)
-    result.unexplained = reachable_range_test(result, specs, table, model, forces, settings, shared)
+    if model.calibrated:  # the nominal model states no per-sample error: no range to test against
+        result.unexplained = reachable_range_test(result, specs, table, model, forces, settings)
     if result.unexplained is not None:
         warnings.append(result.unexplained.note)
     if result.best.family == "none" and any(sp.family == "sphere" for sp in specs):
@@ -774,13 +775,12 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     return result
 
 
-def reachable_range_test(result: PhysicsResult, specs, table, model, forces, settings,
-                         shared: dict | None = None) -> Unexplained | None:
+def reachable_range_test(result: PhysicsResult, specs, table, model, forces, settings) -> Unexplained | None:
     """The readings against what the calibrated model can produce, at ``settings.range_level``
     (``reachable_range_z``): an ``Unexplained`` when they lie beyond it, else None."""
     obs, best = result.observations, result.best
     z_a = float(-ndtri(settings.range_level))
-    for kind, (z, s_star, reach) in reachable_range_z(obs, specs, table, model, forces, settings).items():
+    for kind, (z, s_star, reach, sigma_s) in reachable_range_z(obs, specs, table, model, forces, settings).items():
         if (z >= -z_a) if kind == "stiffer" else (z <= z_a):
             continue
         meas = [o.depth_mm for o in obs]
@@ -790,7 +790,7 @@ def reachable_range_test(result: PhysicsResult, specs, table, model, forces, set
         jaw_text = ", ".join(f"{k} {m:.3f} vs {b:.3f} mm" for k, m, b in zip(jaws, meas, reach))
         note = (f"unexplained: the readings are {what} on this calibrated bench (E = {model.e_mpa:.3f} MPa, δ₀ = "
                 f"{model.offset_mm:.3f} mm), beyond its noise: their FEM part is {s_star:.2f}× the bound's where the "
-                f"calibrated per-sample error allows 1 ± {z_a * model.sample_rel_error:.2f} (z = {z:+.1f}, level "
+                f"calibrated per-sample error allows 1 ± {z_a * sigma_s:.2f} (z = {z:+.1f}, level "
                 f"{settings.range_level:g}); reading vs bound per jaw: {jaw_text}. "
                 + ("No cavity makes a cube stiffer: check the readings and the calibration. "
                    if kind == "stiffer" else "A cavity larger than the table covers, or a wrong calibration. ")
@@ -799,8 +799,8 @@ def reachable_range_test(result: PhysicsResult, specs, table, model, forces, set
     return None
 
 
-def reachable_range_z(obs, specs, table, model, forces, settings) -> dict[str, tuple[float, float, np.ndarray]]:
-    """kind ('stiffer', 'softer') -> (z, s*, the bound's readings per jaw, mm).
+def reachable_range_z(obs, specs, table, model, forces, settings) -> dict[str, tuple]:
+    """kind ('stiffer', 'softer') -> (z, s*, the bound's readings per jaw in mm, σ_s).
 
     Every reading is δ₀ + c·F + s·depth_FEM(θ), with s the sample's common stiffness scale
     the fits profile (std ``model.sample_rel_error`` about 1, on the FEM part, as
@@ -814,25 +814,32 @@ def reachable_range_z(obs, specs, table, model, forces, settings) -> dict[str, t
     soft side errs towards not firing. A bound that reads no FEM depth is left out."""
     meas = np.array([o.depth_mm for o in obs])
     none = [sp for sp in specs if sp.family == "none"] or family_specs(("none",), table)
-    fwd, _surr, _n = _forward_for(none[0], obs, table, model, forces, settings)
+    fwd = _forward_for(none[0], obs, table, model, forces, settings)[0]
     zero = fwd.zero_reading[0]
     solid = fwd.readings(np.zeros((1, 0)))[0][0] - zero
     deepest = np.zeros(len(obs))
     for spec in specs:
         if not spec.params:
             continue
-        f, _s, _n = _forward_for(spec, obs, table, model, forces, settings)
+        f = _forward_for(spec, obs, table, model, forces, settings)[0]
         axes = [np.linspace(lo, hi, settings.grid_points) for lo, hi in zip(spec.lo, spec.hi)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
         deepest = np.maximum(deepest, np.max(f.readings(grid)[0] - f.zero_reading, axis=0))
     w = 1.0 / (model.jaw_rel_sigma() * meas) ** 2
+    z_a = float(-ndtri(settings.range_level))
     out = {}
     for kind, bound in (("stiffer", solid), ("softer", deepest)):
         if not np.all(bound > 0):
             continue
         info = float(np.sum(w * bound**2))
         s_star = float(np.sum(w * bound * (meas - zero))) / info
-        out[kind] = ((s_star - 1.0) / math.sqrt(model.sample_rel_error**2 + 1.0 / info), s_star, zero + bound)
+        # the per-sample error floored so that the test never fires on readings within the
+        # Huber scale of the bound (where the fit's own loss still calls them consistent; a
+        # calibration without held-out samples states 0): that scale is relative to the
+        # reading, so in s it is huber_scale·d/b (reading over the bound's FEM part, weighted)
+        sigma_s = max(model.sample_rel_error,
+                      settings.huber_scale / z_a * float(np.sum(w * bound * meas)) / info)
+        out[kind] = ((s_star - 1.0) / math.sqrt(sigma_s**2 + 1.0 / info), s_star, zero + bound, sigma_s)
     return out
 
 

@@ -265,3 +265,15 @@ def test_readings_a_solid_cube_can_give_are_not_unexplained(tmp_path, capsys):
     assert main(["estimate", str(_flat(tmp_path, 1.28)), "--model", "physics", "--out", str(out)]) == 0
     rec = json.loads(out.read_text())["results"][0]
     assert rec["family"] == rec["closest_family"] and rec["unexplained"] is None
+
+
+def test_a_calibration_without_a_measured_sample_error_still_allows_the_huber_scale(tmp_path):
+    """A file whose per-sample error is 0 (no held-out samples) states s = 1 exactly; the range
+    test floors it so that a solid cube reading within the Huber scale of its model is not
+    unexplained, while one below δ₀ still is."""
+    p = _file(tmp_path, _model(sample_rel_error=0.0))
+    out = tmp_path / "r.json"
+    for depth, family in ((1.2, "none"), (0.8, "unexplained")):
+        assert main(["estimate", str(_flat(tmp_path, depth)), "--model", "physics", "--calibration", str(p),
+                     "--out", str(out)]) == 0
+        assert json.loads(out.read_text())["results"][0]["family"] == family, depth
