@@ -123,8 +123,8 @@ def calibration_problems(d: dict, fmt: str, version: int, variants: dict) -> lis
         return [f"not a cavitylab calibration file (format {show(d.get('format'))}, expected {fmt!r})"]
     v = d.get("version")
     if not is_number(v) or v != version:
-        return [f"calibration version {show(v)}, this cavitylab reads {version}; recalibrate with "
-                "`python -m labcore calibrate model`"]
+        return [(f"calibration version {show(v)}, this cavitylab reads {version}; recalibrate with "
+                 "`python -m labcore calibrate model`")]
     out = []
     models = d.get("models")
     if not isinstance(models, dict) or not models:

@@ -527,12 +527,12 @@ def _log_physics(rec, est: PhysicsSessionEstimate) -> None:
     rec.log("plots/session/probability", rr.BarChart([probs.get(f, 0.0) for f in families]), static=True)
     recording.log_cavity(rec, "world/session/estimate", est.best.cavity, static=True)
     rec.log("plots/session/summary", rr.TextDocument(
-        f"**physics: {est.best.family}** `{est.best.cavity}` ({est.choice.source})\n\n"
+        f"**physics: {est.result.family}** `{est.best.cavity}` ({est.choice.source})\n\n"
         f"why this model: {est.estimate.model_reason if est.estimate else ''}\n\n"
         f"{recording.physics_family_markdown(est.result)}\n\n"
         f"95 % intervals: {dims_with_intervals(est.best)}", media_type=rr.MediaType.MARKDOWN),
         static=True)
-    recording.log_text(rec, f"session (physics): {est.best.family} {est.best.cavity} (BIC {est.best.bic:.2f})")
+    recording.log_text(rec, f"session (physics): {est.result.family} {est.best.cavity} (BIC {est.best.bic:.2f})")
     for note in est.notes:
         recording.log_text(rec, f"session: {note}", level="WARN")
 

@@ -254,7 +254,8 @@ def log_physics_estimation(rec: rr.RecordingStream, root: str, result, reason: s
     rec.log(f"plots/{root}/depth_fitted_mm",
             rr.BarChart([best.predicted_mm.get(o.location.name, float("nan")) for o in obs]), static=True)
     log_cavity(rec, f"world/{root}/estimate", best.cavity, static=True)
-    log_text(rec, f"{root}: {best.family} {best.cavity} (p = {probs.get(best.family, 0.0):.2f}, BIC {best.bic:.2f})")
+    named = f"{result.family} (closest {best.family})" if result.unexplained is not None else best.family
+    log_text(rec, f"{root}: {named} {best.cavity} (p = {probs.get(best.family, 0.0):.2f}, BIC {best.bic:.2f})")
     rec.log(f"plots/{root}/summary", rr.TextDocument(_physics_summary(root, result, reason),
                                                      media_type=rr.MediaType.MARKDOWN), static=True)
 
@@ -276,7 +277,8 @@ def _physics_summary(root: str, result, reason: str) -> str:
     intervals = ", ".join(f"{k} [{lo:.1f}, {hi:.1f}]" for k, (lo, hi) in best.interval95.items()) or "–"
     jaws = "\n".join(f"| {o.location.name} | {o.depth_mm:.3f} | {best.predicted_mm.get(o.location.name, float('nan')):.3f} |"
                       for o in result.observations)
-    return (f"**{root}: {best.family}** `{best.cavity}` (physics model{': ' + reason if reason else ''})\n\n"
+    named = f"{result.family} (closest {best.family})" if result.unexplained is not None else best.family
+    return (f"**{root}: {named}** `{best.cavity}` (physics model{': ' + reason if reason else ''})\n\n"
             f"95 % intervals (half-lengths, mm): {intervals}\n\n"
             f"measurement model: E = {m.e_mpa:.3f} MPa, δ₀ = {m.offset_mm:.3f} mm"
             f"{'' if m.calibrated else ' (not calibrated)'}\n\n"
