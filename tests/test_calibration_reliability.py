@@ -277,3 +277,22 @@ def test_a_calibration_without_a_measured_sample_error_still_allows_the_huber_sc
         assert main(["estimate", str(_flat(tmp_path, depth)), "--model", "physics", "--calibration", str(p),
                      "--out", str(out)]) == 0
         assert json.loads(out.read_text())["results"][0]["family"] == family, depth
+
+
+@pytest.mark.parametrize("readings, fragment", [
+    ({"A": 1.30, "B": 2.00}, None),  # the stated cavities read as they should: accepted
+    ({"A": 1.30, "B": 1.30}, "E ends at the upper bound of its range (5 MPa)"),  # B reads solid
+    ({"A": 1.30, "B": 9.00}, "offset_mm = -3.83333 is outside [-2.5, 5] mm"),  # B holds a larger cavity
+])
+def test_a_fit_at_a_bound_is_refused_and_a_good_one_is_not(readings, fragment):
+    import labcore.model_calibration as mc
+    from labcore.geometry import NoCavity, Sphere
+    from tests.test_physics import _curve
+    cavities = {"A": NoCavity(), "B": Sphere(20.0)}
+    jaws = [mc.CalibrationJaw(s, "G20", f"{sg}X:center", 7.5, d, _curve(0.12 if s == "A" else 0.3), 1)
+            for s, d in readings.items() for sg in "+-"]
+    why = mc.refusal(mc.select_variant(mc.fit_all(jaws)), cavities, {"A": "name", "B": "sample table"})
+    if fragment is None:
+        assert why is None
+    else:
+        assert fragment in why and "A (none, from its name) reads 1.30 mm" in why and "B (sphere:r=20, from the sample table)" in why
