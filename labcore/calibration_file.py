@@ -134,10 +134,11 @@ def calibration_problems(d: dict, fmt: str, version: int, variants: dict) -> lis
         if g not in GRIPPERS:
             out.append(f"models: unknown gripper {g!r} (known: {', '.join(GRIPPERS)})")
         out.extend(model_problems(m, f"models.{g}"))
-    for key, kind in (("samples", list), ("selected", dict), ("air_free", dict), ("fits", dict), ("mesh", dict),
-                      ("engine", str), ("source", str)):
+    for key, kind, name in (("samples", list, "array"), ("selected", dict, "object"), ("air_free", dict, "object"),
+                            ("fits", dict, "object"), ("mesh", dict, "object"), ("engine", str, "string"),
+                            ("source", str, "string")):
         if key in d and not isinstance(d[key], kind):
-            out.append(f"{key} is {show(d[key])}: must be a JSON {'array' if kind is list else 'object' if kind is dict else 'string'}")
+            out.append(f"{key} is {show(d[key])}: must be a JSON {name}")
     samples = d.get("samples", [])
     if isinstance(samples, list) and not all(isinstance(s, str) and s.strip() for s in samples):
         out.append(f"samples is {show(samples)}: must be a list of sample names")
