@@ -105,14 +105,14 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
         "(run `python -m labcore calibrate model DATA`)"]
     delta = settings.huber_scale
     if fit.degenerate:  # caught in stage 2: a vanishing dimension has no FEM replay (walls meet)
-        return _estimate_kept(fit, warnings, f"the stage-2 {fit.family} fit is degenerate "
+        return estimate_kept(fit, warnings, f"the stage-2 {fit.family} fit is degenerate "
                                              f"({cavity_label(fit.cavity, 2)}): "
                                              "not replayed in FEM; the estimate is kept")
     theta = np.asarray(fit.theta, float)
     try:
         r0, cav0 = _fem_residuals(fit, theta, obs, gripper, model, simulator, force_n)
     except ValueError as e:  # the simulator's word for a grasp it could not solve
-        return _estimate_kept(fit, warnings, f"the FEM could not replay the stage-2 estimate "
+        return estimate_kept(fit, warnings, f"the FEM could not replay the stage-2 estimate "
                                              f"{cavity_label(fit.cavity)} ({e}): "
                                              "the estimate is kept")
     cost0 = float(_huber_rho(r0, delta).sum())
@@ -167,7 +167,7 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
     return out
 
 
-def _estimate_kept(fit: PhysicsFit, warnings: list[str], why: str) -> PhysicsCorrection:
+def estimate_kept(fit: PhysicsFit, warnings: list[str], why: str) -> PhysicsCorrection:
     """No correction: the stage-2 estimate, its surrogate fit as before and after (not an FEM one)."""
     r = np.array(list(fit.residuals.values()), float)
     return PhysicsCorrection(fit.family, fit.cavity, fit.cavity, "estimate", fit.robust_cost, fit.robust_cost,

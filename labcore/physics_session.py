@@ -25,7 +25,7 @@ from .locations import GRIPPERS, LOCATIONS_BY_NAME
 from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .model_calibration import calibrate_table, cavity_sources, from_names_note, known_cavities
-from .physics_correction import PhysicsCorrection, correct_physics
+from .physics_correction import PhysicsCorrection, estimate_kept, correct_physics
 from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics, json_std
 from .surrogate import SurrogateTable, builtin_table
 
@@ -316,6 +316,12 @@ def correct_physics_samples(estimates: list[PhysicsEstimate], simulator: FemResp
     for e in estimates:
         if on_step is not None:
             on_step(e)
+        if e.result.unexplained is not None:  # no cavity named: none to replay or step (labcore.unexplained)
+            out.append(PhysicsSampleCorrection(e, estimate_kept(
+                e.result.best, [], "the readings are unexplained by the calibrated model (stage 2's note): no cavity "
+                                   f"is named to correct; the closest family's fit ({e.result.best.family}) is kept "
+                                   "unreplayed")))
+            continue
         table, _ = table_for(e.gripper, table_path)
         corr = correct_physics(e.result.best, e.result.observations, GRIPPERS[e.gripper], table, e.result.model,
                                simulator, max_iterations=max_iterations)

@@ -296,3 +296,11 @@ def test_a_fit_at_a_bound_is_refused_and_a_good_one_is_not(readings, fragment):
         assert why is None
     else:
         assert fragment in why and "A (none, from its name) reads 1.30 mm" in why and "B (sphere:r=20, from the sample table)" in why
+
+
+def test_an_unexplained_sample_is_not_corrected(tmp_path, capsys):
+    out = tmp_path / "c.json"
+    assert main(["correct", str(_flat(tmp_path, 0.8)), "--model", "physics", "--out", str(out)]) == 0
+    rec = json.loads(out.read_text())["results"][0]
+    assert rec["family"] == "unexplained" and rec["correction"]["kept"] == "estimate"
+    assert not rec["correction"]["replayed"] and "no cavity is named to correct" in _err(capsys)
