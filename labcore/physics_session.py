@@ -25,7 +25,7 @@ from .locations import GRIPPERS, LOCATIONS_BY_NAME
 from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .model_calibration import calibrate_table, cavity_sources, from_names_note, known_cavities
-from .physics_correction import PhysicsCorrection, estimate_kept, correct_physics
+from .physics_correction import PhysicsCorrection, correct_physics, estimate_kept
 from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics, json_std
 from .surrogate import SurrogateTable, builtin_table
 
