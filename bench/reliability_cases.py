@@ -187,7 +187,8 @@ class _PowerResponse:
 
 
 def _cli(argv: list[str]) -> str:
-    """Exit code and the first line of stderr (the first table cell's family on success)."""
+    """Exit code and the first line of stderr that says the outcome (an error, or the note that
+    the readings are unexplained); empty when there is none."""
     import contextlib
     import io
 
