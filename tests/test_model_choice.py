@@ -195,15 +195,16 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
                                                                              calibrated):
     """``correct --model physics``: the FEM misfit before and after and which result was kept,
     on stdout and in the JSON; without a calibration, a warning that the result rests on an
-    uncalibrated model (and none with one)."""
+    uncalibrated model (and none with one). On M_sphere: the fake table holds no cavity as
+    soft as M_cuboid, which reads 'unexplained' there and is not corrected."""
     import labcore.commands.physics as cmd
 
     monkeypatch.setattr(cmd, "FemResponseSimulator", _FakeResponse)
     table = tmp_path / "table.json"
     table.write_text(json.dumps(fake_table().data))
-    data = tmp_path / "cuboid.csv"
+    data = tmp_path / "sphere.csv"
     lines = (__import__("labcore.data", fromlist=["x"]).example_measurements_path()).read_text().splitlines()
-    data.write_text("\n".join([lines[0], *[ln for ln in lines if ln.startswith("M_cuboid,")]]) + "\n")
+    data.write_text("\n".join([lines[0], *[ln for ln in lines if ln.startswith("M_sphere,")]]) + "\n")
     out = tmp_path / "c.json"
     flags = [] if calibrated else ["--uncalibrated"]
     assert main(["correct", str(data), "--model", "physics", "--surrogate", str(table), "--out", str(out),
@@ -219,7 +220,7 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     err = " ".join(captured.err.split())
     assert (f"{100 * c['fit_before']['rms_rel']:.1f} % → {100 * c['fit_after']['rms_rel']:.1f} %: "
             f"kept the {c['kept']} ({c['reason']})") in err and c["reason"]
-    assert ("warning: M_cuboid/G20: the measurement model is not calibrated: this correction rests on E = 0.25 MPa"
+    assert ("warning: M_sphere/G20: the measurement model is not calibrated: this correction rests on E = 0.25 MPa"
             in err) == (not calibrated)
     assert ("UNCALIBRATED" in captured.out) == (not calibrated)
 
