@@ -145,7 +145,7 @@ def cache_cases(tmp: Path) -> list[tuple[str, str, object]]:
 
 
 # -- issue 22, items 1-3: calibration files, calibration fits, out-of-range readings ----------------
-#: (case, what the issue reported before the fix); the case runs the CLI in-process (exit code
+#: (case, what it did before the fix: measured on the base commit, else as the issue reported); the case runs the CLI in-process (exit code
 #: and the first line of stderr) or the calibration fit on hand-made response curves (no FEM)
 CALIBRATION_BEFORE = {
     "cal δ₀ = 50 mm": "exit 0, every reference cube 'cube a=42'",
@@ -288,7 +288,7 @@ def calibration_cases(tmp: Path) -> list[tuple[str, str, object]]:
 def print_calibration_cases(tmp: Path) -> None:
     rows = calibration_cases(tmp)
     width = max(len(name) for name, _, _ in rows)
-    print(f"\nissue 22: calibrations and out-of-range readings ({'before':s} = as the issue reported)")
+    print("\nissue 22: calibrations and out-of-range readings (before: on the base commit, or as the issue reported)")
     for name, expected, fn in rows:
         got = outcome(fn)
         got = got.removeprefix("accepted: ")  # each case says its outcome itself (exit code, refused, accepted)
