@@ -30,6 +30,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from . import atomic
+from .calibration_file import E_RANGE, check_calibration
 from .errors import InputError
 
 CALIBRATION_FORMAT = "cavitylab-calibration"
@@ -39,7 +40,7 @@ HUBER_SCALE = 0.15  # relative depth error where the loss turns linear (method.m
 #: of ten readings (≈ 0.08 mm / √10 on 1.3 mm, method.md §9). Without it a model that fits
 #: two samples exactly (two parameters, two distinct depths) would claim zero-width intervals.
 NOISE_FLOOR = 0.025
-E_BOUNDS_MPA = (0.02, 5.0)
+E_BOUNDS_MPA = (E_RANGE.lo, E_RANGE.hi)  # the fit's search range: the file's physical range
 Z95 = 1.959964
 
 
@@ -236,13 +237,30 @@ def _intervals(sol, r, w, free):
     for k, name in enumerate(free):
         sd = float(math.sqrt(cov[k, k])) if cov[k, k] >= 0 else math.nan
         x = float(sol.x[k])
-        if name == "log_e":
+        if name == "log_e":  # an unidentified log E (sd huge or NaN) gives an unbounded interval, not an overflow
             est["e_mpa"] = math.exp(x)
             std["e_mpa"] = math.exp(x) * sd
-            ci["e_mpa"] = (math.exp(x - Z95 * sd), math.exp(x + Z95 * sd))
+            ci["e_mpa"] = (_exp(x - Z95 * sd), _exp(x + Z95 * sd))
         else:
             est[name], std[name], ci[name] = x, sd, (x - Z95 * sd, x + Z95 * sd)
     return est, std, ci
+
+
+def _exp(v: float) -> float:
+    """exp without OverflowError: inf beyond the float range (NaN stays NaN)."""
+    return math.inf if v > 700 else math.exp(v)
+
+
+def _json_finite(v):
+    """``v`` with every NaN and infinity as null: the file is strict JSON (an unidentified
+    fit's interval is infinite), not a crash at the end of the FEM work."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _json_finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_finite(x) for x in v]
+    return v
 
 
 def validate(jaws: list[CalibrationJaw], model: MeasurementModel) -> dict:
@@ -305,6 +323,9 @@ class Calibration:
     #: gripper -> (variant, model): the best variant without sealed air, kept when the one
     #: selected seals air, for the forward models that have no air (``model_without_air``)
     air_free: dict[str, tuple[str, MeasurementModel]] = field(default_factory=dict)
+    #: what the run that fitted it must say (cavities taken from sample names); not in the file,
+    #: whose ``source`` keeps the same sentence
+    notes: list[str] = field(default_factory=list, compare=False)
 
     def model_for(self, gripper: str) -> MeasurementModel:
         if gripper not in self.models:
@@ -335,26 +356,23 @@ class Calibration:
                 "mesh": self.mesh, "source": self.source, "samples": self.samples,
                 "models": {g: m.to_dict() for g, m in self.models.items()}, "selected": self.selected,
                 "air_free": {g: {"variant": v, "model": m.to_dict()} for g, (v, m) in self.air_free.items()},
-                "fits": self.fits}
+                "fits": _json_finite(self.fits)}
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "calibration") -> "Calibration":
-        if d.get("format") != CALIBRATION_FORMAT:
-            raise InputError(f"{where}: not a cavitylab calibration file (format {d.get('format')!r})")
-        if d.get("version") != CALIBRATION_VERSION:
-            raise InputError(f"{where}: calibration version {d.get('version')!r}, this cavitylab reads "
-                             f"{CALIBRATION_VERSION}; recalibrate with `python -m labcore calibrate model`")
-        try:
-            models = {g: MeasurementModel.from_dict(m) for g, m in d["models"].items()}
-            air_free = {g: (str(a["variant"]), MeasurementModel.from_dict(a["model"]))
-                        for g, a in d.get("air_free", {}).items()}
-        except (AttributeError, KeyError, TypeError, ValueError) as exc:  # AttributeError: not an object
-            raise InputError(f"{where}: bad 'models' or 'air_free' entry: {exc}") from exc
+        """The calibration of the file's object ``d``, every value checked first
+        (``labcore.calibration_file``): bad input names the key and its range."""
+        check_calibration(d, where, CALIBRATION_FORMAT, CALIBRATION_VERSION, VARIANTS)
+        models = {g: MeasurementModel.from_dict(m) for g, m in d["models"].items()}
+        air_free = {g: (str(a["variant"]), MeasurementModel.from_dict(a["model"]))
+                    for g, a in d.get("air_free", {}).items()}
         return cls(models, d.get("fits", {}), d.get("selected", {}), list(d.get("samples", [])),
                    d.get("engine", ""), d.get("mesh", {}), d.get("source", ""), air_free)
 
     def save(self, path: str | os.PathLike) -> None:
-        atomic.write_text(path, json.dumps(self.to_dict(), indent=1, allow_nan=False))  # temp file and rename
+        """Durably and atomically (labcore.atomic: a temporary file renamed over ``path``): an
+        interrupted write leaves the old file or the new one."""
+        atomic.write_text(path, json.dumps(self.to_dict(), indent=1, allow_nan=False))
 
 
 def load_calibration(path: str | os.PathLike) -> Calibration:
@@ -363,8 +381,10 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
         d = json.loads(p.read_text())
     except FileNotFoundError:
         raise FileNotFoundError(f"calibration file {p} not found") from None
+    except IsADirectoryError:
+        raise InputError(f"--calibration {p}: is a folder, not a calibration file") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{p}: not a cavitylab calibration file (not UTF-8 text: {exc.reason})") from None
     except json.JSONDecodeError as exc:
         raise InputError(f"{p}: not valid JSON ({exc})") from exc
-    if not isinstance(d, dict):
-        raise InputError(f"{p}: not a cavitylab calibration file (a JSON {type(d).__name__}, not an object)")
     return Calibration.from_dict(d, str(p))
