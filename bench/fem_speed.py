@@ -1,44 +1,91 @@
-"""Wall time of one grasp (meshing + solve) per reference cube, of the stage-1 table cold and
-from the cache, and a linear-solver comparison.
+"""Wall and CPU time of one grasp (meshing + solve) per reference cube, in-process and through
+the CLI (start-up included), of the stage-1 table cold and from the cache, and a
+linear-solver comparison.
 
     python bench/fem_speed.py            # grasps, then the G20 stage-1 table (~5 min cold)
     python bench/fem_speed.py --no-table # grasps only
+    python bench/fem_speed.py --no-cli   # grasps in-process only
     python bench/fem_speed.py --solvers  # also time cvxopt / cholespy / SciPy on one tangent
 
-Targets (issue 3): a grasp of any reference cube ≤ 5 s including meshing; the stage-1 table
-of one gripper ≤ 10 min cold and ≤ 5 s from the cache. The table is built in a fresh
+Targets: any converged grasp ≤ 5 s through the CLI, meshing and start-up included (issue 21;
+issue 3 set it in-process); the stage-1 table of one gripper ≤ 10 min cold and ≤ 5 s from
+the cache. The grasps are the stage-1 depth grasp (1.3 mm per jaw, G20) of every reference
+cube at X:center and of M_pyramid at Y:center (its apex axis). Through the CLI it is
+`python -m labcore squeeze CUBE --gripper G20 --location GROUP --depth 1.3 --no-cache --json`,
+timed from outside (wall, and the child's user + system CPU). The table is built in a fresh
 temporary cache, with the worker processes `select` uses.
 
-Timings are noisy when other jobs share the 2 cores: run it on a quiet machine.
+Timings are noisy when other jobs share the 2 cores: the CPU columns are the figures to
+compare then (the engine runs on one core: CHOLMOD's BLAS calls stay single-threaded here).
 """
 
 from __future__ import annotations
 
+import json
 import os
+import resource
+import subprocess
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from labcore.geometry import REFERENCE_CUBES  # noqa: E402
 from sim.fem import LINEAR_SOLVERS, _available, factorize, nested_dissection  # noqa: E402
 from sim.grasp import GraspModel  # noqa: E402
 from sim.mesh import MeshSettings  # noqa: E402
 
+DEPTH_MM = 1.3  # per jaw: the stage-1 depth grasp
+#: (cube, group): every reference cube centred on X, and the pyramid along its apex axis
+GRASPS = [(name, "X:center") for name in REFERENCE_CUBES] + [("M_pyramid", "Y:center")]
+
 
 def grasp_times(settings: MeshSettings):
-    print(f"\nG20 X:center, 1.3 mm per jaw, MeshSettings: {settings.to_dict()}")
-    print(f"{'cube':10s} {'model':8s} {'tets':>7s} {'nodes':>7s} {'F (N)':>8s} {'Newton':>6s} {'factor':>6s}"
-          f" {'mesh s':>7s} {'asm s':>6s} {'lin s':>6s} {'total s':>8s}")
-    for name, ref in REFERENCE_CUBES.items():
-        t = time.perf_counter()
-        gm = GraspModel(ref.cavity, "G20", "X:center", settings)
-        r = gm.squeeze(2.6)
-        total = time.perf_counter() - t
+    print(f"\nin-process, G20, {DEPTH_MM} mm per jaw, MeshSettings: {settings.to_dict()}")
+    print(f"{'cube':10s} {'group':9s} {'model':8s} {'tets':>6s} {'F (N)':>8s} {'Newton':>6s} {'factor':>6s}"
+          f" {'mesh s':>6s} {'asm s':>6s} {'lin s':>6s} {'wall s':>7s} {'CPU s':>6s}")
+    out = {}
+    for name, group in GRASPS:
+        t, c = time.perf_counter(), time.process_time()
+        gm = GraspModel(REFERENCE_CUBES[name].cavity, "G20", group, settings)
+        r = gm.squeeze(2 * DEPTH_MM)
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
         st = gm.problem.stats
-        print(f"{name:10s} {r.model:8s} {r.elements:7d} {r.nodes:7d} {r.force_n:8.4f} {r.newton_iterations:6d}"
-              f" {st.factorizations:6d} {gm.mesh_s:7.2f} {st.assembly_s:6.2f} {st.linear_s:6.2f} {total:8.2f}")
+        out[name, group] = r
+        print(f"{name:10s} {group:9s} {r.model:8s} {r.elements:6d} {r.force_n:8.4f} {r.newton_iterations:6d}"
+              f" {st.factorizations:6d} {gm.mesh_s:6.2f} {st.assembly_s:6.2f} {st.linear_s:6.2f} {wall:7.2f} {cpu:6.2f}")
+    return out
+
+
+def cli_times(in_process: dict | None):
+    """Each grasp through the CLI in a fresh process, no cache: start-up, meshing, solve."""
+    print(f"\nthrough the CLI (fresh process, --no-cache), G20, {DEPTH_MM} mm per jaw"
+          + ("; ΔF: relative to the in-process solve, Δdepth: mm" if in_process else ""))
+    print(f"{'cube':10s} {'group':9s} {'F (N)':>8s} {'depth+':>7s} {'depth-':>7s} {'solve s':>7s}"
+          f" {'wall s':>7s} {'CPU s':>6s}" + (f" {'ΔF':>8s} {'Δdepth':>8s}" if in_process else ""))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    for name, group in GRASPS:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "labcore", "squeeze", name, "--gripper", "G20", "--location", group,
+                               "--depth", str(DEPTH_MM), "--no-cache", "--json"],
+                              capture_output=True, text=True, cwd=ROOT, env=env)
+        wall = time.perf_counter() - t
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        if proc.returncode != 0:
+            print(f"{name:10s} {group:9s} failed (exit {proc.returncode}): {proc.stderr.strip()[-300:]}")
+            continue
+        o = json.loads(proc.stdout)
+        line = (f"{name:10s} {group:9s} {o['force_n']:8.4f} {o['depth_plus_mm']:7.4f} {o['depth_minus_mm']:7.4f}"
+                f" {o['solve_seconds']:7.2f} {wall:7.2f} {cpu:6.2f}")
+        r = (in_process or {}).get((name, group))
+        if r is not None:
+            line += (f" {o['force_n'] / r.force_n - 1:8.1e}"
+                     f" {max(abs(o['depth_plus_mm'] - r.depth_plus_mm), abs(o['depth_minus_mm'] - r.depth_minus_mm)):8.1e}")
+        print(line)
 
 
 def force_control_times(settings: MeshSettings):
@@ -106,7 +153,9 @@ def solver_times():
 if __name__ == "__main__":
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     s = MeshSettings()
-    grasp_times(s)
+    results = grasp_times(s)
+    if "--no-cli" not in sys.argv:
+        cli_times(results)
     force_control_times(s)
     if "--no-table" not in sys.argv:
         table_times("G20")

@@ -87,9 +87,13 @@ class SolverSettings:
     rtol: float = 1e-5
     max_iter: int = 25  # (modified-)Newton iterations per load increment
     # keep the last factor once the residual is below chord_below and while each
-    # iteration cuts it by at least chord_rate (chord_below=0: full Newton)
-    chord_below: float = 0.1
-    chord_rate: float = 0.5
+    # iteration cuts it by at least chord_rate, for at most chord_max iterations
+    # (chord_below=0: full Newton). A factorisation costs 10-15 chord iterations at
+    # 50 k unknowns; with 0.1 / 0.5 the Anderson-accelerated chord gave up at a cut of
+    # 0.53 on M_pyramid Y:center and refactored (3 factorisations instead of 2).
+    chord_below: float = 0.5
+    chord_rate: float = 0.7
+    chord_max: int = 8
     # Anderson acceleration of the chord iterations (depth of the history; 0: plain chord)
     anderson: int = 5
     initial_increments: int = 1  # quadratic P2/P0/P0 converges in one step (fem.md)
@@ -362,13 +366,17 @@ class Problem:
 
         Factorising dominates the cost, so in Newton's quadratic range (residual below
         ``chord_below``) the last factor is kept (chord iterations) for as long as each
-        iteration still cuts the residual by ``chord_rate``. The factor from the previous
+        iteration still cuts the residual by ``chord_rate``, at most ``chord_max``
+        iterations (a stalling chord then costs a few cheap iterations, never the
+        increment's ``max_iter``). The factor from the previous
         load also serves for the predictor of the next one (secant steps, increments).
         Far from the solution the tangent is rebuilt every iteration: a chord step with
         the rest-state tangent diverged on the 1.3 mm squeeze. The chord iterations are
         Anderson-accelerated (``SolverSettings.anderson``): plain chord steps stalled near
         1e-2 and forced a third factorisation on most reference cubes; with the
-        acceleration each 1.3 mm grasp needs two (rest state and after the predictor).
+        acceleration each 1.3 mm grasp needs two (rest state and after the predictor;
+        M_pyramid Y:center needed a third until ``chord_below``/``chord_rate`` went from
+        0.1/0.5 to 0.5/0.7: its chord cut the residual by 0.53 once, then by 0.14).
         """
         self._shifts_this_solve = 0
         try:
@@ -389,6 +397,7 @@ class Problem:
             self._refactor()
         fn_prev = math.inf
         hist = []  # Anderson history: (free dofs, chord step) since the last factorisation
+        on_factor = 0  # iterations on the current factor
         for it in range(1, opts.max_iter + 1):
             g = self._linear_step(r, du0)
             if not np.all(np.isfinite(g)):
@@ -417,10 +426,12 @@ class Problem:
                 return it
             if fn > 1e6:
                 raise ConvergenceError(f"Newton diverging (relative residual {fn:.2e})")
-            keep = fn < opts.chord_below and fn < opts.chord_rate * fn_prev
+            on_factor += 1
+            keep = fn < opts.chord_below and fn < opts.chord_rate * fn_prev and on_factor < opts.chord_max
             if not keep:
                 self._refactor()
                 hist = []
+                on_factor = 0
             fn_prev = fn
         raise ConvergenceError(f"no convergence in {opts.max_iter} iterations (relative residual {fn:.2e})")
 

@@ -476,10 +476,25 @@ def orient_positive(points, tets) -> np.ndarray:
     return tets
 
 
+def _row_keys(rows: np.ndarray, n: int) -> np.ndarray:
+    """One int64 per row of node ids in [0, n), ordered as the rows are lexicographically:
+    ``np.unique`` on these is the same as ``np.unique(rows, axis=0)`` (same order, inverse,
+    first indices and counts) and several times faster (axis=0 sorts a structured view)."""
+    rows = np.asarray(rows, dtype=np.int64)
+    if n ** rows.shape[1] >= 2 ** 63:
+        raise OverflowError(f"{n} nodes: rows of {rows.shape[1]} ids do not fit one int64 key")
+    key = rows[:, 0].copy()
+    for j in range(1, rows.shape[1]):
+        key *= n
+        key += rows[:, j]
+    return key
+
+
 def add_midpoints(points, tets) -> tuple[np.ndarray, np.ndarray]:
     """Quadratic tets with straight-sided mid-edge nodes, felupe QuadraticTetra order."""
     edges = np.sort(tets[:, TET10_EDGES].reshape(-1, 2), axis=1)
-    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+    _, first, inv = np.unique(_row_keys(edges, len(points)), return_index=True, return_inverse=True)
+    uniq = edges[first]
     mids = 0.5 * (points[uniq[:, 0]] + points[uniq[:, 1]])
     cells = np.hstack([tets, len(points) + inv.reshape(-1, 6)])
     return np.vstack([points, mids]), cells
@@ -488,20 +503,20 @@ def add_midpoints(points, tets) -> tuple[np.ndarray, np.ndarray]:
 def boundary_faces(cells) -> np.ndarray:
     """Boundary triangles of a tet10 mesh as (k, 6) [3 corners, 3 mid-edge nodes], outward."""
     tri = cells[:, TET_FACES].reshape(-1, 3)
-    key = np.sort(tri, axis=1)
-    _, idx, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+    key = _row_keys(np.sort(tri, axis=1), int(cells.max()) + 1)
+    _, idx, counts = np.unique(key, return_index=True, return_counts=True)
     once = idx[counts == 1]
     cell_of, local = np.divmod(once, 4)
     tri = tri[once]
     # mid-edge node of each triangle edge (a,b),(b,c),(c,a): look it up in its cell
     out = np.empty((len(tri), 6), dtype=cells.dtype)
     out[:, :3] = tri
-    edge_local = {tuple(sorted(e)): 4 + k for k, e in enumerate(TET10_EDGES.tolist())}
+    edge_local = np.zeros((4, 4), dtype=np.int64)  # corners (i, j) -> local id of their mid-edge node
+    for k, (i, j) in enumerate(TET10_EDGES.tolist()):
+        edge_local[i, j] = edge_local[j, i] = 4 + k
     faces_local = TET_FACES[local]
     for j, (a, b) in enumerate(((0, 1), (1, 2), (2, 0))):
-        la, lb = faces_local[:, a], faces_local[:, b]
-        col = np.array([edge_local[tuple(sorted(x))] for x in zip(la.tolist(), lb.tolist())])
-        out[:, 3 + j] = cells[cell_of, col]
+        out[:, 3 + j] = cells[cell_of, edge_local[faces_local[:, a], faces_local[:, b]]]
     return out
 
 
