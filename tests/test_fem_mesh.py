@@ -116,3 +116,27 @@ def test_infeasible_cavity_is_refused():
 
 def test_group_parsing_passthrough():
     assert jaw_layout("G25", parse_group("Z:edge:-Y")).centers[1] == (0.0, -12.5, -25.0)
+
+
+def test_row_keys_sort_and_group_rows_as_unique_axis0():
+    """The mesher's one-int64-per-row keys (a speed-up of np.unique(axis=0)) give the same
+    unique rows, first indices, inverse and counts, and the same boundary of a real mesh."""
+    from sim.mesh import TET_FACES, _row_keys, boundary_faces
+
+    rows = np.random.default_rng(0).integers(0, 50, size=(4000, 3))
+    want = np.unique(rows, axis=0, return_index=True, return_inverse=True, return_counts=True)
+    _, first, inv, counts = np.unique(_row_keys(rows, 50), return_index=True, return_inverse=True,
+                                      return_counts=True)
+    assert np.array_equal(rows[first], want[0])
+    for got, ref in zip((first, inv.ravel(), counts), want[1:]):
+        assert np.array_equal(got, np.ravel(ref))
+    mesh = build_mesh(Sphere(20.0), jaw_layout("G20", "X:center"), COARSE)
+    tri = np.sort(mesh.cells[:, TET_FACES].reshape(-1, 3), axis=1)
+    _, idx, n = np.unique(tri, axis=0, return_index=True, return_counts=True)
+    faces = boundary_faces(mesh.cells)
+    assert np.array_equal(faces[:, :3], mesh.cells[:, TET_FACES].reshape(-1, 3)[idx[n == 1]])
+    p = mesh.points  # each face's mid-edge nodes lie halfway along its edges (a,b), (b,c), (c,a)
+    for j, (a, b) in enumerate(((0, 1), (1, 2), (2, 0))):
+        assert np.allclose(p[faces[:, 3 + j]], 0.5 * (p[faces[:, a]] + p[faces[:, b]]))
+    with pytest.raises(OverflowError):
+        _row_keys(rows, 3_000_000)
