@@ -132,7 +132,9 @@ def test_leave_one_level_out_of_a_smooth_law_is_small_and_sees_a_bad_node():
 def test_shipped_table_carries_a_validation_block_of_its_own_grid(gripper):
     t = builtin_table(gripper)
     v = t.data["validation"]
-    assert v["engine"] == t.engine
+    # measured by the table's engine, or by one that a passed engine check ties to it (a
+    # re-stamp after an engine change that reproduced the table: same numbers)
+    assert v["engine"] in sb.equivalent_engines(t.data)
     assert set(v["grid"]) == set(t.families)
     for fam, d in t.families.items():  # measured on this grid, with this interpolation
         assert v["grid"][fam]["levels"] == d["levels"]
