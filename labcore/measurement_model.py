@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from . import atomic
 from .calibration_file import E_RANGE, check_calibration
@@ -205,6 +204,8 @@ def fit_variant(jaws: list[CalibrationJaw], variant: str = "+offset", huber_scal
     x0 = np.array([math.log(e_start_mpa)] + [0.0] * (len(free) - 1))
     lo = np.array([math.log(E_BOUNDS_MPA[0])] + [-np.inf] * (len(free) - 1))
     hi = np.array([math.log(E_BOUNDS_MPA[1])] + [np.inf] * (len(free) - 1))
+    from scipy.optimize import least_squares  # lazy: 0.5 s of imports; only a calibration fits
+
     sol = least_squares(resid, x0, bounds=(lo, hi), loss="huber", f_scale=huber_scale, diff_step=1e-4)
     r = resid(sol.x)
     w = _huber_weights(r, huber_scale)
