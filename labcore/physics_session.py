@@ -108,7 +108,7 @@ def own_calibration_cavities(df, samples: dict) -> dict | None:
     """sample -> true cavity of ``OWN_CALIBRATION_SAMPLES`` when the table measured all of them
     and their cavities are known (from the sample table, else the reference cubes of
     ``labcore.reference`` by name); None otherwise."""
-    present = set(df["sample"])
+    present = set(df["sample"].unique())  # the distinct names, not a loop over every reading
     out = known_cavities([s for s in OWN_CALIBRATION_SAMPLES if s in present], samples)
     return out if len(out) == len(OWN_CALIBRATION_SAMPLES) else None
 
@@ -136,12 +136,14 @@ def own_calibration(df, cavities: dict, progress=None, workers: int | None = Non
 
 
 def choose_model(requested: str, measurements, calibration: Calibration | None, table_path: str | None = None,
-                 influence_only: tuple[str, ...] = ()) -> ModelChoice:
+                 influence_only: tuple[str, ...] = (), coverage: tuple[dict[str, str], str | None] | None = None
+                 ) -> ModelChoice:
     """Resolve ``--model`` for a measurement table. 'influence' and 'physics' are taken as
     asked; 'auto' is physics when every gripper of the data has a surrogate table covering its
     observed location groups and a calibration of its own (and ``AUTO_PICKS_PHYSICS``), the
     influence model otherwise. ``influence_only`` names options given that only the influence
-    model honours (``--baseline-sample``, a family without a surrogate, …): auto then keeps it."""
+    model honours (``--baseline-sample``, a family without a surrogate, …): auto then keeps it.
+    ``coverage``: ``surrogate_coverage(measurements, table_path)`` when the caller has it already."""
     if requested not in MODELS:
         raise InputError(f"--model: unknown model {requested!r} (known: {', '.join(MODELS)})")
     if requested != "auto":
@@ -151,7 +153,7 @@ def choose_model(requested: str, measurements, calibration: Calibration | None, 
     if not AUTO_PICKS_PHYSICS:
         return ModelChoice("influence", "auto: the influence model (the paper's) is the default "
                                         "(physics_session.AUTO_PICKS_PHYSICS is off)")
-    sources, problem = surrogate_coverage(measurements, table_path)
+    sources, problem = coverage if coverage is not None else surrogate_coverage(measurements, table_path)
     if problem:
         return ModelChoice("influence", f"auto: {problem}")
     if calibration is None:
@@ -170,8 +172,11 @@ def choose_model(requested: str, measurements, calibration: Calibration | None, 
 def surrogate_coverage(measurements, table_path: str | None = None) -> tuple[dict[str, str], str | None]:
     """Per gripper of the data, the surrogate table that covers its observed location groups
     (gripper -> 'G20: <table> for <groups>'), and what is missing when one does not (else None)."""
+    # the distinct (gripper, location) pairs first (pandas, in order of first appearance): a
+    # million readings hold a few dozen, where a loop over the rows took seconds
+    pairs = measurements[["gripper", "location"]].drop_duplicates()
     groups_by_gripper: dict[str, set[str]] = {}
-    for gname, loc in zip(measurements["gripper"], measurements["location"]):
+    for gname, loc in zip(pairs["gripper"], pairs["location"]):
         groups_by_gripper.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)
     sources = {}
     for gname, groups in groups_by_gripper.items():

@@ -200,17 +200,18 @@ def estimate_samples(measurements: pd.DataFrame, samples: dict | None = None,
 
 def resolve_model(model: str, measurements: pd.DataFrame, settings: EstimationSettings | None = None,
                   baseline_sample: str | None = None, calibration=BUILTIN, surrogate: str | None = None,
-                  influence_only: tuple[str, ...] = ()) -> ModelChoice:
+                  influence_only: tuple[str, ...] = (), coverage=None) -> ModelChoice:
     """Which stage-2 model ``estimate_samples`` uses for these inputs, and why (``--model auto``
     keeps the influence model when an option only it honours is given: ``baseline_sample``, a
     non-default footprint or a family without a surrogate in ``settings``, or any option
-    named in ``influence_only``)."""
+    named in ``influence_only``). ``coverage``: ``physics_session.surrogate_coverage`` of the
+    inputs when the caller has it already."""
     if model != "auto":
         return choose_model(model, measurements, None)
     if isinstance(calibration, (str, Path)):
         calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
     return choose_model("auto", measurements, calibration, surrogate,
-                        influence_only_options(settings, baseline_sample, influence_only))
+                        influence_only_options(settings, baseline_sample, influence_only), coverage)
 
 
 def influence_only_options(settings: EstimationSettings | None = None, baseline_sample: str | None = None,

@@ -93,16 +93,19 @@ def choose_model_from_args(args, df, samples=None, influence_only: tuple[str, ..
     when it measured them (FEM curves, cached), else none (auto: the influence model). The
     shipped calibration is the example's bench, not another's."""
     settings = settings_from_args(args) if args.model == "auto" else None
-    calibration = None
+    calibration, coverage = None, None
     if args.model == "auto" and not session.influence_only_options(settings, args.baseline_sample, influence_only):
         own_bench = args.data is None or args.calibration is not None or args.uncalibrated
-        calibration = calibration_from_args(args) if own_bench else own_calibration_from_args(args, df, samples)
+        coverage = physics_session.surrogate_coverage(df, args.surrogate)  # once: the choice reads it too
+        calibration = calibration_from_args(args) if own_bench else own_calibration_from_args(args, df, samples,
+                                                                                               coverage)
     elif args.model == "physics" and args.data is not None and args.calibration is None and not args.uncalibrated:
-        calibration = own_calibration_from_args(args, df, samples)
-        if calibration is None and physics_session.surrogate_coverage(df, args.surrogate)[1] is None:
+        coverage = physics_session.surrogate_coverage(df, args.surrogate)
+        calibration = own_calibration_from_args(args, df, samples, coverage)
+        if calibration is None and coverage[1] is None:
             calibration = shipped_calibration_for(df)
     choice = session.resolve_model(args.model, df, settings, args.baseline_sample, calibration, args.surrogate,
-                                   influence_only)
+                                   influence_only, coverage)
     if choice.model == "physics" and calibration is not None and choice.calibration is None:
         choice = dataclasses.replace(choice, calibration=calibration)
     say(f"model: {choice.model} ({choice.reason})")
@@ -114,7 +117,7 @@ def shipped_calibration_for(df):
     calibration, said, when it has a model of every gripper of the table; refused otherwise
     (another gripper's δ₀ is another bench's)."""
     shipped = physics_session.builtin_calibration()
-    lacking = [g for g in dict.fromkeys(df["gripper"]) if g not in shipped.models]
+    lacking = [g for g in df["gripper"].unique() if g not in shipped.models]  # distinct names, in order
     if lacking:
         raise InputError(f"--model physics: no calibration of the {', '.join(lacking)} bench: this table cannot "
                          "calibrate it (see the note above), and the shipped calibration is the example's "
@@ -126,10 +129,12 @@ def shipped_calibration_for(df):
     return shipped
 
 
-def own_calibration_from_args(args, df, samples):
+def own_calibration_from_args(args, df, samples, coverage=None):
     """The DATA table's own bench calibrated on its reference samples, or None (said why).
-    Nothing is solved when no surrogate table covers the data: the physics model could not run."""
-    if physics_session.surrogate_coverage(df, args.surrogate)[1] is not None:
+    Nothing is solved when no surrogate table covers the data (``coverage``:
+    ``physics_session.surrogate_coverage`` of it, when known): the physics model could not run."""
+    coverage = coverage if coverage is not None else physics_session.surrogate_coverage(df, args.surrogate)
+    if coverage[1] is not None:
         return None
     cavities = physics_session.own_calibration_cavities(df, samples or {})
     if cavities is None:
