@@ -457,6 +457,15 @@ def depths_by_location(medians: pd.DataFrame, sample: str, gripper: str) -> dict
     return {LOCATIONS_BY_NAME[loc]: float(d) for loc, d in zip(sel["location"], sel["depth_mm"])}
 
 
+def depths_by_sample(medians: pd.DataFrame) -> dict[tuple[str, str], dict[Location, float]]:
+    """(sample, gripper) -> ``depths_by_location`` of it, for every pair in table order: one
+    pass over the medians, where a filter per sample scans the whole table each time."""
+    out: dict[tuple[str, str], dict[Location, float]] = {}
+    for s, g, loc, d in zip(medians["sample"], medians["gripper"], medians["location"], medians["depth_mm"]):
+        out.setdefault((s, g), {})[LOCATIONS_BY_NAME[loc]] = float(d)
+    return out
+
+
 # -- the measurement log -------------------------------------------------------------------------------
 def _fsync_dir(folder: Path) -> None:
     """Make a new directory entry durable (POSIX: fsync the folder; not possible on Windows)."""

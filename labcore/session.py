@@ -33,10 +33,12 @@ from sim.fem import Material
 from .calibrated_baseline import calibrated_baseline_table
 from .correction import (BatchSimulator, CorrectionResult, CorrectionSettings, CorrectionStep, Simulator, correct,
                          replay, replay_loads)
-from .data import check_force_at_f_max, depths_by_location, load_measurements, load_samples, median_depths
+from .data import (check_force_at_f_max, depths_by_location, depths_by_sample, load_measurements, load_samples,
+                   median_depths)
 from .cavity_syntax import cavity_label
 from .errors import InputError
-from .estimation import EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate, make_observations
+from .estimation import (EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate_many,
+                         make_observations)
 from .cavities import PAPER_FAMILIES
 from .geometry import Cavity, NoCavity
 from .locations import GRIPPERS, Gripper, Location, as_gripper
@@ -229,6 +231,11 @@ def influence_only_options(settings: EstimationSettings | None = None, baseline_
     return tuple(out)
 
 
+#: samples fitted in one batch by the influence model (``_estimate_influence``): enough to
+#: spread numpy's per-call overhead, few enough for the progress to move
+ESTIMATE_CHUNK = 64
+
+
 def _estimate_influence(measurements: pd.DataFrame, samples: dict | None, settings: EstimationSettings | None,
                         baseline_sample: str | None, progress: Progress | None) -> list[SampleEstimate]:
     """Stage 2 with the influence model (the paper's)."""
@@ -237,18 +244,24 @@ def _estimate_influence(measurements: pd.DataFrame, samples: dict | None, settin
     if baseline_sample is not None and baseline_sample not in set(measurements["sample"]):
         raise InputError(f"--baseline-sample {baseline_sample!r} is not a sample of the data")
     medians = median_depths(measurements)
-    keys = [k for k in dict.fromkeys(zip(medians["sample"], medians["gripper"])) if k[0] != baseline_sample]
+    by_key = depths_by_sample(medians)
+    keys = [k for k in by_key if k[0] != baseline_sample]
     out = []
-    for done, (sample, gripper_name) in enumerate(keys):
-        depths = depths_by_location(medians, sample, gripper_name)
-        base = baseline_for(medians, sample, gripper_name, baseline_sample, list(depths))
-        obs = make_observations(depths, base)
-        info = samples.get(sample)
-        mass = info.mass_g if info else None
-        res = estimate(obs, GRIPPERS[gripper_name], settings, mass)
-        out.append(SampleEstimate(sample, gripper_name, res, mass, info.cavity if info else None))
-        if progress is not None:
-            progress(done + 1, len(keys), f"{sample}/{gripper_name}")
+    # in chunks of samples, each fitted in one batch of the solver (estimate_many: the same
+    # fits, for a fraction of the per-sample overhead), so the progress still moves
+    for start in range(0, len(keys), ESTIMATE_CHUNK):
+        chunk, cases = keys[start:start + ESTIMATE_CHUNK], []
+        for sample, gripper_name in chunk:
+            depths = by_key[(sample, gripper_name)]
+            base = baseline_for(medians, sample, gripper_name, baseline_sample, list(depths))
+            info = samples.get(sample)
+            cases.append((make_observations(depths, base), GRIPPERS[gripper_name], settings,
+                          info.mass_g if info else None))
+        for (sample, gripper_name), case, res in zip(chunk, cases, estimate_many(cases)):
+            info = samples.get(sample)
+            out.append(SampleEstimate(sample, gripper_name, res, case[3], info.cavity if info else None))
+            if progress is not None:
+                progress(len(out), len(keys), f"{sample}/{gripper_name}")
     return out
 
 

@@ -57,7 +57,7 @@ def test_a_failure_while_computing_exits_1_not_2(monkeypatch, capsys):
     def broken(*args, **kwargs):
         raise ValueError("the fit diverged")
 
-    monkeypatch.setattr(labcore.session, "estimate", broken)
+    monkeypatch.setattr(labcore.session, "estimate_many", broken)
     assert main(["estimate", "--model", "influence"]) == 1
     assert "error: ValueError: the fit diverged" in capsys.readouterr().err
 

@@ -23,7 +23,7 @@ Levenberg–Marquardt), ``fit`` (fitting the families, BIC selection, the orient
 What each family means to the fit is defined on its class in ``labcore.cavities``.
 """
 
-from .fit import _fit_families, _fit_none, estimate
+from .fit import _fit_families, _fit_none, estimate, estimate_many
 from .problem import (_affine_constraints, _bic, _bounds, _distance_model, _huber_cost, _huber_weights, _FitProblem,
                       _starts, _templates, footprint_points, influence)
 from .settings import (DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, FamilyFit, Observation,
@@ -32,7 +32,7 @@ from .solver import _solve_huber_batch
 
 __all__ = [
     "DENSITY_G_PER_MM3", "FAMILY_ORDER", "EstimationResult", "EstimationSettings", "FamilyFit", "Observation",
-    "analytic_baseline", "estimate", "footprint_points", "influence", "make_observations", "mass_volume",
+    "analytic_baseline", "estimate", "estimate_many", "footprint_points", "influence", "make_observations", "mass_volume",
     # internals the tests reach (the solver and the fit's problem)
     "_FitProblem", "_affine_constraints", "_bic", "_bounds", "_distance_model", "_fit_families", "_fit_none",
     "_huber_cost", "_huber_weights", "_solve_huber_batch", "_starts", "_templates",

@@ -7,7 +7,7 @@ import math
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..cavities import Cavity, NoCavity
+from ..cavities import FAMILIES, Cavity, NoCavity
 from ..locations import Gripper
 from .problem import _bic, _bounds, _huber_weights, _FitProblem, _starts, _templates
 from .settings import EstimationResult, EstimationSettings, FamilyFit, Observation, mass_volume
@@ -15,14 +15,22 @@ from .solver import _TIE_RTOL, _solve_huber_batch
 
 
 # -- fitting a family ------------------------------------------------------------------------
-def _fit_result(problem: _FitProblem, x: np.ndarray, history: list[float], obs, res) -> FamilyFit:
+def _fit_result(problem: _FitProblem, x: np.ndarray, history: list[float], obs, res, at_x=None,
+                base: _FitProblem | None = None) -> FamilyFit:
+    """The fit of ``problem``'s template at ``x``. ``at_x``: (residuals, prediction) at x when
+    the caller evaluated them already (``_fit_group``: one batched call for many samples);
+    ``base``: the sample's own problem when ``problem`` spans several (``for_samples``)."""
     settings = problem.settings
+    base = problem if base is None else base
     cavity = problem.cavity(x)
     # the fast model (agrees with the Cavity class to 1e-12) instead of Cavity.sdf: cheaper
-    r, _ = problem.evaluate_batch(x[None])
-    pred = problem.predict_batch(x[None])[0][0]
-    r_ratio = problem.rho - pred
-    r_vol = problem.volume_residual(cavity)
+    if at_x is None:
+        r, _ = problem.evaluate_batch(x[None])
+        pred = problem.predict_batch(x[None])[0][0]
+    else:
+        r, pred = at_x
+    r_ratio = base.rho - pred
+    r_vol = base.volume_residual(cavity)
     rss = float(r_ratio @ r_ratio + r_vol @ r_vol)
     n = len(obs) + len(r_vol)
     q = len(x)
@@ -137,10 +145,11 @@ def _fit_families(templates: list[list[Cavity]], base: _FitProblem, obs, setting
     raise ValueError(f"unknown solver {settings.solver!r}: use 'batched' or 'scipy'")
 
 
-def _fit_none(obs, gripper, settings, target_volume, base: _FitProblem | None = None) -> FamilyFit:
-    """The homogeneous hypothesis has nothing to fit: ρ̂ = 1 (x holds only an unused ψ)."""
+def _fit_none(obs, gripper, settings, target_volume, base: _FitProblem | None = None, at_x=None) -> FamilyFit:
+    """The homogeneous hypothesis has nothing to fit: ρ̂ = 1 (x holds only an unused ψ).
+    ``at_x``: its residuals and prediction, when evaluated already (``_fit_result``)."""
     problem = base if base is not None else _FitProblem(NoCavity(), obs, gripper, settings, target_volume)
-    fit = _fit_result(problem, np.zeros(1), [], obs, _Converged())
+    fit = _fit_result(problem, np.zeros(1), [], obs, _Converged(), at_x)
     fit.q = 0
     fit.bic = _bic(fit.rss, fit.n, 0, 0.0, settings.ratio_noise)
     fit.energy_history = [fit.energy]
@@ -154,24 +163,137 @@ class _Converged:
 def estimate(obs: list[Observation], gripper: Gripper, settings: EstimationSettings | None = None,
              mass_g: float | None = None) -> EstimationResult:
     """Fit every family of ``settings.families`` and select by BIC (method.md §5)."""
-    settings = settings or EstimationSettings()
-    target = mass_volume(mass_g, settings.density_g_mm3) if (mass_g is not None and settings.use_mass) else None
-    fits: dict[str, FamilyFit] = {}
-    pyramid_fits: dict[str, FamilyFit] = {}
-    base = _FitProblem(NoCavity(), obs, gripper, settings, target)  # the observation arrays, once
-    fitted = [f for f in settings.families if f != "none"]
-    all_variants = dict(zip(fitted, _fit_families([_templates(f) for f in fitted], base, obs, settings)))
-    for family in settings.families:
-        if family == "none":
-            fits[family] = _fit_none(obs, gripper, settings, target, base)
+    return estimate_many([(obs, gripper, settings, mass_g)])[0]
+
+
+def estimate_many(cases) -> list[EstimationResult]:
+    """``estimate`` for each (obs, gripper, settings, mass_g) of ``cases``, in their order.
+    Samples measured at the same jaws with the same settings and alike in having a mass or
+    not are fitted in one batch of the robust solver (``_fit_group``): at six jaws a sample
+    costs numpy's per-call overhead more than arithmetic, and a batch pays it once per
+    iteration. Each sample's fit is the one ``estimate`` alone gives (rows are independent)."""
+    prepared = []  # (obs, settings, target, base) per case
+    groups: dict[tuple, list[int]] = {}
+    for k, (obs, gripper, settings, mass_g) in enumerate(cases):
+        settings = settings or EstimationSettings()
+        target = mass_volume(mass_g, settings.density_g_mm3) if (mass_g is not None and settings.use_mass) else None
+        base = _FitProblem(NoCavity(), obs, gripper, settings, target)  # the observation arrays, once
+        prepared.append((obs, settings, target, base))
+        key = (gripper, tuple(o.location for o in obs), settings, target is None)
+        together = settings.solver == "batched" and all(FAMILIES[f].ROWS_INDEPENDENT for f in settings.families
+                                                        if f in FAMILIES)
+        groups.setdefault(key if together else ("alone", k), []).append(k)
+    fitted_all: list = [None] * len(cases)
+    for members in groups.values():
+        settings = prepared[members[0]][1]
+        if settings.solver != "batched":  # scipy per start (or the error for an unknown solver)
+            obs, _, _, base = prepared[members[0]]
+            fitted = [f for f in settings.families if f != "none"]
+            variants = _fit_families([_templates(f) for f in fitted], base, obs, settings)
+            fitted_all[members[0]] = (dict(zip(fitted, variants)), _fit_none(obs, None, settings, None, base))
             continue
-        variants = all_variants[family]
-        if family == "pyramid":
-            pyramid_fits = {v.cavity.orientation: v for v in variants}
-            fits[family], tie = _orientation(variants, obs, settings)
-        else:
-            fits[family] = min(variants, key=lambda f: f.bic)
-    return EstimationResult(obs, fits, pyramid_fits, target, orientation_tie=tie if "pyramid" in fits else [])
+        for k, out in zip(members, _fit_group([prepared[k] for k in members], settings)):
+            fitted_all[k] = out
+    results = []
+    for (obs, settings, target, _), (all_variants, none_fit) in zip(prepared, fitted_all):
+        fits: dict[str, FamilyFit] = {}
+        pyramid_fits: dict[str, FamilyFit] = {}
+        for family in settings.families:
+            if family == "none":
+                fits[family] = none_fit
+                continue
+            variants = all_variants[family]
+            if family == "pyramid":
+                pyramid_fits = {v.cavity.orientation: v for v in variants}
+                fits[family], tie = _orientation(variants, obs, settings)
+            else:
+                fits[family] = min(variants, key=lambda f: f.bic)
+        results.append(EstimationResult(obs, fits, pyramid_fits, target,
+                                        orientation_tie=tie if "pyramid" in fits else []))
+    return results
+
+
+def _fit_group(members, settings) -> list[tuple[dict[str, list[FamilyFit]], FamilyFit]]:
+    """(family -> its variants' fits, the 'none' fit) of every sample of ``members``
+    ((obs, settings, target, base) alike in jaws, settings and mass presence), with one
+    batched solver call for all their families, variants and starts; what ``_fit_batched``
+    and ``_fit_none`` give each sample alone."""
+    bases = [m[3] for m in members]
+    first = bases[0]
+    fitted = [f for f in settings.families if f != "none"]
+    blocks = []  # (problems, stacked over samples, first row, rows per sample, parameter count, residual count)
+    starts, variant, sample, lo_rows, hi_rows = [], [], [], [], []
+    S = len(members)
+    for family in fitted:
+        problems = [first.for_template(t) for t in _templates(family)]
+        stacked = (_FitProblem.stack(problems) if len(problems) > 1 else problems[0]).for_samples(bases)
+        # the starting geometry's prediction is the sample's only through ψ₀ (_initial_points)
+        theta0 = [np.column_stack([np.array(_starts(p.template)), np.ones(len(_starts(p.template)))]) for p in problems]
+        excess = [stacked.predict_batch(X, np.full(len(X), k))[0] - 1.0 for k, X in enumerate(theta0)]
+        lo, hi = _bounds(problems[0].template)
+        per_sample = sum(len(x) for x in theta0)
+        n_res = stacked.evaluate_batch(theta0[0][:1], np.zeros(1, int), np.zeros(1, int))[0].shape[1]
+        blocks.append((problems, stacked, sum(len(x) for x in starts), per_sample, len(lo), n_res))
+        for s, base in enumerate(bases):
+            for k, (X0, ex) in enumerate(zip(theta0, excess)):
+                X = X0.copy()
+                X[:, -1] = np.maximum(0.0, float(np.max(base.rho - 1.0)) / np.maximum(ex.max(axis=1), 1e-6))
+                starts.append(X)
+                variant.append(np.full(len(X), k))
+                sample.append(np.full(len(X), s))
+        lo_rows.append(np.tile(lo, (S * per_sample, 1)))
+        hi_rows.append(np.tile(hi, (S * per_sample, 1)))
+    P = max(b[4] for b in blocks)
+    M = max(b[5] for b in blocks)
+
+    def pad(arrays):
+        return np.vstack([np.pad(a, ((0, 0), (0, P - a.shape[1]))) for a in arrays])
+
+    x0, lo, hi = pad(starts), pad(lo_rows), pad(hi_rows)
+    variant, sample = np.concatenate(variant), np.concatenate(sample)
+    family_of_row = np.concatenate([np.full(S * b[3], f) for f, b in enumerate(blocks)])
+
+    def evaluate(X, rows):
+        r, J = np.zeros((len(rows), M)), np.zeros((len(rows), M, P))
+        fam = family_of_row[rows]
+        for f, (_, stacked, _, _, n_params, n_res) in enumerate(blocks):
+            sel = np.flatnonzero(fam == f)
+            if len(sel):
+                r[sel, :n_res], J[sel, :n_res, :n_params] = stacked.evaluate_batch(
+                    X[sel, :n_params], variant[rows[sel]], sample[rows[sel]])
+        return r, J
+
+    results = _solve_huber_batch(evaluate, x0, lo, hi, settings.delta_e, settings.max_nfev)
+    out = [({}, None) for _ in members]
+    for family, (problems, stacked, first_row, per_sample, n_params, _) in zip(fitted, blocks):
+        chosen = []  # (sample, variant, result): each sample's variant's start of lowest robust cost
+        for s in range(S):
+            rows = range(first_row + s * per_sample, first_row + (s + 1) * per_sample)
+            for k in range(len(problems)):
+                best = None
+                for row in rows:
+                    res = results[row]
+                    # A later start replaces an earlier one only if it is lower by more than
+                    # rounding: where the minimisers form a valley of equal cost (Huber's linear
+                    # arms can make one), the first start's stays, as with the scipy path's "<".
+                    if variant[row] == k and (best is None or res.cost < best.cost - _TIE_RTOL * abs(best.cost)):
+                        best = res
+                best.x = best.x[:n_params]
+                chosen.append((s, k, best))
+        X = np.array([c[2].x for c in chosen])
+        v, smp = np.array([c[1] for c in chosen]), np.array([c[0] for c in chosen])
+        r, _ = stacked.evaluate_batch(X, v, smp)
+        pred = stacked.predict_batch(X, v)[0]
+        for i, (s, k, best) in enumerate(chosen):
+            obs = members[s][0]
+            fit = _fit_result(problems[k], best.x, best.history, obs, best, (r[i:i + 1], pred[i]), bases[s])
+            out[s][0].setdefault(family, []).append(fit)
+    none = first.for_samples(bases)
+    X = np.zeros((S, 1))
+    r, _ = none.evaluate_batch(X, np.zeros(S, int), np.arange(S))
+    pred = none.predict_batch(X)[0]
+    return [(fits, _fit_none(m[0], None, settings, m[2], m[3], (r[s:s + 1], pred[s])))
+            for s, (m, (fits, _)) in enumerate(zip(members, out))]
 
 
 def _orientation(variants: list[FamilyFit], obs: list[Observation], settings: EstimationSettings):

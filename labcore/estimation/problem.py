@@ -148,6 +148,24 @@ class _FitProblem:
         out.template = out.bc_A = out.bc_b = None
         return out
 
+    def for_samples(self, bases: list[_FitProblem]) -> _FitProblem:
+        """This problem (one template or stacked variants) over the observations of several
+        samples measured at the same jaws with the same settings (``bases``: one problem of
+        each): ``evaluate_batch(X, variant, sample)`` reads row b's data from sample[b]. One
+        solver loop then fits many samples, so numpy's per-call overhead, which dominates at
+        six jaws, is paid once per iteration for all of them; each row's arithmetic is the
+        same as alone (elementwise, reductions of the same length), so the fits are too."""
+        out = copy.copy(self)
+        out.rho = np.stack([b.rho for b in bases])
+        out.rho_diff = np.stack([b.rho_diff for b in bases])
+        out.w_pair = np.stack([b.w_pair for b in bases])
+        if self.target_volume is not None:
+            out.target_volume = np.array([b.target_volume for b in bases])
+            out.sigma_v = np.array([b.sigma_v for b in bases])
+        out._per_sample = True
+        out._cache = None
+        return out
+
     def cavity(self, x) -> Cavity:
         return self.template.with_params(x[:-1])
 
@@ -176,27 +194,35 @@ class _FitProblem:
         jac[..., -1] = mean_e
         return 1.0 + psi[:, None] * mean_e, jac
 
-    def evaluate_batch(self, X, variant=None) -> tuple[np.ndarray, np.ndarray]:
-        """Residuals r (B, M) and their Jacobian (B, M, p + 1) for the rows of X."""
+    _per_sample = False  # True: the observation arrays have one row per sample (for_samples)
+
+    def evaluate_batch(self, X, variant=None, sample=None) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals r (B, M) and their Jacobian (B, M, p + 1) for the rows of X; ``sample``
+        (B,): each row's sample, for a problem over several (``for_samples``)."""
         variant = np.zeros(len(X), dtype=int) if variant is None else variant
         theta = X[:, :-1]
         pred, dpred = self.predict_batch(X, variant)
         i, j = self.pair_i, self.pair_j
+        rho, rho_diff, w_pair, target, sigma_v = self.rho, self.rho_diff, self.w_pair, self.target_volume, self.sigma_v
+        if self._per_sample:
+            rho, rho_diff, w_pair = rho[sample], rho_diff[sample], w_pair[sample]
+            if target is not None:
+                target, sigma_v = target[sample], sigma_v[sample]
         A, b = self._bc_A[variant], self._bc_b[variant]
         zeta = np.einsum("bmp,bp->bm", A, theta) + b
         active = (zeta > 0).astype(float)
         bc_jac = self.w_bc * active[..., None] * A
-        r = [self.w_point * (self.rho - pred),
-             self.w_pair * (self.rho_diff - (pred[:, i] - pred[:, j])),
+        r = [self.w_point * (rho - pred),
+             w_pair * (rho_diff - (pred[:, i] - pred[:, j])),
              self.w_bc * np.maximum(zeta, 0.0)]
         jac = [-self.w_point * dpred,
-               -self.w_pair[:, None] * (dpred[:, i] - dpred[:, j]),
+               -w_pair[..., None] * (dpred[:, i] - dpred[:, j]),
                np.concatenate([bc_jac, np.zeros(bc_jac.shape[:2] + (1,))], axis=-1)]
-        if self.target_volume is not None:
+        if target is not None:
             v, dv = self.model.volume_batch(theta)
-            k = self.settings.ratio_noise / self.sigma_v
-            r.append((k * (v - self.target_volume))[:, None])
-            jac.append(np.concatenate([k * dv, np.zeros((len(X), 1))], axis=-1)[:, None, :])
+            k = self.settings.ratio_noise / sigma_v
+            r.append((k * (v - target))[:, None])
+            jac.append(np.concatenate([np.asarray(k)[..., None] * dv, np.zeros((len(X), 1))], axis=-1)[:, None, :])
         return np.concatenate(r, axis=1), np.concatenate(jac, axis=1)
 
     def _evaluate(self, x) -> tuple[np.ndarray, np.ndarray]:
