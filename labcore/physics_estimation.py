@@ -387,29 +387,96 @@ class _Forward:
         out = np.where(self.signs[which] > 0, dp[rows, cols], dm[rows, cols])
         return self.model.measured_depth(out, self.forces[None, :]), fl[rows, cols]
 
+    def _rows(self, which):
+        """(each row's spec, the measured depths, the mass target) of the rows ``which``
+        names: this forward's own sample (``_SampleStack`` reads one per row)."""
+        return which, self.meas, self.target
+
     def residuals(self, theta, shared: dict | None = None, key=None, which=None):
         theta = np.atleast_2d(theta)
+        which, meas, target = self._rows(which)
         reading, fl = self.readings(theta, shared, key, which)
-        r = (reading - self.meas) / self.meas
+        r = (reading - meas) / meas
         if self.scale_prior is not None:
-            r = self._profile_scale(r, reading)
-        if self.target is not None:  # one more measurement, at the depths' noise level
-            dv = (self.spec.volume(theta) - self.target[0]) / self.target[1]
+            r = self._profile_scale(r, reading, meas)
+        if target is not None:  # one more measurement, at the depths' noise level
+            dv = (self.spec.volume(theta) - target[0]) / target[1]
             r = np.concatenate([r, self.model.rel_sigma * dv[:, None]], axis=1)
         if self.spec.family == "pyramid":  # the apex must lie beyond the base: h ≥ MIN_HALF
             gap = np.maximum(0.0, MIN_HALF - (theta[:, 2] - theta[:, 1]))
             r = np.concatenate([r, 10.0 * gap[:, None]], axis=1)
         return r, fl
 
-    def _profile_scale(self, r: np.ndarray, reading: np.ndarray) -> np.ndarray:
+    def _profile_scale(self, r: np.ndarray, reading: np.ndarray, meas: np.ndarray) -> np.ndarray:
         """Residuals with the common scale s = 1 + u profiled out: the FEM part of every reading
         times s, u minimising Σ(rᵢ + u·aᵢ)² + (κu)² (aᵢ = FEM depthᵢ / measuredᵢ; closed form,
         the least-squares profile of one linear parameter), and κu appended as the prior's
         residual, so a family that needs a large scale pays for it."""
-        a = (reading - self.zero_reading) / self.meas
+        a = (reading - self.zero_reading) / meas
         k2 = self.scale_prior**2
         u = -np.sum(a * r, axis=1, keepdims=True) / (np.sum(a * a, axis=1, keepdims=True) + k2)
         return np.concatenate([r + u * a, self.scale_prior * u], axis=1)
+
+
+class _SampleStack(_Forward):
+    """Forwards of several samples alike in all but their readings and mass (the same specs,
+    table grasps, forces and measurement model: ``_stack_key``) as one, so one
+    ``_lm_batch`` fits all their starts: the surrogate read and numpy's per-call overhead,
+    most of a six-jaw fit's cost, are paid once per iteration for all of them. A row's
+    ``which`` is sample·K + spec (K specs); every row's arithmetic is the one its own
+    forward does (elementwise, sums over the same jaws), so the fits are the same."""
+
+    def __init__(self, forwards: list[_Forward]):
+        self.__dict__.update(forwards[0].__dict__)
+        self.meas_rows = np.stack([f.meas for f in forwards])
+        self.target_rows = None if self.target is None else np.array([f.target for f in forwards], float)
+
+    def _rows(self, which):
+        which = np.asarray(which)
+        sample, spec = np.divmod(which, len(self.specs))
+        target = None if self.target_rows is None else (self.target_rows[sample, 0], self.target_rows[sample, 1])
+        return spec, self.meas_rows[sample], target
+
+
+def _stack_key(fwd: _Forward) -> tuple:
+    """What forwards must share to be fitted as one ``_SampleStack``."""
+    return (id(fwd.evals), fwd.specs, fwd.forces.tobytes(), fwd.model, fwd.scale_prior, fwd.target is None,
+            len(fwd.meas))
+
+
+def _lm_requests(pending: list) -> list:
+    """Answer every pending ``_lm_batch`` request ((fwd, X0, delta, which)) with its (θ, cost,
+    J), requests of alike forwards (``_stack_key``, same δ) in one batch."""
+    groups: dict[tuple, list[int]] = {}
+    for i, (fwd, _, delta, _) in enumerate(pending):
+        groups.setdefault((_stack_key(fwd), delta), []).append(i)
+    out: list = [None] * len(pending)
+    for (_, delta), members in groups.items():
+        if len(members) == 1:
+            fwd, X0, _, which = pending[members[0]]
+            out[members[0]] = _lm_batch(fwd, X0, delta, which)
+            continue
+        K = len(pending[members[0]][0].specs)
+        stack = _SampleStack([pending[i][0] for i in members])
+        X0 = np.vstack([pending[i][1] for i in members])
+        which = np.concatenate([s * K + np.asarray(pending[i][3]) for s, i in enumerate(members)])
+        X, cost, J = _lm_batch(stack, X0, delta, which)
+        start = 0
+        for i in members:
+            n = len(pending[i][1])
+            out[i] = (X[start:start + n], cost[start:start + n], J[start:start + n])
+            start += n
+    return out
+
+
+def _drive(steps):
+    """Run a generator of fitting steps alone: each ``_lm_batch`` request answered at once."""
+    try:
+        request = next(steps)
+        while True:
+            request = steps.send(_lm_requests([request])[0])
+    except StopIteration as done:
+        return done.value
 
 
 def _huber_rho(r, delta):
@@ -502,6 +569,13 @@ def fit_specs(specs, obs, table: SurrogateTable, model: MeasurementModel, forces
     the pyramid's orientations) through the surrogate: a coarse search per spec seeds a
     bounded Levenberg–Marquardt fit of all their starts at once (``_lm_batch``; or scipy
     least_squares per start, loss='huber')."""
+    return _drive(_fit_specs_steps(specs, obs, table, model, forces, settings, target, shared))
+
+
+def _fit_specs_steps(specs, obs, table, model, forces, settings, target=None, shared=None):
+    """``fit_specs`` as a generator: it yields its ``_lm_batch`` request (fwd, X0, δ, which)
+    and is sent the answer, so ``estimate_physics_many`` can fit many samples' starts in one
+    batch."""
     specs = tuple(specs)
     if len({sp.batch for sp in specs}) != 1:
         raise ValueError("fit_specs: one batch needs specs of one family, table family and bounds")
@@ -516,7 +590,7 @@ def fit_specs(specs, obs, table: SurrogateTable, model: MeasurementModel, forces
     if settings.solver == "scipy":
         thetas, costs, jacs = _scipy_fits(fwd, np.vstack(seeds), which, settings.huber_scale)
     else:
-        thetas, costs, jacs = _lm_batch(fwd, np.vstack(seeds), settings.huber_scale, which)
+        thetas, costs, jacs = yield (fwd, np.vstack(seeds), settings.huber_scale, which)
     out = []
     for k, spec in enumerate(specs):
         mine = np.flatnonzero(which == k)
@@ -726,6 +800,38 @@ def _covariance(jac: np.ndarray, w: np.ndarray, s2: float, sample_rel: float, n_
 def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,
                      settings: PhysicsSettings | None = None, forces=None, mass_g: float | None = None) -> PhysicsResult:
     """Fit every family of ``settings.families`` the table supports and select by BIC."""
+    return _drive(_estimate_physics_steps(obs, gripper, table, model, settings, forces, mass_g))
+
+
+def estimate_physics_many(cases) -> list[PhysicsResult]:
+    """``estimate_physics`` of each case (obs, gripper, table, model, settings, forces, mass_g),
+    in order. The samples advance together and their Levenberg–Marquardt fits that can share
+    a batch (``_lm_requests``) run as one, with the coarse grids' table answers shared
+    between samples of one table: at six jaws a sample alone costs numpy's per-call
+    overhead more than arithmetic. Each result is the one ``estimate_physics`` gives alone."""
+    shared_by_table: dict[int, dict] = {}  # the coarse grids' answers depend on the table, not the readings
+    steps = [_estimate_physics_steps(*case, shared=shared_by_table.setdefault(id(case[2]), {})) for case in cases]
+    results: list = [None] * len(steps)
+    pending = {}
+    for k, st in enumerate(steps):
+        try:
+            pending[k] = next(st)
+        except StopIteration as done:
+            results[k] = done.value
+    while pending:
+        keys = list(pending)
+        for k, answer in zip(keys, _lm_requests([pending[k] for k in keys])):
+            try:
+                pending[k] = steps[k].send(answer)
+            except StopIteration as done:
+                results[k] = done.value
+                del pending[k]
+    return results
+
+
+def _estimate_physics_steps(obs, gripper, table, model, settings=None, forces=None, mass_g=None, shared=None):
+    """``estimate_physics`` as a generator of ``_lm_batch`` requests (``_fit_specs_steps``);
+    ``shared``: the coarse grids' table answers, kept across samples of this table."""
     settings = settings or PhysicsSettings()
     if table.gripper != gripper.name:
         raise ValueError(f"the surrogate table is for gripper {table.gripper}, the data for {gripper.name}")
@@ -749,13 +855,13 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
-    shared: dict = {}  # the coarse grids' table answers, for the fit and the refit without a jaw
-    fits, orientations = _fit_families(specs, obs, table, model, forces, settings, target, shared)
+    shared = {} if shared is None else shared  # the coarse grids' table answers, for the fit and the refit without a jaw
+    fits, orientations = yield from _fit_families_steps(specs, obs, table, model, forces, settings, target, shared)
     result = PhysicsResult(obs, fits, model, warnings, orientations)
     if result.best.family == "none" and any(sp.family == "sphere" for sp in specs):
         warnings.append(_none_note(result, obs, table, model, forces, settings, target))
     warnings.extend(_fit_warnings(result, settings))
-    warnings.extend(_without_worst_jaw(result, specs, table, model, forces, settings, target, shared))
+    warnings.extend((yield from _without_worst_jaw(result, specs, table, model, forces, settings, target, shared)))
     return result
 
 
@@ -776,13 +882,19 @@ def _fit_families(specs, obs, table, model, forces, settings, target, shared: di
     """Every spec fitted; per family the best orientation; BIC probabilities set. ``shared``:
     the table's answers on the coarse grids (``_Forward.readings``), kept between calls on
     the same grasps (a refit without one jaw of a pair reads the same table grasps)."""
+    return _drive(_fit_families_steps(specs, obs, table, model, forces, settings, target, shared))
+
+
+def _fit_families_steps(specs, obs, table, model, forces, settings, target, shared: dict | None = None):
+    """``_fit_families`` as a generator of ``_lm_batch`` requests (``_fit_specs_steps``)."""
     fits, orientations = {}, {}
     shared = {} if shared is None else shared
     groups: dict[tuple, list[FamilySpec]] = {}  # specs one batched fit serves (the pyramid's six)
     for spec in specs:
         groups.setdefault(spec.batch, []).append(spec)
     for group in groups.values():
-        for spec, fit in zip(group, fit_specs(group, obs, table, model, forces, settings, target, shared)):
+        group_fits = yield from _fit_specs_steps(group, obs, table, model, forces, settings, target, shared)
+        for spec, fit in zip(group, group_fits):
             if spec.family == "pyramid":
                 orientations[spec.name[len("pyramid"):]] = fit
             if spec.family not in fits or _better(fit, fits[spec.family]):
@@ -810,14 +922,15 @@ def _without_worst_jaw(result: PhysicsResult, specs, table, model, forces, setti
                        shared: dict | None = None) -> list[str]:
     """Sensitivity of the choice to the jaw the chosen fit explains worst, when it lies beyond
     the Huber scale: the families are refitted without it, and a changed family or pyramid
-    orientation is reported — the answer then rests on a jaw that no model explains."""
+    orientation is reported — the answer then rests on a jaw that no model explains. (A
+    generator of the refit's ``_lm_batch`` requests, as ``_fit_families_steps``.)"""
     best, obs = result.best, result.observations
     worst = max(best.residuals, key=lambda k: abs(best.residuals[k]), default=None)
     if worst is None or abs(best.residuals[worst]) <= settings.huber_scale or len(obs) <= 3:
         return []
     keep = [k for k, o in enumerate(obs) if o.location.name != worst]
-    fits, _ = _fit_families(specs, [obs[k] for k in keep], table, model, [forces[k] for k in keep], settings, target,
-                            shared)
+    fits, _ = yield from _fit_families_steps(specs, [obs[k] for k in keep], table, model, [forces[k] for k in keep],
+                                             settings, target, shared)
     alt = PhysicsResult([obs[k] for k in keep], fits, model).best
     same = alt.family == best.family and (best.family != "pyramid" or alt.cavity.orientation == best.cavity.orientation)
     if same:

@@ -18,7 +18,7 @@ from importlib import resources
 from sim.cache import engine_digest
 from sim.response import FemResponseSimulator
 
-from .data import depths_by_location, median_depths
+from .data import depths_by_sample, median_depths
 from .errors import InputError
 from .estimation import Observation
 from .locations import GRIPPERS, LOCATIONS_BY_NAME
@@ -26,7 +26,7 @@ from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_cali
 from .metrics import compare
 from .model_calibration import calibrate_table, known_cavities
 from .physics_correction import PhysicsCorrection, correct_physics
-from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics, json_std
+from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics_many, json_std
 from .surrogate import SurrogateTable, builtin_table
 
 
@@ -204,26 +204,42 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
                          f"{', '.join(PHYSICS_FAMILIES)}); use --model influence for it")
     medians = median_depths(df)
     out = []
-    keys = list(dict.fromkeys(zip(medians["sample"], medians["gripper"])))
-    for done, (sample, gname) in enumerate(keys):
-        gripper = GRIPPERS[gname]
-        depths = depths_by_location(medians, sample, gname)
-        sel = medians[(medians["sample"] == sample) & (medians["gripper"] == gname)]
-        force = {r.location: (7.5 if r.force_n is None or math.isnan(r.force_n) else float(r.force_n))
-                 for r in sel.itertuples()}
-        obs = [Observation(loc, d, gripper.h_flat()) for loc, d in sorted(depths.items())]
-        model, notes = model_for(calibration, gname)
-        table, tnotes = table_for(gname, table_path)
+    depths_of = depths_by_sample(medians)
+    forces_of: dict[tuple[str, str], dict[str, float]] = {}  # one pass, where a filter per sample scans the table
+    for sample, gname, loc, f in zip(medians["sample"], medians["gripper"], medians["location"], medians["force_n"]):
+        forces_of.setdefault((sample, gname), {})[loc] = 7.5 if f is None or math.isnan(f) else float(f)
+    keys = list(depths_of)
+    per_gripper = {}  # the measurement model and the surrogate table of each gripper, read once
+    # in chunks of samples fitted together (estimate_physics_many: the same fits, for a
+    # fraction of the per-sample overhead), so the progress still moves
+    for start in range(0, len(keys), ESTIMATE_CHUNK):
+        chunk, cases = keys[start:start + ESTIMATE_CHUNK], []
+        for sample, gname in chunk:
+            gripper = GRIPPERS[gname]
+            if gname not in per_gripper:
+                per_gripper[gname] = (model_for(calibration, gname), table_for(gname, table_path))
+            (model, _), (table, _) = per_gripper[gname]
+            obs = [Observation(loc, d, gripper.h_flat()) for loc, d in sorted(depths_of[(sample, gname)].items())]
+            info = samples.get(sample)
+            cases.append((obs, gripper, table, model, settings, [forces_of[(sample, gname)][o.location.name] for o in obs],
+                          info.mass_g if info else None))
         t0 = time.perf_counter()
-        info = samples.get(sample)
-        res = estimate_physics(obs, gripper, table, model, settings, forces=[force[o.location.name] for o in obs],
-                               mass_g=info.mass_g if info else None)
-        out.append(PhysicsEstimate(sample, gname, res, info.cavity if info else None, time.perf_counter() - t0,
-                                   notes + tnotes + res.warnings,
-                                   mass_used=bool(settings.use_mass and info and info.mass_g is not None)))
-        if progress is not None:
-            progress(done + 1, len(keys), f"{sample}/{gname}")
+        results = estimate_physics_many(cases)
+        seconds = (time.perf_counter() - t0) / len(chunk)  # per sample: the chunk is fitted as one
+        for (sample, gname), res in zip(chunk, results):
+            (_, notes), (_, tnotes) = per_gripper[gname]
+            info = samples.get(sample)
+            out.append(PhysicsEstimate(sample, gname, res, info.cavity if info else None, seconds,
+                                       notes + tnotes + res.warnings,
+                                       mass_used=bool(settings.use_mass and info and info.mass_g is not None)))
+            if progress is not None:
+                progress(len(out), len(keys), f"{sample}/{gname}")
     return out
+
+
+#: samples the physics model fits together (``estimate_physics_samples``): enough to spread
+#: numpy's per-call overhead, few enough for the progress to move
+ESTIMATE_CHUNK = 64
 
 
 #: a reported parameter (``fit_report``: half-lengths; the pyramid's b, c, h) -> its name as a
