@@ -114,10 +114,6 @@ class Cavity(ABC):
     SYNTAX_REQUIRED: ClassVar[frozenset[str]] = frozenset()
     #: a smooth surface without corners (the mesher refines no edges on it)
     SMOOTH: ClassVar[bool] = False
-    #: the stage-2 distance model computes each row of a batch the same whatever the batch
-    #: holds, so samples may share one (``estimation.estimate_many``); False where an
-    #: iteration runs until the whole batch converges (the last digits then depend on it)
-    ROWS_INDEPENDENT: ClassVar[bool] = True
 
     # -- parameters -------------------------------------------------------------
     def params(self) -> np.ndarray:

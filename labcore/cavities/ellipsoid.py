@@ -116,7 +116,6 @@ class Ellipsoid(ThreeHalfLengths, Cavity):
 
     family: ClassVar[str] = "ellipsoid"
     SMOOTH: ClassVar[bool] = True
-    ROWS_INDEPENDENT: ClassVar[bool] = False  # Newton runs until every point of the batch converged
 
     def sdf(self, points) -> np.ndarray:
         p = as_points(points) - np.asarray(self.center)

@@ -7,11 +7,19 @@ import math
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..cavities import FAMILIES, Cavity, NoCavity
+from ..cavities import Cavity, NoCavity
 from ..locations import Gripper
 from .problem import _bic, _bounds, _huber_weights, _FitProblem, _starts, _templates
 from .settings import EstimationResult, EstimationSettings, FamilyFit, Observation, mass_volume
 from .solver import _TIE_RTOL, _solve_huber_batch
+
+
+#: families whose stage-2 distance model computes a row of a batch differently depending on
+#: what else the batch holds: the ellipsoid's Newton iteration runs until every point of the
+#: batch has converged, so its last digits depend on the batch. ``estimate_many`` fits their
+#: samples one by one. (Named here, not on the classes: labcore.cavities is part of the FEM
+#: engine's digest, sim.cache.RECORD_MODULES, and a change there invalidates the grasp cache.)
+ROW_DEPENDENT_FAMILIES = frozenset({"ellipsoid"})
 
 
 # -- fitting a family ------------------------------------------------------------------------
@@ -180,8 +188,7 @@ def estimate_many(cases) -> list[EstimationResult]:
         base = _FitProblem(NoCavity(), obs, gripper, settings, target)  # the observation arrays, once
         prepared.append((obs, settings, target, base))
         key = (gripper, tuple(o.location for o in obs), settings, target is None)
-        together = settings.solver == "batched" and all(FAMILIES[f].ROWS_INDEPENDENT for f in settings.families
-                                                        if f in FAMILIES)
+        together = settings.solver == "batched" and not ROW_DEPENDENT_FAMILIES.intersection(settings.families)
         groups.setdefault(key if together else ("alone", k), []).append(k)
     fitted_all: list = [None] * len(cases)
     for members in groups.values():
