@@ -59,6 +59,8 @@ class ResponseCurve:
     squeeze_mm: np.ndarray  # (k,)
     extrapolated: np.ndarray  # (k,) bool
     failed: list = field(default_factory=list)  # (force, error) of rungs with no result
+    #: the splines of ``_interp`` and the rungs they were built from (built once per curve)
+    _splines: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def scalable(self) -> bool:
@@ -70,9 +72,14 @@ class ResponseCurve:
         return float(self.force_n[-1]) if len(self.force_n) else 0.0
 
     def _interp(self):
-        f = np.concatenate([[0.0], self.force_n])
-        ys = [np.concatenate([[0.0], y]) for y in (self.depth_plus_mm, self.depth_minus_mm)]
-        return f, [PchipInterpolator(f, y, extrapolate=False) for y in ys], ys
+        # built once and kept while the rungs are the same: a calibration reads every curve at
+        # each least-squares step, and building the two PCHIPs cost more than reading them
+        key = (self.force_n.tobytes(), self.depth_plus_mm.tobytes(), self.depth_minus_mm.tobytes())
+        if self._splines is None or self._splines[0] != key:
+            f = np.concatenate([[0.0], self.force_n])
+            ys = [np.concatenate([[0.0], y]) for y in (self.depth_plus_mm, self.depth_minus_mm)]
+            self._splines = (key, (f, [PchipInterpolator(f, y, extrapolate=False) for y in ys], ys))
+        return self._splines[1]
 
     def depths_at(self, force_n, e_mpa: float | None = None):
         """(depth₊, depth₋, extrapolated) in mm at jaw force ``force_n`` (scalar or array)
