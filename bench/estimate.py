@@ -7,18 +7,37 @@ load average, since the figures are wall times and the machine is often shared.
 
     python bench/estimate.py                 # the batched solver (the default)
     python bench/estimate.py --solver scipy  # least_squares per start, for comparison
+    python bench/estimate.py --samples 200   # then the CLI on 200 samples, each model (issue 21)
+
+``--samples N`` then times the whole command, ``python -m labcore estimate TABLE``, on a table
+of N simulated G25 samples (the three centred pairs, 10 repetitions per jaw: readings of the
+G25 surrogate under the shipped measurement model, with noise; families and sizes drawn) and
+on its first ``SMALL`` samples, for each stage-2 model: the influence model (``--model auto``,
+which falls back to it: G25 has no calibration of its own) and the physics model (``--model
+physics --calibration`` the shipped one). The cost per sample beyond start-up is
+(T(N) − T(SMALL)) / (N − SMALL), in wall time and in the children's CPU time (user + system),
+which other processes on a shared machine do not inflate. Goal (issue 21): ≤ 20 ms per sample.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
 
 from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
+from labcore.data import COLUMNS
 from labcore.estimation import EstimationSettings, Observation, analytic_baseline, estimate, footprint_points, influence
-from labcore.geometry import REFERENCE_CUBES
+from labcore.geometry import REFERENCE_CUBES, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import GRIPPERS, LOCATIONS
 from labcore.physics_session import builtin_calibration
 from labcore.physics_estimation import estimate_physics
@@ -95,9 +114,100 @@ def physics_times(med, repeats):
           f"(goal ≤ 50 ms); load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
+#: the small table whose command time stands for start-up (reading, model choice, imports)
+SMALL = 5
+SCALE_GRIPPER = "G25"
+#: the two commands timed at scale: (label, extra arguments)
+SCALE_MODELS = (
+    ("influence (auto falls back to it)", ["--model", "auto"]),
+    ("physics (shipped calibration)", ["--model", "physics", "--calibration", "labcore/data/calibration_G20.json"]),
+)
+
+
+def draw_cavity(rng):
+    """A cavity of a random family, sized within the surrogate tables' support (half-lengths 4-18 mm)."""
+    family = rng.choice(("none", "sphere", "cube", "cuboid", "pyramid"))
+    u = lambda: float(rng.uniform(4.0, 18.0))  # noqa: E731
+    if family == "none":
+        return NoCavity()
+    if family == "sphere":
+        return Sphere(u())
+    if family == "cube":
+        a = u()
+        return CubeCavity(a, a)
+    if family == "cuboid":
+        return Cuboid(u(), u(), u())
+    b, t_base = u(), float(rng.uniform(-20.0, 10.0))
+    t_apex = float(rng.uniform(t_base + 8.0, 22.0))
+    axis, sign = int(rng.integers(3)), int(rng.choice((-1, 1)))
+    return Pyramid(c=sign * t_base, b1=b, b2=b, h=t_apex - t_base, axis=axis, sign=sign)
+
+
+def scale_table(n: int, seed: int = 0, repetitions: int = 10) -> pd.DataFrame:
+    """``n`` simulated samples of ``SCALE_GRIPPER`` at the three centred pairs: the surrogate's
+    depths under the shipped model, 3 % noise per sample and per reading."""
+    table, model = builtin_table(SCALE_GRIPPER), builtin_calibration().model_for("G20")
+    f_max = GRIPPERS[SCALE_GRIPPER].f_max_n
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i in range(n):
+        cavity, common = draw_cavity(rng), 0.03 * rng.standard_normal()
+        for a in "XYZ":
+            dp, dm, _ = table.depths(cavity, f"{a}:center", f_max, model.e_mpa)
+            for sign, d in (("+", dp), ("-", dm)):
+                mean = float(model.measured_depth(d, f_max)) * (1 + common)
+                for r in range(repetitions):
+                    rows.append((f"S{i:04d}", SCALE_GRIPPER, f"{sign}{a}:center", r + 1,
+                                 round(mean * (1 + 0.03 * rng.standard_normal()), 4), ""))
+    return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def run_command(args: list[str]) -> tuple[float, float]:
+    """(wall s, CPU s of the child: user + system) of ``python -m labcore ARGS``."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    out = subprocess.run([sys.executable, "-m", "labcore", *args], capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if out.returncode != 0:
+        raise SystemExit(f"python -m labcore {' '.join(args)} failed ({out.returncode}):\n{out.stderr}")
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def scale_times(n: int, repeats: int) -> None:
+    """The whole ``estimate`` command on ``n`` and on ``SMALL`` samples, per model (see the docstring)."""
+    if n <= SMALL:
+        raise SystemExit(f"--samples must be more than {SMALL}")
+    os.chdir(Path(__file__).resolve().parents[1])  # the calibration path is the repository's
+    df = scale_table(n)
+    with tempfile.TemporaryDirectory() as d:
+        big, small = Path(d) / "big.csv", Path(d) / "small.csv"
+        df.to_csv(big, index=False)
+        df[df["sample"].isin(df["sample"].unique()[:SMALL])].to_csv(small, index=False)
+        print(f"\nthe CLI at scale: `python -m labcore estimate TABLE` on {n} and on {SMALL} simulated "
+              f"{SCALE_GRIPPER} samples (three centred pairs, 10 repetitions), median of {repeats} runs; "
+              f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        for label, extra in SCALE_MODELS:
+            per = {}
+            for name, path in (("big", big), ("small", small)):
+                runs = [run_command(["estimate", str(path), *extra, "--out", str(Path(d) / "out.json")])
+                        for _ in range(repeats)]
+                per[name] = (statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs))
+            (wb, cb), (ws, cs) = per["big"], per["small"]
+            print(f"  {label:36s} {n} samples: wall {wb:6.2f} s, CPU {cb:6.2f} s; {SMALL} samples: wall {ws:5.2f} s, "
+                  f"CPU {cs:5.2f} s; per sample beyond start-up: wall {1000 * (wb - ws) / (n - SMALL):6.1f} ms, "
+                  f"CPU {1000 * (cb - cs) / (n - SMALL):6.1f} ms (goal ≤ 20 ms)")
+        print(f"  load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--solver", choices=("batched", "scipy"), default="batched")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--samples", type=int, help="then time the CLI on this many samples, each model")
+    parser.add_argument("--scale-only", action="store_true", help="with --samples: skip the in-process figures")
     args = parser.parse_args()
-    main(args.repeats, args.solver)
+    if not args.scale_only:
+        main(args.repeats, args.solver)
+    if args.samples:
+        scale_times(args.samples, args.repeats)
