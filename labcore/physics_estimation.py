@@ -368,20 +368,24 @@ class _Forward:
         self.ndim = self.evals.ndim
         self.zero_reading = model.measured_depth(0.0, self.forces[None, :])  # what an FEM depth of 0 reads
 
-    def readings(self, theta: np.ndarray, shared: dict | None = None, key=None, which=None):
+    def readings(self, theta: np.ndarray, shared: dict | None = None, key=None, which=None, repeat: int = 1):
         """θ (B, q) -> readings (B, n) in mm and extrapolation flags (B, n); ``which`` (B,):
         each row's spec. With ``shared`` and ``key``, the table's answers for this θ batch are
         kept in (or read from) ``shared``: the six pyramid orientations search the same coarse
-        grid of the same table grasps, so it is evaluated once."""
+        grid of the same table grasps, so it is evaluated once. ``repeat``: θ is that many
+        copies of one batch (one coarse grid for several samples), the table read for one."""
         theta = np.atleast_2d(theta)
+        one = theta[: theta.shape[0] // repeat]
         mkey = None if shared is None else (self.spec.table_family, tuple(self.unique), self.model.e_mpa, key)
         if mkey is not None and mkey in shared:
             dp, dm, fl = shared[mkey]
         else:
-            coords = np.zeros((theta.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(theta)
+            coords = np.zeros((one.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(one)
             dp, dm, fl = self.evals(coords)
             if mkey is not None:
                 shared[mkey] = (dp, dm, fl)
+        if repeat > 1:
+            dp, dm, fl = (np.tile(a, (repeat, 1)) for a in (dp, dm, fl))
         which = np.zeros(theta.shape[0], int) if which is None else np.asarray(which)
         rows, cols = np.arange(theta.shape[0])[:, None], self.column[which]
         out = np.where(self.signs[which] > 0, dp[rows, cols], dm[rows, cols])
@@ -392,10 +396,10 @@ class _Forward:
         names: this forward's own sample (``_SampleStack`` reads one per row)."""
         return which, self.meas, self.target
 
-    def residuals(self, theta, shared: dict | None = None, key=None, which=None):
+    def residuals(self, theta, shared: dict | None = None, key=None, which=None, repeat: int = 1):
         theta = np.atleast_2d(theta)
         which, meas, target = self._rows(which)
-        reading, fl = self.readings(theta, shared, key, which)
+        reading, fl = self.readings(theta, shared, key, which, repeat)
         r = (reading - meas) / meas
         if self.scale_prior is not None:
             r = self._profile_scale(r, reading, meas)
@@ -444,6 +448,31 @@ def _stack_key(fwd: _Forward) -> tuple:
             len(fwd.meas))
 
 
+def _answer(requests: list) -> list:
+    """Answer the fitting steps' requests (``_fit_specs_steps``): ("coarse", fwd, settings,
+    shared) with the seeds per spec, ("lm", fwd, X0, δ, which) with ``_lm_batch``'s (θ, cost,
+    J); requests of alike forwards (``_stack_key``) are answered in one batch."""
+    out: list = [None] * len(requests)
+    coarse = [i for i, r in enumerate(requests) if r[0] == "coarse"]
+    lm = [i for i, r in enumerate(requests) if r[0] == "lm"]
+    groups: dict[tuple, list[int]] = {}
+    for i in coarse:
+        _, fwd, settings, shared = requests[i]
+        groups.setdefault((_stack_key(fwd), id(settings), id(shared)), []).append(i)
+    for members in groups.values():
+        _, fwd, settings, shared = requests[members[0]]
+        if len(members) == 1 or shared is None:
+            for i in members:
+                fwd = requests[i][1]
+                out[i] = [_coarse_starts(fwd, settings, shared, k) for k in range(len(fwd.specs))]
+            continue
+        for i, seeds in zip(members, _coarse_starts_stacked([requests[i][1] for i in members], settings, shared)):
+            out[i] = seeds
+    for i, answer in zip(lm, _lm_requests([requests[i][1:] for i in lm])):
+        out[i] = answer
+    return out
+
+
 def _lm_requests(pending: list) -> list:
     """Answer every pending ``_lm_batch`` request ((fwd, X0, delta, which)) with its (θ, cost,
     J), requests of alike forwards (``_stack_key``, same δ) in one batch."""
@@ -474,7 +503,7 @@ def _drive(steps):
     try:
         request = next(steps)
         while True:
-            request = steps.send(_lm_requests([request])[0])
+            request = steps.send(_answer([request])[0])
     except StopIteration as done:
         return done.value
 
@@ -484,18 +513,45 @@ def _huber_rho(r, delta):
     return np.where(a <= delta, 0.5 * r**2, delta * (a - 0.5 * delta))
 
 
+def _coarse_grid(spec: FamilySpec, settings: PhysicsSettings) -> np.ndarray:
+    """The coarse grid over a spec's feasible box (denser toward the top of a size)."""
+    axes = []
+    for lo, hi in zip(spec.lo, spec.hi):
+        t = np.linspace(0, 1, settings.grid_points)
+        axes.append(hi - (hi - lo) * (1 - t) ** 1.5 if lo > 0 else lo + (hi - lo) * t)
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+
+
 def _coarse_starts(fwd: _Forward, settings: PhysicsSettings, shared: dict | None = None, k: int = 0) -> np.ndarray:
     """The best distinct points of a coarse grid over the feasible box (robust cost) for the
     forward's k-th spec; the table's answers on the grid shared between specs of one table
     family (``shared``)."""
     spec = fwd.specs[k]
-    axes = []
-    for lo, hi in zip(spec.lo, spec.hi):
-        t = np.linspace(0, 1, settings.grid_points)
-        axes.append(hi - (hi - lo) * (1 - t) ** 1.5 if lo > 0 else lo + (hi - lo) * t)
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+    grid = _coarse_grid(spec, settings)
     r, _ = fwd.residuals(grid, shared, ("coarse", spec.lo, spec.hi, settings.grid_points), np.full(len(grid), k))
-    cost = _huber_rho(r, settings.huber_scale).sum(axis=1)
+    return _distinct_best(grid, _huber_rho(r, settings.huber_scale).sum(axis=1), settings)
+
+
+def _coarse_starts_stacked(forwards: list[_Forward], settings: PhysicsSettings, shared: dict) -> list[list]:
+    """``_coarse_starts`` of every spec of every forward of ``forwards`` (alike: ``_stack_key``)
+    from one residual call per spec for all of them (``_SampleStack``, the grid's table
+    answers read once): per forward, its seeds per spec."""
+    stack, S = _SampleStack(forwards), len(forwards)
+    K = len(stack.specs)
+    out: list[list] = [[] for _ in forwards]
+    for k, spec in enumerate(stack.specs):
+        grid = _coarse_grid(spec, settings)
+        which = np.repeat(np.arange(S) * K + k, len(grid))
+        r, _ = stack.residuals(np.tile(grid, (S, 1)), shared, ("coarse", spec.lo, spec.hi, settings.grid_points),
+                               which, repeat=S)
+        cost = _huber_rho(r, settings.huber_scale).sum(axis=1).reshape(S, len(grid))
+        for s in range(S):
+            out[s].append(_distinct_best(grid, cost[s], settings))
+    return out
+
+
+def _distinct_best(grid: np.ndarray, cost: np.ndarray, settings: PhysicsSettings) -> np.ndarray:
+    """The ``settings.starts`` points of lowest cost that lie apart by more than DISTINCT_MM."""
     order = np.argsort(cost)
     picked = []
     for i in order:
@@ -585,12 +641,12 @@ def _fit_specs_steps(specs, obs, table, model, forces, settings, target=None, sh
         cost = float(_huber_rho(r[0], settings.huber_scale).sum())
         return [_finish(specs[0], np.zeros(0), r[0][:n], fl[0], cost, np.zeros((n, 0)), obs, fwd, model, settings,
                         surr)]
-    seeds = [_coarse_starts(fwd, settings, shared, k) for k in range(len(specs))]
+    seeds = yield ("coarse", fwd, settings, shared)  # [_coarse_starts(fwd, settings, shared, k) for each spec]
     which = np.concatenate([np.full(len(x), k) for k, x in enumerate(seeds)])
     if settings.solver == "scipy":
         thetas, costs, jacs = _scipy_fits(fwd, np.vstack(seeds), which, settings.huber_scale)
     else:
-        thetas, costs, jacs = yield (fwd, np.vstack(seeds), settings.huber_scale, which)
+        thetas, costs, jacs = yield ("lm", fwd, np.vstack(seeds), settings.huber_scale, which)
     out = []
     for k, spec in enumerate(specs):
         mine = np.flatnonzero(which == k)
@@ -820,7 +876,7 @@ def estimate_physics_many(cases) -> list[PhysicsResult]:
             results[k] = done.value
     while pending:
         keys = list(pending)
-        for k, answer in zip(keys, _lm_requests([pending[k] for k in keys])):
+        for k, answer in zip(keys, _answer([pending[k] for k in keys])):
             try:
                 pending[k] = steps[k].send(answer)
             except StopIteration as done:
