@@ -253,8 +253,12 @@ def _fit_group(members, settings) -> list[tuple[dict[str, list[FamilyFit]], Fami
     P = max(b[4] for b in blocks)
     M = max(b[5] for b in blocks)
 
-    def pad(arrays):
-        return np.vstack([np.pad(a, ((0, 0), (0, P - a.shape[1]))) for a in arrays])
+    def pad(arrays):  # stacked, zero-padded to P columns (one np.pad per sample's block was slow)
+        out, row = np.zeros((sum(len(a) for a in arrays), P)), 0
+        for a in arrays:
+            out[row:row + len(a), :a.shape[1]] = a
+            row += len(a)
+        return out
 
     x0, lo, hi = pad(starts), pad(lo_rows), pad(hi_rows)
     variant, sample = np.concatenate(variant), np.concatenate(sample)
