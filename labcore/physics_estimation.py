@@ -499,7 +499,7 @@ def _lm_requests(pending: list) -> list:
 
 
 def _drive(steps):
-    """Run a generator of fitting steps alone: each ``_lm_batch`` request answered at once."""
+    """Run a generator of fitting steps alone: each request answered at once (``_answer``)."""
     try:
         request = next(steps)
         while True:
@@ -629,9 +629,9 @@ def fit_specs(specs, obs, table: SurrogateTable, model: MeasurementModel, forces
 
 
 def _fit_specs_steps(specs, obs, table, model, forces, settings, target=None, shared=None):
-    """``fit_specs`` as a generator: it yields its ``_lm_batch`` request (fwd, X0, δ, which)
-    and is sent the answer, so ``estimate_physics_many`` can fit many samples' starts in one
-    batch."""
+    """``fit_specs`` as a generator: it yields its requests, ("coarse", …) for the seeds of
+    the coarse search and ("lm", fwd, X0, δ, which) for ``_lm_batch``, and is sent each answer
+    (``_answer``), so ``estimate_physics_many`` can serve many samples' requests in one batch."""
     specs = tuple(specs)
     if len({sp.batch for sp in specs}) != 1:
         raise ValueError("fit_specs: one batch needs specs of one family, table family and bounds")
@@ -886,7 +886,7 @@ def estimate_physics_many(cases) -> list[PhysicsResult]:
 
 
 def _estimate_physics_steps(obs, gripper, table, model, settings=None, forces=None, mass_g=None, shared=None):
-    """``estimate_physics`` as a generator of ``_lm_batch`` requests (``_fit_specs_steps``);
+    """``estimate_physics`` as a generator of fitting requests (``_fit_specs_steps``);
     ``shared``: the coarse grids' table answers, kept across samples of this table."""
     settings = settings or PhysicsSettings()
     if table.gripper != gripper.name:
@@ -942,7 +942,7 @@ def _fit_families(specs, obs, table, model, forces, settings, target, shared: di
 
 
 def _fit_families_steps(specs, obs, table, model, forces, settings, target, shared: dict | None = None):
-    """``_fit_families`` as a generator of ``_lm_batch`` requests (``_fit_specs_steps``)."""
+    """``_fit_families`` as a generator of fitting requests (``_fit_specs_steps``)."""
     fits, orientations = {}, {}
     shared = {} if shared is None else shared
     groups: dict[tuple, list[FamilySpec]] = {}  # specs one batched fit serves (the pyramid's six)
@@ -975,11 +975,11 @@ def _marginal_over_orientations(best: PhysicsFit, orientations: dict[str, Physic
 
 
 def _without_worst_jaw(result: PhysicsResult, specs, table, model, forces, settings, target,
-                       shared: dict | None = None) -> list[str]:
+                       shared: dict | None = None):
     """Sensitivity of the choice to the jaw the chosen fit explains worst, when it lies beyond
     the Huber scale: the families are refitted without it, and a changed family or pyramid
     orientation is reported — the answer then rests on a jaw that no model explains. (A
-    generator of the refit's ``_lm_batch`` requests, as ``_fit_families_steps``.)"""
+    generator of the refit's requests, as ``_fit_families_steps``, that returns the notes.)"""
     best, obs = result.best, result.observations
     worst = max(best.residuals, key=lambda k: abs(best.residuals[k]), default=None)
     if worst is None or abs(best.residuals[worst]) <= settings.huber_scale or len(obs) <= 3:

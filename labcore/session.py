@@ -241,7 +241,7 @@ def _estimate_influence(measurements: pd.DataFrame, samples: dict | None, settin
     """Stage 2 with the influence model (the paper's)."""
     settings = settings or EstimationSettings()
     samples = samples or {}
-    if baseline_sample is not None and baseline_sample not in set(measurements["sample"]):
+    if baseline_sample is not None and baseline_sample not in set(measurements["sample"].unique()):
         raise InputError(f"--baseline-sample {baseline_sample!r} is not a sample of the data")
     medians = median_depths(measurements)
     by_key = depths_by_sample(medians)
