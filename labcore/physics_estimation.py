@@ -381,48 +381,144 @@ class _Forward:
         self.ndim = self.evals.ndim
         self.zero_reading = model.measured_depth(0.0, self.forces[None, :])  # what an FEM depth of 0 reads
 
-    def readings(self, theta: np.ndarray, shared: dict | None = None, key=None, which=None):
+    def readings(self, theta: np.ndarray, shared: dict | None = None, key=None, which=None, repeat: int = 1):
         """θ (B, q) -> readings (B, n) in mm and extrapolation flags (B, n); ``which`` (B,):
         each row's spec. With ``shared`` and ``key``, the table's answers for this θ batch are
         kept in (or read from) ``shared``: the six pyramid orientations search the same coarse
-        grid of the same table grasps, so it is evaluated once."""
+        grid of the same table grasps, so it is evaluated once. ``repeat``: θ is that many
+        copies of one batch (one coarse grid for several samples), the table read for one."""
         theta = np.atleast_2d(theta)
+        one = theta[: theta.shape[0] // repeat]
         mkey = None if shared is None else (self.spec.table_family, tuple(self.unique), self.model.e_mpa, key)
         if mkey is not None and mkey in shared:
             dp, dm, fl = shared[mkey]
         else:
-            coords = np.zeros((theta.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(theta)
+            coords = np.zeros((one.shape[0], self.ndim)) if self.spec.family == "none" else self.spec.to_table(one)
             dp, dm, fl = self.evals(coords)
             if mkey is not None:
                 shared[mkey] = (dp, dm, fl)
+        if repeat > 1:
+            dp, dm, fl = (np.tile(a, (repeat, 1)) for a in (dp, dm, fl))
         which = np.zeros(theta.shape[0], int) if which is None else np.asarray(which)
         rows, cols = np.arange(theta.shape[0])[:, None], self.column[which]
         out = np.where(self.signs[which] > 0, dp[rows, cols], dm[rows, cols])
         return self.model.measured_depth(out, self.forces[None, :]), fl[rows, cols]
 
-    def residuals(self, theta, shared: dict | None = None, key=None, which=None):
+    def _rows(self, which):
+        """(each row's spec, the measured depths, the mass target) of the rows ``which``
+        names: this forward's own sample (``_SampleStack`` reads one per row)."""
+        return which, self.meas, self.target
+
+    def residuals(self, theta, shared: dict | None = None, key=None, which=None, repeat: int = 1):
         theta = np.atleast_2d(theta)
-        reading, fl = self.readings(theta, shared, key, which)
-        r = (reading - self.meas) / self.meas
+        which, meas, target = self._rows(which)
+        reading, fl = self.readings(theta, shared, key, which, repeat)
+        r = (reading - meas) / meas
         if self.scale_prior is not None:
-            r = self._profile_scale(r, reading)
-        if self.target is not None:  # one more measurement, at the depths' noise level
-            dv = (self.spec.volume(theta) - self.target[0]) / self.target[1]
+            r = self._profile_scale(r, reading, meas)
+        if target is not None:  # one more measurement, at the depths' noise level
+            dv = (self.spec.volume(theta) - target[0]) / target[1]
             r = np.concatenate([r, self.model.rel_sigma * dv[:, None]], axis=1)
         if self.spec.family == "pyramid":  # the apex must lie beyond the base: h ≥ MIN_HALF
             gap = np.maximum(0.0, MIN_HALF - (theta[:, 2] - theta[:, 1]))
             r = np.concatenate([r, 10.0 * gap[:, None]], axis=1)
         return r, fl
 
-    def _profile_scale(self, r: np.ndarray, reading: np.ndarray) -> np.ndarray:
+    def _profile_scale(self, r: np.ndarray, reading: np.ndarray, meas: np.ndarray) -> np.ndarray:
         """Residuals with the common scale s = 1 + u profiled out: the FEM part of every reading
         times s, u minimising Σ(rᵢ + u·aᵢ)² + (κu)² (aᵢ = FEM depthᵢ / measuredᵢ; closed form,
         the least-squares profile of one linear parameter), and κu appended as the prior's
         residual, so a family that needs a large scale pays for it."""
-        a = (reading - self.zero_reading) / self.meas
+        a = (reading - self.zero_reading) / meas
         k2 = self.scale_prior**2
         u = -np.sum(a * r, axis=1, keepdims=True) / (np.sum(a * a, axis=1, keepdims=True) + k2)
         return np.concatenate([r + u * a, self.scale_prior * u], axis=1)
+
+
+class _SampleStack(_Forward):
+    """Forwards of several samples alike in all but their readings and mass (the same specs,
+    table grasps, forces and measurement model: ``_stack_key``) as one, so one
+    ``_lm_batch`` fits all their starts: the surrogate read and numpy's per-call overhead,
+    most of a six-jaw fit's cost, are paid once per iteration for all of them. A row's
+    ``which`` is sample·K + spec (K specs); every row's arithmetic is the one its own
+    forward does (elementwise, sums over the same jaws), so the fits are the same."""
+
+    def __init__(self, forwards: list[_Forward]):
+        self.__dict__.update(forwards[0].__dict__)
+        self.meas_rows = np.stack([f.meas for f in forwards])
+        self.target_rows = None if self.target is None else np.array([f.target for f in forwards], float)
+
+    def _rows(self, which):
+        which = np.asarray(which)
+        sample, spec = np.divmod(which, len(self.specs))
+        target = None if self.target_rows is None else (self.target_rows[sample, 0], self.target_rows[sample, 1])
+        return spec, self.meas_rows[sample], target
+
+
+def _stack_key(fwd: _Forward) -> tuple:
+    """What forwards must share to be fitted as one ``_SampleStack``."""
+    return (id(fwd.evals), fwd.specs, fwd.forces.tobytes(), fwd.model, fwd.scale_prior, fwd.target is None,
+            len(fwd.meas))
+
+
+def _answer(requests: list) -> list:
+    """Answer the fitting steps' requests (``_fit_specs_steps``): ("coarse", fwd, settings,
+    shared) with the seeds per spec, ("lm", fwd, X0, δ, which) with ``_lm_batch``'s (θ, cost,
+    J); requests of alike forwards (``_stack_key``) are answered in one batch."""
+    out: list = [None] * len(requests)
+    coarse = [i for i, r in enumerate(requests) if r[0] == "coarse"]
+    lm = [i for i, r in enumerate(requests) if r[0] == "lm"]
+    groups: dict[tuple, list[int]] = {}
+    for i in coarse:
+        _, fwd, settings, shared = requests[i]
+        groups.setdefault((_stack_key(fwd), id(settings), id(shared)), []).append(i)
+    for members in groups.values():
+        _, fwd, settings, shared = requests[members[0]]
+        if len(members) == 1 or shared is None:
+            for i in members:
+                fwd = requests[i][1]
+                out[i] = [_coarse_starts(fwd, settings, shared, k) for k in range(len(fwd.specs))]
+            continue
+        for i, seeds in zip(members, _coarse_starts_stacked([requests[i][1] for i in members], settings, shared)):
+            out[i] = seeds
+    for i, answer in zip(lm, _lm_requests([requests[i][1:] for i in lm])):
+        out[i] = answer
+    return out
+
+
+def _lm_requests(pending: list) -> list:
+    """Answer every pending ``_lm_batch`` request ((fwd, X0, delta, which)) with its (θ, cost,
+    J), requests of alike forwards (``_stack_key``, same δ) in one batch."""
+    groups: dict[tuple, list[int]] = {}
+    for i, (fwd, _, delta, _) in enumerate(pending):
+        groups.setdefault((_stack_key(fwd), delta), []).append(i)
+    out: list = [None] * len(pending)
+    for (_, delta), members in groups.items():
+        if len(members) == 1:
+            fwd, X0, _, which = pending[members[0]]
+            out[members[0]] = _lm_batch(fwd, X0, delta, which)
+            continue
+        K = len(pending[members[0]][0].specs)
+        stack = _SampleStack([pending[i][0] for i in members])
+        X0 = np.vstack([pending[i][1] for i in members])
+        which = np.concatenate([s * K + np.asarray(pending[i][3]) for s, i in enumerate(members)])
+        X, cost, J = _lm_batch(stack, X0, delta, which)
+        start = 0
+        for i in members:
+            n = len(pending[i][1])
+            out[i] = (X[start:start + n], cost[start:start + n], J[start:start + n])
+            start += n
+    return out
+
+
+def _drive(steps):
+    """Run a generator of fitting steps alone: each request answered at once (``_answer``)."""
+    try:
+        request = next(steps)
+        while True:
+            request = steps.send(_answer([request])[0])
+    except StopIteration as done:
+        return done.value
 
 
 def _huber_rho(r, delta):
@@ -430,18 +526,45 @@ def _huber_rho(r, delta):
     return np.where(a <= delta, 0.5 * r**2, delta * (a - 0.5 * delta))
 
 
+def _coarse_grid(spec: FamilySpec, settings: PhysicsSettings) -> np.ndarray:
+    """The coarse grid over a spec's feasible box (denser toward the top of a size)."""
+    axes = []
+    for lo, hi in zip(spec.lo, spec.hi):
+        t = np.linspace(0, 1, settings.grid_points)
+        axes.append(hi - (hi - lo) * (1 - t) ** 1.5 if lo > 0 else lo + (hi - lo) * t)
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+
+
 def _coarse_starts(fwd: _Forward, settings: PhysicsSettings, shared: dict | None = None, k: int = 0) -> np.ndarray:
     """The best distinct points of a coarse grid over the feasible box (robust cost) for the
     forward's k-th spec; the table's answers on the grid shared between specs of one table
     family (``shared``)."""
     spec = fwd.specs[k]
-    axes = []
-    for lo, hi in zip(spec.lo, spec.hi):
-        t = np.linspace(0, 1, settings.grid_points)
-        axes.append(hi - (hi - lo) * (1 - t) ** 1.5 if lo > 0 else lo + (hi - lo) * t)
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+    grid = _coarse_grid(spec, settings)
     r, _ = fwd.residuals(grid, shared, ("coarse", spec.lo, spec.hi, settings.grid_points), np.full(len(grid), k))
-    cost = _huber_rho(r, settings.huber_scale).sum(axis=1)
+    return _distinct_best(grid, _huber_rho(r, settings.huber_scale).sum(axis=1), settings)
+
+
+def _coarse_starts_stacked(forwards: list[_Forward], settings: PhysicsSettings, shared: dict) -> list[list]:
+    """``_coarse_starts`` of every spec of every forward of ``forwards`` (alike: ``_stack_key``)
+    from one residual call per spec for all of them (``_SampleStack``, the grid's table
+    answers read once): per forward, its seeds per spec."""
+    stack, S = _SampleStack(forwards), len(forwards)
+    K = len(stack.specs)
+    out: list[list] = [[] for _ in forwards]
+    for k, spec in enumerate(stack.specs):
+        grid = _coarse_grid(spec, settings)
+        which = np.repeat(np.arange(S) * K + k, len(grid))
+        r, _ = stack.residuals(np.tile(grid, (S, 1)), shared, ("coarse", spec.lo, spec.hi, settings.grid_points),
+                               which, repeat=S)
+        cost = _huber_rho(r, settings.huber_scale).sum(axis=1).reshape(S, len(grid))
+        for s in range(S):
+            out[s].append(_distinct_best(grid, cost[s], settings))
+    return out
+
+
+def _distinct_best(grid: np.ndarray, cost: np.ndarray, settings: PhysicsSettings) -> np.ndarray:
+    """The ``settings.starts`` points of lowest cost that lie apart by more than DISTINCT_MM."""
     order = np.argsort(cost)
     picked = []
     for i in order:
@@ -515,6 +638,13 @@ def fit_specs(specs, obs, table: SurrogateTable, model: MeasurementModel, forces
     the pyramid's orientations) through the surrogate: a coarse search per spec seeds a
     bounded Levenberg–Marquardt fit of all their starts at once (``_lm_batch``; or scipy
     least_squares per start, loss='huber')."""
+    return _drive(_fit_specs_steps(specs, obs, table, model, forces, settings, target, shared))
+
+
+def _fit_specs_steps(specs, obs, table, model, forces, settings, target=None, shared=None):
+    """``fit_specs`` as a generator: it yields its requests, ("coarse", …) for the seeds of
+    the coarse search and ("lm", fwd, X0, δ, which) for ``_lm_batch``, and is sent each answer
+    (``_answer``), so ``estimate_physics_many`` can serve many samples' requests in one batch."""
     specs = tuple(specs)
     if len({sp.batch for sp in specs}) != 1:
         raise ValueError("fit_specs: one batch needs specs of one family, table family and bounds")
@@ -524,12 +654,12 @@ def fit_specs(specs, obs, table: SurrogateTable, model: MeasurementModel, forces
         cost = float(_huber_rho(r[0], settings.huber_scale).sum())
         return [_finish(specs[0], np.zeros(0), r[0][:n], fl[0], cost, np.zeros((n, 0)), obs, fwd, model, settings,
                         surr)]
-    seeds = [_coarse_starts(fwd, settings, shared, k) for k in range(len(specs))]
+    seeds = yield ("coarse", fwd, settings, shared)  # [_coarse_starts(fwd, settings, shared, k) for each spec]
     which = np.concatenate([np.full(len(x), k) for k, x in enumerate(seeds)])
     if settings.solver == "scipy":
         thetas, costs, jacs = _scipy_fits(fwd, np.vstack(seeds), which, settings.huber_scale)
     else:
-        thetas, costs, jacs = _lm_batch(fwd, np.vstack(seeds), settings.huber_scale, which)
+        thetas, costs, jacs = yield ("lm", fwd, np.vstack(seeds), settings.huber_scale, which)
     out = []
     for k, spec in enumerate(specs):
         mine = np.flatnonzero(which == k)
@@ -741,6 +871,38 @@ def _covariance(jac: np.ndarray, w: np.ndarray, s2: float, sample_rel: float, n_
 def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: MeasurementModel,
                      settings: PhysicsSettings | None = None, forces=None, mass_g: float | None = None) -> PhysicsResult:
     """Fit every family of ``settings.families`` the table supports and select by BIC."""
+    return _drive(_estimate_physics_steps(obs, gripper, table, model, settings, forces, mass_g))
+
+
+def estimate_physics_many(cases) -> list[PhysicsResult]:
+    """``estimate_physics`` of each case (obs, gripper, table, model, settings, forces, mass_g),
+    in order. The samples advance together and their Levenberg–Marquardt fits that can share
+    a batch (``_lm_requests``) run as one, with the coarse grids' table answers shared
+    between samples of one table: at six jaws a sample alone costs numpy's per-call
+    overhead more than arithmetic. Each result is the one ``estimate_physics`` gives alone."""
+    shared_by_table: dict[int, dict] = {}  # the coarse grids' answers depend on the table, not the readings
+    steps = [_estimate_physics_steps(*case, shared=shared_by_table.setdefault(id(case[2]), {})) for case in cases]
+    results: list = [None] * len(steps)
+    pending = {}
+    for k, st in enumerate(steps):
+        try:
+            pending[k] = next(st)
+        except StopIteration as done:
+            results[k] = done.value
+    while pending:
+        keys = list(pending)
+        for k, answer in zip(keys, _answer([pending[k] for k in keys])):
+            try:
+                pending[k] = steps[k].send(answer)
+            except StopIteration as done:
+                results[k] = done.value
+                del pending[k]
+    return results
+
+
+def _estimate_physics_steps(obs, gripper, table, model, settings=None, forces=None, mass_g=None, shared=None):
+    """``estimate_physics`` as a generator of fitting requests (``_fit_specs_steps``);
+    ``shared``: the coarse grids' table answers, kept across samples of this table."""
     settings = settings or PhysicsSettings()
     if table.gripper != gripper.name:
         raise ValueError(f"the surrogate table is for gripper {table.gripper}, the data for {gripper.name}")
@@ -764,8 +926,8 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     for fam in settings.families:
         if not any(sp.family == fam for sp in specs):
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
-    shared: dict = {}  # the coarse grids' table answers, for the fit and the refit without a jaw
-    fits, orientations = _fit_families(specs, obs, table, model, forces, settings, target, shared)
+    shared = {} if shared is None else shared  # the coarse grids' table answers, for the fit and the refit without a jaw
+    fits, orientations = yield from _fit_families_steps(specs, obs, table, model, forces, settings, target, shared)
     result = PhysicsResult(obs, fits, model, warnings, orientations)
     if model.calibrated:  # the nominal model states no per-sample error: no range to test against
         result.unexplained = reachable_range_test(result, specs, table, model, forces, settings)
@@ -774,7 +936,7 @@ def estimate_physics(obs, gripper: Gripper, table: SurrogateTable, model: Measur
     if result.best.family == "none" and any(sp.family == "sphere" for sp in specs):
         warnings.append(_none_note(result, obs, table, model, forces, settings, target))
     warnings.extend(_fit_warnings(result, settings))
-    warnings.extend(_without_worst_jaw(result, specs, table, model, forces, settings, target, shared))
+    warnings.extend((yield from _without_worst_jaw(result, specs, table, model, forces, settings, target, shared)))
     return result
 
 
@@ -863,13 +1025,19 @@ def _fit_families(specs, obs, table, model, forces, settings, target, shared: di
     """Every spec fitted; per family the best orientation; BIC probabilities set. ``shared``:
     the table's answers on the coarse grids (``_Forward.readings``), kept between calls on
     the same grasps (a refit without one jaw of a pair reads the same table grasps)."""
+    return _drive(_fit_families_steps(specs, obs, table, model, forces, settings, target, shared))
+
+
+def _fit_families_steps(specs, obs, table, model, forces, settings, target, shared: dict | None = None):
+    """``_fit_families`` as a generator of fitting requests (``_fit_specs_steps``)."""
     fits, orientations = {}, {}
     shared = {} if shared is None else shared
     groups: dict[tuple, list[FamilySpec]] = {}  # specs one batched fit serves (the pyramid's six)
     for spec in specs:
         groups.setdefault(spec.batch, []).append(spec)
     for group in groups.values():
-        for spec, fit in zip(group, fit_specs(group, obs, table, model, forces, settings, target, shared)):
+        group_fits = yield from _fit_specs_steps(group, obs, table, model, forces, settings, target, shared)
+        for spec, fit in zip(group, group_fits):
             if spec.family == "pyramid":
                 orientations[spec.name[len("pyramid"):]] = fit
             if spec.family not in fits or _better(fit, fits[spec.family]):
@@ -894,17 +1062,18 @@ def _marginal_over_orientations(best: PhysicsFit, orientations: dict[str, Physic
 
 
 def _without_worst_jaw(result: PhysicsResult, specs, table, model, forces, settings, target,
-                       shared: dict | None = None) -> list[str]:
+                       shared: dict | None = None):
     """Sensitivity of the choice to the jaw the chosen fit explains worst, when it lies beyond
     the Huber scale: the families are refitted without it, and a changed family or pyramid
-    orientation is reported — the answer then rests on a jaw that no model explains."""
+    orientation is reported — the answer then rests on a jaw that no model explains. (A
+    generator of the refit's requests, as ``_fit_families_steps``, that returns the notes.)"""
     best, obs = result.best, result.observations
     worst = max(best.residuals, key=lambda k: abs(best.residuals[k]), default=None)
     if worst is None or abs(best.residuals[worst]) <= settings.huber_scale or len(obs) <= 3:
         return []
     keep = [k for k, o in enumerate(obs) if o.location.name != worst]
-    fits, _ = _fit_families(specs, [obs[k] for k in keep], table, model, [forces[k] for k in keep], settings, target,
-                            shared)
+    fits, _ = yield from _fit_families_steps(specs, [obs[k] for k in keep], table, model, [forces[k] for k in keep],
+                                             settings, target, shared)
     alt = PhysicsResult([obs[k] for k in keep], fits, model).best
     same = alt.family == best.family and (best.family != "pyramid" or alt.cavity.orientation == best.cavity.orientation)
     if same:

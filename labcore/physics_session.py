@@ -18,7 +18,7 @@ from importlib import resources
 from sim.cache import engine_digest
 from sim.response import FemResponseSimulator
 
-from .data import depths_by_location, median_depths
+from .data import depths_by_sample, median_depths
 from .errors import InputError
 from .estimation import Observation
 from .locations import GRIPPERS, LOCATIONS_BY_NAME
@@ -26,7 +26,7 @@ from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_cali
 from .metrics import compare
 from .model_calibration import calibrate_table, cavity_sources, from_names_note, known_cavities
 from .physics_correction import PhysicsCorrection, correct_physics, estimate_kept
-from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics, json_std
+from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics_many, json_std
 from .surrogate import SurrogateTable, builtin_table
 
 
@@ -109,7 +109,7 @@ def own_calibration_cavities(df, samples: dict) -> dict | None:
     """sample -> true cavity of ``OWN_CALIBRATION_SAMPLES`` when the table measured all of them
     and their cavities are known (from the sample table, else the reference cubes of
     ``labcore.reference`` by name); None otherwise."""
-    present = set(df["sample"])
+    present = set(df["sample"].unique())  # the distinct names, not a loop over every reading
     out = known_cavities([s for s in OWN_CALIBRATION_SAMPLES if s in present], samples)
     return out if len(out) == len(OWN_CALIBRATION_SAMPLES) else None
 
@@ -143,12 +143,14 @@ def own_calibration(df, cavities: dict, progress=None, workers: int | None = Non
 
 
 def choose_model(requested: str, measurements, calibration: Calibration | None, table_path: str | None = None,
-                 influence_only: tuple[str, ...] = ()) -> ModelChoice:
+                 influence_only: tuple[str, ...] = (), coverage: tuple[dict[str, str], str | None] | None = None
+                 ) -> ModelChoice:
     """Resolve ``--model`` for a measurement table. 'influence' and 'physics' are taken as
     asked; 'auto' is physics when every gripper of the data has a surrogate table covering its
     observed location groups and a calibration of its own (and ``AUTO_PICKS_PHYSICS``), the
     influence model otherwise. ``influence_only`` names options given that only the influence
-    model honours (``--baseline-sample``, a family without a surrogate, …): auto then keeps it."""
+    model honours (``--baseline-sample``, a family without a surrogate, …): auto then keeps it.
+    ``coverage``: ``surrogate_coverage(measurements, table_path)`` when the caller has it already."""
     if requested not in MODELS:
         raise InputError(f"--model: unknown model {requested!r} (known: {', '.join(MODELS)})")
     if requested != "auto":
@@ -158,7 +160,7 @@ def choose_model(requested: str, measurements, calibration: Calibration | None, 
     if not AUTO_PICKS_PHYSICS:
         return ModelChoice("influence", "auto: the influence model (the paper's) is the default "
                                         "(physics_session.AUTO_PICKS_PHYSICS is off)")
-    sources, problem = surrogate_coverage(measurements, table_path)
+    sources, problem = coverage if coverage is not None else surrogate_coverage(measurements, table_path)
     if problem:
         return ModelChoice("influence", f"auto: {problem}")
     if calibration is None:
@@ -177,8 +179,11 @@ def choose_model(requested: str, measurements, calibration: Calibration | None, 
 def surrogate_coverage(measurements, table_path: str | None = None) -> tuple[dict[str, str], str | None]:
     """Per gripper of the data, the surrogate table that covers its observed location groups
     (gripper -> 'G20: <table> for <groups>'), and what is missing when one does not (else None)."""
+    # the distinct (gripper, location) pairs first (pandas, in order of first appearance): a
+    # million readings hold a few dozen, where a loop over the rows took seconds
+    pairs = measurements[["gripper", "location"]].drop_duplicates()
     groups_by_gripper: dict[str, set[str]] = {}
-    for gname, loc in zip(measurements["gripper"], measurements["location"]):
+    for gname, loc in zip(pairs["gripper"], pairs["location"]):
         groups_by_gripper.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)
     sources = {}
     for gname, groups in groups_by_gripper.items():
@@ -206,27 +211,43 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
                          f"{', '.join(PHYSICS_FAMILIES)}); use --model influence for it")
     medians = median_depths(df)
     out = []
-    keys = list(dict.fromkeys(zip(medians["sample"], medians["gripper"])))
-    for done, (sample, gname) in enumerate(keys):
-        gripper = GRIPPERS[gname]
-        depths = depths_by_location(medians, sample, gname)
-        sel = medians[(medians["sample"] == sample) & (medians["gripper"] == gname)]
-        force = {r.location: (7.5 if r.force_n is None or math.isnan(r.force_n) else float(r.force_n))
-                 for r in sel.itertuples()}
-        obs = [Observation(loc, d, gripper.h_flat()) for loc, d in sorted(depths.items())]
-        model, notes = model_for(calibration, gname)
-        table, tnotes = table_for(gname, table_path)
+    depths_of = depths_by_sample(medians)
+    forces_of: dict[tuple[str, str], dict[str, float]] = {}  # one pass, where a filter per sample scans the table
+    for sample, gname, loc, f in zip(medians["sample"], medians["gripper"], medians["location"], medians["force_n"]):
+        forces_of.setdefault((sample, gname), {})[loc] = 7.5 if f is None or math.isnan(f) else float(f)
+    keys = list(depths_of)
+    per_gripper = {}  # the measurement model and the surrogate table of each gripper, read once
+    # in chunks of samples fitted together (estimate_physics_many: the same fits, for a
+    # fraction of the per-sample overhead), so the progress still moves
+    for start in range(0, len(keys), ESTIMATE_CHUNK):
+        chunk, cases = keys[start:start + ESTIMATE_CHUNK], []
+        for sample, gname in chunk:
+            gripper = GRIPPERS[gname]
+            if gname not in per_gripper:
+                per_gripper[gname] = (model_for(calibration, gname), table_for(gname, table_path))
+            (model, _), (table, _) = per_gripper[gname]
+            obs = [Observation(loc, d, gripper.h_flat()) for loc, d in sorted(depths_of[(sample, gname)].items())]
+            info = samples.get(sample)
+            cases.append((obs, gripper, table, model, settings, [forces_of[(sample, gname)][o.location.name] for o in obs],
+                          info.mass_g if info else None))
         t0 = time.perf_counter()
-        info = samples.get(sample)
-        res = estimate_physics(obs, gripper, table, model, settings, forces=[force[o.location.name] for o in obs],
-                               mass_g=info.mass_g if info else None)
-        out.append(PhysicsEstimate(sample, gname, res, info.cavity if info else None, time.perf_counter() - t0,
-                                   notes + tnotes + res.warnings,
-                                   mass_used=bool(settings.use_mass and info and info.mass_g is not None),
-                                   surrogate=table.provenance()))
-        if progress is not None:
-            progress(done + 1, len(keys), f"{sample}/{gname}")
+        results = estimate_physics_many(cases)
+        seconds = (time.perf_counter() - t0) / len(chunk)  # per sample: the chunk is fitted as one
+        for (sample, gname), res in zip(chunk, results):
+            (_, notes), (table, tnotes) = per_gripper[gname]
+            info = samples.get(sample)
+            out.append(PhysicsEstimate(sample, gname, res, info.cavity if info else None, seconds,
+                                       notes + tnotes + res.warnings,
+                                       mass_used=bool(settings.use_mass and info and info.mass_g is not None),
+                                       surrogate=table.provenance()))
+            if progress is not None:
+                progress(len(out), len(keys), f"{sample}/{gname}")
     return out
+
+
+#: samples the physics model fits together (``estimate_physics_samples``): enough to spread
+#: numpy's per-call overhead, few enough for the progress to move
+ESTIMATE_CHUNK = 64
 
 
 #: a reported parameter (``fit_report``: half-lengths; the pyramid's b, c, h) -> its name as a
