@@ -475,7 +475,7 @@ def surrogate_tampering() -> dict:
             "no content hash": lambda d: d.pop("content_sha256", None)}
 
 
-def _cli(*args) -> tuple[int, str]:
+def _cli_process(*args) -> tuple[int, str]:
     """(exit code, the first line of stderr that is an error or warning, else its first line)
     of ``python -m labcore ARGS`` in a fresh process (wide, so a message is one line)."""
     p = subprocess.run([sys.executable, "-m", "labcore", *args], capture_output=True, text=True, timeout=600,
@@ -494,13 +494,13 @@ def surrogate_cases(tmp: Path) -> list[tuple[str, str, str]]:
         f = tmp / f"surrogate {name}.json"
         f.write_text(json.dumps(d))  # a NaN as the NaN token, as json.dump writes it
         out = tmp / "est.json"
-        code, line = _cli("estimate", "--model", "physics", "--surrogate", str(f), "--out", str(out))
+        code, line = _cli_process("estimate", "--model", "physics", "--surrogate", str(f), "--out", str(out))
         if code == 0:
             best = {r["sample"]: r["cavity"] for r in json.loads(out.read_text())["results"]}
             est = "estimate exit 0, M_sphere " + re.sub(r"\d+\.\d+", lambda m: f"{float(m.group()):.1f}", best["M_sphere"])
         else:
             est = f"estimate exit {code}: {line}"
-        code, line = _cli("surrogate", "check", "--table", str(f))
+        code, line = _cli_process("surrogate", "check", "--table", str(f))
         rows.append((name, est, f"check exit {code}" + (f": {line}" if code else "")))
     return rows
 
@@ -556,7 +556,7 @@ class _PowerResponse:
         return d, d, False
 
 
-def _cli(argv: list[str]) -> str:
+def _cli_in_process(argv: list[str]) -> str:
     """Exit code and the first line of stderr that says the outcome (an error, or the note that
     the readings are unexplained); empty when there is none."""
     import contextlib
@@ -612,13 +612,13 @@ def calibration_cases(tmp: Path) -> list[tuple[str, str, object]]:
                 d[key] = value
             else:
                 d["models"]["G20"][key] = value
-        return lambda: _cli(["estimate", "--model", "physics", "--calibration",
+        return lambda: _cli_in_process(["estimate", "--model", "physics", "--calibration",
                              str(_calibration_file(tmp, name.replace(" ", "_"), change))])
 
     def flat(depth):
         p = tmp / f"flat_{depth}.csv"
         p.write_text(HEADER + "".join(f"S,G20,{sg}{a}:center,1,{depth},\n" for a in "XYZ" for sg in "+-"))
-        return lambda: _cli(["estimate", str(p), "--model", "physics"])
+        return lambda: _cli_in_process(["estimate", str(p), "--model", "physics"])
 
     solid, sphere = 0.3, 0.8  # FEM compliances (mm at 7.5 N, E0) of the solid cube and a sphere r=20
     rows = [
@@ -644,9 +644,9 @@ def calibration_cases(tmp: Path) -> list[tuple[str, str, object]]:
          lambda: _fit_case({"M_full": 1.30, "M_sphere": 2.00}, {"M_full": solid, "M_sphere": sphere})),
         ("fit: one reference, one force", "refused",
          lambda: _fit_case({"M_full": 1.30, "M_sphere": 2.00}, {"M_full": solid, "M_sphere": sphere}, ["M_full"])),
-        ("calibrate model --on ,", "exit 2", lambda: _cli(["calibrate", "model", "--on", ","])),
-        ("calibrate model --gripper ,", "exit 2", lambda: _cli(["calibrate", "model", "--gripper", ","])),
-        ("estimate --families sphere,,cube", "exit 2", lambda: _cli(["estimate", "--families", "sphere,,cube"])),
+        ("calibrate model --on ,", "exit 2", lambda: _cli_in_process(["calibrate", "model", "--on", ","])),
+        ("calibrate model --gripper ,", "exit 2", lambda: _cli_in_process(["calibrate", "model", "--gripper", ","])),
+        ("estimate --families sphere,,cube", "exit 2", lambda: _cli_in_process(["estimate", "--families", "sphere,,cube"])),
         ("readings 0.5 mm on every jaw", "exit 0: note: unexplained", flat(0.5)),
         ("readings 0.8 mm on every jaw", "exit 0: note: unexplained", flat(0.8)),
         ("readings 0.001 mm on every jaw", "exit 0: note: unexplained", flat(0.001)),
