@@ -31,7 +31,7 @@ from labcore.locations import E_DEFAULT, NU_DEFAULT
 
 # the linear solvers and the sealed air live in their own modules; their names stay
 # importable from here (bench/, tests and callers of the engine use them as sim.fem.*)
-from .linsolve import (LINEAR_SOLVERS, LowerCSC, NotPositiveDefinite, _available, choose_linear_solver,  # noqa: F401
+from .linsolve import (LINEAR_SOLVERS, LowerCSC, NotPositiveDefinite, _available, _warn_once, choose_linear_solver,  # noqa: F401
                        factorize, nested_dissection)
 from .sealed_air import SealedAir, enclosed_volume  # noqa: F401
 

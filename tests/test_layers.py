@@ -28,12 +28,11 @@ PROJECT = ("labcore", "sim", "hardware", "apps")
 
 LAYERS: list[tuple[str, list[str]]] = [
     ("core", ["labcore.geometry", "labcore.cavities", "labcore.cavities.*", "labcore.cavity_syntax", "labcore.reference",
-              "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors", "labcore.weighing", "labcore.ties", "labcore.lazy", "labcore.outputs",
-              "labcore.atomic"]),
+              "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors", "labcore.weighing",
+              "labcore.ties", "labcore.lazy", "labcore.outputs", "labcore.atomic"]),
     ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction",
-                "labcore.measurement_model", "labcore.surrogate", "labcore.surrogate_file",
-                "labcore.physics_estimation",
-                "labcore.physics_correction"]),
+                "labcore.calibration_file", "labcore.measurement_model", "labcore.surrogate", "labcore.surrogate_file",
+                "labcore.unexplained", "labcore.physics_estimation", "labcore.physics_correction"]),
     ("sim", ["sim", "sim.*"]),
     ("session", ["labcore.session", "labcore.recording", "labcore.blueprints", "labcore.guided_session",
                  "labcore.physics_session", "labcore.model_calibration", "labcore.calibrated_baseline"]),

@@ -22,8 +22,10 @@ from labcore.surrogate import SurrogateTable, builtin_table
 from labcore.surrogate_file import HASH_KEY, SurrogateFileError, content_hash, stamp
 from tests.surrogate_fakes import fake_fem, fake_table
 
-SHIPPED_HASHES = {"G20": "2b0a2a0c92476e7af3d58deabe28930cee5485ca9dfdc84c58eff76778f79e69",
-                  "G25": "a5adfbc42a3ce1894cef7fd15d203e59d1c270cd87c0841beeef3ea5c003013f"}
+#: the shipped tables' hashes: a re-stamp for a new engine (surrogate check --fem N --restamp)
+#: changes them, since the engine digest is part of what is hashed; the depths stay the same
+SHIPPED_HASHES = {"G20": "8d5e40e00734ed501e219f9c4bdbb96e43869a8996f02826d38aa5eeecd3e59d",
+                  "G25": "294650b40afee1d5e94777cb8472924edcc0b3e3e9eaac64587579283cd01d35"}
 
 
 def shipped(gripper: str = "G20") -> dict:
@@ -96,9 +98,9 @@ def test_the_shipped_tables_carry_their_content_hash_and_pass(gripper, tmp_path,
     assert t.hashed and t.content_hash == SHIPPED_HASHES[gripper] == t.data[HASH_KEY]
     assert content_hash(shipped(gripper)) == SHIPPED_HASHES[gripper]
     assert t.provenance()[HASH_KEY] == SHIPPED_HASHES[gripper]
-    assert main(["surrogate", "check", "--gripper", gripper]) in (0, 1)  # 1: built by another engine (a warning)
+    assert main(["surrogate", "check", "--gripper", gripper]) == 0  # stamped by the installed engine
     out = capsys.readouterr().out
-    assert "content hash 2b0a" in out if gripper == "G20" else "content hash a5ad" in out
+    assert f"content hash {SHIPPED_HASHES[gripper][:16]}" in out
     assert "0 nodes re-solved with the FEM" in out
 
 
