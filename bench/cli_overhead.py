@@ -21,6 +21,7 @@ reported it. Prints one table; the machine's load distorts every figure alike.
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import subprocess
 import sys
@@ -66,9 +67,11 @@ def _inputs(folder: Path) -> dict[str, str]:
     df = load_measurements()
     one = folder / "m_sphere.csv"
     df[df["sample"] == "M_sphere"].to_csv(one, index=False)
-    samples = folder / "samples.csv"
-    rows = ["sample,mass_g,cavity"] + [f"{n},{c.mass_g},{c.cavity}" for n, c in REFERENCE_CUBES.items()]
-    samples.write_text("\n".join(rows) + "\n")
+    samples = folder / "samples.csv"  # the cavity syntax holds commas: quoted by csv
+    with samples.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["sample", "mass_g", "cavity"])
+        w.writerows([n, c.mass_g, c.cavity] for n, c in REFERENCE_CUBES.items())
     return {"one_sample": str(one), "samples": str(samples)}
 
 

@@ -930,7 +930,7 @@ def _estimate_physics_steps(obs, gripper, table, model, settings=None, forces=No
     fits, orientations = yield from _fit_families_steps(specs, obs, table, model, forces, settings, target, shared)
     result = PhysicsResult(obs, fits, model, warnings, orientations)
     if model.calibrated:  # the nominal model states no per-sample error: no range to test against
-        result.unexplained = reachable_range_test(result, specs, table, model, forces, settings)
+        result.unexplained = reachable_range_test(result, specs, table, model, forces, settings, shared)
     if result.unexplained is not None:
         warnings.append(result.unexplained.note)
     if result.best.family == "none" and any(sp.family == "sphere" for sp in specs):
@@ -940,12 +940,15 @@ def _estimate_physics_steps(obs, gripper, table, model, settings=None, forces=No
     return result
 
 
-def reachable_range_test(result: PhysicsResult, specs, table, model, forces, settings) -> Unexplained | None:
+def reachable_range_test(result: PhysicsResult, specs, table, model, forces, settings,
+                         shared: dict | None = None) -> Unexplained | None:
     """The readings against what the calibrated model can produce, at ``settings.range_level``
-    (``reachable_range_z``): an ``Unexplained`` when they lie beyond it, else None."""
+    (``reachable_range_z``): an ``Unexplained`` when they lie beyond it, else None. ``shared``:
+    where the bounds are kept for the next sample read at the same jaws."""
     obs, best = result.observations, result.best
     z_a = float(-ndtri(settings.range_level))
-    for kind, (z, s_star, reach, sigma_s) in reachable_range_z(obs, specs, table, model, forces, settings).items():
+    for kind, (z, s_star, reach, sigma_s) in reachable_range_z(obs, specs, table, model, forces, settings,
+                                                               shared).items():
         if (z >= -z_a) if kind == "stiffer" else (z <= z_a):
             continue
         meas = [o.depth_mm for o in obs]
@@ -964,7 +967,7 @@ def reachable_range_test(result: PhysicsResult, specs, table, model, forces, set
     return None
 
 
-def reachable_range_z(obs, specs, table, model, forces, settings) -> dict[str, tuple]:
+def reachable_range_z(obs, specs, table, model, forces, settings, shared: dict | None = None) -> dict[str, tuple]:
     """kind ('stiffer', 'softer') -> (z, s*, the bound's readings per jaw in mm, σ_s).
 
     Every reading is δ₀ + c·F + s·depth_FEM(θ), with s the sample's common stiffness scale
@@ -978,18 +981,7 @@ def reachable_range_z(obs, specs, table, model, forces, settings) -> dict[str, t
     holds. The per-jaw maximum over every cavity is more than any one cavity reads, so the
     soft side errs towards not firing. A bound that reads no FEM depth is left out."""
     meas = np.array([o.depth_mm for o in obs])
-    none = [sp for sp in specs if sp.family == "none"] or family_specs(("none",), table)
-    fwd = _forward_for(none[0], obs, table, model, forces, settings)[0]
-    zero = fwd.zero_reading[0]
-    solid = fwd.readings(np.zeros((1, 0)))[0][0] - zero
-    deepest = np.zeros(len(obs))
-    for spec in specs:
-        if not spec.params:
-            continue
-        f = _forward_for(spec, obs, table, model, forces, settings)[0]
-        axes = [np.linspace(lo, hi, settings.grid_points) for lo, hi in zip(spec.lo, spec.hi)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
-        deepest = np.maximum(deepest, np.max(f.readings(grid)[0] - f.zero_reading, axis=0))
+    zero, solid, deepest = _reachable_bounds(obs, specs, table, model, forces, settings, shared)
     w = 1.0 / (model.jaw_rel_sigma() * meas) ** 2
     z_a = float(-ndtri(settings.range_level))
     out = {}
@@ -1006,6 +998,31 @@ def reachable_range_z(obs, specs, table, model, forces, settings) -> dict[str, t
                       settings.huber_scale / z_a * float(np.sum(w * bound * meas)) / info)
         out[kind] = ((s_star - 1.0) / math.sqrt(sigma_s**2 + 1.0 / info), s_star, zero + bound, sigma_s)
     return out
+
+
+def _reachable_bounds(obs, specs, table, model, forces, settings, shared: dict | None):
+    """(δ₀ + c·F, the solid cube's FEM part, the deepest node's FEM part) per jaw. They depend
+    on where and how hard the jaws pressed, not on what they read, so ``shared`` keeps them for
+    every sample of a table read at the same jaws (a grid search over every family: ~10 ms)."""
+    key = ("reachable", tuple(o.location.name for o in obs), tuple(forces), model, settings.grid_points,
+           tuple(sp.name for sp in specs))
+    if shared is not None and key in shared:
+        return shared[key]
+    none = [sp for sp in specs if sp.family == "none"] or family_specs(("none",), table)
+    fwd = _forward_for(none[0], obs, table, model, forces, settings)[0]
+    zero = fwd.zero_reading[0]
+    solid = fwd.readings(np.zeros((1, 0)))[0][0] - zero
+    deepest = np.zeros(len(obs))
+    for spec in specs:
+        if not spec.params:
+            continue
+        f = _forward_for(spec, obs, table, model, forces, settings)[0]
+        axes = [np.linspace(lo, hi, settings.grid_points) for lo, hi in zip(spec.lo, spec.hi)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+        deepest = np.maximum(deepest, np.max(f.readings(grid)[0] - f.zero_reading, axis=0))
+    if shared is not None:
+        shared[key] = (zero, solid, deepest)
+    return zero, solid, deepest
 
 
 def _none_note(result: PhysicsResult, obs, table, model, forces, settings, target) -> str:

@@ -66,7 +66,8 @@ def test_influence_samples_fitted_together_are_fitted_as_alone():
 def _physics_summary(res):
     fits = list(res.fits.values()) + list(res.pyramid_fits.values())
     return ([(f.summary(), f.theta.tolist(), f.robust_cost, tuple(f.predicted_mm.items())) for f in fits],
-            res.warnings, res.sphere_limit_mm, res.best.family)
+            res.warnings, res.sphere_limit_mm, res.best.family,
+            res.unexplained.summary() if res.unexplained else None)
 
 
 def test_physics_samples_fitted_together_are_fitted_as_alone():
@@ -78,6 +79,9 @@ def test_physics_samples_fitted_together_are_fitted_as_alone():
         cases.append((physics_obs, G20, table, model, PhysicsSettings(), None, None))
         cases.append((_scaled(physics_obs, 0.96), G20, table, model, PhysicsSettings(use_mass=True), None,
                       masses[name]))
+        # stiffer than the solid cube: unexplained, its reachable bounds shared with the others'
+        cases.append((_scaled(physics_obs, 0.3), G20, table, model, PhysicsSettings(), None, None))
     together = estimate_physics_many(cases)
+    assert sum(res.unexplained is not None for res in together) >= 3  # M_full, M_sphere, M_pyramid at 0.3x
     for case, res in zip(cases, together):
         assert _physics_summary(res) == _physics_summary(estimate_physics(*case))
