@@ -660,9 +660,9 @@ def print_calibration_cases(tmp: Path) -> None:
     width = max(len(name) for name, _, _ in rows)
     print("\nissue 22: calibrations and out-of-range readings (before: on the base commit, or as the issue reported)")
     for name, expected, fn in rows:
-        got = outcome(fn)
-        got = got.removeprefix("accepted: ")  # each case says its outcome itself (exit code, refused, accepted)
-        ok = "ok" if got.startswith(expected) else "MISMATCH"
+        said = outcome(fn)  # each case says its outcome itself (exit code, refused, accepted)
+        got = said.removeprefix("accepted: ")  # a return value outcome() wrapped as accepted
+        ok = "ok" if said.startswith(expected) or got.startswith(expected) else "MISMATCH"
         before = CALIBRATION_BEFORE.get(name, "–")
         print(f"{name:{width}s}  expect {expected:26s}  {ok:8s}  before: {before:48s}  now: {got}")
 
