@@ -32,6 +32,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from .atomic import fsync_folder
 from .geometry import HALF_SIDE, SIDE, Cavity, finite_float, parse_cavity
 from .locations import DENSITY_G_PER_MM3, GRIPPERS, LOCATIONS_BY_NAME, Location, LocationError, parse_location
 from .weighing import DENSITY_RTOL
@@ -467,20 +468,6 @@ def depths_by_sample(medians: pd.DataFrame) -> dict[tuple[str, str], dict[Locati
 
 
 # -- the measurement log -------------------------------------------------------------------------------
-def _fsync_dir(folder: Path) -> None:
-    """Make a new directory entry durable (POSIX: fsync the folder; not possible on Windows)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _complete_length(f, size: int) -> int:
     """Offset just past the last newline of the open binary file ``f`` (0 when none)."""
     block = 4096
@@ -535,7 +522,7 @@ class MeasurementLog:
             csv.writer(f).writerow(COLUMNS)
             f.flush()
             os.fsync(f.fileno())
-        _fsync_dir(self.path.parent)
+        fsync_folder(self.path.parent)
 
     def _check_header(self) -> None:
         """Refuse a file whose first line is not the log's header (reading only). A file
@@ -567,7 +554,7 @@ class MeasurementLog:
                 s.write(fragment + b"\n")
                 s.flush()
                 os.fsync(s.fileno())
-            _fsync_dir(side.parent)
+            fsync_folder(side.parent)
             f.truncate(keep)
             f.flush()
             os.fsync(f.fileno())
