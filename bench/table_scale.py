@@ -134,6 +134,15 @@ def child(path: str) -> None:
     print(json.dumps({"rows": len(df), "seconds": seconds, "peak_mb": peak_kb / 1024, "baseline_mb": base_kb / 1024}))
 
 
+def write_table(df: pd.DataFrame, path: Path) -> Path:
+    """``df`` as CSV or Parquet, by the file's suffix."""
+    if path.suffix == ".csv":
+        df.to_csv(path, index=False, float_format="%.6g")
+    else:
+        df.to_parquet(path, index=False)
+    return path
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rows", type=int, default=1_000_000)
@@ -151,11 +160,7 @@ def main() -> None:
               f"cubes ({ref['repetition'].max()} repetitions of each jaw); load average "
               f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
         for fmt in formats:
-            path = Path(d) / f"reference.{fmt}"
-            if fmt == "csv":
-                ref.to_csv(path, index=False, float_format="%.6g")
-            else:
-                ref.to_parquet(path, index=False)
+            path = write_table(ref, Path(d) / f"reference.{fmt}")
             try:
                 r = command_figures(path, Path(d))
             except RuntimeError as exc:
@@ -171,11 +176,7 @@ def main() -> None:
         df = make_table(args.rows)
         print(f"{len(df)} readings ({df['sample'].nunique()} samples × 2 grippers × 54 locations × 10 repetitions)")
         for fmt in formats:
-            path = Path(d) / f"table.{fmt}"
-            if fmt == "csv":
-                df.to_csv(path, index=False, float_format="%.6g")
-            else:
-                df.to_parquet(path, index=False)
+            path = write_table(df, Path(d) / f"table.{fmt}")
             out = subprocess.run([sys.executable, __file__, "--child", str(path)], capture_output=True, text=True)
             if out.returncode != 0:
                 print(f"{fmt}: the load failed:\n{out.stderr}")
