@@ -28,6 +28,10 @@ EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 #: an interrupted command exits with 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM), as a shell reports it
 EXIT_INTERRUPTED = 128
 
+#: what ``python -m labcore --help`` says first
+DESCRIPTION = ("cavitylab: whether a soft cube hides a cavity, of which family and how big, from the depths a "
+               "gripper's squeezes reach. Each command has its own --help.")
+
 __all__ = ["COMMANDS", "EXIT_BAD_INPUT", "EXIT_FAILURE", "EXIT_OK", "build_parser", "main"]
 
 
@@ -40,7 +44,7 @@ def build_parser(extra=(), only: str | None = None) -> argparse.ArgumentParser:
     """The argument parser: every command of ``COMMANDS`` (its module imported), or with
     ``only`` just that command's module and one-line stubs for the rest; ``extra`` modules
     add their commands too."""
-    parser = argparse.ArgumentParser(prog="python -m labcore", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m labcore", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True)
     modules = dict.fromkeys(c.module for name, c in COMMANDS.items() if only is None or name == only)
     for module in [*(importlib.import_module(m) for m in modules), *extra]:
