@@ -11,8 +11,7 @@ import pytest
 
 from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
 from labcore.estimation import (
-    EstimationSettings, Observation, _fit_families, _huber_cost, _FitProblem, _solve_huber_batch, _templates,
-    analytic_baseline, estimate, footprint_points, influence, make_observations, mass_volume,
+    EstimationSettings, Observation, _fit_families, _huber_cost, _FitProblem, _solve_huber_batch, analytic_baseline, estimate, footprint_points, influence, make_observations, mass_volume,
 )
 from labcore.geometry import REFERENCE_CUBES, NoCavity
 from labcore.locations import GRIPPERS, LOCATIONS
@@ -43,7 +42,7 @@ def _robust_costs(obs, target_volume, solver):
     settings = EstimationSettings(solver=solver)
     base = _FitProblem(NoCavity(), obs, G20, settings, target_volume)
     out = {}
-    for family, fits in zip(FAMILIES, _fit_families([_templates(f) for f in FAMILIES], base, obs, settings)):
+    for family, fits in zip(FAMILIES, _fit_families(list(FAMILIES), base, obs, settings)):
         for fit in fits:
             x = np.r_[fit.cavity.params(), fit.psi]
             cost = float(_huber_cost(base.for_template(fit.cavity).residuals(x), settings.delta_e))

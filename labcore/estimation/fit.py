@@ -64,66 +64,6 @@ def _initial_points(problem: _FitProblem, template: Cavity, variant: int = 0) ->
     return X
 
 
-def _fit_batched(families: list[list[_FitProblem]], obs, settings) -> list[list[FamilyFit]]:
-    """Fit every variant of every family from all its starts in one batch of the robust solver;
-    keep each variant's start of lowest robust cost. ``families`` holds one list of variant
-    problems per family; the result has the same shape.
-
-    The rows of different families have different parameter counts and residual counts, so
-    each row is padded to the largest: pad parameters are fixed (lo = hi = 0) and pad
-    residuals are 0, which changes neither the cost nor the steps. One loop for all families
-    pays the solver's per-iteration overhead once instead of once per family, which is most
-    of the time at six locations.
-    """
-    blocks = []  # (stacked problem, first row, number of rows, parameter count, residual count)
-    starts, variant, lo_rows, hi_rows = [], [], [], []
-    for problems in families:
-        stacked = _FitProblem.stack(problems) if len(problems) > 1 else problems[0]
-        X = [_initial_points(stacked, p.template, k) for k, p in enumerate(problems)]
-        lo, hi = _bounds(problems[0].template)
-        n_rows = sum(len(x) for x in X)
-        n_res = stacked.evaluate_batch(X[0][:1])[0].shape[1]
-        blocks.append((stacked, sum(len(x) for x in starts), n_rows, len(lo), n_res))
-        starts += X
-        variant += [np.full(len(x), k) for k, x in enumerate(X)]
-        lo_rows.append(np.tile(lo, (n_rows, 1)))
-        hi_rows.append(np.tile(hi, (n_rows, 1)))
-    P = max(b[3] for b in blocks)
-    M = max(b[4] for b in blocks)
-
-    def pad(arrays):
-        return np.vstack([np.pad(a, ((0, 0), (0, P - a.shape[1]))) for a in arrays])
-
-    x0, lo, hi, variant = pad(starts), pad(lo_rows), pad(hi_rows), np.concatenate(variant)
-    family_of_row = np.concatenate([np.full(b[2], f) for f, b in enumerate(blocks)])
-
-    def evaluate(X, rows):
-        r, J = np.zeros((len(rows), M)), np.zeros((len(rows), M, P))
-        fam = family_of_row[rows]
-        for f, (stacked, _, _, n_params, n_res) in enumerate(blocks):
-            sel = np.flatnonzero(fam == f)
-            if len(sel):
-                r[sel, :n_res], J[sel, :n_res, :n_params] = stacked.evaluate_batch(X[sel, :n_params], variant[rows[sel]])
-        return r, J
-
-    results = _solve_huber_batch(evaluate, x0, lo, hi, settings.delta_e, settings.max_nfev)
-    fits = []
-    for problems, (_, first, n_rows, n_params, _) in zip(families, blocks):
-        fits.append([])
-        for k, problem in enumerate(problems):
-            best = None
-            for row in range(first, first + n_rows):
-                res = results[row]
-                # A later start replaces an earlier one only if it is lower by more than
-                # rounding: where the minimisers form a valley of equal cost (Huber's linear
-                # arms can make one), the first start's stays, as with the scipy path's "<".
-                if variant[row] == k and (best is None or res.cost < best.cost - _TIE_RTOL * abs(best.cost)):
-                    best = res
-            best.x = best.x[:n_params]
-            fits[-1].append(_fit_result(problem, best.x, best.history, obs, best))
-    return fits
-
-
 def _fit_scipy(problem: _FitProblem, obs, settings) -> FamilyFit:
     """The reference path: scipy's least_squares (TRF, loss="huber") from each start in turn."""
     from scipy.optimize import least_squares  # lazy: 0.5 s of imports the default batched path never uses
@@ -144,14 +84,14 @@ def _fit_scipy(problem: _FitProblem, obs, settings) -> FamilyFit:
     return _fit_result(problem, res.x, history, obs, res)
 
 
-def _fit_families(templates: list[list[Cavity]], base: _FitProblem, obs, settings) -> list[list[FamilyFit]]:
-    """One fit per variant of each family (a list of templates per family), with the solver
-    of ``settings.solver``."""
-    problems = [[base.for_template(t) for t in family] for family in templates]
+def _fit_families(families: list[str], base: _FitProblem, obs, settings) -> list[list[FamilyFit]]:
+    """One fit per variant (``_templates``) of each of ``families``, with the solver of
+    ``settings.solver``: the batched one is ``_fit_group`` on this one sample."""
     if settings.solver == "scipy":
-        return [[_fit_scipy(p, obs, settings) for p in family] for family in problems]
+        return [[_fit_scipy(base.for_template(t), obs, settings) for t in _templates(f)] for f in families]
     if settings.solver == "batched":
-        return _fit_batched(problems, obs, settings)
+        fits, _ = _fit_group([(obs, settings, base.target_volume, base)], settings, families)[0]
+        return [fits[f] for f in families]
     raise ValueError(f"unknown solver {settings.solver!r}: use 'batched' or 'scipy'")
 
 
@@ -198,7 +138,7 @@ def estimate_many(cases) -> list[EstimationResult]:
         if settings.solver != "batched":  # scipy per start (or the error for an unknown solver)
             obs, _, _, base = prepared[members[0]]
             fitted = [f for f in settings.families if f != "none"]
-            variants = _fit_families([_templates(f) for f in fitted], base, obs, settings)
+            variants = _fit_families(fitted, base, obs, settings)
             fitted_all[members[0]] = (dict(zip(fitted, variants)), _fit_none(obs, None, settings, None, base))
             continue
         for k, out in zip(members, _fit_group([prepared[k] for k in members], settings)):
@@ -222,14 +162,21 @@ def estimate_many(cases) -> list[EstimationResult]:
     return results
 
 
-def _fit_group(members, settings) -> list[tuple[dict[str, list[FamilyFit]], FamilyFit]]:
+def _fit_group(members, settings, families: list[str] | None = None
+               ) -> list[tuple[dict[str, list[FamilyFit]], FamilyFit]]:
     """(family -> its variants' fits, the 'none' fit) of every sample of ``members``
     ((obs, settings, target, base) alike in jaws, settings and mass presence), with one
-    batched solver call for all their families, variants and starts; what ``_fit_batched``
-    and ``_fit_none`` give each sample alone."""
+    batched solver call for all their families (``families``, default those of ``settings``
+    but 'none'), variants and starts.
+
+    The rows of different families have different parameter counts and residual counts, so
+    each row is padded to the largest: pad parameters are fixed (lo = hi = 0) and pad
+    residuals are 0, which changes neither the cost nor the steps. One loop for every family
+    and sample pays the solver's per-iteration overhead once, which is most of the time at
+    six locations."""
     bases = [m[3] for m in members]
     first = bases[0]
-    fitted = [f for f in settings.families if f != "none"]
+    fitted = [f for f in settings.families if f != "none"] if families is None else list(families)
     blocks = []  # (problems, stacked over samples, first row, rows per sample, parameter count, residual count)
     starts, variant, sample, lo_rows, hi_rows = [], [], [], [], []
     S = len(members)
