@@ -31,6 +31,7 @@ import numpy as np
 from . import atomic
 from .calibration_file import E_RANGE, check_calibration
 from .errors import InputError
+from .outputs import finite_json
 
 CALIBRATION_FORMAT = "cavitylab-calibration"
 CALIBRATION_VERSION = 1
@@ -252,18 +253,6 @@ def _exp(v: float) -> float:
     return math.inf if v > 700 else math.exp(v)
 
 
-def _json_finite(v):
-    """``v`` with every NaN and infinity as null: the file is strict JSON (an unidentified
-    fit's interval is infinite), not a crash at the end of the FEM work."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _json_finite(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_finite(x) for x in v]
-    return v
-
-
 def validate(jaws: list[CalibrationJaw], model: MeasurementModel) -> dict:
     """The calibrated model against jaws it was not fitted to (held-out samples of known
     cavity): per-jaw residuals, their RMS, and the model error split into a part common to
@@ -357,7 +346,7 @@ class Calibration:
                 "mesh": self.mesh, "source": self.source, "samples": self.samples,
                 "models": {g: m.to_dict() for g, m in self.models.items()}, "selected": self.selected,
                 "air_free": {g: {"variant": v, "model": m.to_dict()} for g, (v, m) in self.air_free.items()},
-                "fits": _json_finite(self.fits)}
+                "fits": finite_json(self.fits)}
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "calibration") -> "Calibration":

@@ -37,14 +37,15 @@ def check_output_path(path: str | Path | None, option: str) -> None:
         raise InputError(f"{option} {p}: cannot write in {parent}")
 
 
-def _strict(obj):
-    """JSON-ready with non-finite floats as null (strict JSON: NaN is not JSON)."""
+def finite_json(obj):
+    """JSON-ready with every non-finite float as null (strict JSON: NaN is not JSON), through
+    dicts, lists and tuples; the results files, the calibration file and the surrogate tables."""
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _strict(v) for k, v in obj.items()}
+        return {k: finite_json(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_strict(v) for v in obj]
+        return [finite_json(v) for v in obj]
     return obj
 
 
@@ -53,11 +54,11 @@ def write_json(path: str | Path | None, payload: dict) -> None:
     (``labcore.atomic``): a crash leaves the old file or the new one, never half of one."""
     if path is None:
         return
-    atomic.write_text(path, json.dumps(_strict(payload), indent=2, allow_nan=False, default=_json_default))
+    atomic.write_text(path, json.dumps(finite_json(payload), indent=2, allow_nan=False, default=_json_default))
 
 
 def _json_default(obj):
     """numpy scalars and arrays (which the payloads may carry) as plain JSON values."""
     if hasattr(obj, "tolist"):
-        return _strict(obj.tolist())
+        return finite_json(obj.tolist())
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")

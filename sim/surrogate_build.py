@@ -25,14 +25,15 @@ import itertools
 import json
 import math
 import os
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from labcore import atomic
 from labcore.geometry import Cuboid, NoCavity, Pyramid, Sphere
 from labcore.locations import parse_group
+from labcore.outputs import finite_json
 from labcore.surrogate_file import stamp
 
 from .baseline import Hypothesis, plan_baseline
@@ -275,37 +276,15 @@ def merge_tables(tables: list[dict]) -> dict:
 
 
 def write_table(table: dict, path) -> None:
-    """Write ``table`` to ``path`` with its ``content_sha256`` (non-finite depths as null)."""
-    def clean(x):
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, list):
-            return [clean(v) for v in x]
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        return x
-
-    # stamped with its content hash (labcore.surrogate_file), written to a temporary file
-    # beside the target and moved into place: a reader sees the old table or the new, whole
-    text = json.dumps(stamp(clean(table)), separators=(",", ":"), allow_nan=False)
+    """Write ``table`` to ``path`` with its ``content_sha256`` (non-finite depths as null),
+    atomically (``labcore.atomic``: a reader sees the old table or the new, whole); a table
+    written over keeps that file's mode."""
+    text = json.dumps(stamp(finite_json(table)), separators=(",", ":"), allow_nan=False)
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, path.stat().st_mode & 0o777 if path.exists() else 0o666 & ~_umask())  # mkstemp's is 0600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    with atomic.replacing(path) as tmp:
+        tmp.write_text(text)
+        if path.exists():
+            os.chmod(tmp, path.stat().st_mode & 0o777)
 
 
 # -- re-checking a table against the installed engine ----------------------------------------
