@@ -21,7 +21,7 @@ from sim.response import FemResponseSimulator
 from .data import depths_by_sample, median_depths
 from .errors import InputError
 from .estimation import Observation
-from .locations import GRIPPERS, LOCATIONS_BY_NAME
+from .locations import F_MAX, GRIPPERS, LOCATIONS_BY_NAME
 from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .model_calibration import calibrate_table, cavity_sources, from_names_note, known_cavities
@@ -214,7 +214,7 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
     depths_of = depths_by_sample(medians)
     forces_of: dict[tuple[str, str], dict[str, float]] = {}  # one pass, where a filter per sample scans the table
     for sample, gname, loc, f in zip(medians["sample"], medians["gripper"], medians["location"], medians["force_n"]):
-        forces_of.setdefault((sample, gname), {})[loc] = 7.5 if f is None or math.isnan(f) else float(f)
+        forces_of.setdefault((sample, gname), {})[loc] = F_MAX if f is None or math.isnan(f) else float(f)
     keys = list(depths_of)
     per_gripper = {}  # the measurement model and the surrogate table of each gripper, read once
     # in chunks of samples fitted together (estimate_physics_many: the same fits, for a
@@ -245,8 +245,9 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
     return out
 
 
-#: samples the physics model fits together (``estimate_physics_samples``): enough to spread
-#: numpy's per-call overhead, few enough for the progress to move
+#: samples either model fits together (``estimate_physics_samples``, and the influence model's
+#: ``session._estimate_influence``): enough to spread numpy's per-call overhead, few enough
+#: for the progress to move
 ESTIMATE_CHUNK = 64
 
 

@@ -41,7 +41,7 @@ from .geometry import Cavity, NoCavity
 from .locations import GRIPPERS, Gripper, Location, as_gripper
 from .metrics import compare
 from .physics_estimation import PHYSICS_FAMILIES, PhysicsSettings
-from .physics_session import (BUILTIN, DEFAULT_MODEL, MODELS, ModelChoice, PhysicsEstimate, PhysicsSampleCorrection,
+from .physics_session import (BUILTIN, DEFAULT_MODEL, ESTIMATE_CHUNK, MODELS, ModelChoice, PhysicsEstimate, PhysicsSampleCorrection,
                               choose_model, correct_physics_samples, estimate_physics_samples, load_model_calibration)
 from .selection import SelectionResult, select_minimal_set
 
@@ -226,11 +226,6 @@ def influence_only_options(settings: EstimationSettings | None = None, baseline_
         if extra:
             out.append(f"--families {','.join(extra)} (no surrogate)")
     return tuple(out)
-
-
-#: samples fitted in one batch by the influence model (``_estimate_influence``): enough to
-#: spread numpy's per-call overhead, few enough for the progress to move
-ESTIMATE_CHUNK = 64
 
 
 def _estimate_influence(measurements: pd.DataFrame, samples: dict | None, settings: EstimationSettings | None,
