@@ -382,6 +382,23 @@ def _stop_workers(ex: ProcessPoolExecutor, grace_s: float = 5.0) -> None:
         if p.is_alive():
             p.kill()
             p.join(1.0)
+    _forget_manager_thread(ex)
+
+
+def _forget_manager_thread(ex: ProcessPoolExecutor, timeout_s: float = 5.0) -> None:
+    """Let the executor's manager thread see its dead workers and end, then drop it from the
+    module's exit hook. Python 3.11's hook (``concurrent.futures.process._python_exit``) writes
+    to that thread's wake-up pipe at interpreter exit; once the thread has closed the pipe the
+    write fails, and the user reads an "Exception ignored … Bad file descriptor" traceback after
+    "interrupted" (fixed in 3.12 by a lock in ``_ThreadWakeup``; private names, as above)."""
+    import concurrent.futures.process as cfp
+
+    thread = getattr(ex, "_executor_manager_thread", None)
+    if thread is None:
+        return
+    thread.join(timeout_s)
+    if not thread.is_alive():
+        getattr(cfp, "_threads_wakeups", {}).pop(thread, None)
 
 
 def _run_dask(order, scheduler, finish, rtol) -> str:

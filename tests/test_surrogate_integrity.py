@@ -24,8 +24,8 @@ from tests.surrogate_fakes import fake_fem, fake_table
 
 #: the shipped tables' hashes: a re-stamp for a new engine (surrogate check --fem N --restamp)
 #: changes them, since the engine digest is part of what is hashed; the depths stay the same
-SHIPPED_HASHES = {"G20": "8d5e40e00734ed501e219f9c4bdbb96e43869a8996f02826d38aa5eeecd3e59d",
-                  "G25": "294650b40afee1d5e94777cb8472924edcc0b3e3e9eaac64587579283cd01d35"}
+SHIPPED_HASHES = {"G20": "42427db048bb3b27928bfd1418732a46203853a271cf84fcfac9208df4ea0db0",
+                  "G25": "bc5788a6a8455d99a01b6975129b4c774dd0fa04a1517871b4d273c456f406d8"}
 
 
 def shipped(gripper: str = "G20") -> dict:
