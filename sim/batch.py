@@ -372,6 +372,7 @@ def _stop_workers(ex: ProcessPoolExecutor, grace_s: float = 5.0) -> None:
     alone lets a running FEM solve go on (minutes) after its caller has gone; Python 3.14's
     ``terminate_workers`` does this, 3.11's executor has only its private ``_processes`` map."""
     processes = list((getattr(ex, "_processes", None) or {}).values())
+    manager = getattr(ex, "_executor_manager_thread", None)  # shutdown() sets it to None
     ex.shutdown(wait=False, cancel_futures=True)
     for p in processes:
         if p.is_alive():
@@ -382,18 +383,18 @@ def _stop_workers(ex: ProcessPoolExecutor, grace_s: float = 5.0) -> None:
         if p.is_alive():
             p.kill()
             p.join(1.0)
-    _forget_manager_thread(ex)
+    _forget_manager_thread(manager)
 
 
-def _forget_manager_thread(ex: ProcessPoolExecutor, timeout_s: float = 5.0) -> None:
+def _forget_manager_thread(thread, timeout_s: float = 5.0) -> None:
     """Let the executor's manager thread see its dead workers and end, then drop it from the
     module's exit hook. Python 3.11's hook (``concurrent.futures.process._python_exit``) writes
     to that thread's wake-up pipe at interpreter exit; once the thread has closed the pipe the
     write fails, and the user reads an "Exception ignored … Bad file descriptor" traceback after
-    "interrupted" (fixed in 3.12 by a lock in ``_ThreadWakeup``; private names, as above)."""
+    "interrupted" (fixed in 3.12 by a lock in ``_ThreadWakeup``; private names, as above).
+    ``thread`` is taken before ``shutdown``, which drops the executor's reference to it."""
     import concurrent.futures.process as cfp
 
-    thread = getattr(ex, "_executor_manager_thread", None)
     if thread is None:
         return
     thread.join(timeout_s)

@@ -133,3 +133,28 @@ def test_a_one_shot_recording_is_renamed_only_when_complete(tmp_path):
     with recording.recording_file(path) as rec:
         recording.log_cube(rec)
     assert [f.name for f in tmp_path.iterdir()] == ["r.rrd"] and path.stat().st_size > 0
+
+
+def _sleep(seconds: float) -> float:
+    time.sleep(seconds)
+    return seconds
+
+
+def test_stopped_workers_leave_nothing_for_the_exit_hook_to_wake():
+    # before: the manager thread was looked up after shutdown() had dropped it, so it stayed in
+    # Python 3.11's exit hook, whose write to its closed pipe printed a traceback (1 run in 4)
+    import concurrent.futures.process as cfp
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from sim.batch import _stop_workers
+
+    ex = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+    future = ex.submit(_sleep, 60.0)
+    deadline = time.monotonic() + 60
+    while not future.running() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    manager = ex._executor_manager_thread
+    _stop_workers(ex)
+    assert not manager.is_alive()
+    assert manager not in cfp._threads_wakeups

@@ -24,8 +24,8 @@ from tests.surrogate_fakes import fake_fem, fake_table
 
 #: the shipped tables' hashes: a re-stamp for a new engine (surrogate check --fem N --restamp)
 #: changes them, since the engine digest is part of what is hashed; the depths stay the same
-SHIPPED_HASHES = {"G20": "42427db048bb3b27928bfd1418732a46203853a271cf84fcfac9208df4ea0db0",
-                  "G25": "bc5788a6a8455d99a01b6975129b4c774dd0fa04a1517871b4d273c456f406d8"}
+SHIPPED_HASHES = {"G20": "d55951240e88f2782a1ab36d927fdd69dfbf151fc0adece09a38594855bd486d",
+                  "G25": "2c3c812025793ad541dc8adc32d440715ab8b1f1b7d455821590975d73900a91"}
 
 
 def shipped(gripper: str = "G20") -> dict:
