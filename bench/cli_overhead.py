@@ -6,9 +6,10 @@
 For each command, three wall times, each the best of ``--repeat`` runs:
 
 - ``cli``: ``python -m labcore ARGS`` in a fresh process, start-up and imports included;
-- ``in-process``: a fresh process first imports the command's module (so every library the
-  command uses is loaded, untimed), then times ``labcore.cli.main(ARGS)``: the same work,
-  without start-up;
+- ``in-process``: a fresh process first imports every module that one run of the command
+  loads (listed by an untimed run in another process: lazy imports inside the command count
+  as imports, not as work), then times ``labcore.cli.main(ARGS)``: the same work, without
+  start-up;
 - ``overhead`` = cli − in-process: interpreter start, imports, argument parsing.
 
 The FEM commands read the grasp cache (``$CAVITYLAB_CACHE``, default a folder under the
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -44,9 +46,27 @@ CASES: dict[str, tuple[list[str], str]] = {
     "select": (["select", "--gripper", "G20", "--mesh-scale", "2", "--json"], "labcore.commands.select"),
 }
 
+#: one run of the command in-process; prints the modules it loaded, one JSON list
+LIST_MODULES = """
+import contextlib, io, json, sys
+from labcore.cli import main
+with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+    try:
+        main({argv!r})
+    except SystemExit:
+        pass
+print(json.dumps(sorted(sys.modules)))
+"""
+
 IN_PROCESS = """
-import importlib, sys, time, io, contextlib
+import importlib, sys, time, io, contextlib, warnings
 importlib.import_module({module!r})
+warnings.simplefilter("ignore")
+for name in {modules!r}:
+    try:  # a module's import order can matter (e.g. a package's private submodule): skip those
+        importlib.import_module(name)
+    except Exception:
+        pass
 from labcore.cli import main
 t0 = time.perf_counter()
 with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
@@ -84,8 +104,14 @@ def _cli(argv: list[str], env: dict) -> float:
     return seconds
 
 
+def _loaded_modules(argv: list[str], env: dict) -> list[str]:
+    code = LIST_MODULES.format(argv=argv)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+    return [m for m in json.loads(out.stdout.strip().splitlines()[-1]) if not m.startswith("__")]
+
+
 def _in_process(argv: list[str], module: str, env: dict) -> float:
-    code = IN_PROCESS.format(module=module, argv=argv)
+    code = IN_PROCESS.format(module=module, argv=argv, modules=_loaded_modules(argv, env))
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
 
