@@ -4,11 +4,15 @@ What a script uses, by layer (each imports only the ones before it):
 
 - core: cavities (``parse_cavity``, ``Sphere`` …), locations and grippers, measurement
   tables (``load_measurements``, ``MeasurementLog``), the error metrics (``compare``);
-- stages: ``select_minimal_set`` (1), ``estimate`` (2), ``correct`` (3) with a ``Simulator``;
-- the workflow over whole tables: ``labcore.session`` (``estimate_samples``,
-  ``select_set``, ``correct_samples``, the result records) and ``labcore.recording``
-  (Rerun files). They sit above the FEM engine (``sim``), so ``import labcore`` does not
-  load them: ``from labcore.session import estimate_samples``.
+- stages of one sample: ``select_minimal_set`` (1), ``estimate_influence`` (2, the paper's
+  model on a list of observations), ``correct`` (3, its scale correction) with a ``Simulator``;
+- whole tables, with the default model choice as the CLI's: ``estimate(measurements,
+  samples, model="auto")`` (``labcore.api``: the calibrated physics model where a surrogate
+  table and a calibration cover the data, else the influence model) and ``correct_samples``;
+  ``choose_model`` says which model auto picks and why; ``labcore.models`` is the registry
+  of the models (``models.names()``). The workflow behind them is ``labcore.session``, and
+  ``labcore.recording`` writes Rerun files. They sit above the FEM engine (``sim``) and load
+  on first use, like every name here.
 """
 
 from .lazy import lazy_exports
@@ -20,7 +24,10 @@ _EXPORTS = {
     ".correction": ("BatchSimulator", "CorrectionSettings", "InfluenceSimulator", "Simulator", "correct"),
     ".data": ("DataError", "MeasurementLog", "load_measurements", "load_samples", "median_depths"),
     ".errors": ("InputError",),
-    ".estimation": ("EstimationSettings", "Observation", "analytic_baseline", "estimate", "make_observations"),
+    ".api": ("estimate", "estimate_influence", "correct_samples"),
+    ".estimation": ("EstimationSettings", "Observation", "analytic_baseline", "make_observations"),
+    ".models.choice": ("choose_model",),
+    ".session": ("estimate_samples",),
     ".geometry": ("FAMILIES", "REFERENCE_CUBES", "Cavity", "CubeCavity", "Cuboid", "NoCavity", "Pyramid", "Sphere",
                   "parse_cavity"),
     ".locations": ("GRIPPERS", "Gripper", "Location", "LocationGroup", "parse_group", "parse_gripper",

@@ -13,7 +13,7 @@ The session layer: it never imports a driver (``hardware``); the bench side of t
   rebuilt with ``sim.baseline.build_baseline_table``;
 - probing: whether the log holds every reading of the chosen grasps;
 - estimation: the model the CLI's ``estimate`` would use (``--model auto``, decided by
-  ``physics_session.choose_model`` with the calibration the session has: ``estimate_step``),
+  ``labcore.models.choice.choose_model`` with the calibration the session has: ``estimate_step``),
   or the one asked for: the physics model (``labcore.physics_session``: the FEM surrogate read
   through a measurement model that matches the bench, ``measurement_model_for``) or the
   influence model (``labcore.estimation.estimate``, the paper's) on the medians of the log;
@@ -49,8 +49,10 @@ from .locations import GROUPS, GRIPPERS, Gripper, parse_group
 from .measurement_model import Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .physics_estimation import PhysicsFit, PhysicsResult, PhysicsSettings
-from .physics_session import BUILTIN_CALIBRATION, DEFAULT_MODEL, MODELS, PhysicsEstimate, \
-    builtin_calibration, choose_model, dims_with_intervals, estimate_physics_samples, full_dimensions, record
+from .models import CHOICES, DEFAULT_MODEL, EstimateRequest
+from .models.choice import choose_model
+from .physics_session import BUILTIN_CALIBRATION, PhysicsEstimate, builtin_calibration, dims_with_intervals, \
+    estimate_physics_samples, full_dimensions, record
 from .physics_session import correction_record as physics_correction_record
 from .selection import SelectionResult, select_minimal_set
 from .session import SampleEstimate, correct_samples, orientation_tie_note, uncalibrated_influence_warning, write_json
@@ -310,7 +312,7 @@ def influence_notes(res: EstimationResult) -> list[str]:
 
 
 # which model (as the CLI's --model auto) -----------------------------------------------------------
-ESTIMATION_MODELS = MODELS  # ('auto', 'influence', 'physics')
+ESTIMATION_MODELS = CHOICES  # ('auto', 'influence', 'physics')
 DEFAULT_ESTIMATION_MODEL = DEFAULT_MODEL  # 'auto', as the CLI
 #: the weighed mass, by default as the CLI uses it: the influence model takes it (``--no-mass``
 #: to drop it), the physics model names families from depths alone (``--with-mass`` to add it)
@@ -321,7 +323,7 @@ MODEL_CALIBRATION = "calibration/measurement_model.json"
 
 
 @dataclass
-class ModelChoice:
+class CalibrationChoice:
     """The measurement model the physics estimate reads the FEM through, and why that one."""
 
     calibration: Calibration
@@ -330,20 +332,20 @@ class ModelChoice:
 
 
 def measurement_model_for(session: Session, sealed_air: bool = False,
-                          twin_truth: MeasurementModel | None = None) -> ModelChoice:
+                          twin_truth: MeasurementModel | None = None) -> CalibrationChoice:
     """The measurement model of the session (``session_calibration``), else the calibration
     shipped with the package (what ``--model physics`` falls back to)."""
     own = session_calibration(session, sealed_air, twin_truth)
     if own is not None:
         return own
-    return ModelChoice(builtin_calibration(), f"labcore/data/{BUILTIN_CALIBRATION} (shipped)",
+    return CalibrationChoice(builtin_calibration(), f"labcore/data/{BUILTIN_CALIBRATION} (shipped)",
                        f"no {MODEL_CALIBRATION} in the session: the calibration shipped with cavitylab (the paper's "
                        "bench, fitted on M_full and M_sphere); calibrate this bench with `python -m labcore "
                        "calibrate model` for better numbers")
 
 
 def session_calibration(session: Session, sealed_air: bool = False,
-                        twin_truth: MeasurementModel | None = None) -> ModelChoice | None:
+                        twin_truth: MeasurementModel | None = None) -> CalibrationChoice | None:
     """The measurement model that matches the session's bench. On the simulated twin it is the
     twin's hidden truth ``twin_truth`` (its cube's E, its fingers' δ₀; the front end that built
     the twin gives it), labelled as such: the session's calibration step squeezes M_full alone,
@@ -362,7 +364,7 @@ def session_calibration(session: Session, sealed_air: bool = False,
                "cannot separate E from δ₀ (`calibrate model` on M_full and M_sphere runs can: bench/probe_twin.py)")
         if sealed_air:
             why += "; the surrogate has no sealed-air variant, so the air the twin seals in is not modelled"
-        return ModelChoice(Calibration({g: model}, source="the twin's hidden truth"), "the twin's truth (not calibrated)",
+        return CalibrationChoice(Calibration({g: model}, source="the twin's hidden truth"), "the twin's truth (not calibrated)",
                            why)
     own = session.path(MODEL_CALIBRATION)
     if own.exists():
@@ -370,7 +372,7 @@ def session_calibration(session: Session, sealed_air: bool = False,
             cal = load_calibration(own)
         except ValueError as exc:
             raise WorkflowError(f"{MODEL_CALIBRATION}: {exc}") from None
-        return ModelChoice(cal, MODEL_CALIBRATION, "the session's own calibration of this bench")
+        return CalibrationChoice(cal, MODEL_CALIBRATION, "the session's own calibration of this bench")
     return None
 
 
@@ -381,7 +383,7 @@ class PhysicsSessionEstimate:
 
     result: PhysicsResult
     observations: list
-    choice: ModelChoice
+    choice: CalibrationChoice
     notes: list[str]
     estimate: PhysicsEstimate | None = None  # the workflow's record of it (stage 3 takes it)
 
@@ -408,7 +410,7 @@ def _hidden_readings(session: Session, groups=None) -> pd.DataFrame:
 def run_estimate_physics(session: Session, mass_g: float | None, rec=None, groups=None,
                          sealed_air: bool = False, twin_truth: MeasurementModel | None = None,
                          model_reason: str = "--model physics was asked for",
-                         choice: ModelChoice | None = None) -> PhysicsSessionEstimate:
+                         choice: CalibrationChoice | None = None) -> PhysicsSessionEstimate:
     """Stage 2 by the physics model on the log's medians (the weighed mass, when given, is one
     more residual, as ``--with-mass``), through the measurement model ``choice`` (default:
     ``measurement_model_for``); ``estimate.json`` holds its record (family probabilities,
@@ -439,12 +441,12 @@ def run_estimate_physics(session: Session, mass_g: float | None, rec=None, group
 @dataclass(frozen=True)
 class EstimationChoice:
     """The stage-2 model of the session's estimation ('influence' or 'physics') and why: the
-    CLI's decision and reason (``physics_session.choose_model``), with the measurement model
+    CLI's decision and reason (``labcore.models.choice.choose_model``), with the measurement model
     the physics model reads the FEM through (None for the influence model)."""
 
     model: str
     reason: str
-    measurement: ModelChoice | None = None
+    measurement: CalibrationChoice | None = None
 
     def statement(self) -> str:
         """One line for the operator: which model, why, and through which measurement model."""
@@ -471,13 +473,14 @@ def choose_estimation_model(session: Session, requested: str = DEFAULT_ESTIMATIO
         raise WorkflowError(f"unknown estimation model {requested!r} (known: {', '.join(ESTIMATION_MODELS)})")
     readings = _hidden_readings(session, groups)
     if requested == "influence":
-        return EstimationChoice("influence", choose_model("influence", readings, None).reason)
+        return EstimationChoice("influence", choose_model("influence", readings).reason)
     if requested == "physics":
-        return EstimationChoice("physics", choose_model("physics", readings, None).reason,
+        return EstimationChoice("physics", choose_model("physics", readings).reason,
                                 measurement_model_for(session, sealed_air, twin_truth))
     own = session_calibration(session, sealed_air, twin_truth)
-    choice = choose_model("auto", readings, own.calibration if own is not None else None,
-                          influence_only=(SEALED_AIR_OPTION,) if sealed_air else ())
+    choice = choose_model("auto", readings, EstimateRequest(
+        calibration=own.calibration if own is not None else None,
+        influence_only=(SEALED_AIR_OPTION,) if sealed_air else ()))
     if choice.model == "influence":
         if own is None and not sealed_air and "calibration" in choice.reason:
             return EstimationChoice("influence", f"{choice.reason}; in the app: put it at {MODEL_CALIBRATION} "

@@ -1,7 +1,6 @@
 """The physics model's workflow (issue 11): stage 2 through the calibrated FEM surrogate on a
 measurement table, and stage 3 as Gauss–Newton on the calibrated FEM, for every front end
-(``labcore.session.estimate_samples(model="physics")`` calls this; so do the CLI and the
-bench scripts). It picks the surrogate table and the measurement model for each gripper and
+(``labcore.models.physics``, the registered model, calls this; so do the bench scripts). It picks the surrogate table and the measurement model for each gripper and
 says in ``notes`` when either is a fallback (another gripper's calibration, a table built by
 another FEM engine). Nothing here prints.
 """
@@ -16,7 +15,6 @@ from dataclasses import dataclass
 from importlib import resources
 
 from sim.cache import engine_digest
-from sim.response import FemResponseSimulator
 
 from .data import depths_by_sample, median_depths
 from .errors import InputError
@@ -24,16 +22,14 @@ from .estimation import Observation
 from .locations import F_MAX, GRIPPERS, LOCATIONS_BY_NAME
 from .measurement_model import NOMINAL, Calibration, MeasurementModel, load_calibration
 from .metrics import compare
+from .models.base import BUILTIN, estimate_in_chunks  # noqa: F401  (BUILTIN: the front ends' name for it)
 from .model_calibration import calibrate_table, cavity_sources, from_names_note, known_cavities
-from .physics_correction import PhysicsCorrection, correct_physics, estimate_kept
+from .physics_correction import PhysicsCorrection, correct_physics, estimate_kept  # noqa: F401  (models.physics)
 from .physics_estimation import PHYSICS_FAMILIES, PhysicsResult, PhysicsSettings, estimate_physics_many, json_std
 from .surrogate import SurrogateTable, builtin_table
 
 
-#: stage-2 forward models: "auto" picks one of the other two for the data (``choose_model``)
-MODELS = ("auto", "influence", "physics")
-DEFAULT_MODEL = "auto"
-#: [decision] THE ONE LINE THAT DECIDES ``--model auto``: True = the physics model wherever it
+#: [decision] THE ONE LINE THAT DECIDES ``--model auto`` (``labcore.models.physics.PhysicsModel.offer``): True = the physics model wherever it
 #: can run (a surrogate table of the gripper for every observed location group and a
 #: calibration of that gripper), False = always the influence model (the paper's method).
 #: [measured] on 50 held-out simulated cavities (bench/estimation_study.py --n 50, FEM on a
@@ -41,8 +37,6 @@ DEFAULT_MODEL = "auto"
 #: the built-in example, depths only, physics 4/5 (M_pyramid's ±Y pair fits no model; README).
 AUTO_PICKS_PHYSICS = True
 BUILTIN_CALIBRATION = "calibration_G20.json"
-#: ``calibration=BUILTIN``: the calibration shipped with the package
-BUILTIN = "builtin"
 
 
 @dataclass
@@ -54,7 +48,7 @@ class PhysicsEstimate:
     seconds: float
     notes: list[str]
     mass_used: bool = False  # the weighed mass entered the fit (PhysicsSettings.use_mass and a known mass)
-    model_reason: str = ""  # why the physics model was used (``choose_model``)
+    model_reason: str = ""  # why the physics model was used (``labcore.models.choice``)
     surrogate: dict | None = None  # the table the answer came from (``SurrogateTable.provenance``: file, hash)
     model = "physics"
 
@@ -86,16 +80,6 @@ def table_for(gripper: str, path: str | None) -> tuple[SurrogateTable, list[str]
     if msg:
         notes.append(msg)
     return table, notes
-
-
-@dataclass(frozen=True)
-class ModelChoice:
-    """The stage-2 model a run uses ('influence' or 'physics') and why, for the output; the
-    calibration the physics model is to use when the choice made one (``own_calibration``)."""
-
-    model: str
-    reason: str
-    calibration: Calibration | None = None
 
 
 #: [protocol] the samples a measurement table calibrates its own bench on when no calibration
@@ -142,40 +126,6 @@ def own_calibration(df, cavities: dict, progress=None, workers: int | None = Non
     return cal
 
 
-def choose_model(requested: str, measurements, calibration: Calibration | None, table_path: str | None = None,
-                 influence_only: tuple[str, ...] = (), coverage: tuple[dict[str, str], str | None] | None = None
-                 ) -> ModelChoice:
-    """Resolve ``--model`` for a measurement table. 'influence' and 'physics' are taken as
-    asked; 'auto' is physics when every gripper of the data has a surrogate table covering its
-    observed location groups and a calibration of its own (and ``AUTO_PICKS_PHYSICS``), the
-    influence model otherwise. ``influence_only`` names options given that only the influence
-    model honours (``--baseline-sample``, a family without a surrogate, …): auto then keeps it.
-    ``coverage``: ``surrogate_coverage(measurements, table_path)`` when the caller has it already."""
-    if requested not in MODELS:
-        raise InputError(f"--model: unknown model {requested!r} (known: {', '.join(MODELS)})")
-    if requested != "auto":
-        return ModelChoice(requested, f"--model {requested} was asked for")
-    if influence_only:
-        return ModelChoice("influence", f"auto: {', '.join(influence_only)} apply to the influence model only")
-    if not AUTO_PICKS_PHYSICS:
-        return ModelChoice("influence", "auto: the influence model (the paper's) is the default "
-                                        "(physics_session.AUTO_PICKS_PHYSICS is off)")
-    sources, problem = coverage if coverage is not None else surrogate_coverage(measurements, table_path)
-    if problem:
-        return ModelChoice("influence", f"auto: {problem}")
-    if calibration is None:
-        return ModelChoice("influence", "auto: no calibration of this bench's measurement model (the shipped one "
-                                        "is the built-in example's bench; give --calibration FILE from "
-                                        "`calibrate model`)")
-    for gname in sources:
-        if gname not in calibration.models:
-            return ModelChoice("influence", f"auto: the calibration has no {gname} model (only {', '.join(calibration.models)}; "
-                                            f"`python -m labcore calibrate model DATA` on {gname} readings)")
-    fitted_on = f" fitted on {', '.join(calibration.samples)}" if calibration.samples else ""
-    return ModelChoice("physics", f"auto: a surrogate table ({'; '.join(sources.values())}) and a calibration"
-                                  f"{fitted_on} cover the data", calibration)
-
-
 def surrogate_coverage(measurements, table_path: str | None = None) -> tuple[dict[str, str], str | None]:
     """Per gripper of the data, the surrogate table that covers its observed location groups
     (gripper -> 'G20: <table> for <groups>'), and what is missing when one does not (else None)."""
@@ -210,17 +160,14 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
         raise InputError(f"--families: the physics model has no surrogate for {', '.join(missing)} (it has "
                          f"{', '.join(PHYSICS_FAMILIES)}); use --model influence for it")
     medians = median_depths(df)
-    out = []
     depths_of = depths_by_sample(medians)
     forces_of: dict[tuple[str, str], dict[str, float]] = {}  # one pass, where a filter per sample scans the table
     for sample, gname, loc, f in zip(medians["sample"], medians["gripper"], medians["location"], medians["force_n"]):
         forces_of.setdefault((sample, gname), {})[loc] = F_MAX if f is None or math.isnan(f) else float(f)
-    keys = list(depths_of)
     per_gripper = {}  # the measurement model and the surrogate table of each gripper, read once
-    # in chunks of samples fitted together (estimate_physics_many: the same fits, for a
-    # fraction of the per-sample overhead), so the progress still moves
-    for start in range(0, len(keys), ESTIMATE_CHUNK):
-        chunk, cases = keys[start:start + ESTIMATE_CHUNK], []
+
+    def fit_chunk(chunk):  # fitted together (estimate_physics_many: the same fits, less overhead)
+        cases = []
         for sample, gname in chunk:
             gripper = GRIPPERS[gname]
             if gname not in per_gripper:
@@ -236,19 +183,12 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
         for (sample, gname), res in zip(chunk, results):
             (_, notes), (table, tnotes) = per_gripper[gname]
             info = samples.get(sample)
-            out.append(PhysicsEstimate(sample, gname, res, info.cavity if info else None, seconds,
-                                       notes + tnotes + res.warnings,
-                                       mass_used=bool(settings.use_mass and info and info.mass_g is not None),
-                                       surrogate=table.provenance()))
-            if progress is not None:
-                progress(len(out), len(keys), f"{sample}/{gname}")
-    return out
+            yield PhysicsEstimate(sample, gname, res, info.cavity if info else None, seconds,
+                                  notes + tnotes + res.warnings,
+                                  mass_used=bool(settings.use_mass and info and info.mass_g is not None),
+                                  surrogate=table.provenance())
 
-
-#: samples either model fits together (``estimate_physics_samples``, and the influence model's
-#: ``session._estimate_influence``): enough to spread numpy's per-call overhead, few enough
-#: for the progress to move
-ESTIMATE_CHUNK = 64
+    return estimate_in_chunks(list(depths_of), fit_chunk, progress)
 
 
 #: a reported parameter (``fit_report``: half-lengths; the pyramid's b, c, h) -> its name as a
@@ -324,33 +264,11 @@ class PhysicsSampleCorrection:
 
     estimate: PhysicsEstimate
     result: PhysicsCorrection
+    error: str | None = None  # the correction stopped (``labcore.models.physics.PhysicsModel.failed``)
 
     @property
     def cavity(self):
         return self.result.cavity
-
-
-def correct_physics_samples(estimates: list[PhysicsEstimate], simulator: FemResponseSimulator, *,
-                            table_path: str | None = None, max_iterations: int = 4,
-                            on_step=None) -> list[PhysicsSampleCorrection]:
-    """Gauss–Newton on θ with FEM residuals for every estimate (labcore.physics_correction);
-    the better of before/after is kept and the correction says which. ``on_step(estimate)``
-    is called as each sample starts."""
-    out = []
-    for e in estimates:
-        if on_step is not None:
-            on_step(e)
-        if e.result.unexplained is not None:  # no cavity named: none to replay or step (labcore.unexplained)
-            out.append(PhysicsSampleCorrection(e, estimate_kept(
-                e.result.best, [], "the readings are unexplained by the calibrated model (stage 2's note): no cavity "
-                                   f"is named to correct; the closest family's fit ({e.result.best.family}) is kept "
-                                   "unreplayed")))
-            continue
-        table, _ = table_for(e.gripper, table_path)
-        corr = correct_physics(e.result.best, e.result.observations, GRIPPERS[e.gripper], table, e.result.model,
-                               simulator, max_iterations=max_iterations)
-        out.append(PhysicsSampleCorrection(e, corr))
-    return out
 
 
 #: what a stage-2 record says of its fit alone: a correction record keeps them under "stage2"

@@ -9,7 +9,9 @@ Modules
 - :mod:`sim.grasp` — depth- and force-controlled grasps.
 - :mod:`sim.cache`, :mod:`sim.batch` — the content-addressed grasp cache; many grasps over
   local processes or Dask, with a ``progress(done, total, label)`` callback.
-- :mod:`sim.simulator` — ``FemSimulator``, labcore's stage-3 ``Simulator`` on the engine.
+- :mod:`sim.simulator` — ``FemSimulator``, the influence model's stage-3 ``Simulator`` on the engine.
+- :mod:`sim.response` — ``FemResponseSimulator``, the physics model's: FEM readings of a
+  cavity's grasps at a calibrated E and force, from cached force–squeeze curves.
 - :mod:`sim.baseline` — stage 1's FEM baseline table.
 
 The engine depends on labcore's core (geometry, locations) only, never prints, and reports
@@ -34,6 +36,7 @@ _EXPORTS = {
     ".fem": ("ConvergenceError", "Material", "SolverSettings", "Unstable"),
     ".grasp": ("GraspModel", "GraspResult", "squeeze", "squeeze_to_force"),
     ".mesh": ("MeshingError", "MeshSettings"),
+    ".response": ("FemResponseSimulator",),
     ".simulator": ("FemSimulator",),
 }
 __all__, __getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -52,12 +52,12 @@ def test_edge_locations_without_a_baseline_are_refused(tmp_path, capsys):
 
 def test_a_failure_while_computing_exits_1_not_2(monkeypatch, capsys):
     """Only bad input is exit 2; a ValueError from inside a computation is a failure (1)."""
-    import labcore.session
+    import labcore.models.influence
 
     def broken(*args, **kwargs):
         raise ValueError("the fit diverged")
 
-    monkeypatch.setattr(labcore.session, "estimate_many", broken)
+    monkeypatch.setattr(labcore.models.influence, "estimate_many", broken)
     assert main(["estimate", "--model", "influence"]) == 1
     assert "error: ValueError: the fit diverged" in capsys.readouterr().err
 

@@ -54,10 +54,11 @@ def test_a_command_loads_its_own_module_only():
 def test_the_lazy_names_are_the_same_objects():
     import labcore
     import sim
-    from labcore.estimation import estimate
+    from labcore.api import estimate
+    from labcore.estimation import estimate as estimate_one
     from sim.grasp import squeeze
 
-    assert labcore.estimate is estimate and sim.squeeze is squeeze
+    assert labcore.estimate is estimate and labcore.estimate_influence is estimate_one and sim.squeeze is squeeze
     assert set(labcore.__all__) <= set(dir(labcore))
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         labcore.nope  # noqa: B018

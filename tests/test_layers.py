@@ -34,7 +34,7 @@ LAYERS: list[tuple[str, list[str]]] = [
                 "labcore.calibration_file", "labcore.measurement_model", "labcore.surrogate", "labcore.surrogate_file",
                 "labcore.unexplained", "labcore.physics_estimation", "labcore.physics_correction"]),
     ("sim", ["sim", "sim.*"]),
-    ("session", ["labcore.session", "labcore.recording", "labcore.blueprints", "labcore.guided_session",
+    ("session", ["labcore.session", "labcore.api", "labcore.models", "labcore.models.*", "labcore.recording", "labcore.blueprints", "labcore.guided_session",
                  "labcore.physics_session", "labcore.model_calibration", "labcore.calibrated_baseline"]),
     ("front", ["labcore.cli", "labcore.__main__", "labcore.commands", "labcore.commands.*",
                "apps", "apps.*", "hardware", "hardware.*"]),

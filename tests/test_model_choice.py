@@ -12,7 +12,9 @@ from rerun.chunk import RrdReader
 from labcore import physics_session, session
 from labcore.cli import main
 from labcore.estimation import EstimationSettings
-from labcore.physics_session import BUILTIN, builtin_calibration, choose_model
+from labcore.models import EstimateRequest
+from labcore.models.choice import choose_model as choose
+from labcore.physics_session import BUILTIN, builtin_calibration
 
 from .surrogate_fakes import fake_table
 
@@ -20,6 +22,10 @@ from .surrogate_fakes import fake_table
 @pytest.fixture
 def physics_allowed(monkeypatch):
     monkeypatch.setattr(physics_session, "AUTO_PICKS_PHYSICS", True)
+
+
+def choose_model(requested, readings, calibration):
+    return choose(requested, readings, EstimateRequest(calibration=calibration))
 
 
 def _readings(gripper="G20", locations=("+X:center", "-X:center", "+Y:center", "-Y:center")):

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 
 import labcore.model_calibration as mc
-from labcore import calibrated_baseline, session
+from labcore import calibrated_baseline, models, session
 from labcore.cli import main
 from labcore.commands.calibrate_model import validation_text
 from labcore.errors import InputError
@@ -166,7 +166,7 @@ def test_a_calibration_that_seals_air_keeps_its_best_variant_without_air(monkeyp
     model, notes = model_for(cal, "G20")
     assert model == alt and "+both" in notes[0] and "without air" in notes[0] and "+offset" in notes[0]
     # the results file names the model stage 2 read, not the sealed-air one it did not
-    choice = physics_session.ModelChoice("physics", "asked", cal)
+    choice = models.ModelChoice("physics", "asked", cal)
     assert physics_cmd.payload("estimate", [], choice)["calibration"]["models"]["G20"] == alt.to_dict()
     cal.save(tmp_path / "cal.json")
     back = load_calibration(tmp_path / "cal.json")

@@ -1,13 +1,16 @@
-"""``estimate``: stage 2 on a measurement table (the built-in example by default)."""
+"""``estimate``: stage 2 on a measurement table (the built-in example by default), with the
+model ``--model`` names or ``auto`` picks (``labcore.models``), shown by that model's view
+(``labcore.commands.views``)."""
 
 from __future__ import annotations
 
-from .. import session
+from .. import models, session
 from ..data import median_depths, uneven_repetitions
-from . import COMMANDS
-from . import physics
-from .console import EXIT_OK, print_results, progress_reporter, say
-from .options import add_estimation_arguments, settings_from_args
+from ..models.base import BUILTIN
+from ..physics_estimation import PhysicsSettings
+from . import COMMANDS, physics, views
+from .console import EXIT_OK, progress_reporter, say
+from .options import add_estimation_arguments, families_arg, settings_from_args
 
 
 def add_parser(subparsers) -> None:
@@ -15,14 +18,6 @@ def add_parser(subparsers) -> None:
     add_estimation_arguments(p)
     physics.add_arguments(p)
     p.set_defaults(func=run)
-
-
-def say_orientation_ties(estimates) -> None:
-    """A pyramid whose orientations tie in BIC: each with its BIC, and which one is shown."""
-    for e in estimates:
-        note = session.orientation_tie_note(e.result)
-        if note:
-            say(f"warning: {e.sample}/{e.gripper}: {note}")
 
 
 def inputs_from_args(args, influence_only: tuple[str, ...] = ()):
@@ -36,31 +31,27 @@ def inputs_from_args(args, influence_only: tuple[str, ...] = ()):
     return df, samples, physics.choose_model_from_args(args, df, samples, influence_only)
 
 
-def estimate_from_args(args, df, samples, choice) -> tuple[list[session.SampleEstimate], object]:
-    """Stage 2 (influence model) as the options of ``add_estimation_arguments`` ask; (estimates, settings)."""
-    settings = settings_from_args(args)
-    with progress_reporter("estimate") as progress:
-        estimates = session.estimate_samples(df, samples, settings, args.baseline_sample, progress=progress,
-                                             model="influence")
-    for e in estimates:
-        e.model_reason = choice.reason
-    note = session.mass_note(estimates, settings, args.data is not None, args.samples is not None)
+def estimate_from_args(args, df, samples, choice, view) -> list:
+    """Stage 2 with the chosen model as the options ask; the mass note said."""
+    calibration = choice.calibration if choice.calibration is not None else (
+        None if args.uncalibrated else (args.calibration or BUILTIN))
+    with progress_reporter(view.estimate_label) as progress:
+        estimates = session.estimate_samples(
+            df, samples, settings_from_args(args), args.baseline_sample, progress, choice=choice,
+            calibration=calibration, surrogate=args.surrogate,
+            physics_settings=PhysicsSettings(use_mass=args.with_mass, families=families_arg(args.families)))
+    note = view.mass_note(args, estimates, samples)
     if note:
         say(note)
-    return estimates, settings
+    return estimates
 
 
 def run(args) -> int:
     df, samples, choice = inputs_from_args(args)
-    if choice.model == "physics":
-        return physics.run_estimate(args, df, samples, choice)
-    estimates, settings = estimate_from_args(args, df, samples, choice)
-    payload = session.estimate_payload(estimates, settings)
-    print_results(payload["results"], "Stage 2 — estimated cavities")
-    say_orientation_ties(estimates)
-    session.write_json(args.out, payload)
+    view = views.for_model(choice.model)
+    estimates = estimate_from_args(args, df, samples, choice, view)
+    view.show_estimates(args, estimates)
+    session.write_json(args.out, view.estimate_payload(args, estimates, choice))
     if args.record:
-        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
-
-        recording.record_estimates(args.record, estimates)
+        models.get(choice.model).write_recording(args.record, estimates)
     return EXIT_OK

@@ -1,6 +1,7 @@
-"""``estimate --model physics`` and ``correct --model physics`` (issue 11): the options, the
-tables printed and the results file. The workflow is ``labcore.session`` (``model="physics"``,
-which calls ``labcore.physics_session``); this module only parses and prints.
+"""``--model`` and the physics model's options for ``estimate`` and ``correct``, the model's
+choice from the arguments, and how the physics model's results are shown (its view, found by
+``labcore.commands.views``): the tables printed and the results file. The workflow is
+``labcore.session``; this module only parses, wires the FEM and prints.
 """
 
 from __future__ import annotations
@@ -13,21 +14,21 @@ from rich.table import Table
 from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
-from .. import atomic, physics_session, session
+from .. import atomic, models, physics_session, session
+from ..models.physics import influence_only_options
 from ..cavity_syntax import cavity_label
 from ..errors import InputError
-from ..physics_estimation import PhysicsSettings
-from .console import EXIT_OK, progress_reporter, say
-from .options import families_arg, settings_from_args
+from .console import progress_reporter, say
+from .options import settings_from_args
 
 out_console = Console()
 
 
 def add_arguments(p) -> None:
     """``--model`` and the physics model's options, for ``estimate`` and ``correct``."""
-    default = physics_session.DEFAULT_MODEL
+    default = models.DEFAULT_MODEL
     g = p.add_argument_group("model")
-    g.add_argument("--model", choices=physics_session.MODELS, default=default,
+    g.add_argument("--model", choices=models.CHOICES, default=default,
                    help=f"stage-2 forward model (default {default}: physics where the gripper has a surrogate "
                         "table for the measured groups and a calibration, else influence; the output says "
                         "which and why); influence = the paper's ρ̂ = 1 + ψ·exp(−d/λ_b); physics = the "
@@ -89,28 +90,30 @@ def calibration_from_args(args):
     return physics_session.load_model_calibration(args.calibration, args.uncalibrated)
 
 
-def choose_model_from_args(args, df, samples=None, influence_only: tuple[str, ...] = ()) -> physics_session.ModelChoice:
-    """``--model`` resolved for the data (auto: physics_session.choose_model), said on stderr.
+def choose_model_from_args(args, df, samples=None, influence_only: tuple[str, ...] = ()) -> models.ModelChoice:
+    """``--model`` resolved for the data (``labcore.models.choice``), said on stderr.
 
     The calibration: --calibration FILE; for the built-in example the shipped one; for a DATA
     table without one, the table's own bench calibrated on its ``OWN_CALIBRATION_SAMPLES``
     when it measured them (FEM curves, cached), else none (auto: the influence model). The
     shipped calibration is the example's bench, not another's."""
-    settings = settings_from_args(args) if args.model == "auto" else None
+    auto = args.model == models.AUTO
+    settings = settings_from_args(args) if auto else None
     calibration, coverage = None, None
-    if args.model == "auto" and not session.influence_only_options(settings, args.baseline_sample, influence_only):
+    request = models.EstimateRequest(settings, args.baseline_sample, influence_only=influence_only)
+    if auto and not influence_only_options(request):
         own_bench = args.data is None or args.calibration is not None or args.uncalibrated
         coverage = physics_session.surrogate_coverage(df, args.surrogate)  # once: the choice reads it too
         calibration = calibration_from_args(args) if own_bench else own_calibration_from_args(args, df, samples,
                                                                                                coverage)
-    elif args.model == "physics" and args.data is not None and args.calibration is None and not args.uncalibrated:
+    elif not auto and models.get(args.model).needs_calibration and args.data is not None and args.calibration is None and not args.uncalibrated:
         coverage = physics_session.surrogate_coverage(df, args.surrogate)
         calibration = own_calibration_from_args(args, df, samples, coverage)
         if calibration is None and coverage[1] is None:
             calibration = shipped_calibration_for(df)
     choice = session.resolve_model(args.model, df, settings, args.baseline_sample, calibration, args.surrogate,
                                    influence_only, coverage)
-    if choice.model == "physics" and choice.calibration is None:  # the one stage 2 uses, recorded in the results file
+    if models.get(choice.model).needs_calibration and choice.calibration is None:  # the one stage 2 uses, recorded in the results file
         choice = dataclasses.replace(choice, calibration=calibration if calibration is not None
                                      else calibration_from_args(args))
     say(f"model: {choice.model} ({choice.reason})")
@@ -164,26 +167,6 @@ def own_calibration_from_args(args, df, samples, coverage=None):
     return cal
 
 
-def estimate_from_args(args, df, samples, choice):
-    """Stage 2 (physics) as the options ask: the estimates."""
-    calibration = choice.calibration if choice.calibration is not None else calibration_from_args(args)
-    with progress_reporter("estimate (physics)") as progress:
-        estimates = session.estimate_samples(
-            df, samples, baseline_sample=args.baseline_sample, progress=progress, model="physics",
-            calibration=calibration, surrogate=args.surrogate,
-            physics_settings=PhysicsSettings(use_mass=args.with_mass, families=families_arg(args.families)))
-    for e in estimates:
-        e.model_reason = choice.reason
-    unused = [e.sample for e in estimates if not e.mass_used]
-    if unused:
-        why = ("--with-mass not given: families from depths alone" if not args.with_mass
-               else "no sample table: give --samples with a mass_g column" if not samples
-               else "no mass for them in the sample table")
-        say(f"note: masses not used for {len(set(unused))} of {len({e.sample for e in estimates})} sample(s) "
-            f"({', '.join(dict.fromkeys(unused))}): {why}")
-    return estimates
-
-
 def calibration_file(args, choice) -> str | None:
     """Where the calibration of ``choice`` came from: --calibration FILE, the shipped file, or
     None (fitted in this run on the table's own samples, or --uncalibrated)."""
@@ -205,52 +188,74 @@ def payload(command: str, records: list[dict], choice, calibration_file: str | N
                                      "sha256": atomic.content_sha256(cal.to_dict()),
                                      "samples": cal.samples, "selected": cal.selected,
                                      "models": {g: cal.model_without_air(g)[0].to_dict() for g in cal.models}}
-    return {"command": command, "model": "physics", "model_used": choice.model, "model_reason": choice.reason,
+    return {"command": command, "model": choice.model, "model_used": choice.model, "model_reason": choice.reason,
             "calibration": used, **extra, "results": records}
 
 
-def run_estimate(args, df, samples, choice) -> int:
-    estimates = estimate_from_args(args, df, samples, choice)
-    print_estimates(estimates)
-    session.write_json(args.out, payload("estimate", [physics_session.record(e) for e in estimates], choice,
-                                         calibration_file(args, choice)))
-    if args.record:
-        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
+class PhysicsView:
+    estimate_label = "estimate (physics)"
+    correct_label = "stage 3 (physics) FEM curves"
 
-        recording.record_physics_estimates(args.record, estimates)
-    return EXIT_OK
+    def mass_note(self, args, estimates, samples) -> str | None:
+        """For which samples the weighed mass was not used, and why."""
+        unused = [e.sample for e in estimates if not e.mass_used]
+        if not unused:
+            return None
+        why = ("--with-mass not given: families from depths alone" if not args.with_mass
+               else "no sample table: give --samples with a mass_g column" if not samples
+               else "no mass for them in the sample table")
+        return (f"note: masses not used for {len(set(unused))} of {len({e.sample for e in estimates})} sample(s) "
+                f"({', '.join(dict.fromkeys(unused))}): {why}")
+
+    def show_estimates(self, args, estimates) -> None:
+        print_estimates(estimates)
+
+    def estimate_payload(self, args, estimates, choice) -> dict:
+        return payload("estimate", [physics_session.record(e) for e in estimates], choice,
+                       calibration_file(args, choice))
+
+    # -- stage 3 ---------------------------------------------------------------------------
+    def before_correct(self, args, material) -> None:
+        pass
+
+    def after_estimate(self, estimates) -> None:
+        say_notes(estimates)  # stage 2's (a detection limit, jaws no model explains) hold for what is corrected
+
+    def simulator(self, args, mesh_settings: MeshSettings, material, cache, progress):
+        """(the FEM response simulator, which reports the FEM curves' progress itself; None: the
+        correction loop reports none)."""
+        return FemResponseSimulator(mesh_settings, cache=cache, workers=args.workers, scheduler=args.scheduler,
+                                    progress=progress), None
+
+    def on_step(self, args):
+        def report(event) -> None:
+            if event.kind == "start":
+                say(f"correcting {event.estimate.sample}/{event.estimate.gripper}: "
+                    f"{cavity_label(event.estimate.result.best.cavity)}")
+            elif event.kind == "failed":
+                say(f"  correction failed: {event.error}")
+        return report
+
+    def correct_payload(self, args, corrections, choice, mesh_settings, material, sim, iterations: int,
+                        seconds: float) -> dict:
+        return payload("correct", [physics_session.correction_record(c) for c in corrections], choice,
+                       calibration_file(args, choice), fem={"mesh_settings": mesh_settings.to_dict()},
+                       iterations=iterations)
+
+    def show_corrections(self, args, payload, corrections) -> None:
+        calibrated = all(c.estimate.result.model.calibrated for c in corrections)
+        t = Table(title=f"Stage 3 (physics): Gauss–Newton on the {'calibrated' if calibrated else 'UNCALIBRATED'} FEM")
+        for c in ("sample", "estimate", "corrected", "kept", "FEM misfit before → after (RMS rel.)", "truth"):
+            t.add_column(c, overflow="fold")  # a cavity is read whole, not cut at the terminal's width
+        for c in corrections:
+            e, corr = c.estimate, c.result
+            t.add_row(e.sample, cavity_label(e.result.best.cavity), cavity_label(corr.cavity), corr.kept,
+                      corr.misfit_text(), str(e.truth or ""))
+            say(f"{e.sample}/{e.gripper}: fit of the data on the FEM (RMS relative) {corr.misfit_text()}: "
+                f"kept the {corr.kept} ({corr.reason})")
+            for w in corr.warnings:
+                say(f"{'warning' if not e.result.model.calibrated else 'note'}: {e.sample}/{e.gripper}: {w}")
+        out_console.print(t)
 
 
-def run_correct(args, settings: MeshSettings, cache, df, samples, choice) -> int:
-    """Stage 2 through the surrogate, then Gauss–Newton on θ with FEM residuals; the fits of
-    the data before and after are printed and in the JSON."""
-    estimates = estimate_from_args(args, df, samples, choice)
-    say_notes(estimates)  # stage 2's (a detection limit, jaws no model explains) hold for what is corrected
-    with progress_reporter("stage 3 (physics) FEM curves") as progress:
-        sim = FemResponseSimulator(settings, cache=cache, workers=args.workers, scheduler=args.scheduler,
-                                   progress=progress)
-        corrections = session.correct_samples(
-            estimates, sim, iterations=args.iterations, model="physics", surrogate=args.surrogate,
-            on_step=lambda ev: say(f"correcting {ev.estimate.sample}/{ev.estimate.gripper}: "
-                                   f"{cavity_label(ev.estimate.result.best.cavity)}"))
-    calibrated = all(c.estimate.result.model.calibrated for c in corrections)
-    t = Table(title=f"Stage 3 (physics): Gauss–Newton on the {'calibrated' if calibrated else 'UNCALIBRATED'} FEM")
-    for c in ("sample", "estimate", "corrected", "kept", "FEM misfit before → after (RMS rel.)", "truth"):
-        t.add_column(c, overflow="fold")  # a cavity is read whole, not cut at the terminal's width
-    for c in corrections:
-        e, corr = c.estimate, c.result
-        t.add_row(e.sample, cavity_label(e.result.best.cavity), cavity_label(corr.cavity), corr.kept,
-                  corr.misfit_text(), str(e.truth or ""))
-        say(f"{e.sample}/{e.gripper}: fit of the data on the FEM (RMS relative) {corr.misfit_text()}: "
-            f"kept the {corr.kept} ({corr.reason})")
-        for w in corr.warnings:
-            say(f"{'warning' if not e.result.model.calibrated else 'note'}: {e.sample}/{e.gripper}: {w}")
-    out_console.print(t)
-    session.write_json(args.out, payload("correct", [physics_session.correction_record(c) for c in corrections],
-                                         choice, calibration_file(args, choice),
-                                         fem={"mesh_settings": settings.to_dict()}))
-    if args.record:
-        from .. import recording  # lazy: rerun and pandas (~0.5 s), only for --record
-
-        recording.record_physics_corrections(args.record, corrections)
-    return EXIT_OK
+VIEW = PhysicsView()
