@@ -9,6 +9,7 @@ from pathlib import Path
 from urllib.parse import unquote
 
 import pytest
+from rerun.chunk import RrdReader
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -93,8 +94,10 @@ def test_the_readme_python_example_runs(tmp_path, monkeypatch):
     with contextlib.redirect_stdout(out):
         exec(compile(_example(), "README.md", "exec"), {"__name__": "readme"})
     (line,) = out.getvalue().splitlines()
-    sample, estimate, arrow, corrected, iou = line.split()
-    assert sample == "M_sphere" and estimate.startswith("sphere:r=19.22") and arrow == "->"
-    assert corrected.startswith("sphere:r=") and corrected != estimate  # stage 3 moved it
-    assert 0.0 <= float(iou) <= 1.0
-    assert (tmp_path / "recordings/example.rrd").stat().st_size > 0
+    sample, model, estimate, arrow, corrected, iou = line.split()
+    # the default model on the example is the physics model (a table and a calibration cover it)
+    assert sample == "M_sphere" and model == "physics" and arrow == "->"
+    assert estimate.startswith("sphere:r=") and corrected.startswith("sphere:r=")
+    assert float(iou) > 0.9  # the truth is sphere:r=20: the corrected cavity overlaps it
+    paths = set(RrdReader(str(tmp_path / "recordings/example.rrd")).store().schema().entity_paths())
+    assert {"/world/M_sphere/G20/corrected", "/plots/M_sphere/G20/fem_misfit"} <= paths
