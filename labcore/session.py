@@ -217,6 +217,20 @@ def _correct_isolated(model, e, simulator: Simulator, steps: int, options: Corre
 
 
 # -- result records: the one JSON schema ----------------------------------------------------------
+#: the results file's schema (``results_payload``): 1 = one form for every model and command —
+#: ``schema``, ``command``, ``model_used`` and ``model_reason``, the run's own fields (settings,
+#: calibration, FEM, iterations), then ``results``: one record per (sample, gripper), each
+#: in the model's form around the fields every model's records share (``result_record``)
+RESULTS_SCHEMA = 1
+
+
+def results_payload(command: str, model_used: str | None, model_reason: str, records: list[dict],
+                    **fields) -> dict:
+    """The results file of ``command``: the one writer of the results JSON for every model."""
+    return {"schema": RESULTS_SCHEMA, "command": command, "model_used": model_used, "model_reason": model_reason,
+            **fields, "results": records}
+
+
 def model_fields(estimates) -> dict:
     """``model_used`` and ``model_reason`` of a results file (one model per run)."""
     first = estimates[0] if estimates else None
@@ -225,13 +239,13 @@ def model_fields(estimates) -> dict:
 
 def estimate_payload(estimates: list, settings: EstimationSettings) -> dict:
     """The results file of ``estimate`` (influence model)."""
-    return {"command": "estimate", **model_fields(estimates), "settings": settings.to_dict(),
-            "results": [estimate_record(e) for e in estimates]}
+    return results_payload("estimate", **model_fields(estimates), records=[estimate_record(e) for e in estimates],
+                           settings=settings.to_dict())
 
 
 def correct_payload(corrections: list[SampleCorrection], settings: EstimationSettings, iterations: int,
                     fem: dict | None, seconds: float) -> dict:
     """The results file of ``correct``; ``fem``: the simulator's settings and statistics."""
-    return {"command": "correct", **model_fields([c.estimate for c in corrections]), "settings": settings.to_dict(),
-            "iterations": iterations, "fem": fem, "seconds": seconds,
-            "results": [correction_record(c) for c in corrections]}
+    return results_payload("correct", **model_fields([c.estimate for c in corrections]),
+                           records=[correction_record(c) for c in corrections], settings=settings.to_dict(),
+                           iterations=iterations, fem=fem, seconds=seconds)

@@ -223,3 +223,17 @@ def test_one_failing_sample_does_not_stop_the_others_for_either_model(physics_es
     influence = session.estimate_samples(df, samples, model="influence")
     out = session.correct_samples(influence, Flaky())
     assert any(c.error for c in out) and any(c.error is None and c.result is not None for c in out)
+
+
+def test_every_models_results_file_has_one_schema_from_one_writer(tmp_path, toy):
+    heads = {}
+    for model in ("influence", "physics", "toy"):
+        out = tmp_path / f"{model}.json"
+        assert main(["estimate", "--model", model, "--out", str(out)]) == 0
+        payload = json.loads(out.read_text())
+        assert payload["schema"] == session.RESULTS_SCHEMA and payload["command"] == "estimate"
+        assert payload["model_used"] == model and list(payload)[-1] == "results"
+        heads[model] = list(payload)[:4]
+        shared = {"sample", "gripper", "family", "cavity", "params", "dimensions_mm", "bic"}
+        assert all(shared <= set(r) for r in payload["results"]), model
+    assert len({tuple(h) for h in heads.values()}) == 1, heads

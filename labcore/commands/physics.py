@@ -188,8 +188,7 @@ def payload(command: str, records: list[dict], choice, calibration_file: str | N
                                      "sha256": atomic.content_sha256(cal.to_dict()),
                                      "samples": cal.samples, "selected": cal.selected,
                                      "models": {g: cal.model_without_air(g)[0].to_dict() for g in cal.models}}
-    return {"command": command, "model": choice.model, "model_used": choice.model, "model_reason": choice.reason,
-            "calibration": used, **extra, "results": records}
+    return session.results_payload(command, choice.model, choice.reason, records, calibration=used, **extra)
 
 
 class PhysicsView:

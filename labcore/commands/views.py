@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib
 
-from .. import models
+from .. import models, session
 from .console import print_results, say
 
 #: model name -> the module holding its ``VIEW``
@@ -32,8 +32,7 @@ class GenericView:
 
     def estimate_payload(self, args, estimates, choice) -> dict:
         model = models.get(choice.model)
-        return {"command": "estimate", "model_used": choice.model, "model_reason": choice.reason,
-                "results": [model.record(e) for e in estimates]}
+        return session.results_payload("estimate", choice.model, choice.reason, [model.record(e) for e in estimates])
 
     def before_correct(self, args, material) -> None:
         pass
@@ -56,9 +55,9 @@ class GenericView:
     def correct_payload(self, args, corrections, choice, mesh_settings, material, sim, iterations: int,
                         seconds: float) -> dict:
         model = models.get(choice.model)
-        return {"command": "correct", "model_used": choice.model, "model_reason": choice.reason,
-                "iterations": iterations, "seconds": seconds,
-                "results": [model.correction_record(c) for c in corrections]}
+        return session.results_payload("correct", choice.model, choice.reason,
+                                       [model.correction_record(c) for c in corrections], iterations=iterations,
+                                       seconds=seconds)
 
     def show_corrections(self, args, payload, corrections) -> None:
         print_results(payload["results"], "Stage 3 — corrected cavities")
