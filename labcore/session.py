@@ -192,7 +192,8 @@ def _model_of(estimates: list, requested: str):
     """The model of ``estimates`` (all made by one), checked against ``requested``."""
     made_by = list(dict.fromkeys(e.model for e in estimates))
     if requested != models.AUTO:
-        models.get(requested)  # an unknown name is refused before anything else
+        if requested not in models.names():
+            raise InputError(f"--model: unknown model {requested!r} (known: {', '.join(models.CHOICES)})")
         wrong = [e.sample for e in estimates if e.model != requested]
         if wrong:
             raise InputError(f"correct_samples(model={requested!r}) needs {requested} estimates "

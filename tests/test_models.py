@@ -237,3 +237,9 @@ def test_every_models_results_file_has_one_schema_from_one_writer(tmp_path, toy)
         shared = {"sample", "gripper", "family", "cavity", "params", "dimensions_mm", "bic"}
         assert all(shared <= set(r) for r in payload["results"]), model
     assert len({tuple(h) for h in heads.values()}) == 1, heads
+
+
+def test_correct_samples_refuses_an_unknown_model_by_name(physics_estimates):
+    est, _ = physics_estimates
+    with pytest.raises(InputError, match="unknown model 'fem'"):
+        session.correct_samples(est, None, model="fem")
