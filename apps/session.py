@@ -454,11 +454,12 @@ def _(estimation, mass_g):
 
 
 @app.cell
-def _():
+def _(estimation):
     run_correction = mo.ui.run_button(label="run correction")
-    iterations = mo.ui.slider(1, 4, value=1, show_value=True,
+    # starts at the model's own default, as the CLI's --iterations: 1 pass for influence, 4 steps for physics
+    iterations = mo.ui.slider(1, 4, value=wf.default_iterations(estimation), show_value=True,
                               label="correction steps (influence: FEM-in-the-loop passes; physics: Gauss–Newton "
-                                    "steps, up to 4 when 1)")
+                                    "steps, fewer once the FEM matches)")
     return iterations, run_correction
 
 
@@ -494,7 +495,7 @@ def _(correction, estimation, results):
               "cavity": str(correction.cavity)}]
     if _final["truth"]:
         _rows.append({"": "hidden (revealed)", "family": _final["truth"].split(":")[0], "cavity": _final["truth"]})
-    _label = "Gauss–Newton steps (FEM misfit)" if correction.model == "physics" else "scales per axis"
+    _label = correction.steps_label
     mo.vstack([mo.callout(mo.md(f"**Stage 3 ({correction.model}):** {correction.verdict()}"),
                           kind="success" if correction.kept == "corrected" else "neutral"),
                *[mo.callout(f"warning: {_w}", kind="warn") for _w in correction.warnings],

@@ -49,6 +49,7 @@ from .locations import GROUPS, GRIPPERS, Gripper, parse_group
 from .measurement_model import Calibration, MeasurementModel, load_calibration
 from .metrics import compare
 from .physics_estimation import PhysicsFit, PhysicsResult, PhysicsSettings
+from . import models
 from .models import CHOICES, DEFAULT_MODEL, EstimateRequest
 from .models.choice import choose_model
 from .physics_session import BUILTIN_CALIBRATION, PhysicsEstimate, builtin_calibration, dims_with_intervals, \
@@ -472,28 +473,29 @@ def choose_estimation_model(session: Session, requested: str = DEFAULT_ESTIMATIO
     if requested not in ESTIMATION_MODELS:
         raise WorkflowError(f"unknown estimation model {requested!r} (known: {', '.join(ESTIMATION_MODELS)})")
     readings = _hidden_readings(session, groups)
-    if requested == "influence":
-        return EstimationChoice("influence", choose_model("influence", readings).reason)
-    if requested == "physics":
-        return EstimationChoice("physics", choose_model("physics", readings).reason,
-                                measurement_model_for(session, sealed_air, twin_truth))
+    if requested != models.AUTO:
+        reason = choose_model(requested, readings).reason
+        if not models.get(requested).needs_calibration:
+            return EstimationChoice(requested, reason)
+        return EstimationChoice(requested, reason, measurement_model_for(session, sealed_air, twin_truth))
     own = session_calibration(session, sealed_air, twin_truth)
-    choice = choose_model("auto", readings, EstimateRequest(
+    choice = choose_model(models.AUTO, readings, EstimateRequest(
         calibration=own.calibration if own is not None else None,
         influence_only=(SEALED_AIR_OPTION,) if sealed_air else ()))
-    if choice.model == "influence":
+    if not models.get(choice.model).needs_calibration:
         if own is None and not sealed_air and "calibration" in choice.reason:
-            return EstimationChoice("influence", f"{choice.reason}; in the app: put it at {MODEL_CALIBRATION} "
-                                                 "of the session, or choose the physics model (the shipped calibration)")
-        return EstimationChoice("influence", choice.reason)
-    return EstimationChoice("physics", f"{choice.reason}; that calibration is {own.source}", own)
+            return EstimationChoice(choice.model, f"{choice.reason}; in the app: put it at {MODEL_CALIBRATION} "
+                                                  "of the session, or choose the physics model (the shipped "
+                                                  "calibration)")
+        return EstimationChoice(choice.model, choice.reason)
+    return EstimationChoice(choice.model, f"{choice.reason}; that calibration is {own.source}", own)
 
 
 def mass_for(session: Session, model: str, use: str = "default") -> float | None:
     """The weighed mass the estimate uses (None: not used, or not known): ``MASS_USES``."""
     if use not in MASS_USES:
         raise WorkflowError(f"unknown use of the mass {use!r} (known: {', '.join(MASS_USES)})")
-    wanted = use == "with" or (use == "default" and model == "influence")
+    wanted = use == "with" or (use == "default" and models.get(model).mass_by_default)
     return hidden_mass_g(session) if wanted else None
 
 
@@ -508,15 +510,28 @@ def estimate_step(session: Session, requested: str = DEFAULT_ESTIMATION_MODEL, m
     mass_g = mass_for(session, choice.model, mass_use)
     if rec is not None:
         recording.log_text(rec, f"stage 2: {choice.statement()}")
-    if choice.model == "physics":
-        est = run_estimate_physics(session, mass_g, rec, groups, sealed_air, twin_truth, choice.reason,
-                                   choice.measurement)
-    else:
-        est = run_estimate(session, mass_g, rec, groups=groups, model_reason=choice.reason)
-        if rec is not None:
-            for note in influence_notes(est):
-                recording.log_text(rec, f"session: {note}", level="WARN")
+    if choice.model not in STAGE2:
+        raise WorkflowError(f"the guided session has no stage 2 for the model {choice.model!r} (it has "
+                            f"{', '.join(STAGE2)}): run it with `python -m labcore estimate --model {choice.model}`")
+    est = STAGE2[choice.model](session, choice, mass_g, rec, groups, sealed_air, twin_truth)
     return est, choice, mass_g
+
+
+def _stage2_influence(session: Session, choice: EstimationChoice, mass_g, rec, groups, sealed_air, twin_truth):
+    est = run_estimate(session, mass_g, rec, groups=groups, model_reason=choice.reason)
+    if rec is not None:
+        for note in influence_notes(est):
+            recording.log_text(rec, f"session: {note}", level="WARN")
+    return est
+
+
+def _stage2_physics(session: Session, choice: EstimationChoice, mass_g, rec, groups, sealed_air, twin_truth):
+    return run_estimate_physics(session, mass_g, rec, groups, sealed_air, twin_truth, choice.reason,
+                                choice.measurement)
+
+
+#: the guided session's stage 2 of each registered model, by name (``estimate_step``)
+STAGE2 = {"influence": _stage2_influence, "physics": _stage2_physics}
 
 
 def _log_physics(rec, est: PhysicsSessionEstimate) -> None:
@@ -600,6 +615,7 @@ class SessionCorrection:
     record: dict  # the CLI's results record of it (labcore.session / physics_session)
     error: str | None = None
     fit_detail: str = ""  # more on the fit (the physics model: the RMS relative misfit before → after)
+    steps_label: str = "correction steps"  # what the rows of ``steps`` are, for the operator
 
     def verdict(self) -> str:
         """One sentence: the fit before and after, and what was kept."""
@@ -619,12 +635,22 @@ def fem_response_simulator(simulator: FemSimulator, progress=None) -> FemRespons
     return FemResponseSimulator(simulator.settings, cache=True, workers=simulator.workers, progress=progress)
 
 
-def run_correct(session: Session, estimation, simulator: FemSimulator, iterations: int = 1, rec=None,
+def estimation_model(estimation) -> str:
+    """The name of the model that made ``estimation`` (``estimate_step``'s)."""
+    return estimation.estimate.model if isinstance(estimation, PhysicsSessionEstimate) else SampleEstimate.model
+
+
+def default_iterations(estimation) -> int:
+    """The stage-3 steps the model of ``estimation`` takes when not asked (``Model.default_iterations``)."""
+    return models.get(estimation_model(estimation)).default_iterations
+
+
+def run_correct(session: Session, estimation, simulator: FemSimulator, iterations: int | None = None, rec=None,
                 progress=None, mass_g: float | None = None) -> SessionCorrection:
     """Stage 3 on ``estimation`` (``estimate_step``'s) with ``labcore.session.correct_samples``:
-    Gauss–Newton on the calibrated FEM for a physics estimate (up to 4 steps, or ``iterations``
-    when more than 1), the paper's FEM replay and per-axis scales for an influence one
-    (``iterations`` steps). Either way the better fit of before/after is kept and said, and an
+    Gauss–Newton on the calibrated FEM for a physics estimate, the paper's FEM replay and
+    per-axis scales for an influence one, up to ``iterations`` steps (None: the model's
+    ``default_iterations``, as the CLI's). Either way the better fit of before/after is kept and said, and an
     uncalibrated model is warned about. ``correction.json`` holds it; ``progress(text)`` follows it."""
     say = progress or (lambda text: None)
     if isinstance(estimation, PhysicsSessionEstimate):
@@ -646,16 +672,16 @@ def run_correct(session: Session, estimation, simulator: FemSimulator, iteration
     return out
 
 
-def _correct_physics(session: Session, est: PhysicsSessionEstimate, simulator: FemSimulator, iterations: int,
+def _correct_physics(session: Session, est: PhysicsSessionEstimate, simulator: FemSimulator, iterations: int | None,
                      say) -> SessionCorrection:
     sim = fem_response_simulator(simulator, progress=lambda i, n, label: say(f"FEM response curves {i}/{n}: {label}"))
     say(f"Gauss–Newton on the FEM from {est.best.cavity}")
     (c,) = correct_samples([est.estimate], sim, iterations=iterations, model="physics")
     corr = c.result
     warnings = physics_correction_warnings(est, corr.warnings)
-    rows = [{"step": 0, "cavity": str(corr.estimate), "FEM misfit (RMS %)": 100 * corr.rms_before,
+    rows = [{"step": 0, "cavity": str(corr.estimate), MISFIT_COLUMN: 100 * corr.rms_before,
              "robust cost": corr.cost_before, "accepted": "stage 2"}]
-    rows += [{"step": k + 1, "cavity": st.cavity, "FEM misfit (RMS %)": 100 * st.rms_rel, "robust cost": st.cost,
+    rows += [{"step": k + 1, "cavity": st.cavity, MISFIT_COLUMN: 100 * st.rms_rel, "robust cost": st.cost,
               "accepted": "yes" if st.accepted else "no"} for k, st in enumerate(corr.steps)]
     rec = physics_correction_record(c)
     rec["correction"]["warnings"] = warnings
@@ -666,7 +692,8 @@ def _correct_physics(session: Session, est: PhysicsSessionEstimate, simulator: F
     return SessionCorrection("physics", est.best.cavity, reached, corr.cavity, corr.kept, corr.cost_before,
                              corr.cost_after, "robust Huber cost of the relative depth residuals", warnings,
                              pd.DataFrame(rows), rec,
-                             fit_detail=f" (RMS {100 * corr.rms_before:.1f} % → {100 * corr.rms_after:.1f} %)")
+                             fit_detail=f" (RMS {100 * corr.rms_before:.1f} % → {100 * corr.rms_after:.1f} %)",
+                             steps_label="Gauss–Newton steps (FEM misfit)")
 
 
 def physics_correction_warnings(est: PhysicsSessionEstimate, library_warnings: list[str]) -> list[str]:
@@ -686,7 +713,7 @@ def physics_correction_warnings(est: PhysicsSessionEstimate, library_warnings: l
     return out
 
 
-def _correct_influence(session: Session, res: EstimationResult, simulator: FemSimulator, iterations: int, say,
+def _correct_influence(session: Session, res: EstimationResult, simulator: FemSimulator, iterations: int | None, say,
                        mass_g: float | None) -> SessionCorrection:
     saved = session.load_json("estimate.json") or {}
     e = SampleEstimate(SAMPLE, session.gripper.name, res, mass_g, session.hidden, saved.get("model_reason", ""))
@@ -712,17 +739,22 @@ def _correct_influence(session: Session, res: EstimationResult, simulator: FemSi
     fit = c.fit
     return SessionCorrection("influence", res.best.cavity, c.result.cavity if c.result and steps else None, c.cavity,
                              fit.kept if fit else "estimate", fit.before if fit else None, fit.after if fit else None,
-                             "RMS over the grasps of ln F_FEM/F_ref", warnings, pd.DataFrame(rows), rec, c.error)
+                             "RMS over the grasps of ln F_FEM/F_ref", warnings, pd.DataFrame(rows), rec, c.error,
+                             steps_label="scales per axis")
+
+
+#: the steps table's column of the FEM misfit per step, where a correction has one
+MISFIT_COLUMN = "FEM misfit (RMS %)"
 
 
 def _log_correction(rec, out: SessionCorrection) -> None:
     """The correction's steps (force ratios, or the FEM misfit per Gauss–Newton step), the kept
     cavity, and the before/after verdict with the warnings as text."""
-    if out.model == "physics":
+    if MISFIT_COLUMN in out.steps.columns:  # a misfit per step (Gauss–Newton): a series over the steps
         rec.log("plots/session/fem_misfit", rr.SeriesPoints(marker_sizes=6.0), static=True)
         for _, row in out.steps.iterrows():
             rec.set_time("correction_step", sequence=int(row["step"]))
-            rec.log("plots/session/fem_misfit", rr.Scalars(row["FEM misfit (RMS %)"] / 100))
+            rec.log("plots/session/fem_misfit", rr.Scalars(row[MISFIT_COLUMN] / 100))
         rec.reset_time()
     elif out.record["correction"].get("force_ratios"):  # the last step's, static: seen on any timeline
         rec.log("plots/session/force_ratio_final",

@@ -83,6 +83,9 @@ class Model:
     #: stage 2 reads a calibrated measurement model (``EstimateRequest.calibration``): a front
     #: end finds one for the data before it runs (``labcore.commands.physics.choose_model_from_args``)
     needs_calibration: bool = False
+    #: stage 2 takes a sample's weighed mass unless told not to (the influence model, ``--no-mass``),
+    #: or only when told to (the physics model, ``--with-mass``)
+    mass_by_default: bool = True
 
     # -- stage 2 ---------------------------------------------------------------------------
     def offer(self, measurements, request: EstimateRequest, coverage=None) -> ModelChoice | str:
