@@ -2,7 +2,8 @@
 
     core     geometry, cavities, locations, data, metrics, errors, weighing, atomic   (no sim, rich, argparse, rerun)
     stages   selection, estimation, correction (the Simulator protocol); the physics model's
-             measurement model, surrogate table, estimator and correction
+             measurement model, surrogate table, estimator and correction; robust_fit (the
+             Huber loss, BIC and batched solver they share)
     sim      the FEM engine, cache and batch runner: core only         (never prints: no rich)
     session  labcore.session (the workflow), labcore.recording (Rerun), the physics model's
              workflow (labcore.physics_session) and calibration (labcore.model_calibration)
@@ -32,7 +33,8 @@ LAYERS: list[tuple[str, list[str]]] = [
               "labcore.ties", "labcore.lazy", "labcore.outputs", "labcore.atomic"]),
     ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction",
                 "labcore.calibration_file", "labcore.measurement_model", "labcore.surrogate", "labcore.surrogate_file",
-                "labcore.unexplained", "labcore.physics_estimation", "labcore.physics_correction"]),
+                "labcore.unexplained", "labcore.physics_estimation", "labcore.physics_correction",
+                "labcore.robust_fit"]),
     ("sim", ["sim", "sim.*"]),
     ("session", ["labcore.session", "labcore.recording", "labcore.blueprints", "labcore.guided_session",
                  "labcore.physics_session", "labcore.model_calibration", "labcore.calibrated_baseline"]),
