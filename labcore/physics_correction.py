@@ -24,7 +24,8 @@ import numpy as np
 from .cavity_syntax import cavity_label
 from .locations import F_MAX, Gripper
 from .measurement_model import MeasurementModel
-from .physics_estimation import PhysicsFit, PhysicsSettings, _Forward, _fun_and_jac, _huber_rho
+from .physics_estimation import PhysicsFit, PhysicsSettings, surrogate_jacobian
+from .robust_fit import huber_rho, huber_weights
 from .surrogate import SurrogateTable
 
 
@@ -115,22 +116,21 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
         return estimate_kept(fit, warnings, f"the FEM could not replay the stage-2 estimate "
                                              f"{cavity_label(fit.cavity)} ({e}): "
                                              "the estimate is kept")
-    cost0 = float(_huber_rho(r0, delta).sum())
+    cost0 = float(huber_rho(r0, delta).sum())
     out = PhysicsCorrection(fit.family, fit.cavity, cav0, "estimate", cost0, cost0, _rms(r0), _rms(r0),
                             warnings=warnings)
     if fit.q == 0:
         out.converged, out.reason = True, "no cavity: nothing to correct"
         return out
-    fwd = _Forward(fit.spec, obs, table, model, [force_n] * len(obs))
-    _, jac_fn = _fun_and_jac(fwd)
+    jac_fn = surrogate_jacobian(fit.spec, obs, table, model, [force_n] * len(obs))
     lo, hi = np.asarray(fit.spec.lo), np.asarray(fit.spec.hi)
     best_theta, best_r, best_cost, lam = theta, r0, cost0, 1e-2
     for _ in range(max_iterations):
         if _rms(best_r) <= model.jaw_rel_sigma():  # within the noise the model states per jaw
             out.converged = True
             break
-        J = jac_fn(best_theta)[: len(obs)]
-        w = np.where(np.abs(best_r) <= delta, 1.0, delta / np.maximum(np.abs(best_r), 1e-300))
+        J = jac_fn(best_theta)
+        w = huber_weights(best_r, delta)
         A = J.T @ (w[:, None] * J)
         g = J.T @ (w * best_r)
         step = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
@@ -142,7 +142,7 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
             out.refused += 1
             lam *= 10
             continue
-        cost1 = float(_huber_rho(r1, delta).sum())
+        cost1 = float(huber_rho(r1, delta).sum())
         accepted = cost1 < best_cost
         out.steps.append(CorrectionStepRecord([float(v) for v in trial], str(cav1), cost1, _rms(r1), accepted, lam))
         if accepted:

@@ -55,6 +55,7 @@ from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity,
                        Pyramid, Sphere)
 from .locations import DENSITY_G_PER_MM3, F_MAX, Gripper
 from .measurement_model import MeasurementModel
+from .robust_fit import LMRule, bic, bic_weights, forward_difference, huber_rho, huber_weights, lm_batch, robust_bic
 from .surrogate import SurrogateTable
 from .ties import bic_key, orientation_rank
 from .unexplained import UNEXPLAINED, Unexplained
@@ -70,6 +71,31 @@ UPPER = HALF_SIDE - W_MIN
 #: reference cubes, bench/surrogate_error.py, default mesh): RMS 2.1 % of the reading
 #: depth_FEM + δ₀ (4.6 % of the FEM depth). Used when the table records no error of its own.
 SURROGATE_REL_ERROR = 0.021
+#: [choice] a decrease below this fraction of the cost ends a start's fit, whether made or
+#: only promised by the Gauss–Newton model (MINPACK's ftol test): beyond it the steps change
+#: no reported digit (on the 50 FEM-study samples the estimates, intervals and notes came out
+#: identical with and without the promised-decrease test, in 15 % fewer surrogate reads)
+FTOL = 1e-7
+#: [choice] Levenberg–Marquardt iterations per start (each one surrogate read of its trial step)
+LM_ITERATIONS = 40
+#: [choice] the forward-difference step of the fit's Jacobian, mm: larger than the fine grid's
+#: rounding and smaller than its cells' curvature
+FD_STEP_MM = 0.02
+#: How the fit's batched Levenberg–Marquardt (``labcore.robust_fit.lm_batch``) steps and
+#: stops: IRLS curvature JᵀWJ with the damping λ·(its diagonal + 1e-9), λ from 1e-3, /3 after
+#: an accepted step and ×4 after a rejected one. Active set: a parameter on its bound (within
+#: 1e-9) whose descent direction leaves the box is held there, so the step of the others is
+#: the Gauss–Newton step of the free problem (the clipped full step is not, and crept along a
+#: bound for 40 iterations). Done: no move (1e-3 mm: a thousandth of what the depths
+#: resolve), a negligible decrease, made or promised (FTOL), a vanishing gradient (1e-7 per
+#: mm: a millimetre's move would change the cost by ~1/5000 of one jaw's noise variance — the
+#: flat directions of a vanishing cavity; the step found there is still taken) or a perfect
+#: fit (a cost of 1e-10: relative residuals of ~1e-5), or λ beyond 1e12. The promised
+#: decrease is the solved step's, before its projection onto the box.
+SURROGATE_LM = LMRule(cost="sum_rho", curvature="irls", damping="current", schedule=(3.0, 4.0), lam0=1e-3,
+                      bound_tol=1e-9, predict_projected=False, gtol=0.0, gtol_abs=1e-7, last_step=True,
+                      ftol=FTOL, ftol_min_gain=None, ftol_predicted=True, xtol=0.0, xtol_abs=1e-3,
+                      cost_floor=1e-10, lam_max=1e12)
 
 
 def surrogate_rel_error(table: SurrogateTable, family: str | None = None) -> float:
@@ -209,7 +235,7 @@ class PhysicsResult:
 
     def orientation_probabilities(self) -> dict[str, float]:
         """BIC weights of the pyramid's six orientations ('+Y' …), degenerate fits excluded."""
-        return _weights({k: f.bic for k, f in self.pyramid_fits.items() if not f.degenerate})
+        return bic_weights({k: f.bic for k, f in self.pyramid_fits.items() if not f.degenerate})
 
 
 # -- families on the surrogate's coordinates ------------------------------------------------
@@ -438,7 +464,7 @@ class _Forward:
 class _SampleStack(_Forward):
     """Forwards of several samples alike in all but their readings and mass (the same specs,
     table grasps, forces and measurement model: ``_stack_key``) as one, so one
-    ``_lm_batch`` fits all their starts: the surrogate read and numpy's per-call overhead,
+    ``_solve_starts`` fits all their starts: the surrogate read and numpy's per-call overhead,
     most of a six-jaw fit's cost, are paid once per iteration for all of them. A row's
     ``which`` is sample·K + spec (K specs); every row's arithmetic is the one its own
     forward does (elementwise, sums over the same jaws), so the fits are the same."""
@@ -463,7 +489,7 @@ def _stack_key(fwd: _Forward) -> tuple:
 
 def _answer(requests: list) -> list:
     """Answer the fitting steps' requests (``_fit_specs_steps``): ("coarse", fwd, settings,
-    shared) with the seeds per spec, ("lm", fwd, X0, δ, which) with ``_lm_batch``'s (θ, cost,
+    shared) with the seeds per spec, ("lm", fwd, X0, δ, which) with ``_solve_starts``'s (θ, cost,
     J); requests of alike forwards (``_stack_key``) are answered in one batch."""
     out: list = [None] * len(requests)
     coarse = [i for i, r in enumerate(requests) if r[0] == "coarse"]
@@ -487,7 +513,7 @@ def _answer(requests: list) -> list:
 
 
 def _lm_requests(pending: list) -> list:
-    """Answer every pending ``_lm_batch`` request ((fwd, X0, delta, which)) with its (θ, cost,
+    """Answer every pending ``_solve_starts`` request ((fwd, X0, delta, which)) with its (θ, cost,
     J), requests of alike forwards (``_stack_key``, same δ) in one batch."""
     groups: dict[tuple, list[int]] = {}
     for i, (fwd, _, delta, _) in enumerate(pending):
@@ -496,13 +522,13 @@ def _lm_requests(pending: list) -> list:
     for (_, delta), members in groups.items():
         if len(members) == 1:
             fwd, X0, _, which = pending[members[0]]
-            out[members[0]] = _lm_batch(fwd, X0, delta, which)
+            out[members[0]] = _solve_starts(fwd, X0, delta, which)
             continue
         K = len(pending[members[0]][0].specs)
         stack = _SampleStack([pending[i][0] for i in members])
         X0 = np.vstack([pending[i][1] for i in members])
         which = np.concatenate([s * K + np.asarray(pending[i][3]) for s, i in enumerate(members)])
-        X, cost, J = _lm_batch(stack, X0, delta, which)
+        X, cost, J = _solve_starts(stack, X0, delta, which)
         start = 0
         for i in members:
             n = len(pending[i][1])
@@ -521,11 +547,6 @@ def _drive(steps):
         return done.value
 
 
-def _huber_rho(r, delta):
-    a = np.abs(r)
-    return np.where(a <= delta, 0.5 * r**2, delta * (a - 0.5 * delta))
-
-
 def _coarse_grid(spec: FamilySpec, settings: PhysicsSettings) -> np.ndarray:
     """The coarse grid over a spec's feasible box (denser toward the top of a size)."""
     axes = []
@@ -542,7 +563,7 @@ def _coarse_starts(fwd: _Forward, settings: PhysicsSettings, shared: dict | None
     spec = fwd.specs[k]
     grid = _coarse_grid(spec, settings)
     r, _ = fwd.residuals(grid, shared, ("coarse", spec.lo, spec.hi, settings.grid_points), np.full(len(grid), k))
-    return _distinct_best(grid, _huber_rho(r, settings.huber_scale).sum(axis=1), settings)
+    return _distinct_best(grid, huber_rho(r, settings.huber_scale).sum(axis=1), settings)
 
 
 def _coarse_starts_stacked(forwards: list[_Forward], settings: PhysicsSettings, shared: dict) -> list[list]:
@@ -557,7 +578,7 @@ def _coarse_starts_stacked(forwards: list[_Forward], settings: PhysicsSettings, 
         which = np.repeat(np.arange(S) * K + k, len(grid))
         r, _ = stack.residuals(np.tile(grid, (S, 1)), shared, ("coarse", spec.lo, spec.hi, settings.grid_points),
                                which, repeat=S)
-        cost = _huber_rho(r, settings.huber_scale).sum(axis=1).reshape(S, len(grid))
+        cost = huber_rho(r, settings.huber_scale).sum(axis=1).reshape(S, len(grid))
         for s in range(S):
             out[s].append(_distinct_best(grid, cost[s], settings))
     return out
@@ -575,25 +596,33 @@ def _distinct_best(grid: np.ndarray, cost: np.ndarray, settings: PhysicsSettings
     return grid[picked]
 
 
-def _fun_and_jac(fwd: _Forward, step_mm: float = 0.02, which: int = 0):
+def _fun_and_jac(fwd: _Forward, step_mm: float = FD_STEP_MM, which: int = 0):
     """Residuals and their forward-difference Jacobian (of the forward's spec ``which``) from
     ONE batched surrogate call per point (θ and its q shifted copies), memoised so
-    least_squares' fun(x) and jac(x) share it. The step is larger than the fine grid's
-    rounding and smaller than its cells' curvature."""
+    least_squares' fun(x) and jac(x) share it."""
     memo = {}
+    hi = np.asarray(fwd.specs[which].hi)
 
     def both(x):
         k = x.tobytes()
         if k not in memo:
             memo.clear()
-            q = len(x)
-            h = np.where(x + step_mm <= np.asarray(fwd.specs[which].hi), step_mm, -step_mm)
-            pts = np.vstack([x, x + np.diag(h)])
-            r, _ = fwd.residuals(pts, which=np.full(len(pts), which))
-            memo[k] = (r[0], ((r[1:] - r[0]) / h[:, None]).T if q else np.zeros((r.shape[1], 0)))
+            r, J = forward_difference(lambda pts, row: fwd.residuals(pts, which=np.full(len(pts), which))[0],
+                                      np.asarray(x, float)[None], step_mm, hi)
+            memo[k] = (r[0], J[0])
         return memo[k]
 
     return (lambda x: both(x)[0]), (lambda x: both(x)[1])
+
+
+def surrogate_jacobian(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces):
+    """θ -> ∂r/∂θ (n, q) of the relative residuals r of ``obs`` read through the table
+    (forward differences, as the stage-2 fit's): the sensitivities stage 3
+    (``labcore.physics_correction``) steps θ with. The readings are the plain measurement
+    model's (no common scale, no mass)."""
+    _, jac = _fun_and_jac(_Forward(spec, obs, table, model, forces))
+    n = len(obs)
+    return lambda theta: jac(np.asarray(theta, float))[:n]
 
 
 def _forward_for(spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
@@ -624,7 +653,7 @@ def sphere_detection_limit(obs, table: SurrogateTable, model: MeasurementModel, 
     fwd, surr, n = _forward_for(spec, obs, table, model, forces, settings, target)
     radii = np.linspace(spec.lo[0], spec.hi[0], points)
     r, _ = fwd.residuals(radii[:, None])
-    cost = _huber_rho(r[:, :n], settings.huber_scale).sum(axis=1)
+    cost = huber_rho(r[:, :n], settings.huber_scale).sum(axis=1)
     inside = _as_good(cost, cost.min(), model.jaw_rel_sigma(surr))
     if not inside[0]:
         return None
@@ -636,14 +665,14 @@ def fit_specs(specs, obs, table: SurrogateTable, model: MeasurementModel, forces
               target: tuple[float, float] | None = None, shared: dict | None = None) -> list[PhysicsFit]:
     """Huber least squares of specs of one family, table family and bounds (one family, or
     the pyramid's orientations) through the surrogate: a coarse search per spec seeds a
-    bounded Levenberg–Marquardt fit of all their starts at once (``_lm_batch``; or scipy
+    bounded Levenberg–Marquardt fit of all their starts at once (``_solve_starts``; or scipy
     least_squares per start, loss='huber')."""
     return _drive(_fit_specs_steps(specs, obs, table, model, forces, settings, target, shared))
 
 
 def _fit_specs_steps(specs, obs, table, model, forces, settings, target=None, shared=None):
     """``fit_specs`` as a generator: it yields its requests, ("coarse", …) for the seeds of
-    the coarse search and ("lm", fwd, X0, δ, which) for ``_lm_batch``, and is sent each answer
+    the coarse search and ("lm", fwd, X0, δ, which) for ``_solve_starts``, and is sent each answer
     (``_answer``), so ``estimate_physics_many`` can serve many samples' requests in one batch."""
     specs = tuple(specs)
     if len({sp.batch for sp in specs}) != 1:
@@ -651,7 +680,7 @@ def _fit_specs_steps(specs, obs, table, model, forces, settings, target=None, sh
     fwd, surr, n = _forward_for(specs[0], obs, table, model, forces, settings, target, specs)
     if not specs[0].params:
         r, fl = fwd.residuals(np.zeros((1, 0)))
-        cost = float(_huber_rho(r[0], settings.huber_scale).sum())
+        cost = float(huber_rho(r[0], settings.huber_scale).sum())
         return [_finish(specs[0], np.zeros(0), r[0][:n], fl[0], cost, np.zeros((n, 0)), obs, fwd, model, settings,
                         surr)]
     seeds = yield ("coarse", fwd, settings, shared)  # [_coarse_starts(fwd, settings, shared, k) for each spec]
@@ -673,7 +702,7 @@ def _fit_specs_steps(specs, obs, table, model, forces, settings, target=None, sh
 
 
 def _scipy_fits(fwd: _Forward, X0: np.ndarray, which: np.ndarray, delta: float):
-    """least_squares (loss='huber') from every start, for comparison with ``_lm_batch``: the
+    """least_squares (loss='huber') from every start, for comparison with ``_solve_starts``: the
     same (θ, cost, J) rows, in the starts' order."""
     from scipy.optimize import least_squares  # lazy: 0.5 s of imports the default batched path never uses
 
@@ -706,96 +735,38 @@ def _other_minima(thetas: np.ndarray, costs: np.ndarray, sigma_rel: float) -> li
     return out
 
 
-def _residuals_and_jacobians(fwd: _Forward, X: np.ndarray, step_mm: float, which: np.ndarray):
-    """r (S, m) and forward-difference J (S, m, q) at S points of specs ``which`` (S,), from
-    ONE surrogate call."""
-    S, q = X.shape
-    hi = np.asarray(fwd.spec.hi)
-    h = np.where(X + step_mm <= hi, step_mm, -step_mm)  # (S, q): stay inside the bounds
-    pts = np.repeat(X[:, None, :], q + 1, axis=1)
-    pts[:, 1:, :] += h[:, :, None] * np.eye(q)[None]
-    r, _ = fwd.residuals(pts.reshape(-1, q), which=np.repeat(which, q + 1))
-    r = r.reshape(S, q + 1, -1)
-    J = ((r[:, 1:, :] - r[:, :1, :]) / h[:, :, None]).transpose(0, 2, 1)
-    return r[:, 0, :], J
+def _solve_starts(fwd: _Forward, X0: np.ndarray, delta: float, which=None):
+    """Every start's (θ, robust cost, J) from one batched Levenberg–Marquardt on the Huber
+    cost (``SURROGATE_LM``), inside the specs' box, with forward-difference Jacobians read in
+    one surrogate call per iteration; ``which``: each start's spec of the forward (they share
+    the bounds).
 
-
-def _lm_batch(fwd: _Forward, X0: np.ndarray, delta: float, which=None, iterations: int = 40,
-              step_mm: float = 0.02):
-    """Levenberg–Marquardt on the Huber cost for all starts at once (IRLS weights
-    min(1, δ/|r|)), projected onto the box bounds; ``which``: each start's spec of the
-    forward (they share the bounds); returns every start's (θ, cost, J), in their order.
-
-    Written out rather than calling least_squares per start: the surrogate answers a batch
-    of points for the price of one, and least_squares' per-call overhead dominated (10 specs
-    × 2 starts took ~0.3 s); the test suite checks it reaches least_squares' cost."""
+    Batched rather than least_squares per start: the surrogate answers a batch of points
+    for the price of one, and least_squares' per-call overhead dominated (10 specs × 2
+    starts took ~0.3 s); the test suite checks it reaches least_squares' cost."""
     lo, hi = np.asarray(fwd.spec.lo), np.asarray(fwd.spec.hi)
-    X = np.clip(np.asarray(X0, float), lo, hi)
-    which = np.zeros(len(X), int) if which is None else np.asarray(which)
-    r, J = _residuals_and_jacobians(fwd, X, step_mm, which)
-    cost = _huber_rho(r, delta).sum(axis=1)
-    lam = np.full(len(X), 1e-3)
-    active = np.ones(len(X), bool)
-    eye = np.eye(X.shape[1])
-    for _ in range(iterations):
-        idx = np.flatnonzero(active)  # only the starts still moving are evaluated
-        if not idx.size:
-            break
-        Ja, ra = J[idx], r[idx]
-        w = np.where(np.abs(ra) <= delta, 1.0, delta / np.maximum(np.abs(ra), 1e-300))
-        JtW = Ja.transpose(0, 2, 1) * w[:, None, :]
-        A = JtW @ Ja
-        g = (JtW @ ra[:, :, None])[:, :, 0]
-        # active set: a parameter on its bound whose descent direction leaves the box is held
-        # there, so the step of the others is the Gauss–Newton step of the free problem (the
-        # clipped full step is not, and crept along a bound for 40 iterations)
-        Xa = X[idx]
-        held = ((Xa <= lo + 1e-9) & (g > 0)) | ((Xa >= hi - 1e-9) & (g < 0))
-        free = (~held).astype(float)
-        A = A * free[:, :, None] * free[:, None, :] + held[:, :, None] * eye
-        g = g * free
-        D = np.diagonal(A, axis1=1, axis2=2) + 1e-9
-        step = -np.linalg.solve(A + lam[idx, None, None] * D[:, :, None] * eye, g[:, :, None])[:, :, 0]
-        # the decrease the Gauss–Newton model promises for this step
-        promised = -np.einsum("bi,bi->b", g, step) - 0.5 * np.einsum("bi,bij,bj->b", step, A, step)
-        trial = np.clip(Xa + step, lo, hi)
-        r1, J1 = _residuals_and_jacobians(fwd, trial, step_mm, which[idx])
-        c1 = _huber_rho(r1, delta).sum(axis=1)
-        ok = c1 < cost[idx]
-        moved = np.max(np.abs(trial - Xa), axis=1)
-        # done: no move, a negligible decrease (made or promised, FTOL), a vanishing gradient or a perfect fit
-        # (1e-3 mm: a thousandth of what the depths resolve; a gradient of 1e-7 per mm: a
-        # millimetre's move would change the cost by ~1/5000 of one jaw's noise variance — the
-        # flat directions of a vanishing cavity; a cost of 1e-10: relative residuals of ~1e-5)
-        small = ((moved < 1e-3) | (ok & (cost[idx] - c1 <= FTOL * cost[idx])) | (promised <= FTOL * cost[idx])
-                 | (np.abs(g).max(axis=1) < 1e-7) | (np.minimum(cost[idx], c1) < 1e-10))
-        acc = idx[ok]
-        X[acc], r[acc], J[acc], cost[acc] = trial[ok], r1[ok], J1[ok], c1[ok]
-        lam[idx] = np.where(ok, lam[idx] / 3, lam[idx] * 4)
-        active[idx] = ~small & (lam[idx] < 1e12)
-    return X, cost, J
+    which = np.zeros(len(X0), int) if which is None else np.asarray(which)
 
+    def evaluate(X, rows):
+        spec_of = which[rows]
+        return forward_difference(lambda pts, row: fwd.residuals(pts, which=spec_of[row])[0], X, FD_STEP_MM, hi)
 
-#: [choice] a decrease below this fraction of the cost ends a start's fit, whether made or
-#: only promised by the Gauss–Newton model (MINPACK's ftol test): beyond it the steps change
-#: no reported digit (on the 50 FEM-study samples the estimates, intervals and notes came out
-#: identical with and without the promised-decrease test, in 15 % fewer surrogate reads)
-FTOL = 1e-7
+    res = lm_batch(evaluate, X0, lo, hi, delta, LM_ITERATIONS + 1, SURROGATE_LM)
+    return res.x, res.cost, res.jac
 
 
 def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error, alternatives=()) -> PhysicsFit:
     n, q = len(r), len(spec.params)
     rss = float(np.sum(r**2))
-    w = np.where(np.abs(r) <= settings.huber_scale, 1.0, settings.huber_scale / np.maximum(np.abs(r), 1e-300))
+    w = huber_weights(r, settings.huber_scale)
     std, ci = {}, {}
     sigma = model.jaw_rel_sigma(surr_error)
     if settings.selection == "robust":  # Machado (1993): the fit's ρ at one stated scale
-        bic = 2.0 * float(_huber_rho(r, settings.huber_scale).sum()) / sigma**2 + q * math.log(n)
+        criterion = robust_bic(float(huber_rho(r, settings.huber_scale).sum()), n, q, sigma)
     elif settings.selection == "huber":  # self-scaled like the gaussian BIC, on the fit's robust loss
-        bic = n * math.log(max(2.0 * float(_huber_rho(r, settings.huber_scale).sum()) / n, settings.noise_floor**2)) \
-            + q * math.log(n)
+        criterion = bic(2.0 * float(huber_rho(r, settings.huber_scale).sum()), n, q, settings.noise_floor)
     elif settings.selection == "gaussian":
-        bic = n * math.log(max(rss / n, settings.noise_floor**2)) + q * math.log(n)
+        criterion = bic(rss, n, q, settings.noise_floor)
     else:
         raise ValueError(f"unknown selection {settings.selection!r}: 'huber', 'robust' or 'gaussian'")
     if q:
@@ -826,7 +797,7 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
     return PhysicsFit(
-        spec.family, spec.cavity(theta), np.asarray(theta, float), rss, cost, bic, n, q,
+        spec.family, spec.cavity(theta), np.asarray(theta, float), rss, cost, criterion, n, q,
         dict(zip(locs, map(float, r))), dict(zip(locs, map(float, pred))), dict(zip(locs, map(float, w))), std, ci,
         extrapolated=bool(np.any(fl)),
         degenerate=spec.degenerate(theta, settings.degenerate_mm),
@@ -1133,16 +1104,6 @@ def _better(a: PhysicsFit, b: PhysicsFit) -> bool:
     return key(a) < key(b)
 
 
-def _weights(bics: dict[str, float]) -> dict[str, float]:
-    """BIC weights exp(−BIC/2), normalised."""
-    if not bics:
-        return {}
-    b0 = min(bics.values())
-    z = {k: math.exp(-0.5 * (b - b0)) for k, b in bics.items()}
-    s = sum(z.values())
-    return {k: v / s for k, v in z.items()}
-
-
 def _probabilities(fits: dict[str, PhysicsFit]) -> None:
     """BIC weights over every family, degenerate fits included. A degenerate fit (a size at
     its bound: the family's smallest cavities fit the data as well as any) is never named,
@@ -1156,6 +1117,6 @@ def _probabilities(fits: dict[str, PhysicsFit]) -> None:
     the named families' probabilities summed to 95.7 with degenerate fits at 0 and 84.6 with
     them weighed, for 60 right (log score of the true family −2.83 → −1.68, Brier 0.88 →
     0.81); on the FEM study 32.8 → 30.5 for 29 right; the families named are unchanged."""
-    p = _weights({k: f.bic for k, f in fits.items()})
+    p = bic_weights({k: f.bic for k, f in fits.items()})
     for k, f in fits.items():
         f.probability = p.get(k, 0.0)
