@@ -11,10 +11,11 @@ import pytest
 
 from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
 from labcore.estimation import (
-    EstimationSettings, Observation, _fit_families, _huber_cost, _FitProblem, _solve_huber_batch, analytic_baseline, estimate, footprint_points, influence, make_observations, mass_volume,
+    EstimationSettings, Observation, _fit_families, _FitProblem, analytic_baseline, estimate, footprint_points, influence, make_observations, mass_volume,
 )
 from labcore.geometry import REFERENCE_CUBES, NoCavity
 from labcore.locations import GRIPPERS, LOCATIONS
+from labcore.robust_fit import huber_cost
 
 G20 = GRIPPERS["G20"]
 FAMILIES = ("sphere", "cube", "cuboid", "pyramid")
@@ -45,7 +46,7 @@ def _robust_costs(obs, target_volume, solver):
     for family, fits in zip(FAMILIES, _fit_families(list(FAMILIES), base, obs, settings)):
         for fit in fits:
             x = np.r_[fit.cavity.params(), fit.psi]
-            cost = float(_huber_cost(base.for_template(fit.cavity).residuals(x), settings.delta_e))
+            cost = float(huber_cost(base.for_template(fit.cavity).residuals(x), settings.delta_e))
             out[(family, getattr(fit.cavity, "orientation", ""))] = (cost, fit)
     return out
 
@@ -72,18 +73,3 @@ def test_solver_setting_selects_scipy_and_rejects_unknown_names():
     assert a.fits["sphere"].bic == pytest.approx(b.fits["sphere"].bic, abs=1e-4)
     with pytest.raises(ValueError, match="unknown solver"):
         estimate(obs, G20, EstimationSettings(solver="newton"))
-
-
-def test_solver_on_a_bounded_linear_problem():
-    """Rows are independent problems: min Huber(A x − y) with x ≥ 0, one optimum pinned at the bound."""
-    A = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
-
-    def evaluate(X, rows):
-        y = np.array([[1.0, -2.0, -1.0], [0.05, 0.02, 0.07]])[rows]
-        return X @ A.T - y, np.broadcast_to(A, (len(rows),) + A.shape).copy()
-
-    res = _solve_huber_batch(evaluate, np.ones((2, 2)), np.zeros(2), np.full(2, np.inf), 0.15, 100)
-    assert res[0].x[1] == 0.0  # held at its bound, where the gradient points out of the box
-    np.testing.assert_allclose(res[1].x, [0.05, 0.02], atol=1e-9)  # inside: the exact solution
-    assert all(r.success for r in res)
-    assert res[0].history[-1] <= res[0].history[0]

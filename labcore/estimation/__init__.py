@@ -13,27 +13,26 @@ Our additions (method.md §7, each optional and documented in the README):
   identical d_out, so six centred ratios alone cannot separate the two families; the volume can.
 
 The solver (``EstimationSettings.solver``): "batched", our Levenberg–Marquardt on the same Huber
-cost as least_squares, run on every start of every family variant at once in numpy (see
-_solve_huber_batch); "scipy", least_squares(loss="huber") per start, as the paper did, kept for
-comparison (tests/test_estimation_solver.py: batched reaches scipy's robust cost or lower).
+cost as least_squares, run on every start of every family variant at once in numpy
+(``labcore.robust_fit.lm_batch``, its default least_squares-like rule); "scipy",
+least_squares(loss="huber") per start, as the paper did, kept for comparison
+(tests/test_estimation_solver.py: batched reaches scipy's robust cost or lower).
 
 Modules: ``settings`` (settings, observations, fits, results), ``problem`` (the influence
-model, residuals and analytic Jacobian, Huber cost, BIC), ``solver`` (the batched robust
-Levenberg–Marquardt), ``fit`` (fitting the families, BIC selection, the orientation tie).
-What each family means to the fit is defined on its class in ``labcore.cavities``.
+model, residuals and analytic Jacobian), ``fit`` (fitting the families, BIC selection, the
+orientation tie); the Huber cost, the BIC and the solver are ``labcore.robust_fit``'s. What
+each family means to the fit is defined on its class in ``labcore.cavities``.
 """
 
 from .fit import _fit_families, _fit_none, estimate, estimate_many
-from .problem import (_affine_constraints, _bic, _bounds, _distance_model, _huber_cost, _huber_weights, _FitProblem,
-                      _starts, _templates, footprint_points, influence)
+from .problem import _affine_constraints, _bounds, _distance_model, _FitProblem, _starts, _templates, footprint_points, influence
 from .settings import (DENSITY_G_PER_MM3, FAMILY_ORDER, EstimationResult, EstimationSettings, FamilyFit, Observation,
                        analytic_baseline, make_observations, mass_volume)
-from .solver import _solve_huber_batch
 
 __all__ = [
     "DENSITY_G_PER_MM3", "FAMILY_ORDER", "EstimationResult", "EstimationSettings", "FamilyFit", "Observation",
     "analytic_baseline", "estimate", "estimate_many", "footprint_points", "influence", "make_observations", "mass_volume",
-    # internals the tests reach (the solver and the fit's problem)
-    "_FitProblem", "_affine_constraints", "_bic", "_bounds", "_distance_model", "_fit_families", "_fit_none",
-    "_huber_cost", "_huber_weights", "_solve_huber_batch", "_starts", "_templates",
+    # internals the tests reach (the fit's problem and the family fits)
+    "_FitProblem", "_affine_constraints", "_bounds", "_distance_model", "_fit_families", "_fit_none",
+    "_starts", "_templates",
 ]

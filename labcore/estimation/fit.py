@@ -8,10 +8,13 @@ import numpy as np
 
 from ..cavities import Cavity, NoCavity
 from ..locations import Gripper
+from ..robust_fit import bic, huber_weights, lm_batch
 from ..ties import bic_key, orientation_rank
-from .problem import _bic, _bounds, _huber_weights, _FitProblem, _starts, _templates
+from .problem import _bounds, _FitProblem, _starts, _templates
 from .settings import EstimationResult, EstimationSettings, FamilyFit, Observation, mass_volume
-from .solver import _TIE_RTOL, _solve_huber_batch
+
+#: robust costs of two starts this close are a tie: the first start's fit stays (_fit_group)
+COST_TIE_RTOL = 1e-12
 
 
 #: families whose stage-2 distance model computes a row of a batch differently depending on
@@ -43,10 +46,10 @@ def _fit_result(problem: _FitProblem, x: np.ndarray, history: list[float], obs, 
     n = len(obs) + len(r_vol)
     q = len(x)
     penalty = cavity.penalty(settings.beta, settings.w_min)
-    phi = _huber_weights(math.sqrt(settings.omega_point) * r_ratio, settings.delta_e)
+    phi = huber_weights(math.sqrt(settings.omega_point) * r_ratio, settings.delta_e)
     return FamilyFit(
         family=cavity.family, cavity=cavity, psi=float(x[-1]), energy=float(r[0] @ r[0]),
-        energy_history=history, rss=rss, bic=_bic(rss, n, q, penalty, settings.ratio_noise), n=n, q=q,
+        energy_history=history, rss=rss, bic=bic(rss, n, q, settings.ratio_noise, penalty), n=n, q=q,
         penalty=penalty,
         huber_weights={o.location.name: float(w) for o, w in zip(obs, phi)},
         predicted={o.location.name: float(p) for o, p in zip(obs, pred)},
@@ -101,7 +104,7 @@ def _fit_none(obs, gripper, settings, target_volume, base: _FitProblem | None = 
     problem = base if base is not None else _FitProblem(NoCavity(), obs, gripper, settings, target_volume)
     fit = _fit_result(problem, np.zeros(1), [], obs, _Converged(), at_x)
     fit.q = 0
-    fit.bic = _bic(fit.rss, fit.n, 0, 0.0, settings.ratio_noise)
+    fit.bic = bic(fit.rss, fit.n, 0, settings.ratio_noise)
     fit.energy_history = [fit.energy]
     return fit
 
@@ -223,7 +226,8 @@ def _fit_group(members, settings, families: list[str] | None = None
                     X[sel, :n_params], variant[rows[sel]], sample[rows[sel]])
         return r, J
 
-    results = _solve_huber_batch(evaluate, x0, lo, hi, settings.delta_e, settings.max_nfev)
+    # the default rule: least_squares' method, so the fits end where the scipy path's do
+    results = lm_batch(evaluate, x0, lo, hi, settings.delta_e, settings.max_nfev, record_history=True).rows()
     out = [({}, None) for _ in members]
     for family, (problems, stacked, first_row, per_sample, n_params, _) in zip(fitted, blocks):
         chosen = []  # (sample, variant, result): each sample's variant's start of lowest robust cost
@@ -236,7 +240,7 @@ def _fit_group(members, settings, families: list[str] | None = None
                     # A later start replaces an earlier one only if it is lower by more than
                     # rounding: where the minimisers form a valley of equal cost (Huber's linear
                     # arms can make one), the first start's stays, as with the scipy path's "<".
-                    if variant[row] == k and (best is None or res.cost < best.cost - _TIE_RTOL * abs(best.cost)):
+                    if variant[row] == k and (best is None or res.cost < best.cost - COST_TIE_RTOL * abs(best.cost)):
                         best = res
                 best.x = best.x[:n_params]
                 chosen.append((s, k, best))

@@ -1,6 +1,6 @@
 """The fit's problem for one family variant: the influence model ρ̂ = 1 + ψ·mean exp(−d_out/λ_b)
 at the jaw footprints, the residual blocks (points, pairs, feasibility, volume) with their
-analytic Jacobian, the Huber cost and the BIC."""
+analytic Jacobian (the Huber cost and the BIC are ``labcore.robust_fit``'s)."""
 
 from __future__ import annotations
 
@@ -250,20 +250,3 @@ def volume_sigma(target_volume: float | None, settings) -> float:
     """σ of the mass-derived volume (``labcore.weighing.volume_sigma``: the density and the
     scale, or the fixed fraction ``settings.volume_noise`` of L³ when one is set)."""
     return weighing.volume_sigma(target_volume, settings.volume_noise, settings.density_g_mm3)
-
-
-def _huber_weights(r: np.ndarray, delta: float) -> np.ndarray:
-    """φ_i = min(1, δ/|r_i|)."""
-    a = np.abs(r)
-    return np.where(a > delta, delta / np.maximum(a, 1e-300), 1.0)
-
-
-def _huber_cost(r: np.ndarray, delta: float) -> np.ndarray:
-    """scipy's robust cost per row of r: ½ δ² Σ ρ((r/δ)²), ρ(z) = z (z ≤ 1), 2√z − 1 otherwise."""
-    a = np.abs(r) / delta
-    return 0.5 * delta**2 * np.where(a <= 1.0, a * a, 2.0 * a - 1.0).sum(axis=-1)
-
-
-def _bic(rss: float, n: int, q: int, penalty: float, noise: float) -> float:
-    """BIC_m = n·log(RSS/n) + q·log(n) + bc, with RSS floored at the noise level."""
-    return n * math.log(max(rss / n, noise**2)) + q * math.log(n) + penalty
