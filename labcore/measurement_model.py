@@ -32,6 +32,8 @@ from . import atomic
 from .calibration_file import E_RANGE, check_calibration
 from .errors import InputError
 from .outputs import finite_json
+from .robust_fit import bic, huber_weights
+from .ties import bic_key
 
 CALIBRATION_FORMAT = "cavitylab-calibration"
 CALIBRATION_VERSION = 1
@@ -160,11 +162,6 @@ def predict(jaws: list[CalibrationJaw], model: MeasurementModel) -> tuple[np.nda
     return np.array(out), np.array(flags)
 
 
-def _huber_weights(r: np.ndarray, delta: float) -> np.ndarray:
-    a = np.abs(r)
-    return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300))
-
-
 def _model_from(x: np.ndarray, free: list[str], base: MeasurementModel, rel_sigma: float | None = None) -> MeasurementModel:
     vals = dict(zip(free, x))
     return MeasurementModel(
@@ -209,7 +206,7 @@ def fit_variant(jaws: list[CalibrationJaw], variant: str = "+offset", huber_scal
 
     sol = least_squares(resid, x0, bounds=(lo, hi), loss="huber", f_scale=huber_scale, diff_step=1e-4)
     r = resid(sol.x)
-    w = _huber_weights(r, huber_scale)
+    w = huber_weights(r, huber_scale)
     est, std, ci = _intervals(sol, r, w, free)
     # the residual scale the estimates will assume: Huber-weighted, per degree of freedom
     sigma = math.sqrt(float(np.sum(w * r**2)) / max(len(jaws) - len(free), 1))
@@ -220,9 +217,9 @@ def fit_variant(jaws: list[CalibrationJaw], variant: str = "+offset", huber_scal
              "extrapolated": bool(f)} for j, m, p, e, h, f in zip(jaws, meas, pred, r, w, flags)]
     n = len(jaws)
     rss = float(np.sum(r**2))
-    bic = n * math.log(max(rss / n, NOISE_FLOOR**2)) + len(free) * math.log(n)  # log(0) guard: the noise
+    criterion = bic(rss, n, len(free), NOISE_FLOOR)  # floored at the noise: the log(0) guard
     return CalibrationFit(variant, model, free, est, ci, std, rows, float(np.sqrt(np.mean(r**2))), float(sol.cost),
-                          bic, n, bool(sol.success), str(sol.message))
+                          criterion, n, bool(sol.success), str(sol.message))
 
 
 def _intervals(sol, r, w, free):
@@ -295,7 +292,7 @@ def select_variant(fits: dict[str, CalibrationFit], without_air: bool = False) -
     pool = [f for f in fits.values() if not (without_air and f.model.sealed_air)]
     if not pool:
         raise ValueError("no calibration variant without sealed air was fitted")
-    return min(pool, key=lambda f: (round(f.bic, 6), len(f.free), f.model.sealed_air))
+    return min(pool, key=lambda f: (*bic_key(f.bic, len(f.free)), f.model.sealed_air))  # labcore.ties
 
 
 # -- the calibration file -------------------------------------------------------------------
