@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 from rerun.chunk import RrdReader
 
-import labcore.commands.influence as influence_view
+import sim.simulator
 from labcore.cavity_syntax import cavity_label
 from labcore.cli import main
 from labcore.correction import InfluenceSimulator
@@ -246,7 +246,7 @@ def test_correct_exits_0_when_a_corrected_cavity_has_no_replay(example, monkeypa
         def stats(self):
             return {}
 
-    monkeypatch.setattr(influence_view, "FemSimulator", Fem)
+    monkeypatch.setattr(sim.simulator, "FemSimulator", Fem)  # the one the views build
     out = tmp_path / "c.json"
     assert main(["correct", "--model", "influence", "--no-mass", "--out", str(out)]) == 0
     err = " ".join(capsys.readouterr().err.split())

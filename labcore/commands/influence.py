@@ -7,14 +7,16 @@ from __future__ import annotations
 from rich.console import Console
 from rich.table import Table
 
-from sim.simulator import FemSimulator
-
 from .. import session
 from .console import print_results, say
 from .options import settings_from_args
+from .views import GenericView
 
 
-class InfluenceView:
+class InfluenceView(GenericView):
+    """The influence model: the common results table, the orientation ties, the correction's
+    scales per axis; its stage 3 on ``sim.FemSimulator`` (the generic view's)."""
+
     estimate_label = "estimate"
     correct_label = "stage 3 replays"
 
@@ -36,14 +38,6 @@ class InfluenceView:
     def before_correct(self, args, material) -> None:
         """Its stage 3 replays the grasps on the nominal FEM (no measurement model): say so (issue 11)."""
         say(f"warning: {session.uncalibrated_influence_warning(material)}")
-
-    def after_estimate(self, estimates) -> None:
-        pass
-
-    def simulator(self, args, mesh_settings, material, cache, progress):
-        """(the FEM simulator, the progress the correction loop reports to)."""
-        return FemSimulator(mesh_settings, material, cache=cache, workers=args.workers,
-                            scheduler=args.scheduler), progress
 
     def on_step(self, args):
         """Per-sample news on stderr; the scales of every step when there is more than one."""

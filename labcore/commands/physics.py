@@ -20,6 +20,7 @@ from ..cavity_syntax import cavity_label
 from ..errors import InputError
 from .console import progress_reporter, say
 from .options import settings_from_args
+from .views import GenericView
 
 out_console = Console()
 
@@ -191,7 +192,10 @@ def payload(command: str, records: list[dict], choice, calibration_file: str | N
     return session.results_payload(command, choice.model, choice.reason, records, calibration=used, **extra)
 
 
-class PhysicsView:
+class PhysicsView(GenericView):
+    """The physics model: family probabilities with 95 % intervals, the notes, the Gauss–Newton
+    misfit before and after; its stage 3 on ``sim.FemResponseSimulator``."""
+
     estimate_label = "estimate (physics)"
     correct_label = "stage 3 (physics) FEM curves"
 
@@ -214,9 +218,6 @@ class PhysicsView:
                        calibration_file(args, choice))
 
     # -- stage 3 ---------------------------------------------------------------------------
-    def before_correct(self, args, material) -> None:
-        pass
-
     def after_estimate(self, estimates) -> None:
         say_notes(estimates)  # stage 2's (a detection limit, jaws no model explains) hold for what is corrected
 

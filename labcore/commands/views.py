@@ -41,6 +41,7 @@ class GenericView:
         pass
 
     def simulator(self, args, mesh_settings, material, cache, progress):
+        """(the FEM simulator, the progress the correction loop reports to)."""
         from sim.simulator import FemSimulator  # lazy: the FEM engine, only for stage 3
 
         return FemSimulator(mesh_settings, material, cache=cache, workers=args.workers,
