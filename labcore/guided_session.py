@@ -315,8 +315,8 @@ def influence_notes(res: EstimationResult) -> list[str]:
 # which model (as the CLI's --model auto) -----------------------------------------------------------
 ESTIMATION_MODELS = CHOICES  # ('auto', 'influence', 'physics')
 DEFAULT_ESTIMATION_MODEL = DEFAULT_MODEL  # 'auto', as the CLI
-#: the weighed mass, by default as the CLI uses it: the influence model takes it (``--no-mass``
-#: to drop it), the physics model names families from depths alone (``--with-mass`` to add it)
+#: the weighed mass, by default as the CLI uses it: every model takes it when the sample has
+#: one (``Model.mass_by_default``; ``--no-mass`` to drop it), or as the operator chooses
 MASS_USES = ("default", "with", "without")
 #: a measurement-model calibration (``python -m labcore calibrate model``) put in the session's
 #: calibration folder; on the real bench it takes precedence over the shipped one
@@ -413,7 +413,7 @@ def run_estimate_physics(session: Session, mass_g: float | None, rec=None, group
                          model_reason: str = "--model physics was asked for",
                          choice: CalibrationChoice | None = None) -> PhysicsSessionEstimate:
     """Stage 2 by the physics model on the log's medians (the weighed mass, when given, is one
-    more residual, as ``--with-mass``), through the measurement model ``choice`` (default:
+    more residual, Gaussian, as the CLI's default), through the measurement model ``choice`` (default:
     ``measurement_model_for``); ``estimate.json`` holds its record (family probabilities,
     95 % intervals, the measurement model and where it came from, why this model was used)."""
     choice = choice or measurement_model_for(session, sealed_air, twin_truth)

@@ -55,11 +55,12 @@ from .geometry import (HALF_SIDE, MIN_HALF, PYRAMID_ORIENTATIONS, W_MIN, Cavity,
                        Pyramid, Sphere)
 from .locations import DENSITY_G_PER_MM3, F_MAX, Gripper
 from .measurement_model import MeasurementModel
-from .robust_fit import LMRule, bic, bic_weights, forward_difference, huber_rho, huber_weights, lm_batch, robust_bic
+from .robust_fit import (LMRule, bic, bic_weights, forward_difference, gaussian_under_huber, huber_rho, huber_weights,
+                         lm_batch, robust_bic)
 from .surrogate import SurrogateTable
 from .ties import bic_key, orientation_rank
-from .unexplained import UNEXPLAINED, Unexplained
-from .weighing import cavity_volume_mm3, volume_sigma
+from .unexplained import UNEXPLAINED, FitTest, Unexplained
+from .weighing import NONE_RULED_OUT_Z, cavity_volume_mm3, rules_out_none, volume_sigma, void_z
 
 Z95 = 1.959964
 CHI2_1_95 = Z95**2  # the 95 % point of χ² with one degree of freedom
@@ -126,12 +127,15 @@ class PhysicsSettings:
     starts: int = 2  # local fits per family, from the best distinct coarse points
     degenerate_mm: float = MIN_HALF + 0.25  # a half-length this small: the family is degenerate
     solver: str = "batched"  # our batched LM on all starts at once; "scipy": least_squares per start
-    # [ours] optional mass residual (off by default: the families must come from depths alone).
-    # volume_noise None: the volume's uncertainty from its physical sources, the density (±2 %)
-    # and the scale (labcore.weighing, as the influence model's: 1.0–2.0 % of L³ on the
-    # example); a number: that fixed fraction of L³. The residual is scaled to the calibrated
-    # depth noise so it counts as one more measurement of that weight.
-    use_mass: bool = False
+    # [ours, issue 20 item 2] the weighed mass as one more residual, on by default when a
+    # sample table gives one (--no-mass: depths alone). volume_noise None: the volume's
+    # uncertainty from its physical sources, the density (±2 %) and the scale
+    # (labcore.weighing, as the influence model's: 1.0–2.0 % of L³ on the example); a number:
+    # that fixed fraction of L³. The residual is (V(θ) − V_mass)/σ_V in units of the per-jaw
+    # noise, so one σ of volume weighs as much as one σ of a jaw, and it is Gaussian, not
+    # Huber (robust_fit.gaussian_under_huber): the weighing's error is stated, not an outlier.
+    # A void NONE_RULED_OUT_Z σ above zero rules out 'none'.
+    use_mass: bool = True
     volume_noise: float | None = None
     density_g_mm3: float = DENSITY_G_PER_MM3
     #: relative interpolation error of the table per reading (None: the table's record)
@@ -161,6 +165,12 @@ class PhysicsSettings:
     #: one-sided: it overrides the BIC's family, so it fires only where the calibrated noise
     #: makes the readings all but impossible (z = 3.09)
     range_level: float = 0.001
+    #: [choice, issue 20 item 1] the false-alarm probability of the absolute test of the named
+    #: family's fit (``misfit_test``): χ² of its residuals against the calibrated noise, model
+    #: error and table error, when the model holds, exceeds its (1 − level) point this often.
+    #: 1 in 100: a sample the model explains is called 'unexplained' once a hundred times;
+    #: bench/estimation_study.py reports the rate it fires at (a level, not a tuned threshold)
+    fit_level: float = 0.01
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -189,6 +199,14 @@ class PhysicsFit:
     sigma_rel: float = 0.0  # relative std per reading behind the intervals (≥ noise + model + table)
     #: other cavities of this family (orientation) that fit the data as well (_other_minima)
     alternatives: list[str] = field(default_factory=list)
+    #: the stated per-jaw relative σ (noise, model and table error: MeasurementModel.jaw_rel_sigma)
+    noise_rel: float = 0.0
+    #: Σ of the squared standardised residuals (jaws, the common scale's prior, the mass) and
+    #: its degrees of freedom: the absolute test of fit (``misfit_test``)
+    chi2: float = 0.0
+    dof: int = 0
+    #: with a mass: (V(θ) − V_mass)/σ_V, the volume's standardised residual
+    mass_z: float | None = None
 
     def summary(self) -> dict:
         return {"family": self.family, "cavity": str(self.cavity), "rss": self.rss, "bic": self.bic, "q": self.q,
@@ -196,7 +214,8 @@ class PhysicsFit:
                 "interval95": {k: list(v) for k, v in self.interval95.items()}, "extrapolated": self.extrapolated,
                 "degenerate": self.degenerate, "at_bound": self.at_bound, "residuals": self.residuals,
                 "sigma_rel": self.sigma_rel, "alternatives": self.alternatives,
-                "huber_weights": self.huber_weights}
+                "huber_weights": self.huber_weights, "noise_rel": self.noise_rel, "chi2": self.chi2, "dof": self.dof,
+                "mass_z": self.mass_z}
 
 
 def json_std(std: dict[str, float]) -> dict[str, float | None]:
@@ -215,6 +234,10 @@ class PhysicsResult:
     sphere_limit_mm: float | None = None
     #: set when the readings fail a test of the model (``labcore.unexplained``): no family named
     unexplained: Unexplained | None = None
+    #: the named family's absolute test of fit (``misfit_test``; None: the nominal model)
+    fit_test: "FitTest | None" = None
+    #: the weighed mass puts a void NONE_RULED_OUT_Z σ above zero: 'none' cannot be named
+    none_ruled_out: bool = False
 
     @property
     def family(self) -> str:
@@ -223,7 +246,8 @@ class PhysicsResult:
 
     @property
     def best(self) -> PhysicsFit:
-        ok = [f for f in self.fits.values() if not f.degenerate] or list(self.fits.values())
+        allowed = [f for f in self.fits.values() if not (self.none_ruled_out and f.family == "none")]
+        ok = [f for f in allowed if not f.degenerate] or allowed or list(self.fits.values())
         order = list(PHYSICS_FAMILIES)  # ties go to the simpler, earlier family (labcore.ties)
         return min(ok, key=lambda f: bic_key(f.bic, order.index(f.family) if f.family in order else len(order)))
 
@@ -389,12 +413,14 @@ class _Forward:
 
     def __init__(self, spec: FamilySpec, obs, table: SurrogateTable, model: MeasurementModel, forces,
                  target: tuple[float, float] | None = None, scale_prior: float | None = None,
-                 specs: tuple[FamilySpec, ...] | None = None):
+                 specs: tuple[FamilySpec, ...] | None = None, mass_scale: float = 0.0, delta: float = 0.15):
         self.spec = spec
         self.specs = specs or (spec,)
         #: κ = σ_jaw / σ_s of the profiled common scale (None: no scale parameter)
         self.scale_prior = scale_prior
         self.target = target  # (volume the mass implies, its σ), mm³; None: no mass residual
+        self.mass_scale = mass_scale  # the per-jaw σ: the volume's residual is in its units
+        self.delta = delta  # the fit's Huber scale, under which the mass row stays Gaussian
         self.forces = np.asarray(forces, float)
         self.meas = np.array([o.depth_mm for o in obs])
         self.model = model
@@ -442,9 +468,10 @@ class _Forward:
         r = (reading - meas) / meas
         if self.scale_prior is not None:
             r = self._profile_scale(r, reading, meas)
-        if target is not None:  # one more measurement, at the depths' noise level
+        if target is not None:  # one more measurement, Gaussian, one σ worth a jaw's σ
             dv = (self.spec.volume(theta) - target[0]) / target[1]
-            r = np.concatenate([r, self.model.rel_sigma * dv[:, None]], axis=1)
+            m, _ = gaussian_under_huber(self.mass_scale * dv, self.delta)
+            r = np.concatenate([r, m[:, None]], axis=1)
         if self.spec.family == "pyramid":  # the apex must lie beyond the base: h ≥ MIN_HALF
             gap = np.maximum(0.0, MIN_HALF - (theta[:, 2] - theta[:, 1]))
             r = np.concatenate([r, 10.0 * gap[:, None]], axis=1)
@@ -484,7 +511,7 @@ class _SampleStack(_Forward):
 def _stack_key(fwd: _Forward) -> tuple:
     """What forwards must share to be fitted as one ``_SampleStack``."""
     return (id(fwd.evals), fwd.specs, fwd.forces.tobytes(), fwd.model, fwd.scale_prior, fwd.target is None,
-            len(fwd.meas))
+            len(fwd.meas), fwd.mass_scale, fwd.delta)
 
 
 def _answer(requests: list) -> list:
@@ -633,8 +660,9 @@ def _forward_for(spec: FamilySpec, obs, table: SurrogateTable, model: Measuremen
     scale's prior and the mass when used)."""
     surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, spec.family)
     profiled = settings.common_scale and model.sample_rel_error > 0
-    kappa = model.jaw_rel_sigma(surr) / model.sample_rel_error if profiled else None
-    fwd = _Forward(spec, obs, table, model, forces, target, kappa, specs)
+    sigma = model.jaw_rel_sigma(surr)
+    kappa = sigma / model.sample_rel_error if profiled else None
+    fwd = _Forward(spec, obs, table, model, forces, target, kappa, specs, mass_scale=sigma, delta=settings.huber_scale)
     return fwd, surr, len(obs) + profiled + (target is not None)
 
 
@@ -796,6 +824,7 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
             ci[name] = (float(lo), float(hi))
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
+    chi2, dof, mass_z = _fit_statistic(spec, theta, r, len(obs), q, fwd, sigma)
     return PhysicsFit(
         spec.family, spec.cavity(theta), np.asarray(theta, float), rss, cost, criterion, n, q,
         dict(zip(locs, map(float, r))), dict(zip(locs, map(float, pred))), dict(zip(locs, map(float, w))), std, ci,
@@ -803,7 +832,45 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         degenerate=spec.degenerate(theta, settings.degenerate_mm),
         at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec,
         sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma,
-        alternatives=[str(spec.cavity(t)) for t in alternatives])
+        alternatives=[str(spec.cavity(t)) for t in alternatives], noise_rel=float(sigma), chi2=chi2, dof=dof,
+        mass_z=mass_z)
+
+
+def _fit_statistic(spec, theta, r, n_obs: int, q: int, fwd: _Forward, sigma: float) -> tuple[float, int, float | None]:
+    """(χ², its degrees of freedom, the mass's z) of one fit against the stated noise.
+
+    The rows are the jaws (relative residuals after the common scale's profile), the scale's
+    prior (κu, so (κu/σ)² = (u/σ_s)²) and the mass ((V − V_mass)/σ_V, taken from θ, not from
+    its Gaussian-under-Huber row); each standardised by its own σ, they are N(0, 1) when the
+    model holds. The fitted parameters take q degrees of freedom, the profiled scale one
+    against its prior's one: ν = jaws − q (+ 1 with a mass). Without a profiled scale the
+    error common to the jaws is in their residuals: they are judged against its covariance
+    σ²I + σ_s²11ᵀ (``_common_mode_chi2``). (The fit minimises the Huber loss, not χ², so the
+    statistic is at least the least-squares minimum: the test errs towards firing, by little
+    where no jaw is beyond the Huber scale.)"""
+    jaws = np.asarray(r[:n_obs], float)
+    if fwd.scale_prior is not None:
+        chi2, dof = float(np.sum(jaws**2) + r[n_obs] ** 2) / sigma**2, n_obs - q
+    else:
+        chi2, dof = _common_mode_chi2(jaws, sigma, fwd.model.sample_rel_error)
+        dof -= q
+    mass_z = None
+    if fwd.target is not None:
+        mass_z = float((spec.volume(np.atleast_2d(theta))[0] - fwd.target[0]) / fwd.target[1])
+        chi2, dof = chi2 + mass_z**2, dof + 1
+    return chi2, max(dof, 1), mass_z
+
+
+def _common_mode_chi2(jaws: np.ndarray, sigma: float, sample_sigma: float) -> tuple[float, int]:
+    """rᵀΣ⁻¹r for jaw residuals of covariance Σ = σ²I + σ_s²11ᵀ (Sherman–Morrison), on n
+    degrees of freedom. σ_s = 0 means the calibration states no per-sample error (no held-out
+    samples), not that there is none: the common mode is then unknown and is projected out,
+    on n − 1 (as the range test floors that error rather than trusting a zero)."""
+    n, total = len(jaws), float(np.sum(jaws))
+    if sample_sigma > 0:
+        shrink = sample_sigma**2 / (sigma**2 + n * sample_sigma**2)
+        return (float(np.sum(jaws**2)) - shrink * total**2) / sigma**2, n
+    return (float(np.sum(jaws**2)) - total**2 / n) / sigma**2, n - 1
 
 
 def _report_variances(A: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -900,15 +967,54 @@ def _estimate_physics_steps(obs, gripper, table, model, settings=None, forces=No
     shared = {} if shared is None else shared  # the coarse grids' table answers, for the fit and the refit without a jaw
     fits, orientations = yield from _fit_families_steps(specs, obs, table, model, forces, settings, target, shared)
     result = PhysicsResult(obs, fits, model, warnings, orientations)
+    if target is not None and rules_out_none(*target) and "none" in fits:
+        result.none_ruled_out = True
+        _probabilities(fits, excluded=("none",))
+        warnings.append(_mass_note(mass_g, target))
     if model.calibrated:  # the nominal model states no per-sample error: no range to test against
         result.unexplained = reachable_range_test(result, specs, table, model, forces, settings, shared)
+        result.fit_test = fit_test(result.best, obs, settings)
+        if result.unexplained is None:
+            result.unexplained = misfit_test(result, settings)
     if result.unexplained is not None:
         warnings.append(result.unexplained.note)
-    if result.best.family == "none" and any(sp.family == "sphere" for sp in specs):
+    elif result.best.family == "none" and any(sp.family == "sphere" for sp in specs):
         warnings.append(_none_note(result, obs, table, model, forces, settings, target))
     warnings.extend(_fit_warnings(result, settings))
     warnings.extend((yield from _without_worst_jaw(result, specs, table, model, forces, settings, target, shared)))
     return result
+
+
+def _mass_note(mass_g: float, target: tuple[float, float]) -> str:
+    volume, sigma = target
+    return (f"the weighed mass ({mass_g:g} g) implies a void of {volume / 1000:.1f} ± {sigma / 1000:.1f} cm³ "
+            f"({void_z(volume, sigma):.1f} σ above zero, at least {NONE_RULED_OUT_Z:g} σ): the solid cube is ruled out")
+
+
+def fit_test(fit: PhysicsFit, obs, settings: PhysicsSettings) -> FitTest:
+    """The absolute test of ``fit`` (its χ² against the stated per-jaw σ, ``_fit_statistic``)
+    at ``settings.fit_level``."""
+    sigma = fit.noise_rel or 1.0
+    jaws = {o.location.name: (fit.residuals[o.location.name], fit.residuals[o.location.name] / sigma) for o in obs}
+    return FitTest(fit.chi2, fit.dof, settings.fit_level, sigma, jaws)
+
+
+def misfit_test(result: PhysicsResult, settings: PhysicsSettings) -> Unexplained | None:
+    """'unexplained' when the named family's fit fails its absolute test (``fit_test``):
+    the readings are further from the best cavity of every family than the calibrated noise,
+    model error and table error make plausible at ``settings.fit_level``."""
+    test, best = result.fit_test, result.best
+    if test is None or not test.fails:
+        return None
+    bad = test.failing_jaws()
+    jaw_text = ", ".join(f"{k} {100 * v:+.0f} %" for k, v in bad.items())
+    mass = "" if best.mass_z is None else f"; the weighed volume {best.mass_z:+.1f} σ from it"
+    note = (f"unexplained: the best fit, {cavity_label(best.cavity)} (p {best.probability:.2f}), does not explain "
+            f"the readings at the calibrated noise (σ {100 * test.sigma_rel:.1f} % per jaw): χ² = {test.chi2:.1f} on "
+            f"{test.dof} degrees of freedom, p = {test.p_value:.2g} < {test.level:g}; off by {jaw_text}{mass}. "
+            "No family of the table fits: a cavity of another shape or place, or a faulty reading. "
+            f"Not named: the closest family, {best.family}")
+    return Unexplained("misfit", best.family, best.probability, test.level, test.z, bad, note)
 
 
 def reachable_range_test(result: PhysicsResult, specs, table, model, forces, settings,
@@ -1062,7 +1168,7 @@ def _without_worst_jaw(result: PhysicsResult, specs, table, model, forces, setti
     keep = [k for k, o in enumerate(obs) if o.location.name != worst]
     fits, _ = yield from _fit_families_steps(specs, [obs[k] for k in keep], table, model, [forces[k] for k in keep],
                                              settings, target, shared)
-    alt = PhysicsResult([obs[k] for k in keep], fits, model).best
+    alt = PhysicsResult([obs[k] for k in keep], fits, model, none_ruled_out=result.none_ruled_out).best
     same = alt.family == best.family and (best.family != "pyramid" or alt.cavity.orientation == best.cavity.orientation)
     if same:
         return []
@@ -1104,7 +1210,7 @@ def _better(a: PhysicsFit, b: PhysicsFit) -> bool:
     return key(a) < key(b)
 
 
-def _probabilities(fits: dict[str, PhysicsFit]) -> None:
+def _probabilities(fits: dict[str, PhysicsFit], excluded: tuple[str, ...] = ()) -> None:
     """BIC weights over every family, degenerate fits included. A degenerate fit (a size at
     its bound: the family's smallest cavities fit the data as well as any) is never named,
     but it is the family's evidence: giving it 0 claimed that no cavity of that family too
@@ -1117,6 +1223,6 @@ def _probabilities(fits: dict[str, PhysicsFit]) -> None:
     the named families' probabilities summed to 95.7 with degenerate fits at 0 and 84.6 with
     them weighed, for 60 right (log score of the true family −2.83 → −1.68, Brier 0.88 →
     0.81); on the FEM study 32.8 → 30.5 for 29 right; the families named are unchanged."""
-    p = bic_weights({k: f.bic for k, f in fits.items()})
+    p = bic_weights({k: f.bic for k, f in fits.items() if k not in excluded})  # ``excluded``: probability 0
     for k, f in fits.items():
         f.probability = p.get(k, 0.0)

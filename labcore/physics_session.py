@@ -243,6 +243,9 @@ def record(e: PhysicsEstimate) -> dict:
         "pyramid_orientation_probabilities": e.result.orientation_probabilities(),
         "measurement_model": e.result.model.to_dict(), "notes": e.notes, "seconds": e.seconds,
         "mass_used": e.mass_used, "model_reason": e.model_reason,
+        # the named family's absolute test of fit (labcore.unexplained.FitTest; null: nominal model)
+        "fit_test": e.result.fit_test.summary() if e.result.fit_test is not None else None,
+        "none_ruled_out_by_mass": e.result.none_ruled_out,
         "sphere_detection_limit_mm": e.result.sphere_limit_mm, "surrogate": e.surrogate,
     }
     if e.truth is not None:

@@ -41,6 +41,20 @@ def huber_cost(r, delta: float) -> np.ndarray:
     return 0.5 * delta**2 * np.where(a <= 1.0, a * a, 2.0 * a - 1.0).sum(axis=-1)
 
 
+def gaussian_under_huber(g, delta: float) -> tuple[np.ndarray, np.ndarray]:
+    """A residual g that must stay Gaussian inside a Huber fit (the weighed mass: a stated
+    uncertainty, not an outlier to down-weight), as the row m(g) whose Huber loss is ½g²:
+    m = g for |g| ≤ δ, sign(g)·(g²/(2δ) + δ/2) beyond, and dm/dg = max(1, |g|/δ). The
+    change of variable keeps every solver and loss of this module unchanged (one δ for all
+    rows) while ρ_δ(m(g)) = ½g² exactly and its gradient is g·∂g (m is C¹ at |g| = δ).
+    Returns (m, dm/dg)."""
+    g = np.asarray(g, float)
+    a = np.abs(g)
+    beyond = a > delta
+    m = np.where(beyond, np.sign(g) * (a * a / (2.0 * delta) + 0.5 * delta), g)
+    return m, np.where(beyond, a / delta, 1.0)
+
+
 # -- model selection --------------------------------------------------------------------------
 def bic(rss: float, n: int, q: int, noise: float, penalty: float = 0.0) -> float:
     """BIC = n·log(RSS/n) + q·log n + penalty, RSS/n floored at noise² (the log(0) guard: a

@@ -27,6 +27,9 @@ from .locations import DENSITY_G_PER_MM3
 DENSITY_RTOL = 0.02
 #: the weighing's resolution, g (the masses are whole grams)
 SCALE_RESOLUTION_G = 1.0
+#: [rule, issue 20 item 2] a weighed mass whose implied void lies this many standard
+#: deviations above zero rules out the solid cube ('none' is then not named by either model)
+NONE_RULED_OUT_Z = 5.0
 
 
 def cavity_volume_mm3(mass_g: float, density_g_mm3: float = DENSITY_G_PER_MM3) -> float:
@@ -52,3 +55,16 @@ def volume_sigma(target_volume_mm3: float | None, volume_noise: float | None,
     if target_volume_mm3 is None:
         return math.nan
     return volume_sigma_mm3(density_g_mm3 * (SIDE**3 - target_volume_mm3), density_g_mm3)
+
+
+def void_z(target_volume_mm3: float | None, sigma_mm3: float | None) -> float | None:
+    """How many standard deviations the mass-implied void lies above zero (None: no mass)."""
+    if target_volume_mm3 is None or sigma_mm3 is None or not sigma_mm3 > 0:
+        return None
+    return float(target_volume_mm3 / sigma_mm3)
+
+
+def rules_out_none(target_volume_mm3: float | None, sigma_mm3: float | None) -> bool:
+    """Whether the weighing alone excludes the solid cube (``NONE_RULED_OUT_Z``)."""
+    z = void_z(target_volume_mm3, sigma_mm3)
+    return z is not None and z >= NONE_RULED_OUT_Z

@@ -352,7 +352,7 @@ def test_estimate_model_physics_cli_writes_probabilities_and_intervals(tmp_path,
             v = r["dimensions_mm"][k][0] if k == "base" else r["dimensions_mm"][k]
             assert lo - 1e-6 <= v <= hi + 1e-6, (r["sample"], k, lo, v, hi)
         limit = r["sphere_detection_limit_mm"]  # the sphere 'none' does not exclude, only with 'none'
-        if r["closest_family"] != "none":  # the family the BIC names ('unexplained' beside it or not)
+        if r["family"] != "none":  # only a named none has a limit ('unexplained' beside none has not)
             assert limit is None
         elif r["sample"] == "M_full":  # the solid cube: some sphere is always too small to see
             assert isinstance(limit, float) and 0.5 < limit < 23.75
@@ -464,15 +464,15 @@ def test_orientations_fitted_in_one_batch_are_the_fits_of_each_alone():
     assert len({round(f.robust_cost, 6) for f in together}) > 2  # the orientations' fits differ
 
 
-def test_mass_residual_is_optional_and_separates_a_sphere_from_a_cube():
+def test_mass_residual_is_used_by_default_and_separates_a_sphere_from_a_cube():
     t = fake_table()
     obs = _observations(t, CubeCavity(20.0, 20.0))
     plain = estimate_physics(obs, GRIPPERS["G20"], t, MODEL)
     assert plain.best.family == "sphere"  # the fake's centred depths cannot tell them apart
     mass = (50.0**3 - 40.0**3) * 1.05e-3
-    ignored = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, mass_g=mass)
-    assert ignored.best.family == "sphere"  # off by default
-    res = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(use_mass=True), mass_g=mass)
+    ignored = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, PhysicsSettings(use_mass=False), mass_g=mass)
+    assert ignored.best.family == "sphere"  # --no-mass
+    res = estimate_physics(obs, GRIPPERS["G20"], t, MODEL, mass_g=mass)  # on by default (issue 20 item 2)
     assert res.best.family == "cube" and res.best.n == 7
     assert res.best.cavity.volume() == pytest.approx(40.0**3, rel=0.02)
 

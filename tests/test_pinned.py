@@ -118,7 +118,7 @@ def test_correct_on_the_example_with_fem_is_pinned(tmp_path):
     _check_fem_pin(json.loads(out.read_text())["results"], pinned, rel=1e-6)
 
 
-@pytest.mark.parametrize("variant,flags", [("depths_only", ()), ("with_mass", ("--with-mass",))])
+@pytest.mark.parametrize("variant,flags", [("depths_only", ("--no-mass",)), ("with_mass", ())])
 def test_estimate_with_the_physics_model_is_pinned(tmp_path, variant, flags):
     """``estimate --model physics`` on the example through the shipped surrogate table and
     calibration (regenerate this pin when either, or the physics fit, changes on purpose)."""

@@ -39,7 +39,7 @@ def estimate_from_args(args, df, samples, choice, view) -> list:
         estimates = session.estimate_samples(
             df, samples, settings_from_args(args), args.baseline_sample, progress, choice=choice,
             calibration=calibration, surrogate=args.surrogate,
-            physics_settings=PhysicsSettings(use_mass=args.with_mass, families=families_arg(args.families)))
+            physics_settings=PhysicsSettings(use_mass=not args.no_mass, families=families_arg(args.families)))
     note = view.mass_note(args, estimates, samples)
     if note:
         say(note)

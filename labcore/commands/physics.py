@@ -6,6 +6,7 @@ choice from the arguments, and how the physics model's results are shown (its vi
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 
 from rich.console import Console
@@ -15,6 +16,7 @@ from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
 from .. import atomic, models, physics_session, session
+from ..models.base import mass_used_note
 from ..models.physics import influence_only_options
 from ..cavity_syntax import cavity_label
 from ..errors import InputError
@@ -43,8 +45,9 @@ def add_arguments(p) -> None:
     g.add_argument("--surrogate", help="physics: surrogate table file (default: the built-in table of the gripper)")
     g.add_argument("--uncalibrated", action="store_true",
                    help="physics: the nominal model (E = 0.25 MPa, no offset)")
-    g.add_argument("--with-mass", action="store_true", help="physics: add the sample mass as one more residual "
-                                                            "(off by default: families from depths alone)")
+    # the mass is used by default (issue 20 item 2; --no-mass leaves it out): --with-mass, its
+    # former switch, is still accepted so that scripts written for it keep running
+    g.add_argument("--with-mass", action="store_true", help=argparse.SUPPRESS)
 
 
 def print_estimates(estimates) -> None:
@@ -200,15 +203,11 @@ class PhysicsView(GenericView):
     correct_label = "stage 3 (physics) FEM curves"
 
     def mass_note(self, args, estimates, samples) -> str | None:
-        """For which samples the weighed mass was not used, and why."""
-        unused = [e.sample for e in estimates if not e.mass_used]
-        if not unused:
-            return None
-        why = ("--with-mass not given: families from depths alone" if not args.with_mass
-               else "no sample table: give --samples with a mass_g column" if not samples
-               else "no mass for them in the sample table")
-        return (f"note: masses not used for {len(set(unused))} of {len({e.sample for e in estimates})} sample(s) "
-                f"({', '.join(dict.fromkeys(unused))}): {why}")
+        """For which samples the weighed mass was used, for which not, and why."""
+        return None if not estimates else mass_used_note(estimates, [e.sample for e in estimates if not e.mass_used],
+                                      "--no-mass" if args.no_mass
+                                      else "no sample table: give --samples with a mass_g column" if not samples
+                                      else "no mass for them in the sample table")
 
     def show_estimates(self, args, estimates) -> None:
         print_estimates(estimates)

@@ -10,7 +10,8 @@ from ..cavities import Cavity, NoCavity
 from ..locations import Gripper
 from ..robust_fit import bic, huber_weights, lm_batch
 from ..ties import bic_key, orientation_rank
-from .problem import _bounds, _FitProblem, _starts, _templates
+from ..weighing import rules_out_none
+from .problem import _bounds, _FitProblem, _starts, _templates, volume_sigma
 from .settings import EstimationResult, EstimationSettings, FamilyFit, Observation, mass_volume
 
 #: robust costs of two starts this close are a tie: the first start's fit stays (_fit_group)
@@ -160,8 +161,9 @@ def estimate_many(cases) -> list[EstimationResult]:
                 fits[family], tie = _orientation(variants, obs, settings)
             else:
                 fits[family] = min(variants, key=lambda f: bic_key(f.bic))
+        ruled_out = target is not None and rules_out_none(target, volume_sigma(target, settings))
         results.append(EstimationResult(obs, fits, pyramid_fits, target,
-                                        orientation_tie=tie if "pyramid" in fits else []))
+                                        orientation_tie=tie if "pyramid" in fits else [], none_ruled_out=ruled_out))
     return results
 
 

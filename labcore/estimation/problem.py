@@ -13,6 +13,7 @@ import numpy as np
 from .. import weighing
 from ..cavities import FAMILIES, BatchedDistance, Cavity, NoCavity
 from ..locations import Gripper
+from ..robust_fit import gaussian_under_huber
 from .settings import Observation
 
 
@@ -175,8 +176,9 @@ class _FitProblem:
     def volume_residual(self, cavity) -> np.ndarray:
         if self.target_volume is None:
             return np.zeros(0)
-        # in ratio-noise units: one σ of volume weighs as much as one σ of a ratio
-        return np.array([self.settings.ratio_noise * (cavity.volume() - self.target_volume) / self.sigma_v])
+        # in ratio-noise units: one σ of volume weighs as much as one σ of a ratio; Gaussian
+        g = self.settings.ratio_noise * (cavity.volume() - self.target_volume) / self.sigma_v
+        return gaussian_under_huber(np.array([g]), self.settings.delta_e)[0]
 
     def predict_batch(self, X, variant=None) -> tuple[np.ndarray, np.ndarray]:
         """ρ̂ (B, n_obs) and ∂ρ̂/∂(θ, ψ) (B, n_obs, p + 1) for the rows of X = [θ, ψ]."""
@@ -218,11 +220,13 @@ class _FitProblem:
         jac = [-self.w_point * dpred,
                -w_pair[..., None] * (dpred[:, i] - dpred[:, j]),
                np.concatenate([bc_jac, np.zeros(bc_jac.shape[:2] + (1,))], axis=-1)]
-        if target is not None:
+        if target is not None:  # Gaussian, not Huber: the weighing's error is stated (robust_fit)
             v, dv = self.model.volume_batch(theta)
             k = self.settings.ratio_noise / sigma_v
-            r.append((k * (v - target))[:, None])
-            jac.append(np.concatenate([np.asarray(k)[..., None] * dv, np.zeros((len(X), 1))], axis=-1)[:, None, :])
+            m, dm = gaussian_under_huber(k * (v - target), self.settings.delta_e)
+            r.append(m[:, None])
+            jac.append(np.concatenate([(np.asarray(k) * dm)[..., None] * dv, np.zeros((len(X), 1))],
+                                      axis=-1)[:, None, :])
         return np.concatenate(r, axis=1), np.concatenate(jac, axis=1)
 
     def _evaluate(self, x) -> tuple[np.ndarray, np.ndarray]:

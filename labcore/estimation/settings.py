@@ -108,11 +108,14 @@ class EstimationResult:
     pyramid_fits: dict[str, FamilyFit] = field(default_factory=dict)  # per orientation, '+Y' …
     mass_volume_mm3: float | None = None
     orientation_tie: list[str] = field(default_factory=list)  # tied pyramid orientations, if any
+    #: the weighed mass puts the void NONE_RULED_OUT_Z σ above zero: 'none' is not named
+    none_ruled_out: bool = False
 
     @property
     def best(self) -> FamilyFit:
         order = list(FAMILIES)  # ties go to the simpler, earlier family (labcore.ties)
-        return min(self.fits.values(), key=lambda f: bic_key(f.bic, order.index(f.family)))
+        allowed = [f for f in self.fits.values() if not (self.none_ruled_out and f.family == "none")]
+        return min(allowed or self.fits.values(), key=lambda f: bic_key(f.bic, order.index(f.family)))
 
     def bic_by_family(self) -> dict[str, float]:
         return {k: f.bic for k, f in self.fits.items()}

@@ -83,8 +83,8 @@ class Model:
     #: stage 2 reads a calibrated measurement model (``EstimateRequest.calibration``): a front
     #: end finds one for the data before it runs (``labcore.commands.physics.choose_model_from_args``)
     needs_calibration: bool = False
-    #: stage 2 takes a sample's weighed mass unless told not to (the influence model, ``--no-mass``),
-    #: or only when told to (the physics model, ``--with-mass``)
+    #: stage 2 takes a sample's weighed mass unless told not to (``--no-mass``); a model that
+    #: cannot use a mass says False (both shipped models use it: issue 20 item 2)
     mass_by_default: bool = True
 
     # -- stage 2 ---------------------------------------------------------------------------
@@ -172,3 +172,19 @@ def estimate_in_chunks(keys: list, fit_chunk, progress=None) -> list:
             if progress is not None:
                 progress(len(out), len(keys), f"{e.sample}/{e.gripper}")
     return out
+
+
+def mass_used_note(estimates, unused: list[str], why: str) -> str:
+    """The one line every model's output gives on the weighing (issue 20 item 2): for which
+    samples the weighed mass entered the fit (a Gaussian residual of σ from the density and
+    the scale, ``labcore.weighing``), and for which not and ``why``."""
+    names = list(dict.fromkeys(e.sample for e in estimates))
+    unused = list(dict.fromkeys(unused))
+    used = [n for n in names if n not in unused]
+    parts = []
+    if used:
+        parts.append(f"weighed masses used for {len(used)} of {len(names)} sample(s) (a Gaussian residual, σ from the "
+                     "density ±2 % and the scale; --no-mass leaves them out)")
+    if unused:
+        parts.append(f"masses not used for {len(unused)} of {len(names)} sample(s) ({', '.join(unused)}): {why}")
+    return "note: " + "; ".join(parts)

@@ -50,7 +50,7 @@ class PhysicsModel(Model):
     #: Gauss–Newton steps; it stops sooner once the FEM matches within the noise
     default_iterations = 4
     needs_calibration = True
-    mass_by_default = False  # families from the depths alone unless --with-mass
+    mass_by_default = True  # the weighed mass when the sample table gives one (--no-mass: depths alone)
 
     def offer(self, measurements, request: EstimateRequest, coverage=None) -> ModelChoice | str:
         """Physics where every gripper of the data has a surrogate table covering its observed

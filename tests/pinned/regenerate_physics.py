@@ -13,7 +13,7 @@ from labcore.cli import main
 
 KEYS = ("sample", "family", "cavity", "params", "bic_by_family", "family_probabilities", "pyramid_orientations",
         "sphere_detection_limit_mm")
-VARIANTS = {"depths_only": [], "with_mass": ["--with-mass"]}
+VARIANTS = {"depths_only": ["--no-mass"], "with_mass": []}  # masses are used by default (issue 20)
 
 
 def run(flags) -> list[dict]:
