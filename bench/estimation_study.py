@@ -12,7 +12,14 @@ Each simulated bench is estimated by the physics model (calibrated E, δ₀: the
 does not know the draws) and by the influence model without masses. Printed: confusion
 matrices, mean dimension errors per family, and the coverage of the 95 % intervals.
 
-    python bench/estimation_study.py [--n 50] [--seed 0] [--workers 2] [--mesh-scale 0.8] [--correct]
+``--outside K`` adds K cavities outside the families (issue 20 item 1): ellipsoids with three
+distinct semi-axes and spheres off the centre, drawn feasible. For the family cavities and for
+those, the study prints how often the physics model's absolute test of fit
+(``physics_estimation.misfit_test``) fails at the levels 0.01, 0.05 and 0.1 (read off each
+fit's p-value: one run serves every level), and how often the result read ``unexplained``
+at the default level: on the families it should fire at about the level, outside them on most.
+
+    python bench/estimation_study.py [--n 50] [--outside 20] [--seed 0] [--workers 2] [--mesh-scale 0.8] [--correct]
 
 ``--correct`` runs stage 3 (``labcore.physics_correction``: Gauss–Newton on θ with FEM
 residuals on the default mesh, the better fit kept) on every physics estimate of the right
@@ -33,7 +40,7 @@ from collections import Counter
 import numpy as np
 
 from labcore.estimation import EstimationSettings, Observation, estimate
-from labcore.geometry import HALF_SIDE, W_MIN, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.geometry import HALF_SIDE, W_MIN, CubeCavity, Cuboid, Ellipsoid, NoCavity, Pyramid, Sphere
 from labcore.locations import GRIPPERS, parse_group, parse_location
 from labcore.physics_session import builtin_calibration, fit_report
 from labcore.physics_estimation import PhysicsSettings, estimate_physics
@@ -49,6 +56,7 @@ from physics_estimate import correction_simulator, mean_dimension_error, print_r
 FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
 GROUPS = ("X:center", "Y:center", "Z:center")
 UPPER = HALF_SIDE - W_MIN
+FIT_LEVELS = (0.01, 0.05, 0.1)
 
 
 
@@ -76,6 +84,26 @@ def draw_cavity(family: str, rng) -> object:
     return Pyramid(c=sign * t_base, b1=b, b2=b, h=t_apex - t_base, axis=axis, sign=sign)
 
 
+def draw_outside(k: int, rng) -> object:
+    """A feasible cavity outside the families: even k an ellipsoid whose three semi-axes differ
+    by at least 25 % pairwise (no sphere), odd k a sphere whose centre is 5 mm or more off on
+    one or two axes (the centred grasps see it asymmetrically)."""
+    while True:
+        if k % 2 == 0:
+            a = np.sort(rng.uniform(5.0, UPPER - 1.0, 3))
+            if a[1] < 1.25 * a[0] or a[2] < 1.25 * a[1]:
+                continue
+            cav = Ellipsoid(*rng.permutation(a).tolist())
+        else:
+            r = float(rng.uniform(5.0, 14.0))
+            shift = np.zeros(3)
+            axes = rng.choice(3, size=int(rng.integers(1, 3)), replace=False)
+            shift[axes] = rng.choice((-1, 1), size=len(axes)) * rng.uniform(5.0, UPPER - 1.0 - r, size=len(axes))
+            cav = Sphere(r, tuple(float(v) for v in shift))
+        if (cav.constraints() <= 0).all():
+            return cav
+
+
 def simulate(cavities, settings, workers) -> list[dict]:
     """FEM depths (E0 curves) of every cavity's centred grasps: group -> curve, jaws swapped."""
     hyps = [Hypothesis(f"c{k}", c.family, c) for k, c in enumerate(cavities)]
@@ -86,6 +114,33 @@ def simulate(cavities, settings, workers) -> list[dict]:
     for e in plan.entries:
         out[int(e.hypothesis[1:])][e.group] = (curves[e.solve], e.swapped)
     return out
+
+
+def bench_readings(sim: dict, model, rng) -> list[Observation]:
+    """One simulated bench: E and δ₀ drawn around the calibrated values, the calibrated noise."""
+    e_k = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
+    d_k = model.offset_mm + 0.05 * float(rng.standard_normal())
+    return readings(sim, e_k, d_k, model.rel_sigma, rng)
+
+
+def _test_row(res) -> tuple[float, bool, str | None]:
+    """(p-value of the named fit's absolute test, read unexplained, the unexplained kind)."""
+    p = res.fit_test.p_value if res.fit_test is not None else float("nan")
+    return p, res.unexplained is not None, res.unexplained.kind if res.unexplained is not None else None
+
+
+def print_fit_tests(tests: dict, level: float) -> None:
+    """How often the absolute test of fit fails, per set of cavities and level."""
+    print("\nphysics, absolute test of the named family's fit (issue 20 item 1): how often it fails")
+    for name, rows in tests.items():
+        if not rows:
+            continue
+        p = np.array([r[0] for r in rows])
+        rates = ", ".join(f"level {a:g}: {int((p < a).sum())}/{len(p)} = {100 * np.mean(p < a):.0f} %"
+                          for a in FIT_LEVELS)
+        kinds = Counter(r[2] for r in rows if r[1])
+        print(f"  {name:9} {rates}; read unexplained at the default level {level:g}: "
+              f"{sum(kinds.values())}/{len(rows)} ({dict(kinds) or 'none'})")
 
 
 def readings(sim: dict, e_mpa: float, offset: float, sigma: float, rng) -> list[Observation]:
@@ -104,6 +159,7 @@ def readings(sim: dict, e_mpa: float, offset: float, sigma: float, rng) -> list[
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=50)
+    ap.add_argument("--outside", type=int, default=0, help="cavities outside the families (ellipsoids, off-centre spheres)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--mesh-scale", type=float, default=0.8)
@@ -119,15 +175,17 @@ def main(argv=None) -> int:
     table = builtin_table("G20")
     fams = [FAMILIES[k % len(FAMILIES)] for k in range(args.n)]
     truths = [draw_cavity(f, rng) for f in fams]
-    sims = simulate(truths, MeshSettings().scaled(args.mesh_scale), args.workers)
+    outside = [draw_outside(k, rng) for k in range(args.outside)]
+    sims = simulate(truths + outside, MeshSettings().scaled(args.mesh_scale), args.workers)
+    sims, outside_sims = sims[: len(truths)], sims[len(truths):]
     conf = {m: Counter() for m in ("physics", "influence")}
     errs = {m: {f: [] for f in FAMILIES} for m in conf}
     covered, total, to_correct, orient, orient_p, named, missed = 0, 0, [], [], [], [], []
+    tests = {"families": [], "outside": []}  # (p of the named fit's test, read unexplained, kind)
     for truth, sim in zip(truths, sims):
-        e_k = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
-        d_k = model.offset_mm + 0.05 * float(rng.standard_normal())
-        obs = readings(sim, e_k, d_k, model.rel_sigma, rng)
+        obs = bench_readings(sim, model, rng)
         res = estimate_physics(obs, GRIPPERS["G20"], table, model, settings)
+        tests["families"].append(_test_row(res))
         phys = res.best
         named.append((phys.family == truth.family, phys.probability, res.probabilities(), truth.family))
         if phys.family == "none" and truth.family != "none":
@@ -136,8 +194,9 @@ def main(argv=None) -> int:
             orient.append((phys.cavity.axis, phys.cavity.sign) == (truth.axis, truth.sign))
             orient_p.append(res.orientation_probabilities().get(truth.orientation, 0.0))
         infl = estimate(obs, GRIPPERS["G20"], EstimationSettings(use_mass=False)).best
-        for name, est in (("physics", phys.cavity), ("influence", infl.cavity)):
-            conf[name][(truth.family, est.family)] += 1
+        # the physics column is what the result names ('unexplained' included); errors: the closest fit
+        for name, est, said in (("physics", phys.cavity, res.family), ("influence", infl.cavity, infl.cavity.family)):
+            conf[name][(truth.family, said)] += 1
             err = mean_dimension_error(est, truth) if truth.family != "none" else None
             if err is not None:
                 errs[name][truth.family].append(err)
@@ -151,16 +210,23 @@ def main(argv=None) -> int:
                     lo, hi = phys.interval95[nm]
                     covered += lo <= true_vals[nm] <= hi
                     total += 1
+    for truth, sim in zip(outside, outside_sims):
+        res = estimate_physics(bench_readings(sim, model, rng), GRIPPERS["G20"], table, model, settings)
+        tests["outside"].append(_test_row(res))
+        print(f"  outside: {str(truth)[:60]:60} -> {res.family} (closest {res.best.family}, "
+              f"test p {tests['outside'][-1][0]:.2g})", flush=True)
     for name in conf:
         print(f"\n{name}: confusion (rows truth, columns estimate)")
-        print(f"{'':9}" + "".join(f"{f:>9}" for f in FAMILIES))
+        cols = FAMILIES + ("unexplained",)
+        print(f"{'':9}" + "".join(f"{f:>12}" for f in cols))
         for f in FAMILIES:
-            print(f"{f:9}" + "".join(f"{conf[name][(f, g)]:9d}" for g in FAMILIES))
+            print(f"{f:9}" + "".join(f"{conf[name][(f, g)]:12d}" for g in cols))
         right = sum(conf[name][(f, f)] for f in FAMILIES)
         print(f"families right: {right}/{args.n}; mean dimension error per family (family right): "
               + ", ".join(f"{f} {np.mean(v):.1f} % (n={len(v)})" for f, v in errs[name].items() if v))
     print("\nphysics, ", end="")
     print_reliability(named, FAMILIES)
+    print_fit_tests(tests, settings.fit_level)
     if missed:
         print("physics, cavities read as none, their volume against the sphere the estimate said it cannot exclude:")
         for truth, limit in missed:

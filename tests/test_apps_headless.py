@@ -205,7 +205,7 @@ def test_auto_picks_physics_on_the_twin_and_says_why(session_run):
     model = est.choice.calibration.model_for("G20")
     truth = hb.twin_measurement_model()
     assert (model.e_mpa, model.offset_mm) == (truth.e_mpa, truth.offset_mm) == (0.6, 1.0)
-    assert defs["mass_g"] is None  # as the CLI: the physics model names families from depths alone
+    assert defs["mass_g"] > 0  # as the CLI: the weighed mass is used by default (issue 20 item 2)
     probabilities = wf.physics_family_table(est)["probability"]
     assert probabilities.sum() == pytest.approx(1.0) and (probabilities >= 0).all()
     assert "Physics model: family probabilities and 95 % intervals" in text
@@ -222,7 +222,7 @@ def test_auto_picks_physics_on_the_twin_and_says_why(session_run):
     assert list(apex["probability"]) == sorted(apex["probability"], reverse=True)
     saved = json.loads(session.path("estimate.json").read_text())
     assert saved["model"] == "physics" and saved["model_reason"] == choice.reason
-    assert saved["measurement_model"]["offset_mm"] == truth.offset_mm and not saved["mass_used"]
+    assert saved["measurement_model"]["offset_mm"] == truth.offset_mm and saved["mass_used"]
     assert saved["family"] == est.best.family and sum(saved["family_probabilities"].values()) == pytest.approx(1.0)
 
 
