@@ -483,9 +483,25 @@ class _Forward:
         the least-squares profile of one linear parameter), and κu appended as the prior's
         residual, so a family that needs a large scale pays for it."""
         a = (reading - self.zero_reading) / meas
-        k2 = self.scale_prior**2
-        u = -np.sum(a * r, axis=1, keepdims=True) / (np.sum(a * a, axis=1, keepdims=True) + k2)
+        u = profiled_scale_offset(r, a, self.scale_prior)
         return np.concatenate([r + u * a, self.scale_prior * u], axis=1)
+
+
+def profiled_scale_offset(r: np.ndarray, a: np.ndarray, kappa: float) -> np.ndarray:
+    """u (B, 1) of the common scale s = 1 + u profiled out of relative residuals r (B, n),
+    aᵢ = FEM depthᵢ / measuredᵢ: the minimiser of Σ(rᵢ + u·aᵢ)² + (κu)² (``_Forward``)."""
+    return -np.sum(a * r, axis=1, keepdims=True) / (np.sum(a * a, axis=1, keepdims=True) + kappa**2)
+
+
+def spec_readings(specs, obs, table: SurrogateTable, model: MeasurementModel, forces, theta: np.ndarray,
+                  which=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(readings (B, n) in mm, extrapolation flags (B, n), what an FEM depth of 0 reads (n,))
+    of the jaws of ``obs`` for a batch θ (B, q) of ``specs`` (one batch of one family, as
+    ``fit_specs``; ``which``: each row's spec), through the forward model the fit uses, without
+    the common scale or the mass: what ``labcore.next_grasp`` predicts a grasp with."""
+    fwd = _Forward(specs[0], obs, table, model, forces, specs=tuple(specs))
+    reading, flags = fwd.readings(np.atleast_2d(theta), which=which)
+    return reading, flags, fwd.zero_reading[0]
 
 
 class _SampleStack(_Forward):

@@ -34,7 +34,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction",
                 "labcore.calibration_file", "labcore.measurement_model", "labcore.surrogate", "labcore.surrogate_file",
                 "labcore.unexplained", "labcore.physics_estimation", "labcore.physics_correction",
-                "labcore.robust_fit"]),
+                "labcore.robust_fit", "labcore.next_grasp"]),
     ("sim", ["sim", "sim.*"]),
     ("session", ["labcore.session", "labcore.api", "labcore.models", "labcore.models.*", "labcore.recording", "labcore.blueprints", "labcore.guided_session",
                  "labcore.physics_session", "labcore.model_calibration", "labcore.calibrated_baseline"]),
