@@ -20,6 +20,7 @@ class Command(NamedTuple):
 
 COMMANDS: dict[str, Command] = {
     "estimate": Command("labcore.commands.estimate", "stage 2: cavity family and size from measured depths"),
+    "next": Command("labcore.commands.next", "the next grasp: location groups ranked by expected information gain"),
     "squeeze": Command("labcore.commands.squeeze", "one FEM grasp: force at a depth or depths at a force"),
     "select": Command("labcore.commands.select",
                       "stage 1: the minimal informative set of grasps (FEM baseline table)"),
