@@ -264,6 +264,7 @@ class _Gmsh:
                 gmsh.finalize()
             # interruptible=False: no SIGINT handler, so it also works off the main thread
             gmsh.initialize(readConfigFiles=False, interruptible=False)
+            _ignore_sigpipe_again()
             gmsh.option.setNumber("General.Terminal", 0)
             gmsh.option.setNumber("General.Verbosity", 0)
             gmsh.option.setNumber("General.NumThreads", 1)  # deterministic meshes
@@ -281,6 +282,25 @@ class _Gmsh:
         finally:
             _GMSH_LOCK.release()
         return False
+
+
+def _ignore_sigpipe_again() -> None:
+    """gmsh's C++ initialisation sets SIGPIPE back to its default action (terminate the
+    process), while Python, which ignores it at start-up so that a write to a closed pipe
+    raises BrokenPipeError, still reports it as ignored: after one in-process mesh, a write to a
+    pipe whose reader had gone killed the whole process silently (a pytest run died with 141
+    in test_outputs_interrupts). Put the disposition back. Through libc, because Python's
+    ``signal.signal`` works only on the main thread and meshing may run off it (ctypes: the
+    standard library has no thread-safe way to set a disposition)."""
+    import ctypes  # lazy: only a mesh needs it
+    import signal
+
+    if signal.getsignal(signal.SIGPIPE) != signal.SIG_IGN:
+        return  # the program chose another disposition: not ours to change
+    libc = ctypes.CDLL(None)
+    libc.signal.restype = ctypes.c_void_p
+    libc.signal.argtypes = (ctypes.c_int, ctypes.c_void_p)
+    libc.signal(int(signal.SIGPIPE), ctypes.c_void_p(1))  # 1 = SIG_IGN in <signal.h>
 
 
 def _sub_box(sym_axes) -> tuple[np.ndarray, np.ndarray]:

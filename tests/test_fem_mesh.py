@@ -1,5 +1,7 @@
 """Meshing: every cavity family, symmetry detection, mirroring, gmsh hygiene (fast)."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -140,3 +142,23 @@ def test_row_keys_sort_and_group_rows_as_unique_axis0():
         assert np.allclose(p[faces[:, 3 + j]], 0.5 * (p[faces[:, a]] + p[faces[:, b]]))
     with pytest.raises(OverflowError):
         _row_keys(rows, 3_000_000)
+
+
+def test_meshing_leaves_sigpipe_ignored():
+    """gmsh's initialisation resets SIGPIPE to 'terminate'; a write to a closed pipe after a
+    mesh must raise BrokenPipeError, not kill the process (the full test run died with 141)."""
+    import signal
+
+    from sim.mesh import _Gmsh
+
+    def ignored() -> bool:
+        with open("/proc/self/status") as f:
+            mask = next(int(line.split()[1], 16) for line in f if line.startswith("SigIgn"))
+        return bool(mask >> (int(signal.SIGPIPE) - 1) & 1)
+
+    if not os.path.exists("/proc/self/status"):
+        pytest.skip("needs Linux's /proc to read the signal disposition")
+    assert ignored()
+    with _Gmsh():
+        pass
+    assert ignored()
