@@ -179,3 +179,32 @@ def test_indefinite_tangent_is_shifted_not_lu_factored():
     assert np.linalg.norm(shifted @ x - b) <= 1e-8 * np.linalg.norm(b)
     x_lu = factorize(A, "cvxopt", {}).solve(b)  # the default: SuperLU solves A itself
     assert np.linalg.norm(full @ x_lu - b) <= 1e-8 * np.linalg.norm(b)
+
+
+def test_metis_ordering_eliminates_nodes_in_metis_order():
+    """``nested_dissection`` orders the free dofs node by node in METIS's elimination order
+    (pymetis returns (perm, iperm); reading the pair as one array once scrambled the order
+    and doubled CHOLMOD's factor time)."""
+    pymetis = pytest.importorskip("pymetis")
+    import scipy.sparse as sp
+
+    from sim.linsolve import nested_dissection
+
+    gm = GraspModel(NoCavity(), "G20", "X:center", MeshSettings().scaled(3.0))
+    cells, n = gm.mesh.cells, len(gm.mesh.points)
+    free = gm.problem.dof1
+    order = nested_dissection(cells, n, free)
+    assert sorted(order) == list(range(len(free)))
+    nodes = free[order] // 3
+    first = np.r_[True, nodes[1:] != nodes[:-1]]
+    assert len(np.unique(nodes)) == first.sum()  # each node's free dofs are consecutive
+    k = cells.shape[1]
+    G = sp.csr_matrix((np.ones(cells.size * k, np.int8), (np.repeat(cells, k, axis=1).ravel(),
+                                                          np.tile(cells, (1, k)).ravel())), shape=(n, n))
+    G.setdiag(0)
+    G.eliminate_zeros()
+    perm, _ = pymetis.nested_dissection(pymetis.CSRAdjacency(G.indptr, G.indices))
+    has_free = np.zeros(n, bool)
+    has_free[free // 3] = True
+    expected = [v for v in perm if has_free[v]]
+    assert nodes[first].tolist() == expected
