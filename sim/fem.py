@@ -19,25 +19,63 @@ end) and the optional sealed-air term, which adds a rank-one update to the tange
 
 from __future__ import annotations
 
+import importlib
 import logging
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
 
 from labcore.locations import E_DEFAULT, NU_DEFAULT
 
 # the linear solvers and the sealed air live in their own modules; their names stay
 # importable from here (bench/, tests and callers of the engine use them as sim.fem.*)
-from .linsolve import (LINEAR_SOLVERS, LowerCSC, NotPositiveDefinite, _available, _warn_once, choose_linear_solver,  # noqa: F401
+from . import linsolve
+from .linsolve import (LINEAR_SOLVERS, NotPositiveDefinite, _available, _warn_once, choose_linear_solver,  # noqa: F401
                        factorize, nested_dissection)
 from .sealed_air import SealedAir, enclosed_volume  # noqa: F401
 
 log = logging.getLogger(__name__)
 
 P_ATM = 0.101325  # MPa, absolute pressure of the air sealed at rest
+
+
+#: what a solve imports on first use: SciPy's sparse matrices (0.16 s; sim.fem, .linsolve
+#: and .sealed_air import them lazily, so the command's own path does not), felupe (0.35 s
+#: more: scipy.interpolate, .special, .sparse.linalg), the CHOLMOD wheel and METIS
+_SOLVER_MODULES = ("scipy.sparse", "felupe", "cvxopt.cholmod", "pymetis")
+_preload_lock = threading.Lock()
+_preload_thread = None
+
+
+def preload_solver_modules() -> None:
+    """Import the solve's modules in a background thread, once per process: called before
+    meshing, whose gmsh calls run in C without the GIL, so the imports overlap the meshing
+    on the second core (~0.5 s off a cold grasp through the CLI). A module that fails to
+    import is left for the solve to import (and fail on) itself."""
+    global _preload_thread
+    with _preload_lock:
+        if _preload_thread is not None:
+            return
+        _preload_thread = threading.Thread(target=_import_quietly, args=(_SOLVER_MODULES,),
+                                           name="sim-preload", daemon=True)
+        _preload_thread.start()
+
+
+def __getattr__(name):
+    if name == "LowerCSC":  # sim.linsolve's, made on first use (it subclasses SciPy's csc_matrix)
+        return linsolve.LowerCSC
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _import_quietly(names) -> None:
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except Exception as e:  # noqa: BLE001 - optional modules; the solve reports what it lacks
+            log.debug("preloading %s: %s", name, e)
 
 
 class ConvergenceError(RuntimeError):
@@ -234,6 +272,8 @@ class Problem:
         """Gather maps from the data of felupe's (fixed-pattern) tangent to the lower
         triangle of K11 (CSC, CHOLMOD's input) and to K10: one cheap gather per tangent
         instead of fancy indexing, ``tril`` and a COO rebuild (≈0.5 s at 45 k unknowns)."""
+        import scipy.sparse as sp
+
         K = K.tocsr()
         key = (K.shape, K.nnz)
         m = self._split
@@ -255,9 +295,11 @@ class Problem:
 
     def _split_fast(self, K):
         """(lower triangle of K11 as LowerCSC, K10 as CSR) of a felupe tangent."""
+        import scipy.sparse as sp
+
         m = self._split_maps(K)
         n = m["n11"]
-        L = LowerCSC((K.data[m["L_src"]], m["L_indices"], m["L_indptr"]), shape=(n, n))
+        L = linsolve.LowerCSC((K.data[m["L_src"]], m["L_indices"], m["L_indptr"]), shape=(n, n))
         K10 = sp.csr_matrix((K.data[m["K10_src"]], m["K10_indices"], m["K10_indptr"]), shape=m["K10_shape"])
         return L, K10
 
@@ -265,6 +307,8 @@ class Problem:
         """Assemble the tangent at the current state and factorise its free block. An
         indefinite tangent is factored shifted and counted; past ``max_shifted`` of them in
         one Newton solve, ``Unstable`` is raised."""
+        import scipy.sparse as sp
+
         K, rank1 = self._tangent()
         t = time.perf_counter()
         if rank1 is None and self.air is None and isinstance(K, sp.csr_matrix) and K.has_canonical_format:
@@ -275,7 +319,7 @@ class Problem:
             self._perm = nested_dissection(self.mesh.cells, len(self.mesh.points), self.dof1)
             if self._perm is None:
                 self._perm = False
-                _warn_once("pymetis not installed: CHOLMOD's AMD ordering (≈30 % slower)")
+                _warn_once("pymetis not installed: CHOLMOD's AMD ordering (≈2x slower)")
         perm = self._perm if self._perm is not False else None
         shifted = self._shifts_this_solve > 0  # indefinite before in this solve: skip the failing try
         if not shifted:
@@ -308,6 +352,8 @@ class Problem:
         Newton solve, once a tangent was indefinite the later ones are shifted at once (the
         failing Cholesky costs as much as a factor); the next load step tries the plain one
         again. σ changes the path of the iterates, not the equilibrium they converge to."""
+        import scipy.sparse as sp
+
         d = np.abs(K11.diagonal())  # |·|: a negative pivot must not be pushed further down
         d = np.maximum(d, 1e-12 * d.max())
         lower = getattr(K11, "is_lower_csc", False)
@@ -320,7 +366,7 @@ class Problem:
             if lower:
                 data = K11.data.copy()
                 data[dpos] += sigma * d
-                A = LowerCSC((data, K11.indices, K11.indptr), shape=K11.shape)
+                A = linsolve.LowerCSC((data, K11.indices, K11.indptr), shape=K11.shape)
             else:
                 A = K11 + sp.diags(sigma * d)
             try:

@@ -24,7 +24,7 @@ import numpy as np
 from labcore.cavities import SIDE
 from labcore.locations import as_gripper, as_group
 
-from .fem import ConvergenceError, Material, Problem, SolverSettings, Unstable
+from .fem import ConvergenceError, Material, Problem, SolverSettings, Unstable, preload_solver_modules
 from .mesh import (JawLayout, MeshSettings, TetMesh, boundary_faces, build_mesh, classify_faces,
                    mirror_full)
 
@@ -106,6 +106,8 @@ class GraspModel:
         self.material = material or Material()
         self.jaws = jaw_layout(self.gripper, self.group)
         t0 = time.perf_counter()
+        if mesh is None:
+            preload_solver_modules()  # felupe & co. import while gmsh meshes
         self.mesh: TetMesh = mesh if mesh is not None else build_mesh(cavity, self.jaws, self.settings)
         self.mesh_s = time.perf_counter() - t0
         self.problem = Problem(self.mesh, self.jaws.axis, self.material, solver or SolverSettings(),

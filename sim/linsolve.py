@@ -2,15 +2,18 @@
 SuperLU as the last resort, and a METIS nested-dissection ordering (pymetis).
 
 The solver packages are imported where they are first used: each is optional (a fallback
-with a log line), and importing cvxopt costs time the cache-hit path never needs.
+with a log line), and importing cvxopt costs time the cache-hit path never needs. SciPy is
+imported on first use too (``LowerCSC`` is made then): a cold grasp imports it in
+``sim.fem.preload_solver_modules``'s thread while gmsh meshes, not on the command's path
+(0.16 s).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 
 import numpy as np
-import scipy.sparse as sp
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +74,7 @@ class _Factor:
     reducing ordering) between Newton iterations, whose matrices share one pattern.
     """
 
-    def __init__(self, A: sp.csr_matrix, kind: str, cache: dict | None = None, perm=None):
+    def __init__(self, A, kind: str, cache: dict | None = None, perm=None):
         self.n = A.shape[0]
         self.kind = kind
         if kind == "cvxopt":
@@ -95,6 +98,7 @@ class _Factor:
     def _init_cvxopt(self, A, cache, perm):
         import cvxopt
         import cvxopt.cholmod
+        import scipy.sparse as sp
 
         # cvxopt's CHOLMOD reads the lower triangle; A may already be it (csc, sorted)
         L = A if getattr(A, "is_lower_csc", False) else sp.tril(A, format="csc")
@@ -148,6 +152,8 @@ def nested_dissection(cells, n_nodes, free_dofs):
         import pymetis
     except ImportError:
         return None
+    import scipy.sparse as sp
+
     k = cells.shape[1]
     rows = np.repeat(cells, k, axis=1).ravel()
     cols = np.tile(cells, (1, k)).ravel()
@@ -164,17 +170,31 @@ def nested_dissection(cells, n_nodes, free_dofs):
     return np.lexsort((free_dofs % 3, rank[free_dofs // 3]))
 
 
-class LowerCSC(sp.csc_matrix):
-    """The lower triangle (sorted CSC) of a symmetric matrix, passed as is to CHOLMOD."""
+@functools.cache
+def _lower_csc_class():
+    import scipy.sparse as sp
 
-    is_lower_csc = True
+    class LowerCSC(sp.csc_matrix):
+        """The lower triangle (sorted CSC) of a symmetric matrix, passed as is to CHOLMOD."""
 
-    def full(self) -> sp.csr_matrix:
-        L = sp.csc_matrix(self)
-        return (L + sp.triu(L.T, k=1)).tocsr()
+        is_lower_csc = True
+
+        def full(self) -> sp.csr_matrix:
+            L = sp.csc_matrix(self)
+            return (L + sp.triu(L.T, k=1)).tocsr()
+
+    LowerCSC.__module__ = __name__
+    LowerCSC.__qualname__ = "LowerCSC"
+    return LowerCSC
 
 
-def factorize(A: sp.csr_matrix, kind: str = "auto", cache: dict | None = None, perm=None,
+def __getattr__(name):
+    if name == "LowerCSC":  # a scipy.sparse.csc_matrix subclass, made on first use
+        return _lower_csc_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def factorize(A, kind: str = "auto", cache: dict | None = None, perm=None,
               indefinite: str = "lu") -> _Factor:
     """Sparse Cholesky of a symmetric positive definite ``A``.
 

@@ -5,7 +5,6 @@ energy with a rank-one tangent."""
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
 # 6-point degree-4 Dunavant rule on the reference triangle (weights sum to 1/2): the
 # integrand x·(x_ξ × x_η) of a quadratic triangle is of degree 4, so the volume is exact.
@@ -114,6 +113,8 @@ class SealedAir:
         r = dpi * gvec
         if not with_tangent:
             return r, None, None, V
+        import scipy.sparse as sp  # lazy: see sim.linsolve
+
         k = len(self.faces)
         rows = np.repeat(self.dofs, 18, axis=1).ravel()
         cols = np.tile(self.dofs, (1, 18)).ravel()
