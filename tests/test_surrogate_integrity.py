@@ -24,8 +24,8 @@ from tests.surrogate_fakes import fake_fem, fake_table
 
 #: the shipped tables' hashes: a re-stamp for a new engine (surrogate check --fem N --restamp)
 #: changes them, since the engine digest is part of what is hashed; the depths stay the same
-SHIPPED_HASHES = {"G20": "d55951240e88f2782a1ab36d927fdd69dfbf151fc0adece09a38594855bd486d",
-                  "G25": "2c3c812025793ad541dc8adc32d440715ab8b1f1b7d455821590975d73900a91"}
+SHIPPED_HASHES = {"G20": "990b0cfe354f1af08bd2ac06e4b344aa6c3b9c874d8bc468fea4cd8230cc7e03",
+                  "G25": "6cc888bfe91eb4f956a8413ed2090c6061c80afacc233192daf3c8602d6cc761"}
 
 
 def shipped(gripper: str = "G20") -> dict:
