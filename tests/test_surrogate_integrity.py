@@ -24,8 +24,8 @@ from tests.surrogate_fakes import fake_fem, fake_table
 
 #: the shipped tables' hashes: a re-stamp for a new engine (surrogate check --fem N --restamp)
 #: changes them, since the engine digest is part of what is hashed; the depths stay the same
-SHIPPED_HASHES = {"G20": "990b0cfe354f1af08bd2ac06e4b344aa6c3b9c874d8bc468fea4cd8230cc7e03",
-                  "G25": "6cc888bfe91eb4f956a8413ed2090c6061c80afacc233192daf3c8602d6cc761"}
+SHIPPED_HASHES = {"G20": "b8722dbf331ad88404ca6295b2d460c4c5d1474d0525b4d1446eac446f48dc80",
+                  "G25": "11773db8b4c8b0c57c8c2384e6648c0038c82be4230701b1dccb87405ba334d0"}
 
 
 def shipped(gripper: str = "G20") -> dict:
