@@ -19,7 +19,11 @@ those, the study prints how often the physics model's absolute test of fit
 fit's p-value: one run serves every level), and how often the result read ``unexplained``
 at the default level: on the families it should fire at about the level, outside them on most.
 
-    python bench/estimation_study.py [--n 50] [--outside 20] [--seed 0] [--workers 2] [--mesh-scale 0.8] [--correct]
+``--mass`` gives the physics model each cavity's weighed mass as well (the tool's default when a
+sample table has one): the silicone's volume L³ − V at a density drawn ±2 % about the nominal
+1.05 g/cm³, rounded to the gram, as the weighing's stated uncertainty says.
+
+    python bench/estimation_study.py [--n 50] [--outside 20] [--mass] [--seed 0] [--workers 2] [--mesh-scale 0.8] [--correct]
 
 ``--correct`` runs stage 3 (``labcore.physics_correction``: Gauss–Newton on θ with FEM
 residuals on the default mesh, the better fit kept) on every physics estimate of the right
@@ -41,7 +45,8 @@ import numpy as np
 
 from labcore.estimation import EstimationSettings, Observation, estimate
 from labcore.geometry import HALF_SIDE, W_MIN, CubeCavity, Cuboid, Ellipsoid, NoCavity, Pyramid, Sphere
-from labcore.locations import GRIPPERS, parse_group, parse_location
+from labcore.locations import DENSITY_G_PER_MM3, GRIPPERS, parse_group, parse_location
+from labcore.weighing import DENSITY_RTOL
 from labcore.physics_session import builtin_calibration, fit_report
 from labcore.physics_estimation import PhysicsSettings, estimate_physics
 from labcore.surrogate import builtin_table
@@ -123,6 +128,15 @@ def bench_readings(sim: dict, model, rng) -> list[Observation]:
     return readings(sim, e_k, d_k, model.rel_sigma, rng)
 
 
+def weighed(truth, use: bool, rng) -> float | None:
+    """The cube's weighed mass, g (None unless ``use``): the silicone's volume at a density
+    drawn within the weighing's stated ±2 %, to the whole gram."""
+    if not use:
+        return None
+    density = DENSITY_G_PER_MM3 * (1 + DENSITY_RTOL * float(rng.standard_normal()))
+    return float(round(density * ((2 * HALF_SIDE) ** 3 - truth.volume())))
+
+
 def _test_row(res) -> tuple[float, bool, str | None]:
     """(p-value of the named fit's absolute test, read unexplained, the unexplained kind)."""
     p = res.fit_test.p_value if res.fit_test is not None else float("nan")
@@ -160,6 +174,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=50)
     ap.add_argument("--outside", type=int, default=0, help="cavities outside the families (ellipsoids, off-centre spheres)")
+    ap.add_argument("--mass", action="store_true", help="physics: each cavity's weighed mass too (drawn, ±2 %% density)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--mesh-scale", type=float, default=0.8)
@@ -184,7 +199,7 @@ def main(argv=None) -> int:
     tests = {"families": [], "outside": []}  # (p of the named fit's test, read unexplained, kind)
     for truth, sim in zip(truths, sims):
         obs = bench_readings(sim, model, rng)
-        res = estimate_physics(obs, GRIPPERS["G20"], table, model, settings)
+        res = estimate_physics(obs, GRIPPERS["G20"], table, model, settings, mass_g=weighed(truth, args.mass, rng))
         tests["families"].append(_test_row(res))
         phys = res.best
         named.append((phys.family == truth.family, phys.probability, res.probabilities(), truth.family))
@@ -211,7 +226,8 @@ def main(argv=None) -> int:
                     covered += lo <= true_vals[nm] <= hi
                     total += 1
     for truth, sim in zip(outside, outside_sims):
-        res = estimate_physics(bench_readings(sim, model, rng), GRIPPERS["G20"], table, model, settings)
+        res = estimate_physics(bench_readings(sim, model, rng), GRIPPERS["G20"], table, model, settings,
+                               mass_g=weighed(truth, args.mass, rng))
         tests["outside"].append(_test_row(res))
         print(f"  outside: {str(truth)[:60]:60} -> {res.family} (closest {res.best.family}, "
               f"test p {tests['outside'][-1][0]:.2g})", flush=True)
