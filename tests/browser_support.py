@@ -6,6 +6,7 @@ Every server is started by these helpers and stopped by its process id."""
 
 from __future__ import annotations
 
+import io
 import os
 import re
 import secrets
@@ -25,10 +26,12 @@ import pytest
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ROOT = Path(__file__).resolve().parents[1]
-# a test run writes its screenshots to a temporary folder (the checkout stays clean) unless
-# CAVITYLAB_SCREENSHOTS names one (relative to the repository): =docs/screenshots refreshes the README's
-SCREENSHOTS = (ROOT / os.environ["CAVITYLAB_SCREENSHOTS"] if os.environ.get("CAVITYLAB_SCREENSHOTS")
-               else Path(tempfile.gettempdir()) / "cavitylab-screenshots")
+# a test run writes its screenshots to a temporary folder of its own (the checkout stays clean;
+# the browser tests set it to one of pytest's) unless CAVITYLAB_SCREENSHOTS names one (relative to
+# the repository): =docs/screenshots refreshes the README's
+SCREENSHOTS_NAMED = bool(os.environ.get("CAVITYLAB_SCREENSHOTS"))
+SCREENSHOTS = (ROOT / os.environ["CAVITYLAB_SCREENSHOTS"] if SCREENSHOTS_NAMED
+               else Path(tempfile.gettempdir()) / f"cavitylab-screenshots-{os.getpid()}")
 BASE_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
              "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 # the wasm viewer needs WebGL: chromium's software rasterizer
@@ -75,7 +78,13 @@ def stop_process(proc: subprocess.Popen) -> None:
 
 
 def _env(home: Path) -> dict:
+    """A server's environment: its own HOME (rerun's and marimo's settings), the FEM grasp cache
+    of the test run (a grasp another test solved is not solved again; the cache is shared by
+    design, under a lock)."""
+    from sim.cache import default_cache_dir
+
     env = dict(os.environ, HOME=str(home), RERUN_ANALYTICS="0", RERUN_NOTEBOOK_ASSET="inline",
+               CAVITYLAB_CACHE=str(default_cache_dir()),
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     return env
 
@@ -158,7 +167,10 @@ def rerun_web_viewer(rrd: Path, home: Path):
     cmd = [str(rerun) if rerun.exists() else "rerun", "--web-viewer", "--bind", "127.0.0.1",
            "--web-viewer-port", str(web), "--port", str(grpc), "--hide-welcome-screen", str(rrd)]
     log = open(home / f"rerun-{rrd.stem}.log", "w")
-    proc = subprocess.Popen(cmd, env=_env(home), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    # rerun 0.41 serving a file keeps one core busy for as long as it runs (a polling loop, idle
+    # or not): at the lowest priority it takes only what the browser drawing the recording leaves
+    proc = subprocess.Popen(cmd, env=_env(home), stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                            preexec_fn=lambda: os.nice(19))
     try:
         wait_http(f"http://127.0.0.1:{web}/", 60, proc)
         yield f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
@@ -185,12 +197,97 @@ def browser(home: Path, webgl: bool = False):
 def screenshot(page, name: str) -> Path:
     """A PNG of the window in ``SCREENSHOTS``, reduced to a 256-colour palette (about a third
     of the size; the README shows them)."""
+    return save_png(page.screenshot(timeout=120_000), name)  # the viewer renders WebGL in software: slow under load
+
+
+def save_png(png: bytes, name: str) -> Path:
+    """``png`` (a screenshot's bytes) as ``SCREENSHOTS/name.png``, in a 256-colour palette."""
     from PIL import Image
 
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     path = SCREENSHOTS / f"{name}.png"
-    page.screenshot(path=str(path), timeout=120_000)  # the viewer renders WebGL in software: slow under load
-    with Image.open(path) as im:
+    with Image.open(io.BytesIO(png)) as im:
         small = im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
     small.save(path, optimize=True)
     return path
+
+
+# -- what a picture shows ------------------------------------------------------------------------
+# A region is (left, top, right, bottom) as fractions of the picture; a kind of pixel is one of
+# PIXELS, read in HSV (OpenCV's scale: S and V 0–255).
+PIXELS = {
+    "colour": lambda h, s, v: (s > 60) & (v > 60),  # a coloured mark: bars, jaws, a stress map
+    "dark": lambda h, s, v: (v < 110) & (s < 60),  # black or dark grey: lines, arrows, the arm
+    # labcore.recording's own colours (hue in OpenCV's 0–180)
+    "red": lambda h, s, v: (s > 60) & (v > 60) & ((h <= 8) | (h >= 172)),  # CAVITY_COLOR: an estimate
+    "orange": lambda h, s, v: (s > 60) & (v > 60) & (h > 8) & (h <= 25),  # SELECTED_COLOR: chosen jaws
+    "green": lambda h, s, v: (s > 60) & (v > 60) & (h >= 55) & (h <= 80),  # CORRECTED_COLOR
+    "viridis blue": lambda h, s, v: (s > 60) & (v > 60) & (h >= 85) & (h <= 150),  # low von Mises stress
+}
+VIEWER_BACKGROUND = (250, 250, 252)  # the Rerun viewer's light panels
+
+
+def decode_png(png: bytes):
+    """The RGB pixels (height × width × 3, uint8) of a PNG."""
+    import numpy as np
+    from PIL import Image
+
+    with Image.open(io.BytesIO(png)) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+def share(rgb, region: tuple[float, float, float, float], kind: str) -> float:
+    """The fraction of ``region``'s pixels that are of ``kind``: a key of PIXELS, or "content"
+    (anything that is not the viewer's background)."""
+    import cv2
+    import numpy as np
+
+    h, w, _ = rgb.shape
+    x0, y0, x1, y1 = region
+    part = rgb[int(y0 * h):int(y1 * h), int(x0 * w):int(x1 * w)]
+    if kind == "content":
+        return float((np.abs(part.astype(int) - VIEWER_BACKGROUND).sum(axis=2) > 30).mean())
+    hsv = cv2.cvtColor(np.ascontiguousarray(part), cv2.COLOR_RGB2HSV)
+    return float(PIXELS[kind](*(hsv[..., i].astype(int) for i in range(3))).mean())
+
+
+@dataclass(frozen=True)
+class Expect:
+    """What a region of a picture should show: between ``least`` and ``most`` of its pixels of ``kind``."""
+
+    what: str
+    region: tuple[float, float, float, float]
+    kind: str
+    least: float = 0.0
+    most: float = 1.0
+
+    def missing(self, rgb) -> str | None:
+        """None when the picture shows it, else what it shows instead."""
+        got = share(rgb, self.region, self.kind)
+        if self.least <= got <= self.most:
+            return None
+        return f"{self.what}: {got:.4f} of {self.region} {self.kind}, want {self.least}–{self.most}"
+
+
+def wait_for_picture(target, expects: list[Expect], name: str, timeout_s: float = 240.0, every_s: float = 1.5):
+    """Screenshots of ``target`` (a page or a locator) until every one of ``expects`` holds on two
+    shots in a row that are alike (the view has settled), saved as ``name``; an AssertionError
+    that says what is missing when that is not so within ``timeout_s`` (the last shot saved as
+    ``name``-missing for a look). Returns the pixels."""
+    import numpy as np
+
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while True:
+        png = target.screenshot(timeout=120_000)  # the viewer renders WebGL in software: slow under load
+        rgb = decode_png(png)
+        missing = [m for m in (e.missing(rgb) for e in expects) if m]
+        if not missing and last is not None and last.shape == rgb.shape and (
+                np.abs(last.astype(int) - rgb).sum(axis=2) > 30).mean() < 0.005:
+            save_png(png, name)
+            return rgb
+        last = None if missing else rgb
+        if time.monotonic() > deadline:
+            save_png(png, f"{name}-missing")
+            raise AssertionError(f"{name} within {timeout_s:.0f} s: " + ("; ".join(missing) or "the view never settled"))
+        time.sleep(every_s)

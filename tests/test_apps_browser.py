@@ -33,13 +33,66 @@ from labcore.recording import record_selection
 pytestmark = pytest.mark.browser
 HIDDEN = "M_cuboid"
 STEP_TIMEOUT_MS = 240_000  # a cold FEM cache on 2 cores
-VIEWER_WAIT_MS = 30_000  # the wasm viewer on the software rasterizer (app.md: 30–40 s)
+VIEWER_TIMEOUT_S = 240  # the wasm viewer on the software rasterizer (app.md: 30–40 s; more under load)
+
+# What the Rerun viewer shows once a recording is drawn, as parts of its canvas (left, top, right,
+# bottom): the blueprints put the 3D view on the left and the plots on the right. The 3D views
+# are told by labcore.recording's own colours (the estimate red, the corrected cavity green, the
+# chosen jaws orange, the von Mises map), the plots by coloured bars (the viewer picks their
+# colours). An empty or unloaded viewer shows none of it (about 1 % of either side coloured: its
+# selection highlight).
+LEFT, RIGHT = (0.0, 0.09, 0.59, 0.77), (0.61, 0.09, 1.0, 0.95)
+RECORDING_SHOWS = {
+    "estimate": [bs.Expect("the BIC and depth-ratio bars", RIGHT, "colour", least=0.15),
+                 bs.Expect("the first tab, M_full: jaws and no cavity", LEFT, "colour", most=0.01)],
+    "correct": [bs.Expect("the corrected cavity", LEFT, "green", least=0.02),
+                bs.Expect("the force, BIC and depth-ratio plots", RIGHT, "colour", least=0.10)],
+    "squeeze": [bs.Expect("the deformed cube coloured by von Mises stress", LEFT, "viridis blue", least=0.08)],
+    "select": [bs.Expect("the chosen grasps' jaws", LEFT, "orange", least=0.03),
+               bs.Expect("the best-margin bars", RIGHT, "colour", least=0.10)],
+    "probe": [bs.Expect("the bench (table, arm, cube)", LEFT, "content", least=0.10),
+              bs.Expect("the arm", LEFT, "dark", least=0.01),
+              bs.Expect("no cavity or jaws coloured: the bench at the start", LEFT, "colour", most=0.03)],
+    # the kept cavity is drawn green over the estimate: when stage 3 keeps the estimate, the red shows
+    "session": [bs.Expect("the stage-2 estimate", LEFT, "red", least=0.02),
+                bs.Expect("the chosen grasps' jaws", LEFT, "orange", least=0.01)],
+}
+# the session's viewer embedded in the apps (its canvas): the cube's outline at the start; the
+# estimate and the chosen jaws once the session has them
+EMBEDDED_3D = (0.0, 0.12, 0.58, 0.9)
+OUTLINE = [bs.Expect("the cube's outline", EMBEDDED_3D, "content", least=0.005),
+           bs.Expect("nothing coloured yet", EMBEDDED_3D, "colour", most=0.005)]
+SESSION_3D = [bs.Expect("the stage-2 estimate", EMBEDDED_3D, "red", least=0.01),
+              bs.Expect("the chosen grasps' jaws", EMBEDDED_3D, "orange", least=0.01)]
 
 
 @pytest.fixture(scope="module")
 def home(tmp_path_factory):
     bs.skip_without_chromium()
+    if not bs.SCREENSHOTS_NAMED:
+        bs.SCREENSHOTS = tmp_path_factory.mktemp("screenshots")
     return tmp_path_factory.mktemp("browser-home")
+
+
+@pytest.fixture(scope="module")
+def chromium(home):
+    """One headless chromium for the module; each test opens its own page (a fresh context:
+    cookies and storage of its own)."""
+    with bs.browser(home, webgl=True) as b:
+        yield b
+
+
+@pytest.fixture
+def new_page(chromium):
+    pages = []
+
+    def make(**viewport):
+        pages.append(chromium.new_page(viewport=viewport))
+        return pages[-1]
+
+    yield make
+    for page in pages:
+        page.close()
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +103,21 @@ def recordings(tmp_path_factory):
 def _shoot_step(page, heading: str, name: str) -> None:
     """A screenshot with ``heading`` at the top of the window."""
     page.get_by_role("heading", name=heading).first.evaluate("e => e.scrollIntoView({block: 'start'})")
-    page.wait_for_timeout(500)
+    _painted(page)
     bs.screenshot(page, name)
+
+
+def _painted(page) -> None:
+    """Wait until the browser has painted what is on the page now (two animation frames)."""
+    page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+
+
+def _viewer(page, heading: str):
+    """The embedded Rerun viewer's canvas, its heading ``heading`` scrolled to the top of the window."""
+    page.get_by_role("heading", name=heading).first.evaluate("e => e.scrollIntoView({block: 'start'})")
+    canvas = page.locator(".rerun_notebook canvas").first  # rerun-notebook's widget (altair draws canvases too)
+    canvas.wait_for(timeout=120_000)
+    return canvas
 
 
 def _click(page, label: str, attempts: int = 4) -> None:
@@ -70,18 +136,18 @@ def _click(page, label: str, attempts: int = 4) -> None:
 
 
 @pytest.fixture(scope="module")
-def browser_session(home, recordings):
-    """Drive the session app through its five steps; returns the session folder."""
+def browser_session(home, recordings, chromium):
+    """Drive the session app through its five steps; returns the session folder and what the page
+    showed at the end (the correction's verdict, the final table's rows)."""
     args = ["--hidden", HIDDEN, "--mesh-scale", "4", "--repetitions", "2", "--root", str(recordings),
             "--table", "build", "--kinds", "center,off"]
-    with bs.marimo_server(bs.ROOT / "apps" / "session.py", home, cwd=home, args=args) as url, \
-            bs.browser(home, webgl=True) as browser:
-        page = browser.new_page(viewport={"width": 1280, "height": 860})
+    with bs.marimo_server(bs.ROOT / "apps" / "session.py", home, cwd=home, args=args) as url:
+        page = chromium.new_page(viewport={"width": 1280, "height": 860})
         page.goto(url)
         page.get_by_role("button", name="start / resume session").first.wait_for(timeout=120_000)
         _click(page, "start / resume session")
         page.get_by_role("heading", name="Live 3D (Rerun)").first.wait_for(timeout=STEP_TIMEOUT_MS)
-        page.wait_for_timeout(VIEWER_WAIT_MS // 2)
+        bs.wait_for_picture(_viewer(page, "Live 3D (Rerun)"), OUTLINE, "session-0-viewer", VIEWER_TIMEOUT_S)
         _shoot_step(page, "Guided palpation session", "session-0-start")
 
         _click(page, "calibrate the gripper")
@@ -115,47 +181,69 @@ def browser_session(home, recordings):
         final.wait_for(timeout=STEP_TIMEOUT_MS)
         verdict = page.get_by_text("Stage 3 (physics):").first
         assert verdict.is_visible()
-        assert re.search(r"before, .* after .*: kept the (corrected|estimate)", verdict.locator("..").inner_text())
+        shown = {"verdict": verdict.locator("..").inner_text()}
         assert page.get_by_text("warning: the measurement model is not calibrated").first.is_visible()
         _shoot_step(page, "5 · Correction", "session-5-correction")
         _shoot_step(page, "Final", "session-6-final")
-        # the final table: stage 2, stage 3 and the hidden cavity, all of the hidden family
-        family = parse_cavity(HIDDEN).family
         rows = page.locator("tr").filter(has_text=re.compile("stage 2 estimate|stage 3 corrected|hidden \\(revealed\\)"))
-        texts = [rows.nth(i).inner_text() for i in range(rows.count())]
-        assert len(texts) == 3, texts
-        assert all(family in t for t in texts), texts
-        page.wait_for_timeout(5_000)
+        shown["final rows"] = [rows.nth(i).inner_text() for i in range(rows.count())]
+        bs.wait_for_picture(_viewer(page, "Live 3D (Rerun)"), SESSION_3D, "session-7-viewer", VIEWER_TIMEOUT_S)
         _shoot_step(page, "Live 3D (Rerun)", "session-7-live-3d")
+        page.close()
     folders = wf.list_sessions(recordings)
     assert len(folders) == 1
-    return folders[0]
+    return folders[0], shown
+
+
+def _plain(text: str) -> str:
+    return " ".join(text.replace("`", " ").split())
 
 
 def test_session_app_five_steps_in_browser(browser_session):
-    results = json.loads((browser_session / "results.json").read_text())
+    folder, shown = browser_session
+    results = json.loads((folder / "results.json").read_text())
+    correction = json.loads((folder / "correction.json").read_text())
     assert results["final"]["family"] == parse_cavity(HIDDEN).family
     # the physics model by default (no silent fall-back to influence), its correction kept the better fit
-    estimate, correction = results["estimate"], results["correction"]
+    estimate = results["estimate"]
     assert estimate["model"] == "physics" and estimate["model_reason"].startswith("auto: a surrogate table")
     assert correction["model"] == "physics" and results["final"]["cavity"] == correction["cavity"]
     assert correction["kept"] == ("corrected" if correction["fit_after"] < correction["fit_before"] else "estimate")
+    # the page said what was saved: the verdict (fit before and after, what was kept), and the final
+    # table's rows: stage 2, stage 3 (and what it kept), the hidden cavity, all of the hidden family
+    assert _plain(f"Stage 3 (physics): {correction['verdict']}") in _plain(shown["verdict"])
+    assert f"kept the {correction['kept']}" in shown["verdict"]
+    stage2, stage3, hidden = shown["final rows"]
+    family = parse_cavity(HIDDEN).family
+    assert "stage 2 estimate" in stage2 and correction["estimate"] in stage2 and family in stage2
+    assert f"stage 3 corrected (kept: the {correction['kept']})" in stage3 and correction["cavity"] in stage3
+    assert "hidden (revealed)" in hidden and str(parse_cavity(HIDDEN)) in hidden and family in hidden
     for name in ("session-1.rrd", "probe-1.rrd", "calibration/hand_eye.json", "calibration/gripper_force_G20.json",
                  "measurements.csv.raw.jsonl"):
-        assert (browser_session / name).exists(), name
+        assert (folder / name).exists(), name
 
 
-def test_review_app_in_browser(home, recordings, browser_session):
-    with bs.marimo_server(bs.ROOT / "apps" / "review.py", home, cwd=home, args=["--root", str(recordings)]) as url, \
-            bs.browser(home, webgl=True) as browser:
-        page = browser.new_page(viewport={"width": 1280, "height": 860})
+def test_review_app_in_browser(home, recordings, browser_session, new_page):
+    folder, _ = browser_session
+    results = json.loads((folder / "results.json").read_text())
+    with bs.marimo_server(bs.ROOT / "apps" / "review.py", home, cwd=home, args=["--root", str(recordings)]) as url:
+        page = new_page(width=1280, height=860)
         page.goto(url)
         page.get_by_role("heading", name="Results side by side").first.wait_for(timeout=120_000)
-        assert page.get_by_text(browser_session.name).first.is_visible()
+        assert page.get_by_text(folder.name).first.is_visible()
+        # the results side by side: the session's estimate and its corrected cavity, each of the
+        # hidden family and said to be so
+        rows = page.locator("tr").filter(has_text=folder.name).filter(has_text=re.compile("estimate|corrected"))
+        texts = [rows.nth(i).inner_text() for i in range(rows.count())]
+        stage = {t.split()[1]: t for t in texts if len(t.split()) > 1 and t.split()[1] in ("estimate", "corrected")}
+        assert set(stage) == {"estimate", "corrected"}, texts
+        assert all(parse_cavity(HIDDEN).family in t and "True" in t for t in stage.values()), texts
         page.get_by_text("session-1.rrd").first.wait_for(timeout=60_000)
-        page.wait_for_timeout(VIEWER_WAIT_MS)
         bs.screenshot(page, "review-0-results")
+        # the chosen recording drawn in the embedded viewer
+        bs.wait_for_picture(_viewer(page, "session-1.rrd"), SESSION_3D, "review-1-viewer", VIEWER_TIMEOUT_S)
         _shoot_step(page, "session-1.rrd", "review-1-recording")
+    assert results["final"]["family"] == parse_cavity(HIDDEN).family
 
 
 def _make_recording(kind: str, folder: Path, session: Path) -> Path:
@@ -188,12 +276,11 @@ def _make_recording(kind: str, folder: Path, session: Path) -> Path:
 
 
 @pytest.mark.parametrize("kind", ["estimate", "correct", "squeeze", "select", "probe", "session"])
-def test_recording_in_web_viewer(kind, home, browser_session, tmp_path):
-    rrd = _make_recording(kind, tmp_path, browser_session)
-    with bs.rerun_web_viewer(rrd, home) as url, bs.browser(home, webgl=True) as browser:
-        page = browser.new_page(viewport={"width": 1280, "height": 760})
+def test_recording_in_web_viewer(kind, home, browser_session, tmp_path, new_page):
+    """Each kind of recording in ``rerun --web-viewer``: drawn, with what its blueprint shows."""
+    rrd = _make_recording(kind, tmp_path, browser_session[0])
+    with bs.rerun_web_viewer(rrd, home) as url:
+        page = new_page(width=1280, height=760)
         page.goto(url)
         page.locator("canvas").first.wait_for(timeout=60_000)
-        page.wait_for_timeout(VIEWER_WAIT_MS)
-        path = bs.screenshot(page, f"recording-{kind}")
-    assert path.stat().st_size > 20_000  # a rendered viewer, not a blank page
+        bs.wait_for_picture(page, RECORDING_SHOWS[kind], f"recording-{kind}", VIEWER_TIMEOUT_S)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import html
 import json
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -72,6 +73,24 @@ def session_run(tmp_path_factory):
     return root, defs, shown(outputs)
 
 
+@pytest.fixture
+def own_session(session_run, tmp_path):
+    """The module's session, copied for a test that writes into it (a resumed run, a calibration
+    file, a probe run): the tests that read the module's session find it as the five steps left
+    it, whatever ran before them. Returns (the copy's recordings folder, the copied session)."""
+    folder = session_run[1]["session"].folder
+    root = tmp_path / "recordings"
+    shutil.copytree(folder, root / folder.name)
+    return root, wf.open_session(root / folder.name)
+
+
+@pytest.fixture
+def motion_switch(monkeypatch):
+    """The real bench's arm-motion switch (a process-wide setting), as it was before the test once it ends."""
+    monkeypatch.setitem(hb._MOTION, "enabled", hb.motion_enabled())
+    return hb.set_motion_enabled
+
+
 def test_shipped_stage1_table_selects_the_centre_grasps():
     table = wf.shipped_table("G20")
     assert table is not None and len(table) == 648  # 12 hypotheses × 54 locations
@@ -126,16 +145,15 @@ def test_session_recording_has_every_step(session_run):
     assert any(p.startswith("/plots/depth_mm/") for p in probe) and any(p.startswith("/plots/force_n/") for p in probe)
 
 
-def _probe(defs, repetitions, **kwargs):
-    session = wf.open_session(defs["session"].folder)
+def _probe(defs, session, repetitions, **kwargs):
     parts = hb.twin_bench(session, defs["simulator"], session.hidden)
     return session, hb.BenchProbe(session, parts, defs["override"].value, repetitions, **kwargs)
 
 
-def test_probing_resumes_from_the_log(session_run):
+def test_probing_resumes_from_the_log(session_run, own_session):
     _, defs, _ = session_run
     groups = defs["override"].value
-    session, run = _probe(defs, 2)
+    session, run = _probe(defs, own_session[1], 2)
     q0 = run.bench.world.q.copy()
     run.run()  # everything is in the log already: the resumed run squeezes nothing
     assert run.error is None and run.progress[:2] == (2 * len(groups), 2 * len(groups))
@@ -144,9 +162,9 @@ def test_probing_resumes_from_the_log(session_run):
     assert not wf.probing_complete(session, groups, 3)
 
 
-def test_stop_stops_the_arm_and_ends_the_run(session_run):
+def test_stop_stops_the_arm_and_ends_the_run(session_run, own_session):
     _, defs, _ = session_run
-    session, run = _probe(defs, 50, paused=True)
+    session, run = _probe(defs, own_session[1], 50, paused=True)
     q0 = run.bench.world.q.copy()
     run.start()
     run.join(1.0)
@@ -158,10 +176,10 @@ def test_stop_stops_the_arm_and_ends_the_run(session_run):
     assert not wf.probing_complete(session, defs["override"].value, 50)
 
 
-def test_disabled_arm_motion_refuses_every_command(session_run):
+def test_disabled_arm_motion_refuses_every_command(session_run, own_session, motion_switch):
     _, defs, _ = session_run
-    hb.set_motion_enabled(False)
-    session, run = _probe(defs, 3, allow_motion=hb.motion_enabled)
+    motion_switch(False)
+    session, run = _probe(defs, own_session[1], 3, allow_motion=hb.motion_enabled)
     q0, gap0 = run.bench.world.q.copy(), run.bench.world.gap_mm
     before = len(session.log.readings())
     run.run()
@@ -233,13 +251,16 @@ def test_physics_correction_keeps_the_better_fit_and_says_so(session_run):
     _, defs, text = session_run
     session, corr, est = defs["session"], defs["correction"], defs["estimation"]
     assert corr.model == "physics" and corr.estimate == est.best.cavity
-    assert corr.fit_after <= corr.fit_before
-    assert corr.kept == ("corrected" if corr.fit_after < corr.fit_before else "estimate")
-    assert corr.cavity == (corr.corrected if corr.kept == "corrected" else corr.estimate)
-    # whether a step is taken depends on how far the surrogate's estimate reads from this twin's
-    # coarse FEM (mesh scale 4) against the twin model's stated noise: either is a valid outcome
-    taken = corr.record["correction"]["steps"]  # the Gauss–Newton steps tried (the table adds stage 2)
-    assert corr.kept == "corrected" or not taken or "no Gauss–Newton step" in " ".join(corr.warnings)
+    # this twin (seeded), its coarse FEM (mesh scale 4) and the shipped table: the surrogate's
+    # estimate already reads within the twin model's stated jaw noise on the FEM, so no
+    # Gauss–Newton step is tried and the estimate is kept, the fit before and after the same
+    # (test_physics drives the library's other outcomes: a step that lowers the misfit, none that does)
+    summary = corr.record["correction"]
+    assert summary["steps"] == [] and summary["converged"] and summary["refused_steps"] == 0
+    assert re.fullmatch(r"its FEM misfit \(\d+\.\d %\) is already within the stated jaw noise \(10\.0 %\): "
+                        r"no step taken", summary["reason"]), summary["reason"]
+    assert corr.kept == "estimate" and corr.cavity == corr.estimate and corr.corrected is None
+    assert corr.fit_after == corr.fit_before and len(corr.steps) == 1  # the table's one row: stage 2
     assert any("not calibrated" in w and "twin's truth" in w and "E = 0.6 MPa" in w for w in corr.warnings)
     assert not any("E = 0.25 MPa" in w for w in corr.warnings)  # the library's nominal-model text, not true here
     assert as_shown(f"Stage 3 (physics): {corr.verdict()}") in text and f"kept the {corr.kept}" in text
@@ -250,18 +271,17 @@ def test_physics_correction_keeps_the_better_fit_and_says_so(session_run):
     assert saved["record"]["correction"]["kept"] == corr.kept and saved["warnings"] == corr.warnings
     results = json.loads(session.path("results.json").read_text())
     assert results["final"]["cavity"] == str(corr.cavity) and results["final"]["kept"] == corr.kept
-    assert saved["metrics"]["rmse_mm"] <= saved["metrics_stage2"]["rmse_mm"]  # closer to the hidden cavity
+    assert saved["metrics"] == saved["metrics_stage2"]  # the kept estimate: as far from the hidden cavity as stage 2
 
 
-def test_influence_estimation_and_correction_on_the_twin(session_run):
-    """The session resumed from its folder, estimation and correction redone with the influence
-    model: the reason says it was asked for, the paper's stage 3 replays with FEM, and its fit of
-    the data before and after is compared as well, the better kept and said, the uncalibrated
-    FEM warned about. Runs after the review test: it rewrites estimate.json."""
+def test_influence_estimation_and_correction_on_the_twin(own_session):
+    """The session resumed from its folder (a copy: this rewrites its estimate and correction),
+    estimation and correction redone with the influence model: the reason says it was asked for,
+    the paper's stage 3 replays with FEM, and its fit of the data before and after is compared as
+    well, the better kept and said, the uncalibrated FEM warned about."""
     from apps.session import app
 
-    root, defs, _ = session_run
-    session = defs["session"]
+    root, session = own_session
     redo = {name: Value(False) for name in ("run_gripper", "run_hand_eye", "run_calibration", "run_selection")}
     outputs, idefs = app.run(defs={**session_defs(root), **redo, "resume_id": Value(session.id),
                                    "estimation_model": Value("influence")})
@@ -272,8 +292,10 @@ def test_influence_estimation_and_correction_on_the_twin(session_run):
     assert idefs["mass_g"] is not None  # as the CLI: the influence model takes the weighed mass
     assert as_shown(f"Model: influence — {choice.reason}.") in text
     assert corr.model == "influence" and corr.fit_before is not None and corr.fit_after is not None
-    assert corr.kept == ("estimate" if corr.fit_after > corr.fit_before else "corrected")
-    assert corr.cavity == (corr.estimate if corr.kept == "estimate" else corr.corrected)
+    # on this twin the paper's stage 3 (at the library's nominal E = 0.25 MPa, not the twin's 0.6)
+    # lowers the force misfit, so its result is kept
+    assert corr.fit_after < corr.fit_before and corr.kept == "corrected" and corr.cavity == corr.corrected
+    assert corr.cavity != corr.estimate
     assert any("uncalibrated model" in w and "E = 0.25 MPa" in w for w in corr.warnings)
     assert as_shown(f"Stage 3 (influence): {corr.verdict()}") in text and f"kept the {corr.kept}" in text
     saved = json.loads(session.path("correction.json").read_text())
@@ -282,12 +304,12 @@ def test_influence_estimation_and_correction_on_the_twin(session_run):
     assert json.loads(session.path("estimate.json").read_text())["model"] == "influence"
 
 
-def test_auto_on_the_real_bench_needs_its_calibration(session_run):
+def test_auto_on_the_real_bench_needs_its_calibration(session_run, own_session):
     """On the real bench --model auto keeps the influence model until the session has its own
     calibration (the shipped one is another bench's), as the CLI on a table without one; the
     physics model asked for falls back to the shipped calibration, as --model physics does."""
     _, defs, _ = session_run
-    session = defs["session"]
+    session = own_session[1]  # a copy: a calibration file is written into it
     real = wf.Session(session.folder, session.gripper, None, {})
     groups = defs["override"].value
     auto = wf.choose_estimation_model(real, "auto", groups)
