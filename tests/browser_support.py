@@ -222,6 +222,8 @@ PIXELS = {
     "red": lambda h, s, v: (s > 60) & (v > 60) & ((h <= 8) | (h >= 172)),  # CAVITY_COLOR: an estimate
     "orange": lambda h, s, v: (s > 60) & (v > 60) & (h > 8) & (h <= 25),  # SELECTED_COLOR: chosen jaws
     "green": lambda h, s, v: (s > 60) & (v > 60) & (h >= 55) & (h <= 80),  # CORRECTED_COLOR
+    # a cavity: the estimate, or the corrected one that stage 3 kept drawn over it
+    "red or green": lambda h, s, v: (s > 60) & (v > 60) & ((h <= 8) | (h >= 172) | ((h >= 55) & (h <= 80))),
     "viridis blue": lambda h, s, v: (s > 60) & (v > 60) & (h >= 85) & (h <= 150),  # low von Mises stress
 }
 VIEWER_BACKGROUND = (250, 250, 252)  # the Rerun viewer's light panels

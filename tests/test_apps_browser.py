@@ -53,8 +53,8 @@ RECORDING_SHOWS = {
     "probe": [bs.Expect("the bench (table, arm, cube)", LEFT, "content", least=0.10),
               bs.Expect("the arm", LEFT, "dark", least=0.01),
               bs.Expect("no cavity or jaws coloured: the bench at the start", LEFT, "colour", most=0.03)],
-    # the kept cavity is drawn green over the estimate: when stage 3 keeps the estimate, the red shows
-    "session": [bs.Expect("the stage-2 estimate", LEFT, "red", least=0.02),
+    # the kept cavity is drawn green over the estimate (when stage 3 keeps the estimate, the red shows)
+    "session": [bs.Expect("the stage-2 estimate or the corrected cavity over it", LEFT, "red or green", least=0.02),
                 bs.Expect("the chosen grasps' jaws", LEFT, "orange", least=0.01)],
 }
 # the session's viewer embedded in the apps (its canvas): the cube's outline at the start; the
