@@ -62,7 +62,8 @@ RECORDING_SHOWS = {
 EMBEDDED_3D = (0.0, 0.12, 0.58, 0.9)
 OUTLINE = [bs.Expect("the cube's outline", EMBEDDED_3D, "content", least=0.005),
            bs.Expect("nothing coloured yet", EMBEDDED_3D, "colour", most=0.005)]
-SESSION_3D = [bs.Expect("the stage-2 estimate", EMBEDDED_3D, "red", least=0.01),
+SESSION_3D = [bs.Expect("the stage-2 estimate, or the corrected cavity drawn over it", EMBEDDED_3D, "red or green",
+                        least=0.01),
               bs.Expect("the chosen grasps' jaws", EMBEDDED_3D, "orange", least=0.01)]
 
 

@@ -45,10 +45,11 @@ def test_an_interrupted_calibration_stops_its_fem_workers_and_writes_nothing(tmp
             time.sleep(0.1)
         assert len(workers) == 2, "the FEM workers did not start"
         p.send_signal(signum)
-        assert p.wait(timeout=60) == code
+        rc = p.wait(timeout=60)
+        err = p.stderr.read()
+        assert rc == code, err  # what the command said, when it exits otherwise
         gone, alive = psutil.wait_procs(workers, timeout=15)
         assert alive == [], f"FEM workers left running: {[w.pid for w in alive]}"
-        err = p.stderr.read()
         assert "interrupted" in err and "Traceback" not in err, err
         assert sorted(f.name for f in tmp_path.iterdir()) == []  # no output, no temporary file
     finally:
