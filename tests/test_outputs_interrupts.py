@@ -35,8 +35,12 @@ def test_an_interrupted_calibration_stops_its_fem_workers_and_writes_nothing(tmp
     # before: SIGTERM ended the command on the spot and its two FEM workers went on solving
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
     out = tmp_path / "cal.json"
+    # the command as a terminal starts it: a shell without job control starts background jobs
+    # with SIGINT ignored, Python then installs no Ctrl-C handler, and the children inherit that
+    # (a CI run launched with '&' saw the calibration finish and exit 2 instead of 130)
     p = subprocess.Popen([sys.executable, "-m", "labcore", *CALIBRATE, "--out", str(out)], env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     workers: list[psutil.Process] = []
     try:
         deadline = time.monotonic() + 120
