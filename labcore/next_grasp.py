@@ -37,7 +37,7 @@ from .geometry import MIN_HALF
 from .locations import F_MAX, LOCATIONS_BY_NAME, Gripper
 from .measurement_model import MeasurementModel
 from .physics_estimation import (PhysicsFit, PhysicsResult, PhysicsSettings, family_specs, profiled_scale_offset,
-                                 spec_readings, surrogate_rel_error)
+                                 scale_prior, spec_readings, table_error)
 from .surrogate import SurrogateTable
 
 DEFAULT_DRAWS = 400
@@ -227,17 +227,13 @@ def set_scales(blocks: list[Block], result: PhysicsResult, table: SurrogateTable
     forces = [F_MAX] * len(obs) if forces is None else list(forces)
     meas = np.array([o.depth_mm for o in obs])
     for b in blocks:
-        if not (settings.common_scale and model.sample_rel_error > 0) or not obs:
+        kappa = scale_prior(model, settings, table_error(table, b.family, settings))
+        if kappa is None or not obs:
             b.scale = np.ones(len(b.theta))
             continue
         reading, _, zero = spec_readings(b.specs, obs, table, model, forces, b.theta, b.which)
-        kappa = model.jaw_rel_sigma(_surrogate_error(table, b.family, settings)) / model.sample_rel_error
         u = profiled_scale_offset((reading - meas) / meas, (reading - zero) / meas, kappa)
         b.scale = 1.0 + u[:, 0]
-
-
-def _surrogate_error(table: SurrogateTable, family: str, settings: PhysicsSettings) -> float:
-    return settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, family)
 
 
 def predict_group(blocks: list[Block], group: str, result: PhysicsResult, table: SurrogateTable, gripper: Gripper,
@@ -261,7 +257,7 @@ def predict_group(blocks: list[Block], group: str, result: PhysicsResult, table:
         reading, _, zero = spec_readings(b.specs, obs, table, model, [force_n] * 2, b.theta, b.which)
         m = zero + b.scale[:, None] * (reading - zero)  # the particle's own common scale on the FEM part
         mean, sd = _conditioned(m, [old.get(loc.name) for loc in jaws], model,
-                                _surrogate_error(table, b.family, settings))
+                                table_error(table, b.family, settings))
         means.append(mean)
         sds.append(sd)
     return np.vstack(means), np.vstack(sds)

@@ -674,12 +674,25 @@ def _forward_for(spec: FamilySpec, obs, table: SurrogateTable, model: Measuremen
     """The fit's forward model of one spec (or of ``specs`` alike, ``_Forward``), the table's
     error for its family and the number of residuals that count (jaws, plus the common
     scale's prior and the mass when used)."""
-    surr = settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, spec.family)
-    profiled = settings.common_scale and model.sample_rel_error > 0
-    sigma = model.jaw_rel_sigma(surr)
-    kappa = sigma / model.sample_rel_error if profiled else None
-    fwd = _Forward(spec, obs, table, model, forces, target, kappa, specs, mass_scale=sigma, delta=settings.huber_scale)
-    return fwd, surr, len(obs) + profiled + (target is not None)
+    surr = table_error(table, spec.family, settings)
+    kappa = scale_prior(model, settings, surr)
+    fwd = _Forward(spec, obs, table, model, forces, target, kappa, specs, mass_scale=model.jaw_rel_sigma(surr),
+                   delta=settings.huber_scale)
+    return fwd, surr, len(obs) + (kappa is not None) + (target is not None)
+
+
+def table_error(table: SurrogateTable, family: str, settings: PhysicsSettings) -> float:
+    """The relative interpolation error per reading the fit states for ``family``: the
+    settings' when they give one, else the table's measured one (``surrogate_rel_error``)."""
+    return settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, family)
+
+
+def scale_prior(model: MeasurementModel, settings: PhysicsSettings, table_rel_error: float) -> float | None:
+    """κ = σ_jaw / σ_s of the sample's profiled common stiffness scale (``_Forward``), or
+    None when no scale is profiled (switched off, or a calibration stating no per-sample error)."""
+    if not (settings.common_scale and model.sample_rel_error > 0):
+        return None
+    return model.jaw_rel_sigma(table_rel_error) / model.sample_rel_error
 
 
 def sphere_detection_limit(obs, table: SurrogateTable, model: MeasurementModel, forces, settings: PhysicsSettings,
@@ -982,10 +995,8 @@ def _estimate_physics_steps(obs, gripper, table, model, settings=None, forces=No
             warnings.append(f"family {fam}: not in the surrogate table {table.source}; not fitted")
     shared = {} if shared is None else shared  # the coarse grids' table answers, for the fit and the refit without a jaw
     fits, orientations = yield from _fit_families_steps(specs, obs, table, model, forces, settings, target, shared)
-    result = PhysicsResult(obs, fits, model, warnings, orientations)
-    if target is not None and rules_out_none(*target) and "none" in fits:
-        result.none_ruled_out = True
-        _probabilities(fits, excluded=("none",))
+    result = PhysicsResult(obs, fits, model, warnings, orientations, none_ruled_out=_mass_rules_out_none(target))
+    if result.none_ruled_out and "none" in fits:  # its probability is 0 already (_fit_families_steps)
         warnings.append(_mass_note(mass_g, target))
     if model.calibrated:  # the nominal model states no per-sample error: no range to test against
         result.unexplained = reachable_range_test(result, specs, table, model, forces, settings, shared)
@@ -1154,8 +1165,13 @@ def _fit_families_steps(specs, obs, table, model, forces, settings, target, shar
                 fits[spec.family] = fit
     if "pyramid" in fits and settings.orientation_marginal:
         fits["pyramid"] = _marginal_over_orientations(fits["pyramid"], orientations)
-    _probabilities(fits)
+    _probabilities(fits, excluded=("none",) if _mass_rules_out_none(target) else ())
     return fits, orientations
+
+
+def _mass_rules_out_none(target: tuple[float, float] | None) -> bool:
+    """The weighed mass (volume, σ) puts a void ``NONE_RULED_OUT_Z`` σ above zero."""
+    return target is not None and rules_out_none(*target)
 
 
 def _marginal_over_orientations(best: PhysicsFit, orientations: dict[str, PhysicsFit]) -> PhysicsFit:
