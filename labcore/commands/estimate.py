@@ -6,7 +6,6 @@ from __future__ import annotations
 
 from .. import models, session
 from ..data import median_depths, uneven_repetitions
-from ..models.base import BUILTIN
 from ..physics_estimation import PhysicsSettings
 from . import COMMANDS, physics, views
 from .console import EXIT_OK, progress_reporter, say
@@ -33,8 +32,7 @@ def inputs_from_args(args, influence_only: tuple[str, ...] = ()):
 
 def estimate_from_args(args, df, samples, choice, view) -> list:
     """Stage 2 with the chosen model as the options ask; the mass note said."""
-    calibration = choice.calibration if choice.calibration is not None else (
-        None if args.uncalibrated else (args.calibration or BUILTIN))
+    calibration = physics.stage2_calibration(args, choice)
     with progress_reporter(view.estimate_label) as progress:
         estimates = session.estimate_samples(
             df, samples, settings_from_args(args), args.baseline_sample, progress, choice=choice,

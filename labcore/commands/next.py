@@ -15,7 +15,6 @@ from rich.table import Table
 from .. import next_grasp, physics_session, session
 from ..errors import InputError
 from ..locations import GRIPPERS
-from ..models.base import BUILTIN
 from ..physics_estimation import PhysicsSettings
 from . import COMMANDS, physics
 from .console import EXIT_OK, progress_reporter, say
@@ -62,8 +61,7 @@ def estimates_from_args(args) -> list:
         raise InputError(f"next: {problem}")
     margs = _model_args(args)
     choice = physics.choose_model_from_args(margs, df, samples)
-    calibration = choice.calibration if choice.calibration is not None else (
-        None if args.uncalibrated else (args.calibration or BUILTIN))
+    calibration = physics.stage2_calibration(args, choice)
     with progress_reporter("estimate (physics)") as progress:
         return session.estimate_samples(df, samples, None, None, progress, choice=choice, calibration=calibration,
                                         surrogate=args.surrogate,

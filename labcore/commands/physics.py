@@ -16,7 +16,7 @@ from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
 from .. import atomic, models, physics_session, session
-from ..models.base import mass_used_note
+from ..models.base import BUILTIN, weighing_note
 from ..models.physics import influence_only_options
 from ..cavity_syntax import cavity_label
 from ..errors import InputError
@@ -92,6 +92,15 @@ def say_notes(estimates) -> None:
 def calibration_from_args(args):
     """The calibration the options name: --calibration FILE, the built-in one, or None (--uncalibrated)."""
     return physics_session.load_model_calibration(args.calibration, args.uncalibrated)
+
+
+def stage2_calibration(args, choice: models.ModelChoice):
+    """What stage 2 reads its measurement model from: the choice's calibration
+    (``choose_model_from_args`` sets it for a model that needs one), else --uncalibrated's nominal model (None), --calibration's file, or
+    the shipped one (``BUILTIN``)."""
+    if choice.calibration is not None:
+        return choice.calibration
+    return None if args.uncalibrated else (args.calibration or BUILTIN)
 
 
 def choose_model_from_args(args, df, samples=None, influence_only: tuple[str, ...] = ()) -> models.ModelChoice:
@@ -204,10 +213,7 @@ class PhysicsView(GenericView):
 
     def mass_note(self, args, estimates, samples) -> str | None:
         """For which samples the weighed mass was used, for which not, and why."""
-        return None if not estimates else mass_used_note(estimates, [e.sample for e in estimates if not e.mass_used],
-                                      "--no-mass" if args.no_mass
-                                      else "no sample table: give --samples with a mass_g column" if not samples
-                                      else "no mass for them in the sample table")
+        return weighing_note(estimates, [e.mass_used for e in estimates], args.no_mass, bool(samples))
 
     def show_estimates(self, args, estimates) -> None:
         print_estimates(estimates)

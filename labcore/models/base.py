@@ -174,17 +174,30 @@ def estimate_in_chunks(keys: list, fit_chunk, progress=None) -> list:
     return out
 
 
-def mass_used_note(estimates, unused: list[str], why: str) -> str:
+def weighing_note(estimates, used: list[bool], no_mass: bool, sample_table: bool) -> str | None:
     """The one line every model's output gives on the weighing (issue 20 item 2): for which
-    samples the weighed mass entered the fit (a Gaussian residual of σ from the density and
-    the scale, ``labcore.weighing``), and for which not and ``why``."""
+    samples the weighed mass entered the fit (``used``, one per estimate: a Gaussian residual
+    of σ from the density and the scale, ``labcore.weighing``), and for which not and why:
+    ``no_mass`` (--no-mass), no ``sample_table``, or no mass for them in it. None without
+    estimates."""
+    if not estimates:
+        return None
     names = list(dict.fromkeys(e.sample for e in estimates))
-    unused = list(dict.fromkeys(unused))
-    used = [n for n in names if n not in unused]
+    unused = list(dict.fromkeys(e.sample for e, u in zip(estimates, used) if not u))
+    with_mass = [n for n in names if n not in unused]
     parts = []
-    if used:
-        parts.append(f"weighed masses used for {len(used)} of {len(names)} sample(s) (a Gaussian residual, σ from the "
-                     "density ±2 % and the scale; --no-mass leaves them out)")
+    if with_mass:
+        parts.append(f"weighed masses used for {len(with_mass)} of {len(names)} sample(s) (a Gaussian residual, σ from "
+                     "the density ±2 % and the scale; --no-mass leaves them out)")
     if unused:
-        parts.append(f"masses not used for {len(unused)} of {len(names)} sample(s) ({', '.join(unused)}): {why}")
+        parts.append(f"masses not used for {len(unused)} of {len(names)} sample(s) ({', '.join(unused)}): "
+                     f"{_why_no_mass(no_mass, sample_table)}")
     return "note: " + "; ".join(parts)
+
+
+def _why_no_mass(no_mass: bool, sample_table: bool) -> str:
+    if no_mass:
+        return "--no-mass"
+    if not sample_table:
+        return "no sample table: give --samples (masses come with the built-in example only when DATA is omitted)"
+    return "no mass for them in the sample table"

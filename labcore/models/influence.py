@@ -25,7 +25,7 @@ from ..geometry import Cavity, NoCavity
 from ..locations import GRIPPERS, Gripper, Location
 from ..metrics import compare
 from .base import (CorrectionEvent, CorrectionOptions, EstimateRequest, Model, ModelChoice, estimate_in_chunks,
-                   mass_used_note, result_record)
+                   result_record, weighing_note)
 
 #: A grasp request of ``FemSimulator.prefetch``: (cavity, gripper, group, 'squeeze'|'force', value).
 Request = tuple
@@ -88,18 +88,10 @@ class SampleCorrection:
 
 def mass_note(estimates: list["SampleEstimate"], settings: EstimationSettings, data_given: bool,
               samples_given: bool) -> str | None:
-    """The weighing's line (``base.mass_used_note``): the mass changes the answer (M_cube is a
-    sphere without it)."""
-    if not estimates:
-        return None
-    unused = [e.sample for e in estimates if e.result.mass_volume_mm3 is None]
-    if not settings.use_mass:
-        why = "--no-mass"
-    elif data_given and not samples_given:
-        why = "no sample table: give --samples (masses come with the built-in example only when DATA is omitted)"
-    else:
-        why = "no mass for them in the sample table"
-    return mass_used_note(estimates, unused, why)
+    """The weighing's line (``base.weighing_note``): the mass changes the answer (M_cube is a
+    sphere without it). Without DATA the built-in example brings its sample table."""
+    return weighing_note(estimates, [e.result.mass_volume_mm3 is not None for e in estimates], not settings.use_mass,
+                         samples_given or not data_given)
 
 
 def baseline_for(medians: pd.DataFrame, sample: str, gripper_name: str, baseline_sample: str | None,
