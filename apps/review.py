@@ -15,7 +15,7 @@ with app.setup:
     import rerun as rr
     import rerun.notebook
 
-    from labcore import guided_session as wf
+    from apps import guided as wf
 
 
 @app.cell

@@ -18,9 +18,9 @@ with app.setup:
 
     import cv2
 
-    from hardware import session_bench as hb
+    from apps import session_bench as hb
     from hardware.interfaces import HardwareError
-    from labcore import guided_session as wf
+    from apps import guided as wf
 
 
 @app.cell

@@ -22,12 +22,12 @@ import os
 import sys
 import time
 
-from labcore.data import load_measurements, load_samples, median_depths
-from labcore.locations import GRIPPERS
-from labcore.physics_correction import correct_physics
-from labcore.physics_estimation import estimate_physics
-from labcore.physics_session import builtin_calibration
-from labcore.surrogate import builtin_table
+from labcore.core.data import load_measurements, load_samples, median_depths
+from labcore.core.locations import GRIPPERS
+from labcore.stages.physics_correction import correct_physics
+from labcore.stages.physics_estimation import estimate_physics
+from labcore.models.physics_session import builtin_calibration
+from labcore.stages.surrogate import builtin_table
 from physics_estimate import PAPER_CORRECTED_PCT, correction_simulator, mean_dimension_error, observations
 
 G20 = GRIPPERS["G20"]

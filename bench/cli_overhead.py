@@ -8,7 +8,7 @@ For each command, three wall times, each the best of ``--repeat`` runs:
 - ``cli``: ``python -m labcore ARGS`` in a fresh process, start-up and imports included;
 - ``in-process``: a fresh process first imports every module that one run of the command
   loads (listed by an untimed run in another process: lazy imports inside the command count
-  as imports, not as work), then times ``labcore.cli.main(ARGS)``: the same work, without
+  as imports, not as work), then times ``labcore.commands.cli.main(ARGS)``: the same work, without
   start-up;
 - ``overhead`` = cli − in-process: interpreter start, imports, argument parsing.
 
@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: name → (the command line, the module whose import the in-process figure pre-pays)
 CASES: dict[str, tuple[list[str], str]] = {
-    "help": (["--help"], "labcore.cli"),
+    "help": (["--help"], "labcore.commands.cli"),
     "squeeze": (["squeeze", "sphere:r=20", "--gripper", "G20", "--location", "X:center", "--depth", "1.3", "--json"],
                 "labcore.commands.squeeze"),
     "squeeze --no-cache": (["squeeze", "sphere:r=20", "--gripper", "G20", "--location", "X:center", "--depth",
@@ -49,7 +49,7 @@ CASES: dict[str, tuple[list[str], str]] = {
 #: one run of the command in-process; prints the modules it loaded, one JSON list
 LIST_MODULES = """
 import contextlib, io, json, sys
-from labcore.cli import main
+from labcore.commands.cli import main
 with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
     try:
         main({argv!r})
@@ -67,7 +67,7 @@ for name in {modules!r}:
         importlib.import_module(name)
     except Exception:
         pass
-from labcore.cli import main
+from labcore.commands.cli import main
 t0 = time.perf_counter()
 with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
     try:
@@ -81,8 +81,8 @@ print(time.perf_counter() - t0)
 def _inputs(folder: Path) -> dict[str, str]:
     """A one-sample table (M_sphere of the built-in example) and the reference cubes' sample
     table, so ``correct`` replays one cavity rather than five."""
-    from labcore.data import load_measurements
-    from labcore.reference import REFERENCE_CUBES
+    from labcore.core.data import load_measurements
+    from labcore.core.reference import REFERENCE_CUBES
 
     df = load_measurements()
     one = folder / "m_sphere.csv"

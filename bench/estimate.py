@@ -34,14 +34,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
-from labcore.data import COLUMNS
-from labcore.estimation import EstimationSettings, Observation, analytic_baseline, estimate, footprint_points, influence
-from labcore.geometry import REFERENCE_CUBES, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
-from labcore.locations import GRIPPERS, LOCATIONS
-from labcore.physics_session import builtin_calibration
-from labcore.physics_estimation import estimate_physics
-from labcore.surrogate import builtin_table
+from labcore.core.data import depths_by_location, load_measurements, load_samples, median_depths
+from labcore.core.data import COLUMNS
+from labcore.stages.estimation import (EstimationSettings, Observation, analytic_baseline, estimate, footprint_points,
+                                       influence)
+from labcore.core.geometry import REFERENCE_CUBES, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.core.locations import GRIPPERS, LOCATIONS
+from labcore.models.physics_session import builtin_calibration
+from labcore.stages.physics_estimation import estimate_physics
+from labcore.stages.surrogate import builtin_table
 
 G20 = GRIPPERS["G20"]
 
@@ -85,7 +86,7 @@ def main(repeats: int = 3, solver: str = "batched") -> None:
 
 
 def physics_times(med, repeats):
-    """The physics model (labcore.physics_estimation) on the six centred jaws: all families
+    """The physics model (labcore.stages.physics_estimation) on the six centred jaws: all families
     through the built-in G20 surrogate and calibration (the evaluators warmed once). Wall
     and CPU time per sample: on a shared machine the wall time also counts other processes'
     turns, the CPU time only this one's work."""

@@ -25,7 +25,7 @@ sample table has one): the silicone's volume L³ − V at a density drawn ±2 % 
 
     python bench/estimation_study.py [--n 50] [--outside 20] [--mass] [--seed 0] [--workers 2] [--mesh-scale 0.8] [--correct]
 
-``--correct`` runs stage 3 (``labcore.physics_correction``: Gauss–Newton on θ with FEM
+``--correct`` runs stage 3 (``labcore.stages.physics_correction``: Gauss–Newton on θ with FEM
 residuals on the default mesh, the better fit kept) on every physics estimate of the right
 family and prints its dimension errors beside stage 2's: stage 3 validated on cavities with
 the truth known, read through another mesh than its own.
@@ -43,19 +43,19 @@ from collections import Counter
 
 import numpy as np
 
-from labcore.estimation import EstimationSettings, Observation, estimate
-from labcore.geometry import HALF_SIDE, W_MIN, CubeCavity, Cuboid, Ellipsoid, NoCavity, Pyramid, Sphere
-from labcore.locations import DENSITY_G_PER_MM3, GRIPPERS, parse_group, parse_location
-from labcore.weighing import DENSITY_RTOL
-from labcore.physics_session import builtin_calibration, fit_report
-from labcore.physics_estimation import PhysicsSettings, estimate_physics
-from labcore.surrogate import builtin_table
+from labcore.stages.estimation import EstimationSettings, Observation, estimate
+from labcore.core.geometry import HALF_SIDE, W_MIN, CubeCavity, Cuboid, Ellipsoid, NoCavity, Pyramid, Sphere
+from labcore.core.locations import DENSITY_G_PER_MM3, GRIPPERS, parse_group, parse_location
+from labcore.core.weighing import DENSITY_RTOL
+from labcore.models.physics_session import builtin_calibration, fit_report
+from labcore.stages.physics_estimation import PhysicsSettings, estimate_physics
+from labcore.stages.surrogate import builtin_table
 from sim.baseline import Hypothesis, plan_baseline
 from sim.mesh import MeshSettings
 from sim.response import response_curves
 from sim.surrogate_build import SURROGATE_LADDER_N
 
-from labcore.physics_correction import correct_physics
+from labcore.stages.physics_correction import correct_physics
 from physics_estimate import correction_simulator, mean_dimension_error, print_reliability  # the sibling's (one definition)
 
 FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")

@@ -37,7 +37,7 @@ def wrap(obj, name, label):
                 d = acc.setdefault(label, [0.0, 0.0, 0])
                 d[0] += time.perf_counter() - t; d[1] += time.process_time() - c; d[2] += 1
     setattr(obj, name, g)
-import labcore.cli as cli
+import labcore.commands.cli as cli
 import labcore.commands.squeeze  # noqa: F401  (the command's imports)
 import sim.cache, sim.fem, sim.grasp, sim.linsolve
 acc["start-up and the command's imports"] = [time.perf_counter() - T0, time.process_time() - C0, 1]

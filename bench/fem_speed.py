@@ -32,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from labcore.geometry import REFERENCE_CUBES  # noqa: E402
+from labcore.core.geometry import REFERENCE_CUBES  # noqa: E402
 from sim.fem import LINEAR_SOLVERS, _available, factorize, nested_dissection  # noqa: E402
 from sim.grasp import GraspModel  # noqa: E402
 from sim.mesh import MeshSettings  # noqa: E402

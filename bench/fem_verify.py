@@ -21,8 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from labcore.geometry import REFERENCE_CUBES, NoCavity  # noqa: E402
-from labcore.locations import GRIPPERS, Gripper  # noqa: E402
+from labcore.core.geometry import REFERENCE_CUBES, NoCavity  # noqa: E402
+from labcore.core.locations import GRIPPERS, Gripper  # noqa: E402
 from sim.analytic import h_flat, rigid_punch_depth, uniaxial_force_linear, uniaxial_force_neo_hooke  # noqa: E402
 from sim.fem import Material, SolverSettings  # noqa: E402
 from sim.grasp import GraspModel  # noqa: E402

@@ -3,7 +3,7 @@
     python bench/next_grasp.py [--draws 400] [--seed 0] [--repeat 3]
 
 A decision is stage 2 (physics, the shipped calibration and G20 table, as ``next`` runs it)
-on the sample alone, then the ranking of the table's groups (``labcore.next_grasp``). Each
+on the sample alone, then the ranking of the table's groups (``labcore.stages.next_grasp``). Each
 figure is the best of ``--repeat`` runs after one untimed warm-up (the table's fine grids are
 resampled on first use). Prints one line per sample: the two parts, their sum and the top
 group with its gain.
@@ -14,11 +14,13 @@ from __future__ import annotations
 import argparse
 import time
 
-from labcore import next_grasp, physics_session, session
-from labcore.estimation import Observation
-from labcore.locations import F_MAX, GRIPPERS, LOCATIONS_BY_NAME
-from labcore.physics_estimation import estimate_physics
-from labcore.surrogate import builtin_table
+from labcore.stages import next_grasp
+from labcore.models import physics_session
+from labcore.workflow import session
+from labcore.stages.estimation import Observation
+from labcore.core.locations import F_MAX, GRIPPERS, LOCATIONS_BY_NAME
+from labcore.stages.physics_estimation import estimate_physics
+from labcore.stages.surrogate import builtin_table
 
 
 def cases():

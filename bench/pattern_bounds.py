@@ -35,13 +35,13 @@ import numpy as np
 from scipy.optimize import differential_evolution
 from scipy.stats import qmc
 
-from labcore.data import depths_by_location, load_measurements, median_depths
-from labcore.geometry import parse_cavity
-from labcore.locations import parse_group
-from labcore.measurement_model import MeasurementModel, load_calibration
-from labcore.physics_estimation import family_specs
-from labcore.physics_session import builtin_calibration
-from labcore.surrogate import builtin_table
+from labcore.core.data import depths_by_location, load_measurements, median_depths
+from labcore.core.geometry import parse_cavity
+from labcore.core.locations import parse_group
+from labcore.stages.measurement_model import MeasurementModel, load_calibration
+from labcore.stages.physics_estimation import family_specs
+from labcore.models.physics_session import builtin_calibration
+from labcore.stages.surrogate import builtin_table
 from sim.baseline import Hypothesis, plan_baseline
 from sim.fem import Material
 from sim.response import response_curves

@@ -29,12 +29,12 @@ import time
 
 import numpy as np
 
-from labcore.estimation import Observation
-from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
-from labcore.locations import F_MAX, GRIPPERS, parse_location
-from labcore.physics_estimation import PhysicsSettings, estimate_physics, surrogate_rel_error
-from labcore.physics_session import builtin_calibration, fit_report
-from labcore.surrogate import builtin_table
+from labcore.stages.estimation import Observation
+from labcore.core.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.core.locations import F_MAX, GRIPPERS, parse_location
+from labcore.stages.physics_estimation import PhysicsSettings, estimate_physics, surrogate_rel_error
+from labcore.models.physics_session import builtin_calibration, fit_report
+from labcore.stages.surrogate import builtin_table
 from physics_estimate import print_reliability  # the sibling bench script's (one definition)
 
 G20 = GRIPPERS["G20"]

@@ -28,13 +28,13 @@ import time
 
 import numpy as np
 
-from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
-from labcore.estimation import EstimationSettings, Observation, analytic_baseline, estimate
-from labcore.locations import F_MAX, GRIPPERS
-from labcore.measurement_model import load_calibration
-from labcore.physics_session import builtin_calibration, fit_report
-from labcore.physics_estimation import PhysicsSettings, estimate_physics
-from labcore.surrogate import SurrogateTable, builtin_table
+from labcore.core.data import depths_by_location, load_measurements, load_samples, median_depths
+from labcore.stages.estimation import EstimationSettings, Observation, analytic_baseline, estimate
+from labcore.core.locations import F_MAX, GRIPPERS
+from labcore.stages.measurement_model import load_calibration
+from labcore.models.physics_session import builtin_calibration, fit_report
+from labcore.stages.physics_estimation import PhysicsSettings, estimate_physics
+from labcore.stages.surrogate import SurrogateTable, builtin_table
 from sim.mesh import MeshSettings
 from sim.response import E0_MPA, FemResponseSimulator
 

@@ -8,7 +8,7 @@ bend by a hidden δ₀ per jaw at F_MAX (defaults 0.6 MPa and 1.0 mm). Per noise
 
 1. probe the five cubes (``hardware.probe.ProbeRun`` on the twin, as ``probe --sim`` does);
 2. fit the measurement model on the twin's M_full and M_sphere runs only
-   (``labcore.model_calibration.calibrate``, what ``calibrate model --on M_full,M_sphere
+   (``labcore.models.model_calibration.calibrate``, what ``calibrate model --on M_full,M_sphere
    --no-air`` runs; the twin's cube seals no air), and print it beside the hidden truth;
 3. estimate all five: the influence model with the masses (against the built-in baseline, as
    ``estimate`` does by default, and against the twin's own M_full, the paper's protocol) and
@@ -40,14 +40,14 @@ import numpy as np
 from hardware.probe import ProbeRun, ProbeSettings
 from hardware.twin import (TWIN_E_MPA, TWIN_OFFSET_MM, FemCube, GripperTruth, TwinNoise, build_sim_bench,
                            calibrate_twin_gripper)
-from labcore.data import example_samples_path, load_measurements, load_samples
-from labcore.estimation import EstimationSettings
-from labcore.locations import F_MAX, parse_group
-from labcore.model_calibration import calibrate
-from labcore.physics_estimation import PhysicsSettings
-from labcore.physics_session import dims_with_intervals, estimate_physics_samples
-from labcore.reference import REFERENCE_CUBES
-from labcore.session import estimate_samples
+from labcore.core.data import example_samples_path, load_measurements, load_samples
+from labcore.stages.estimation import EstimationSettings
+from labcore.core.locations import F_MAX, parse_group
+from labcore.models.model_calibration import calibrate
+from labcore.stages.physics_estimation import PhysicsSettings
+from labcore.models.physics_session import dims_with_intervals, estimate_physics_samples
+from labcore.core.reference import REFERENCE_CUBES
+from labcore.workflow.session import estimate_samples
 from physics_estimate import mean_dimension_error  # the sibling bench script's metric (one definition)
 from sim.scene import BenchScene
 from sim.simulator import FemSimulator

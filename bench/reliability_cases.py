@@ -27,8 +27,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from labcore.data import COLUMNS, DataError, MeasurementLog, check_force_at_f_max, load_measurements, load_samples
-from labcore.geometry import Sphere
+from labcore.core.data import (COLUMNS, DataError, MeasurementLog, check_force_at_f_max, load_measurements,
+                               load_samples)
+from labcore.core.geometry import Sphere
 from sim.cache import GraspCache, GraspJob, GraspRecord
 
 HEADER = ",".join(COLUMNS) + "\n"
@@ -171,7 +172,7 @@ BEFORE_22 = {
 
 def _status(fn) -> str:
     """'refused: …' (InputError, DataError, exit 2) or 'accepted: …'; the file checks are in the case."""
-    from labcore.errors import InputError
+    from labcore.core.errors import InputError
 
     try:
         result = fn()
@@ -188,7 +189,7 @@ def probe_out_cases(tmp: Path) -> list[tuple[str, str, object]]:
     """``probe --out``'s check (``hardware.probe_log``) on the files of the issue; each case also
     says whether the file is byte for byte unchanged."""
     from hardware import probe_log
-    from labcore.data import example_measurements_path
+    from labcore.core.data import example_measurements_path
 
     run = probe_log.identity(source="sim", cavity="none", sample="M_sphere", gripper="G20", calibrations={},
                              locations=["X:center"], repetitions=2)
@@ -238,8 +239,8 @@ def command_output_cases(tmp: Path) -> list[tuple[str, str, object]]:
     import psutil
 
     from labcore import recording
-    from labcore.cli import main
-    from labcore.data import example_measurements_path
+    from labcore.commands.cli import main
+    from labcore.core.data import example_measurements_path
 
     def cli(*argv):
         err = io.StringIO()
@@ -562,7 +563,7 @@ def _cli_in_process(argv: list[str]) -> str:
     import contextlib
     import io
 
-    from labcore.cli import main as cli_main
+    from labcore.commands.cli import main as cli_main
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         code = cli_main(argv)
@@ -572,7 +573,7 @@ def _cli_in_process(argv: list[str]) -> str:
 
 
 def _calibration_file(tmp: Path, name: str, change) -> Path:
-    from labcore.physics_session import builtin_calibration
+    from labcore.models.physics_session import builtin_calibration
     d = builtin_calibration().to_dict()
     change(d)
     p = tmp / f"{name}.json"
@@ -583,10 +584,10 @@ def _calibration_file(tmp: Path, name: str, change) -> Path:
 def _fit_case(readings: dict, cavity_k: dict, on=None) -> str:
     """The calibration fit and its checks on hand-made responses (``_PowerResponse``): sample ->
     reading (mm, on ±X), sample -> the FEM compliance k its stated cavity has."""
-    from labcore.errors import InputError
-    from labcore.geometry import NoCavity, Sphere
-    from labcore.measurement_model import CalibrationJaw, fit_all, select_variant
-    from labcore.model_calibration import check_identifiable, refusal
+    from labcore.core.errors import InputError
+    from labcore.core.geometry import NoCavity, Sphere
+    from labcore.stages.measurement_model import CalibrationJaw, fit_all, select_variant
+    from labcore.models.model_calibration import check_identifiable, refusal
     names = on or list(readings)
     df = pd.DataFrame([(s, "G20", f"{sg}X:center", 1, d, 7.5) for s, d in readings.items() for sg in "+-"],
                       columns=COLUMNS)

@@ -1,6 +1,6 @@
 """Sim-to-real: the calibrated measurement model against the measured G20 depths (issue 11).
 
-The honest protocol: the measurement model (labcore.measurement_model: FEM depth at the
+The honest protocol: the measurement model (labcore.stages.measurement_model: FEM depth at the
 applied force for a fitted E, + offset δ₀, sealed air on/off) is calibrated on M_full and
 M_sphere only, then predicts M_cuboid, M_cube and M_pyramid, which it never saw. Beside it,
 the same model calibrated on all five cubes (in-sample). Four variants: plain (E only),
@@ -27,9 +27,9 @@ import time
 
 import numpy as np
 
-from labcore.model_calibration import calibration_jaws
-from labcore.data import load_measurements, load_samples, median_depths
-from labcore.measurement_model import NOMINAL, VARIANTS, fit_variant, predict
+from labcore.models.model_calibration import calibration_jaws
+from labcore.core.data import load_measurements, load_samples, median_depths
+from labcore.stages.measurement_model import NOMINAL, VARIANTS, fit_variant, predict
 from sim.mesh import MeshSettings
 
 CUBES = ["M_full", "M_sphere", "M_cuboid", "M_cube", "M_pyramid"]

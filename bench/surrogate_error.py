@@ -37,17 +37,11 @@ from types import SimpleNamespace
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from labcore.geometry import REFERENCE_CUBES, Cuboid
-from labcore.locations import parse_group
-from labcore.physics_session import builtin_calibration
-from labcore.surrogate import (
-    DEFAULT_INTERPOLATION,
-    SurrogateTable,
-    builtin_table,
-    leave_one_level_out,
-    summarize_validation,
-    table_family,
-)
+from labcore.core.geometry import REFERENCE_CUBES, Cuboid
+from labcore.core.locations import parse_group
+from labcore.models.physics_session import builtin_calibration
+from labcore.stages.surrogate import (DEFAULT_INTERPOLATION, SurrogateTable, builtin_table, leave_one_level_out,
+                                      summarize_validation, table_family)
 from sim.baseline import Hypothesis, plan_baseline
 from sim.batch import BatchResult, TaskOutcome
 from sim.cache import GraspCache, canonical_json, default_cache_dir
@@ -322,7 +316,7 @@ def write_block(table: SurrogateTable, path: Path, block: dict, flagged: int) ->
 
 
 #: interpolants measured against the table's own (``--compare``): PCHIP/cubic of the depth or
-#: its log, in other coordinates per axis (labcore.surrogate AXIS_MAPS: the box's half-length
+#: its log, in other coordinates per axis (labcore.stages.surrogate AXIS_MAPS: the box's half-length
 #: across the grasp instead of −log of its wall; the pyramid's base and apex positions as −log
 #: of the wall they leave) and scattered-data fits through every node (thin-plate or cubic
 #: radial basis functions with a linear polynomial, scipy's RBFInterpolator)

@@ -17,7 +17,7 @@ HOME: a cold cache adds the FEM solves) and the physics model estimates the five
 
 The load (issue 8): a valid table of ``--rows`` jaw readings (samples × both grippers × all
 54 locations × repetitions, depths 1-10 mm, half the forces empty) is loaded with
-``labcore.data.load_measurements`` in a fresh child process per format, which prints the wall
+``labcore.core.data.load_measurements`` in a fresh child process per format, which prints the wall
 time of the load and the child's peak resident memory (VmHWM; it includes the interpreter,
 numpy and pandas, printed separately as the "idle child" figure, measured before the load).
 Target: ≤ 5 s and ≤ 500 MB for a million readings.
@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from labcore.data import COLUMNS, example_measurements_path, load_measurements
-from labcore.locations import GRIPPERS, LOCATIONS
+from labcore.core.data import COLUMNS, example_measurements_path, load_measurements
+from labcore.core.locations import GRIPPERS, LOCATIONS
 
 
 def make_table(rows: int, seed: int = 0) -> pd.DataFrame:
@@ -172,7 +172,7 @@ def main() -> None:
         del ref
         if args.no_load:
             return
-        print("\nreading and validating alone (labcore.data.load_measurements):")
+        print("\nreading and validating alone (labcore.core.data.load_measurements):")
         df = make_table(args.rows)
         print(f"{len(df)} readings ({df['sample'].nunique()} samples × 2 grippers × 54 locations × 10 repetitions)")
         for fmt in formats:

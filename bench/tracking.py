@@ -27,7 +27,7 @@ from hardware.arm_geometry import ArmGeometry
 from hardware.probe import plan_grasp
 from hardware.tracking import ArmMask, CubeTracker, TrackingLost, closest_symmetric, rotation_angle_deg
 from hardware.twin import HOME_Q_DEG
-from labcore.locations import parse_group
+from labcore.core.locations import parse_group
 from sim.scene import Layout
 
 LAYOUT = Layout()

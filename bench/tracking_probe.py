@@ -26,7 +26,7 @@ from hardware.probe import ProbeRun, ProbeSettings
 from hardware.render import d435_color_intrinsics
 from hardware.tracking import closest_symmetric, rotation_angle_deg
 from hardware.twin import FemCube, GripperTruth, SimCamera, TwinNoise, build_sim_bench, calibrate_twin_gripper
-from labcore.geometry import parse_cavity
+from labcore.core.geometry import parse_cavity
 from sim.scene import BenchScene, render_device_status
 from sim.simulator import FemSimulator
 

@@ -1,4 +1,4 @@
-"""What the bench commands do (``hardware.commands`` registers them with ``labcore.cli``):
+"""What the bench commands do (``hardware.commands`` registers them with ``labcore.commands.cli``):
 
     probe (--sim CAVITY | --bench CONFIG) --gripper G20 --locations X:center,Y:center,Z:center
           --repetitions 10 --out run.csv [--record run.rrd]
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from labcore import atomic
+from labcore.core import atomic
 from labcore.commands.console import EXIT_FAILURE, EXIT_OK, err_console, progress_reporter
-from labcore.geometry import parse_cavity
-from labcore.locations import GRIPPERS, LocationError, parse_group, parse_location
-from labcore.outputs import check_output_path
+from labcore.core.geometry import parse_cavity
+from labcore.core.locations import GRIPPERS, LocationError, parse_group, parse_location
+from labcore.core.outputs import check_output_path
 from sim.fem import ConvergenceError
 from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
 from sim.mesh import MeshingError, MeshSettings

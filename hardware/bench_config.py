@@ -31,7 +31,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from labcore.locations import GRIPPERS
+from labcore.core.locations import GRIPPERS
 
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS
 

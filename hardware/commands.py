@@ -1,4 +1,4 @@
-"""The bench commands of ``python -m labcore`` (registered by ``labcore.cli``):
+"""The bench commands of ``python -m labcore`` (registered by ``labcore.commands.cli``):
 
     probe (--sim CAVITY | --bench CONFIG) --gripper G20 --locations X:center,Y:center,Z:center
           --repetitions 10 --out run.csv [--record run.rrd]

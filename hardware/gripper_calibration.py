@@ -51,7 +51,7 @@ import numpy as np
 from scipy.interpolate import BSpline
 from scipy.optimize import brentq, lsq_linear
 
-from labcore import atomic
+from labcore.core import atomic
 
 from .interfaces import CalibrationError, GripperReading, StopCondition
 from .stop_detector import RULE as STOP_RULE

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from labcore import atomic
+from labcore.core import atomic
 
 from hardware.interfaces import Arm, Camera, CalibrationError, Intrinsics
 from hardware.render import SceneObject, textured_plane

@@ -8,7 +8,7 @@ and the *tracked* cube pose (never from the command), open, retreat.
 
 Durability: each grasp first appends one JSON line with its raw signals (joint readings, tool
 pose, current, gap, tracked pose, depths) to ``<log>.raw.jsonl``, then its two jaw readings to
-the measurement table (``labcore.data.MeasurementLog``, fsynced per row). A crash loses at most
+the measurement table (``labcore.core.data.MeasurementLog``, fsynced per row). A crash loses at most
 the grasp in flight; a run started again on the same files resumes where it stopped (a grasp
 whose second row did not make it is completed from its raw line). Any fault stops the arm and
 ends the run with ``ProbeAborted``, whose message says what happened and how to resume.
@@ -26,9 +26,9 @@ from typing import Callable
 
 import numpy as np
 
-from labcore.data import MeasurementLog
-from labcore.geometry import HALF_SIDE
-from labcore.locations import GRIPPERS, LocationGroup, parse_group
+from labcore.core.data import MeasurementLog
+from labcore.core.geometry import HALF_SIDE
+from labcore.core.locations import GRIPPERS, LocationGroup, parse_group
 
 from .gripper_calibration import DEFAULT_MAX_AGE_DAYS, MonotoneFit
 from .interfaces import Bench, CalibrationError, HardwareError, LimitError, StopCondition

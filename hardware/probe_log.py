@@ -10,7 +10,7 @@ temp-file-and-rename. The table itself keeps the plain header that ``estimate`` 
 files it wrote (``"resume"``); anything else is a ``ProbeOutError`` naming the file and the
 difference, raised before a byte is written: probe never appends to, repairs or truncates a
 file that is not a probe log of the same run. The torn last row of its own log (a crash) is
-still repaired by ``labcore.data.MeasurementLog`` on resume, as before.
+still repaired by ``labcore.core.data.MeasurementLog`` on resume, as before.
 """
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ import json
 import os
 from pathlib import Path
 
-from labcore import atomic
-from labcore.data import COLUMNS
-from labcore.errors import InputError
-from labcore.outputs import check_output_path, write_json
+from labcore.core import atomic
+from labcore.core.data import COLUMNS
+from labcore.core.errors import InputError
+from labcore.core.outputs import check_output_path, write_json
 
 from .probe import raw_path_for
 

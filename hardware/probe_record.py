@@ -11,7 +11,7 @@ Entity layout:
     plots/current_ma/{group}                          the stop current read back, per grasp
     log                                               phases of the run
 Positions are in metres (the robot's base frame). The recording opens on
-``labcore.blueprints.bench_probe_blueprint``.
+``labcore.recording.blueprints.bench_probe_blueprint``.
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ import math
 import numpy as np
 import rerun as rr
 
-from labcore.geometry import HALF_SIDE
-from labcore.locations import GRIPPERS
-from labcore.blueprints import bench_probe_blueprint, send
+from labcore.core.geometry import HALF_SIDE
+from labcore.core.locations import GRIPPERS
+from labcore.recording.blueprints import bench_probe_blueprint, send
 from labcore.recording import close_recording, open_recording
 
 JAW_THICKNESS_M = 0.005

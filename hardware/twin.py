@@ -15,7 +15,7 @@ seed, so no procedure can be tuned to constants):
   servo's shaft, so under a jaw force F the read-back gap is 2·c·F smaller than the real gap
   between the jaw faces, and every depth computed from it reads c·F too deep. The caliper (free
   jaws) and the load cell (force, not gap) cannot see it; at F_MAX it is the per-bench offset
-  δ₀ of the measurement model (``labcore.measurement_model``), which ``calibrate model`` fits.
+  δ₀ of the measurement model (``labcore.stages.measurement_model``), which ``calibrate model`` fits.
 
 The cube's answer to a squeeze comes from the FEM engine for the hidden cavity in a silicone of
 modulus E (``FemCube``): the response curve of the grasp at the engine's E0 read at F_MAX·E0/E
@@ -37,8 +37,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from labcore.geometry import HALF_SIDE, Cavity
-from labcore.locations import F_MAX, GROUPS, GRIPPERS, LocationGroup
+from labcore.core.geometry import HALF_SIDE, Cavity
+from labcore.core.locations import F_MAX, GROUPS, GRIPPERS, LocationGroup
 from sim.baseline import Hypothesis, plan_baseline
 from sim.fem import ConvergenceError
 from sim.response import FORCE_LADDER_N, response_curves

@@ -25,7 +25,7 @@ Typical use::
     FemSimulator().depth_at_force(cavity, "G20", "X:center", 7.5)   # cached
 """
 
-from labcore.lazy import lazy_exports
+from labcore.core.lazy import lazy_exports
 
 # The names load on first use (PEP 562): gmsh, felupe and the solvers cost over a second to
 # import, which a command that only reads the grasp cache (or the CLI's help) must not pay.

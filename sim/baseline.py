@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from labcore.cavities import PAPER_FAMILIES, Cavity, Cuboid, Ellipsoid, Pyramid
-from labcore.reference import ELLIPSOID_HYPOTHESIS, REFERENCE_CUBES
-from labcore.locations import GROUPS, LocationGroup, as_gripper
+from labcore.core.cavities import PAPER_FAMILIES, Cavity, Cuboid, Ellipsoid, Pyramid
+from labcore.core.reference import ELLIPSOID_HYPOTHESIS, REFERENCE_CUBES
+from labcore.core.locations import GROUPS, LocationGroup, as_gripper
 
 from .batch import GraspTask, Progress, run_batch
 from .fem import Material

@@ -361,7 +361,7 @@ def _run_local(order, n: int, finish, rtol) -> None:
                                     "`if __name__ == '__main__':` guard: workers are spawned processes)")
                         out = TaskOutcome(sub, [None] * len(sub.loads), msg)
                     finish(i, sub, known, out)
-        except BaseException:  # an error, Ctrl-C or SIGTERM (labcore.cli): no worker may outlive the batch
+        except BaseException:  # an error, Ctrl-C or SIGTERM (labcore.commands.cli): no worker may outlive the batch
             _stop_workers(ex)
             raise
         ex.shutdown(wait=True)

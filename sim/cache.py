@@ -1,12 +1,12 @@
 """Content-addressed on-disk cache of solved grasps.
 
 A grasp is identified by everything that determines its result (``GraspJob``): the cavity
-geometry (``labcore.geometry.cavity_to_dict``), the mesh settings, the material, the solver
+geometry (``labcore.core.geometry.cavity_to_dict``), the mesh settings, the material, the solver
 settings, the gripper, the location group and the load — ``('squeeze', total squeeze in mm)``
 or ``('force', jaw force in N)`` — plus ``CODE_VERSION`` and a digest of the sources of every
 module that shapes a record (``RECORD_MODULES``: the mesher, the FEM body, the grasp, the
-batch runner's extrapolation, the jaw centres of ``labcore.locations``, the cavity shapes of
-``labcore.geometry``), so that a change to any of them never serves stale numbers. The key is
+batch runner's extrapolation, the jaw centres of ``labcore.core.locations``, the cavity shapes of
+``labcore.core.geometry``), so that a change to any of them never serves stale numbers. The key is
 the SHA-256 of the canonical JSON of all that.
 
 Layout under the cache folder (``$CAVITYLAB_CACHE`` or ``~/.cache/cavitylab/grasps``)::
@@ -47,8 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from labcore.geometry import cavity_to_dict
-from labcore.locations import as_gripper, as_group
+from labcore.core.geometry import cavity_to_dict
+from labcore.core.locations import as_gripper, as_group
 
 from .fem import Material, SolverSettings
 from .mesh import MeshSettings
@@ -66,10 +66,10 @@ CODE_VERSION = "cavitylab-grasp-2"
 #: or split is a one-line change here; tests/test_cache_integrity.py checks that every
 #: labcore/sim module these import is listed or exempt); a package counts whole
 RECORD_MODULES = ("sim.mesh", "sim.fem", "sim.linsolve", "sim.sealed_air", "sim.grasp", "sim.batch",
-                  "labcore.locations", "labcore.geometry", "labcore.cavities")
+                  "labcore.core.locations", "labcore.core.geometry", "labcore.core.cavities")
 #: imported by the record modules but shaping no number: storage, progress display, and the
 #: cavity syntax and reference cubes (they name a cavity; its geometry is in the key already)
-NOT_RECORD_MODULES = ("sim.cache", "labcore.cli", "labcore.cavity_syntax", "labcore.reference")
+NOT_RECORD_MODULES = ("sim.cache", "labcore.commands.cli", "labcore.core.cavity_syntax", "labcore.core.reference")
 LOAD_KINDS = ("squeeze", "force")
 FIELD_NAMES = ("points", "undeformed_points", "cells", "surface", "von_mises")
 SUMMARY_KEYS = ("force_n", "depth_plus_mm", "depth_minus_mm", "squeeze_mm", "axis", "gripper", "group",
@@ -143,7 +143,7 @@ def _names(gripper, group) -> tuple[str, str]:
 class GraspJob:
     """One load case of one grasp: everything its result depends on."""
 
-    cavity: object  # labcore.geometry.Cavity
+    cavity: object  # labcore.core.geometry.Cavity
     gripper: str
     group: str
     kind: str  # 'squeeze' | 'force'

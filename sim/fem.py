@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from labcore.locations import E_DEFAULT, NU_DEFAULT
+from labcore.core.locations import E_DEFAULT, NU_DEFAULT
 
 # the linear solvers and the sealed air live in their own modules; their names stay
 # importable from here (bench/, tests and callers of the engine use them as sim.fem.*)
@@ -91,7 +91,7 @@ class Unstable(ConvergenceError):
 class Material:
     """Compressible Neo-Hookean silicone; optional ideal gas sealed in the cavity."""
 
-    E: float = E_DEFAULT  # MPa, Dragon Skin 10 (labcore.locations: the one definition)
+    E: float = E_DEFAULT  # MPa, Dragon Skin 10 (labcore.core.locations: the one definition)
     nu: float = NU_DEFAULT
     sealed_air: bool = False  # isothermal ideal gas p·V = p0·V0 in the cavity
     p0: float = P_ATM  # MPa absolute, pressure of the sealed air at rest

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from labcore.cavities import SIDE
-from labcore.locations import as_gripper, as_group
+from labcore.core.cavities import SIDE
+from labcore.core.locations import as_gripper, as_group
 
 from .fem import ConvergenceError, Material, Problem, SolverSettings, Unstable, preload_solver_modules
 from .mesh import (JawLayout, MeshSettings, TetMesh, boundary_faces, build_mesh, classify_faces,

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from labcore.cavities import HALF_SIDE
+from labcore.core.cavities import HALF_SIDE
 
 HALF = HALF_SIDE  # half of the cube side (mm); the cube is centred at the origin
 _TOL = 1e-6 * HALF
@@ -151,7 +151,7 @@ class TetMesh:
 
 
 # --------------------------------------------------------------------------------------
-# cavity geometry (duck-typed on labcore.geometry's cavity classes)
+# cavity geometry (duck-typed on labcore.core.geometry's cavity classes)
 
 
 def cavity_bounds(cavity) -> tuple[np.ndarray, np.ndarray] | None:

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from labcore.locations import parse_group
+from labcore.core.locations import parse_group
 
 from .baseline import Hypothesis, plan_baseline
 from .batch import GraspTask, run_batch
@@ -186,7 +186,7 @@ class AirResponse:
 
 
 class FemResponseSimulator:
-    """FEM readings for stage 3 (``labcore.physics_correction.ResponseSimulator``): the
+    """FEM readings for stage 3 (``labcore.stages.physics_correction.ResponseSimulator``): the
     response curve of each grasp of a cavity (the cube's symmetries shared, cached per rung),
     read at (F, E). ``ladder``: the rungs (N at E0) around F·E0/E."""
 

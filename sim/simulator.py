@@ -21,7 +21,7 @@ from .mesh import MeshSettings
 
 
 class FemSimulator:
-    """Implements ``labcore.correction.Simulator`` with the FEM engine.
+    """Implements ``labcore.stages.correction.Simulator`` with the FEM engine.
 
     ``settings`` (``sim.mesh.MeshSettings``), ``material`` (``sim.fem.Material``), ``solver``
     (``sim.fem.SolverSettings``): None for the defaults. ``cache``: a ``GraspCache``, True

@@ -1,4 +1,4 @@
-"""Build the surrogate table of the FEM response (read by ``labcore.surrogate``).
+"""Build the surrogate table of the FEM response (read by ``labcore.stages.surrogate``).
 
 For one gripper and a set of location groups, every family's parameters are laid on a grid;
 every grid node is one cavity, and every (cavity, group) one response curve (``sim.response``:
@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from labcore import atomic
-from labcore.geometry import Cuboid, NoCavity, Pyramid, Sphere
-from labcore.locations import parse_group
-from labcore.outputs import finite_json
-from labcore.surrogate_file import stamp
+from labcore.core import atomic
+from labcore.core.geometry import Cuboid, NoCavity, Pyramid, Sphere
+from labcore.core.locations import parse_group
+from labcore.core.outputs import finite_json
+from labcore.core.surrogate_file import stamp
 
 from .baseline import Hypothesis, plan_baseline
 from .batch import BatchResult, TaskOutcome, run_batch
@@ -66,7 +66,7 @@ LEVELS_MM = {"sphere": ((0.0, 8.0, 14.0, 17.0, 21.0),),
 PARAMS = {"sphere": ("r",), "cuboid": ("ax", "ay", "az"), "pyramid": ("b", "t_base", "t_apex")}
 #: interpolation coordinate per parameter: 'wall' (−log of the wall left) or 'linear'
 COORDS = {"sphere": ("wall",), "cuboid": ("wall",) * 3, "pyramid": ("wall", "linear", "linear")}
-#: how each family is interpolated between nodes (``labcore.surrogate``; absent: PCHIP of
+#: how each family is interpolated between nodes (``labcore.stages.surrogate``; absent: PCHIP of
 #: log depth). The sphere's depth is smooth in u: a not-a-knot cubic of the depth itself
 #: was 3–14× closer than PCHIP of log depth, both held out (fresh FEM, RMS 0.34 vs 0.94 %)
 #: and leaving one level out (0.31 vs 4.4 % on G20, 0.19 vs 4.0 % on G25); on the box and
@@ -277,7 +277,7 @@ def merge_tables(tables: list[dict]) -> dict:
 
 def write_table(table: dict, path) -> None:
     """Write ``table`` to ``path`` with its ``content_sha256`` (non-finite depths as null),
-    atomically (``labcore.atomic``: a reader sees the old table or the new, whole); a table
+    atomically (``labcore.core.atomic``: a reader sees the old table or the new, whole); a table
     written over keeps that file's mode."""
     text = json.dumps(stamp(finite_json(table)), separators=(",", ":"), allow_nan=False)
     path = Path(path)

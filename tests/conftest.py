@@ -6,7 +6,7 @@ import pytest
 # (set before anything imports rerun).
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
-from labcore.session import estimate_samples, load_inputs  # noqa: E402
+from labcore.workflow.session import estimate_samples, load_inputs  # noqa: E402
 from sim.cache import GraspCache  # noqa: E402
 from sim.mesh import MeshSettings  # noqa: E402
 

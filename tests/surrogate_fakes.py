@@ -10,9 +10,9 @@ from types import SimpleNamespace
 import numpy as np
 
 import sim.surrogate_build as sb
-from labcore.geometry import NoCavity
-from labcore.surrogate import TABLE_FORMAT, TABLE_VERSION, SurrogateTable
-from labcore.surrogate_file import stamp
+from labcore.core.geometry import NoCavity
+from labcore.stages.surrogate import TABLE_FORMAT, TABLE_VERSION, SurrogateTable
+from labcore.core.surrogate_file import stamp
 from sim.batch import BatchResult, TaskOutcome
 
 LADDER = (2.0, 3.0, 4.5, 6.0)

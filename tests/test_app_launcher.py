@@ -19,7 +19,7 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from labcore.cli import build_parser
+from labcore.commands.cli import build_parser
 from labcore.commands import app as launcher
 from tests import browser_support as bs
 
@@ -199,6 +199,6 @@ def test_marimo_command_line():
 
 
 def test_the_cli_imports_no_web_server():
-    code = "import sys, labcore.cli; print(sorted(m for m in ('marimo', 'uvicorn', 'starlette') if m in sys.modules))"
+    code = "import sys, labcore.commands.cli; print(sorted(m for m in ('marimo', 'uvicorn', 'starlette') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=bs.ROOT)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr

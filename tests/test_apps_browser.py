@@ -25,9 +25,9 @@ import pandas as pd
 import pytest
 
 from tests import browser_support as bs
-from labcore import guided_session as wf
-from labcore.geometry import parse_cavity
-from labcore.selection import select_minimal_set
+from apps import guided as wf
+from labcore.core.geometry import parse_cavity
+from labcore.stages.selection import select_minimal_set
 from labcore.recording import record_selection
 
 pytestmark = pytest.mark.browser

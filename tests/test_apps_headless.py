@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from hardware import session_bench as hb
-from labcore import guided_session as wf
-from labcore.geometry import parse_cavity
+from apps import session_bench as hb
+from apps import guided as wf
+from labcore.core.geometry import parse_cavity
 
 ROOT = Path(__file__).resolve().parents[1]
 HIDDEN = "M_cuboid"

@@ -13,7 +13,7 @@ from hardware.probe import plan_grasp
 from hardware.render import d435_color_intrinsics
 from hardware.tracking import ArmMask, CubeTracker, TrackingLost, closest_symmetric, rotation_angle_deg
 from hardware.twin import HOME_Q_DEG, SimCamera, TwinNoise, build_sim_bench
-from labcore.locations import parse_group
+from labcore.core.locations import parse_group
 from sim.scene import BenchScene
 
 

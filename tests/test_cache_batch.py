@@ -10,9 +10,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from labcore.geometry import REFERENCE_CUBES, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
-from labcore.locations import GRIPPERS, GROUPS, parse_group
-from labcore.selection import select_minimal_set
+from labcore.core.geometry import REFERENCE_CUBES, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.core.locations import GRIPPERS, GROUPS, parse_group
+from labcore.stages.selection import select_minimal_set
 from sim.baseline import (Transform, baseline_hypotheses, build_baseline_table, cube_symmetries, geometry_key,
                           plan_baseline)
 from sim.batch import BatchResult, GraspTask, TaskOutcome

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import sim.cache as cache_mod
-from labcore.geometry import Sphere
+from labcore.core.geometry import Sphere
 from sim.cache import NOT_RECORD_MODULES, RECORD_MODULES, GraspCache, GraspJob, GraspRecord, module_source
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -180,7 +180,7 @@ def test_every_record_module_resolves_and_enters_the_key(monkeypatch):
 
 def _imported_modules(name: str) -> set[str]:
     """labcore/sim modules imported anywhere in module ``name`` (function-local imports too;
-    ``from labcore import cavities`` counts ``labcore.cavities`` when that is a module)."""
+    ``from labcore import cavities`` counts ``labcore.core.cavities`` when that is a module)."""
     tree = ast.parse(module_source(name))
     package = name.rsplit(".", 1)[0]
     out = set()
@@ -225,7 +225,7 @@ import sim.simulator, sim.batch
 from sim.batch import GraspTask, TaskOutcome, run_batch
 from sim.cache import GraspCache, GraspRecord
 from sim.simulator import FemSimulator
-from labcore.geometry import Sphere
+from labcore.core.geometry import Sphere
 
 root, marks, mode, hold = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4] == "hold"
 logging.basicConfig(stream=sys.stdout, level=logging.INFO, format="log %(message)s")  # "… waiting for it"

@@ -5,10 +5,10 @@ import math
 
 import pytest
 
-from labcore.calibrated_baseline import calibrated_baseline_table, force_at_readings, ladder_for
-from labcore.locations import parse_group
-from labcore.measurement_model import MeasurementModel
-from labcore.selection import select_minimal_set
+from labcore.workflow.calibrated_baseline import calibrated_baseline_table, force_at_readings, ladder_for
+from labcore.core.locations import parse_group
+from labcore.stages.measurement_model import MeasurementModel
+from labcore.stages.selection import select_minimal_set
 from sim.baseline import build_baseline_table, baseline_hypotheses
 from sim.response import E0_MPA, ResponseCurve
 
@@ -62,8 +62,8 @@ def test_calibrated_table_on_a_coarse_mesh(coarse_mesh, grasp_cache):
 
 
 def test_select_set_takes_a_calibration_and_refuses_a_gripper_it_lacks():
-    from labcore import session
-    from labcore.physics_session import builtin_calibration
+    from labcore.workflow import session
+    from labcore.models.physics_session import builtin_calibration
 
     with pytest.raises(session.InputError, match="no model for gripper G25"):
         session.select_set("G25", calibration=builtin_calibration())
@@ -77,7 +77,7 @@ def test_select_command_on_the_shipped_calibration(tmp_path, capsys):
     names the measurement model, h_flat is the calibrated h_ref, and --record writes."""
     import json
 
-    from labcore.cli import main
+    from labcore.commands.cli import main
 
     out, rrd = tmp_path / "sel.json", tmp_path / "sel.rrd"
     code = main(["select", "--gripper", "G20", "--calibration", "builtin", "--groups", "X:center,Y:center",

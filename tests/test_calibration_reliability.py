@@ -12,11 +12,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from labcore.calibration_file import MODEL_KEYS
-from labcore.cli import main
-from labcore.errors import InputError
-from labcore.measurement_model import load_calibration
-from labcore.physics_session import builtin_calibration
+from labcore.core.calibration_file import MODEL_KEYS
+from labcore.commands.cli import main
+from labcore.core.errors import InputError
+from labcore.stages.measurement_model import load_calibration
+from labcore.models.physics_session import builtin_calibration
 
 SHIPPED = builtin_calibration().to_dict()
 
@@ -139,8 +139,8 @@ def test_fuzzed_calibration_files_load_in_range_or_fail_clearly(tmp_path_factory
 def _fake_calibration_jaws(calls):
     """``calibration_jaws`` on hand-made response curves: the solid cube's softer than none,
     a sphere's softer still; each measured jaw of the chosen samples read through its curve."""
-    import labcore.model_calibration as mc
-    from labcore.locations import parse_location
+    import labcore.models.model_calibration as mc
+    from labcore.core.locations import parse_location
     from tests.test_physics import _curve
 
     def fake(medians, cavities, gripper, *rest, **kw):
@@ -157,8 +157,8 @@ def two_refs(tmp_path, monkeypatch):
     """The example's M_full and M_sphere readings in a table of their own; FEM faked."""
     import pandas as pd
 
-    import labcore.model_calibration as mc
-    from labcore.data import example_measurements_path
+    import labcore.models.model_calibration as mc
+    from labcore.core.data import example_measurements_path
     calls = []
     monkeypatch.setattr(mc, "calibration_jaws", _fake_calibration_jaws(calls))
     df = pd.read_csv(example_measurements_path())
@@ -285,8 +285,8 @@ def test_a_calibration_without_a_measured_sample_error_still_allows_the_huber_sc
     ({"A": 1.30, "B": 9.00}, "offset_mm = -3.83333 is outside [-2.5, 5] mm"),  # B holds a larger cavity
 ])
 def test_a_fit_at_a_bound_is_refused_and_a_good_one_is_not(readings, fragment):
-    import labcore.model_calibration as mc
-    from labcore.geometry import NoCavity, Sphere
+    import labcore.models.model_calibration as mc
+    from labcore.core.geometry import NoCavity, Sphere
     from tests.test_physics import _curve
     cavities = {"A": NoCavity(), "B": Sphere(20.0)}
     jaws = [mc.CalibrationJaw(s, "G20", f"{sg}X:center", 7.5, d, _curve(0.12 if s == "A" else 0.3), 1)

@@ -6,7 +6,7 @@ import pytest
 
 from rerun.chunk import RrdReader
 
-from labcore.cli import main
+from labcore.commands.cli import main
 
 
 def test_estimate_on_the_built_in_example(tmp_path, capsys):

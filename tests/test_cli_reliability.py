@@ -13,9 +13,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from labcore import session
-from labcore.cli import main
-from labcore.data import COLUMNS, check_force_at_f_max, example_measurements_path, load_measurements
+from labcore.workflow import session
+from labcore.commands.cli import main
+from labcore.core.data import COLUMNS, check_force_at_f_max, example_measurements_path, load_measurements
 
 HEADER = ",".join(COLUMNS)
 SIX = [f"S,G20,{s}{a}:center,1,{d},{{f}}" for a, d in zip("XYZ", (2.0, 2.2, 2.1)) for s in "+-"]

@@ -27,7 +27,7 @@ def _heavy(modules: set[str]) -> list[str]:
 
 
 @pytest.mark.parametrize("code", [
-    "from labcore.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass",
+    "from labcore.commands.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass",
     "import labcore",
     "import sim",
     "import labcore, sim",
@@ -46,7 +46,7 @@ def test_the_help_lists_every_command():
 
 def test_a_command_loads_its_own_module_only():
     """``squeeze`` registers its parser without the estimation's or the bench's modules."""
-    mods = _loaded("from labcore.cli import main\ntry:\n    main(['squeeze', '--help'])\nexcept SystemExit:\n    pass")
+    mods = _loaded("from labcore.commands.cli import main\ntry:\n    main(['squeeze', '--help'])\nexcept SystemExit:\n    pass")
     assert "labcore.commands.squeeze" in mods
     assert not {"labcore.commands.estimate", "labcore.commands.select", "hardware.commands"} & mods
 
@@ -54,8 +54,8 @@ def test_a_command_loads_its_own_module_only():
 def test_the_lazy_names_are_the_same_objects():
     import labcore
     import sim
-    from labcore.api import estimate
-    from labcore.estimation import estimate as estimate_one
+    from labcore.workflow.api import estimate
+    from labcore.stages.estimation import estimate as estimate_one
     from sim.grasp import squeeze
 
     assert labcore.estimate is estimate and labcore.estimate_influence is estimate_one and sim.squeeze is squeeze

@@ -3,10 +3,10 @@ import math
 import numpy as np
 import pytest
 
-from labcore.correction import CorrectionSettings, InfluenceSimulator, correct, correction_step, irls_mean
-from labcore.estimation import Observation, analytic_baseline
-from labcore.geometry import HALF_SIDE, W_MIN, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
-from labcore.locations import CENTER_GROUPS, GRIPPERS
+from labcore.stages.correction import CorrectionSettings, InfluenceSimulator, correct, correction_step, irls_mean
+from labcore.stages.estimation import Observation, analytic_baseline
+from labcore.core.geometry import HALF_SIDE, W_MIN, CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.core.locations import CENTER_GROUPS, GRIPPERS
 
 G20 = GRIPPERS["G20"]
 SIM = InfluenceSimulator()

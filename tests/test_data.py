@@ -8,11 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from labcore.cli import main
-from labcore.data import (
-    COLUMNS, FORCE_RTOL, DataError, MeasurementLog, SampleInfo, TornRowWarning, check_force_at_f_max,
-    depths_by_location, load_measurements, load_samples, median_depths, uneven_repetitions,
-)
+from labcore.commands.cli import main
+from labcore.core.data import (COLUMNS, FORCE_RTOL, DataError, MeasurementLog, SampleInfo, TornRowWarning,
+                               check_force_at_f_max, depths_by_location, load_measurements, load_samples,
+                               median_depths, uneven_repetitions)
 
 HEADER = ",".join(COLUMNS)
 

@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from labcore.cavities import FAMILIES, PAPER_FAMILIES
-from labcore.cli import main
-from labcore.correction import InfluenceSimulator, correction_step
-from labcore.estimation import EstimationSettings, Observation, estimate, footprint_points, influence, make_observations
-from labcore.geometry import SIDE, Ellipsoid, Sphere, parse_cavity, solid_mesh
-from labcore.locations import CENTER_GROUPS, GRIPPERS, LOCATIONS
+from labcore.core.cavities import FAMILIES, PAPER_FAMILIES
+from labcore.commands.cli import main
+from labcore.stages.correction import InfluenceSimulator, correction_step
+from labcore.stages.estimation import (EstimationSettings, Observation, estimate, footprint_points, influence,
+                                       make_observations)
+from labcore.core.geometry import SIDE, Ellipsoid, Sphere, parse_cavity, solid_mesh
+from labcore.core.locations import CENTER_GROUPS, GRIPPERS, LOCATIONS
 from sim.baseline import baseline_hypotheses, plan_baseline
 from sim.simulator import FemSimulator
 

@@ -3,12 +3,11 @@ import math
 import numpy as np
 import pytest
 
-from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
-from labcore.estimation import (
-    EstimationSettings, analytic_baseline, estimate, influence, make_observations, mass_volume,
-)
-from labcore.geometry import REFERENCE_CUBES, Cuboid, Sphere
-from labcore.locations import CENTER_GROUPS, GRIPPERS, parse_location
+from labcore.core.data import depths_by_location, load_measurements, load_samples, median_depths
+from labcore.stages.estimation import (EstimationSettings, analytic_baseline, estimate, influence, make_observations,
+                                       mass_volume)
+from labcore.core.geometry import REFERENCE_CUBES, Cuboid, Sphere
+from labcore.core.locations import CENTER_GROUPS, GRIPPERS, parse_location
 
 G20 = GRIPPERS["G20"]
 
@@ -17,7 +16,7 @@ def synthetic_obs(cavity, psi=3.0, settings=EstimationSettings()):
     """Depths the influence model itself would produce for ``cavity`` at the six face centres."""
     locs = [loc for g in CENTER_GROUPS for loc in g.locations()]
     base = analytic_baseline(locs, G20)
-    from labcore.estimation import footprint_points, Observation
+    from labcore.stages.estimation import footprint_points, Observation
 
     pts = footprint_points([Observation(l, 1.0, 1.0) for l in locs], G20, settings.footprint)
     rho = influence(cavity, psi, pts, settings.lambda_b)
@@ -101,8 +100,8 @@ def test_the_softer_jaw_rule_is_an_option_off_by_default():
 def test_the_mass_uncertainty_comes_from_the_density_and_the_scale():
     """σ_V = √((δρ·m/ρ)² + (q/√12/ρ)²), by hand for M_cube (65 g) and M_full (130 g); a fixed
     volume_noise still overrides it."""
-    from labcore.estimation.problem import volume_sigma
-    from labcore.weighing import cavity_volume_mm3, volume_sigma_mm3
+    from labcore.stages.estimation.problem import volume_sigma
+    from labcore.core.weighing import cavity_volume_mm3, volume_sigma_mm3
 
     rho = 1.05e-3
     assert volume_sigma_mm3(65) == pytest.approx(math.hypot(0.02 * 65 / rho, 1 / math.sqrt(12) / rho))

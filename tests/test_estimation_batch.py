@@ -5,13 +5,13 @@ one solver loop between samples, whose rows must stay independent problems. Comp
 
 import numpy as np
 
-from labcore.data import depths_by_location, depths_by_sample, load_measurements, load_samples, median_depths
-from labcore.estimation import (EstimationSettings, Observation, analytic_baseline, estimate, estimate_many,
-                                make_observations)
-from labcore.locations import GRIPPERS, LOCATIONS
-from labcore.physics_estimation import PhysicsSettings, estimate_physics, estimate_physics_many
-from labcore.physics_session import builtin_calibration
-from labcore.surrogate import builtin_table
+from labcore.core.data import depths_by_location, depths_by_sample, load_measurements, load_samples, median_depths
+from labcore.stages.estimation import (EstimationSettings, Observation, analytic_baseline, estimate, estimate_many,
+                                       make_observations)
+from labcore.core.locations import GRIPPERS, LOCATIONS
+from labcore.stages.physics_estimation import PhysicsSettings, estimate_physics, estimate_physics_many
+from labcore.models.physics_session import builtin_calibration
+from labcore.stages.surrogate import builtin_table
 
 G20 = GRIPPERS["G20"]
 

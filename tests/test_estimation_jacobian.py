@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from labcore.estimation import EstimationSettings, Observation, _FitProblem, _templates
-from labcore.geometry import point_triangle_distance
-from labcore.locations import GRIPPERS, LOCATIONS
+from labcore.stages.estimation import EstimationSettings, Observation, _FitProblem, _templates
+from labcore.core.geometry import point_triangle_distance
+from labcore.core.locations import GRIPPERS, LOCATIONS
 
 G20 = GRIPPERS["G20"]
 RNG = np.random.default_rng(7)

@@ -9,13 +9,12 @@ at all 54 locations.
 import numpy as np
 import pytest
 
-from labcore.data import depths_by_location, load_measurements, load_samples, median_depths
-from labcore.estimation import (
-    EstimationSettings, Observation, _fit_families, _FitProblem, analytic_baseline, estimate, footprint_points, influence, make_observations, mass_volume,
-)
-from labcore.geometry import REFERENCE_CUBES, NoCavity
-from labcore.locations import GRIPPERS, LOCATIONS
-from labcore.robust_fit import huber_cost
+from labcore.core.data import depths_by_location, load_measurements, load_samples, median_depths
+from labcore.stages.estimation import (EstimationSettings, Observation, _fit_families, _FitProblem, analytic_baseline,
+                                       estimate, footprint_points, influence, make_observations, mass_volume)
+from labcore.core.geometry import REFERENCE_CUBES, NoCavity
+from labcore.core.locations import GRIPPERS, LOCATIONS
+from labcore.core.robust_fit import huber_cost
 
 G20 = GRIPPERS["G20"]
 FAMILIES = ("sphere", "cube", "cuboid", "pyramid")

@@ -5,8 +5,8 @@ import os
 import numpy as np
 import pytest
 
-from labcore.geometry import CubeCavity, Cuboid, Ellipsoid, NoCavity, Pyramid, Sphere
-from labcore.locations import parse_group
+from labcore.core.geometry import CubeCavity, Cuboid, Ellipsoid, NoCavity, Pyramid, Sphere
+from labcore.core.locations import parse_group
 from sim.fem import enclosed_volume
 from sim.grasp import jaw_layout
 from sim.mesh import MeshSettings, build_mesh, mirror_full, symmetry_axes, unfold

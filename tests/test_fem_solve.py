@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from labcore.geometry import REFERENCE_CUBES, CubeCavity, NoCavity, Sphere
-from labcore.locations import Gripper
+from labcore.core.geometry import REFERENCE_CUBES, CubeCavity, NoCavity, Sphere
+from labcore.core.locations import Gripper
 from sim.analytic import uniaxial_force_linear, uniaxial_force_neo_hooke
 from sim.fem import ConvergenceError, Material, SolverSettings, enclosed_volume
 from sim.grasp import GraspModel, squeeze

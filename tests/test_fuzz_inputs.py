@@ -13,9 +13,9 @@ import pandas as pd
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from labcore.data import COLUMNS, SOLID_MASS_G, DataError, load_measurements, load_samples
-from labcore.geometry import Cavity, parse_cavity
-from labcore.locations import GRIPPERS, LOCATIONS_BY_NAME
+from labcore.core.data import COLUMNS, SOLID_MASS_G, DataError, load_measurements, load_samples
+from labcore.core.geometry import Cavity, parse_cavity
+from labcore.core.locations import GRIPPERS, LOCATIONS_BY_NAME
 
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 

@@ -6,12 +6,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from labcore.cavity_syntax import cavity_label
-from labcore.geometry import (
-    PYRAMID_ORIENTATIONS, REFERENCE_CUBES, SIDE, CavitySyntaxError, CubeCavity, Cuboid, Ellipsoid, NoCavity,
-    Pyramid, Sphere, cavity_from_dict, cavity_to_dict, format_cavity, iou, parse_cavity, solid_mesh,
-    surface_distance,
-)
+from labcore.core.cavity_syntax import cavity_label
+from labcore.core.geometry import (PYRAMID_ORIENTATIONS, REFERENCE_CUBES, SIDE, CavitySyntaxError, CubeCavity, Cuboid,
+                                   Ellipsoid, NoCavity, Pyramid, Sphere, cavity_from_dict, cavity_to_dict,
+                                   format_cavity, iou, parse_cavity, solid_mesh, surface_distance)
 
 ALL_REFERENCE = [r.cavity for r in REFERENCE_CUBES.values()]
 SHAPES = [Sphere(12.0, (3.0, -2.0, 1.0)), CubeCavity(15.0, 9.0), Cuboid(20.0, 15.0, 20.0),

@@ -1,25 +1,25 @@
-"""Layers import downward only (issue 7 §1), checked on the source with ``ast``:
+"""Layers import downward only (issue 7 §1, by folder since issue 19 §3), checked on the source
+with ``ast``. Each folder is one layer, and the layers stack in this order:
 
-    core     geometry, cavities, locations, data, metrics, errors, weighing, atomic   (no sim, rich, argparse, rerun)
-    stages   selection, estimation, correction (the Simulator protocol); the physics model's
-             measurement model, surrogate table, estimator and correction; robust_fit (the
-             Huber loss, BIC and batched solver they share)
-    sim      the FEM engine, cache and batch runner: core only         (never prints: no rich)
-    session  labcore.session (the workflow), labcore.recording (Rerun), the physics model's
-             workflow (labcore.physics_session) and calibration (labcore.model_calibration)
-    front    labcore.cli, labcore.commands, apps/, hardware/, bench/
+    core      labcore/core, labcore/core/cavities: geometry, cavity families, syntax, locations,
+              data, weighing, metrics, errors, the file formats, the robust fit   (no sim, rich, argparse, rerun)
+    stages    labcore/stages, labcore/stages/estimation: selection, both models' stage 2 and 3
+    sim       sim: the FEM engine, cache, batch runner and the twin's scene: core only   (never prints)
+    recording labcore/recording: Rerun recordings and blueprints
+    models    labcore/models: the models behind one interface, their registry and calibration
+    workflow  labcore/workflow: estimate_samples / correct_samples, the API, the session store
+    front     labcore (the package and ``python -m labcore``), labcore/commands, hardware, apps
 
-A module imports only from its own layer or the ones above it in this list. Project imports
-sit at the top of a module, never inside a function (no import dodging a cycle); the one
-exception is a deliberate lazy import (start-up cost, an optional driver), marked on its line
-with ``# lazy: <why>``. A new module
+A module imports only from its own layer or the ones above it in this list, and no folder
+imports a folder that imports it back. Project imports sit at the top of a module, never
+inside a function (no import dodging a cycle); the one exception is a deliberate lazy import
+(start-up cost, an optional driver), marked on its line with ``# lazy: <why>``. A new folder
 gets its layer here; ``test_every_module_has_a_layer`` says so when one is missing.
 """
 
 from __future__ import annotations
 
 import ast
-import fnmatch
 from pathlib import Path
 
 import pytest
@@ -28,24 +28,21 @@ ROOT = Path(__file__).resolve().parents[1]
 PROJECT = ("labcore", "sim", "hardware", "apps")
 
 LAYERS: list[tuple[str, list[str]]] = [
-    ("core", ["labcore.geometry", "labcore.cavities", "labcore.cavities.*", "labcore.cavity_syntax", "labcore.reference",
-              "labcore.locations", "labcore.data", "labcore.metrics", "labcore.errors", "labcore.weighing",
-              "labcore.ties", "labcore.lazy", "labcore.outputs", "labcore.atomic"]),
-    ("stages", ["labcore", "labcore.selection", "labcore.estimation", "labcore.estimation.*", "labcore.correction",
-                "labcore.calibration_file", "labcore.measurement_model", "labcore.surrogate", "labcore.surrogate_file",
-                "labcore.unexplained", "labcore.physics_estimation", "labcore.physics_correction",
-                "labcore.robust_fit", "labcore.next_grasp"]),
-    ("sim", ["sim", "sim.*"]),
-    ("session", ["labcore.session", "labcore.api", "labcore.models", "labcore.models.*", "labcore.recording", "labcore.blueprints", "labcore.guided_session",
-                 "labcore.physics_session", "labcore.model_calibration", "labcore.calibrated_baseline"]),
-    ("front", ["labcore.cli", "labcore.__main__", "labcore.commands", "labcore.commands.*",
-               "apps", "apps.*", "hardware", "hardware.*"]),
+    ("core", ["labcore/core", "labcore/core/cavities"]),
+    ("stages", ["labcore/stages", "labcore/stages/estimation"]),
+    ("sim", ["sim"]),
+    ("recording", ["labcore/recording"]),
+    ("models", ["labcore/models"]),
+    ("workflow", ["labcore/workflow"]),
+    ("front", ["labcore", "labcore/commands", "hardware", "apps"]),
 ]
 #: Third-party front-end libraries a layer below the front ends must not use.
 FORBIDDEN = {"core": ("rich", "argparse", "rerun", "sim", "hardware", "apps"),
              "stages": ("rich", "argparse", "rerun", "sim", "hardware", "apps"),
              "sim": ("rich", "argparse", "rerun", "hardware", "apps"),
-             "session": ("rich", "argparse", "hardware", "apps")}
+             "recording": ("rich", "argparse", "sim", "hardware", "apps"),
+             "models": ("rich", "argparse", "hardware", "apps"),
+             "workflow": ("rich", "argparse", "hardware", "apps")}
 
 
 def _modules() -> dict[str, Path]:
@@ -62,11 +59,20 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
+def folder_of(module: str) -> str:
+    """The folder a module's file is in, relative to the root (``labcore/core``)."""
+    return MODULES[module].parent.relative_to(ROOT).as_posix()
+
+
 def layer_of(module: str) -> int | None:
-    for i, (_, patterns) in enumerate(LAYERS):
-        if any(fnmatch.fnmatchcase(module, p) for p in patterns):
-            return i
-    return None
+    """The layer of the folder of ``module`` (an imported name resolves to its longest module)."""
+    parts = module.split(".")
+    while parts and ".".join(parts) not in MODULES:
+        parts.pop()
+    if not parts:
+        return None
+    folder = folder_of(".".join(parts))
+    return next((i for i, (_, folders) in enumerate(LAYERS) if folder in folders), None)
 
 
 def _imports(module: str, path: Path) -> list[tuple[str, int, bool]]:
@@ -125,10 +131,53 @@ def test_imports_go_downward_only(module):
     assert not bad, f"{module}:\n" + "\n".join(bad)
 
 
+def _folder_edges() -> dict[str, set[str]]:
+    """folder -> the project folders its modules import (lazy imports included)."""
+    edges: dict[str, set[str]] = {}
+    for module, path in MODULES.items():
+        mine = edges.setdefault(folder_of(module), set())
+        for target, _, _ in _imports(module, path):
+            parts = target.split(".")
+            while parts and ".".join(parts) not in MODULES:
+                parts.pop()
+            if parts and folder_of(".".join(parts)) != folder_of(module):
+                mine.add(folder_of(".".join(parts)))
+    return edges
+
+
+def _circles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The folders that reach themselves again, as cycles (a depth-first search)."""
+    found, state = [], {}
+
+    def visit(node: str, path: list[str]) -> None:
+        state[node] = "open"
+        for nxt in sorted(edges.get(node, ())):
+            if state.get(nxt) == "open":
+                found.append(path[path.index(nxt):] + [nxt])
+            elif nxt not in state:
+                visit(nxt, [*path, nxt])
+        state[node] = "done"
+
+    for node in sorted(edges):
+        if node not in state:
+            visit(node, [node])
+    return found
+
+
+def test_no_folder_imports_a_folder_that_imports_it_back():
+    circles = _circles(_folder_edges())
+    assert not circles, "folder import circles:\n" + "\n".join(" -> ".join(c) for c in circles)
+
+
+def test_the_circle_check_finds_a_circle():
+    assert _circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c", "a"]]
+    assert _circles({"a": {"b"}, "b": set()}) == []
+
+
 def test_the_checker_sees_an_upward_import(tmp_path):
     """The AST walk resolves relative imports and finds function-local ones."""
     src = tmp_path / "geometry.py"
-    src.write_text("from .session import x\n\ndef f():\n    from . import cli\n")
-    found = _imports("labcore.geometry", src)
-    assert ("labcore.session", 1, False) in found and ("labcore.cli", 4, True) in found
-    assert layer_of("labcore.session") > layer_of("labcore.geometry")
+    src.write_text("from ..workflow.session import x\n\ndef f():\n    from ..commands import cli\n")
+    found = _imports("labcore.core.geometry", src)
+    assert ("labcore.workflow.session", 1, False) in found and ("labcore.commands.cli", 4, True) in found
+    assert layer_of("labcore.workflow.session") > layer_of("labcore.core.geometry")

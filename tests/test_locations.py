@@ -2,9 +2,8 @@ import math
 
 import pytest
 
-from labcore.locations import (
-    GRIPPERS, GROUPS, LOCATIONS, LocationError, parse_gripper, parse_group, parse_location, region_counts,
-)
+from labcore.core.locations import (GRIPPERS, GROUPS, LOCATIONS, LocationError, parse_gripper, parse_group,
+                                    parse_location, region_counts)
 
 
 def test_counts_and_names():

@@ -22,7 +22,7 @@ import warnings
 
 import pytest
 
-from labcore.data import MeasurementLog, TornRowWarning
+from labcore.core.data import MeasurementLog, TornRowWarning
 
 CHILD = r"""
 import os, sys
@@ -35,7 +35,7 @@ def fsync(fd):
         print("synced", os.fstat(fd).st_size, flush=True)
 
 os.fsync = fsync
-from labcore.data import MeasurementLog
+from labcore.core.data import MeasurementLog
 log = MeasurementLog(log_path)
 print("ready", flush=True)
 for i in range(100000):

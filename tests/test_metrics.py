@@ -2,8 +2,8 @@ import math
 
 import pytest
 
-from labcore.geometry import Cuboid, NoCavity, Pyramid, Sphere
-from labcore.metrics import compare
+from labcore.core.geometry import Cuboid, NoCavity, Pyramid, Sphere
+from labcore.core.metrics import compare
 
 
 def test_metrics_by_hand():

@@ -9,14 +9,14 @@ import json
 import numpy as np
 import pytest
 
-from labcore.cli import main
-from labcore.estimation import EstimationSettings, estimate
-from labcore.geometry import CubeCavity, NoCavity, Sphere
-from labcore.locations import GRIPPERS
-from labcore.physics_estimation import PhysicsSettings, estimate_physics
-from labcore.robust_fit import gaussian_under_huber, huber_rho
-from labcore.unexplained import FitTest
-from labcore.weighing import NONE_RULED_OUT_Z, rules_out_none, void_z
+from labcore.commands.cli import main
+from labcore.stages.estimation import EstimationSettings, estimate
+from labcore.core.geometry import CubeCavity, NoCavity, Sphere
+from labcore.core.locations import GRIPPERS
+from labcore.stages.physics_estimation import PhysicsSettings, estimate_physics
+from labcore.core.robust_fit import gaussian_under_huber, huber_rho
+from labcore.stages.unexplained import FitTest
+from labcore.core.weighing import NONE_RULED_OUT_Z, rules_out_none, void_z
 from tests.surrogate_fakes import fake_table
 from tests.test_physics import MODEL, _observations
 from tests.test_estimation import synthetic_obs
@@ -146,7 +146,7 @@ def test_the_example_uses_its_masses_by_default_and_says_so(example_runs, capsys
 
 
 def test_without_a_profiled_scale_the_common_error_is_judged_by_its_covariance():
-    from labcore.physics_estimation import _common_mode_chi2
+    from labcore.stages.physics_estimation import _common_mode_chi2
     r = np.array([0.06, 0.05, 0.07, 0.04, 0.06, 0.05])
     sigma, ss = 0.025, 0.10
     cov = sigma**2 * np.eye(6) + ss**2 * np.ones((6, 6))

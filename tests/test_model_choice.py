@@ -9,12 +9,13 @@ import pandas as pd
 import pytest
 from rerun.chunk import RrdReader
 
-from labcore import physics_session, session
-from labcore.cli import main
-from labcore.estimation import EstimationSettings
+from labcore.models import physics_session
+from labcore.workflow import session
+from labcore.commands.cli import main
+from labcore.stages.estimation import EstimationSettings
 from labcore.models import EstimateRequest
 from labcore.models.choice import choose_model as choose
-from labcore.physics_session import BUILTIN, builtin_calibration
+from labcore.models.physics_session import BUILTIN, builtin_calibration
 
 from .surrogate_fakes import fake_table
 
@@ -144,8 +145,8 @@ def test_auto_calibrates_a_data_table_on_its_own_reference_samples(tmp_path, cap
     in for, so this test needs no FEM.)"""
     import pandas as pd
 
-    from labcore import physics_session
-    from labcore.data import example_measurements_path
+    from labcore.models import physics_session
+    from labcore.core.data import example_measurements_path
 
     calls = []
 
@@ -209,7 +210,7 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     table = tmp_path / "table.json"
     table.write_text(json.dumps(fake_table().data))
     data = tmp_path / "sphere.csv"
-    lines = (__import__("labcore.data", fromlist=["x"]).example_measurements_path()).read_text().splitlines()
+    lines = (__import__("labcore.core.data", fromlist=["x"]).example_measurements_path()).read_text().splitlines()
     data.write_text("\n".join([lines[0], *[ln for ln in lines if ln.startswith("M_sphere,")]]) + "\n")
     out = tmp_path / "c.json"
     flags = [] if calibrated else ["--uncalibrated"]

@@ -1,5 +1,5 @@
 """One model interface under one workflow (issue 19, items 1 and 2): both models run through
-the same loops of ``labcore.session`` (settings, progress, iteration count, keep-the-better
+the same loops of ``labcore.workflow.session`` (settings, progress, iteration count, keep-the-better
 rule, a failure isolated to its sample), and a third model is one object and one registry
 entry — shown by ``ToyModel`` below, which the CLI, the workflow and auto then reach."""
 
@@ -11,11 +11,12 @@ from dataclasses import dataclass
 
 import pytest
 
-from labcore import models, session
-from labcore.cli import main
-from labcore.correction import CorrectionSettings, InfluenceSimulator
-from labcore.errors import InputError
-from labcore.geometry import NoCavity, Sphere
+from labcore import models
+from labcore.workflow import session
+from labcore.commands.cli import main
+from labcore.stages.correction import CorrectionSettings, InfluenceSimulator
+from labcore.core.errors import InputError
+from labcore.core.geometry import NoCavity, Sphere
 from labcore.models.base import Model, ModelChoice
 
 from .surrogate_fakes import fake_table

@@ -1,5 +1,5 @@
 """The next grasp (issue 20 item 4): location groups ranked by the expected information gain
-of one more grasp (``labcore.next_grasp``, ``python -m labcore next``)."""
+of one more grasp (``labcore.stages.next_grasp``, ``python -m labcore next``)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ import math
 import numpy as np
 import pytest
 
-from labcore import next_grasp
-from labcore.cli import main
-from labcore.geometry import Sphere
-from labcore.locations import GRIPPERS
-from labcore.physics_estimation import PhysicsSettings, estimate_physics
-from labcore.surrogate import SurrogateTable, builtin_table
-from labcore.surrogate_file import HASH_KEY, stamp
+from labcore.stages import next_grasp
+from labcore.commands.cli import main
+from labcore.core.geometry import Sphere
+from labcore.core.locations import GRIPPERS
+from labcore.stages.physics_estimation import PhysicsSettings, estimate_physics
+from labcore.stages.surrogate import SurrogateTable, builtin_table
+from labcore.core.surrogate_file import HASH_KEY, stamp
 from tests.surrogate_fakes import LADDER, SOLID_MM_PER_N, fake_table
 from tests.test_physics import MODEL, _observations
 

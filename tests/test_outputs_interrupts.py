@@ -14,10 +14,11 @@ import time
 import psutil
 import pytest
 
-from labcore import atomic, recording
-from labcore.cli import main
-from labcore.data import example_measurements_path
-from labcore.measurement_model import load_calibration
+from labcore.core import atomic
+from labcore import recording
+from labcore.commands.cli import main
+from labcore.core.data import example_measurements_path
+from labcore.stages.measurement_model import load_calibration
 
 CALIBRATE = ["calibrate", "model", "--mesh-scale", "2", "--no-air", "--workers", "2", "--no-cache"]
 

@@ -13,21 +13,23 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import labcore.model_calibration as mc
-from labcore import calibrated_baseline, models, session
-from labcore.cli import main
+import labcore.models.model_calibration as mc
+from labcore.workflow import calibrated_baseline
+from labcore import models
+from labcore.workflow import session
+from labcore.commands.cli import main
 from labcore.commands.calibrate_model import validation_text
-from labcore.errors import InputError
-from labcore.estimation import Observation
-from labcore.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
-from labcore.locations import GRIPPERS, parse_location
-from labcore.measurement_model import (Calibration, CalibrationJaw, MeasurementModel, fit_all, fit_variant,
-                                       load_calibration, select_variant)
-from labcore.physics_estimation import PhysicsSettings, estimate_physics, family_specs, fit_specs
-from labcore import physics_session
+from labcore.core.errors import InputError
+from labcore.stages.estimation import Observation
+from labcore.core.geometry import CubeCavity, Cuboid, NoCavity, Pyramid, Sphere
+from labcore.core.locations import GRIPPERS, parse_location
+from labcore.stages.measurement_model import (Calibration, CalibrationJaw, MeasurementModel, fit_all, fit_variant,
+                                              load_calibration, select_variant)
+from labcore.stages.physics_estimation import PhysicsSettings, estimate_physics, family_specs, fit_specs
+from labcore.models import physics_session
 from labcore.commands import physics as physics_cmd
-from labcore.physics_session import model_for
-from labcore.surrogate import SurrogateError, SurrogateTable
+from labcore.models.physics_session import model_for
+from labcore.stages.surrogate import SurrogateError, SurrogateTable
 from sim.response import AirResponse, ResponseCurve
 from tests.surrogate_fakes import GROUPS, SOLID_MM_PER_N, fake_depths, fake_table
 
@@ -381,7 +383,7 @@ class _TableSimulator:
 
 
 def test_physics_correction_removes_a_surrogate_error_and_reports_before_after():
-    from labcore.physics_correction import correct_physics
+    from labcore.stages.physics_correction import correct_physics
 
     t = fake_table()
     truth = Cuboid(20.0, 15.0, 20.0)
@@ -407,7 +409,7 @@ def test_physics_correction_removes_a_surrogate_error_and_reports_before_after()
 
 
 def test_physics_correction_never_makes_the_fit_worse():
-    from labcore.physics_correction import correct_physics
+    from labcore.stages.physics_correction import correct_physics
 
     t = fake_table()
 
@@ -479,8 +481,8 @@ def test_mass_residual_is_used_by_default_and_separates_a_sphere_from_a_cube():
 
 # -- the session layer and the one calibrate command ---------------------------------------------
 def test_session_takes_the_model_choice_for_estimate_and_correct(tmp_path):
-    """Scripts and the apps get the physics model through labcore.session, as the CLI does."""
-    from labcore.physics_session import PhysicsEstimate, PhysicsSampleCorrection
+    """Scripts and the apps get the physics model through labcore.workflow.session, as the CLI does."""
+    from labcore.models.physics_session import PhysicsEstimate, PhysicsSampleCorrection
 
     table = tmp_path / "table.json"
     table.write_text(json.dumps(fake_table().data))
@@ -510,7 +512,7 @@ def test_session_takes_the_model_choice_for_estimate_and_correct(tmp_path):
 
 
 def test_calibrate_is_one_command_and_its_bench_kinds_refuse_model_options(capsys):
-    from labcore.cli import build_parser, main
+    from labcore.commands.cli import build_parser, main
 
     parser = build_parser()
     assert parser.parse_args(["calibrate", "model", "data.csv", "--on", "M_full"]).what == "model"
@@ -561,7 +563,7 @@ class _FailingSimulator(_TableSimulator):
 
 
 def test_physics_correction_refuses_a_step_the_fem_cannot_replay():
-    from labcore.physics_correction import correct_physics
+    from labcore.stages.physics_correction import correct_physics
 
     t = fake_table()
     obs = _observations(t, Cuboid(20.0, 15.0, 20.0))
@@ -576,7 +578,7 @@ def test_physics_correction_refuses_a_step_the_fem_cannot_replay():
 
 
 def test_physics_correction_keeps_an_estimate_the_fem_cannot_replay():
-    from labcore.physics_correction import correct_physics
+    from labcore.stages.physics_correction import correct_physics
 
     t = fake_table()
     obs = _observations(t, Sphere(17.0))
@@ -596,7 +598,7 @@ def test_physics_correction_refuses_a_degenerate_step_without_the_fem():
     truth = Cuboid(20.0, 15.0, 20.0)
     obs = _observations(t, truth)
     fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
-    from labcore.physics_correction import _trial_residuals
+    from labcore.stages.physics_correction import _trial_residuals
 
     # a trial at the lower bound (walls that would meet) is refused before the FEM is asked
     theta = np.array(fit.spec.lo, float)
@@ -609,7 +611,7 @@ def test_physics_correction_refuses_a_degenerate_step_without_the_fem():
 
 
 def test_physics_correction_goes_on_after_a_refused_step():
-    from labcore.physics_correction import correct_physics
+    from labcore.stages.physics_correction import correct_physics
 
     class FailsOnce(_TableSimulator):  # the first trial step has no FEM result, the rest do
         def depths(self, cavity, gripper, groups, force_n, e_mpa):
@@ -634,7 +636,7 @@ def test_physics_correction_goes_on_after_a_refused_step():
 def test_full_lengths_name_and_scale_every_family_as_its_cavity(truth):
     """What the CLI tables, the JSON's interval95_mm and the session app's interval table read:
     each fitted dimension as ``Cavity.dimensions_mm`` names it, its interval and std scaled alike."""
-    from labcore.guided_session import physics_intervals
+    from apps.guided import physics_intervals
 
     t = fake_table()
     obs = _observations(t, truth, noise=0.02, rng=np.random.default_rng(3))

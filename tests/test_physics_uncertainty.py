@@ -9,12 +9,12 @@ import json
 import numpy as np
 import pytest
 
-from labcore.estimation import Observation
-from labcore.geometry import HALF_SIDE, W_MIN, Cuboid, Pyramid, Sphere
-from labcore.locations import GRIPPERS, parse_location
-from labcore.measurement_model import CalibrationJaw, MeasurementModel, validate
-from labcore.physics_estimation import (SURROGATE_REL_ERROR, PhysicsSettings, estimate_physics, family_specs,
-                                       surrogate_rel_error)
+from labcore.stages.estimation import Observation
+from labcore.core.geometry import HALF_SIDE, W_MIN, Cuboid, Pyramid, Sphere
+from labcore.core.locations import GRIPPERS, parse_location
+from labcore.stages.measurement_model import CalibrationJaw, MeasurementModel, validate
+from labcore.stages.physics_estimation import (SURROGATE_REL_ERROR, PhysicsSettings, estimate_physics, family_specs,
+                                               surrogate_rel_error)
 from tests.surrogate_fakes import fake_table
 
 G20 = GRIPPERS["G20"]
@@ -181,7 +181,7 @@ def test_a_degenerate_fit_is_caught_in_stage_2():
 
 
 def test_the_correction_does_not_replay_a_degenerate_fit():
-    from labcore.physics_correction import correct_physics
+    from labcore.stages.physics_correction import correct_physics
 
     class NoFem:
         def depths(self, *a, **k):
@@ -210,7 +210,7 @@ def test_a_family_that_rests_on_one_inconsistent_jaw_is_reported():
 
 
 def test_a_second_minimum_as_good_as_the_best_is_kept_and_widens_the_intervals():
-    from labcore.physics_estimation import _other_minima
+    from labcore.stages.physics_estimation import _other_minima
 
     # the FEM study's flat wide cube cavity (s 22.1, z 4.3) read as a narrow tall one: both fit
     thetas = np.array([[12.9, 21.0], [21.0, 4.7], [13.5, 20.5]])
@@ -221,7 +221,7 @@ def test_a_second_minimum_as_good_as_the_best_is_kept_and_widens_the_intervals()
 
 
 def test_none_reports_the_largest_sphere_its_grasps_cannot_see():
-    from labcore.physics_estimation import sphere_detection_limit
+    from labcore.stages.physics_estimation import sphere_detection_limit
 
     t = fake_table()
     solid = _readings(t, Sphere(0.0001))

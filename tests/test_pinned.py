@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from labcore.cli import main
-from labcore.correction import InfluenceSimulator
-from labcore.session import correct_samples, estimate_samples, load_inputs
+from labcore.commands.cli import main
+from labcore.stages.correction import InfluenceSimulator
+from labcore.workflow.session import correct_samples, estimate_samples, load_inputs
 
 ROOT = Path(__file__).resolve().parents[1]
 PINNED = Path(__file__).parent / "pinned"

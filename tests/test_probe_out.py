@@ -11,8 +11,8 @@ import warnings
 import pytest
 
 from hardware import probe_log
-from labcore.cli import main
-from labcore.data import COLUMNS, example_measurements_path, load_measurements
+from labcore.commands.cli import main
+from labcore.core.data import COLUMNS, example_measurements_path, load_measurements
 
 RUN = ["probe", "--sim", "none", "--locations", "X:center", "--repetitions", "2", "--mesh-scale", "2", "--no-noise"]
 

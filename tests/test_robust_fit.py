@@ -1,4 +1,4 @@
-"""labcore.robust_fit against independent references: the Huber loss against its formula and
+"""labcore.core.robust_fit against independent references: the Huber loss against its formula and
 scipy's, the BIC and its weights against their definitions, forward differences against an
 analytic Jacobian, and the batched Levenberg–Marquardt (both rules the project uses) against
 scipy's least_squares(loss="huber") and analytic minima, with and without bounds."""
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from labcore import robust_fit as rf
-from labcore.physics_estimation import SURROGATE_LM
-from labcore.robust_fit import LMRule, huber_cost, huber_rho, huber_weights, lm_batch
+from labcore.core import robust_fit as rf
+from labcore.stages.physics_estimation import SURROGATE_LM
+from labcore.core.robust_fit import LMRule, huber_cost, huber_rho, huber_weights, lm_batch
 
 DELTA = 0.15
 RULES = {"least_squares": LMRule(), "surrogate": SURROGATE_LM}

@@ -1,4 +1,4 @@
-"""Stage 1, the minimal informative set (method.md §4): labcore.selection."""
+"""Stage 1, the minimal informative set (method.md §4): labcore.stages.selection."""
 
 from __future__ import annotations
 
@@ -11,17 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from labcore.locations import GRIPPERS, GROUPS, GROUPS_BY_NAME, LOCATIONS
-from labcore.selection import (
-    SelectionError,
-    compute_error_matrix,
-    generalized_error,
-    location_weights,
-    margin,
-    region_weights,
-    select_minimal_set,
-    validate_table,
-)
+from labcore.core.locations import GRIPPERS, GROUPS, GROUPS_BY_NAME, LOCATIONS
+from labcore.stages.selection import (SelectionError, compute_error_matrix, generalized_error, location_weights,
+                                      margin, region_weights, select_minimal_set, validate_table)
 
 G20 = GRIPPERS["G20"]
 F_MAX = G20.f_max_n

@@ -1,4 +1,4 @@
-"""The session layer (labcore.session, labcore.recording) without the CLI: what the apps and
+"""The session layer (labcore.workflow.session, labcore.recording) without the CLI: what the apps and
 the probe routine call."""
 
 import json
@@ -9,16 +9,16 @@ import pytest
 from rerun.chunk import RrdReader
 
 import sim.simulator
-from labcore.cavity_syntax import cavity_label
-from labcore.cli import main
-from labcore.correction import InfluenceSimulator
-from labcore.errors import InputError
-from labcore.estimation import EstimationSettings
-from labcore.geometry import NoCavity, Sphere
-from labcore.guided_session import SessionCorrection, correction_markdown
+from labcore.core.cavity_syntax import cavity_label
+from labcore.commands.cli import main
+from labcore.stages.correction import InfluenceSimulator
+from labcore.core.errors import InputError
+from labcore.stages.estimation import EstimationSettings
+from labcore.core.geometry import NoCavity, Sphere
+from apps.guided import SessionCorrection, correction_markdown
 from labcore.recording import record_corrections, record_estimates
-from labcore.session import (CorrectionEvent, correct_payload, correct_samples, correction_record, estimate_payload,
-                             estimate_samples, select_set, write_json)
+from labcore.workflow.session import (CorrectionEvent, correct_payload, correct_samples, correction_record,
+                                      estimate_payload, estimate_samples, select_set, write_json)
 
 
 @pytest.fixture

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labcore import cli
-from labcore.correction import correction_step
-from labcore.estimation import make_observations
-from labcore.geometry import REFERENCE_CUBES, Cuboid, NoCavity, Sphere
-from labcore.locations import GRIPPERS, LOCATIONS_BY_NAME
+from labcore.commands import cli
+from labcore.stages.correction import correction_step
+from labcore.stages.estimation import make_observations
+from labcore.core.geometry import REFERENCE_CUBES, Cuboid, NoCavity, Sphere
+from labcore.core.locations import GRIPPERS, LOCATIONS_BY_NAME
 from sim.baseline import baseline_hypotheses, build_baseline_table
 from sim.batch import GraspTask, run_batch
 from sim.cache import GraspCache
@@ -125,7 +125,7 @@ def test_symmetry_mapping_matches_a_direct_solve(cache):
     cuboid (short axis Y) squeezed along Y; a direct solve of the rotated cavity agrees
     within the discretisation error (a rotated cavity is meshed differently)."""
     hyps = [h for h in baseline_hypotheses() if h.name in ("cuboid:short=Y", "cuboid:short=X")]
-    from labcore.locations import parse_group
+    from labcore.core.locations import parse_group
 
     res = build_baseline_table("G20", COARSE, cache=cache, hypotheses=hyps,
                                groups=[parse_group("Y:center"), parse_group("X:center")], workers=1)

@@ -15,11 +15,11 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import sim.surrogate_build as sb
-from labcore.cli import main
-from labcore.errors import InputError
-from labcore.geometry import Sphere
-from labcore.surrogate import SurrogateTable, builtin_table
-from labcore.surrogate_file import HASH_KEY, SurrogateFileError, content_hash, stamp
+from labcore.commands.cli import main
+from labcore.core.errors import InputError
+from labcore.core.geometry import Sphere
+from labcore.stages.surrogate import SurrogateTable, builtin_table
+from labcore.core.surrogate_file import HASH_KEY, SurrogateFileError, content_hash, stamp
 from tests.surrogate_fakes import fake_fem, fake_table
 
 #: the shipped tables' hashes: a re-stamp for a new engine (surrogate check --fem N --restamp)

@@ -11,15 +11,10 @@ import pytest
 
 import sim.surrogate_build as sb
 from labcore.commands.surrogate import parse_levels
-from labcore.errors import InputError
-from labcore.geometry import Cuboid, Sphere
-from labcore.surrogate import (
-    SurrogateError,
-    SurrogateTable,
-    builtin_table,
-    leave_one_level_out,
-    summarize_validation,
-)
+from labcore.core.errors import InputError
+from labcore.core.geometry import Cuboid, Sphere
+from labcore.stages.surrogate import (SurrogateError, SurrogateTable, builtin_table, leave_one_level_out,
+                                      summarize_validation)
 from sim.cache import engine_digest
 from tests.surrogate_fakes import (
     GROUPS,

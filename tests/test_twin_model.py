@@ -14,10 +14,10 @@ from hardware.twin import (
     TwinNoise,
     build_sim_bench,
 )
-from labcore.data import example_samples_path, load_measurements
-from labcore.locations import parse_group
-from labcore.model_calibration import calibrate
-from labcore.reference import REFERENCE_CUBES
+from labcore.core.data import example_samples_path, load_measurements
+from labcore.core.locations import parse_group
+from labcore.models.model_calibration import calibrate
+from labcore.core.reference import REFERENCE_CUBES
 from sim.mesh import MeshSettings
 from sim.simulator import FemSimulator
 
@@ -99,7 +99,7 @@ def test_with_sealed_air_the_twin_solves_at_its_own_e(fem):
 def test_the_probe_help_states_the_twin_defaults(capsys):
     import re
 
-    from labcore.cli import main
+    from labcore.commands.cli import main
 
     with pytest.raises(SystemExit):
         main(["probe", "--help"])

@@ -19,8 +19,8 @@ from hardware.probe import (
     plan_grasp,
 )
 from hardware.twin import FemCube, GripperTruth, TableCube, TwinNoise, build_sim_bench
-from labcore.data import load_measurements
-from labcore.locations import parse_group
+from labcore.core.data import load_measurements
+from labcore.core.locations import parse_group
 
 ANSWERS = {"X:center": (0.8, 0.8), "Y:center": (1.0, 0.6), "Z:center": (2.0, 2.0)}
 
@@ -148,7 +148,7 @@ def test_planning_refuses_unsafe_grasps(scene):
 
 
 def test_the_fem_cube_answers_through_the_twin(scene, calibrations, tmp_path):
-    from labcore.geometry import parse_cavity
+    from labcore.core.geometry import parse_cavity
     from sim.mesh import MeshSettings
     from sim.simulator import FemSimulator
 
@@ -228,7 +228,7 @@ def test_hand_eye_on_the_twin_recovers_the_camera(scene, tmp_path):
 def test_calibrate_then_probe_then_estimate_from_the_command_line(tmp_path, monkeypatch, capsys):
     from rerun.chunk import RrdReader
 
-    from labcore.cli import main
+    from labcore.commands.cli import main
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("CAVITYLAB_CACHE", str(tmp_path / "cache"))

@@ -3,10 +3,10 @@
 Each module exposes ``add_parser(subparsers)``, which adds its subcommand(s) to the
 ``argparse`` sub-parsers and sets ``func`` (the function that runs it: ``args -> exit code``).
 ``COMMANDS`` below lists every command in help order with the module that registers it; a
-new command is a new module plus one entry there (or ``labcore.cli.build_parser(extra=[module])``).
-The CLI imports a command's module only when that command runs (``labcore.cli``), so this
+new command is a new module plus one entry there (or ``labcore.commands.cli.build_parser(extra=[module])``).
+The CLI imports a command's module only when that command runs (``labcore.commands.cli``), so this
 package's ``__init__`` stays free of imports: ``python -m labcore --help`` loads nothing heavy.
-Commands raise ``labcore.errors.InputError`` for bad input (exit 2) and return
+Commands raise ``labcore.core.errors.InputError`` for bad input (exit 2) and return
 ``EXIT_FAILURE`` (1) when a computation fails.
 """
 

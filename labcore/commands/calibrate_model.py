@@ -6,7 +6,7 @@ reference samples and write a calibration file (values, 95 % intervals, residual
 
 ``calibrate`` is one command (its parser is in ``hardware.commands``, beside the bench's
 gripper, hand-eye and camera kinds); this module adds the model kind's options and runs it
-(the work is ``labcore.model_calibration``).
+(the work is ``labcore.models.model_calibration``).
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from __future__ import annotations
 from rich.console import Console
 from rich.table import Table
 
-from ..errors import InputError
-from ..measurement_model import VARIANTS, Calibration
-from ..model_calibration import calibrate
-from ..outputs import check_output_path
+from ..core.errors import InputError
+from ..stages.measurement_model import VARIANTS, Calibration
+from ..models.model_calibration import calibrate
+from ..core.outputs import check_output_path
 from .console import EXIT_OK, progress_reporter, say
 from .options import fem_config, gripper_arg, name_list
 

@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import time
 
-from .. import models, session
-from ..errors import InputError
+from .. import models
+from ..workflow import session
+from ..core.errors import InputError
 from . import COMMANDS, physics, views
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
 from .estimate import estimate_from_args, inputs_from_args

@@ -4,9 +4,10 @@ model ``--model`` names or ``auto`` picks (``labcore.models``), shown by that mo
 
 from __future__ import annotations
 
-from .. import models, session
-from ..data import median_depths, uneven_repetitions
-from ..physics_estimation import PhysicsSettings
+from .. import models
+from ..workflow import session
+from ..core.data import median_depths, uneven_repetitions
+from ..stages.physics_estimation import PhysicsSettings
 from . import COMMANDS, physics, views
 from .console import EXIT_OK, progress_reporter, say
 from .options import add_estimation_arguments, families_arg, settings_from_args

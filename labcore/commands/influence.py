@@ -1,13 +1,13 @@
 """How ``estimate`` and ``correct`` show the influence model's results: its tables, notes and
 results file (``labcore.commands.views`` finds this view by the model's name). The workflow
-is ``labcore.session``; this module only prints and wires the FEM simulator."""
+is ``labcore.workflow.session``; this module only prints and wires the FEM simulator."""
 
 from __future__ import annotations
 
 from rich.console import Console
 from rich.table import Table
 
-from .. import session
+from ..workflow import session
 from .console import print_results, say
 from .options import settings_from_args
 from .views import GenericView

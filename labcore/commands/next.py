@@ -1,5 +1,5 @@
 """``next``: which location group to grasp next, per sample, ranked by the expected information
-gain of one more grasp about the cavity's family and size (``labcore.next_grasp``), after the
+gain of one more grasp about the cavity's family and size (``labcore.stages.next_grasp``), after the
 physics model's stage 2 with the calibration and surrogate table ``estimate --model physics``
 would use; and whether the sample is settled (the stopping rule)."""
 
@@ -12,10 +12,12 @@ import time
 from rich.console import Console
 from rich.table import Table
 
-from .. import next_grasp, physics_session, session
-from ..errors import InputError
-from ..locations import GRIPPERS
-from ..physics_estimation import PhysicsSettings
+from ..stages import next_grasp
+from ..models import physics_session
+from ..workflow import session
+from ..core.errors import InputError
+from ..core.locations import GRIPPERS
+from ..stages.physics_estimation import PhysicsSettings
 from . import COMMANDS, physics
 from .console import EXIT_OK, progress_reporter, say
 

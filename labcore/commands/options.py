@@ -7,10 +7,10 @@ import importlib.util
 import math
 from typing import TYPE_CHECKING
 
-from ..cavities import FAMILIES, PAPER_FAMILIES
-from ..errors import InputError
-from ..estimation import EstimationSettings
-from ..locations import E_DEFAULT, Gripper, LocationError, LocationGroup, as_gripper, as_group
+from ..core.cavities import FAMILIES, PAPER_FAMILIES
+from ..core.errors import InputError
+from ..stages.estimation import EstimationSettings
+from ..core.locations import E_DEFAULT, Gripper, LocationError, LocationGroup, as_gripper, as_group
 
 if TYPE_CHECKING:
     from sim.cache import GraspCache

@@ -1,7 +1,7 @@
 """``--model`` and the physics model's options for ``estimate`` and ``correct``, the model's
 choice from the arguments, and how the physics model's results are shown (its view, found by
 ``labcore.commands.views``): the tables printed and the results file. The workflow is
-``labcore.session``; this module only parses, wires the FEM and prints.
+``labcore.workflow.session``; this module only parses, wires the FEM and prints.
 """
 
 from __future__ import annotations
@@ -15,11 +15,14 @@ from rich.table import Table
 from sim.mesh import MeshSettings
 from sim.response import FemResponseSimulator
 
-from .. import atomic, models, physics_session, session
+from ..core import atomic
+from .. import models
+from ..models import physics_session
+from ..workflow import session
 from ..models.base import BUILTIN, weighing_note
 from ..models.physics import influence_only_options
-from ..cavity_syntax import cavity_label
-from ..errors import InputError
+from ..core.cavity_syntax import cavity_label
+from ..core.errors import InputError
 from .console import progress_reporter, say
 from .options import settings_from_args
 from .views import GenericView

@@ -10,8 +10,9 @@ from rich.table import Table
 
 from sim.baseline import MAX_SQUEEZE_MM
 
-from .. import atomic, session
-from ..errors import InputError
+from ..core import atomic
+from ..workflow import session
+from ..core.errors import InputError
 from . import COMMANDS
 from .console import EXIT_FAILURE, EXIT_OK, progress_reporter, say
 from .options import (add_families_argument, add_fem_arguments, families_arg, fem_config, gripper_arg, group_arg,

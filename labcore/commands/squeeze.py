@@ -12,9 +12,9 @@ from rich.table import Table
 from sim.fem import ConvergenceError
 from sim.simulator import FemSimulator
 
-from ..outputs import check_output_path
-from ..errors import InputError
-from ..geometry import HALF_SIDE, parse_cavity
+from ..core.outputs import check_output_path
+from ..core.errors import InputError
+from ..core.geometry import HALF_SIDE, parse_cavity
 from . import COMMANDS
 from .console import EXIT_FAILURE, EXIT_OK, err_console, say
 from .options import add_fem_arguments, fem_config, gripper_arg, group_arg, missing_fem_modules

@@ -11,7 +11,7 @@ grid (``sim.surrogate_build``) and writes the table; pass the file to
 ``labcore/data/surrogate/``; a table built by another FEM engine still loads, with a
 warning naming this command.
 
-Every table carries a content hash over its values (``labcore.surrogate_file``), which
+Every table carries a content hash over its values (``labcore.core.surrogate_file``), which
 ``build``, ``extend`` and ``check --restamp`` write; a file whose hash is missing or does not
 match, or whose depths fail the sanity checks (finite, positive, increasing in force, grid
 axes increasing, shapes), is refused wherever it is read (exit 2, naming what is wrong).
@@ -39,9 +39,9 @@ from sim.cache import engine_digest
 from sim.mesh import MeshSettings
 from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_table, extend_table, write_table
 
-from ..errors import InputError
-from ..locations import CENTER_GROUPS, parse_group
-from ..surrogate import SurrogateFileError, SurrogateTable, builtin_table
+from ..core.errors import InputError
+from ..core.locations import CENTER_GROUPS, parse_group
+from ..stages.surrogate import SurrogateFileError, SurrogateTable, builtin_table
 from . import COMMANDS
 from .console import progress_reporter, say
 from .options import name_list

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import importlib
 
-from .. import models, session
+from .. import models
+from ..workflow import session
 from .console import print_results, say
 
 #: model name -> the module holding its ``VIEW``

@@ -1,7 +1,7 @@
 """The stage-2/3 models, registered by name (issue 19).
 
 A model is one object (``labcore.models.base.Model``): its stage 2 over a measurement table,
-its stage 3 on one estimate, and the JSON record of each. The workflow (``labcore.session``),
+its stage 3 on one estimate, and the JSON record of each. The workflow (``labcore.workflow.session``),
 the CLI and the recordings ask this registry for the model by name (or, for an estimate,
 by the name it carries) and never test a model's name themselves.
 

@@ -1,4 +1,4 @@
-"""What a stage-2/3 model is to the workflow (``labcore.session``) and the front ends.
+"""What a stage-2/3 model is to the workflow (``labcore.workflow.session``) and the front ends.
 
 ``Model`` is the interface; ``labcore.models.influence`` and ``labcore.models.physics``
 implement it. The workflow owns the loops — samples in chunks with their progress, every
@@ -177,7 +177,7 @@ def estimate_in_chunks(keys: list, fit_chunk, progress=None) -> list:
 def weighing_note(estimates, used: list[bool], no_mass: bool, sample_table: bool) -> str | None:
     """The one line every model's output gives on the weighing (issue 20 item 2): for which
     samples the weighed mass entered the fit (``used``, one per estimate: a Gaussian residual
-    of σ from the density and the scale, ``labcore.weighing``), and for which not and why:
+    of σ from the density and the scale, ``labcore.core.weighing``), and for which not and why:
     ``no_mass`` (--no-mass), no ``sample_table``, or no mass for them in it. None without
     estimates."""
     if not estimates:

@@ -8,7 +8,7 @@ could not, so the output names what would have to change for them.
 
 from __future__ import annotations
 
-from ..errors import InputError
+from ..core.errors import InputError
 from . import AUTO, get, names
 from .base import EstimateRequest, ModelChoice
 

@@ -1,7 +1,7 @@
 """The paper's influence model (method.md §5–6) as a registered model (``labcore.models``):
 stage 2 fits ρ̂ = 1 + ψ·exp(−d/λ_b) to the depth ratios of a sample and its baseline
-(``labcore.estimation``), stage 3 scales the cavity per axis until the FEM's forces match the
-references (``labcore.correction``); the records are its JSON entries.
+(``labcore.stages.estimation``), stage 3 scales the cavity per axis until the FEM's forces match the
+references (``labcore.stages.correction``); the records are its JSON entries.
 """
 
 from __future__ import annotations
@@ -14,16 +14,16 @@ import pandas as pd
 
 from sim.fem import Material
 
-from ..cavity_syntax import cavity_label
-from ..correction import (BatchSimulator, CorrectionResult, CorrectionStep, Simulator, correct, replay,
-                          replay_loads)
-from ..data import depths_by_location, depths_by_sample, median_depths
-from ..errors import InputError
-from ..estimation import (EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate_many,
-                          make_observations)
-from ..geometry import Cavity, NoCavity
-from ..locations import GRIPPERS, Gripper, Location
-from ..metrics import compare
+from ..core.cavity_syntax import cavity_label
+from ..stages.correction import (BatchSimulator, CorrectionResult, CorrectionStep, Simulator, correct, replay,
+                                 replay_loads)
+from ..core.data import depths_by_location, depths_by_sample, median_depths
+from ..core.errors import InputError
+from ..stages.estimation import (EstimationResult, EstimationSettings, Observation, analytic_baseline, estimate_many,
+                                 make_observations)
+from ..core.geometry import Cavity, NoCavity
+from ..core.locations import GRIPPERS, Gripper, Location
+from ..core.metrics import compare
 from .base import (CorrectionEvent, CorrectionOptions, EstimateRequest, Model, ModelChoice, estimate_in_chunks,
                    result_record, weighing_note)
 
@@ -139,7 +139,7 @@ def estimate_influence(measurements: pd.DataFrame, samples: dict | None, setting
 
 
 def replay_requests(cavity: Cavity, obs: list[Observation], gripper: Gripper) -> list[Request]:
-    """The grasps ``labcore.correction.replay`` will ask for (to solve them in parallel first);
+    """The grasps ``labcore.stages.correction.replay`` will ask for (to solve them in parallel first);
     none when a grasp lacks a jaw (``replay`` then says so)."""
     try:
         loads = replay_loads(obs)
@@ -151,7 +151,7 @@ def replay_requests(cavity: Cavity, obs: list[Observation], gripper: Gripper) ->
 
 def correct_estimate(e: SampleEstimate, simulator: Simulator, iterations: int, options: CorrectionOptions,
                      batching: bool) -> SampleCorrection:
-    """Stage 3 on one estimate: the scale correction of ``labcore.correction``, then the fit of
+    """Stage 3 on one estimate: the scale correction of ``labcore.stages.correction``, then the fit of
     the data before and after (``_fit_check``). Raises what the simulator raises."""
     gripper = GRIPPERS[e.gripper]
 

@@ -1,21 +1,21 @@
 """The calibrated physics model (issue 11) as a registered model (``labcore.models``): stage 2
 through the FEM surrogate table and the calibrated measurement model
-(``labcore.physics_session``), stage 3 as Gauss–Newton on θ with FEM residuals
-(``labcore.physics_correction``).
+(``labcore.models.physics_session``), stage 3 as Gauss–Newton on θ with FEM residuals
+(``labcore.stages.physics_correction``).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from .. import physics_session
-from ..errors import InputError
-from ..estimation import EstimationSettings
-from ..locations import GRIPPERS
-from ..physics_correction import estimate_kept
-from ..physics_estimation import PHYSICS_FAMILIES, PhysicsSettings
-from ..physics_session import (PhysicsEstimate, PhysicsSampleCorrection, correct_physics, correction_record,
-                               estimate_physics_samples, load_model_calibration, record, surrogate_coverage, table_for)
+from . import physics_session
+from ..core.errors import InputError
+from ..stages.estimation import EstimationSettings
+from ..core.locations import GRIPPERS
+from ..stages.physics_correction import estimate_kept
+from ..stages.physics_estimation import PHYSICS_FAMILIES, PhysicsSettings
+from .physics_session import (PhysicsEstimate, PhysicsSampleCorrection, correct_physics, correction_record,
+                              estimate_physics_samples, load_model_calibration, record, surrogate_coverage, table_for)
 from .base import BUILTIN, CorrectionOptions, EstimateRequest, Model, ModelChoice
 
 
@@ -95,7 +95,7 @@ class PhysicsModel(Model):
 
     def correct_one(self, estimate, simulator, iterations: int, options: CorrectionOptions) -> PhysicsSampleCorrection:
         e = estimate
-        if e.result.unexplained is not None:  # no cavity named: none to replay or step (labcore.unexplained)
+        if e.result.unexplained is not None:  # no cavity named: none to replay or step (labcore.stages.unexplained)
             return PhysicsSampleCorrection(e, estimate_kept(
                 e.result.best, [], "the readings are unexplained by the calibrated model (stage 2's note): no cavity "
                                    f"is named to correct; the closest family's fit ({e.result.best.family}) is kept "

@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from labcore.cli import main
+from labcore.commands.cli import main
 
 KEYS = ("sample", "family", "cavity", "params", "bic_by_family", "family_probabilities", "pyramid_orientations",
         "sphere_detection_limit_mm")
