@@ -2,8 +2,8 @@
 (``hardware.probe``, ``hardware.gripper_calibration``, ``hardware.handeye``) on the simulated
 twin (``hardware.twin``) or on the real bench (``hardware.real_bench``).
 
-A front-end module (it stands on ``labcore``'s session layer and on the rest of ``hardware``);
-the session layer itself (``apps.guided``) never sees a driver. What it adds to the hardware code:
+The apps' side of the bench (it stands on ``labcore``'s workflow and on ``hardware``); the
+session's steps (``apps.guided``) never see a driver. What it adds to the hardware code:
 
 - ``MotionGate``: every command that moves the arm or the gripper asks the gate first. On the
   real bench the gate opens only when the operator has enabled arm motion in the app; on any
