@@ -1,7 +1,10 @@
 """Acceptance on the built-in G20 example, depths only (issue 11, item 8): physics stage 2,
 then the physics correction (stage 3: Gauss–Newton on θ with FEM residuals, the better fit
 of before/after kept), and per cube the mean dimension error after each beside the paper's
-corrected minimal-set values (sphere 9.6 %, cuboid 10.1 %, cube 0.25 %, pyramid 26.6 %).
+corrected minimal-set values (sphere 9.6 %, cuboid 10.1 %, cube 0.25 %, pyramid 26.6 %),
+and the kept cavity's own 95 % intervals (issue 20 §6): per dimension whether the truth lies
+inside and the half-width in % of the value; a cube meets §6 when its corrected error is no
+worse than the paper's, or when every interval holds the truth with a half-width ≤ 5 %.
 
 Mean dimension error: the mean over a cube's dimensions of |estimate − truth| / truth
 (sphere r; cube a, z; cuboid x, y, z; pyramid base, height, offset); a wrong family or
@@ -26,7 +29,7 @@ from labcore.core.data import load_measurements, load_samples, median_depths
 from labcore.core.locations import GRIPPERS
 from labcore.stages.physics_correction import correct_physics
 from labcore.stages.physics_estimation import estimate_physics
-from labcore.models.physics_session import builtin_calibration
+from labcore.models.physics_session import builtin_calibration, full_dimensions
 from labcore.stages.surrogate import builtin_table
 from physics_estimate import PAPER_CORRECTED_PCT, correction_simulator, mean_dimension_error, observations
 
@@ -39,6 +42,23 @@ def report(done: int, total: int, label: str) -> None:
 
 def fmt(err) -> str:
     return "wrong" if err is None else f"{err:.1f}"
+
+
+def interval_check(corr, truth):
+    """([(dimension, truth inside?, half-width %)], whether any were compared) of the kept
+    cavity's 95 % intervals against the truth, dimensions named as ``Cavity.dimensions_mm``."""
+    if corr.family != truth.family:
+        return [], False
+    true = truth.dimensions_mm()
+    out = []
+    for name, (value, lo, hi, _sd) in full_dimensions(corr).items():
+        t = true.get(name)
+        if isinstance(t, list):  # a pyramid's base sides
+            t = t[0]
+        if t is None or not value:
+            continue
+        out.append((name, lo <= t <= hi, 50.0 * (hi - lo) / abs(value)))
+    return out, bool(out)
 
 
 def main(argv=None) -> int:
@@ -69,12 +89,19 @@ def main(argv=None) -> int:
         print(f"{name:10} {best.family + f' ({best.probability:.2f})':16} {fmt(err2):>9} {fmt(err3):>11} "
               f"{'' if paper is None else f'{paper:g}':>8}  {corr.kept:9} "
               f"{corr.misfit_text():>22}  {corr.cavity}", flush=True)
+        covered, widths = interval_check(corr, info.cavity)
+        rows[-1] += (covered, widths)
+        if widths:
+            print(f"{'':12}95 % intervals: " + ", ".join(
+                f"{k} {'holds' if ok else 'misses'} the truth, ±{w:.1f} %" for k, ok, w in covered))
         for w in res.warnings + corr.warnings:
             print(f"{'':12}! {w}")
-    right = sum(ok for _, ok, _, _ in rows)
-    met = [n for n, _, e, p in rows if p is not None and e is not None and e <= p]
+    right = sum(r[1] for r in rows)
+    met = [r[0] for r in rows if r[3] is not None and r[2] is not None and r[2] <= r[3]]
+    tight = [r[0] for r in rows if r[3] is not None and r[1] and r[5] and all(ok and w <= 5.0 for _, ok, w in r[4])]
     print(f"\nfamilies right {right}/{len(rows)}; corrected error no worse than the paper's: {', '.join(met) or 'none'} "
-          f"(of {sum(p is not None for *_, p in rows)})")
+          f"(of {sum(r[3] is not None for r in rows)}); truth inside 95 % intervals of half-width ≤ 5 %: "
+          f"{', '.join(tight) or 'none'}")
     print(f"FEM curves read {sim.curves_solved} (cached or solved); {time.perf_counter() - t0:.0f} s wall, "
           f"{time.process_time() - c0:.0f} s CPU in this process (workers {args.workers})")
     return 0

@@ -408,6 +408,39 @@ def test_physics_correction_removes_a_surrogate_error_and_reports_before_after()
     assert res.summary()["fit_before"]["robust_cost"] == res.cost_before
 
 
+def test_a_corrected_cavity_carries_its_own_intervals():
+    """Issue 20 §6: the corrected cavity's 95 % intervals are made at the corrected θ (not
+    stage 2's, which sit about the biased surrogate fit), cover the truth here, and reach the
+    JSON record as ``interval95_mm`` in full lengths, stage 2's kept under ``stage2``."""
+    from labcore.models.physics_session import PhysicsEstimate, PhysicsSampleCorrection, correction_record
+    from labcore.stages.physics_correction import correct_physics
+
+    t = fake_table()
+    truth = Cuboid(20.0, 15.0, 20.0)
+    sim = _TableSimulator(t, gain=0.85)  # the "FEM" reads 15 % less than the table
+    obs = []
+    for a in "XYZ":
+        d = sim.depths(truth, "G20", [f"{a}:center"], 7.5, MODEL.e_mpa)[f"{a}:center"]
+        for s, v in (("+", d[0]), ("-", d[1])):
+            obs.append(Observation(parse_location(f"{s}{a}:center"), float(MODEL.measured_depth(v, 7.5)), 1.3))
+    result = estimate_physics(obs, GRIPPERS["G20"], t, MODEL)
+    fit = result.fits["cuboid"]
+    res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim, max_iterations=6)
+    assert res.kept == "corrected" and set(res.interval95) == set(fit.interval95) and len(res.interval95) == 3
+    assert res.theta == tuple(res.cavity.params())
+    for name, value, true in zip(fit.interval95, res.theta, truth.params()):
+        lo, hi = res.interval95[name]
+        assert lo < value < hi and lo <= true <= hi, (name, lo, value, true, hi)
+        assert res.interval95[name] != fit.interval95[name]
+    est = PhysicsEstimate("S", "G20", dataclasses.replace(result, fits={"cuboid": fit}), truth, 0.0, [])
+    rec = correction_record(PhysicsSampleCorrection(est, res))
+    assert rec["cavity"] == str(res.cavity) and len(rec["interval95_mm"]) == 3
+    for (lo, hi), (full_lo, full_hi) in zip(res.interval95.values(), rec["interval95_mm"].values()):
+        assert (full_lo, full_hi) == (2 * lo, 2 * hi)  # a cuboid's half-lengths as full sides
+    assert rec["stage2"]["interval95_mm"] != rec["interval95_mm"]
+    assert rec["correction"]["interval95"] == {k: list(v) for k, v in res.interval95.items()}
+
+
 def test_physics_correction_never_makes_the_fit_worse():
     from labcore.stages.physics_correction import correct_physics
 

@@ -275,8 +275,8 @@ class PhysicsSampleCorrection:
         return self.result.cavity
 
 
-#: what a stage-2 record says of its fit alone: a correction record keeps them under "stage2"
-#: (the correction has no intervals of its own), beside the corrected cavity and dimensions
+#: what a stage-2 record says of its fit alone: a correction record keeps them under "stage2",
+#: beside the kept cavity's own (the corrected fit's intervals, or stage 2's where it is kept)
 STAGE2_ONLY = ("cavity", "dimensions_mm", "params", "interval95", "interval95_mm", "std")
 
 
@@ -285,6 +285,9 @@ def correction_record(c: PhysicsSampleCorrection) -> dict:
     rec["stage2"] = {k: rec.pop(k) for k in STAGE2_ONLY}
     rec["correction"] = c.result.summary()
     rec["cavity"], rec["dimensions_mm"] = str(c.cavity), c.cavity.dimensions_mm()
+    kept = c.result
+    rec["interval95"], rec["std"] = {k: list(v) for k, v in kept.interval95.items()}, json_std(kept.std)
+    rec["interval95_mm"] = {k: [lo, hi] for k, (_v, lo, hi, _sd) in full_dimensions(kept).items()}
     if c.estimate.truth is not None:
         rec["metrics_stage2"], rec["metrics"] = rec.get("metrics"), compare(c.cavity, c.estimate.truth)
     return rec

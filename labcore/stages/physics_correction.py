@@ -8,6 +8,12 @@ plus δ₀), and θ takes damped Gauss–Newton steps on the FEM residuals with 
 sensitivities (cheap, and close to the FEM's, since the table interpolates FEM responses),
 until the simulated readings match within the calibrated noise or the step stops helping.
 
+The corrected cavity carries its own 95 % intervals, made as stage 2 makes its own
+(``physics_estimation.dimension_intervals``) at the corrected θ: the FEM's residuals, the
+surrogate's sensitivities, the stated jaw noise and the per-sample model error. They are
+local: stage 2's intervals also span another minimum as good as the best, which a correction
+started from the best does not visit.
+
 A correction never silently makes an estimate worse: it reports the robust cost of the FEM
 residuals before and after, keeps whichever is lower, and says which; on an uncalibrated
 model it warns that the result rests on E = 0.25 MPa and no offset.
@@ -24,7 +30,7 @@ import numpy as np
 from ..core.cavity_syntax import cavity_label
 from ..core.locations import F_MAX, Gripper
 from .measurement_model import MeasurementModel
-from .physics_estimation import PhysicsFit, PhysicsSettings, surrogate_jacobian
+from .physics_estimation import PhysicsFit, PhysicsSettings, dimension_intervals, surrogate_jacobian
 from ..core.robust_fit import huber_rho, huber_weights
 from .surrogate import SurrogateTable
 
@@ -66,6 +72,11 @@ class PhysicsCorrection:
     replayed: bool = True
     reason: str = ""  # why the kept result is kept, in a clause
     refused: int = 0  # Gauss–Newton steps refused before the FEM (degenerate) or by it (see warnings)
+    #: the kept cavity's parameters and their std and 95 % intervals (half-lengths, as
+    #: ``PhysicsFit``'s): stage 2's when the estimate is kept, the corrected fit's otherwise
+    theta: tuple = ()
+    std: dict = field(default_factory=dict)
+    interval95: dict = field(default_factory=dict)
 
     def misfit_text(self) -> str:
         """The fit of the data before → after, saying when it is not the FEM's."""
@@ -79,6 +90,7 @@ class PhysicsCorrection:
                 "fit_after": {"robust_cost": self.cost_after, "rms_rel": self.rms_after},
                 "converged": self.converged, "replayed": self.replayed, "reason": self.reason,
                 "refused_steps": self.refused, "warnings": self.warnings,
+                "std": dict(self.std), "interval95": {k: list(v) for k, v in self.interval95.items()},
                 "steps": [s.__dict__ for s in self.steps]}
 
 
@@ -118,7 +130,7 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
                                              "the estimate is kept")
     cost0 = float(huber_rho(r0, delta).sum())
     out = PhysicsCorrection(fit.family, fit.cavity, cav0, "estimate", cost0, cost0, _rms(r0), _rms(r0),
-                            warnings=warnings)
+                            warnings=warnings, **_stage2_intervals(fit))
     if fit.q == 0:
         out.converged, out.reason = True, "no cavity: nothing to correct"
         return out
@@ -155,6 +167,9 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
     out.cost_after, out.rms_after = best_cost, _rms(best_r)
     if best_cost < cost0:
         out.cavity, out.kept = fit.spec.cavity(best_theta), "corrected"
+        out.theta = tuple(float(v) for v in best_theta)
+        out.std, out.interval95, _ = dimension_intervals(fit.spec, best_theta, best_r, huber_weights(best_r, delta),
+                                                         jac_fn(best_theta), len(obs), model, model.jaw_rel_sigma())
         out.reason = f"it lowers the FEM misfit from {100 * out.rms_before:.1f} % to {100 * out.rms_after:.1f} %"
     elif out.steps:
         out.warnings.append("no Gauss–Newton step lowered the FEM misfit: the stage-2 estimate is kept")
@@ -172,7 +187,12 @@ def estimate_kept(fit: PhysicsFit, warnings: list[str], why: str) -> PhysicsCorr
     r = np.array(list(fit.residuals.values()), float)
     return PhysicsCorrection(fit.family, fit.cavity, fit.cavity, "estimate", fit.robust_cost, fit.robust_cost,
                              _rms(r), _rms(r), warnings=[*warnings, why], replayed=False,
-                             reason="the estimate has no FEM replay (see the warnings)")
+                             reason="the estimate has no FEM replay (see the warnings)", **_stage2_intervals(fit))
+
+
+def _stage2_intervals(fit: PhysicsFit) -> dict:
+    """The stage-2 fit's parameters, std and intervals: what a kept estimate carries."""
+    return {"theta": tuple(float(v) for v in fit.theta), "std": dict(fit.std), "interval95": dict(fit.interval95)}
 
 
 def _trial_residuals(fit: PhysicsFit, theta, obs, gripper, model, simulator, force_n, settings: PhysicsSettings):

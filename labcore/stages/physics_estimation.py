@@ -816,7 +816,6 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
     n, q = len(r), len(spec.params)
     rss = float(np.sum(r**2))
     w = huber_weights(r, settings.huber_scale)
-    std, ci = {}, {}
     sigma = model.jaw_rel_sigma(surr_error)
     if settings.selection == "robust":  # Machado (1993): the fit's ρ at one stated scale
         criterion = robust_bic(float(huber_rho(r, settings.huber_scale).sum()), n, q, sigma)
@@ -826,31 +825,8 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         criterion = bic(rss, n, q, settings.noise_floor)
     else:
         raise ValueError(f"unknown selection {settings.selection!r}: 'huber', 'robust' or 'gaussian'")
-    if q:
-        s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), sigma**2)
-        # [measured] the delta-method term for the common error is kept even when the fit
-        # profiles a common scale (whose Jacobian carries part of it): on 270 simulated
-        # held-out dimensions (bench/physics_coverage.py) the 95 % intervals covered 80 % with
-        # the profile alone and 90 % with both (92 % with the edges below); FEM study 28/29
-        cov = _covariance(jac, w, s2, model.sample_rel_error, len(obs))
-        names, A = spec.report()
-        vals = A @ theta
-        var_r = _report_variances(A, cov)
-        lo_r, hi_r = spec.report_bounds()
-        feasible_hi = spec.feasible_report_hi()
-        for k, name in enumerate(names):
-            sd = float(math.sqrt(max(var_r[k], 0.0)))
-            std[name] = sd  # the interval stops at the feasible range: no cavity lies beyond it
-            hi = vals[k] + Z95 * sd
-            # an interval reaching the table's support edge runs on to the feasible bound:
-            # beyond the top node there is no FEM to exclude larger sizes (the fit cannot
-            # go there, the truth can; 7 of 8 misses on the FEM study were such sizes)
-            hi = hi if hi < hi_r[k] - 1e-6 else feasible_hi[k]
-            lo = max(vals[k] - Z95 * sd, lo_r[k])
-            for alt in alternatives:  # another minimum as good: the interval spans it too
-                v = float((A @ alt)[k])
-                lo, hi = min(lo, v), (max(hi, v) if v < hi_r[k] - 1e-6 else feasible_hi[k])
-            ci[name] = (float(lo), float(hi))
+    no_size = ({}, {}, 0.0)
+    std, ci, s2 = dimension_intervals(spec, theta, r, w, jac, len(obs), model, sigma, alternatives) if q else no_size
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
     chi2, dof, mass_z = _fit_statistic(spec, theta, r, len(obs), q, fwd, sigma)
@@ -863,6 +839,42 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma,
         alternatives=[str(spec.cavity(t)) for t in alternatives], noise_rel=float(sigma), chi2=chi2, dof=dof,
         mass_z=mass_z)
+
+
+def dimension_intervals(spec, theta, r, w, jac, n_obs: int, model: MeasurementModel, sigma: float,
+                        alternatives=()) -> tuple[dict, dict, float]:
+    """(std, 95 % interval, s²) of the reported dimensions of a fit at θ: ``r`` its relative
+    residuals (the jaws first, ``n_obs`` of them), ``w`` their Huber weights, ``jac`` their
+    Jacobian, ``sigma`` the stated per-jaw noise. Stage 2 calls it at the surrogate fit; the
+    correction (``labcore.stages.physics_correction``) at the FEM-corrected θ, with the FEM's
+    residuals and the surrogate's sensitivities."""
+    std, ci = {}, {}
+    n, q = len(r), len(spec.params)
+    s2 = max(float(np.sum(w * r**2)) / max(n - q, 1), sigma**2)
+    # [measured] the delta-method term for the common error is kept even when the fit
+    # profiles a common scale (whose Jacobian carries part of it): on 270 simulated
+    # held-out dimensions (bench/physics_coverage.py) the 95 % intervals covered 80 % with
+    # the profile alone and 90 % with both (92 % with the edges below); FEM study 28/29
+    cov = _covariance(jac, w, s2, model.sample_rel_error, n_obs)
+    names, A = spec.report()
+    vals = A @ theta
+    var_r = _report_variances(A, cov)
+    lo_r, hi_r = spec.report_bounds()
+    feasible_hi = spec.feasible_report_hi()
+    for k, name in enumerate(names):
+        sd = float(math.sqrt(max(var_r[k], 0.0)))
+        std[name] = sd  # the interval stops at the feasible range: no cavity lies beyond it
+        hi = vals[k] + Z95 * sd
+        # an interval reaching the table's support edge runs on to the feasible bound:
+        # beyond the top node there is no FEM to exclude larger sizes (the fit cannot
+        # go there, the truth can; 7 of 8 misses on the FEM study were such sizes)
+        hi = hi if hi < hi_r[k] - 1e-6 else feasible_hi[k]
+        lo = max(vals[k] - Z95 * sd, lo_r[k])
+        for alt in alternatives:  # another minimum as good: the interval spans it too
+            v = float((A @ alt)[k])
+            lo, hi = min(lo, v), (max(hi, v) if v < hi_r[k] - 1e-6 else feasible_hi[k])
+        ci[name] = (float(lo), float(hi))
+    return std, ci, s2
 
 
 def _fit_statistic(spec, theta, r, n_obs: int, q: int, fwd: _Forward, sigma: float) -> tuple[float, int, float | None]:
