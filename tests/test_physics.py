@@ -382,17 +382,23 @@ class _TableSimulator:
         return out
 
 
+def _centred_readings(sim, truth) -> list:
+    """The six centred jaws' readings of ``truth`` through ``sim`` at 7.5 N (no noise)."""
+    obs = []
+    for a in "XYZ":
+        d = sim.depths(truth, "G20", [f"{a}:center"], 7.5, MODEL.e_mpa)[f"{a}:center"]
+        for s, v in (("+", d[0]), ("-", d[1])):
+            obs.append(Observation(parse_location(f"{s}{a}:center"), float(MODEL.measured_depth(v, 7.5)), 1.3))
+    return obs
+
+
 def test_physics_correction_removes_a_surrogate_error_and_reports_before_after():
     from labcore.stages.physics_correction import correct_physics
 
     t = fake_table()
     truth = Cuboid(20.0, 15.0, 20.0)
     sim = _TableSimulator(t, gain=0.85)  # the "FEM" reads 15 % less than the table
-    obs = []
-    for a in "XYZ":
-        d = sim.depths(truth, "G20", [f"{a}:center"], 7.5, MODEL.e_mpa)[f"{a}:center"]
-        for s, v in (("+", d[0]), ("-", d[1])):
-            obs.append(Observation(parse_location(f"{s}{a}:center"), float(MODEL.measured_depth(v, 7.5)), 1.3))
+    obs = _centred_readings(sim, truth)
     fit = estimate_physics(obs, GRIPPERS["G20"], t, MODEL).fits["cuboid"]
     res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim, max_iterations=6)
     assert res.kept == "corrected" and res.cost_after < res.cost_before
@@ -418,11 +424,7 @@ def test_a_corrected_cavity_carries_its_own_intervals():
     t = fake_table()
     truth = Cuboid(20.0, 15.0, 20.0)
     sim = _TableSimulator(t, gain=0.85)  # the "FEM" reads 15 % less than the table
-    obs = []
-    for a in "XYZ":
-        d = sim.depths(truth, "G20", [f"{a}:center"], 7.5, MODEL.e_mpa)[f"{a}:center"]
-        for s, v in (("+", d[0]), ("-", d[1])):
-            obs.append(Observation(parse_location(f"{s}{a}:center"), float(MODEL.measured_depth(v, 7.5)), 1.3))
+    obs = _centred_readings(sim, truth)
     result = estimate_physics(obs, GRIPPERS["G20"], t, MODEL)
     fit = result.fits["cuboid"]
     res = correct_physics(fit, obs, GRIPPERS["G20"], t, MODEL, sim, max_iterations=6)
