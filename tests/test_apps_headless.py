@@ -21,6 +21,7 @@ from rerun.chunk import RrdReader
 
 from apps import session_bench as hb
 from apps import guided as wf
+from labcore.commands.app import APPS, APPS_DIR
 from labcore.core.geometry import parse_cavity
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -352,5 +353,7 @@ def test_real_bench_says_what_is_missing(tmp_path):
 
 
 def test_marimo_check_is_clean():
-    out = subprocess.run([sys.executable, "-m", "marimo", "check", "apps/"], cwd=ROOT, capture_output=True, text=True)
+    """The notebooks the launcher serves (``apps/`` also holds their glue, plain modules)."""
+    notebooks = [str(APPS_DIR / name) for name in APPS.values()]
+    out = subprocess.run([sys.executable, "-m", "marimo", "check", *notebooks], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
