@@ -392,3 +392,99 @@ def _mark_ties(ranking: list[GroupGain], terms: dict[str, np.ndarray]) -> list[s
     top.tied = True
     return [f"{top.group} and {', '.join(tied)} are within {TIE_SE:g} Monte Carlo standard errors of each other "
             "(paired): these particles do not tell them apart (more --draws, or take either)"]
+
+
+# -- the adaptive probe's decision (issue 20 item 4) -------------------------------------------
+#: [the brief's default] the adaptive probe's budget: at most this many grasps (each with its repetitions)
+DEFAULT_MAX_GRASPS = 6
+
+
+@dataclass
+class Decision:
+    """One decision of the adaptive probe (``decide``): before grasp ``step``, the ranking of
+    the candidate groups, the group chosen (None: the run stops here) and why."""
+
+    step: int  # the grasp this decides, 1 = the first
+    ranking: list[GroupGain]
+    chosen: str | None
+    why: str  # why this group, or why the run stops
+    status: str  # the stopping rule's sentence on the readings so far
+    settled: bool = False
+    family: str | None = None  # stage 2's answer on the readings so far (None before any)
+    probability: float | None = None
+    notes: list[str] = field(default_factory=list)
+    seconds: float = 0.0  # stage 2 and the ranking, wall time
+
+    @property
+    def stops(self) -> bool:
+        return self.chosen is None
+
+    def to_dict(self) -> dict:
+        return {"step": self.step, "chosen": self.chosen, "why": self.why, "status": self.status,
+                "settled": self.settled, "family": self.family, "probability": self.probability,
+                "ranking": [r.to_dict() for r in self.ranking], "notes": list(self.notes), "seconds": self.seconds}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Decision":
+        ranking = [GroupGain(r["group"], r["gain_family"], r["gain_size"], r.get("gain_se", 0.0), r.get("tied", False))
+                   for r in d.get("ranking", [])]
+        return cls(int(d["step"]), ranking, d.get("chosen"), d.get("why", ""), d.get("status", ""),
+                   bool(d.get("settled")), d.get("family"), d.get("probability"), list(d.get("notes", [])),
+                   float(d.get("seconds", 0.0)))
+
+
+def first_decision(table: SurrogateTable) -> Decision:
+    """The first grasp, before any reading: [stated rule] the table's first group. Stage 2
+    needs a reading to make a posterior, so there is nothing to rank yet; on a prior symmetric
+    in the cube's three axes (every family's sizes exchangeable between axes, the pyramid's six
+    apex directions alike) the three centred groups would rank exactly equal, and the table's
+    order breaks that tie as ``rank_next_grasp`` does."""
+    first = table.groups[0]
+    return Decision(1, [], first, f"first grasp: no reading yet, no posterior to rank; {first} is the surrogate "
+                                  "table's first group (the centred groups are alike under a prior symmetric in "
+                                  "the axes)", "not settled: no reading yet")
+
+
+def choose(ranking: list[GroupGain], squeezed: dict[str, int]) -> tuple[str, str]:
+    """(group, why): the first of the ranking; [choice] but among the groups tied with it
+    (within ``TIE_SE`` Monte Carlo standard errors: the particles cannot order them) the one
+    squeezed fewest times so far, so a group is repeated only when the design ranks the
+    repeat above every new jaw, never on Monte Carlo noise."""
+    top = ranking[0]
+    pool = [top] + [r for r in ranking[1:] if r.tied]
+    pick = min(pool, key=lambda r: squeezed.get(r.group, 0))  # min keeps the ranking's order among equals
+    gain = f"{pick.gain:.2f} bits (family {pick.gain_family:.2f}, size {pick.gain_size:.2f})"
+    if pick is not top:
+        why = (f"{pick.group}: tied with the first, {top.group} (within {TIE_SE:g} Monte Carlo standard errors), "
+               f"and squeezed fewer times ({squeezed.get(pick.group, 0)} against {squeezed.get(top.group, 0)}): "
+               f"expected gain {gain}")
+    else:
+        why = f"{pick.group}: the largest expected gain, {gain}"
+    n = squeezed.get(pick.group, 0)
+    if n:
+        why += f"; a repeat (squeezed {n}× already): the design ranks it above every other group"
+    return pick.group, why
+
+
+def decide(result: PhysicsResult, table: SurrogateTable, gripper: Gripper, squeezed: dict[str, int],
+           max_grasps: int = DEFAULT_MAX_GRASPS, settings: PhysicsSettings | None = None, draws: int = DEFAULT_DRAWS,
+           seed: int = 0) -> Decision:
+    """The adaptive probe's decision after the grasps ``squeezed`` (group -> times, each with
+    its repetitions) whose stage 2 is ``result``: stop when the stopping rule holds, when
+    ``max_grasps`` grasps are spent, or when no candidate group is left; else the group
+    ``choose`` picks from ``rank_next_grasp``'s ranking (computed in every case: the record
+    says what would have come next)."""
+    step = sum(squeezed.values()) + 1
+    ng = rank_next_grasp(result, table, gripper, settings, draws=draws, seed=seed)
+    best = result.best
+    family = "unexplained" if result.unexplained is not None else best.family
+    out = Decision(step, ng.ranking, None, "", ng.stop, ng.settled, family, best.probability, ng.notes)
+    if ng.settled:
+        out.why = f"stop: {ng.stop}"
+    elif step > max_grasps:
+        out.why = f"stop: the budget of {max_grasps} grasps is spent ({ng.stop})"
+    elif not ng.ranking:
+        out.why = f"stop: no candidate group is left ({ng.stop})"
+    else:
+        out.chosen, out.why = choose(ng.ranking, squeezed)
+    return out
