@@ -24,19 +24,26 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rich.table import Table
 
 from labcore.core import atomic
+from labcore.commands import next as next_command
 from labcore.commands.console import EXIT_FAILURE, EXIT_OK, err_console, progress_reporter
 from labcore.core.geometry import parse_cavity
 from labcore.core.locations import GRIPPERS, LocationError, parse_group, parse_location
 from labcore.core.outputs import check_output_path
+from labcore.models import physics_session
+from labcore.stages import next_grasp
+from labcore.stages.next_grasp import Decision
 from sim.fem import ConvergenceError
 from sim.m750 import FINGER_JOINT, finger_q_for_gap_m
 from sim.mesh import MeshingError, MeshSettings
 from sim.simulator import FemSimulator
 
 from . import handeye, probe_log
+from .adaptive import AdaptiveProbe, Decider
 from .bench_config import ConfigError, load_bench_config
+from .commands import DEFAULT_LOCATIONS
 from .cube_pose import TrackedCube
 from .gripper_calibration import (DEFAULT_MAX_AGE_DAYS, FORCE_CURRENTS_MA, GAP_POSITIONS, calibrate_force, calibrate_gap,
                                   load_calibration, prompt_number)
@@ -47,6 +54,9 @@ from .real_bench import load_calibrations, open_real_arm_and_camera, open_real_b
 from .twin import (TWIN_E_MPA, TWIN_OFFSET_MM, FemCube, GripperTruth, LoadCell, TwinNoise, build_sim_bench,
                    sim_caliper, sim_load_cell)
 
+
+
+out_console = next_command.out_console  # the tables on stdout, as `next` prints them
 
 
 class UsageError(ValueError):
@@ -179,10 +189,12 @@ def _prefetch_fem(cube, groups) -> None:
         close()
 
 
-def _probe_identity(args, gripper: str, groups, sample: str, cals: dict, cavity=None, twin: tuple | None = None):
+def _probe_identity(args, gripper: str, groups, sample: str, cals: dict, cavity=None, twin: tuple | None = None,
+                    adaptive: Decider | None = None):
     """What makes a probe run the same run (``hardware.probe_log``): a resumed log must match it."""
     common = dict(sample=sample, gripper=gripper, calibrations=probe_log.calibration_identity(cals),
-                  locations=[g.name for g in groups], repetitions=args.repetitions)
+                  locations=[g.name for g in groups], repetitions=args.repetitions,
+                  adaptive=None if adaptive is None else adaptive.identity())
     if args.bench:
         return probe_log.identity(source="bench", bench_config={"sha256": probe_log.file_hash(Path(args.bench))},
                                   **common)
@@ -192,9 +204,52 @@ def _probe_identity(args, gripper: str, groups, sample: str, cals: dict, cavity=
         "mesh_scale": args.mesh_scale, "noise": dataclasses.asdict(_noise(args)), "tracking": args.tracking}, **common)
 
 
+def check_adaptive_args(args) -> None:
+    """--adaptive's options, before anything is read: it picks the groups itself, and its own
+    options mean nothing without it (refused, not ignored)."""
+    if not args.adaptive:
+        given = [opt for opt, v in (("--max-grasps", args.max_grasps), ("--draws", args.draws),
+                                    ("--model-calibration", args.model_calibration)) if v is not None]
+        if given:
+            raise UsageError(f"{', '.join(given)} only with --adaptive")
+        return
+    if args.locations is not None:
+        raise UsageError("--adaptive picks the location groups itself (the groups the gripper's surrogate table "
+                         "covers): leave out --locations, or leave out --adaptive to probe a fixed set")
+    if args.max_grasps is not None and args.max_grasps < 1:
+        raise UsageError(f"--max-grasps must be ≥ 1 (grasps, each with its --repetitions), got {args.max_grasps}")
+    if args.draws is not None and not 0 < args.draws <= next_grasp.MAX_DRAWS:
+        raise UsageError(f"--draws must be between 1 and {next_grasp.MAX_DRAWS}, got {args.draws}")
+
+
+def _decider(args, gripper: str) -> Decider | None:
+    """The adaptive probe's decision (None without --adaptive): the gripper's built-in surrogate
+    table and the measurement model of ``--model-calibration`` (default: the shipped one)."""
+    if not args.adaptive:
+        return None
+    try:
+        calibration = physics_session.load_model_calibration(args.model_calibration)
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"--model-calibration {args.model_calibration}: {exc}") from None
+    decider = Decider(calibration, gripper, max_grasps=args.max_grasps or next_grasp.DEFAULT_MAX_GRASPS,
+                      draws=args.draws or next_grasp.DEFAULT_DRAWS)
+    try:
+        decider.table
+    except FileNotFoundError as exc:
+        raise UsageError(f"--adaptive: {exc}") from None
+    return decider
+
+
+def _probe_groups(args, decider: Decider | None) -> list:
+    """The groups the run may squeeze: --locations, or the adaptive design's candidates."""
+    if decider is None:
+        return _groups(args.locations or DEFAULT_LOCATIONS)
+    return [parse_group(g) for g in decider.candidates]
+
+
 def cmd_probe(args) -> int:
     gripper = _gripper(args.gripper)
-    groups = _groups(args.locations)
+    check_adaptive_args(args)
     if args.repetitions < 1:
         raise UsageError(f"--repetitions must be ≥ 1, got {args.repetitions}")
     settings = ProbeSettings(repetitions=args.repetitions, max_calibration_age_days=args.max_calibration_age)
@@ -203,34 +258,34 @@ def cmd_probe(args) -> int:
     # write into a file that is not a log of this same run)
     if args.bench:
         cfg = load_bench_config(args.bench)
+        gripper = cfg.gripper
+        decider = _decider(args, gripper)
+        groups = _probe_groups(args, decider)
         sample = (args.sample or "sample").strip()
-        this = _probe_identity(args, cfg.gripper, groups, sample, load_calibrations(cfg))
+        this = _probe_identity(args, gripper, groups, sample, load_calibrations(cfg), adaptive=decider)
         state = probe_log.check_out(args.out, this)
         bench, track, reorient, _ = open_real_bench(cfg, args)  # its sample name is args.sample too
         cube = None
     else:
+        decider = _decider(args, gripper)
+        groups = _probe_groups(args, decider)
         cavity, cals, e_mpa, offset_mm = _sim_inputs(args, gripper)
         sample = (args.sample or args.sim).strip()  # as the log will hold it (validate_readings strips)
-        this = _probe_identity(args, gripper, groups, sample, cals, cavity, (e_mpa, offset_mm))
+        this = _probe_identity(args, gripper, groups, sample, cals, cavity, (e_mpa, offset_mm), adaptive=decider)
         state = probe_log.check_out(args.out, this)
         bench, cube = _sim_bench_for_probe(args, gripper, cavity, cals, e_mpa, offset_mm)
         track, reorient = _sim_tracking(bench, args.tracking)
-        _prefetch_fem(cube, groups)
-    recorder = None
-    if args.record:
-        scene = bench.world.scene if cube is not None else None
-        lay = scene.layout if scene is not None else None
-        table = None if lay is None else ([*lay.table_center_xy_m, lay.table_z_m - lay.table_size_m[2] / 2],
-                                          [v / 2 for v in lay.table_size_m])
-        link_poses = scene.link_poses if scene is not None else _real_link_poses(bench)
-        recorder = ProbeRecorder(args.record, link_poses, GRIPPERS[gripper].jaw_mm, table=table, sample=sample)
-        if cube is not None:
-            bench.world.listeners.append(recorder.world_listener)
-    cb, close = _bar_progress(len(groups) * args.repetitions, "probe")
+        _prefetch_fem(cube, groups)  # every candidate of an adaptive run: the FEM before the arm moves
+    recorder = _probe_recorder(args, bench, cube, gripper, sample)
+    total = (decider.max_grasps if decider else len(groups)) * args.repetitions
+    cb, close = _bar_progress(total, "probe")
     try:
         probe_log.start(args.out, this, state)  # the run's identity, before the table's first byte
         run = ProbeRun(bench, track, reorient, sample, Path(args.out), settings, progress=cb, recorder=recorder)
-        records = run.run(groups)
+        if decider is None:
+            run.run(groups)
+        else:
+            decisions = AdaptiveProbe(run, decider, gripper, on_decision=_decision_shown(recorder)).run()
     except ProbeAborted as exc:
         err_console.print(f"error: {exc}", markup=False, highlight=False)
         return EXIT_FAILURE
@@ -238,13 +293,81 @@ def cmd_probe(args) -> int:
         close()
         if recorder is not None:
             recorder.close()
+    if decider is not None:
+        print_adaptive_summary(decisions)
     _print_probe_summary(run, groups)
+    _held_note(run)
+    return EXIT_OK
+
+
+def _probe_recorder(args, bench, cube, gripper: str, sample: str):
+    """The run's Rerun recording (``--record``), or None."""
+    if not args.record:
+        return None
+    scene = bench.world.scene if cube is not None else None
+    lay = scene.layout if scene is not None else None
+    table = None if lay is None else ([*lay.table_center_xy_m, lay.table_z_m - lay.table_size_m[2] / 2],
+                                      [v / 2 for v in lay.table_size_m])
+    link_poses = scene.link_poses if scene is not None else _real_link_poses(bench)
+    recorder = ProbeRecorder(args.record, link_poses, GRIPPERS[gripper].jaw_mm, table=table, sample=sample)
+    if cube is not None:
+        bench.world.listeners.append(recorder.world_listener)
+    return recorder
+
+
+def _held_note(run: ProbeRun) -> None:
+    """Which squeezed cube poses were the last good pose held (the image tracker's), if any."""
+    records = [r for r in run.raw.records() if r.get("sample") == run.sample]
     held = [f"{r['group']} #{r['repetition']}" for r in records if r.get("tracking", {}).get("pose") == "held"]
     if held:
         err_console.print(f"note: {len(held)} of {len(records)} squeezed cube poses were the last good pose held by the "
                           f"jaws (too little of the cube visible to fit): {', '.join(held)}; see 'tracking' in "
                           f"{run.raw.path}", markup=False, highlight=False)
-    return EXIT_OK
+
+
+# -- the adaptive probe's output ----------------------------------------------------------------
+def _decision_shown(recorder):
+    """The callback that shows each decision as it is made: its ranking and choice on stdout
+    (each stage-2 note once on stderr), and in the recording's log when there is one."""
+    noted: set[str] = set()
+
+    def show(d: Decision, from_log: bool) -> None:
+        title = f"grasp {d.step}{' (decided before the restart, from the log)' if from_log else ''}: {_stage2_text(d)}"
+        if d.ranking:
+            out_console.print(next_command.ranking_table(title, [r.to_dict() for r in d.ranking]))
+        else:
+            out_console.print(title, markup=False, highlight=False)
+        out_console.print(f"{'→' if d.chosen else '■'} {d.why}", markup=False, highlight=False)
+        for note in d.notes:
+            if note not in noted:
+                noted.add(note)
+                err_console.print(f"note: {note}", markup=False, highlight=False)
+        if recorder is not None:
+            recorder.decision(d.to_dict())
+    return show
+
+
+def _stage2_text(d: Decision) -> str:
+    if d.family is None:
+        return "no reading yet"
+    return f"{d.family} p {d.probability:.2f}; {d.status}"
+
+
+def print_adaptive_summary(decisions: list[Decision]) -> None:
+    """One row per decision: the group squeezed, stage 2 before it, why; then why it stopped and
+    the time per decision."""
+    t = Table(title="adaptive probe: the decisions")
+    for c in ("grasp", "squeezed", "stage 2 before it", "top gain, bits"):
+        t.add_column(c)
+    for d in decisions:
+        top = f"{d.ranking[0].gain:.2f} ({d.ranking[0].group})" if d.ranking else "–"
+        t.add_row(str(d.step), d.chosen or "(stop)", _stage2_text(d), top)
+    out_console.print(t)
+    out_console.print(decisions[-1].why, markup=False, highlight=False)
+    timed = [d.seconds for d in decisions if d.ranking]
+    if timed:
+        err_console.print(f"{len(timed)} ranked decisions, {statistics.mean(timed):.2f} s each on average (max "
+                          f"{max(timed):.2f} s): stage 2 and the ranking", markup=False, highlight=False)
 
 
 def _real_link_poses(bench):

@@ -2,6 +2,7 @@
 
     probe (--sim CAVITY | --bench CONFIG) --gripper G20 --locations X:center,Y:center,Z:center
           --repetitions 10 --out run.csv [--record run.rrd]
+    probe (--sim CAVITY | --bench CONFIG) --adaptive [--max-grasps 6] …   the next group chosen after each grasp
     calibrate gripper [--sim | --bench CONFIG] [--gap | --force] [--out-dir calibrations]
     calibrate hand-eye | camera …
     calibrate model [DATA] …     the physics model's measurement model (labcore.commands.calibrate_model)
@@ -26,6 +27,27 @@ def _add_twin_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=1, help="seed of the twin's per-reading noise (default 1)")
 
 
+#: the fixed set of ``probe`` without --locations: stage 1's minimal set, the centred pairs
+DEFAULT_LOCATIONS = "X:center,Y:center,Z:center"
+
+
+def _add_adaptive_arguments(p: argparse.ArgumentParser) -> None:
+    # the defaults are None so that a value given without --adaptive is refused, not ignored
+    # (hardware.bench_commands.check_adaptive_args; the defaults are labcore.stages.next_grasp's)
+    g = p.add_argument_group("adaptive probing (issue 20 item 4: the next group chosen after each grasp)")
+    g.add_argument("--adaptive", action="store_true",
+                   help="squeeze one group at a time, the one with the largest expected information gain after "
+                        "stage 2 (physics) on the readings so far, until the sample is settled or the budget is "
+                        "spent; the candidates are the groups of the gripper's surrogate table (not with --locations)")
+    g.add_argument("--max-grasps", type=int, default=None,
+                   help="adaptive: at most this many grasps, each with its --repetitions (default 6)")
+    g.add_argument("--draws", type=int, default=None,
+                   help="adaptive: posterior particles of each decision's ranking (default 400, as `next`)")
+    g.add_argument("--model-calibration", metavar="FILE", default=None,
+                   help="adaptive: the measurement model of the decisions' stage 2, a `calibrate model` file "
+                        "(default: the shipped calibration, as `next` uses on a table that cannot calibrate itself)")
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("probe", help=COMMANDS["probe"].help,
                        description="The probe routine (hardware.probe) on the simulated twin or the real bench.")
@@ -33,7 +55,7 @@ def add_parser(sub) -> None:
     src.add_argument("--sim", metavar="CAVITY", help="the twin, hiding this cavity (cavity syntax or M_sphere …)")
     src.add_argument("--bench", metavar="CONFIG", help="the real bench described by this TOML file")
     p.add_argument("--gripper", default="G20", help="G20 or G25 (default G20)")
-    p.add_argument("--locations", default="X:center,Y:center,Z:center", help="location groups, comma-separated")
+    p.add_argument("--locations", default=None, help=f"location groups, comma-separated (default {DEFAULT_LOCATIONS})")
     p.add_argument("--repetitions", type=int, default=10, help="squeezes per location (default 10)")
     p.add_argument("--out", required=True, help="measurement table to append to (CSV; resumed when it exists)")
     p.add_argument("--record", help="write a Rerun recording (.rrd) of the run")
@@ -48,6 +70,7 @@ def add_parser(sub) -> None:
     p.add_argument("--mesh-scale", type=float, default=1.0,
                    help="twin: multiply the FEM cube's element sizes (default 1; 2 is coarse and fast, for trials)")
     p.add_argument("--cache-dir", help="FEM grasp cache folder (default $CAVITYLAB_CACHE or ~/.cache/cavitylab/grasps)")
+    _add_adaptive_arguments(p)
     _add_twin_arguments(p)
     g = p.add_argument_group("the twin's hidden measurement model (bench-like defaults, not tuned)")
     # defaults None: hardware.twin's TWIN_E_MPA and TWIN_OFFSET_MM (not imported here, see run)

@@ -259,14 +259,14 @@ class ProbeRun:
                 self.log.append(self.sample, record["gripper"], loc, record["repetition"], max(record[key], 0.0))
 
     # the loop -------------------------------------------------------------------------
-    def _resume(self, groups) -> set:
+    def _resume(self, groups, repetitions) -> set:
         """Complete half-written grasps from the raw log; returns the (group, rep) done."""
         done = self.log.done()
         raw = {(r["sample"], r["gripper"], r["group"], r["repetition"]): r for r in self.raw.records()}
         finished = set()
         gname = self.bench.gripper_name
         for g in groups:
-            for rep in range(1, self.settings.repetitions + 1):
+            for rep in repetitions:
                 have = [(self.sample, gname, s + g.name, rep) in done for s in "+-"]
                 if all(have):
                     finished.add((g.name, rep))
@@ -279,12 +279,16 @@ class ProbeRun:
                     finished.add((g.name, rep))
         return finished
 
-    def run(self, groups) -> list[dict]:
+    def run(self, groups, repetitions=None) -> list[dict]:
+        """Each group × each repetition number of ``repetitions`` (default 1 … the settings'
+        repetitions; the adaptive probe's k-th grasp of a group takes its k-th block of them),
+        those already logged skipped."""
         groups = [parse_group(g) if isinstance(g, str) else g for g in groups]
+        reps = list(range(1, self.settings.repetitions + 1) if repetitions is None else repetitions)
         check_calibrations(self.bench, self.settings)  # before anything moves
-        finished = self._resume(groups)
-        todo = [(g, r) for g in groups for r in range(1, self.settings.repetitions + 1) if (g.name, r) not in finished]
-        total, n_done = len(groups) * self.settings.repetitions, len(finished)
+        finished = self._resume(groups, reps)
+        todo = [(g, r) for g in groups for r in reps if (g.name, r) not in finished]
+        total, n_done = len(groups) * len(reps), len(finished)
         if self.progress:
             self.progress(n_done, total, f"{n_done} grasps already logged" if n_done else "starting")
         out = []

@@ -3,8 +3,9 @@
 ``probe --out run.csv`` writes three files: the measurement table ``run.csv``, the raw signals
 ``run.csv.raw.jsonl`` and, first of all, the run's identity ``run.csv.run.json`` (what was
 probed: the twin's cavity and settings or the bench configuration's hash, the sample, the
-gripper, the gripper calibrations' hashes, the locations and the repetitions), written by
-temp-file-and-rename. The table itself keeps the plain header that ``estimate`` reads.
+gripper, the gripper calibrations' hashes, the locations and the repetitions; for ``--adaptive``
+the design's budget, particles, seed, surrogate table and measurement model), written by
+temp-file-and-rename. ``--adaptive`` adds its decisions, ``run.csv.adaptive.jsonl``. The table itself keeps the plain header that ``estimate`` reads.
 
 ``check_out`` decides, reading only, whether the run may start (``"new"``) or resume on
 files it wrote (``"resume"``); anything else is a ``ProbeOutError`` naming the file and the
@@ -27,13 +28,14 @@ from labcore.core.data import COLUMNS
 from labcore.core.errors import InputError
 from labcore.core.outputs import check_output_path, write_json
 
+from .adaptive import decisions_path
 from .probe import raw_path_for
 
 SCHEMA = "cavitylab.probe_run"
 VERSION = 1
 #: the keys whose values must agree for a log to be resumed, in the order differences are named
 IDENTITY_KEYS = ("source", "cavity", "twin", "bench_config", "sample", "gripper", "calibrations", "locations",
-                 "repetitions")
+                 "repetitions", "adaptive")
 
 
 class ProbeOutError(InputError):
@@ -41,6 +43,14 @@ class ProbeOutError(InputError):
 
 
 raw_path = raw_path_for  # the raw signals beside the table (hardware.probe)
+
+
+def max_repetition(run: dict) -> int:
+    """The largest repetition number a reading of ``run`` may carry: its repetitions, or, for an
+    adaptive run (``hardware.adaptive``: a group's k-th grasp takes the k-th block of them),
+    that many for each grasp of its budget."""
+    adaptive = run.get("adaptive")
+    return run["repetitions"] * (int(adaptive["max_grasps"]) if adaptive else 1)
 
 
 def run_path(out: Path) -> Path:
@@ -133,7 +143,7 @@ def _check_rows(out: Path, run: dict) -> None:
     for n, row in enumerate(rows[1:], start=2):
         sample, gripper, location, rep = (row + [""] * 4)[:4]
         ok = (sample == run["sample"] and gripper == run["gripper"] and location in jaws
-              and rep.isdigit() and 1 <= int(rep) <= run["repetitions"])
+              and rep.isdigit() and 1 <= int(rep) <= max_repetition(run))
         if not ok:
             raise ProbeOutError(f"{out}: line {n} ({','.join(row[:4])}) is not a reading of the run in "
                                 f"{run_path(out).name} ({run['sample']}/{run['gripper']}, "
@@ -146,7 +156,7 @@ def check_out(out: str | os.PathLike, this: dict) -> str:
     out = Path(out)
     check_output_path(out, "--out")  # a folder, a missing folder, no write permission
     side = run_path(out)
-    present = [p for p in (out, raw_path(out)) if p.exists()]
+    present = [p for p in (out, raw_path(out), decisions_path(out)) if p.exists()]
     if not side.exists():
         if present:
             raise ProbeOutError(f"{present[0]}: exists and is not a probe log of this command (no {side.name} "

@@ -9,7 +9,7 @@ Entity layout:
     world/tracked_cube                                the tracked cube pose (box outline), per grasp
     plots/depth_mm/{location}, plots/force_n/{location}  per jaw and grasp (timelines "grasp", "repetition")
     plots/current_ma/{group}                          the stop current read back, per grasp
-    log                                               phases of the run
+    log                                               phases of the run; an adaptive run's decisions
 Positions are in metres (the robot's base frame). The recording opens on
 ``labcore.recording.blueprints.bench_probe_blueprint``.
 """
@@ -101,6 +101,13 @@ class ProbeRecorder:
 
     def phase(self, what: str, group: str, repetition: int) -> None:
         self.rec.log("log", rr.TextLog(f"{group} #{repetition}: {what}"))
+
+    def decision(self, d: dict) -> None:
+        """An adaptive probe's decision (``labcore.stages.next_grasp.Decision.to_dict``) in the
+        routine's log: the ranking with its gains, then the group chosen or why it stopped."""
+        ranking = ", ".join(f"{r['group']} {r['gain']:.2f}{'=' if r['tied'] else ''}" for r in d["ranking"])
+        self.rec.log("log", rr.TextLog(f"decision before grasp {d['step']}: "
+                                       + (f"gains (bits) {ranking}; " if ranking else "") + d["why"]))
 
     # -- per grasp ---------------------------------------------------------------------
     def grasp(self, record: dict, bench) -> None:

@@ -87,16 +87,23 @@ def rank_all(args, estimates) -> list[dict]:
     return out
 
 
+def ranking_table(title: str, ranking: list[dict]) -> Table:
+    """One ranking (``GroupGain.to_dict`` rows) as the table ``next`` prints; the adaptive probe
+    (``probe --adaptive``) prints each of its decisions with it."""
+    t = Table(title=title)
+    for c in ("rank", "group", "gain, bits", "± MC", "family, bits", "size, bits"):
+        t.add_column(c, justify="right" if c != "group" else "left")
+    for k, g in enumerate(ranking, 1):
+        t.add_row(f"{k}{'=' if g['tied'] else ''}", g["group"], *(f"{g[c]:.3f}" for c in ("gain", "gain_se", "gain_family", "gain_size")))
+    return t
+
+
 def print_rankings(records: list[dict]) -> None:
     for r in records:
         named = (f"unexplained (closest {r['closest_family']} {r['probability']:.2f})" if r["family"] == "unexplained"
                  else f"{r['family']} ({r['probability']:.2f})")
-        t = Table(title=f"{r['sample']}/{r['gripper']}: {named} — {'settled' if r['settled'] else 'not settled'}")
-        for c in ("rank", "group", "gain, bits", "± MC", "family, bits", "size, bits"):
-            t.add_column(c, justify="right" if c != "group" else "left")
-        for k, g in enumerate(r["next"], 1):
-            t.add_row(f"{k}{'=' if g['tied'] else ''}", g["group"], *(f"{g[c]:.3f}" for c in ("gain", "gain_se", "gain_family", "gain_size")))
-        out_console.print(t)
+        out_console.print(ranking_table(f"{r['sample']}/{r['gripper']}: {named} — "
+                                        f"{'settled' if r['settled'] else 'not settled'}", r["next"]))
         say(f"{r['sample']}: {r['stop']}")
         for note in r["notes"]:
             say(f"note: {r['sample']}: {note}")
