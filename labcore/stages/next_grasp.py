@@ -482,7 +482,7 @@ def decide(result: PhysicsResult, table: SurrogateTable, gripper: Gripper, squee
     if ng.settled:
         out.why = f"stop: {ng.stop}"
     elif step > max_grasps:
-        out.why = f"stop: the budget of {max_grasps} grasps is spent ({ng.stop})"
+        out.why = f"stop: the budget of {max_grasps} grasp{'s' if max_grasps != 1 else ''} is spent ({ng.stop})"
     elif not ng.ranking:
         out.why = f"stop: no candidate group is left ({ng.stop})"
     else:
