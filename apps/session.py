@@ -322,26 +322,45 @@ def _():
 
 @app.cell
 def _():
+    # the fixed set (the selection's grasps) or adaptive: after each grasp stage 2 on the readings
+    # so far picks the next group (the expected information gain), until settled or the budget is spent
+    probe_mode = mo.ui.radio({"fixed set (the grasps chosen above)": "fixed",
+                              "adaptive (the next grasp by expected information gain)": "adaptive"},
+                             value="fixed set (the grasps chosen above)", label="probing")
+    max_grasps = mo.ui.slider(1, 10, value=6, show_value=True, label="adaptive: at most this many grasps")
+    return max_grasps, probe_mode
+
+
+@app.cell
+def _():
     probe_wait = False  # the headless tests set True: the cell waits for the probe run
     return (probe_wait,)
 
 
 @app.cell
-def _(allow_motion, calibration, live, make_bench, override, probe_wait, repetitions, run_probing, session):
+def _(allow_motion, calibration, live, make_bench, max_grasps, override, probe_mode, probe_wait, repetitions,
+      run_probing, sealed_air, session):
     _head = mo.vstack([mo.md("## 3 · Probing\nThe probe routine (`hardware.probe`): for each grasp the arm "
                              "approaches along the face normal, the gripper closes until the calibrated stop "
                              "current (F_MAX), the jaw depths are read from the gap and the tracked cube pose, "
                              "then it opens and retreats; on the simulated twin the cube answers with the FEM "
                              "engine for the hidden cavity. Every reading goes to `measurements.csv` (raw signals "
-                             "beside it) first; a closed tab or a crash resumes from there."), run_probing])
-    mo.stop(not override.value, mo.vstack([_head, mo.md("*needs: at least one grasp from the selection*")]))
+                             "beside it) first; a closed tab or a crash resumes from there. **Adaptive**: one "
+                             "group at a time, the one stage 2 on the readings so far expects to tell most "
+                             "(`python -m labcore probe --adaptive`), until the sample is settled or the budget "
+                             "is spent."), mo.hstack([probe_mode, max_grasps, run_probing], justify="start")])
+    _adaptive = probe_mode.value == "adaptive"
+    mo.stop(not _adaptive and not override.value,
+            mo.vstack([_head, mo.md("*needs: at least one grasp from the selection*")]))
     mo.stop(not run_probing.value, mo.vstack([_head, mo.md("*produces: `measurements.csv`, `probe-N.rrd`*")]))
     try:
         _parts = make_bench(session.hidden)
-    except (HardwareError, ValueError, OSError) as _exc:
+        _design = hb.adaptive_decider(session, max_grasps.value, sealed_air.value) if _adaptive else None
+    except (HardwareError, ValueError, OSError, wf.WorkflowError) as _exc:
         mo.stop(True, mo.vstack([_head, mo.callout(str(_exc), kind="danger")]))
     probe_run = hb.BenchProbe(session, _parts, override.value, repetitions.value, live=live,
-                              rrd_name=hb.next_rrd(session, "probe"), allow_motion=allow_motion).start()
+                              rrd_name=hb.next_rrd(session, "probe"), allow_motion=allow_motion,
+                              adaptive=_design).start()
     if probe_wait:
         probe_run.join()
     _head
@@ -355,7 +374,7 @@ def _(probe_run):
 
 
 @app.cell
-def _(override, pause, probe_run, refresh, repetitions, session):
+def _(pause, probe_run, refresh, session):
     _ = refresh.value if refresh is not None else None
     if pause.value % 2 == 1 and not probe_run.paused:
         probe_run.pause()
@@ -366,7 +385,7 @@ def _(override, pause, probe_run, refresh, repetitions, session):
     _readings = _readings[_readings["sample"] == wf.SAMPLE]
     _state = ("paused" if probe_run.paused else "running") if probe_run.alive else (
         "stopped" if probe_run.stopped else "finished")
-    _done = wf.probing_complete(session, override.value, repetitions.value)
+    _done = probe_run.complete
     _chart = alt.Chart(_readings.astype({"depth_mm": float, "repetition": int})).mark_line(point=True).encode(
         x="repetition:O", y=alt.Y("depth_mm:Q", title="depth (mm)"), color="location:N").properties(
         height=220, width=480, title="depth per repetition") if len(_readings) else mo.md("*no reading yet*")
@@ -374,8 +393,22 @@ def _(override, pause, probe_run, refresh, repetitions, session):
                                 f"{_i}/{_n} squeezes · **{_state}** · {_text}"), pause, refresh or ""],
                          justify="start"),
                mo.callout(probe_run.error, kind="danger") if probe_run.error else "",
-               _chart, mo.md("✓ probing complete" if _done else "")])
+               *adaptive_view(probe_run), _chart, mo.md("✓ probing complete" if _done else "")])
     return
+
+
+@app.function
+def adaptive_view(probe_run):
+    """An adaptive run's decisions: per grasp why it was chosen (the ranked groups with their
+    expected gains) and, once it stops, why."""
+    if probe_run.adaptive is None:
+        return []
+    _rows = hb.decision_rows(probe_run.decisions)
+    _last = probe_run.decisions[-1][0] if probe_run.decisions else None
+    return [mo.ui.table(_rows, selection=None, label="adaptive probing: the decisions") if _rows
+            else mo.md("*adaptive: the first decision comes with the first grasp*"),
+            mo.callout(mo.md(f"**Stopped:** {_last.why}"), kind="success" if _last.settled else "info")
+            if _last is not None and _last.stops else ""]
 
 
 @app.cell
@@ -391,17 +424,17 @@ def _():
 
 
 @app.cell
-def _(calibration, estimation_model, live, override, probe_run, repetitions, run_estimation, sealed_air, session,
-      use_mass):
+def _(calibration, estimation_model, live, override, probe_run, run_estimation, sealed_air, session, use_mass):
     _head = mo.vstack([mo.md("## 4 · Estimation (stage 2)"),
                        mo.hstack([estimation_model, use_mass, run_estimation], justify="start")])
     mo.stop(not run_estimation.value, mo.vstack([_head, mo.md("*needs: every reading of the chosen grasps · "
                                                              "produces: `estimate.json`*")]))
-    mo.stop(probe_run.alive or not wf.probing_complete(session, override.value, repetitions.value),
+    mo.stop(not probe_run.complete,
             mo.vstack([_head, mo.callout("probing is not complete: finish (or resume) step 3 first", kind="warn")]))
+    _groups = override.value if probe_run.adaptive is None else probe_run.probed_groups()
     try:
         estimation, estimation_choice, mass_g = wf.estimate_step(
-            session, estimation_model.value, use_mass.value, live, groups=override.value, sealed_air=sealed_air.value,
+            session, estimation_model.value, use_mass.value, live, groups=_groups, sealed_air=sealed_air.value,
             twin_truth=hb.twin_measurement_model() if session.hidden else None)
     except wf.WorkflowError as _exc:
         mo.stop(True, mo.vstack([_head, mo.callout(str(_exc), kind="danger")]))

@@ -10,7 +10,10 @@ the session layer itself (``apps.guided``) never sees a driver. What it adds to 
   bench the stop control closes it (and stops the arm at once: ``Bench.stop``).
 - ``BenchProbe``: the probe routine in a background thread (the app stays responsive), with
   pause between grasps and stop; every reading goes through the durable measurement log (and
-  the raw-signal side file) first, so a closed tab or a crash resumes from the log.
+  the raw-signal side file) first, so a closed tab or a crash resumes from the log. On a fixed
+  set of grasps, or adaptive (``hardware.adaptive``): after each grasp stage 2 (physics) on the
+  readings so far picks the next group, each decision kept for the app to show (the ranking
+  with its gains, the group chosen, the stop reason) and in ``measurements.csv.adaptive.jsonl``.
 - the calibrations on the twin, written into ``recordings/<session-id>/calibration/``.
 """
 
@@ -28,6 +31,7 @@ import numpy as np
 
 from hardware import handeye, twin
 from hardware.bench_commands import hand_eye, twin_for_hand_eye
+from hardware.adaptive import AdaptiveProbe, Decider, grasps_done
 from hardware.bench_config import ConfigError, load_bench_config
 from hardware.gripper_calibration import load_calibration
 from hardware.interfaces import CalibrationError, DeviceMissing, HardwareError
@@ -41,6 +45,7 @@ from labcore import recording
 from labcore.core.geometry import Cavity, NoCavity  # NoCavity: the homogeneous cube the app calibrates on
 from labcore.core.locations import LOCATIONS_BY_NAME, parse_group
 from labcore.stages.measurement_model import MeasurementModel
+from labcore.stages.next_grasp import DEFAULT_MAX_GRASPS, Decision
 
 TWIN_SEED = 0  # the twin gripper's hidden relations (GripperTruth.drawn); its calibration remembers it
 GATED = ("move_joints", "move_tool", "open", "close_until", "move_to_reading")
@@ -315,11 +320,16 @@ class BenchProbe:
 
     def __init__(self, session: wf.Session, bench_parts, groups, repetitions: int, *, sample: str = wf.SAMPLE,
                  live=None, rrd_name: str | None = None, allow_motion: Callable[[], bool] = lambda: True,
-                 paused: bool = False):
+                 paused: bool = False, adaptive: Decider | None = None):
         self.bench, track, reorient, table = bench_parts
+        groups = adaptive.candidates if adaptive is not None else groups  # adaptive: the design picks among them
         self.session, self.groups, self.sample = session, [parse_group(g) for g in groups], sample
         self.allow_motion = allow_motion
-        self.progress = (0, len(self.groups) * repetitions, "starting")
+        self.adaptive = adaptive
+        #: the adaptive run's decisions so far, each with whether it was taken from the log (a resumed run)
+        self.decisions: list[tuple[Decision, bool]] = []
+        grasps = adaptive.max_grasps if adaptive is not None else len(self.groups)
+        self.progress = (0, grasps * repetitions, "starting")
         self.error: str | None = None
         self.stopped = False
         self._stop, self._running = threading.Event(), threading.Event()
@@ -358,7 +368,10 @@ class BenchProbe:
     def run(self) -> None:
         """Run here (the caller's thread); errors are kept in ``error``, never raised."""
         try:
-            self.run_.run(self.groups)
+            if self.adaptive is None:
+                self.run_.run(self.groups)
+            else:
+                AdaptiveProbe(self.run_, self.adaptive, self.session.gripper.name, on_decision=self._on_decision).run()
         except _Stopped:
             self.stopped = True
         except ProbeAborted as exc:
@@ -375,6 +388,30 @@ class BenchProbe:
         finally:
             if self.recorder is not None:
                 self.recorder.close()
+
+    def _on_decision(self, d: Decision, from_log: bool) -> None:
+        self.decisions.append((d, from_log))
+        if self.recorder is not None:
+            self.recorder.decision(d.to_dict())
+        if self.run_.live is not None:
+            recording.log_text(self.run_.live, f"probing (adaptive): before grasp {d.step}: {d.why}")
+
+    @property
+    def complete(self) -> bool:
+        """Every reading the run set out to take is logged: the fixed set's, or an adaptive
+        run's up to a decision that stops it."""
+        if self.alive:
+            return False
+        if self.adaptive is None:
+            return wf.probing_complete(self.session, [g.name for g in self.groups], self.run_.settings.repetitions)
+        return bool(self.decisions) and self.decisions[-1][0].stops
+
+    def probed_groups(self) -> list[str]:
+        """The groups with readings of this run's sample (the adaptive design's choice)."""
+        df = self.session.log.readings()
+        df = df[(df["sample"] == self.sample) & (df["gripper"] == self.session.gripper.name)]
+        done = grasps_done(df, self.run_.settings.repetitions)[0]
+        return [g.name for g in self.groups if g.name in done]
 
     def start(self) -> "BenchProbe":
         self._thread = threading.Thread(target=self.run, name="probe", daemon=True)
@@ -403,6 +440,28 @@ class BenchProbe:
     def join(self, timeout_s: float | None = None) -> None:
         if self._thread is not None:
             self._thread.join(timeout_s)
+
+
+def adaptive_decider(session: wf.Session, max_grasps: int = DEFAULT_MAX_GRASPS, sealed_air: bool = False) -> Decider:
+    """The adaptive probing's design: stage 2 (physics) through the measurement model the
+    estimation step's physics model reads the FEM through (``guided.measurement_model_for``: on
+    the twin its hidden truth, labelled so; on the real bench the session's calibration, else
+    the shipped one), the gripper's built-in surrogate table; at most ``max_grasps`` grasps."""
+    truth = twin_measurement_model() if session.hidden is not None else None
+    choice = wf.measurement_model_for(session, sealed_air, truth)
+    return Decider(choice.calibration, session.gripper.name, max_grasps=max_grasps)
+
+
+def decision_rows(decisions) -> list[dict]:
+    """One row per decision of an adaptive run, for the app: the grasp, the group squeezed (or
+    the stop), stage 2 on the readings before it, the ranked groups with their gains, and why."""
+    rows = []
+    for d, from_log in decisions:
+        ranked = ", ".join(f"{r.group} {r.gain:.2f}{'=' if r.tied else ''}" for r in d.ranking) or "–"
+        stage2 = "no reading yet" if d.family is None else f"{d.family} p {d.probability:.2f}"
+        rows.append({"grasp": d.step, "squeezed": d.chosen or "(stop)", "stage 2 before it": stage2,
+                     "ranked (gain, bits)": ranked, "why": d.why + (" (decided before a restart)" if from_log else "")})
+    return rows
 
 
 _ACTIVE: list[BenchProbe] = []  # every probe run of this process, for the stop control
