@@ -462,7 +462,7 @@ def choose(ranking: list[GroupGain], squeezed: dict[str, int]) -> tuple[str, str
         why = f"{pick.group}: the largest expected gain, {gain}"
     n = squeezed.get(pick.group, 0)
     if n:
-        why += f"; a repeat (squeezed {n}× already): the design ranks it above every other group"
+        why += f"; a repeat (squeezed {n}× already): ranked first, and no group tied with it was squeezed fewer times"
     return pick.group, why
 
 
