@@ -121,10 +121,9 @@ def test_a_group_is_repeated_only_when_the_design_ranks_it_first(fake_table, tmp
     for d in decisions[:-1]:
         if times.get(d.chosen):
             repeats += 1
-            top = d.ranking[0]
-            assert d.chosen == top.group and "a repeat" in d.why
-            tied = [r.group for r in d.ranking[1:] if r.tied]
-            assert all(times.get(g, 0) >= times[d.chosen] for g in tied)  # no fresher group as good
+            pool = [d.ranking[0], *(r for r in d.ranking[1:] if r.tied)]  # the first and those tied with it
+            assert d.chosen in [r.group for r in pool] and "a repeat" in d.why
+            assert all(times.get(r.group, 0) >= times[d.chosen] for r in pool)  # no fresher group as good
         times[d.chosen] = times.get(d.chosen, 0) + 1
     assert repeats >= 1  # this cavity does not settle: the budget is spent on repeats the design asks for
     # the squeezes follow the decisions, each repeat in its own block of repetitions

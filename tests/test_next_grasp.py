@@ -125,3 +125,26 @@ def test_bad_input_exits_2(tmp_path, capsys):
     assert main(["next", str(edge)]) == 2
     err = " ".join(capsys.readouterr().err.split())
     assert "error: next:" in err and "surrogate table" in err and "X:edge:+Y" in err
+
+
+def test_the_particles_keep_the_fits_correlation():
+    """A cube's a and z read through one pair are correlated; drawn independently they would
+    fill a square the data rule out (the flaw behind repeated grasps): the particles keep the
+    fit's correlation, and each dimension its truncated marginal."""
+    t = builtin_table("G20")
+    res = estimate_physics(_observations(t, Sphere(18.0)), GRIPPERS["G20"], t, MODEL)
+    fit = res.fits["cube"]
+    names, A = fit.spec.report()
+    assert fit.report_corr.shape == (len(names), len(names))
+    assert np.allclose(fit.report_corr, fit.report_corr.T) and np.allclose(np.diag(fit.report_corr), 1.0)
+    rng = np.random.default_rng(0)
+    strong = copy.copy(fit)
+    strong.std = {nm: 0.5 for nm in names}
+    strong.report_corr = np.array([[1.0, 0.9], [0.9, 1.0]])
+    dims = next_grasp._draw_theta(strong, fit.spec, 4000, rng) @ A.T
+    assert np.corrcoef(dims.T)[0, 1] > 0.8
+    independent = copy.copy(strong)
+    independent.report_corr = None
+    dims = next_grasp._draw_theta(independent, fit.spec, 4000, rng) @ A.T
+    assert abs(np.corrcoef(dims.T)[0, 1]) < 0.1
+    assert np.allclose(dims.mean(axis=0), A @ fit.theta, atol=0.1)

@@ -180,8 +180,10 @@ def _draw_theta(fit: PhysicsFit, spec, count: int, rng: np.random.Generator) -> 
     normal of the fit's std truncated to its feasible range — [choice] truncated, not
     clipped: clipping piles particles on the bounds (M_full's sphere, r = 5.6 ± 12.6 mm, would
     put a third of them at exactly 0.5 mm); an unidentified one (infinite std) uniform over
-    the range. The dimensions are drawn independently (the fit keeps their stds, not their
-    covariance), mapped back to θ and held inside the fit's box."""
+    the range. The dimensions keep the fit's correlation (a Gaussian copula: correlated
+    normals mapped to uniforms, then through each truncated marginal): drawn independently, a
+    cube's a and z after one pair fill a square where the data allow only a thin ridge, and a
+    repeat of the same grasp then looks informative. Mapped back to θ and held inside the box."""
     q = len(spec.params)
     if q == 0:
         return np.zeros((count, 0))
@@ -189,7 +191,7 @@ def _draw_theta(fit: PhysicsFit, spec, count: int, rng: np.random.Generator) -> 
     mean = A @ np.asarray(fit.theta, float)
     lo, hi = (np.asarray(b, float) for b in spec.report_bounds())
     std = np.array([fit.std.get(nm, math.inf) for nm in names], float)
-    u = rng.random((count, q))
+    u = _correlated_uniforms(fit.report_corr, count, q, rng)
     report = np.empty((count, q))
     for k in range(q):
         report[:, k] = _truncated_normal(u[:, k], mean[k], std[k], lo[k], hi[k])
@@ -198,6 +200,19 @@ def _draw_theta(fit: PhysicsFit, spec, count: int, rng: np.random.Generator) -> 
     if spec.family == "pyramid":  # the apex beyond the base, as the fit keeps it
         theta[:, 2] = np.clip(np.maximum(theta[:, 2], theta[:, 1] + MIN_HALF), spec.lo[2], spec.hi[2])
     return theta
+
+
+def _correlated_uniforms(corr, count: int, q: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, q) uniforms whose normal scores have correlation ``corr`` (independent when
+    the fit has none); a correlation that is not positive definite (rounding at ±1) is
+    clipped to its nearest one by its eigenvalues."""
+    z = rng.standard_normal((count, q))
+    if corr is None or np.shape(corr) != (q, q) or np.allclose(corr, np.eye(q)):
+        return ndtr(z)
+    lam, V = np.linalg.eigh(np.asarray(corr, float))
+    root = V * np.sqrt(np.clip(lam, 0.0, None))
+    z = z @ root.T
+    return np.clip(ndtr(z / np.sqrt(np.clip(np.sum(root**2, axis=1), 1e-12, None))), 1e-12, 1 - 1e-12)
 
 
 def _truncated_normal(u: np.ndarray, mean: float, std: float, lo: float, hi: float) -> np.ndarray:
@@ -462,7 +477,8 @@ def choose(ranking: list[GroupGain], squeezed: dict[str, int]) -> tuple[str, str
         why = f"{pick.group}: the largest expected gain, {gain}"
     n = squeezed.get(pick.group, 0)
     if n:
-        why += f"; a repeat (squeezed {n}× already): ranked first, and no group tied with it was squeezed fewer times"
+        rank = "ranked first" if pick is top else "tied with the first"
+        why += f"; a repeat (squeezed {n}× already): {rank}, and no group tied with it was squeezed fewer times"
     return pick.group, why
 
 

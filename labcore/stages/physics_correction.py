@@ -168,7 +168,7 @@ def correct_physics(fit: PhysicsFit, obs, gripper: Gripper, table: SurrogateTabl
     if best_cost < cost0:
         out.cavity, out.kept = fit.spec.cavity(best_theta), "corrected"
         out.theta = tuple(float(v) for v in best_theta)
-        out.std, out.interval95, _ = dimension_intervals(fit.spec, best_theta, best_r, huber_weights(best_r, delta),
+        out.std, out.interval95, *_ = dimension_intervals(fit.spec, best_theta, best_r, huber_weights(best_r, delta),
                                                          jac_fn(best_theta), len(obs), model, model.jaw_rel_sigma())
         out.reason = f"it lowers the FEM misfit from {100 * out.rms_before:.1f} % to {100 * out.rms_after:.1f} %"
     elif out.steps:

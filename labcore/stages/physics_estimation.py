@@ -207,6 +207,9 @@ class PhysicsFit:
     dof: int = 0
     #: with a mass: (V(θ) − V_mass)/σ_V, the volume's standardised residual
     mass_z: float | None = None
+    #: correlation of the reported dimensions (``spec.report()``'s order), as their std came
+    #: from one covariance: what ``labcore.stages.next_grasp`` draws its particles with
+    report_corr: np.ndarray | None = None
 
     def summary(self) -> dict:
         return {"family": self.family, "cavity": str(self.cavity), "rss": self.rss, "bic": self.bic, "q": self.q,
@@ -825,8 +828,9 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         criterion = bic(rss, n, q, settings.noise_floor)
     else:
         raise ValueError(f"unknown selection {settings.selection!r}: 'huber', 'robust' or 'gaussian'")
-    no_size = ({}, {}, 0.0)
-    std, ci, s2 = dimension_intervals(spec, theta, r, w, jac, len(obs), model, sigma, alternatives) if q else no_size
+    no_size = ({}, {}, 0.0, np.zeros((0, 0)))
+    std, ci, s2, corr = dimension_intervals(spec, theta, r, w, jac, len(obs), model, sigma, alternatives) if q \
+        else no_size
     locs = [o.location.name for o in obs]
     pred = r[: len(obs)] * fwd.meas + fwd.meas
     chi2, dof, mass_z = _fit_statistic(spec, theta, r, len(obs), q, fwd, sigma)
@@ -838,12 +842,12 @@ def _finish(spec, theta, r, fl, cost, jac, obs, fwd, model, settings, surr_error
         at_bound=[nm for nm, v, hi in zip(spec.params, theta, spec.hi) if v >= hi - 1e-3], spec=spec,
         sigma_rel=float(math.sqrt(max(s2, 0.0))) if q else sigma,
         alternatives=[str(spec.cavity(t)) for t in alternatives], noise_rel=float(sigma), chi2=chi2, dof=dof,
-        mass_z=mass_z)
+        mass_z=mass_z, report_corr=corr)
 
 
 def dimension_intervals(spec, theta, r, w, jac, n_obs: int, model: MeasurementModel, sigma: float,
-                        alternatives=()) -> tuple[dict, dict, float]:
-    """(std, 95 % interval, s²) of the reported dimensions of a fit at θ: ``r`` its relative
+                        alternatives=()) -> tuple[dict, dict, float, np.ndarray]:
+    """(std, 95 % interval, s², correlation) of the reported dimensions of a fit at θ: ``r`` its relative
     residuals (the jaws first, ``n_obs`` of them), ``w`` their Huber weights, ``jac`` their
     Jacobian, ``sigma`` the stated per-jaw noise. Stage 2 calls it at the surrogate fit; the
     correction (``labcore.stages.physics_correction``) at the FEM-corrected θ, with the FEM's
@@ -874,7 +878,21 @@ def dimension_intervals(spec, theta, r, w, jac, n_obs: int, model: MeasurementMo
             v = float((A @ alt)[k])
             lo, hi = min(lo, v), (max(hi, v) if v < hi_r[k] - 1e-6 else feasible_hi[k])
         ci[name] = (float(lo), float(hi))
-    return std, ci, s2
+    return std, ci, s2, _report_correlation(A, cov)
+
+
+def _report_correlation(A: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Correlation matrix of the reported dimensions A·θ; a dimension resting on a θ the data
+    do not see (``_covariance``: infinite variance) is uncorrelated with the others."""
+    blind = ~np.isfinite(np.diag(cov))
+    c = A @ np.where(np.isfinite(cov), cov, 0.0) @ A.T
+    unseen = (np.abs(A[:, blind]) > 0).any(axis=1)
+    sd = np.sqrt(np.clip(np.diag(c), 0.0, None))
+    ok = (sd > 0) & ~unseen
+    corr = np.eye(len(c))
+    corr[np.ix_(ok, ok)] = c[np.ix_(ok, ok)] / np.outer(sd[ok], sd[ok])
+    np.fill_diagonal(corr, 1.0)
+    return np.clip(corr, -1.0, 1.0)
 
 
 def _fit_statistic(spec, theta, r, n_obs: int, q: int, fwd: _Forward, sigma: float) -> tuple[float, int, float | None]:
