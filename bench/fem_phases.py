@@ -7,7 +7,9 @@ Each grasp runs `python -m labcore squeeze CUBE --gripper G20 --location GROUP -
 --no-cache --json` in a fresh process, with timers wrapped around the engine's phases (the
 numbers are the same code's, only timed). Wall columns add up along the main thread; the
 solver's imports run in a background thread while gmsh meshes (`sim.fem.preload_solver_modules`),
-so "preload" is that thread's own span and overlaps "meshing". CPU counts both threads.
+so "preload" is that thread's own span and overlaps "meshing"; likewise the METIS ordering runs
+beside felupe's first residual and tangent (`sim.fem.Problem._start_ordering`). CPU counts all
+threads.
 Timings are noisy when other jobs share the 2 cores: compare CPU then.
 """
 
@@ -51,7 +53,14 @@ wrap(sim.fem.Problem, "__init__", "felupe body and boundary conditions")
 wrap(sim.fem.Problem, "_residual", "residuals")
 wrap(sim.fem.Problem, "_tangent", "tangents (felupe)")
 wrap(sim.fem.Problem, "_split_fast", "free blocks of the tangent")
-wrap(sim.fem, "nested_dissection", "METIS ordering")
+nd = sim.fem.nested_dissection
+def timed_nd(*a, **k):  # in the engine's background thread (sim.fem.Problem._start_ordering)
+    t = time.perf_counter()
+    try:
+        return nd(*a, **k)
+    finally:
+        span["METIS"] = (t - T0, time.perf_counter() - T0)
+sim.fem.nested_dissection = timed_nd
 wrap(sim.fem.Problem, "_linear_step", "triangular solves")
 wrap(sim.grasp.GraspModel, "result", "result (mirroring, stresses, checks)")
 import cvxopt.cholmod as ch
@@ -89,9 +98,11 @@ def show(cube: str, group: str, p: dict) -> None:
     print(f"  {'phase':42s} {'wall s':>7s} {'CPU s':>7s} {'calls':>5s}")
     for k, (w, c, n) in p["acc"].items():
         print(f"  {k:42s} {w:7.3f} {c:7.3f} {n:5d}")
-    if "preload" in p["span"]:
-        a, b = p["span"]["preload"]
-        print(f"  {'preload thread (overlaps meshing)':42s} {b - a:7.3f} {'':7s}       from {a:.2f} s to {b:.2f} s")
+    for key, label in (("preload", "preload thread (overlaps meshing)"),
+                       ("METIS", "METIS thread (overlaps the first tangent)")):
+        if key in p["span"]:
+            a, b = p["span"][key]
+            print(f"  {label:42s} {b - a:7.3f} {'':7s}       from {a:.2f} s to {b:.2f} s")
     w, c = p["total"]
     print(f"  {'total in the process':42s} {w:7.3f} {c:7.3f}")
 

@@ -200,9 +200,11 @@ class Problem:
         self._r = None  # residual at the current state
         self._chol_cache = {}  # symbolic Cholesky analysis, reused across iterations
         self._perm = None  # fill-reducing ordering of the free dofs (False: none)
+        self._perm_thread = None  # computing it in the background (see _start_ordering)
         self._factor = None  # (factor of K11, K10, rank-one gas term) of the last tangent
         self._split = None  # gather maps of the tangent's free blocks (see _split_maps)
         self._shifts_this_solve = 0  # indefinite tangents in the current Newton solve
+        self._start_ordering()
 
     # -- boundary conditions ------------------------------------------------------
     def _setup_dofs(self):
@@ -224,6 +226,39 @@ class Problem:
         # reaction of the +A jaw, scaled to the whole jaw (cut by in-plane mirror planes)
         self._jaw_dofs = 3 * self.mesh.jaw_nodes[+1] + A
         self._jaw_mult = 2 ** sum(1 for i in self.mesh.sym_axes if i != A)
+
+    def _start_ordering(self):
+        """Compute the METIS ordering in a background thread, joined by the first
+        ``_refactor``: it depends on the mesh only, and pymetis and NumPy release the GIL, so
+        on the second core it overlaps felupe's first residual and tangent (≈0.25 s of the
+        ≈0.8 s, whose sparsity pattern felupe builds on the first call). The result is the
+        same ordering as computed inline."""
+        if self.solver.ordering != "metis":
+            return
+        out = {}
+
+        def run():
+            try:
+                out["perm"] = nested_dissection(self.mesh.cells, len(self.mesh.points), self.dof1)
+            except BaseException as e:  # noqa: BLE001 - re-raised on the solving thread
+                out["error"] = e
+
+        self._perm_thread = (threading.Thread(target=run, name="sim-metis", daemon=True), out)
+        self._perm_thread[0].start()
+
+    def _ordering(self):
+        """The fill-reducing ordering of the free dofs (None: CHOLMOD's own AMD)."""
+        if self._perm is None and self._perm_thread is not None:
+            thread, out = self._perm_thread
+            thread.join()
+            self._perm_thread = None
+            if "error" in out:
+                raise out["error"]
+            self._perm = out["perm"]
+            if self._perm is None:
+                self._perm = False
+                _warn_once("pymetis not installed: CHOLMOD's AMD ordering (≈2x slower)")
+        return self._perm if self._perm is not False else None
 
     # -- state --------------------------------------------------------------------
     @property
@@ -315,12 +350,7 @@ class Problem:
             K11, K10 = self._split_fast(K)
         else:
             K11, K10 = self._partition(K)
-        if self._perm is None and self.solver.ordering == "metis":
-            self._perm = nested_dissection(self.mesh.cells, len(self.mesh.points), self.dof1)
-            if self._perm is None:
-                self._perm = False
-                _warn_once("pymetis not installed: CHOLMOD's AMD ordering (≈2x slower)")
-        perm = self._perm if self._perm is not False else None
+        perm = self._ordering()
         shifted = self._shifts_this_solve > 0  # indefinite before in this solve: skip the failing try
         if not shifted:
             try:
