@@ -420,6 +420,13 @@ def _size_fields(gmsh, s: MeshSettings, footprint_tags, cavity_tags, foot_curves
     gmsh.option.setNumber("Mesh.Algorithm", 6)  # Frontal-Delaunay surfaces
     gmsh.option.setNumber("Mesh.Algorithm3D", 1)  # Delaunay volumes
     gmsh.option.setNumber("Mesh.Optimize", 1)
+    # gmsh integrates 1/size along each curve to place its nodes, by default to a relative
+    # 1e-9: with our background field that took 0.35 of the 0.6 s CPU of a 1.3 mm grasp's
+    # mesh (M_cube octant). 1e-4 takes 0.02 s and gives meshes of the same sizes and quality
+    # (min dihedral 10.8-13.3° against 11.6-12.7° on four cubes), only another realisation:
+    # the forces of 23 reference grasps moved by 0.15 % rms, 0.34 % at most, about the
+    # default mesh's own spread between X, Y and Z of one symmetric grasp (M_cube 0.3 %).
+    gmsh.option.setNumber("Mesh.LcIntegrationPrecision", 1e-4)
 
 
 def _gmsh_tets(gmsh) -> tuple[np.ndarray, np.ndarray]:
