@@ -24,8 +24,8 @@ from tests.surrogate_fakes import fake_fem, fake_table
 
 #: the shipped tables' hashes: a re-stamp for a new engine (surrogate check --fem N --restamp)
 #: changes them, since the engine digest is part of what is hashed; the depths stay the same
-SHIPPED_HASHES = {"G20": "b8722dbf331ad88404ca6295b2d460c4c5d1474d0525b4d1446eac446f48dc80",
-                  "G25": "11773db8b4c8b0c57c8c2384e6648c0038c82be4230701b1dccb87405ba334d0"}
+SHIPPED_HASHES = {"G20": "7322a2623b015a51570c4d049629f297b6129229aaaded3fdcf1e2b07f411770",
+                  "G25": "8f0da3b7e862cce9ec8b37c066c692bf53e51c9790588be16b3449e29b96fddc"}
 
 
 def shipped(gripper: str = "G20") -> dict:
