@@ -50,7 +50,8 @@ def run(args) -> int:
     view = views.for_model(choice.model)
     estimates = estimate_from_args(args, df, samples, choice, view)
     view.show_estimates(args, estimates)
-    session.write_json(args.out, view.estimate_payload(args, estimates, choice))
+    if args.out is not None:  # the payload only for the file: its metrics on meshes cost ~0.5 s (views.mesh_metrics)
+        session.write_json(args.out, view.estimate_payload(args, estimates, choice))
     if args.record:
         models.get(choice.model).write_recording(args.record, estimates)
     return EXIT_OK

@@ -10,7 +10,7 @@ from rich.table import Table
 from ..workflow import session
 from .console import print_results, say
 from .options import settings_from_args
-from .views import GenericView
+from .views import GenericView, mesh_metrics
 
 
 class InfluenceView(GenericView):
@@ -25,7 +25,7 @@ class InfluenceView(GenericView):
         return session.mass_note(estimates, settings_from_args(args), args.data is not None, args.samples is not None)
 
     def show_estimates(self, args, estimates) -> None:
-        print_results([session.estimate_record(e) for e in estimates], "Stage 2 — estimated cavities")
+        print_results([session.estimate_record(e, meshes=False) for e in estimates], "Stage 2 — estimated cavities")
         for e in estimates:
             tie = session.orientation_tie_note(e.result)
             if tie:
@@ -55,7 +55,8 @@ class InfluenceView(GenericView):
     def correct_payload(self, args, corrections, choice, mesh_settings, material, sim, iterations: int,
                         seconds: float) -> dict:
         fem = {"mesh_settings": mesh_settings.to_dict(), "material": material.to_dict(), **sim.stats()}
-        return session.correct_payload(corrections, settings_from_args(args), iterations, fem, seconds)
+        return session.correct_payload(corrections, settings_from_args(args), iterations, fem, seconds,
+                                       meshes=mesh_metrics(args))
 
     def show_corrections(self, args, payload, corrections) -> None:
         print_results(payload["results"], "Stage 3 — corrected cavities (FEM)")

@@ -25,7 +25,7 @@ from ..core.cavity_syntax import cavity_label
 from ..core.errors import InputError
 from .console import progress_reporter, say
 from .options import settings_from_args
-from .views import GenericView
+from .views import GenericView, mesh_metrics
 
 out_console = Console()
 
@@ -246,7 +246,7 @@ class PhysicsView(GenericView):
 
     def correct_payload(self, args, corrections, choice, mesh_settings, material, sim, iterations: int,
                         seconds: float) -> dict:
-        return payload("correct", [physics_session.correction_record(c) for c in corrections], choice,
+        return payload("correct", [physics_session.correction_record(c, mesh_metrics(args)) for c in corrections], choice,
                        calibration_file(args, choice), fem={"mesh_settings": mesh_settings.to_dict()},
                        iterations=iterations)
 

@@ -18,6 +18,13 @@ from .console import print_results, say
 VIEWS = {"influence": "labcore.commands.influence", "physics": "labcore.commands.physics"}
 
 
+def mesh_metrics(args) -> bool:
+    """Whether a payload gets the metrics made on meshes (IoU, surface distance): only when
+    it is written (--out); the tables on the terminal show neither, and trimesh, manifold3d
+    and the meshing cost ~0.5 s."""
+    return args.out is not None
+
+
 class GenericView:
     """Any registered model: its records in the common table, its JSON entries in the file."""
 

@@ -19,20 +19,23 @@ def dimension_names(cavity: Cavity) -> list[str]:
     return cavity.dimension_names()
 
 
-def compare(estimate: Cavity, truth: Cavity) -> dict:
+def compare(estimate: Cavity, truth: Cavity, meshes: bool = True) -> dict:
     """ABS and % error per dimension, RMSE, volume error, SRE, IoU and surface distance.
 
     Per-dimension errors need the same family (and, for a pyramid, orientation); otherwise
-    only the geometric metrics are given."""
+    only the geometric metrics are given. ``meshes=False`` leaves out the two metrics made on
+    meshes (IoU, surface distance: trimesh and manifold3d, ~0.3 s to import, and the meshing),
+    for a table on the terminal, which shows neither."""
     out: dict = {
         "family_correct": estimate.family == truth.family,
         "volume_true_mm3": truth.volume(),
         "volume_estimate_mm3": estimate.volume(),
         "volume_error_mm3": estimate.volume() - truth.volume(),
         "volume_error_pct": (100 * (estimate.volume() - truth.volume()) / truth.volume()) if truth.volume() else None,
-        "iou": iou(estimate, truth),
-        "surface_distance_mm": surface_distance(estimate, truth),
     }
+    if meshes:
+        out["iou"] = iou(estimate, truth)
+        out["surface_distance_mm"] = surface_distance(estimate, truth)
     same_shape = truth.same_shape_kind(estimate)
     if same_shape:
         e, t = dimension_vector(estimate), dimension_vector(truth)

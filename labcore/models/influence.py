@@ -212,7 +212,9 @@ def uncalibrated_influence_warning(material: Material) -> str:
             "model's stage 3); `--model physics` corrects on the calibrated measurement model")
 
 
-def estimate_record(e: SampleEstimate) -> dict:
+def estimate_record(e: SampleEstimate, meshes: bool = True) -> dict:
+    """One result of the JSON; ``meshes=False``: without the metrics made on meshes
+    (``labcore.core.metrics.compare``), for a table that shows none."""
     best = e.result.best
     extra = {
         "bic_by_family": e.result.bic_by_family(),
@@ -228,7 +230,7 @@ def estimate_record(e: SampleEstimate) -> dict:
     }
     if e.truth is not None:
         extra["truth"] = str(e.truth)
-        extra["metrics"] = compare(best.cavity, e.truth)
+        extra["metrics"] = compare(best.cavity, e.truth, meshes)
     return result_record(e.sample, e.gripper, best.cavity, best, extra)
 
 
@@ -245,7 +247,8 @@ def step_record(step: CorrectionStep) -> dict:
     }
 
 
-def correction_record(c: SampleCorrection) -> dict:
+def correction_record(c: SampleCorrection, meshes: bool = True) -> dict:
+    """One result of the JSON; ``meshes``: as ``estimate_record``."""
     e, res = c.estimate, c.result
     best = e.result.best
     detail = {
@@ -266,8 +269,8 @@ def correction_record(c: SampleCorrection) -> dict:
              "mass_used": e.result.mass_volume_mm3 is not None, "model": "influence", "model_reason": e.model_reason}
     if e.truth is not None:
         extra["truth"] = str(e.truth)
-        extra["metrics"] = compare(c.cavity, e.truth)
-        extra["metrics_stage2"] = compare(best.cavity, e.truth)
+        extra["metrics"] = compare(c.cavity, e.truth, meshes)
+        extra["metrics_stage2"] = compare(best.cavity, e.truth, meshes)
     return result_record(e.sample, e.gripper, c.cavity, best, extra)
 
 

@@ -225,7 +225,9 @@ def fit_report(fit):
     return tuple(fit.std), tuple(float(v) for v in fit.theta)
 
 
-def record(e: PhysicsEstimate) -> dict:
+def record(e: PhysicsEstimate, meshes: bool = True) -> dict:
+    """One result of the JSON; ``meshes=False``: without the metrics made on meshes
+    (``labcore.core.metrics.compare``), for a table that shows none."""
     best = e.result.best
     names, vals = fit_report(best)
     rec = {
@@ -251,7 +253,7 @@ def record(e: PhysicsEstimate) -> dict:
     }
     if e.truth is not None:
         rec["truth"] = str(e.truth)
-        rec["metrics"] = compare(best.cavity, e.truth)
+        rec["metrics"] = compare(best.cavity, e.truth, meshes)
     return rec
 
 
@@ -280,11 +282,12 @@ class PhysicsSampleCorrection:
 STAGE2_ONLY = ("cavity", "dimensions_mm", "params", "interval95", "interval95_mm", "std")
 
 
-def correction_record(c: PhysicsSampleCorrection) -> dict:
-    rec = record(c.estimate)
+def correction_record(c: PhysicsSampleCorrection, meshes: bool = True) -> dict:
+    """One result of the JSON; ``meshes``: as ``record``."""
+    rec = record(c.estimate, meshes)
     rec["stage2"] = {k: rec.pop(k) for k in STAGE2_ONLY}
     rec["correction"] = c.result.summary()
     rec["cavity"], rec["dimensions_mm"] = str(c.cavity), c.cavity.dimensions_mm()
     if c.estimate.truth is not None:
-        rec["metrics_stage2"], rec["metrics"] = rec.get("metrics"), compare(c.cavity, c.estimate.truth)
+        rec["metrics_stage2"], rec["metrics"] = rec.get("metrics"), compare(c.cavity, c.estimate.truth, meshes)
     return rec

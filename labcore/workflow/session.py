@@ -243,8 +243,9 @@ def estimate_payload(estimates: list, settings: EstimationSettings) -> dict:
 
 
 def correct_payload(corrections: list[SampleCorrection], settings: EstimationSettings, iterations: int,
-                    fem: dict | None, seconds: float) -> dict:
-    """The results file of ``correct``; ``fem``: the simulator's settings and statistics."""
+                    fem: dict | None, seconds: float, meshes: bool = True) -> dict:
+    """The results file of ``correct``; ``fem``: the simulator's settings and statistics;
+    ``meshes=False``: without the metrics made on meshes (a payload only shown, not written)."""
     return results_payload("correct", **model_fields([c.estimate for c in corrections]),
-                           records=[correction_record(c) for c in corrections], settings=settings.to_dict(),
+                           records=[correction_record(c, meshes) for c in corrections], settings=settings.to_dict(),
                            iterations=iterations, fem=fem, seconds=seconds)
