@@ -204,9 +204,7 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     on stdout and in the JSON; without a calibration, a warning that the result rests on an
     uncalibrated model (and none with one). On M_sphere: the fake table holds no cavity as
     soft as M_cuboid, which reads 'unexplained' there and is not corrected."""
-    import labcore.commands.physics as cmd
-
-    monkeypatch.setattr(cmd, "FemResponseSimulator", _FakeResponse)
+    monkeypatch.setattr("sim.response.FemResponseSimulator", _FakeResponse)  # the view imports it on use
     table = tmp_path / "table.json"
     table.write_text(json.dumps(fake_table().data))
     data = tmp_path / "sphere.csv"

@@ -7,7 +7,7 @@ from __future__ import annotations
 from .. import models
 from ..workflow import session
 from ..core.data import median_depths, uneven_repetitions
-from ..stages.physics_estimation import PhysicsSettings
+from ..stages.physics_settings import PhysicsSettings
 from . import COMMANDS, physics, views
 from .console import EXIT_OK, progress_reporter, say
 from .options import add_estimation_arguments, families_arg, settings_from_args

@@ -13,14 +13,11 @@ from rich.console import Console
 from rich.table import Table
 
 from sim.mesh import MeshSettings
-from sim.response import FemResponseSimulator
 
 from ..core import atomic
 from .. import models
-from ..models import physics_session
 from ..workflow import session
 from ..models.base import BUILTIN, weighing_note
-from ..models.physics import influence_only_options
 from ..core.cavity_syntax import cavity_label
 from ..core.errors import InputError
 from .console import progress_reporter, say
@@ -28,6 +25,14 @@ from .options import settings_from_args
 from .views import GenericView, mesh_metrics
 
 out_console = Console()
+
+
+def _physics_session():
+    """``labcore.models.physics_session``, loaded on first use: the physics model's fit and
+    surrogate tables (scipy, ~0.3 s), which a run of ``--model influence`` never reads."""
+    from ..models import physics_session  # lazy: scipy (~0.3 s), only where the physics model runs
+
+    return physics_session
 
 
 def add_arguments(p) -> None:
@@ -73,7 +78,7 @@ def print_estimates(estimates) -> None:
             family, dims = f"unexplained (closest {best.family} {probs.get(best.family, 0):.2f})", "–"
         else:
             family = f"{best.family} ({probs.get(best.family, 0):.2f})"
-            dims = physics_session.dims_with_intervals(best) + flag
+            dims = _physics_session().dims_with_intervals(best) + flag
         t.add_row(e.sample, e.gripper, family, dims, others or "–", truth)
     out_console.print(t)
     if starred:  # a degenerate fit is never named, but its family keeps its BIC weight
@@ -92,9 +97,16 @@ def say_notes(estimates) -> None:
             say(f"note: {e.sample}: {note}")
 
 
+def _influence_only_options(request) -> tuple[str, ...]:
+    """``labcore.models.physics.influence_only_options``, the physics model loaded on first use."""
+    from ..models.physics import influence_only_options  # lazy: scipy (~0.3 s), only --model auto asks
+
+    return influence_only_options(request)
+
+
 def calibration_from_args(args):
     """The calibration the options name: --calibration FILE, the built-in one, or None (--uncalibrated)."""
-    return physics_session.load_model_calibration(args.calibration, args.uncalibrated)
+    return _physics_session().load_model_calibration(args.calibration, args.uncalibrated)
 
 
 def stage2_calibration(args, choice: models.ModelChoice):
@@ -117,13 +129,13 @@ def choose_model_from_args(args, df, samples=None, influence_only: tuple[str, ..
     settings = settings_from_args(args) if auto else None
     calibration, coverage = None, None
     request = models.EstimateRequest(settings, args.baseline_sample, influence_only=influence_only)
-    if auto and not influence_only_options(request):
+    if auto and not _influence_only_options(request):
         own_bench = args.data is None or args.calibration is not None or args.uncalibrated
-        coverage = physics_session.surrogate_coverage(df, args.surrogate)  # once: the choice reads it too
+        coverage = _physics_session().surrogate_coverage(df, args.surrogate)  # once: the choice reads it too
         calibration = calibration_from_args(args) if own_bench else own_calibration_from_args(args, df, samples,
                                                                                                coverage)
     elif not auto and models.get(args.model).needs_calibration and args.data is not None and args.calibration is None and not args.uncalibrated:
-        coverage = physics_session.surrogate_coverage(df, args.surrogate)
+        coverage = _physics_session().surrogate_coverage(df, args.surrogate)
         calibration = own_calibration_from_args(args, df, samples, coverage)
         if calibration is None and coverage[1] is None:
             calibration = shipped_calibration_for(df)
@@ -140,14 +152,14 @@ def shipped_calibration_for(df):
     """``--model physics`` on a DATA table that cannot calibrate its own bench: the shipped
     calibration, said, when it has a model of every gripper of the table; refused otherwise
     (another gripper's δ₀ is another bench's)."""
-    shipped = physics_session.builtin_calibration()
+    shipped = _physics_session().builtin_calibration()
     lacking = [g for g in df["gripper"].unique() if g not in shipped.models]  # distinct names, in order
     if lacking:
         raise InputError(f"--model physics: no calibration of the {', '.join(lacking)} bench: this table cannot "
                          "calibrate it (see the note above), and the shipped calibration is the example's "
                          f"{', '.join(shipped.models)} bench; give --calibration FILE (`python -m labcore calibrate "
                          "model DATA --on …` on samples of known cavity) or --uncalibrated (E = 0.25 MPa, no offset)")
-    say(f"note: --model physics: the shipped calibration (labcore/data/{physics_session.BUILTIN_CALIBRATION}, the "
+    say(f"note: --model physics: the shipped calibration (labcore/data/{_physics_session().BUILTIN_CALIBRATION}, the "
         "example's bench) for this table; "
         "give --calibration FILE if it was measured on another bench")
     return shipped
@@ -156,18 +168,18 @@ def shipped_calibration_for(df):
 def own_calibration_from_args(args, df, samples, coverage=None):
     """The DATA table's own bench calibrated on its reference samples, or None (said why).
     Nothing is solved when no surrogate table covers the data (``coverage``:
-    ``physics_session.surrogate_coverage`` of it, when known): the physics model could not run."""
-    coverage = coverage if coverage is not None else physics_session.surrogate_coverage(df, args.surrogate)
+    ``_physics_session().surrogate_coverage`` of it, when known): the physics model could not run."""
+    coverage = coverage if coverage is not None else _physics_session().surrogate_coverage(df, args.surrogate)
     if coverage[1] is not None:
         return None
-    cavities = physics_session.own_calibration_cavities(df, samples or {})
+    cavities = _physics_session().own_calibration_cavities(df, samples or {})
     if cavities is None:
-        say(f"note: no calibration for this table: it lacks the samples {', '.join(physics_session.OWN_CALIBRATION_SAMPLES)} "
+        say(f"note: no calibration for this table: it lacks the samples {', '.join(_physics_session().OWN_CALIBRATION_SAMPLES)} "
             "with known cavities that its bench would be calibrated on; give --calibration FILE "
             "(`python -m labcore calibrate model DATA --on …`)")
         return None
     with progress_reporter("calibrate the measurement model (FEM curves)") as progress:
-        cal = physics_session.own_calibration(df, cavities, progress=progress, workers=getattr(args, "workers", None),
+        cal = _physics_session().own_calibration(df, cavities, progress=progress, workers=getattr(args, "workers", None),
                                               samples=samples or {})
     for note in cal.notes:
         say(f"note: {note}")
@@ -190,8 +202,8 @@ def calibration_file(args, choice) -> str | None:
         return None
     if args.calibration:
         return args.calibration
-    if choice.calibration.to_dict() == physics_session.builtin_calibration().to_dict():
-        return f"labcore/data/{physics_session.BUILTIN_CALIBRATION}"
+    if choice.calibration.to_dict() == _physics_session().builtin_calibration().to_dict():
+        return f"labcore/data/{_physics_session().BUILTIN_CALIBRATION}"
     return None
 
 
@@ -222,7 +234,7 @@ class PhysicsView(GenericView):
         print_estimates(estimates)
 
     def estimate_payload(self, args, estimates, choice) -> dict:
-        return payload("estimate", [physics_session.record(e) for e in estimates], choice,
+        return payload("estimate", [_physics_session().record(e) for e in estimates], choice,
                        calibration_file(args, choice))
 
     # -- stage 3 ---------------------------------------------------------------------------
@@ -232,6 +244,8 @@ class PhysicsView(GenericView):
     def simulator(self, args, mesh_settings: MeshSettings, material, cache, progress):
         """(the FEM response simulator, which reports the FEM curves' progress itself; None: the
         correction loop reports none)."""
+        from sim.response import FemResponseSimulator  # lazy: scipy's interpolators, only for stage 3
+
         return FemResponseSimulator(mesh_settings, cache=cache, workers=args.workers, scheduler=args.scheduler,
                                     progress=progress), None
 
@@ -246,7 +260,7 @@ class PhysicsView(GenericView):
 
     def correct_payload(self, args, corrections, choice, mesh_settings, material, sim, iterations: int,
                         seconds: float) -> dict:
-        return payload("correct", [physics_session.correction_record(c, mesh_metrics(args)) for c in corrections], choice,
+        return payload("correct", [_physics_session().correction_record(c, mesh_metrics(args)) for c in corrections], choice,
                        calibration_file(args, choice), fem={"mesh_settings": mesh_settings.to_dict()},
                        iterations=iterations)
 

@@ -38,8 +38,7 @@ from ..models.choice import choose_model
 from ..models.influence import (FitCheck, SampleCorrection, SampleEstimate, correction_record, estimate_record,
                                 mass_note, orientation_tie_note, replay_requests, uncalibrated_influence_warning)
 from ..core.outputs import check_output_path, write_json  # noqa: F401  (the commands' names for them)
-from ..stages.physics_estimation import PhysicsSettings
-from ..models.physics_session import load_model_calibration
+from ..stages.physics_settings import PhysicsSettings
 from ..stages.selection import SelectionResult, select_minimal_set
 
 #: what ``--model`` accepts and its default (``labcore.models``)
@@ -131,6 +130,8 @@ def select_set(gripper: Gripper | str, mesh_settings=None, material=None, *, cac
         if material is not None and (material.sealed_air or material.E != Material().E):
             raise InputError("--E and --sealed-air do not apply with a calibration: its E, offset and air are used")
         if isinstance(calibration, (str, Path)):
+            from ..models.physics_session import load_model_calibration  # lazy: scipy (~0.3 s), a calibrated table only
+
             calibration = load_model_calibration(None if calibration == BUILTIN else str(calibration))
         try:
             model, air_note = calibration.model_without_air(g.name)
