@@ -7,7 +7,7 @@ from __future__ import annotations
 from .. import models
 from ..workflow import session
 from ..core.data import median_depths, uneven_repetitions
-from ..stages.physics_estimation import PhysicsSettings
+from ..stages.physics_settings import PhysicsSettings
 from . import COMMANDS, physics, views
 from .console import EXIT_OK, progress_reporter, say
 from .options import add_estimation_arguments, families_arg, settings_from_args
@@ -50,7 +50,8 @@ def run(args) -> int:
     view = views.for_model(choice.model)
     estimates = estimate_from_args(args, df, samples, choice, view)
     view.show_estimates(args, estimates)
-    session.write_json(args.out, view.estimate_payload(args, estimates, choice))
+    if args.out is not None:  # the payload only for the file: its metrics on meshes cost ~0.5 s (views.mesh_metrics)
+        session.write_json(args.out, view.estimate_payload(args, estimates, choice))
     if args.record:
         models.get(choice.model).write_recording(args.record, estimates)
     return EXIT_OK
