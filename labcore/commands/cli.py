@@ -17,12 +17,20 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import signal
 import sys
 import threading
 from contextlib import contextmanager
 
-from . import COMMANDS
+# One BLAS thread for numpy, set before numpy loads (a command imports it later, lazily). The
+# heavy linear algebra is CHOLMOD's (its own single-threaded BLAS) and the FEM fans out over
+# processes; numpy's dense work is small, so OpenBLAS's second thread only spin-waits beside
+# the solver's METIS and import threads: one squeeze of M_pyramid at Y:center took 0.4 s less
+# CPU and 1 s less wall with it off at load 4 on 2 cores (issue 21 §7). A user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from . import COMMANDS  # noqa: E402  (after the BLAS setting, which must precede numpy)
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 #: an interrupted command exits with 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM), as a shell reports it
