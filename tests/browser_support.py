@@ -159,6 +159,22 @@ def marimo_server(app_path: Path, home: Path, cwd: Path, args: list[str] | None 
         yield server.url
 
 
+def lowest_priority() -> None:
+    """In a child started with ``start_new_session``, before it runs: nice 19 for it and for its
+    session's scheduling group. With the kernel's autogroup scheduling (on by default in most
+    distributions' kernels: /proc/sys/kernel/sched_autogroup_enabled) a new session is a group of
+    its own that gets an equal share of the CPU against every other group whatever its processes'
+    nice, so os.nice alone left rerun's polling loop a whole core of two (measured: 22 s of CPU
+    while chromium drew one recording in 48 s); the group's nice (/proc/self/autogroup) is what
+    yields it. Best effort: without autogroup the file is missing and nice alone is enough."""
+    os.nice(19)
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write("19")
+    except OSError:
+        pass
+
+
 @contextmanager
 def rerun_web_viewer(rrd: Path, home: Path):
     """``rerun --web-viewer`` serving one recording on 127.0.0.1; yields the viewer URL."""
@@ -170,7 +186,7 @@ def rerun_web_viewer(rrd: Path, home: Path):
     # rerun 0.41 serving a file keeps one core busy for as long as it runs (a polling loop, idle
     # or not): at the lowest priority it takes only what the browser drawing the recording leaves
     proc = subprocess.Popen(cmd, env=_env(home), stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                            preexec_fn=lambda: os.nice(19))
+                            preexec_fn=lowest_priority)
     try:
         wait_http(f"http://127.0.0.1:{web}/", 60, proc)
         yield f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
