@@ -19,6 +19,7 @@ import json
 import re
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
@@ -137,9 +138,10 @@ def _click(page, label: str, attempts: int = 4) -> None:
 
 
 @pytest.fixture(scope="module")
-def browser_session(home, recordings, chromium):
+def browser_session(home, recordings, chromium, cli_recordings):
     """Drive the session app through its five steps; returns the session folder and what the page
-    showed at the end (the correction's verdict, the final table's rows)."""
+    showed at the end (the correction's verdict, the final table's rows). The CLI's recordings
+    that need no session are being made meanwhile (``cli_recordings``)."""
     args = ["--hidden", HIDDEN, "--mesh-scale", "4", "--repetitions", "2", "--root", str(recordings),
             "--table", "build", "--kinds", "center,off"]
     with bs.marimo_server(bs.ROOT / "apps" / "session.py", home, cwd=home, args=args) as url:
@@ -247,39 +249,92 @@ def test_review_app_in_browser(home, recordings, browser_session, new_page):
     assert results["final"]["family"] == parse_cavity(HIDDEN).family
 
 
-def _make_recording(kind: str, folder: Path, session: Path) -> Path:
-    """One recording of ``kind``, made the way a user makes it (CLI) or from the session."""
+CLI_KINDS = ("estimate", "squeeze", "correct")  # the recordings a user makes with the CLI
+
+
+def _cli_command(kind: str, folder: Path, session: Path | None) -> tuple[list[str], Path]:
+    """The CLI command that makes the recording ``kind`` in ``folder``, and its output file."""
     out = folder / f"{kind}.rrd"
     cli = [sys.executable, "-m", "labcore"]
     if kind == "estimate":
-        cmd = cli + ["estimate", "--model", "influence", "--record", str(out)]
-    elif kind == "squeeze":
-        cmd = cli + ["squeeze", "M_cuboid", "--gripper", "G20", "--location", "Y:center", "--force", "7.5",
-                     "--mesh-scale", "4", "--record", str(out)]
-    elif kind == "correct":
-        data = folder / "m_cuboid.csv"
-        s = wf.open_session(session)
-        readings = s.log.readings()
-        readings[readings["sample"] == wf.SAMPLE].assign(sample="M_cuboid").to_csv(data, index=False)
-        cmd = cli + ["correct", str(data), "--model", "influence", "--no-mass", "--mesh-scale", "4", "--record",
-                     str(out)]
-    elif kind == "select":
+        return cli + ["estimate", "--model", "influence", "--record", str(out)], out
+    if kind == "squeeze":
+        return cli + ["squeeze", "M_cuboid", "--gripper", "G20", "--location", "Y:center", "--force", "7.5",
+                      "--mesh-scale", "4", "--record", str(out)], out
+    data = folder / "m_cuboid.csv"  # correct: the hidden sample's readings from the session
+    s = wf.open_session(session)
+    readings = s.log.readings()
+    readings[readings["sample"] == wf.SAMPLE].assign(sample="M_cuboid").to_csv(data, index=False)
+    return cli + ["correct", str(data), "--model", "influence", "--no-mass", "--mesh-scale", "4", "--record",
+                  str(out)], out
+
+
+@dataclass
+class CliRecording:
+    """A CLI command making one recording, started in the background (its own process group)."""
+
+    proc: subprocess.Popen
+    out: Path
+    log: Path
+
+    def result(self) -> Path:
+        """The recording, once the command has exited 0 (an AssertionError with its output if not)."""
+        code = self.proc.wait(timeout=600)
+        assert code == 0, f"{self.proc.args} exited {code}: {self.log.read_text(errors='replace')[-3000:]}"
+        return self.out
+
+
+@pytest.fixture(scope="module")
+def cli_recordings(home, tmp_path_factory):
+    """The CLI's recordings, each made by its command in the background so that it runs while the
+    browser waits on something else (the app's FEM, a viewer starting) instead of before the test
+    that shows it: estimate and squeeze are started before the browser session (they do not need
+    it), correct once the session has its readings (``start_correct``). Commands that are still
+    running at the end of the module are stopped by their id."""
+    folder = tmp_path_factory.mktemp("cli-recordings")
+    jobs: dict[str, CliRecording] = {}
+
+    def start(kind: str, session: Path | None = None) -> None:
+        cmd, out = _cli_command(kind, folder, session)
+        log = folder / f"{kind}.log"
+        with open(log, "w") as f:
+            proc = subprocess.Popen(cmd, cwd=folder, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+        jobs[kind] = CliRecording(proc, out, log)
+
+    start("estimate")
+    start("squeeze")
+    yield jobs, start
+    for job in jobs.values():
+        bs.stop_process(job.proc)
+
+
+@pytest.fixture(scope="module")
+def start_correct(cli_recordings, browser_session):
+    jobs, start = cli_recordings
+    start("correct", browser_session[0])
+    return jobs
+
+
+def _make_recording(kind: str, jobs: dict, session: Path, folder: Path) -> Path:
+    """One recording of ``kind``, made the way a user makes it (the CLI's, started by
+    ``cli_recordings``) or from the session."""
+    if kind in CLI_KINDS:
+        return jobs[kind].result()
+    if kind == "select":
+        out = folder / "select.rrd"
         s = wf.open_session(session)
         table = pd.read_csv(session / "stage1_table.csv")
         record_selection(str(out), select_minimal_set(table, s.gripper), s.gripper)
         return out
-    elif kind == "probe":
+    if kind == "probe":
         return session / "probe-1.rrd"  # the probe routine's own recording (hardware.probe_record)
-    else:
-        return session / "session-1.rrd"
-    subprocess.run(cmd, check=True, capture_output=True, cwd=folder)
-    return out
+    return session / "session-1.rrd"
 
 
 @pytest.mark.parametrize("kind", ["estimate", "correct", "squeeze", "select", "probe", "session"])
-def test_recording_in_web_viewer(kind, home, browser_session, tmp_path, new_page):
+def test_recording_in_web_viewer(kind, home, browser_session, start_correct, tmp_path, new_page):
     """Each kind of recording in ``rerun --web-viewer``: drawn, with what its blueprint shows."""
-    rrd = _make_recording(kind, tmp_path, browser_session[0])
+    rrd = _make_recording(kind, start_correct, browser_session[0], tmp_path)
     with bs.rerun_web_viewer(rrd, home) as url:
         page = new_page(width=1280, height=760)
         page.goto(url)
