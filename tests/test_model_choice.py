@@ -219,9 +219,13 @@ def test_correct_reports_the_fit_before_and_after_and_warns_when_uncalibrated(tm
     c = r["correction"]
     assert c["kept"] in ("estimate", "corrected") and c["fit_after"]["robust_cost"] <= c["fit_before"]["robust_cost"]
     assert r["cavity"] == (c["cavity"] if c["kept"] == "corrected" else c["estimate"])
-    # stage 2's own dimensions and intervals apart from the result's, not beside them
-    assert r["stage2"]["cavity"] == c["estimate"] and "interval95" not in r and "params" not in r
+    # stage 2's own dimensions and intervals apart from the result's, not beside them; the
+    # result's intervals are the kept cavity's own (issue 20 §6: stage 2's when it is kept)
+    assert r["stage2"]["cavity"] == c["estimate"] and "params" not in r
     assert set(r["stage2"]["interval95_mm"]) <= set(r["stage2"]["dimensions_mm"])
+    assert r["interval95"] == c["interval95"] and set(r["interval95_mm"]) <= set(r["dimensions_mm"])
+    if c["kept"] == "estimate":
+        assert r["interval95_mm"] == r["stage2"]["interval95_mm"] and r["interval95"] == r["stage2"]["interval95"]
     err = " ".join(captured.err.split())
     assert (f"{100 * c['fit_before']['rms_rel']:.1f} % → {100 * c['fit_after']['rms_rel']:.1f} %: "
             f"kept the {c['kept']} ({c['reason']})") in err and c["reason"]
