@@ -10,7 +10,9 @@ linear-solver comparison.
 Targets: any converged grasp ≤ 5 s through the CLI, meshing and start-up included (issue 21;
 issue 3 set it in-process); the stage-1 table of one gripper ≤ 10 min cold and ≤ 5 s from
 the cache. The grasps are the stage-1 depth grasp (1.3 mm per jaw, G20) of every reference
-cube at X:center and of M_pyramid at Y:center (its apex axis). Through the CLI it is
+cube at X:center, of M_pyramid at Y:center (its apex axis), and of M_cube at the off-centre
+and edge grasps stage 1 also uses (X:off:+Y, X:edge:+Y: a half model, no octant symmetry,
+and the thin wall under the jaw). Through the CLI it is
 `python -m labcore squeeze CUBE --gripper G20 --location GROUP --depth 1.3 --no-cache --json`,
 timed from outside (wall, and the child's user + system CPU). The table is built in a fresh
 temporary cache, with the worker processes `select` uses.
@@ -38,8 +40,10 @@ from sim.grasp import GraspModel  # noqa: E402
 from sim.mesh import MeshSettings  # noqa: E402
 
 DEPTH_MM = 1.3  # per jaw: the stage-1 depth grasp
-#: (cube, group): every reference cube centred on X, and the pyramid along its apex axis
-GRASPS = [(name, "X:center") for name in REFERENCE_CUBES] + [("M_pyramid", "Y:center")]
+#: (cube, group): every reference cube centred on X, the pyramid along its apex axis, and the
+#: thin-walled cube off-centre and at the edge (stage 1's other kinds, the slowest grasps)
+GRASPS = ([(name, "X:center") for name in REFERENCE_CUBES]
+          + [("M_pyramid", "Y:center"), ("M_cube", "X:off:+Y"), ("M_cube", "X:edge:+Y")])
 
 
 def grasp_times(settings: MeshSettings):
