@@ -802,7 +802,7 @@ def dimension_intervals(spec, theta, r, w, jac, n_obs: int, model: MeasurementMo
     cov = _covariance(jac, w, s2, model.sample_rel_error, n_obs)
     names, A = spec.report()
     vals = A @ theta
-    var_r = _report_variances(A, cov)
+    var_r, corr = _report_covariance(A, cov)
     lo_r, hi_r = spec.report_bounds()
     feasible_hi = spec.feasible_report_hi()
     for k, name in enumerate(names):
@@ -818,21 +818,7 @@ def dimension_intervals(spec, theta, r, w, jac, n_obs: int, model: MeasurementMo
             v = float((A @ alt)[k])
             lo, hi = min(lo, v), (max(hi, v) if v < hi_r[k] - 1e-6 else feasible_hi[k])
         ci[name] = (float(lo), float(hi))
-    return std, ci, s2, _report_correlation(A, cov)
-
-
-def _report_correlation(A: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Correlation matrix of the reported dimensions A·θ; a dimension resting on a θ the data
-    do not see (``_covariance``: infinite variance) is uncorrelated with the others."""
-    blind = ~np.isfinite(np.diag(cov))
-    c = A @ np.where(np.isfinite(cov), cov, 0.0) @ A.T
-    unseen = (np.abs(A[:, blind]) > 0).any(axis=1)
-    sd = np.sqrt(np.clip(np.diag(c), 0.0, None))
-    ok = (sd > 0) & ~unseen
-    corr = np.eye(len(c))
-    corr[np.ix_(ok, ok)] = c[np.ix_(ok, ok)] / np.outer(sd[ok], sd[ok])
-    np.fill_diagonal(corr, 1.0)
-    return np.clip(corr, -1.0, 1.0)
+    return std, ci, s2, corr
 
 
 def _fit_statistic(spec, theta, r, n_obs: int, q: int, fwd: _Forward, sigma: float) -> tuple[float, int, float | None]:
@@ -872,13 +858,20 @@ def _common_mode_chi2(jaws: np.ndarray, sigma: float, sample_sigma: float) -> tu
     return (float(np.sum(jaws**2)) - total**2 / n) / sigma**2, n - 1
 
 
-def _report_variances(A: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Variances of the reported dimensions A·θ; infinite where one rests on a θ the data
-    do not see (``_covariance``)."""
+def _report_covariance(A: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(variances, correlation matrix) of the reported dimensions A·θ. A dimension resting on
+    a θ the data do not see (``_covariance``: infinite variance) gets an infinite variance and
+    is uncorrelated with the others."""
     blind = ~np.isfinite(np.diag(cov))
     finite = np.where(np.isfinite(cov), cov, 0.0)
+    unseen = (np.abs(A[:, blind]) > 0).any(axis=1)
     var = np.einsum("ij,jk,ik->i", A, finite, A)
-    return np.where((np.abs(A[:, blind]) > 0).any(axis=1), np.inf, var)
+    sd = np.sqrt(np.clip(var, 0.0, None))
+    ok = (sd > 0) & ~unseen
+    corr = np.eye(len(var))
+    corr[np.ix_(ok, ok)] = (A @ finite @ A.T)[np.ix_(ok, ok)] / np.outer(sd[ok], sd[ok])
+    np.fill_diagonal(corr, 1.0)
+    return np.where(unseen, np.inf, var), np.clip(corr, -1.0, 1.0)
 
 
 def _covariance(jac: np.ndarray, w: np.ndarray, s2: float, sample_rel: float, n_readings: int) -> np.ndarray:
