@@ -458,8 +458,7 @@ def decision_rows(decisions) -> list[dict]:
     rows = []
     for d, from_log in decisions:
         ranked = ", ".join(f"{r.group} {r.gain:.2f}{'=' if r.tied else ''}" for r in d.ranking) or "–"
-        stage2 = "no reading yet" if d.family is None else f"{d.family} p {d.probability:.2f}"
-        rows.append({"grasp": d.step, "squeezed": d.chosen or "(stop)", "stage 2 before it": stage2,
+        rows.append({"grasp": d.step, "squeezed": d.chosen or "(stop)", "stage 2 before it": d.answer,
                      "ranked (gain, bits)": ranked, "why": d.why + (" (decided before a restart)" if from_log else "")})
     return rows
 

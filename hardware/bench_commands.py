@@ -348,9 +348,7 @@ def _decision_shown(recorder):
 
 
 def _stage2_text(d: Decision) -> str:
-    if d.family is None:
-        return "no reading yet"
-    return f"{d.family} p {d.probability:.2f}; {d.status}"
+    return d.answer if d.family is None else f"{d.answer}; {d.status}"
 
 
 def print_adaptive_summary(decisions: list[Decision]) -> None:

@@ -434,6 +434,11 @@ class Decision:
     def stops(self) -> bool:
         return self.chosen is None
 
+    @property
+    def answer(self) -> str:
+        """Stage 2 on the readings before this grasp, in a few words (for tables)."""
+        return "no reading yet" if self.family is None else f"{self.family} p {self.probability:.2f}"
+
     def to_dict(self) -> dict:
         return {"step": self.step, "chosen": self.chosen, "why": self.why, "status": self.status,
                 "settled": self.settled, "family": self.family, "probability": self.probability,
