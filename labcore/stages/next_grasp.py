@@ -3,8 +3,8 @@ more grasp of it is expected to tell about the cavity's family and size.
 
 After stage 2 (physics) the posterior over cavities is represented by particles: N draws of a
 family by its probability (the pyramid's by its orientation's), and of θ from a normal about
-that family's fit with its standard deviation (an unidentified size, infinite std: uniform
-over its feasible range), kept inside the feasible range. A candidate grasp's two readings
+that family's fit with its standard deviations and correlation (an unidentified size,
+infinite std: uniform over its feasible range), kept inside the feasible range. A candidate grasp's two readings
 are predicted for every particle through the surrogate table and the calibrated measurement
 model, and the expected information gain — the mutual information between the readings and
 the hypothesis — is estimated by nested Monte Carlo over the same particles:
