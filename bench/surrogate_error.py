@@ -9,6 +9,10 @@ engine checks tie to the installed one, are read, not solved. The pyramid table 
 1.5× coarser mesh than the default: M_pyramid's default-mesh curve (cached by the
 calibration) gives the mesh's share of its error separately.
 
+A table of other groups (``--kind off|edge``: the off-centre and edge grasps, 12 groups each)
+is checked on the reference cubes and a set drawn off its own levels (seed 53), each cavity
+at 4 of the table's groups, cycling through them so that every group is checked.
+
 Printed: per cavity and grasp the FEM and table depths at the calibrated (E, 7.5 N); per
 family and jaw the RMS and max error over every rung (the E range the table covers); the
 table's build cost. ``--write`` stores the per-family summary in the table file as its
@@ -19,7 +23,8 @@ leaving one level out, solving nothing (run without it first). A rung the FEM fa
 not cached, so a plain run solves it again: ``--cache-only`` solves nothing and leaves out
 (and prints) what the cache does not hold.
 
-    nice -n 5 python bench/surrogate_error.py [--gripper G20] [--surrogate FILE] [--workers 1] [--write]
+    nice -n 5 python bench/surrogate_error.py [--gripper G20] [--kind center|off|edge] [--surrogate FILE]
+                                              [--workers 1] [--write]
     python bench/surrogate_error.py --cache-only [--write]
     python bench/surrogate_error.py --compare [--family cuboid]
 """
@@ -40,7 +45,7 @@ from scipy.interpolate import PchipInterpolator
 from labcore.core.geometry import REFERENCE_CUBES, Cuboid
 from labcore.core.locations import parse_group
 from labcore.models.physics_session import builtin_calibration
-from labcore.stages.surrogate import (DEFAULT_INTERPOLATION, SurrogateTable, builtin_table, leave_one_level_out,
+from labcore.stages.surrogate import (BUILTIN_FILES, DEFAULT_INTERPOLATION, SurrogateTable, leave_one_level_out,
                                       summarize_validation, table_family)
 from sim.baseline import Hypothesis, plan_baseline
 from sim.batch import BatchResult, TaskOutcome
@@ -57,6 +62,14 @@ from sim.surrogate_build import (
 )
 
 GROUPS = ["X:center", "Y:center", "Z:center"]
+#: [choice] a table of more groups than these (the off-centre and edge tables, 12 groups each)
+#: checks each cavity at this many of them, cycling through the table's groups so that every
+#: group is checked: the FEM of every cavity at every group would cost three times as much
+GROUPS_PER_CAVITY = 4
+#: the check set of a table beyond the centred grasps: the reference cubes and a set drawn off
+#: the table's own levels (seed 53), none of which any choice of those tables saw
+OTHER_SEED = 53
+N_OTHER = {"sphere": 2, "cuboid": 3, "pyramid": 3}
 N_RANDOM = {"sphere": 4, "cuboid": 3, "pyramid": 3}
 SEED = 11
 #: [choice] the random cavities are drawn off the grid the shipped G20 table had when this
@@ -104,6 +117,25 @@ def check_cavities(table: SurrogateTable, random: bool = True) -> dict:
     return {k: c for k, c in out.items() if table_family(c.family) in table.families}
 
 
+def other_cavities(table: SurrogateTable) -> dict:
+    """The check set of a table beyond the centred grasps (``OTHER_SEED``)."""
+    out = {k: v.cavity for k, v in REFERENCE_CUBES.items() if v.cavity.family != "none"}
+    levels = {f: d["levels"] for f, d in table.families.items()}
+    fams = [f for f in N_OTHER if f in table.families]
+    for f in fams:
+        new = random_offgrid_cavities(levels, N_OTHER[f], OTHER_SEED + fams.index(f), families=(f,))
+        out.update({f"other {k}": c for k, c in new.items() if c not in out.values()})
+    return {k: c for k, c in out.items() if table_family(c.family) in table.families}
+
+
+def check_groups(table: SurrogateTable, cavs: dict) -> dict[str, list[str]]:
+    """{name: the groups it is checked at}: every group of a centred table; else
+    ``GROUPS_PER_CAVITY`` of them per cavity, the k-th cavity starting where the last left off."""
+    groups = list(table.groups)
+    n = min(GROUPS_PER_CAVITY, len(groups)) if len(groups) > len(GROUPS) else len(groups)
+    return {name: [groups[(k * n + j) % len(groups)] for j in range(n)] for k, name in enumerate(cavs)}
+
+
 class LegacyEntries:
     """Read-only index of grasp-cache entries of the older entry format (``cavitylab-grasp-1``,
     no checksums) under an engine digest the table's checks tie to the installed one: the
@@ -138,19 +170,25 @@ class LegacyEntries:
         return TaskOutcome(task, recs, None, cached=True)
 
 
-def fem_rungs(table: SurrogateTable, cavs: dict, workers: int, mesh_of=None, ladder=None, solve: bool = True):
+def fem_rungs(table: SurrogateTable, cavs: dict, workers: int, mesh_of=None, ladder=None, solve: bool = True,
+              checks: dict | None = None):
     """{(name, group): (plus (k,), minus (k,), flags (k,))} of fresh FEM at the table's rungs
-    (``solve=False``: from the cache only; a rung not there reads NaN, like a failed one)."""
+    (``solve=False``: from the cache only; a rung not there reads NaN, like a failed one), at
+    the groups ``checks`` names per cavity (default ``check_groups``)."""
     ladder = tuple(table.ladder) if ladder is None else ladder
+    checks = check_groups(table, cavs) if checks is None else checks
     engines = equivalent_engines(table.data)
-    plan = plan_baseline([Hypothesis(k, c.family, c) for k, c in cavs.items()], [parse_group(g) for g in GROUPS])
+    groups = list(dict.fromkeys(g for gs in checks.values() for g in gs))
+    plan = plan_baseline([Hypothesis(k, c.family, c) for k, c in cavs.items()], [parse_group(g) for g in groups])
+    plan.entries = [e for e in plan.entries if e.group in checks[e.hypothesis]]
     fam_of = {k: c.family for k, c in cavs.items()}
     solve_mesh = {}
     for e in plan.entries:
         solve_mesh[e.solve] = mesh_of(fam_of[e.hypothesis]) if mesh_of else MeshSettings.from_dict(
             table.families[table_family(fam_of[e.hypothesis])].get("mesh", table.data["mesh"]))
+    needed = sorted(solve_mesh)  # the solves the checked (cavity, group) pairs map onto
     tasks = [curve_task(c, table.gripper, g.name, solve_mesh[i], None, ladder, label=f"check {c} {g.name}")
-             for i, (c, g) in enumerate(plan.solves)]
+             for i, (c, g) in ((i, plan.solves[i]) for i in needed)]
     lookup = LegacyEntries(engines)
     if solve:
         res = solve_or_read(tasks, engines, workers=workers, progress=report, lookup=lookup)
@@ -158,7 +196,7 @@ def fem_rungs(table: SurrogateTable, cavs: dict, workers: int, mesh_of=None, lad
         cache = GraspCache()
         res = BatchResult([read_only(t, engines, cache, lookup) for t in tasks], 0.0, 0, len(tasks), "cache",
                           cache.stats())
-    curves = [curve_from_outcome(o) for o in res.outcomes]
+    curves = dict(zip(needed, (curve_from_outcome(o) for o in res.outcomes)))
     out = {}
     for e in plan.entries:
         dp, dm, fl = rung_depths(curves[e.solve], ladder)
@@ -179,10 +217,10 @@ def read_only(task, engines, cache, lookup) -> TaskOutcome:
 
 
 def error_rows(table: SurrogateTable, cavs: dict, fem: dict) -> list[dict]:
-    """One row per (cavity, group, jaw, rung): FEM depth, table depth, relative error."""
+    """One row per (cavity, group checked, jaw, rung): FEM depth, table depth, relative error."""
     rows = []
     for name, cav in cavs.items():
-        for g in GROUPS:
+        for g in (g for (n, g) in fem if n == name):
             dp, dm, fl = fem[(name, g)]
             for k, q in enumerate(table.ladder):
                 if not (np.isfinite(dp[k]) and np.isfinite(dm[k])):
@@ -212,7 +250,7 @@ def print_cases(table, cavs, fem, f_n, e_mpa) -> None:
     print(f"{'cavity':34} {'grasp':9} {'FEM +/−':>13} {'table +/−':>13} {'err % +/−':>14}")
     lad = np.concatenate([[0.0], table.ladder])
     for name, cav in cavs.items():
-        for g in GROUPS:
+        for g in (g for (n, g) in fem if n == name):
             dp, dm, fl = fem[(name, g)]
             if not np.isfinite(np.concatenate([dp, dm])).all():
                 bad = [f"{f:g}" for f, d in zip(table.ladder, dp + dm) if not np.isfinite(d)]
@@ -239,7 +277,9 @@ def print_summary(rows) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--gripper", default="G20")
-    ap.add_argument("--surrogate", help="a table file (default: the built-in table of --gripper)")
+    ap.add_argument("--surrogate", help="a table file (default: the built-in table of --gripper and --kind)")
+    ap.add_argument("--kind", choices=list(BUILTIN_FILES), default="center",
+                    help="which built-in table: the centred pairs, the off-centre or the edge grasps")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--no-random", action="store_true", help="only the reference cubes")
     ap.add_argument("--write", action="store_true", help="store the validation block in the table file")
@@ -247,12 +287,13 @@ def main(argv=None) -> int:
     ap.add_argument("--cache-only", action="store_true", help="solve nothing: rungs not in the cache are left out")
     ap.add_argument("--family", action="append", help="with --compare: only these table families")
     args = ap.parse_args(argv)
-    path = (Path(args.surrogate) if args.surrogate else
-            Path(__file__).parents[1] / "labcore" / "data" / "surrogate" / f"surrogate_{args.gripper}.json")
-    table = SurrogateTable.load(path) if args.surrogate else builtin_table(args.gripper)
+    path = (Path(args.surrogate) if args.surrogate else Path(__file__).parents[1] / "labcore" / "data" / "surrogate"
+            / BUILTIN_FILES[args.kind].format(gripper=args.gripper))
+    table = SurrogateTable.load(path)
     cal = builtin_calibration()
     model = cal.models.get(args.gripper) or next(iter(cal.models.values()))
-    cavs = check_cavities(table, random=not args.no_random)
+    centred = table.groups == GROUPS
+    cavs = check_cavities(table, random=not args.no_random) if centred else other_cavities(table)
     if args.compare:
         return compare(table, cavs, fem_rungs(table, cavs, args.workers, solve=False)[0], args.family)
     fem, _curves, res, cpu = fem_rungs(table, cavs, args.workers, solve=not args.cache_only)
@@ -298,15 +339,17 @@ def main(argv=None) -> int:
         print(f"  extended ({len(ext)} times, `surrogate extend`): {sum(e['unique_grasps'] for e in ext)} new grasps, "
               f"{sum(e['cpu_seconds'] for e in ext):.0f} s of solver time")
     if args.write:
-        write_block(table, path, block, flagged=len(rows) - len(held))
+        write_block(table, path, block, flagged=len(rows) - len(held), centred=centred)
     return 0
 
 
-def write_block(table: SurrogateTable, path: Path, block: dict, flagged: int) -> None:
+def write_block(table: SurrogateTable, path: Path, block: dict, flagged: int, centred: bool = True) -> None:
     """Store ``block`` as the table's ``validation``, with what it was measured on."""
+    drawn = ({"seed": SEED, "random_per_family": N_RANDOM, "second_seed": SECOND_SEED, "second_per_family": N_SECOND,
+              "fresh_seed": FRESH_SEED, "fresh_per_family": N_FRESH} if centred else
+             {"seed": OTHER_SEED, "random_per_family": N_OTHER, "groups_per_cavity": GROUPS_PER_CAVITY})
     block = {**block, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-             "seed": SEED, "random_per_family": N_RANDOM, "second_seed": SECOND_SEED, "second_per_family": N_SECOND,
-             "fresh_seed": FRESH_SEED, "fresh_per_family": N_FRESH, "command": "bench/surrogate_error.py --write",
+             **drawn, "command": "bench/surrogate_error.py --write",
              "flagged_left_out": flagged, "engine": table.engine,
              "grid": {f: {"levels": d["levels"], "interpolation": d.get("interpolation", DEFAULT_INTERPOLATION)}
                       for f, d in table.families.items()},
@@ -369,7 +412,7 @@ def loo_stats(table: SurrogateTable, family: str) -> dict:
 
 def mesh_share(table: SurrogateTable, workers: int) -> None:
     """The pyramid table's coarser mesh: M_pyramid on the default mesh vs the table's mesh."""
-    if "pyramid" not in table.families:
+    if "pyramid" not in table.families or table.groups != GROUPS:  # measured on the centred table
         return
     cav = {"M_pyramid": REFERENCE_CUBES["M_pyramid"].cavity}
     fine, *_ = fem_rungs(table, cav, workers, mesh_of=lambda f: MeshSettings())

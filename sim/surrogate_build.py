@@ -119,7 +119,12 @@ def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None
 
     ``cache_only``: solve nothing; grasps missing from the cache become failed nodes (filled
     from their neighbours and flagged when the table is read) — a preview of a build that is
-    still running, or a table from a cache that another machine filled."""
+    still running, or a table from a cache that another machine filled.
+
+    Interrupted (Ctrl-C), a build keeps what it finished: every solved grasp is in the cache
+    already, and the table returned holds the groups whose grasps are all solved
+    (``build.interrupted``, ``build.groups_left``); the same build run again solves only the
+    rest. With nothing finished the interrupt goes on."""
     levels = {**LEVELS_MM, **(levels or {})}
     settings = settings or MeshSettings()
     groups = [parse_group(g).name for g in groups]
@@ -127,12 +132,25 @@ def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None
     nodes, plan = plan_nodes(families, groups, levels)
     tasks = [curve_task(cav, gripper, g.name, settings, None, ladder, label=f"surrogate {cav} {g.name}")
              for cav, g in plan.solves]
+    interrupted = False
     if cache_only:
         res = _from_cache(tasks, as_cache(cache))
     else:
-        res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress)
-    curves = [curve_from_outcome(o) for o in res.outcomes]
+        try:
+            res = run_batch(tasks, cache=cache, scheduler=scheduler, workers=workers, progress=progress)
+        except KeyboardInterrupt:
+            if cache is False:
+                raise
+            res, interrupted = _from_cache(tasks, as_cache(cache)), True
     entry = {(e.hypothesis, e.group): e for e in plan.entries}
+    left = []
+    if interrupted:
+        left = [g for g in groups if not all(res.outcomes[entry[(f"{fam}:{','.join(map(str, idx))}", g)].solve].ok
+                                             for fam in families for idx, _ in nodes[fam])]
+        if len(left) == len(groups):
+            raise KeyboardInterrupt
+        groups = [g for g in groups if g not in left]
+    curves = [curve_from_outcome(o) for o in res.outcomes]
     fam_out = {}
     for fam in families:
         lv = levels[fam]
@@ -151,13 +169,14 @@ def build_table(gripper: str, groups, families=("sphere", "cuboid"), levels=None
                         "mesh": settings.to_dict(), "groups": per_group}
         if fam in INTERPOLATION:
             fam_out[fam]["interpolation"] = dict(INTERPOLATION[fam])
-    failed = [{"grasp": o.task.describe(), "error": o.error} for o in res.outcomes if not o.ok]
+    failed = [{"grasp": o.task.describe(), "error": o.error} for o in res.outcomes if not o.ok and not interrupted]
     return {"format": TABLE_FORMAT, "version": TABLE_VERSION, "engine": engine_digest(), "code_version": CODE_VERSION,
             "mesh": settings.to_dict(), "gripper": gripper, "e0_mpa": E0_MPA, "ladder_n": list(ladder),
             "groups": groups, "families": fam_out,
             "build": {"unique_grasps": plan.n_unique, "grid_grasps": len(plan.entries), "solved": res.solved_tasks,
                       "from_cache": res.cached_tasks, "seconds": res.seconds, "backend": res.backend,
-                      "cpu_seconds": float(sum(o.seconds for o in res.outcomes)), "failed": failed}}
+                      "cpu_seconds": float(sum(o.seconds for o in res.outcomes)), "failed": failed,
+                      **({"interrupted": True, "groups_left": left} if interrupted else {})}}
 
 
 def extend_table(table: dict, family: str, add_levels: dict, workers: int | None = None, scheduler=None,

@@ -69,3 +69,16 @@ def calibrations(scene):
 
     bench = build_sim_bench(None, "G20", truth=GripperTruth.drawn(0), seed=7, scene=scene)
     return calibrate_twin_gripper(bench)
+
+
+@pytest.fixture
+def centred_tables_only(monkeypatch):
+    """The built-in surrogate as a gripper with only its centred table would have it: the
+    off-centre and edge files left out (what a table lacking a group does, with the shipped
+    tables covering every group)."""
+    from labcore.stages import surrogate
+
+    monkeypatch.setattr(surrogate, "BUILTIN_FILES", {"center": surrogate.BUILTIN_FILES["center"]})
+    surrogate._builtin_union.cache_clear()
+    yield
+    surrogate._builtin_union.cache_clear()

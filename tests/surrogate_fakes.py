@@ -55,24 +55,29 @@ def fake_depths(family, values, group):
     return f, f
 
 
-def fake_table(gripper="G20", families=("sphere", "cuboid", "pyramid")) -> SurrogateTable:
+def fake_table(gripper="G20", families=("sphere", "cuboid", "pyramid"), groups=GROUPS, validation=None,
+               ladder=LADDER) -> SurrogateTable:
+    """The synthetic table at ``groups`` (an off-centre group reads as the centred one of its
+    axis), with a ``validation`` block when given."""
     fam_out = {}
     for fam in families:
         lv = LEVELS[fam]
         per_group = {}
-        for g in GROUPS:
-            shape = tuple(len(v) for v in lv) + (len(LADDER),)
+        for g in groups:
+            shape = tuple(len(v) for v in lv) + (len(ladder),)
             plus, minus = np.zeros(shape), np.zeros(shape)
             for idx in itertools.product(*[range(len(v)) for v in lv]):
                 fp, fm = fake_depths(fam, [lv[k][i] for k, i in enumerate(idx)], g)
-                for j, f in enumerate(LADDER):
+                for j, f in enumerate(ladder):
                     plus[idx + (j,)] = SOLID_MM_PER_N * f * fp
                     minus[idx + (j,)] = SOLID_MM_PER_N * f * fm
             per_group[g] = {"plus": plus.tolist(), "minus": minus.tolist(),
                             "extrapolated": np.zeros(shape, bool).tolist()}
         fam_out[fam] = {"params": [], "levels": [list(v) for v in lv], "coords": COORDS[fam], "groups": per_group}
     data = {"format": TABLE_FORMAT, "version": TABLE_VERSION, "engine": "fake", "gripper": gripper, "e0_mpa": 0.25,
-            "ladder_n": list(LADDER), "groups": list(GROUPS), "families": fam_out, "build": {}}
+            "ladder_n": list(ladder), "groups": list(groups), "families": fam_out, "build": {}}
+    if validation is not None:
+        data["validation"] = validation
     # stamped as `surrogate build` writes it, so that a test may write it to a file and pass it
     return SurrogateTable(stamp(data), "fake")
 

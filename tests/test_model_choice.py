@@ -41,7 +41,7 @@ def test_explicit_models_are_taken_as_asked():
         choose_model("fem", _readings(), None)
 
 
-def test_auto_is_physics_only_where_a_table_and_a_calibration_cover_the_data(physics_allowed):
+def test_auto_is_physics_only_where_a_table_and_a_calibration_cover_the_data(physics_allowed, centred_tables_only):
     cal = builtin_calibration()
     yes = choose_model("auto", _readings(), cal)
     assert yes.model == "physics" and "surrogate_G20.json" in yes.reason and "M_full, M_sphere" in yes.reason
@@ -137,7 +137,8 @@ def test_physics_correction_recording_and_its_before_after(tmp_path):
     assert {"/plots/M_cuboid/G20/fem_misfit", "/world/M_cuboid/G20/corrected", "/plots/M_sphere/G20/probability"} <= paths
 
 
-def test_auto_calibrates_a_data_table_on_its_own_reference_samples(tmp_path, capsys, monkeypatch, physics_allowed):
+def test_auto_calibrates_a_data_table_on_its_own_reference_samples(tmp_path, capsys, monkeypatch, physics_allowed,
+                                                                  centred_tables_only):
     """Another table (another bench, the twin) is never read through the example's bench's E
     and δ₀: auto calibrates the table's own bench on its M_full and M_sphere (the held-out
     protocol); a table without them keeps the influence model unless --calibration names a

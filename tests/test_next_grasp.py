@@ -114,12 +114,12 @@ def test_next_json_on_the_built_in_example(capsys):
     assert any("unexplained" in n for n in pyramid["notes"])
 
 
-def test_bad_input_exits_2(tmp_path, capsys):
+def test_bad_input_exits_2(tmp_path, capsys, centred_tables_only):
     assert main(["next", "no/such/file.csv"]) == 2
     assert "no/such/file.csv" in capsys.readouterr().err
     assert main(["next", "--draws", "0"]) == 2
     assert "--draws must be between 1" in " ".join(capsys.readouterr().err.split())
-    edge = tmp_path / "edge.csv"  # a grasp the shipped G20 table does not cover
+    edge = tmp_path / "edge.csv"  # a grasp a centred-only G20 table does not cover
     edge.write_text("sample,gripper,location,repetition,depth_mm,force_n\n"
                     "S,G20,+X:edge:+Y,1,2,\nS,G20,-X:edge:+Y,1,2,\n")
     assert main(["next", str(edge)]) == 2

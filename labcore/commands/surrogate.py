@@ -102,9 +102,6 @@ def run_build(args) -> int:
     unknown = [f for f in families if f not in LEVELS_MM]
     if unknown:
         raise InputError(f"--families: no surrogate grid for {', '.join(unknown)} (have {', '.join(LEVELS_MM)})")
-    if "pyramid" in families and any(not g.endswith(":center") for g in groups):
-        raise InputError("the pyramid grid is laid out for the centred grasps only: drop pyramid from --families "
-                         "for other groups")
     out = args.out or f"surrogate_{args.gripper}.json"
     check_out(out)
     with progress_reporter(f"surrogate {args.gripper}") as progress:
@@ -117,7 +114,13 @@ def run_build(args) -> int:
                       f"({b['solved']} solved, {b['from_cache']} from the cache) in {b['seconds']:.0f} s "
                       f"[{b['backend']}]", markup=False)
     warn_failed(b["failed"])
-    return read_back(out)
+    code = read_back(out)
+    if b.get("interrupted"):
+        say(f"interrupted: {out} holds the groups finished ({', '.join(table['groups'])}); not yet "
+            f"{', '.join(b['groups_left'])}. Run the same command again: the grasp cache keeps every solved grasp, "
+            "so only the rest is solved")
+        return 130
+    return code
 
 
 def read_back(out: str) -> int:

@@ -100,7 +100,7 @@ class PhysicsModel(Model):
                 e.result.best, [], "the readings are unexplained by the calibrated model (stage 2's note): no cavity "
                                    f"is named to correct; the closest family's fit ({e.result.best.family}) is kept "
                                    "unreplayed"))
-        table, _ = table_for(e.gripper, options.surrogate)
+        table, _ = table_for(e.gripper, options.surrogate, {o.location.group.name for o in e.result.observations})
         return PhysicsSampleCorrection(e, correct_physics(e.result.best, e.result.observations, GRIPPERS[e.gripper],
                                                           table, e.result.model, simulator, max_iterations=iterations))
 

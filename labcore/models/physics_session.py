@@ -74,8 +74,11 @@ def model_for(cal: Calibration | None, gripper: str) -> tuple[MeasurementModel, 
     return model, notes + ([air_note] if air_note else [])
 
 
-def table_for(gripper: str, path: str | None) -> tuple[SurrogateTable, list[str]]:
-    table = SurrogateTable.load(path) if path else builtin_table(gripper)
+def table_for(gripper: str, path: str | None, groups=None) -> tuple[SurrogateTable, list[str]]:
+    """The surrogate table of ``path``, else the built-in one for ``gripper`` (its files for
+    the location kinds of ``groups``; default every kind), and a note when an other FEM
+    engine built it."""
+    table = SurrogateTable.load(path) if path else builtin_table(gripper, groups)
     notes = []
     msg = table.engine_mismatch(engine_digest())
     if msg:
@@ -139,7 +142,7 @@ def surrogate_coverage(measurements, table_path: str | None = None) -> tuple[dic
     sources = {}
     for gname, groups in groups_by_gripper.items():
         try:
-            table = SurrogateTable.load(table_path) if table_path else builtin_table(gname)
+            table = SurrogateTable.load(table_path) if table_path else builtin_table(gname, groups)
         except FileNotFoundError:
             return sources, f"no surrogate table for {gname} (`python -m labcore surrogate build --gripper {gname}`)"
         missing = sorted(groups - set(table.groups))
@@ -165,6 +168,9 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
     forces_of: dict[tuple[str, str], dict[str, float]] = {}  # one pass, where a filter per sample scans the table
     for sample, gname, loc, f in zip(medians["sample"], medians["gripper"], medians["location"], medians["force_n"]):
         forces_of.setdefault((sample, gname), {})[loc] = F_MAX if f is None or math.isnan(f) else float(f)
+    groups_of: dict[str, set[str]] = {}  # the location groups each gripper read: the table files to load
+    for gname, loc in set(zip(medians["gripper"], medians["location"])):
+        groups_of.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)
     per_gripper = {}  # the measurement model and the surrogate table of each gripper, read once
 
     def fit_chunk(chunk):  # fitted together (estimate_physics_many: the same fits, less overhead)
@@ -172,7 +178,7 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
         for sample, gname in chunk:
             gripper = GRIPPERS[gname]
             if gname not in per_gripper:
-                per_gripper[gname] = (model_for(calibration, gname), table_for(gname, table_path))
+                per_gripper[gname] = (model_for(calibration, gname), table_for(gname, table_path, groups_of[gname]))
             (model, _), (table, _) = per_gripper[gname]
             obs = [Observation(loc, d, gripper.h_flat()) for loc, d in sorted(depths_of[(sample, gname)].items())]
             info = samples.get(sample)

@@ -241,8 +241,9 @@ def set_scales(blocks: list[Block], result: PhysicsResult, table: SurrogateTable
     model, obs = result.model, result.observations
     forces = [F_MAX] * len(obs) if forces is None else list(forces)
     meas = np.array([o.depth_mm for o in obs])
+    read = {o.location.group.name for o in obs}
     for b in blocks:
-        kappa = scale_prior(model, settings, table_error(table, b.family, settings))
+        kappa = scale_prior(model, settings, table_error(table, b.family, settings, read))
         if kappa is None or not obs:
             b.scale = np.ones(len(b.theta))
             continue
@@ -272,7 +273,7 @@ def predict_group(blocks: list[Block], group: str, result: PhysicsResult, table:
         reading, _, zero = spec_readings(b.specs, obs, table, model, [force_n] * 2, b.theta, b.which)
         m = zero + b.scale[:, None] * (reading - zero)  # the particle's own common scale on the FEM part
         mean, sd = _conditioned(m, [old.get(loc.name) for loc in jaws], model,
-                                table_error(table, b.family, settings))
+                                table_error(table, b.family, settings, [group]))
         means.append(mean)
         sds.append(sd)
     return np.vstack(means), np.vstack(sds)
@@ -341,18 +342,12 @@ def _log_likelihoods(y: np.ndarray, mean: np.ndarray, sd: np.ndarray) -> np.ndar
 
 # -- the ranking -------------------------------------------------------------------------------
 def candidate_groups(blocks: list[Block], table: SurrogateTable) -> tuple[list[str], list[str]]:
-    """(the table's groups every particle's family can be read at, notes on the others: the
-    pyramid's table holds the centred grasps only)."""
+    """(the table's groups every particle's family can be read at, notes on the others: a
+    table whose family lacks a group)."""
     ok, skipped = [], []
     for g in table.groups:
-        try:
-            for b in blocks:
-                for sp in b.specs:
-                    sp.view(g, 1)
-        except ValueError:
-            skipped.append(g)
-            continue
-        ok.append(g)
+        readable = all(table.supports(sp.family, sp.view(g, 1)[0]) for b in blocks for sp in b.specs)
+        (ok if readable else skipped).append(g)
     notes = [f"not ranked: {', '.join(skipped)} (the surrogate cannot read every family of the posterior there)"] \
         if skipped else []
     return ok, notes

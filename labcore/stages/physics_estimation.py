@@ -58,7 +58,7 @@ from .measurement_model import MeasurementModel
 from .physics_settings import PHYSICS_FAMILIES, PhysicsSettings  # noqa: F401  (this module's names for them)
 from ..core.robust_fit import (LMRule, bic, bic_weights, forward_difference, gaussian_under_huber, huber_rho,
                                huber_weights, lm_batch, robust_bic)
-from .surrogate import SurrogateTable
+from .surrogate import SurrogateTable, pyramid_group
 from ..core.ties import bic_key, orientation_rank
 from .unexplained import UNEXPLAINED, FitTest, Unexplained
 from ..core.weighing import NONE_RULED_OUT_Z, cavity_volume_mm3, rules_out_none, volume_sigma, void_z
@@ -100,15 +100,17 @@ SURROGATE_LM = LMRule(cost="sum_rho", curvature="irls", damping="current", sched
                       cost_floor=1e-10, lam_max=1e12)
 
 
-def surrogate_rel_error(table: SurrogateTable, family: str | None = None) -> float:
+def surrogate_rel_error(table: SurrogateTable, family: str | None = None, groups=None) -> float:
     """The table's interpolation error for ``family``, relative to the reading: the RMS its
     ``validation`` block measured against fresh FEM off the grid (``SurrogateTable.model_error``;
     a fraction of the FEM depth, taken as a fraction of the reading, which is larger by δ₀: a
     slight overestimate), else its ``error.rms_rel_reading`` record, else
-    ``SURROGATE_REL_ERROR``. The solid cube is a node of every table: no interpolation error."""
+    ``SURROGATE_REL_ERROR``. ``groups``: the grasps read (a union of tables states the error
+    of the parts that hold them). The solid cube is a node of every table: no interpolation
+    error."""
     if family == "none":
         return 0.0
-    measured = table.model_error(family) if family is not None else None
+    measured = table.model_error(family, groups) if family is not None else None
     if measured is not None and math.isfinite(measured) and measured >= 0:
         return measured
     rec = table.data.get("error") if isinstance(table.data.get("error"), dict) else {}
@@ -242,11 +244,8 @@ class FamilySpec:
     def view(self, group: str, jaw_sign: int) -> tuple[str, int]:
         if self.family != "pyramid":
             return group, jaw_sign
-        if not group.endswith(":center"):
-            raise ValueError(f"the pyramid surrogate covers the centred grasps only, not {group}")
-        if "XYZ".index(group[0]) == self.axis:
-            return "Y:center", jaw_sign * self.sign
-        return "X:center", jaw_sign
+        table_group, sign = pyramid_group(self.axis, self.sign, group)
+        return table_group, jaw_sign * sign
 
     def cavity(self, theta) -> Cavity:
         t = [float(v) for v in theta]
@@ -617,17 +616,20 @@ def _forward_for(spec: FamilySpec, obs, table: SurrogateTable, model: Measuremen
     """The fit's forward model of one spec (or of ``specs`` alike, ``_Forward``), the table's
     error for its family and the number of residuals that count (jaws, plus the common
     scale's prior and the mass when used)."""
-    surr = table_error(table, spec.family, settings)
+    surr = table_error(table, spec.family, settings, {o.location.group.name for o in obs})
     kappa = scale_prior(model, settings, surr)
     fwd = _Forward(spec, obs, table, model, forces, target, kappa, specs, mass_scale=model.jaw_rel_sigma(surr),
                    delta=settings.huber_scale)
     return fwd, surr, len(obs) + (kappa is not None) + (target is not None)
 
 
-def table_error(table: SurrogateTable, family: str, settings: PhysicsSettings) -> float:
-    """The relative interpolation error per reading the fit states for ``family``: the
-    settings' when they give one, else the table's measured one (``surrogate_rel_error``)."""
-    return settings.surrogate_error if settings.surrogate_error is not None else surrogate_rel_error(table, family)
+def table_error(table: SurrogateTable, family: str, settings: PhysicsSettings, groups=None) -> float:
+    """The relative interpolation error per reading the fit states for ``family`` at the
+    grasps ``groups`` (default: every group of the table): the settings' when they give one,
+    else the table's measured one (``surrogate_rel_error``)."""
+    if settings.surrogate_error is not None:
+        return settings.surrogate_error
+    return surrogate_rel_error(table, family, groups)
 
 
 def scale_prior(model: MeasurementModel, settings: PhysicsSettings, table_rel_error: float) -> float | None:

@@ -47,6 +47,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline, PchipInterpolator, RBFInterpolator
 
 from ..core.geometry import HALF_SIDE, W_MIN, Cavity, Pyramid
+from ..core.locations import LocationGroup, parse_group
 from ..core.surrogate_file import HASH_KEY, SurrogateError, SurrogateFileError, verify
 
 TABLE_FORMAT = "cavitylab-surrogate"
@@ -92,7 +93,45 @@ class SurrogateTable:
         self.ladder = np.asarray(data["ladder_n"], float)
         self.groups = list(data["groups"])
         self.families = dict(data["families"])
+        self.parts = [self.provenance()]
+        self._part_of = {g: self for g in self.groups}  # which table answers a group (a union: its parts)
         self._memo: dict = {}
+
+    @classmethod
+    def union(cls, tables: list["SurrogateTable"]) -> "SurrogateTable":
+        """One table over several of the same gripper, ladder, E0 and grids (the shipped
+        centred, off-centre and edge tables): each group is read by the table that holds it
+        (its evaluators are kept there, shared by every union of it), with that table's
+        measured error (``model_error``). Each part was checked on its own read; the union is
+        not checked again."""
+        if len(tables) == 1:
+            return tables[0]
+        first = tables[0]
+        families: dict = {}
+        for t in tables:
+            _check_joinable(first, t)
+            for fam, d in t.families.items():
+                if fam in families:
+                    _check_same_grid(families[fam], d, fam, first.source, t.source)
+                    families[fam] = {**families[fam], "groups": {**families[fam]["groups"], **d["groups"]}}
+                else:
+                    families[fam] = d
+        out = cls.__new__(cls)
+        engines = list(dict.fromkeys(t.engine for t in tables))
+        out.data = {"format": TABLE_FORMAT, "version": TABLE_VERSION, "gripper": first.gripper, "e0_mpa": first.e0,
+                    "ladder_n": first.ladder.tolist(), "engine": "+".join(engines),
+                    "groups": [g for t in tables for g in t.groups], "families": families}
+        out.source = " + ".join(t.source for t in tables)
+        out.content_hash = "+".join(t.content_hash or "" for t in tables)
+        out.hashed = all(t.hashed for t in tables)
+        out.gripper, out.e0, out.ladder = first.gripper, first.e0, first.ladder
+        out.groups, out.families = list(dict.fromkeys(out.data["groups"])), families
+        out.parts = [p for t in tables for p in t.parts]
+        out._part_of = {}
+        for t in tables:
+            out._part_of.update({g: part for g, part in t._part_of.items() if g not in out._part_of})
+        out._memo = {}
+        return out
 
     # -- provenance -------------------------------------------------------------------------
     @property
@@ -125,28 +164,42 @@ class SurrogateTable:
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise SurrogateFileError(f"{p}: broken surrogate table ({type(exc).__name__}: {exc})") from exc
 
-    def model_error(self, family: str) -> float | None:
+    def model_error(self, family: str, groups=None) -> float | None:
         """The table's measured RMS error for ``family`` as a fraction of the depth (its
-        ``validation`` block, fresh FEM off the grid), or None when the table has none."""
-        fams = self.data.get("validation", {}).get("families", {})
-        v = fams.get(family) or fams.get(table_family(family))
-        return None if v is None else float(v["rms_pct"]) / 100.0
+        ``validation`` block, fresh FEM off the grid), or None when the table has none.
+        ``groups``: the grasps read (default every group); a union of tables states the
+        largest error of the parts that hold them, None when one of those has none."""
+        errors = set()
+        for g in self.groups if groups is None else [g for g in groups if g in self._part_of]:
+            fams = self._part_of[g].data.get("validation", {}).get("families", {})
+            v = fams.get(family) or fams.get(table_family(family))
+            if v is None:
+                return None
+            errors.add(float(v["rms_pct"]) / 100.0)
+        return max(errors) if errors else None
 
     # -- evaluation -------------------------------------------------------------------------
     def supports(self, family: str, group: str) -> bool:
         fam = table_family(family)
-        return group in self.groups and (fam in self.families or family == "none")
+        part = self._part_of.get(group)
+        if part is None:
+            return False
+        return family == "none" or (fam in part.families and group in part.families[fam]["groups"])
 
     def evaluator(self, family: str, group: str, e_mpa: float, force_n: float) -> "GridEvaluator":
+        part = self._part_of.get(group)
+        if part is not None and part is not self:
+            return part.evaluator(family, group, e_mpa, force_n)
         fam = table_family(family)
         if family == "none":  # the solid cube: any grid's zero node, the cuboid's when there is one
             fam = "cuboid" if "cuboid" in self.families else next(iter(self.families))
         if fam not in self.families:
             raise SurrogateError(f"the surrogate table {self.source} has no {family} family "
                                  f"(it has {', '.join(self.families)})")
-        if group not in self.groups:
-            raise SurrogateError(f"the surrogate table {self.source} has no group {group} (it has "
-                                 f"{', '.join(self.groups)}); build one with `python -m labcore surrogate build`")
+        if group not in self.families[fam]["groups"]:
+            raise SurrogateError(f"the surrogate table {self.source} has no group {group} for {family} (it has "
+                                 f"{', '.join(self.families[fam]['groups'])}); build one with `python -m labcore "
+                                 "surrogate build`")
         key = (fam, group, round(float(e_mpa), 12), round(float(force_n), 12))
         if key not in self._memo:
             self._memo[key] = GridEvaluator(self.families[fam], group, self.ladder, force_n * self.e0 / e_mpa)
@@ -174,6 +227,21 @@ class SurrogateTable:
         if sign < 0:
             dp, dm = dm, dp
         return float(dp[0]), float(dm[0]), bool(fl[0])
+
+
+def _check_joinable(first: SurrogateTable, t: SurrogateTable) -> None:
+    for what, a, b in (("gripper", first.gripper, t.gripper), ("E0", first.e0, t.e0),
+                       ("force ladder", first.ladder.tolist(), t.ladder.tolist())):
+        if a != b:
+            raise SurrogateError(f"cannot join the surrogate tables {first.source} and {t.source}: their {what} "
+                                 f"differs ({a} vs {b})")
+
+
+def _check_same_grid(a: dict, b: dict, family: str, src_a: str, src_b: str) -> None:
+    for key in ("params", "levels", "coords", "interpolation"):
+        if a.get(key) != b.get(key):
+            raise SurrogateError(f"cannot join the surrogate tables {src_a} and {src_b}: the {family} family's "
+                                 f"{key} differs")
 
 
 #: [choice] what each family is on the surrogate's grid: the table it is read from and its
@@ -205,16 +273,35 @@ def family_coords(cavity: Cavity) -> np.ndarray:
 
 def pyramid_coords(p: Pyramid, group: str) -> tuple[np.ndarray, str, int]:
     """Table coordinates (b, t_base, t_apex) of a square-based pyramid, the table group its
-    grasp ``group`` maps to and the jaw sign (−1: the table's jaws are swapped). The table
-    holds the apex toward +Y; a grasp along the pyramid's axis is its Y:center grasp (the +
-    jaw on the apex side when sign = +1), a grasp across it the X:center grasp."""
+    grasp ``group`` maps to and the jaw sign (−1: the table's jaws are swapped): see
+    ``pyramid_group``."""
     if not math.isclose(p.b1, p.b2, rel_tol=1e-9, abs_tol=1e-9):
         raise SurrogateError(f"{p}: the surrogate covers square-based pyramids only (b1 = b2)")
-    if not group.endswith(":center"):
-        raise SurrogateError(f"the pyramid surrogate covers the centred grasps only, not {group}")
     t_base = p.sign * p.c
-    along = LOCATION_AXIS[group[0]] == p.axis
-    return np.array([p.b1, t_base, t_base + p.h]), ("Y:center" if along else "X:center"), (p.sign if along else 1)
+    table_group, sign = pyramid_group(p.axis, p.sign, group)
+    return np.array([p.b1, t_base, t_base + p.h]), table_group, sign
+
+
+def pyramid_group(axis: int, sign: int, group: str) -> tuple[str, int]:
+    """The table group that a grasp ``group`` of a pyramid on ``axis`` (apex toward ``sign``)
+    is read from, and the jaw sign (−1: the table's jaws are swapped).
+
+    The table holds the apex toward +Y. A symmetry of the cube carries the pyramid's axis
+    onto +Y (reflected when ``sign`` is −1); the grasp's squeeze axis goes to Y when it is
+    the pyramid's axis, else to X, and the third axis to the letter left. So a centred grasp
+    along the axis is the table's Y:center grasp (the + jaw on the apex side when sign = +1),
+    one across it the X:center grasp; an off-centre or edge grasp keeps its offset's side,
+    reflected with the apex when the offset runs along the pyramid's axis. The jaws swap
+    when the symmetry reverses the squeeze axis."""
+    g = parse_group(group)
+    others = [a for a in range(3) if a != axis]
+    if g.axis == axis:
+        image = {axis: 1, others[0]: 0, others[1]: 2}
+    else:
+        image = {g.axis: 0, next(a for a in others if a != g.axis): 2, axis: 1}
+    flip = {a: (sign if a == axis else 1) for a in range(3)}
+    direction = None if g.direction is None else (image[g.direction[0]], g.direction[1] * flip[g.direction[0]])
+    return LocationGroup(image[g.axis], g.kind, direction).name, flip[g.axis]
 
 
 LOCATION_AXIS = {"X": 0, "Y": 1, "Z": 2}
@@ -537,12 +624,36 @@ def leave_one_level_out(table: SurrogateTable, family: str, interpolation: dict 
 
 
 # -- the shipped tables ---------------------------------------------------------------------------
-@functools.lru_cache(maxsize=8)
-def builtin_table(gripper: str) -> SurrogateTable:
-    """The table shipped in the package for ``gripper`` (G20, G25: centred pairs)."""
-    name = f"surrogate_{gripper}.json"
-    ref = resources.files("labcore").joinpath("data", "surrogate", name)
-    if not ref.is_file():
+#: the tables shipped per gripper, one file per location kind: the centred pairs (issue 11),
+#: the off-centre and the edge grasps (issue 20)
+BUILTIN_FILES = {"center": "surrogate_{gripper}.json", "off": "surrogate_{gripper}_off.json",
+                 "edge": "surrogate_{gripper}_edge.json"}
+
+
+def builtin_table(gripper: str, groups=None) -> SurrogateTable:
+    """The table shipped in the package for ``gripper`` (G20, G25): its files for the
+    location kinds of ``groups`` (default: every kind; the centred file always), joined
+    (``SurrogateTable.union``). Reading only the kinds asked for keeps a centred study from
+    parsing the other files; a kind with no file is left out (the caller names the groups
+    the table lacks)."""
+    wanted = None if groups is None else {parse_group(g).kind for g in groups} | {"center"}
+    return _builtin_union(gripper, tuple(k for k in BUILTIN_FILES if wanted is None or k in wanted))
+
+
+@functools.lru_cache(maxsize=16)
+def _builtin_union(gripper: str, kinds: tuple[str, ...]) -> SurrogateTable:
+    parts = [t for t in (_builtin_file(gripper, k) for k in kinds) if t is not None]
+    if not parts:
+        name = BUILTIN_FILES["center"].format(gripper=gripper)
         raise FileNotFoundError(f"no built-in surrogate table for gripper {gripper}; build one with "
                                 f"`python -m labcore surrogate build --gripper {gripper} --out {name}`")
+    return SurrogateTable.union(parts)
+
+
+@functools.lru_cache(maxsize=16)
+def _builtin_file(gripper: str, kind: str) -> SurrogateTable | None:
+    name = BUILTIN_FILES[kind].format(gripper=gripper)
+    ref = resources.files("labcore").joinpath("data", "surrogate", name)
+    if not ref.is_file():
+        return None
     return SurrogateTable(json.loads(ref.read_text()), f"labcore/data/surrogate/{name}", hashes="require")
