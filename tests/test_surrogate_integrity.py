@@ -18,18 +18,20 @@ import sim.surrogate_build as sb
 from labcore.commands.cli import main
 from labcore.core.errors import InputError
 from labcore.core.geometry import Sphere
-from labcore.stages.surrogate import SurrogateTable, builtin_table
+from labcore.stages.surrogate import BUILTIN_FILES, SurrogateTable, builtin_table, shipped_table
 from labcore.core.surrogate_file import HASH_KEY, SurrogateFileError, content_hash, stamp
 from tests.surrogate_fakes import fake_fem, fake_table
 
 #: the shipped tables' hashes: a re-stamp for a new engine (surrogate check --fem N --restamp)
 #: changes them, since the engine digest is part of what is hashed; the depths stay the same
-SHIPPED_HASHES = {"G20": "7322a2623b015a51570c4d049629f297b6129229aaaded3fdcf1e2b07f411770",
-                  "G25": "8f0da3b7e862cce9ec8b37c066c692bf53e51c9790588be16b3449e29b96fddc"}
+#: (gripper, kind) -> the content hash of that shipped file (labcore.stages.surrogate.BUILTIN_FILES)
+SHIPPED_HASHES = {("G20", "center"): "7322a2623b015a51570c4d049629f297b6129229aaaded3fdcf1e2b07f411770",
+                  ("G25", "center"): "8f0da3b7e862cce9ec8b37c066c692bf53e51c9790588be16b3449e29b96fddc"}
 
 
-def shipped(gripper: str = "G20") -> dict:
-    return json.loads(resources.files("labcore").joinpath("data", "surrogate", f"surrogate_{gripper}.json").read_text())
+def shipped(gripper: str = "G20", kind: str = "center") -> dict:
+    name = BUILTIN_FILES[kind].format(gripper=gripper)
+    return json.loads(resources.files("labcore").joinpath("data", "surrogate", name).read_text())
 
 
 def _sphere(d, group="X:center"):
@@ -92,16 +94,29 @@ def tampered_file(tmp_path, name) -> tuple:
 
 
 # -- the shipped tables ------------------------------------------------------------------------
-@pytest.mark.parametrize("gripper", ["G20", "G25"])
-def test_the_shipped_tables_carry_their_content_hash_and_pass(gripper, tmp_path, capsys):
-    t = builtin_table(gripper)
-    assert t.hashed and t.content_hash == SHIPPED_HASHES[gripper] == t.data[HASH_KEY]
-    assert content_hash(shipped(gripper)) == SHIPPED_HASHES[gripper]
-    assert t.provenance()[HASH_KEY] == SHIPPED_HASHES[gripper]
-    assert main(["surrogate", "check", "--gripper", gripper]) == 0  # stamped by the installed engine
+def test_every_shipped_table_is_listed_here():
+    files = {p.name for p in resources.files("labcore").joinpath("data", "surrogate").iterdir()}
+    assert files == {BUILTIN_FILES[kind].format(gripper=g) for g, kind in SHIPPED_HASHES}
+
+
+@pytest.mark.parametrize("gripper,kind", list(SHIPPED_HASHES))
+def test_the_shipped_tables_carry_their_content_hash_and_pass(gripper, kind, tmp_path, capsys):
+    want = SHIPPED_HASHES[(gripper, kind)]
+    t = shipped_table(gripper, kind)
+    assert t.hashed and t.content_hash == want == t.data[HASH_KEY]
+    assert content_hash(shipped(gripper, kind)) == want
+    assert t.provenance()[HASH_KEY] == want
+    assert main(["surrogate", "check", "--gripper", gripper]) == 0  # every file, stamped by the installed engine
     out = capsys.readouterr().out
-    assert f"content hash {SHIPPED_HASHES[gripper][:16]}" in out
+    assert f"content hash {want[:16]}" in out
     assert "0 nodes re-solved with the FEM" in out
+
+
+def test_the_builtin_table_names_every_file_it_joined():
+    t = builtin_table("G20")
+    parts = [k for g, k in SHIPPED_HASHES if g == "G20"]
+    assert t.content_hash == "+".join(SHIPPED_HASHES[("G20", k)] for k in parts)
+    assert [p[HASH_KEY] for p in t.parts] == [SHIPPED_HASHES[("G20", k)] for k in parts]
 
 
 def test_the_hash_is_canonical_not_textual(tmp_path):

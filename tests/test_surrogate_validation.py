@@ -4,6 +4,7 @@ of the shipped table and the grid extension (issue 11, item 3), without FEM."""
 from __future__ import annotations
 
 import copy
+import itertools
 import json
 
 import numpy as np
@@ -13,7 +14,7 @@ import sim.surrogate_build as sb
 from labcore.commands.surrogate import parse_levels
 from labcore.core.errors import InputError
 from labcore.core.geometry import Cuboid, Sphere
-from labcore.stages.surrogate import (SurrogateError, SurrogateTable, builtin_table, leave_one_level_out,
+from labcore.stages.surrogate import (BUILTIN_FILES, SurrogateError, SurrogateTable, leave_one_level_out, shipped_table,
                                       summarize_validation)
 from sim.cache import engine_digest
 from tests.surrogate_fakes import (
@@ -122,9 +123,11 @@ def test_leave_one_level_out_of_a_smooth_law_is_small_and_sees_a_bad_node():
     assert bad.max() > 5.0  # a node 10 % off its neighbours' law is seen
 
 
-@pytest.mark.parametrize("gripper", ["G20", "G25"])
-def test_shipped_table_carries_a_validation_block_of_its_own_grid(gripper):
-    t = builtin_table(gripper)
+@pytest.mark.parametrize("gripper,kind", list(itertools.product(["G20", "G25"], BUILTIN_FILES)))
+def test_shipped_table_carries_a_validation_block_of_its_own_grid(gripper, kind):
+    t = shipped_table(gripper, kind)
+    if t is None:
+        pytest.skip(f"no {kind} table ships for {gripper}")
     v = t.data["validation"]
     # measured by the table's engine, or by one that a passed engine check ties to it (a
     # re-stamp after an engine change that reproduced the table: same numbers)
@@ -135,7 +138,10 @@ def test_shipped_table_carries_a_validation_block_of_its_own_grid(gripper):
         assert v["grid"][fam]["interpolation"] == d.get("interpolation", {"kind": "pchip", "values": "log"})
     assert {"sphere", "cuboid", "pyramid", "cube"} <= set(v["families"])
     assert sum(f["points"] for f in v["families"].values()) == v["points"] >= 12
-    assert v["fresh"]["points"] >= 6 and v["fresh"]["max_pct"] <= v["max_pct"]  # the set drawn off this grid
+    if kind == "center":  # the set drawn off this grid after every choice (the others: one set, none of it seen)
+        assert v["fresh"]["points"] >= 6 and v["fresh"]["max_pct"] <= v["max_pct"]
+    else:
+        assert v["points"] >= 12 and v["groups_per_cavity"] >= 4
     for fam, f in v["families"].items():
         assert 0 < f["rms_pct"] <= f["max_pct"] <= v["max_pct"]
         assert t.model_error(fam) == pytest.approx(f["rms_pct"] / 100)

@@ -41,7 +41,7 @@ from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_tabl
 
 from ..core.errors import InputError
 from ..core.locations import CENTER_GROUPS, parse_group
-from ..stages.surrogate import SurrogateFileError, SurrogateTable, builtin_table
+from ..stages.surrogate import BUILTIN_FILES, SurrogateFileError, SurrogateTable, builtin_table, shipped_table
 from . import COMMANDS
 from .console import progress_reporter, say
 from .options import name_list
@@ -71,7 +71,7 @@ def add_parser(subparsers) -> None:
     c = sub.add_parser("check", help="verify a table's content hash and sanity, compare its FEM engine digest with "
                                      "the installed engine; re-solve grid nodes to re-stamp it")
     c.add_argument("--gripper", default="G20")
-    c.add_argument("--table", help="a table file (default: the built-in table of --gripper)")
+    c.add_argument("--table", help="a table file (default: every table shipped for --gripper, each on its own)")
     c.add_argument("--fem", type=int, default=0, metavar="N",
                    help="re-solve N grid nodes with the installed engine and compare (FEM: about a minute each)")
     c.add_argument("--tolerance", type=float, default=CHECK_TOLERANCE,
@@ -87,7 +87,7 @@ def add_parser(subparsers) -> None:
     x = sub.add_parser("extend", help="add grid levels to a table: solve only the new nodes (the stored ones are "
                                       "kept); the validation block is dropped until re-measured")
     x.add_argument("--gripper", default="G20")
-    x.add_argument("--table", help="a table file (default: the built-in table of --gripper)")
+    x.add_argument("--table", help="a table file (default: the centred table shipped for --gripper)")
     x.add_argument("--family", required=True)
     x.add_argument("--add", required=True, metavar="PARAM=MM,...",
                    help="levels to add, e.g. 't_apex=15' or 'ax=5;ay=5;az=5' (the cuboid's axes alike)")
@@ -153,8 +153,24 @@ def run_check(args) -> int:
     if args.restamp:
         check_out(args.out or args.table)
     # a table without a content hash is read only to be stamped (after the FEM agrees with it)
-    table = (SurrogateTable.load(args.table, hashes="if-present" if args.restamp else "require") if args.table
-             else builtin_table(args.gripper))
+    tables = ([SurrogateTable.load(args.table, hashes="if-present" if args.restamp else "require")] if args.table
+              else shipped_tables(args.gripper))
+    if args.restamp and len(tables) > 1:
+        raise InputError(f"--restamp: {args.gripper} ships {len(tables)} tables; name one with --table FILE")
+    return max(check_one(t, args) for t in tables)
+
+
+def shipped_tables(gripper: str) -> list[SurrogateTable]:
+    """Every table the package ships for ``gripper``, each on its own (one file each)."""
+    tables = [t for t in (shipped_table(gripper, kind) for kind in BUILTIN_FILES) if t is not None]
+    if not tables:
+        builtin_table(gripper)  # raises the "no built-in table" error, with the build command
+    return tables
+
+
+def check_one(table: SurrogateTable, args) -> int:
+    """``surrogate check`` of one table: its hash and sanity (read), its engine, and with
+    ``--fem N`` N nodes re-solved (``--restamp``: stamped when they agree)."""
     say_sane(table)
     current = engine_digest()
     msg = table.engine_mismatch(current)
@@ -234,7 +250,9 @@ def parse_levels(text: str) -> dict[str, list[float]]:
 
 
 def run_extend(args) -> int:
-    table = SurrogateTable.load(args.table) if args.table else builtin_table(args.gripper)
+    table = SurrogateTable.load(args.table) if args.table else shipped_table(args.gripper, "center")
+    if table is None:
+        builtin_table(args.gripper)  # raises the "no built-in table" error, with the build command
     if args.family not in table.families:
         raise InputError(f"--family: {table.source} has no {args.family} grid (it has {', '.join(table.families)})")
     add = parse_levels(args.add)

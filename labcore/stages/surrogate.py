@@ -642,7 +642,7 @@ def builtin_table(gripper: str, groups=None) -> SurrogateTable:
 
 @functools.lru_cache(maxsize=16)
 def _builtin_union(gripper: str, kinds: tuple[str, ...]) -> SurrogateTable:
-    parts = [t for t in (_builtin_file(gripper, k) for k in kinds) if t is not None]
+    parts = [t for t in (shipped_table(gripper, k) for k in kinds) if t is not None]
     if not parts:
         name = BUILTIN_FILES["center"].format(gripper=gripper)
         raise FileNotFoundError(f"no built-in surrogate table for gripper {gripper}; build one with "
@@ -651,7 +651,9 @@ def _builtin_union(gripper: str, kinds: tuple[str, ...]) -> SurrogateTable:
 
 
 @functools.lru_cache(maxsize=16)
-def _builtin_file(gripper: str, kind: str) -> SurrogateTable | None:
+def shipped_table(gripper: str, kind: str) -> SurrogateTable | None:
+    """One shipped file of ``gripper`` (``kind``: a key of ``BUILTIN_FILES``) on its own, or
+    None when the package has none."""
     name = BUILTIN_FILES[kind].format(gripper=gripper)
     ref = resources.files("labcore").joinpath("data", "surrogate", name)
     if not ref.is_file():
