@@ -56,12 +56,12 @@ def fake_depths(family, values, group):
 
 
 def fake_table(gripper="G20", families=("sphere", "cuboid", "pyramid"), groups=GROUPS, validation=None,
-               ladder=LADDER) -> SurrogateTable:
+               ladder=LADDER, levels=None) -> SurrogateTable:
     """The synthetic table at ``groups`` (an off-centre group reads as the centred one of its
     axis), with a ``validation`` block when given."""
     fam_out = {}
     for fam in families:
-        lv = LEVELS[fam]
+        lv = {**LEVELS, **(levels or {})}[fam]
         per_group = {}
         for g in groups:
             shape = tuple(len(v) for v in lv) + (len(ladder),)

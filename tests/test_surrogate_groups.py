@@ -63,6 +63,16 @@ def test_a_union_reads_each_group_from_its_part_with_its_error():
     assert both.provenance()["source"] == "fake + fake" and len(both.parts) == 2
 
 
+def test_a_union_takes_other_inner_levels_but_not_another_range():
+    centre = fake_table()
+    off = fake_table(groups=OFF, levels={"sphere": ((0.0, 8.0, 11.0, 14.0, 18.0, 21.0, 23.5),)})
+    both = SurrogateTable.union([centre, off])  # each group is read on its own table's levels
+    assert both.evaluator("sphere", "X:off:+Y", 0.3, 7.5) is off.evaluator("sphere", "X:off:+Y", 0.3, 7.5)
+    assert both.multi_evaluator("sphere", [("X:center", 7.5), ("X:off:+Y", 7.5)], 0.3).k == 2
+    with pytest.raises(SurrogateError, match="range"):
+        SurrogateTable.union([centre, fake_table(groups=OFF, levels={"sphere": ((0.0, 8.0, 14.0, 18.0, 22.0),)})])
+
+
 def test_a_union_of_different_ladders_is_refused():
     with pytest.raises(SurrogateError, match="force ladder"):
         SurrogateTable.union([fake_table(), fake_table(groups=OFF, ladder=(2.0, 3.0, 4.5, 7.0))])

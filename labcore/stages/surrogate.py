@@ -238,10 +238,18 @@ def _check_joinable(first: SurrogateTable, t: SurrogateTable) -> None:
 
 
 def _check_same_grid(a: dict, b: dict, family: str, src_a: str, src_b: str) -> None:
-    for key in ("params", "levels", "coords", "interpolation"):
-        if a.get(key) != b.get(key):
+    """The grids of a family in two tables to join must span the same ranges of the same
+    coordinates: the fit's bounds come from them, and a batch of groups is read on one fine
+    grid. Their inner levels and interpolation may differ (each group is read by its own
+    table; the centred tables were extended where their held-out error asked for it)."""
+    def extent(d):
+        return [(float(lv[0]), float(lv[-1])) for lv in d["levels"]]
+
+    for what, va, vb in (("parameters", a.get("params"), b.get("params")), ("coordinates", a.get("coords"), b.get("coords")),
+                         ("grid's range", extent(a), extent(b))):
+        if va != vb:
             raise SurrogateError(f"cannot join the surrogate tables {src_a} and {src_b}: the {family} family's "
-                                 f"{key} differs")
+                                 f"{what} differ ({va} vs {vb})")
 
 
 #: [choice] what each family is on the surrogate's grid: the table it is read from and its
@@ -404,6 +412,8 @@ class MultiEvaluator:
 
     def __init__(self, evaluators: list[GridEvaluator]):
         e0 = evaluators[0]
+        if any(not (np.allclose(e.u_start, e0.u_start) and np.allclose(e.du, e0.du)) for e in evaluators):
+            raise SurrogateError("the evaluators of one batch must share their fine grid (tables of one range)")
         self.ndim, self.wall, self.u0, self.u_top, self.u_start, self.du = (
             e0.ndim, e0.wall, e0.u0, e0.u_top, e0.u_start, e0.du)
         self.values = np.concatenate([e.values for e in evaluators], axis=-1)  # (..., 3K)
