@@ -55,6 +55,12 @@ def test_auto_is_physics_only_where_a_table_and_a_calibration_cover_the_data(phy
     assert choose_model("auto", mixed, cal).model == "influence"
 
 
+def test_auto_reads_off_centre_grasps_through_the_shipped_off_centre_table(physics_allowed):
+    off = choose_model("auto", _readings(locations=("+X:off:+Y", "-X:off:+Y", "+Y:center", "-Y:center")),
+                       builtin_calibration())
+    assert off.model == "physics" and "surrogate_G20_off.json" in off.reason and "X:off:+Y" in off.reason
+
+
 def test_auto_keeps_the_influence_model_for_its_own_options(physics_allowed, example_inputs):
     df, _ = example_inputs
     assert session.resolve_model("auto", df).model == "physics"

@@ -26,6 +26,8 @@ from tests.surrogate_fakes import fake_fem, fake_table
 #: changes them, since the engine digest is part of what is hashed; the depths stay the same
 #: (gripper, kind) -> the content hash of that shipped file (labcore.stages.surrogate.BUILTIN_FILES)
 SHIPPED_HASHES = {("G20", "center"): "7322a2623b015a51570c4d049629f297b6129229aaaded3fdcf1e2b07f411770",
+                  ("G20", "off"): "a5a25c737c8a32ce3ab5f206770720a19e7c7d03eae725891b323f5ab784ad5d",
+                  ("G20", "edge"): "2498d5719ac655e304245da9ada04b39213bd8ea0e0d42489db3d56507247983",
                   ("G25", "center"): "8f0da3b7e862cce9ec8b37c066c692bf53e51c9790588be16b3449e29b96fddc"}
 
 

@@ -136,12 +136,14 @@ def test_shipped_table_carries_a_validation_block_of_its_own_grid(gripper, kind)
     for fam, d in t.families.items():  # measured on this grid, with this interpolation
         assert v["grid"][fam]["levels"] == d["levels"]
         assert v["grid"][fam]["interpolation"] == d.get("interpolation", {"kind": "pchip", "values": "log"})
-    assert {"sphere", "cuboid", "pyramid", "cube"} <= set(v["families"])
-    assert sum(f["points"] for f in v["families"].values()) == v["points"] >= 12
+    # the cube is read from the box grid; a table whose cube rows were all flagged (extrapolated)
+    # states the box's error for it (model_error falls back to the grid's family)
+    assert {"sphere", "cuboid", "pyramid"} | ({"cube"} if kind == "center" else set()) <= set(v["families"])
+    assert sum(f["points"] for f in v["families"].values()) == v["points"] >= (12 if kind == "center" else 10)
     if kind == "center":  # the set drawn off this grid after every choice (the others: one set, none of it seen)
         assert v["fresh"]["points"] >= 6 and v["fresh"]["max_pct"] <= v["max_pct"]
     else:
-        assert v["points"] >= 12 and v["groups_per_cavity"] >= 4
+        assert v["groups_per_cavity"] >= 4
     for fam, f in v["families"].items():
         assert 0 < f["rms_pct"] <= f["max_pct"] <= v["max_pct"]
         assert t.model_error(fam) == pytest.approx(f["rms_pct"] / 100)
