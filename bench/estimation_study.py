@@ -157,6 +157,18 @@ def print_fit_tests(tests: dict, level: float) -> None:
               f"{sum(kinds.values())}/{len(rows)} ({dict(kinds) or 'none'})")
 
 
+def interval_coverage(fit, truth) -> tuple[int, int]:
+    """(covered, intervals): how many of the fit's 95 % intervals of the sphere/cube/cuboid
+    half-lengths hold the truth, when the family is right (none and the pyramid: none counted)."""
+    if fit.family != truth.family or truth.family in ("none", "pyramid"):
+        return 0, 0
+    names, _ = fit_report(fit)
+    true_vals = dict(zip(truth.PARAMS, truth.params()))
+    inside = [fit.interval95[nm][0] <= true_vals[nm] <= fit.interval95[nm][1]
+              for nm in names if nm in true_vals and nm in fit.interval95]
+    return sum(inside), len(inside)
+
+
 def readings(sim: dict, e_mpa: float, offset: float, sigma: float, rng) -> list[Observation]:
     obs = []
     for g in GROUPS:
@@ -217,14 +229,8 @@ def main(argv=None) -> int:
                 errs[name][truth.family].append(err)
         if phys.q and mean_dimension_error(phys.cavity, truth) is not None:  # right family (and orientation)
             to_correct.append((truth, phys, obs))
-        if phys.family == truth.family and truth.family not in ("none", "pyramid"):
-            names, vals = fit_report(phys)
-            true_vals = dict(zip(truth.PARAMS, truth.params()))
-            for nm in names:
-                if nm in true_vals and nm in phys.interval95:
-                    lo, hi = phys.interval95[nm]
-                    covered += lo <= true_vals[nm] <= hi
-                    total += 1
+        c, n = interval_coverage(phys, truth)
+        covered, total = covered + c, total + n
     for truth, sim in zip(outside, outside_sims):
         res = estimate_physics(bench_readings(sim, model, rng), GRIPPERS["G20"], table, model, settings,
                                mass_g=weighed(truth, args.mass, rng))
