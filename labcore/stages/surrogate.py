@@ -1,10 +1,12 @@
 """Surrogate of the FEM response: jaw depths at a force for any cavity of a family (issue 11).
 
-The table (built by ``sim.surrogate_build``, shipped for G20/G25 at the centred pairs under
-``labcore/data/surrogate/``) holds, for every node of a grid over a family's half-lengths
-and every location group, both jaw depths at a ladder of forces at E0 = 0.25 MPa. For a
-modulus E and an applied force F the FEM depth is the E0 response at F·E0/E (Neo-Hookean
-stress ∝ E at fixed ν), interpolated along the ladder (monotone PCHIP through the origin).
+The table (built by ``sim.surrogate_build``, shipped for G20/G25 under
+``labcore/data/surrogate/``, one file per location kind: the centred pairs, the off-centre and
+the edge grasps, read as one by ``builtin_table``) holds, for every node of a grid over a
+family's half-lengths and every location group, both jaw depths at a ladder of forces at
+E0 = 0.25 MPa. For a modulus E and an applied force F the FEM depth is the E0 response at
+F·E0/E (Neo-Hookean stress ∝ E at fixed ν), interpolated along the ladder (monotone PCHIP
+through the origin).
 
 Between grid nodes the depth is interpolated in the coordinate u = −log(L/2 − a), the log of
 the wall left by a half-length a: the depth grows steeply as the wall thins and is nearly
@@ -245,8 +247,8 @@ def _check_same_grid(a: dict, b: dict, family: str, src_a: str, src_b: str) -> N
     def extent(d):
         return [(float(lv[0]), float(lv[-1])) for lv in d["levels"]]
 
-    for what, va, vb in (("parameters", a.get("params"), b.get("params")), ("coordinates", a.get("coords"), b.get("coords")),
-                         ("grid's range", extent(a), extent(b))):
+    for what, va, vb in (("parameters", a.get("params"), b.get("params")),
+                         ("coordinates", a.get("coords"), b.get("coords")), ("grid's range", extent(a), extent(b))):
         if va != vb:
             raise SurrogateError(f"cannot join the surrogate tables {src_a} and {src_b}: the {family} family's "
                                  f"{what} differ ({va} vs {vb})")
