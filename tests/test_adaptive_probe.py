@@ -2,11 +2,10 @@
 decision loop on a fake probe (no FEM, no scene), then on the twin through the probe routine,
 then the command's bad input and one run.
 
-The design's candidates are the surrogate table's groups. The shipped tables hold the three
-centred groups only, on which no cube settles within a few grasps (docs/physics.md, the next
-grasp), so the loop's tests use the fake table of ``tests/test_next_grasp`` with one more
-group, X:off:+Y, which tells a sphere from a box: a sphere r = 20 read without noise settles
-there in a few grasps."""
+The design's candidates are the surrogate table's groups (G20's shipped tables: all 27). The
+loop's tests use the fake table of ``tests/test_next_grasp`` (no FEM behind it) with one more
+group than the centred three, X:off:+Y, which tells a sphere from a box: a sphere r = 20 read
+without noise settles there in a few grasps; the command's test runs on the shipped tables."""
 
 from __future__ import annotations
 
@@ -24,6 +23,7 @@ from labcore.stages import next_grasp
 from labcore.stages.measurement_model import Calibration
 from labcore.stages.next_grasp import GroupGain
 from labcore.stages.physics_estimation import PhysicsSettings
+from labcore.stages.surrogate import builtin_table
 from tests.test_next_grasp import BOX_FAMILIES, OFF, _table_with_an_off_centre_group
 from tests.test_physics import MODEL
 
@@ -224,8 +224,8 @@ def test_bad_adaptive_input_exits_2(tmp_path, capsys, monkeypatch, extra, messag
 
 
 def test_probe_adaptive_on_the_twin_from_the_command_line(calibrations, tmp_path, capsys, monkeypatch):
-    """The command end to end on the coarsest FEM twin of the solid cube (the shipped table's
-    three centred groups): decisions on stdout, in ``run.csv.adaptive.jsonl`` and the run
+    """The command end to end on the coarsest FEM twin of the solid cube (the shipped G20
+    tables' 27 groups): decisions on stdout, in ``run.csv.adaptive.jsonl`` and the run
     identity; started again it resumes from the log and squeezes nothing; another budget is
     another run."""
     import copy
@@ -246,9 +246,10 @@ def test_probe_adaptive_on_the_twin_from_the_command_line(calibrations, tmp_path
     assert "adaptive probe: the decisions" in out and "■ stop: the budget of 2 grasps is spent" in out
     logged = [json.loads(x)["decision"] for x in (tmp_path / "run.csv.adaptive.jsonl").read_text().splitlines()]
     assert [d["step"] for d in logged] == [1, 2, 3] and logged[-1]["chosen"] is None
-    assert all(len(d["ranking"]) == 3 for d in logged[1:])  # the shipped table's X, Y, Z:center
+    shipped = builtin_table("G20").groups  # the centred, off-centre and edge groups
+    assert len(shipped) == 27 and all(len(d["ranking"]) == 27 for d in logged[1:])
     run = json.loads((tmp_path / "run.csv.run.json").read_text())
-    assert run["adaptive"]["max_grasps"] == 2 and run["locations"] == ["X:center", "Y:center", "Z:center"]
+    assert run["adaptive"]["max_grasps"] == 2 and run["locations"] == shipped
     assert len(load_measurements(tmp_path / "run.csv")) == 4 and (tmp_path / "run.rrd").stat().st_size > 0
     assert main(cmd) == 0  # resumed: every decision from the log, nothing squeezed again
     assert "(decided before the restart, from the log)" in capsys.readouterr().out
