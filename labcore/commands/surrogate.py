@@ -41,7 +41,7 @@ from sim.surrogate_build import LEVELS_MM, build_table, check_points, check_tabl
 
 from ..core.errors import InputError
 from ..core.locations import CENTER_GROUPS, parse_group
-from ..stages.surrogate import BUILTIN_FILES, SurrogateFileError, SurrogateTable, builtin_table, shipped_table
+from ..stages.surrogate import SurrogateFileError, SurrogateTable, shipped_tables
 from . import COMMANDS
 from .console import progress_reporter, say
 from .options import name_list
@@ -160,14 +160,6 @@ def run_check(args) -> int:
     return max(check_one(t, args) for t in tables)
 
 
-def shipped_tables(gripper: str) -> list[SurrogateTable]:
-    """Every table the package ships for ``gripper``, each on its own (one file each)."""
-    tables = [t for t in (shipped_table(gripper, kind) for kind in BUILTIN_FILES) if t is not None]
-    if not tables:
-        builtin_table(gripper)  # raises the "no built-in table" error, with the build command
-    return tables
-
-
 def check_one(table: SurrogateTable, args) -> int:
     """``surrogate check`` of one table: its hash and sanity (read), its engine, and with
     ``--fem N`` N nodes re-solved (``--restamp``: stamped when they agree)."""
@@ -250,9 +242,7 @@ def parse_levels(text: str) -> dict[str, list[float]]:
 
 
 def run_extend(args) -> int:
-    table = SurrogateTable.load(args.table) if args.table else shipped_table(args.gripper, "center")
-    if table is None:
-        builtin_table(args.gripper)  # raises the "no built-in table" error, with the build command
+    table = SurrogateTable.load(args.table) if args.table else shipped_tables(args.gripper, ("center",))[0]
     if args.family not in table.families:
         raise InputError(f"--family: {table.source} has no {args.family} grid (it has {', '.join(table.families)})")
     add = parse_levels(args.add)

@@ -130,17 +130,23 @@ def own_calibration(df, cavities: dict, progress=None, workers: int | None = Non
     return cal
 
 
+def groups_by_gripper(frame) -> dict[str, set[str]]:
+    """gripper -> the location groups a table of readings (or of their medians) holds, in
+    order of first appearance."""
+    # the distinct (gripper, location) pairs first (pandas): a million readings hold a few
+    # dozen, where a loop over the rows took seconds
+    pairs = frame[["gripper", "location"]].drop_duplicates()
+    out: dict[str, set[str]] = {}
+    for gname, loc in zip(pairs["gripper"], pairs["location"]):
+        out.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)
+    return out
+
+
 def surrogate_coverage(measurements, table_path: str | None = None) -> tuple[dict[str, str], str | None]:
     """Per gripper of the data, the surrogate table that covers its observed location groups
     (gripper -> 'G20: <table> for <groups>'), and what is missing when one does not (else None)."""
-    # the distinct (gripper, location) pairs first (pandas, in order of first appearance): a
-    # million readings hold a few dozen, where a loop over the rows took seconds
-    pairs = measurements[["gripper", "location"]].drop_duplicates()
-    groups_by_gripper: dict[str, set[str]] = {}
-    for gname, loc in zip(pairs["gripper"], pairs["location"]):
-        groups_by_gripper.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)
     sources = {}
-    for gname, groups in groups_by_gripper.items():
+    for gname, groups in groups_by_gripper(measurements).items():
         try:
             table = SurrogateTable.load(table_path) if table_path else builtin_table(gname, groups)
         except FileNotFoundError:
@@ -168,9 +174,7 @@ def estimate_physics_samples(df, samples, calibration: Calibration | None, table
     forces_of: dict[tuple[str, str], dict[str, float]] = {}  # one pass, where a filter per sample scans the table
     for sample, gname, loc, f in zip(medians["sample"], medians["gripper"], medians["location"], medians["force_n"]):
         forces_of.setdefault((sample, gname), {})[loc] = F_MAX if f is None or math.isnan(f) else float(f)
-    groups_of: dict[str, set[str]] = {}  # the location groups each gripper read: the table files to load
-    for gname, loc in set(zip(medians["gripper"], medians["location"])):
-        groups_of.setdefault(gname, set()).add(LOCATIONS_BY_NAME[loc].group.name)
+    groups_of = groups_by_gripper(medians)  # the location groups each gripper read: the table files to load
     per_gripper = {}  # the measurement model and the surrogate table of each gripper, read once
 
     def fit_chunk(chunk):  # fitted together (estimate_physics_many: the same fits, less overhead)

@@ -654,12 +654,18 @@ def builtin_table(gripper: str, groups=None) -> SurrogateTable:
 
 @functools.lru_cache(maxsize=16)
 def _builtin_union(gripper: str, kinds: tuple[str, ...]) -> SurrogateTable:
+    return SurrogateTable.union(shipped_tables(gripper, kinds))
+
+
+def shipped_tables(gripper: str, kinds=tuple(BUILTIN_FILES)) -> list[SurrogateTable]:
+    """The files the package ships for ``gripper`` of the location kinds ``kinds``, each on
+    its own; FileNotFoundError (with the build command) when there is none."""
     parts = [t for t in (shipped_table(gripper, k) for k in kinds) if t is not None]
     if not parts:
         name = BUILTIN_FILES["center"].format(gripper=gripper)
         raise FileNotFoundError(f"no built-in surrogate table for gripper {gripper}; build one with "
                                 f"`python -m labcore surrogate build --gripper {gripper} --out {name}`")
-    return SurrogateTable.union(parts)
+    return parts
 
 
 @functools.lru_cache(maxsize=16)
