@@ -55,7 +55,8 @@ from sim.mesh import MeshSettings
 from sim.response import response_curves
 from sim.surrogate_build import SURROGATE_LADDER_N
 
-from estimation_study import UPPER, draw_cavity, draw_outside, interval_coverage  # the sibling's (one definition)
+# the sibling's draws and coverage (one definition)
+from estimation_study import UPPER, draw_bench, draw_cavity, draw_outside, interval_coverage
 from physics_estimate import mean_dimension_error, print_reliability
 
 FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
@@ -95,8 +96,7 @@ class Bench:
     def __init__(self, truth, index: int, model, seed: int, settings: MeshSettings):
         rng = np.random.default_rng([seed, index])
         self.truth, self.index, self.model, self.seed, self.settings = truth, index, model, seed, settings
-        self.e_mpa = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
-        self.offset = model.offset_mm + 0.05 * float(rng.standard_normal())
+        self.e_mpa, self.offset = draw_bench(model, rng)
         self.curves: dict[str, tuple] = {}
         self.fem_seconds = 0.0
         self.solves = 0

@@ -121,10 +121,16 @@ def simulate(cavities, settings, workers) -> list[dict]:
     return out
 
 
+def draw_bench(model, rng) -> tuple[float, float]:
+    """(E, δ₀) of one simulated bench, drawn around the calibrated values: E·exp(0.05·N),
+    δ₀ + 0.05 mm·N."""
+    e_k = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
+    return e_k, model.offset_mm + 0.05 * float(rng.standard_normal())
+
+
 def bench_readings(sim: dict, model, rng) -> list[Observation]:
     """One simulated bench: E and δ₀ drawn around the calibrated values, the calibrated noise."""
-    e_k = model.e_mpa * float(np.exp(0.05 * rng.standard_normal()))
-    d_k = model.offset_mm + 0.05 * float(rng.standard_normal())
+    e_k, d_k = draw_bench(model, rng)
     return readings(sim, e_k, d_k, model.rel_sigma, rng)
 
 
