@@ -1,5 +1,12 @@
+import gc
 import sys
 
 from .commands.cli import main
 
-sys.exit(main())
+code = main()
+# The interpreter's last collection at exit walks every object the command's imports made
+# (pandas, SciPy, the surrogate's tables): ~0.15 s of a 1.8 s `estimate` on 2 cores. Freezing
+# them first puts them out of its reach; atexit handlers, thread joins and the flush of
+# stdout still run as before (issue 21 §4).
+gc.freeze()
+sys.exit(code)
