@@ -11,7 +11,7 @@ Targets: any converged grasp ≤ 5 s through the CLI, meshing and start-up inclu
 issue 3 set it in-process); the stage-1 table of one gripper ≤ 10 min cold and ≤ 5 s from
 the cache. The grasps are the stage-1 depth grasp (1.3 mm per jaw, G20) of every reference
 cube at X:center, of M_pyramid at Y:center (its apex axis), and of M_cube at the off-centre
-and edge grasps stage 1 also uses (X:off:+Y, X:edge:+Y: a half model, no octant symmetry,
+and edge grasps stage 1 also uses (X:off:+Y, X:edge:+Y: a quarter model, one symmetry plane fewer,
 and the thin wall under the jaw). Through the CLI it is
 `python -m labcore squeeze CUBE --gripper G20 --location GROUP --depth 1.3 --no-cache --json`,
 timed from outside (wall, and the child's user + system CPU). The table is built in a fresh
