@@ -23,7 +23,12 @@ Printed per policy: the confusion matrix (``unexplained`` a column), families ri
 and 90th percentile of the mean dimension error (family and orientation right), grasps used,
 the coverage of the 95 % intervals (sphere/cube/cuboid half-lengths, family right), the
 calibration of the named family's probability, and how often the result read unexplained on
-the family cavities and on the outside ones. Then the FEM cost.
+the family cavities and on the outside ones. Families right is also split by how well the
+jaws the policy read tell each cavity from the solid cube (``Bench.signal``: the largest
+noise-free difference, in per-jaw σ; ``SIGNAL_SIGMA``): below it the cavity reads like the
+solid at those jaws, so its misses are what the jaws cannot tell, not what the estimator gets
+wrong.
+Then the FEM cost.
 
     nice -n 5 python bench/adaptive_study.py [--n 100] [--outside 20] [--every 20] [--budget 6]
                                              [--seed 0] [--workers 2] [--mesh-scale 0.8] [--draws 400]
@@ -43,7 +48,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from labcore.core.geometry import Cuboid
+from labcore.core.geometry import Cuboid, NoCavity
 from labcore.core.locations import F_MAX, GRIPPERS, parse_group, parse_location
 from labcore.models.physics_session import builtin_calibration
 from labcore.stages import next_grasp
@@ -63,6 +68,11 @@ FAMILIES = ("none", "sphere", "cube", "cuboid", "pyramid")
 FIXED = ("X:center", "Y:center", "Z:center")
 GRIPPER = "G20"
 POLICIES = ("fixed", "adaptive", "every")
+#: [choice] a cavity counts as told from the solid cube by the jaws a policy read when one of
+#: their noise-free readings differs from the solid's by at least this many per-jaw σ (noise
+#: and model error, as calibrated): below it, no estimator can be expected to name its family
+#: from those jaws
+SIGNAL_SIGMA = 3.0
 
 
 # -- the cavities -------------------------------------------------------------------------------
@@ -101,19 +111,29 @@ class Bench:
         self.fem_seconds = 0.0
         self.solves = 0
 
-    def depths(self, group: str) -> tuple[float, float]:
-        """FEM (depth₊, depth₋) at 7.5 N on this bench's E, through the canonical grasp."""
-        if group not in self.curves:
-            plan = plan_baseline([Hypothesis("c", self.truth.family, self.truth)], [parse_group(group)])
+    def depths(self, group: str, cavity=None) -> tuple[float, float]:
+        """FEM (depth₊, depth₋) at 7.5 N on this bench's E, through the canonical grasp, of
+        the bench's cavity (or of ``cavity``)."""
+        cavity = self.truth if cavity is None else cavity
+        key = (str(cavity), group)
+        if key not in self.curves:
+            plan = plan_baseline([Hypothesis("c", cavity.family, cavity)], [parse_group(group)])
             (cav, g), entry = plan.solves[0], plan.entries[0]
             t0 = time.perf_counter()
             (curve,) = response_curves([(cav, GRIPPER, g.name)], self.settings, ladder=SURROGATE_LADDER_N, workers=1)
             self.fem_seconds += time.perf_counter() - t0
             self.solves += 1
-            self.curves[group] = (curve, entry.swapped)
-        curve, swapped = self.curves[group]
+            self.curves[key] = (curve, entry.swapped)
+        curve, swapped = self.curves[key]
         dp, dm, _ = curve.depths_at(F_MAX, self.e_mpa)
         return (float(dm), float(dp)) if swapped else (float(dp), float(dm))
+
+    def signal(self, groups) -> float:
+        """How far the cavity's noise-free readings at the jaws of ``groups`` lie from the
+        solid cube's on this bench: the largest difference, in per-jaw σ (``jaw_rel_sigma``)."""
+        sigma = self.model.jaw_rel_sigma()
+        return max(abs(d - d0) / ((d0 + self.offset) * sigma)
+                   for g in groups for d, d0 in zip(self.depths(g), self.depths(g, NoCavity())))
 
     def reading(self, location: str, k: int, depth: float) -> float:
         """The k-th reading of a jaw (k = 0, 1, …): its noise fixed by (seed, cavity, jaw, k)."""
@@ -145,7 +165,7 @@ def run_cavity(job) -> dict:
         return estimate_physics(bench.observations(squeezed), gripper, table, model, settings)
 
     out = {"index": index, "truth": truth, "outside": index >= args.n}
-    out["fixed"] = summary(estimated(list(FIXED)), truth, len(FIXED))
+    out["fixed"] = summary(estimated(list(FIXED)), truth, len(FIXED), bench.signal(FIXED))
     squeezed, decisions = [], []
     decision = next_grasp.first_decision(table)
     while not decision.stops:
@@ -156,22 +176,23 @@ def run_cavity(job) -> dict:
         decision = next_grasp.decide(res, table, gripper, dict(Counter(squeezed)), args.budget, settings,
                                      draws=args.draws, seed=args.seed)
         decisions.append(time.perf_counter() - t0)
-    out["adaptive"] = {**summary(res, truth, len(squeezed)), "groups": squeezed, "decision_s": decisions,
+    out["adaptive"] = {**summary(res, truth, len(squeezed), bench.signal(squeezed)), "groups": squeezed,
+                       "decision_s": decisions,
                        "why": decision.why}
     if index < args.every or (out["outside"] and index - args.n < args.every_outside):
-        out["every"] = summary(estimated(list(table.groups)), truth, len(table.groups))
+        out["every"] = summary(estimated(list(table.groups)), truth, len(table.groups), bench.signal(table.groups))
     out["fem_s"], out["solves"] = bench.fem_seconds, bench.solves
     return out
 
 
-def summary(res, truth, grasps: int) -> dict:
-    """What the study counts of one estimate."""
+def summary(res, truth, grasps: int, signal: float) -> dict:
+    """What the study counts of one estimate (``signal``: ``Bench.signal`` of the jaws it read)."""
     best = res.best
     covered, total = interval_coverage(best, truth)
     err = mean_dimension_error(best.cavity, truth) if truth.family in FAMILIES else None
     return {"said": res.family, "closest": best.family, "p": best.probability, "probs": res.probabilities(),
             "error": err if res.unexplained is None else None, "grasps": grasps, "covered": covered,
-            "intervals": total, "unexplained": res.unexplained is not None}
+            "intervals": total, "unexplained": res.unexplained is not None, "signal": signal}
 
 
 # -- the report ---------------------------------------------------------------------------------
@@ -192,6 +213,14 @@ def print_policy(name: str, rows: list[dict]) -> None:
     grasps = np.array([r[name]["grasps"] for r in fam_rows])
     cov = sum(r[name]["covered"] for r in fam_rows), sum(r[name]["intervals"] for r in fam_rows)
     print(f"families right: {right}/{len(fam_rows)} = {100 * right / len(fam_rows):.0f} %")
+    cavities = [r for r in fam_rows if r["truth"].family != "none"]
+    for told, rs in ((True, [r for r in cavities if r[name]["signal"] >= SIGNAL_SIGMA]),
+                     (False, [r for r in cavities if r[name]["signal"] < SIGNAL_SIGMA])):
+        if rs:
+            k = sum(r[name]["said"] == r["truth"].family for r in rs)
+            none = sum(r[name]["said"] == "none" for r in rs)
+            print(f"  cavities its jaws tell from the solid by {'≥' if told else '<'} {SIGNAL_SIGMA:g} σ: "
+                  f"{k}/{len(rs)} right, {none} read none")
     if len(errs):
         print(f"mean dimension error (family right, n={len(errs)}): median {np.median(errs):.1f} %, "
               f"90th percentile {np.percentile(errs, 90):.1f} %")
