@@ -23,7 +23,8 @@ Printed per policy: the confusion matrix (``unexplained`` a column), families ri
 and 90th percentile of the mean dimension error (family and orientation right), grasps used,
 the coverage of the 95 % intervals (sphere/cube/cuboid half-lengths, family right), the
 calibration of the named family's probability, and how often the result read unexplained on
-the family cavities and on the outside ones. Families right is also split by how well the
+the family cavities and on the outside ones, with the test's power on each outside cavity (how
+often it can fire there at all: ``test_power``). Families right is also split by how well the
 jaws the policy read tell each cavity from the solid cube (``Bench.signal``: the largest
 noise-free difference, in per-jaw σ; ``SIGNAL_SIGMA``): below it the cavity reads like the
 solid at those jaws, so its misses are what the jaws cannot tell, not what the estimator gets
@@ -135,19 +136,20 @@ class Bench:
         return max(abs(d - d0) / ((d0 + self.offset) * sigma)
                    for g in groups for d, d0 in zip(self.depths(g), self.depths(g, NoCavity())))
 
-    def reading(self, location: str, k: int, depth: float) -> float:
+    def reading(self, location: str, k: int, depth: float, noise: bool = True) -> float:
         """The k-th reading of a jaw (k = 0, 1, …): its noise fixed by (seed, cavity, jaw, k)."""
         z = np.random.default_rng([self.seed, self.index, zlib.crc32(location.encode()), k]).standard_normal()
-        return (depth + self.offset) * (1 + self.model.rel_sigma * float(z))
+        return (depth + self.offset) * (1 + self.model.rel_sigma * float(z) * noise)
 
-    def observations(self, squeezed: list[str]) -> list[Observation]:
-        """One observation per jaw: the median of its readings (``squeezed``: groups in order, repeats kept)."""
+    def observations(self, squeezed: list[str], noise: bool = True) -> list[Observation]:
+        """One observation per jaw: the median of its readings (``squeezed``: groups in order,
+        repeats kept); ``noise=False``: the bench's noise-free readings."""
         values: dict[str, list[float]] = {}
         for g in squeezed:
             dp, dm = self.depths(g)
             for sign, d in (("+", dp), ("-", dm)):
                 loc = f"{sign}{g}"
-                values.setdefault(loc, []).append(self.reading(loc, len(values.get(loc, [])), d))
+                values.setdefault(loc, []).append(self.reading(loc, len(values.get(loc, [])), d, noise))
         h = GRIPPERS[GRIPPER].h_flat()
         return [Observation(parse_location(loc), float(np.median(v)), h) for loc, v in sorted(values.items())]
 
@@ -161,11 +163,17 @@ def run_cavity(job) -> dict:
     bench = Bench(truth, index, model, args.seed, MeshSettings().scaled(args.mesh_scale))
     gripper = GRIPPERS[GRIPPER]
 
-    def estimated(squeezed):
-        return estimate_physics(bench.observations(squeezed), gripper, table, model, settings)
+    def estimated(squeezed, noise=True):
+        return estimate_physics(bench.observations(squeezed, noise), gripper, table, model, settings)
+
+    def counted(res, squeezed):
+        row = summary(res, truth, len(squeezed), bench.signal(squeezed))
+        if out["outside"]:
+            row["power"] = test_power(estimated(squeezed, noise=False), model.rel_sigma, settings)
+        return row
 
     out = {"index": index, "truth": truth, "outside": index >= args.n}
-    out["fixed"] = summary(estimated(list(FIXED)), truth, len(FIXED), bench.signal(FIXED))
+    out["fixed"] = counted(estimated(list(FIXED)), list(FIXED))
     squeezed, decisions = [], []
     decision = next_grasp.first_decision(table)
     while not decision.stops:
@@ -176,11 +184,10 @@ def run_cavity(job) -> dict:
         decision = next_grasp.decide(res, table, gripper, dict(Counter(squeezed)), args.budget, settings,
                                      draws=args.draws, seed=args.seed)
         decisions.append(time.perf_counter() - t0)
-    out["adaptive"] = {**summary(res, truth, len(squeezed), bench.signal(squeezed)), "groups": squeezed,
-                       "decision_s": decisions,
+    out["adaptive"] = {**counted(res, squeezed), "groups": squeezed, "decision_s": decisions,
                        "why": decision.why}
     if index < args.every or (out["outside"] and index - args.n < args.every_outside):
-        out["every"] = summary(estimated(list(table.groups)), truth, len(table.groups), bench.signal(table.groups))
+        out["every"] = counted(estimated(list(table.groups)), list(table.groups))
     out["fem_s"], out["solves"] = bench.fem_seconds, bench.solves
     return out
 
@@ -193,6 +200,23 @@ def summary(res, truth, grasps: int, signal: float) -> dict:
     return {"said": res.family, "closest": best.family, "p": best.probability, "probs": res.probabilities(),
             "error": err if res.unexplained is None else None, "grasps": grasps, "covered": covered,
             "intervals": total, "unexplained": res.unexplained is not None, "signal": signal}
+
+
+def test_power(noise_free, noise_rel: float, settings: PhysicsSettings) -> float:
+    """The chance that the test of fit fires on this cavity at these jaws. The named family's χ²
+    on the bench's noise-free readings, λ, is the non-centrality of its χ² under the noise; the
+    bench's noise (``noise_rel`` per reading) is a share k = noise²/σ² of the test's σ (noise,
+    model and table error), so χ² ≈ k·χ²(ν, λ/k) and the power is P(that > the critical value).
+    Near zero when a family member reproduces the readings: no test of fit can tell the cavity
+    is outside the families there. (The fit adapting to the noise is counted by ν only.)"""
+    from scipy.stats import chi2, ncx2
+
+    test = noise_free.fit_test
+    if test is None:
+        return float("nan")
+    k = min(1.0, (noise_rel / test.sigma_rel) ** 2)
+    critical = chi2.isf(settings.fit_level, test.dof)
+    return float(ncx2.sf(critical / k, test.dof, max(test.chi2, 1e-12) / k))
 
 
 # -- the report ---------------------------------------------------------------------------------
@@ -231,6 +255,11 @@ def print_policy(name: str, rows: list[dict]) -> None:
     un_o = sum(r[name]["unexplained"] for r in out_rows)
     print(f"read unexplained: families {un_f}/{len(fam_rows)}"
           + (f", outside {un_o}/{len(out_rows)}" if out_rows else ""))
+    if out_rows:
+        power = np.array([r[name]["power"] for r in out_rows])
+        print(f"  outside: the test's power at the jaws read (noise-free χ² of the named family as the non-centrality)"
+              f": mean {np.nanmean(power):.2f}, ≥ 0.5 on {int(np.sum(power >= 0.5))}/{len(out_rows)}; "
+              f"below 0.5 a family member reproduces the readings within the noise")
     print_reliability([(r[name]["said"] == r["truth"].family, r[name]["p"], r[name]["probs"], r["truth"].family)
                        for r in fam_rows if not r[name]["unexplained"]], FAMILIES)
 
