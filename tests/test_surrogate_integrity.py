@@ -29,7 +29,8 @@ SHIPPED_HASHES = {("G20", "center"): "7322a2623b015a51570c4d049629f297b6129229aa
                   ("G20", "off"): "a5a25c737c8a32ce3ab5f206770720a19e7c7d03eae725891b323f5ab784ad5d",
                   ("G20", "edge"): "2498d5719ac655e304245da9ada04b39213bd8ea0e0d42489db3d56507247983",
                   ("G25", "center"): "8f0da3b7e862cce9ec8b37c066c692bf53e51c9790588be16b3449e29b96fddc",
-                  ("G25", "off"): "ea215c86f3f9a0c6f5b07b63c4845b9b3cef798bedb54134d25c9a9f8906aa6f"}
+                  ("G25", "off"): "ea215c86f3f9a0c6f5b07b63c4845b9b3cef798bedb54134d25c9a9f8906aa6f",
+                  ("G25", "edge"): "b5ff60dfda3857e9822958344f9156aaad8997b5792eda1f964c8f8a5f869678"}
 
 
 def shipped(gripper: str = "G20", kind: str = "center") -> dict:
