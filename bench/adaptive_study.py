@@ -24,12 +24,11 @@ and 90th percentile of the mean dimension error (family and orientation right), 
 the coverage of the 95 % intervals (sphere/cube/cuboid half-lengths, family right), the
 calibration of the named family's probability, and how often the result read unexplained on
 the family cavities and on the outside ones, with the test's power on each outside cavity (how
-often it can fire there at all: ``test_power``). Families right is also split by how well the
+often it can fire there at all: ``fit_test_power``). Families right is also split by how well the
 jaws the policy read tell each cavity from the solid cube (``Bench.signal``: the largest
 noise-free difference, in per-jaw σ; ``SIGNAL_SIGMA``): below it the cavity reads like the
 solid at those jaws, so its misses are what the jaws cannot tell, not what the estimator gets
-wrong.
-Then the FEM cost.
+wrong. Then the FEM cost.
 
     nice -n 5 python bench/adaptive_study.py [--n 100] [--outside 20] [--every 20] [--budget 6]
                                              [--seed 0] [--workers 2] [--mesh-scale 0.8] [--draws 400]
@@ -163,16 +162,17 @@ def run_cavity(job) -> dict:
     bench = Bench(truth, index, model, args.seed, MeshSettings().scaled(args.mesh_scale))
     gripper = GRIPPERS[GRIPPER]
 
+    out = {"index": index, "truth": truth, "outside": index >= args.n}
+
     def estimated(squeezed, noise=True):
         return estimate_physics(bench.observations(squeezed, noise), gripper, table, model, settings)
 
     def counted(res, squeezed):
         row = summary(res, truth, len(squeezed), bench.signal(squeezed))
         if out["outside"]:
-            row["power"] = test_power(estimated(squeezed, noise=False), model.rel_sigma, settings)
+            row["power"] = fit_test_power(estimated(squeezed, noise=False), model.rel_sigma, settings)
         return row
 
-    out = {"index": index, "truth": truth, "outside": index >= args.n}
     out["fixed"] = counted(estimated(list(FIXED)), list(FIXED))
     squeezed, decisions = [], []
     decision = next_grasp.first_decision(table)
@@ -202,7 +202,7 @@ def summary(res, truth, grasps: int, signal: float) -> dict:
             "intervals": total, "unexplained": res.unexplained is not None, "signal": signal}
 
 
-def test_power(noise_free, noise_rel: float, settings: PhysicsSettings) -> float:
+def fit_test_power(noise_free, noise_rel: float, settings: PhysicsSettings) -> float:
     """The chance that the test of fit fires on this cavity at these jaws. The named family's χ²
     on the bench's noise-free readings, λ, is the non-centrality of its χ² under the noise; the
     bench's noise (``noise_rel`` per reading) is a share k = noise²/σ² of the test's σ (noise,
