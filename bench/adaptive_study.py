@@ -47,6 +47,7 @@ from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
+from scipy.stats import chi2, ncx2
 
 from labcore.core.geometry import Cuboid, NoCavity
 from labcore.core.locations import F_MAX, GRIPPERS, parse_group, parse_location
@@ -209,8 +210,6 @@ def fit_test_power(noise_free, noise_rel: float, settings: PhysicsSettings) -> f
     model and table error), so χ² ≈ k·χ²(ν, λ/k) and the power is P(that > the critical value).
     Near zero when a family member reproduces the readings: no test of fit can tell the cavity
     is outside the families there. (The fit adapting to the noise is counted by ν only.)"""
-    from scipy.stats import chi2, ncx2
-
     test = noise_free.fit_test
     if test is None:
         return float("nan")

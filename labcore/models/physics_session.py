@@ -131,8 +131,8 @@ def own_calibration(df, cavities: dict, progress=None, workers: int | None = Non
 
 
 def groups_by_gripper(frame) -> dict[str, set[str]]:
-    """gripper -> the location groups a table of readings (or of their medians) holds, in
-    order of first appearance."""
+    """gripper -> the location groups a table of readings (or of their medians) holds; the
+    grippers in order of first appearance."""
     # the distinct (gripper, location) pairs first (pandas): a million readings hold a few
     # dozen, where a loop over the rows took seconds
     pairs = frame[["gripper", "location"]].drop_duplicates()
